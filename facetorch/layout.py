@@ -1,0 +1,73 @@
+"""Landmark layouts: the 68-point iBUG / Multi-PIE layout and its facial regions.
+
+A layout names the landmark points of a face and groups them into regions.
+Regions are what the hierarchy's nodes are built from (face = all points,
+mouth = points 48–67, ...). Indices are 0-based.
+
+Example:
+    >>> from facetorch.layout import IBUG68
+    >>> IBUG68.n_points, IBUG68.regions["mouth"][:3]
+    (68, (48, 49, 50))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+__all__ = ["Layout", "IBUG68", "get_layout"]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A named landmark layout.
+
+    Attributes:
+        name: layout identifier stored in corpora and model files.
+        n_points: number of landmarks L.
+        regions: region name → tuple of point indices (0-based, in layout order).
+    """
+
+    name: str
+    n_points: int
+    regions: dict[str, tuple[int, ...]] = field(default_factory=dict)
+
+    def region(self, name: str) -> tuple[int, ...]:
+        """Point indices of a region; raises ``KeyError`` naming the known regions."""
+        try:
+            return self.regions[name]
+        except KeyError:
+            raise KeyError(f"layout {self.name!r} has no region {name!r}; known: {sorted(self.regions)}") from None
+
+
+def _r(a: int, b: int) -> tuple[int, ...]:
+    return tuple(range(a, b))
+
+
+IBUG68 = Layout(
+    name="ibug68",
+    n_points=68,
+    regions={
+        "face": _r(0, 68),
+        "jaw": _r(0, 17),
+        "right_brow": _r(17, 22),  # subject's right = image left
+        "left_brow": _r(22, 27),
+        "brows": _r(17, 27),
+        "nose": _r(27, 36),
+        "right_eye": _r(36, 42),
+        "left_eye": _r(42, 48),
+        "eyes": _r(36, 48),
+        "mouth": _r(48, 68),
+        "outer_lip": _r(48, 60),
+        "inner_lip": _r(60, 68),
+    },
+)
+
+_LAYOUTS = {IBUG68.name: IBUG68}
+
+
+def get_layout(name: str) -> Layout:
+    """Look a layout up by name (``"ibug68"``)."""
+    try:
+        return _LAYOUTS[name]
+    except KeyError:
+        raise KeyError(f"unknown landmark layout {name!r}; known: {sorted(_LAYOUTS)}") from None
