@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-__all__ = ["Layout", "IBUG68", "get_layout"]
+__all__ = ["Layout", "IBUG68", "get_layout", "mouth_opening"]
 
 
 @dataclass(frozen=True)
@@ -71,3 +71,34 @@ def get_layout(name: str) -> Layout:
         return _LAYOUTS[name]
     except KeyError:
         raise KeyError(f"unknown landmark layout {name!r}; known: {sorted(_LAYOUTS)}") from None
+
+
+def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
+    """Mouth opening of iBUG-68 landmarks: mean inner-lip gap divided by mouth width.
+
+    The inner-lip gap is the mean distance of the three vertical inner-lip pairs
+    (61, 67), (62, 66), (63, 65); the width is the distance between the mouth
+    corners (48, 54). Scale-free, so it compares across speakers and image sizes.
+
+    Args:
+        landmarks: (..., 68, 2) pixel x, y.
+
+    Returns:
+        (...) opening ratio (0 for closed lips).
+
+    Example:
+        >>> import torch
+        >>> pts = torch.zeros(68, 2)
+        >>> pts[48], pts[54] = torch.tensor([0.0, 0.0]), torch.tensor([10.0, 0.0])
+        >>> for top, bottom in [(61, 67), (62, 66), (63, 65)]:
+        ...     pts[top], pts[bottom] = torch.tensor([5.0, -1.0]), torch.tensor([5.0, 1.0])
+        >>> float(mouth_opening(pts))
+        0.2
+    """
+    import torch
+
+    upper = landmarks[..., [61, 62, 63], :]
+    lower = landmarks[..., [67, 66, 65], :]
+    gap = torch.linalg.vector_norm(upper - lower, dim=-1).mean(-1)
+    width = torch.linalg.vector_norm(landmarks[..., 54, :] - landmarks[..., 48, :], dim=-1)
+    return gap / width
