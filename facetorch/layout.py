@@ -92,7 +92,7 @@ def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
         >>> pts[48], pts[54] = torch.tensor([0.0, 0.0]), torch.tensor([10.0, 0.0])
         >>> for top, bottom in [(61, 67), (62, 66), (63, 65)]:
         ...     pts[top], pts[bottom] = torch.tensor([5.0, -1.0]), torch.tensor([5.0, 1.0])
-        >>> float(mouth_opening(pts))
+        >>> round(float(mouth_opening(pts)), 6)
         0.2
     """
     import torch
