@@ -1,0 +1,153 @@
+r"""Rigid shape alignment: Procrustes with rotation and translation, never scale.
+
+A shape is a (N, 2) array of landmark points (x, y). Scale is not normalised
+away: for the mouth it *is* the shape information (how wide and open it is), so
+every alignment here is rigid.
+
+Conventions. A pose ``(R, t)`` maps image coordinates to the aligned frame,
+points as row vectors::
+
+    aligned = source @ Rᵀ + t          R = [[cos θ, −sin θ], [sin θ, cos θ]]
+
+and :func:`place` is its inverse, ``source = (aligned − t) @ R``.
+
+Weighted rigid Procrustes in 2-D has a closed form: with centroids s̄, ȳ and
+centred points s̃, ỹ, the rotation that minimises ``Σ wₙ ‖R s̃ₙ − ỹₙ‖²`` is
+``θ = atan2(Σ wₙ (s̃ₙ × ỹₙ), Σ wₙ (s̃ₙ · ỹₙ))`` (no SVD, never a reflection),
+and ``t = ȳ − R s̄``.
+
+Generalised Procrustes analysis aligns a training set to its own mean: start
+from the first shape (centred), align every shape to the mean, re-estimate the
+mean, and rotate it back onto the first shape so the frame cannot drift; the
+mean is centred at the origin and oriented like the first training shape.
+
+Example:
+    >>> import math, torch
+    >>> square = torch.tensor([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    >>> c, s = math.cos(0.3), math.sin(0.3)
+    >>> moved = square @ torch.tensor([[c, -s], [s, c]]).T + torch.tensor([5.0, -1.0])
+    >>> aligned, rotation, translation = procrustes(moved[None], square)
+    >>> torch.allclose(aligned[0], square, atol=1e-5)
+    True
+    >>> torch.allclose(place(aligned, rotation, translation)[0], moved, atol=1e-5)
+    True
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .checks import check_finite, check_shape
+from .errors import InputError
+
+__all__ = ["rotation_matrix", "rotation_angle", "procrustes", "generalized_procrustes", "place"]
+
+
+def rotation_matrix(angle: torch.Tensor) -> torch.Tensor:
+    """(*) angles in radians → (*, 2, 2) rotations ``[[cos, −sin], [sin, cos]]``."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def rotation_angle(rotation: torch.Tensor) -> torch.Tensor:
+    """(*, 2, 2) rotations → (*) angles in (−π, π]."""
+    return torch.atan2(rotation[..., 1, 0], rotation[..., 0, 0])
+
+
+def _centroid(points: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    if weights is None:
+        return points.mean(-2)
+    return (points * weights[..., None]).sum(-2) / weights.sum(-1, keepdim=True)
+
+
+def procrustes(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rigidly align shapes to a target (rotation + translation, no scale).
+
+    Args:
+        source: (B, N, 2) shapes to align.
+        target: (N, 2) one target for all, or (B, N, 2) one per shape.
+        weights: optional (N,) or (B, N) non-negative point weights (not all 0).
+
+    Returns:
+        ``(aligned, rotation, translation)``: (B, N, 2) ``source @ Rᵀ + t``,
+        (B, 2, 2) R and (B, 2) t minimising the weighted squared distance to ``target``.
+
+    Raises:
+        InputError: on wrong shapes or non-finite points.
+    """
+    check_shape(source, ["B", "N", "2"], "source")
+    check_shape(target, ["*", "N", "2"], "target")
+    check_finite(source, "source")
+    check_finite(target, "target")
+    if target.shape[-2] != source.shape[-2] or target.dim() > 3:
+        raise InputError(f"target must have shape (N, 2) or (B, N, 2) with N = {source.shape[-2]}, got {tuple(target.shape)}")
+    if weights is not None and weights.shape[-1] != source.shape[-2]:
+        raise InputError(f"weights must have shape (N,) or (B, N) with N = {source.shape[-2]}, got {tuple(weights.shape)}")
+    src_c = _centroid(source, weights)
+    tgt_c = _centroid(target, weights)
+    s = source - src_c[..., None, :]
+    y = target - tgt_c[..., None, :]
+    cross = s[..., 0] * y[..., 1] - s[..., 1] * y[..., 0]
+    dot = (s * y).sum(-1)
+    if weights is not None:
+        cross, dot = cross * weights, dot * weights
+    rotation = rotation_matrix(torch.atan2(cross.sum(-1), dot.sum(-1)))
+    translation = tgt_c.expand_as(src_c) - (rotation @ src_c[..., None])[..., 0]
+    aligned = source @ rotation.transpose(-1, -2) + translation[..., None, :]
+    return aligned, rotation, translation
+
+
+def place(shape: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """Inverse of an alignment: put aligned-frame shapes back into the image.
+
+    Args:
+        shape: (B, N, 2) shapes in the aligned frame.
+        rotation: (B, 2, 2) or (2, 2) the R of the pose (image → aligned).
+        translation: (B, 2) or (2,) the t of the pose.
+
+    Returns:
+        (B, N, 2) ``(shape − t) @ R``, i.e. the source of ``aligned = source @ Rᵀ + t``.
+    """
+    check_shape(shape, ["B", "N", "2"], "shape")
+    return (shape - translation[..., None, :]) @ rotation
+
+
+def generalized_procrustes(
+    shapes: torch.Tensor, max_iter: int = 100, tol: float = 1e-7
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Generalised (rigid) Procrustes analysis of a training set.
+
+    Args:
+        shapes: (T, N, 2) training shapes, T ≥ 1.
+        max_iter: most alignment / mean re-estimation rounds.
+        tol: stop once the mean moves less than ``tol`` × its RMS radius.
+
+    Returns:
+        ``(aligned, mean, rotation, translation)``: (T, N, 2) shapes aligned to
+        the mean, (N, 2) the mean (centred at the origin, oriented like
+        ``shapes[0]``), (T, 2, 2) and (T, 2) the poses (``aligned = shapes @ Rᵀ + t``).
+
+    Raises:
+        InputError: on wrong shapes, non-finite points or a shape collapsed to one point.
+    """
+    check_shape(shapes, ["T", "N", "2"], "shapes")
+    check_finite(shapes, "shapes")
+    if shapes.shape[0] == 0:
+        raise InputError("shapes must hold at least one shape, got 0")
+    reference = shapes[0] - shapes[0].mean(0)
+    radius = reference.pow(2).sum(-1).mean().sqrt()
+    if float(radius) == 0.0:
+        raise InputError("shapes[0] has all its points at one place; cannot define an orientation")
+    mean = reference
+    for _ in range(max_iter):
+        aligned, _, _ = procrustes(shapes, mean)
+        new_mean = aligned.mean(0)
+        new_mean = procrustes(new_mean[None], reference)[0][0]
+        moved = (new_mean - mean).pow(2).sum(-1).mean().sqrt()
+        mean = new_mean
+        if float(moved) <= tol * float(radius):
+            break
+    aligned, rotation, translation = procrustes(shapes, mean)
+    return aligned, mean, rotation, translation
