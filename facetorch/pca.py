@@ -1,0 +1,268 @@
+r"""Principal components analysis as an ``nn.Module`` (the P, b of eq. 1–3).
+
+A PCA model of D-dimensional data keeps the mean x̄, the K leading principal
+directions as orthonormal rows of ``components`` (P = componentsᵀ, D × K), and
+their variances λ₁ ≥ … ≥ λ_K (``eigenvalues``, unbiased: divided by N − 1)::
+
+    b = Pᵀ (x − x̄)          project
+    x ≈ x̄ + P b             instance / reconstruct
+    d(b) = sqrt(Σ b_k² / λ_k)   Mahalanobis distance under the model
+
+Fitting centres the data and takes its SVD ``X − x̄ = U S Vᵀ``: the components
+are the rows of Vᵀ, ``λ = S² / (N − 1)``. K is either given, or the smallest
+number of components whose eigenvalues sum to at least ``variance`` of the
+total variance. Face textures have D (pixels) ≫ N (frames) and need few
+components, so for large data an exact SVD is wasteful: ``method="auto"``
+switches to a randomised range finder (Halko, Martinsson & Tropp 2011; two
+power iterations, seeded so fits are reproducible) of rank at least 64 and
+twice the number of components kept (it doubles until the variance fraction is
+reached within its first half), and falls back to the exact SVD if the rank
+it needs approaches min(N, D). Component signs are fixed (largest-magnitude
+entry positive) so that fits are comparable.
+
+All learned state is in buffers, so ``state_dict``/``.to(dtype)`` work.
+Buffers take the shapes of a loaded state (:class:`BufferModule`), hence
+``PCA.empty().load_state_dict(state)`` or simply ``PCA.from_state(state)``.
+
+Example:
+    >>> import torch
+    >>> data = torch.randn(50, 3, dtype=torch.float64) @ torch.diag(torch.tensor([3.0, 1.0, 0.01], dtype=torch.float64))
+    >>> pca = PCA.fit(data, variance=0.98)
+    >>> pca.n_components, pca.dim
+    (2, 3)
+    >>> b = pca.project(data)                      # (50, 2)
+    >>> bool((pca.reconstruct(data) - data).abs().max() < 0.1)
+    True
+    >>> PCA.from_state(pca.state_dict()).n_components
+    2
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from .checks import check_finite, check_shape
+from .errors import FitError, InputError
+
+__all__ = ["BufferModule", "PCA"]
+
+_EXACT_MAX = 1024
+"""``method="auto"`` uses the exact SVD when min(N, D) is at most this."""
+
+_OVERSAMPLE = 10
+_POWER_ITERATIONS = 2
+
+
+class BufferModule(nn.Module):
+    """An ``nn.Module`` whose buffers are resized to the tensors of a loaded state dict.
+
+    Fitted models have data-dependent buffer shapes (number of components,
+    pixels, …). Subclasses of this can be constructed empty and then
+    ``load_state_dict`` any fitted state of the same structure; dtype and device
+    stay those of the receiving module, as with ordinary loading.
+    """
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        for name, buffer in self._buffers.items():
+            incoming = state_dict.get(prefix + name)
+            if buffer is not None and isinstance(incoming, torch.Tensor) and incoming.shape != buffer.shape:
+                self._buffers[name] = buffer.new_empty(incoming.shape)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+def _fix_signs(components: torch.Tensor) -> torch.Tensor:
+    """Flip each row so that its largest-magnitude entry is positive."""
+    pivot = components.gather(1, components.abs().argmax(1, keepdim=True))
+    return components * torch.where(pivot < 0, -1.0, 1.0).to(components.dtype)
+
+
+def _randomized_svd(x: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Leading ``rank`` singular values (rank,) and right vectors (rank, D) of x (N, D)."""
+    generator = torch.Generator(device=x.device).manual_seed(0)
+    omega = torch.randn(x.shape[1], rank + _OVERSAMPLE, generator=generator, dtype=x.dtype, device=x.device)
+    q = torch.linalg.qr(x @ omega).Q
+    for _ in range(_POWER_ITERATIONS):
+        q = torch.linalg.qr(x @ torch.linalg.qr(x.T @ q).Q).Q
+    _, s, vh = torch.linalg.svd(q.T @ x, full_matrices=False)
+    return s[:rank], vh[:rank]
+
+
+def _n_for_variance(eigenvalues: torch.Tensor, total: float, variance: float) -> int | None:
+    """Smallest k with Σ_{≤k} λ ≥ variance · total, or None if these λ do not reach it."""
+    reached = torch.cumsum(eigenvalues, 0) >= variance * total * (1 - 1e-12)
+    return int(reached.to(torch.int8).argmax()) + 1 if bool(reached.any()) else None
+
+
+class PCA(BufferModule):
+    """A fitted PCA model.
+
+    Buffers:
+        mean: (D,) x̄.
+        components: (K, D) orthonormal rows, in order of decreasing variance.
+        eigenvalues: (K,) variances λ along the components (decreasing, ≥ 0).
+        total_variance: () total variance of the training data (sum over all D).
+
+    Construct with :meth:`fit`, :meth:`empty` (then ``load_state_dict``) or :meth:`from_state`.
+    """
+
+    mean: torch.Tensor
+    components: torch.Tensor
+    eigenvalues: torch.Tensor
+    total_variance: torch.Tensor
+
+    def __init__(
+        self, mean: torch.Tensor, components: torch.Tensor, eigenvalues: torch.Tensor, total_variance: torch.Tensor
+    ) -> None:
+        super().__init__()
+        self.register_buffer("mean", mean)
+        self.register_buffer("components", components)
+        self.register_buffer("eigenvalues", eigenvalues)
+        self.register_buffer("total_variance", total_variance)
+
+    @classmethod
+    def empty(cls, dim: int = 0, n_components: int = 0, dtype: torch.dtype | None = None) -> "PCA":
+        """A zero model of the given size, to ``load_state_dict`` into."""
+        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        return cls(z(dim), z(n_components, dim), z(n_components), z(()))
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, torch.Tensor]) -> "PCA":
+        """Rebuild a model from its ``state_dict()``."""
+        model = cls.empty(dtype=state_dict["mean"].dtype)
+        model.load_state_dict(state_dict)
+        return model
+
+    @classmethod
+    def fit(
+        cls,
+        data: torch.Tensor,
+        variance: float = 0.98,
+        n_components: int | None = None,
+        method: Literal["auto", "svd", "randomized"] = "auto",
+    ) -> "PCA":
+        """Fit to data.
+
+        Args:
+            data: (N, D) floating point, one sample per row, N ≥ 2.
+            variance: fraction in (0, 1] of the total variance to keep (ignored
+                when ``n_components`` is given). Directions of zero variance are
+                never kept, so data without variance gives K = 0.
+            n_components: keep exactly this many components, 1 ≤ K ≤ min(N − 1, D).
+            method: ``"svd"`` exact, ``"randomized"`` range finder, ``"auto"``
+                exact when min(N, D) ≤ 1024, else randomised.
+
+        Returns:
+            the fitted :class:`PCA` in ``data``'s dtype and device.
+
+        Raises:
+            InputError: on a wrong shape, integer dtype, NaN/inf, or bad arguments.
+            FitError: if there are too few samples for the components asked for.
+        """
+        check_shape(data, ["N", "D"], "data")
+        if not data.is_floating_point():
+            raise InputError(f"data must be floating point, got {data.dtype}")
+        check_finite(data, "data")
+        if method not in ("auto", "svd", "randomized"):
+            raise InputError(f"method must be 'auto', 'svd' or 'randomized', got {method!r}")
+        n, d = data.shape
+        if n < 2:
+            raise FitError(f"PCA needs at least 2 samples, got {n}")
+        if n_components is not None and not 1 <= n_components <= min(n - 1, d):
+            raise FitError(
+                f"cannot fit {n_components} components to {n} samples of dimension {d} "
+                f"(at most min(N − 1, D) = {min(n - 1, d)})"
+            )
+        if n_components is None and not 0.0 < variance <= 1.0:
+            raise InputError(f"variance must be a fraction in (0, 1], got {variance}")
+
+        mean = data.mean(0)
+        x = data - mean
+        total = float(x.pow(2).sum()) / (n - 1)
+        max_rank = min(n - 1, d)
+        if method == "auto":
+            method = "svd" if min(n, d) <= _EXACT_MAX else "randomized"
+
+        s = vh = None
+        if method == "randomized":
+            rank = max(2 * (n_components or 0), 64)
+            rank = min(rank, max_rank)
+            while True:
+                s, vh = _randomized_svd(x, rank)
+                if n_components is not None:
+                    break
+                k = _n_for_variance(s.pow(2) / (n - 1), total, variance)
+                if k is not None and 2 * k <= rank:  # the trailing half of a sketch is inaccurate
+                    break
+                if rank >= max_rank // 2:
+                    s = vh = None  # needs most of the spectrum: the exact SVD is cheaper
+                    break
+                rank = min(2 * rank, max_rank)
+        if s is None:
+            _, s, vh = torch.linalg.svd(x, full_matrices=False)
+
+        eigenvalues = s.pow(2) / (n - 1)
+        tiny = torch.finfo(data.dtype).eps * max(n, d) * float(eigenvalues[0]) if len(eigenvalues) else 0.0
+        if n_components is not None:
+            k = n_components
+        elif total == 0.0:
+            k = 0
+        else:
+            k = min(_n_for_variance(eigenvalues, total, variance) or len(eigenvalues), int((eigenvalues > tiny).sum()))
+        components = _fix_signs(vh[:k]) if k else vh[:0]
+        return cls(mean, components.contiguous(), eigenvalues[:k].clone(), torch.tensor(total, dtype=data.dtype))
+
+    @property
+    def n_components(self) -> int:
+        """Number of components K."""
+        return int(self.components.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Data dimension D."""
+        return int(self.components.shape[1])
+
+    @property
+    def explained_variance_ratio(self) -> torch.Tensor:
+        """(K,) fraction of the training set's total variance along each component."""
+        return self.eigenvalues / self.total_variance
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """(…, D) data → (…, K) weights ``b = Pᵀ (x − x̄)``."""
+        self._check(x, self.dim, "x")
+        return (x - self.mean) @ self.components.T
+
+    def instance(self, b: torch.Tensor) -> torch.Tensor:
+        """(…, K) weights → (…, D) data ``x̄ + P b``."""
+        self._check(b, self.n_components, "b")
+        return self.mean + b @ self.components
+
+    def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
+        """(…, D) data → (…, D) its projection onto the model, ``instance(project(x))``."""
+        return self.instance(self.project(x))
+
+    def mahalanobis(self, b: torch.Tensor, squared: bool = False) -> torch.Tensor:
+        """(…, K) weights → (…) Mahalanobis distance ``sqrt(Σ b_k² / λ_k)`` from the mean.
+
+        Eigenvalues are floored at ``eps · λ₁`` (the inverse is regularised), so a
+        direction of (numerically) zero variance cannot produce inf or NaN.
+        """
+        self._check(b, self.n_components, "b")
+        finfo = torch.finfo(self.eigenvalues.dtype)
+        floor = (finfo.eps * self.eigenvalues.max()).clamp_min(finfo.tiny) if self.n_components else finfo.tiny
+        d2 = (b.pow(2) / self.eigenvalues.clamp_min(floor)).sum(-1)
+        return d2 if squared else d2.sqrt()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Same as :meth:`project`."""
+        return self.project(x)
+
+    @staticmethod
+    def _check(x: torch.Tensor, size: int, name: str) -> None:
+        if x.dim() == 0 or x.shape[-1] != size:
+            raise InputError(f"{name} must have shape (..., {size}), got {tuple(x.shape)}")
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}, n_components={self.n_components}"
