@@ -1,0 +1,350 @@
+"""Speech features: MFCC at 50 Hz, cepstral mean normalisation, frame-rate conversion, speech PCA.
+
+The paper (section 2.1) describes the speech side in three steps, done here as pure tensor
+functions with modules beside them, in the style of ``torchaudio.functional`` / ``transforms``:
+
+1. **Mel-cepstral analysis.** The waveform is cut into 20 ms Hamming windows every 20 ms
+   (50 Hz). Each frame's power spectrum ``|FFT|²`` is pooled by a bank of triangular mel filters,
+   its logarithm taken, and a DCT-II (orthonormal) decorrelates it; c0 (log energy) is dropped
+   and c1..c12 are kept::
+
+       mfcc[t, k] = Σ_m  log(mel[t, m] + 1e-6) · √(2/M) · cos(π k (m + ½) / M),   k = 1..12
+
+   This is ``torchaudio.transforms.MFCC(log_mels=True)``. Its default (``log_mels=False``) scales
+   to dB relative to *the clip's maximum* with an 80 dB floor, so a frame's features would depend
+   on the loudest moment elsewhere in the clip; the natural log with a fixed floor (1e-6) does not,
+   and keeps silence finite.
+
+   Choices (the paper is silent): window 20 ms (640 samples at 32 kHz), symmetric Hamming
+   window (as HTK), FFT size the next power of two (1024 at 32 kHz, the window zero-padded
+   centrally), 26 HTK-scale triangular filters from 0 Hz to Nyquist (HTK's customary count; at
+   32 kHz the narrowest filter still covers several FFT bins), power spectrum.
+
+2. **Cepstral mean normalisation** (CMN): per utterance, the mean feature vector is subtracted,
+   which removes a fixed channel (microphone, room) that is multiplicative in the spectrum and
+   hence additive in the cepstrum.
+
+3. **Speech PCA** (``SpeechModel``): the CMN'd MFCCs of the training speech are modelled by a PCA;
+   its weights are the speech parameters ``b_S`` of equations (4) and (5).
+
+**Timing convention** (used by every function here and by the rest of the library): speech frame
+``j`` is *centred* at ``t = j / 50`` s (``center=True``: the first window is centred on sample 0,
+the part before it reflected), and video frame ``i`` is at ``t = i / fps``. A clip of ``N`` samples
+has ``1 + N // hop`` speech frames (``n_speech_frames``). ``resample_frames`` converts between
+the two rates by linear interpolation in time under this convention, so 25 fps appearance
+parameters land one-to-one on the 50 Hz speech frames (frame ``i`` of video is speech frame ``2i``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torchaudio
+from torch import nn
+
+from .checks import check_finite
+from .errors import FitError, InputError
+from .pca import PCA
+
+__all__ = [
+    "FRAME_RATE",
+    "N_MELS",
+    "MFCC",
+    "mfcc",
+    "cepstral_mean_norm",
+    "resample_frames",
+    "n_speech_frames",
+    "SpeechModel",
+]
+
+FRAME_RATE = 50
+"""Speech analysis rate in Hz: 20 ms windows every 20 ms."""
+
+N_MELS = 26
+"""Number of triangular mel filters (HTK's customary count)."""
+
+_LOG_FLOOR = 1e-6  # torchaudio's offset inside log() with log_mels=True
+
+
+def _hop(sample_rate: int) -> int:
+    """Samples per speech frame (20 ms); also the window length."""
+    return round(sample_rate / FRAME_RATE)
+
+
+def n_speech_frames(n_samples: int | torch.Tensor, sample_rate: int = 32000) -> int | torch.Tensor:
+    """Number of 50 Hz speech frames of a clip of ``n_samples`` (``1 + n_samples // hop``).
+
+    Frame ``j`` is centred at ``j / 50`` s, so the last one straddles the clip's end.
+    Works on ints and on integer tensors of lengths.
+
+    Example:
+        >>> n_speech_frames(32000, 32000)   # one second
+        51
+    """
+    return 1 + n_samples // _hop(sample_rate)
+
+
+class MFCC(nn.Module):
+    """Mel-frequency cepstral coefficients c1..c``n_coeffs`` at 50 Hz (see the module docstring).
+
+    A thin wrapper of ``torchaudio.transforms.MFCC(log_mels=True)`` that fixes the paper's analysis
+    (20 ms Hamming windows, 20 ms hop), drops c0, puts time before coefficients, checks its input,
+    and can treat a zero-padded batch of clips of different lengths exactly as one by one.
+
+    Args:
+        sample_rate: audio rate in Hz.
+        n_coeffs: cepstral coefficients kept after dropping c0 (the paper keeps 12).
+
+    Example:
+        >>> wave = torch.sin(2 * torch.pi * 440 * torch.arange(32000) / 32000)
+        >>> MFCC()(wave).shape
+        torch.Size([1, 51, 12])
+    """
+
+    def __init__(self, sample_rate: int = 32000, n_coeffs: int = 12) -> None:
+        super().__init__()
+        if n_coeffs < 1 or n_coeffs + 1 > N_MELS:
+            raise InputError(f"n_coeffs must be in 1..{N_MELS - 1}, got {n_coeffs}")
+        self.sample_rate = int(sample_rate)
+        self.n_coeffs = int(n_coeffs)
+        self.win_length = _hop(sample_rate)
+        self.n_fft = 1 << (self.win_length - 1).bit_length()
+        self.transform = torchaudio.transforms.MFCC(
+            sample_rate=self.sample_rate,
+            n_mfcc=self.n_coeffs + 1,
+            dct_type=2,
+            norm="ortho",
+            log_mels=True,
+            melkwargs=dict(
+                n_fft=self.n_fft,
+                win_length=self.win_length,
+                hop_length=self.win_length,
+                f_min=0.0,
+                f_max=self.sample_rate / 2,
+                n_mels=N_MELS,
+                window_fn=torch.hamming_window,
+                wkwargs={"periodic": False},
+                power=2.0,
+                center=True,
+                pad_mode="reflect",
+                mel_scale="htk",
+                norm=None,
+            ),
+        )
+
+    def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """MFCCs of one clip or a batch.
+
+        Args:
+            wave: (B, N) or (N,) float waveform(s) at ``sample_rate``.
+            lengths: (B,) valid samples per clip of a zero-padded batch, or None (all N).
+                Each clip is then analysed as if alone (its end reflected, not the padding);
+                frames beyond ``n_speech_frames(lengths)`` are zero.
+
+        Returns:
+            (B, T, n_coeffs) with ``T = n_speech_frames(N)``.
+
+        Raises:
+            InputError: non-float or non-finite audio, or a clip shorter than one 20 ms frame.
+        """
+        wave, lengths = _check_wave(wave, lengths, self.win_length)
+        n = wave.shape[-1]
+        n_frames = n_speech_frames(n, self.sample_rate)
+        half = self.win_length // 2
+        # reflect each clip about its own last sample, so that padding never enters a window
+        pos = torch.arange(n + half, device=wave.device)
+        end = lengths[:, None] - 1
+        idx = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0)
+        wave = wave.gather(1, idx)
+        coeffs = self.transform(wave)[:, 1:, :n_frames].transpose(1, 2)
+        valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, self.sample_rate)[:, None]
+        return coeffs * valid[..., None]
+
+
+def mfcc(
+    wave: torch.Tensor,
+    sample_rate: int = 32000,
+    n_coeffs: int = 12,
+    lengths: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Functional form of :class:`MFCC`: (B, N) or (N,) waveform → (B, T, n_coeffs) at 50 Hz.
+
+    Example:
+        >>> mfcc(torch.zeros(2, 6400)).shape   # silence is fine: the log floor keeps it finite
+        torch.Size([2, 11, 12])
+    """
+    return MFCC(sample_rate, n_coeffs).to(device=wave.device, dtype=_float_dtype(wave))(wave, lengths)
+
+
+def cepstral_mean_norm(x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """Subtract each utterance's mean feature vector over its valid frames.
+
+    Args:
+        x: (B, T, D) features.
+        lengths: (B,) valid frames per utterance, or None (all T).
+
+    Returns:
+        (B, T, D), zero-mean over each utterance's first ``lengths[b]`` frames; zero beyond.
+
+    Example:
+        >>> x = torch.tensor([[[1.0], [3.0], [9.0]]])
+        >>> cepstral_mean_norm(x, torch.tensor([2]))[0, :, 0]
+        tensor([-1.,  1.,  0.])
+    """
+    if x.ndim != 3:
+        raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
+    valid = _frame_mask(x, lengths)[..., None]
+    mean = (x * valid).sum(1, keepdim=True) / valid.sum(1, keepdim=True).clamp_min(1)
+    return (x - mean) * valid
+
+
+def resample_frames(
+    x: torch.Tensor,
+    src_rate: float,
+    dst_rate: float,
+    n_out: int | None = None,
+) -> torch.Tensor:
+    """Linearly interpolate a frame sequence from ``src_rate`` to ``dst_rate`` (frames per second).
+
+    Source frame ``i`` is at ``i / src_rate`` s and output frame ``k`` at ``k / dst_rate`` s (the
+    module's timing convention); output times past the last source frame hold its value.
+
+    Args:
+        x: (B, T, D) or (T, D) frames.
+        src_rate, dst_rate: frame rates in Hz (e.g. 25 → 50 to pair video with speech).
+        n_out: number of output frames; default ``ceil(T · dst_rate / src_rate)`` (same duration).
+
+    Returns:
+        (B, n_out, D) or (n_out, D), same dtype.
+
+    Example:
+        >>> resample_frames(torch.tensor([[0.0], [2.0], [4.0]]), 25, 50, 6)[:, 0]
+        tensor([0., 1., 2., 3., 4., 4.])
+    """
+    if x.ndim not in (2, 3) or x.shape[-2] == 0:
+        raise InputError(f"frames must have shape (B, T, D) or (T, D) with T ≥ 1, got {tuple(x.shape)}")
+    if src_rate <= 0 or dst_rate <= 0:
+        raise InputError(f"frame rates must be positive, got {src_rate} → {dst_rate}")
+    t_in = x.shape[-2]
+    if n_out is None:
+        n_out = math.ceil(t_in * dst_rate / src_rate - 1e-9)
+    pos = (torch.arange(n_out, dtype=torch.float64, device=x.device) * (src_rate / dst_rate)).clamp(max=t_in - 1)
+    left = pos.floor().long().clamp(max=max(t_in - 2, 0))
+    right = (left + 1).clamp(max=t_in - 1)
+    w = (pos - left).to(x.dtype)[:, None]
+    return x.index_select(-2, left) * (1 - w) + x.index_select(-2, right) * w
+
+
+class SpeechModel(nn.Module):
+    """Waveform → speech parameters ``b_S``: MFCC, CMN, then projection into a speech PCA.
+
+    Build it with :meth:`fit`; the PCA lives in buffers, so ``state_dict`` / ``.to(dtype)`` work,
+    and ``SpeechModel(PCA.empty()).load_state_dict(state)`` restores a saved one.
+
+    Args:
+        pca: the speech PCA over ``n_coeffs``-dimensional CMN'd MFCCs.
+        sample_rate: audio rate in Hz.
+        n_coeffs: MFCC coefficients per frame (c1..c``n_coeffs``).
+    """
+
+    def __init__(self, pca: PCA, sample_rate: int = 32000, n_coeffs: int = 12) -> None:
+        super().__init__()
+        self.mfcc = MFCC(sample_rate, n_coeffs)
+        self.pca = pca
+
+    @property
+    def sample_rate(self) -> int:
+        """Audio rate in Hz."""
+        return self.mfcc.sample_rate
+
+    @classmethod
+    def fit(
+        cls,
+        waves: torch.Tensor | Sequence[torch.Tensor],
+        variance: float = 0.98,
+        n_components: int | None = None,
+        sample_rate: int = 32000,
+        n_coeffs: int = 12,
+    ) -> SpeechModel:
+        """Fit the speech PCA on the CMN'd MFCCs of one waveform or a list of them.
+
+        Each waveform is its own utterance for CMN; the frames of all are pooled for the PCA.
+
+        Args:
+            waves: (N,) waveform or a list of (N_i,) waveforms at ``sample_rate``.
+            variance: fraction of the variance the PCA keeps (ignored if ``n_components`` given).
+            n_components: number of components to keep, or None.
+
+        Raises:
+            InputError: bad audio (see :class:`MFCC`). FitError: too few frames for a PCA.
+
+        Example:
+            >>> wave = torch.randn(32000, dtype=torch.float64)
+            >>> model = SpeechModel.fit(wave, n_components=4)
+            >>> model(wave).shape
+            torch.Size([1, 51, 4])
+        """
+        if isinstance(waves, torch.Tensor):
+            waves = [waves]
+        if len(waves) == 0:
+            raise FitError("no training speech given")
+        analysis = MFCC(sample_rate, n_coeffs).to(_float_dtype(waves[0]))
+        frames = torch.cat([cepstral_mean_norm(analysis(w.reshape(1, -1)))[0] for w in waves])
+        pca = PCA.fit(frames, variance=variance, n_components=n_components)
+        return cls(pca, sample_rate, n_coeffs).to(frames.dtype)
+
+    def features(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """CMN'd MFCCs: (B, N) or (N,) waveform → (B, T, n_coeffs); zero beyond each length.
+
+        ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
+        """
+        frames = None if lengths is None else n_speech_frames(torch.as_tensor(lengths), self.sample_rate)
+        return cepstral_mean_norm(self.mfcc(wave, lengths), frames)
+
+    def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """Speech parameters b_S: (B, N) or (N,) waveform → (B, T, k); zero beyond each length.
+
+        ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
+        """
+        b = self.pca.project(self.features(wave, lengths))
+        if lengths is None:
+            return b
+        return b * _frame_mask(b, n_speech_frames(torch.as_tensor(lengths), self.sample_rate))[..., None]
+
+
+def _float_dtype(wave: torch.Tensor) -> torch.dtype:
+    return wave.dtype if wave.is_floating_point() else torch.get_default_dtype()
+
+
+def _check_wave(wave: torch.Tensor, lengths: torch.Tensor | None, win: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate audio; return it as (B, N) with (B,) long lengths."""
+    if not isinstance(wave, torch.Tensor) or not wave.is_floating_point():
+        raise InputError("audio must be a floating-point tensor")
+    if wave.ndim == 1:
+        wave = wave[None]
+    if wave.ndim != 2:
+        raise InputError(f"audio must have shape (B, N) or (N,), got {tuple(wave.shape)}")
+    check_finite(wave, "audio")
+    n = wave.shape[-1]
+    if lengths is None:
+        lengths = torch.full((wave.shape[0],), n, dtype=torch.long, device=wave.device)
+    else:
+        lengths = torch.as_tensor(lengths, dtype=torch.long, device=wave.device)
+        if lengths.shape != (wave.shape[0],) or bool((lengths > n).any()):
+            raise InputError(f"lengths must be (B,) = ({wave.shape[0]},) and ≤ {n}, got {lengths.tolist()}")
+    if wave.shape[0] == 0 or bool((lengths < win).any()):
+        raise InputError(f"audio is shorter than one speech frame ({win} samples = 20 ms): lengths {lengths.tolist()}")
+    return wave, lengths
+
+
+def _frame_mask(x: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
+    """(B, T) bool: frame t of utterance b is within its length."""
+    b, t = x.shape[0], x.shape[1]
+    if lengths is None:
+        return torch.ones(b, t, dtype=torch.bool, device=x.device)
+    lengths = torch.as_tensor(lengths, device=x.device)
+    if lengths.shape != (b,):
+        raise InputError(f"lengths must have shape ({b},), got {tuple(lengths.shape)}")
+    return torch.arange(t, device=x.device) < lengths[:, None]

@@ -1,0 +1,206 @@
+"""Speech features: MFCC against an independent float64 NumPy/SciPy computation, tones, silence,
+CMN, frame-rate conversion, batching, and the speech PCA model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.fft
+import soundfile as sf
+import torch
+import torchaudio.functional as AF
+
+from facetorch.errors import InputError
+from facetorch.pca import PCA
+from facetorch.speech import (
+    MFCC,
+    N_MELS,
+    SpeechModel,
+    cepstral_mean_norm,
+    mfcc,
+    n_speech_frames,
+    resample_frames,
+)
+
+SR = 32000
+HOP = 640
+N_FFT = 1024
+
+
+def _hz_to_mel(f):
+    return 2595.0 * np.log10(1.0 + f / 700.0)
+
+
+def _mel_to_hz(m):
+    return 700.0 * (10.0 ** (m / 2595.0) - 1.0)
+
+
+def _mel_filterbank(n_mels: int = N_MELS, sr: int = SR, n_fft: int = N_FFT) -> np.ndarray:
+    """(n_fft // 2 + 1, n_mels) HTK triangles, peak 1, written from the textbook definition."""
+    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(sr / 2), n_mels + 2))
+    freqs = np.linspace(0, sr / 2, n_fft // 2 + 1)
+    fb = np.zeros((freqs.size, n_mels))
+    for m in range(n_mels):
+        lo, mid, hi = edges[m], edges[m + 1], edges[m + 2]
+        up = (freqs - lo) / (mid - lo)
+        down = (hi - freqs) / (hi - mid)
+        fb[:, m] = np.clip(np.minimum(up, down), 0, None)
+    return fb
+
+
+def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
+    """(T, n_coeffs) float64: centred 20 ms symmetric-Hamming frames, |rfft|², mel, log, DCT-II."""
+    padded = np.pad(wave, N_FFT // 2, mode="reflect")
+    n_frames = 1 + wave.size // HOP
+    window = np.zeros(N_FFT)
+    start = (N_FFT - HOP) // 2
+    window[start:start + HOP] = np.hamming(HOP)
+    frames = np.stack([padded[j * HOP:j * HOP + N_FFT] * window for j in range(n_frames)])
+    power = np.abs(np.fft.rfft(frames, axis=1)) ** 2
+    log_mel = np.log(power @ _mel_filterbank() + 1e-6)
+    return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=1)[:, 1:n_coeffs + 1]
+
+
+def _tone(freq: float, seconds: float = 1.0, amp: float = 0.3) -> torch.Tensor:
+    t = torch.arange(int(seconds * SR), dtype=torch.float64) / SR
+    return amp * torch.sin(2 * torch.pi * freq * t)
+
+
+def test_mfcc_matches_float64_reference():
+    rng = np.random.default_rng(1)
+    wave = 0.1 * rng.standard_normal(SR + 123)              # not a whole number of frames
+    wave[4000:9000] += 0.5 * np.sin(2 * np.pi * 700 * np.arange(5000) / SR)
+    ours = mfcc(torch.from_numpy(wave))[0].numpy()
+    ref = _reference_mfcc(wave)
+    assert ours.shape == ref.shape == (n_speech_frames(wave.size, SR), 12)
+    np.testing.assert_allclose(ours, ref, atol=1e-4, rtol=0)
+    ours32 = mfcc(torch.from_numpy(wave).float())[0].numpy()
+    np.testing.assert_allclose(ours32, ref, atol=5e-3, rtol=0)
+
+
+def test_filterbank_matches_torchaudio():
+    ta = AF.melscale_fbanks(N_FFT // 2 + 1, 0.0, SR / 2, N_MELS, SR, norm=None, mel_scale="htk")
+    np.testing.assert_allclose(ta.double().numpy(), _mel_filterbank(), atol=1e-5)   # torchaudio builds it in float32
+
+
+@pytest.mark.parametrize("freq", [300.0, 1000.0, 4000.0])
+def test_tone_frames_are_stable_and_peak_in_its_mel_band(freq):
+    coeffs = mfcc(_tone(freq))[0]
+    interior = coeffs[1:-1]
+    assert float(interior.std(0).max()) < 1e-3 * float(interior.abs().max())
+    # cepstrally smoothed log-mel spectrum (c0 only shifts it): its peak is the tone's band
+    smooth = scipy.fft.idct(np.concatenate([[0.0], interior[0].numpy(), np.zeros(N_MELS - 13)]), norm="ortho")
+    centres = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SR / 2), N_MELS + 2))[1:-1]
+    assert abs(int(np.argmax(smooth)) - int(np.argmin(np.abs(centres - freq)))) <= 1
+
+
+def test_tones_are_told_apart():
+    low, high = mfcc(_tone(300.0))[0, 5], mfcc(_tone(4000.0))[0, 5]
+    assert float((low - high).norm()) > 5.0
+
+
+def test_silence_is_finite_and_constant_with_no_cepstrum():
+    coeffs = mfcc(torch.zeros(SR // 2, dtype=torch.float64))
+    assert torch.isfinite(coeffs).all()
+    # a constant log-mel spectrum (the floor) has all its energy in c0, which is dropped;
+    # what remains is the float32 rounding of torchaudio's DCT matrix times log(1e-6)
+    assert float(coeffs.abs().max()) < 1e-4
+    assert float((coeffs - coeffs[:, :1]).abs().max()) == 0.0
+
+
+def test_bad_audio_raises():
+    with pytest.raises(InputError, match="shorter than one speech frame"):
+        mfcc(torch.zeros(HOP - 1))
+    with pytest.raises(InputError, match="NaN or infinite"):
+        mfcc(torch.tensor([0.0, float("nan")]).repeat(HOP))
+    with pytest.raises(InputError, match="NaN or infinite"):
+        mfcc(torch.full((2 * HOP,), float("inf")))
+    with pytest.raises(InputError, match="floating-point"):
+        mfcc(torch.zeros(2 * HOP, dtype=torch.int16))
+
+
+def test_padded_batch_equals_one_by_one():
+    a = 0.1 * torch.randn(SR // 2, dtype=torch.float64)
+    b = 0.1 * torch.randn(SR // 3 + 77, dtype=torch.float64)
+    batch = torch.zeros(2, a.numel(), dtype=torch.float64)
+    batch[0], batch[1, :b.numel()] = a, b
+    out = MFCC().double()(batch, torch.tensor([a.numel(), b.numel()]))
+    na, nb = n_speech_frames(a.numel()), n_speech_frames(b.numel())
+    torch.testing.assert_close(out[0, :na], mfcc(a)[0], atol=1e-10, rtol=0)
+    torch.testing.assert_close(out[1, :nb], mfcc(b)[0], atol=1e-10, rtol=0)
+    assert bool((out[1, nb:] == 0).all())
+    stacked = torch.stack([a, a.flip(0)])
+    torch.testing.assert_close(mfcc(stacked), torch.cat([mfcc(a), mfcc(a.flip(0))]))
+
+
+def test_cmn_is_zero_mean_per_utterance_respecting_lengths():
+    x = torch.randn(3, 20, 12, dtype=torch.float64) + 5.0
+    lengths = torch.tensor([20, 7, 13])
+    y = cepstral_mean_norm(x, lengths)
+    for i, n in enumerate(lengths.tolist()):
+        ref = x[i, :n].numpy() - x[i, :n].numpy().mean(0)
+        np.testing.assert_allclose(y[i, :n].numpy(), ref, atol=1e-12)
+        assert bool((y[i, n:] == 0).all())
+    torch.testing.assert_close(cepstral_mean_norm(x), x - x.mean(1, keepdim=True))
+
+
+@pytest.mark.parametrize("src, dst", [(25, 50), (50, 25), (30, 50), (29.97, 50)])
+def test_resample_is_exact_on_linear_signals(src, dst):
+    t_in = torch.arange(40, dtype=torch.float64) / src
+    signal = torch.stack([3.0 - 2.0 * t_in, 0.5 * t_in], -1)         # (T, 2), linear in time
+    out = resample_frames(signal, src, dst)
+    t_out = torch.arange(out.shape[0], dtype=torch.float64) / dst
+    inside = t_out <= t_in[-1] + 1e-12
+    expected = torch.stack([3.0 - 2.0 * t_out, 0.5 * t_out], -1)
+    torch.testing.assert_close(out[inside], expected[inside], atol=1e-12, rtol=0)
+    torch.testing.assert_close(out[~inside], signal[-1].expand_as(out[~inside]))   # held at the end
+
+
+def test_resample_round_trip_and_pairing():
+    x = torch.randn(2, 17, 5, dtype=torch.float64)
+    up = resample_frames(x, 25, 50, n_out=2 * 17 + 1)
+    torch.testing.assert_close(up[:, 0:34:2], x)                    # video frame i is speech frame 2i
+    torch.testing.assert_close(up[:, 1:33:2], (x[:, :-1] + x[:, 1:]) / 2)
+    torch.testing.assert_close(resample_frames(up, 50, 25, n_out=17), x)
+    torch.testing.assert_close(resample_frames(x[0], 25, 50), resample_frames(x, 25, 50)[0])
+    assert resample_frames(x, 25, 50).shape == (2, 34, 5)
+
+
+def test_n_speech_frames_matches_mfcc_and_tensors():
+    for n in (HOP, HOP + 1, 2 * HOP - 1, 5 * HOP):
+        assert mfcc(torch.zeros(n)).shape[1] == n_speech_frames(n, SR)
+    assert n_speech_frames(torch.tensor([640, 1280]), SR).tolist() == [2, 3]
+    assert n_speech_frames(48000, 48000) == 51
+
+
+def test_other_sample_rate():
+    wave = torch.randn(16000, dtype=torch.float64)
+    assert mfcc(wave, sample_rate=16000).shape == (1, 51, 12)
+
+
+def test_speech_model_fit_forward_and_state(real):
+    data, sr = sf.read(real / "audio" / "RD_Radio31_000.wav", dtype="float64", always_2d=True)
+    wave = AF.resample(torch.from_numpy(data.mean(1)[: 3 * sr]), sr, SR)
+    model = SpeechModel.fit([wave[: 2 * SR], wave[2 * SR:]], variance=0.98)
+    assert 1 <= model.pca.n_components <= 12
+    feats = model.features(wave)
+    assert torch.isfinite(feats).all()
+    torch.testing.assert_close(model(wave), model.pca.project(cepstral_mean_norm(mfcc(wave))))
+    # a zero-padded batch of two clips equals the clips one by one
+    a, b = wave[:SR], wave[SR:SR + SR // 2]
+    batch = torch.stack([a, torch.nn.functional.pad(b, (0, SR - b.numel()))])
+    out = model(batch, torch.tensor([SR, b.numel()]))
+    torch.testing.assert_close(out[0], model(a)[0])
+    nb = n_speech_frames(b.numel())
+    torch.testing.assert_close(out[1, :nb], model(b)[0])
+    assert bool((out[1, nb:] == 0).all())
+    # the state restores through plain tensors; float32 follows .to()
+    restored = SpeechModel(PCA.empty(dtype=torch.float64)).double()
+    restored.load_state_dict(model.state_dict())
+    torch.testing.assert_close(restored(wave), model(wave))
+    assert model.float()(wave.float()).dtype == torch.float32
+
+
+def test_speech_model_on_silence_is_finite():
+    model = SpeechModel.fit(0.1 * torch.randn(SR, dtype=torch.float64), n_components=3)
+    assert torch.isfinite(model(torch.zeros(SR // 4, dtype=torch.float64))).all()
