@@ -1,0 +1,580 @@
+r"""Differentiable piecewise-affine warps between images and a shape-free reference frame.
+
+A shape with landmarks :math:`v_1 \dots v_N` is cut into triangles (a Delaunay
+triangulation of the node's mean shape). A point :math:`p` inside triangle
+:math:`k = (i, j, l)` has barycentric coordinates :math:`\lambda(p) = (\lambda_i,
+\lambda_j, \lambda_l)`, :math:`\sum \lambda = 1`, :math:`p = \sum \lambda_a v_a`. The
+piecewise-affine map from shape ``dst`` to shape ``src`` sends :math:`p` to
+:math:`\sum_a \lambda_a(p; \mathrm{dst})\, \mathrm{src}_a`: affine inside every
+triangle, continuous across shared edges. Warping an image by it samples, for every
+output pixel, the input image at that point (bilinear).
+
+Two directions matter for appearance models:
+
+* :func:`to_reference` — image at landmarks → *shape-free texture*: the output pixels
+  are the fixed pixels of a :class:`ReferenceFrame` (the mean shape's triangles), so
+  their triangle and barycentric coordinates are precomputed once, and the sampling
+  positions are a fixed linear map of the landmarks, ``coords = W @ landmarks`` with a
+  dense ``(P, N)`` interpolation matrix ``W`` (three non-zeros per row).
+* :func:`from_reference` (a case of :func:`piecewise_affine_warp`) — texture → image at
+  landmarks: the destination triangles move with every frame, so every frame is
+  rasterised: each triangle's pixel rows are enumerated from its bounding box, each
+  row's inside span is solved from the three edge inequalities :math:`\lambda_a \ge 0`
+  (no per-pixel point-in-triangle test), and all frames and triangles are processed
+  as one flat tensor. The per-pixel triangle index is discrete; the sampling positions
+  are ``A_k @ (x, y, 1)`` with the per-triangle affine map ``A_k = S_k L_k(dst)``, so
+  they carry gradient to both the ``src`` and the ``dst`` landmarks.
+
+Sampling is :func:`kornia.geometry.transform.remap` (bilinear, ``align_corners=True``),
+so gradients reach the pixel values too.
+
+Conventions:
+    - Pixel coordinates are ``(x, y)`` = (column, row); pixel centres sit at integer
+      coordinates, pixel ``(0, 0)`` is the centre of the top-left pixel, so an image of
+      width ``W`` spans ``x`` in ``[-0.5, W - 0.5]``.
+    - Triangles are closed: a pixel centre on an edge is inside. Where triangles
+      overlap or share an edge, the one with the highest index wins (the map is
+      continuous across shared edges, so only folded-over shapes see the rule).
+    - Output pixels whose centre lies outside every destination triangle are zero and
+      ``False`` in the returned mask; textures are zero outside the frame's mask.
+    - Samples that fall outside the input image read zeros (``padding_mode="zeros"``,
+      bilinear weights fade at the border) or the clamped edge pixel
+      (``padding_mode="border"``); landmarks may lie anywhere.
+    - Destination triangles of (numerically) zero area cover no pixels; triangles of a
+      reference frame must have non-zero area (:func:`triangulate` drops degenerate
+      ones, a :class:`ReferenceFrame` built from explicit triangles raises).
+
+Example:
+    >>> import torch
+    >>> shape = torch.tensor([[0., 0.], [20., 0.], [20., 16.], [0., 16.], [9., 7.]])
+    >>> frame = ReferenceFrame.from_shape(shape)
+    >>> frame.size, frame.triangles.shape
+    ((21, 25), torch.Size([4, 3]))
+    >>> image = torch.rand(1, 3, 40, 40)
+    >>> tex = to_reference(image, (shape + 5).unsqueeze(0), frame)   # (1, 3, 21, 25)
+    >>> back, mask = from_reference(tex, (shape + 5).unsqueeze(0), frame, (40, 40))
+    >>> bool(torch.allclose(back[..., 8:20, 8:24], image[..., 8:20, 8:24], atol=1e-4))
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from kornia.geometry.transform import remap
+from scipy.spatial import Delaunay, QhullError
+from torch import nn
+
+from .checks import check_finite, check_shape
+from .errors import InputError, ModelFileError
+
+__all__ = [
+    "triangulate",
+    "rasterize",
+    "ReferenceFrame",
+    "to_reference",
+    "from_reference",
+    "piecewise_affine_warp",
+    "ToReference",
+    "FromReference",
+    "PiecewiseAffineWarp",
+]
+
+_EDGE_TOL = 1e-9
+"""Barycentric slack of the inside test: pixel centres on an edge count as inside."""
+_MIN_AREA2 = 1e-9
+"""Twice the area (px²) below which a destination triangle is treated as degenerate."""
+_REL_AREA2 = 1e-10
+"""Twice the area, relative to the squared extent of the shape, below which
+:func:`triangulate` drops a triangle (and a reference frame refuses it)."""
+_SPAN_BUDGET = 1 << 24
+"""Most (frame, triangle, pixel) entries expanded at once; bounds memory for folded shapes."""
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _twice_area(v: torch.Tensor) -> torch.Tensor:
+    """Signed doubled area of triangles ``v: (..., 3, 2)`` → ``(...)``; > 0 when (x, y) turn left."""
+    d1, d2 = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :]
+    return d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+
+
+def _barycentric_rows(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    """Barycentric coordinates as affine functions: ``L: (..., 3, 3)`` with ``λ = L @ (x, y, 1)``.
+
+    Args:
+        v: triangle vertices ``(..., 3, 2)``.
+        ok: ``(...)`` bool, triangles to solve; the others get a unit denominator so that
+            neither the values nor their gradients become infinite.
+    """
+    x, y = v.unbind(-1)
+    x1, x2 = x.roll(-1, -1), x.roll(-2, -1)
+    y1, y2 = y.roll(-1, -1), y.roll(-2, -1)
+    rows = torch.stack([y1 - y2, x2 - x1, x1 * y2 - x2 * y1], dim=-1)
+    area2 = _twice_area(v)
+    return rows / torch.where(ok, area2, torch.ones_like(area2))[..., None, None]
+
+
+def _degenerate(area2: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Triangles whose doubled area is negligible next to the shape's squared extent."""
+    extent = float((points.amax(0) - points.amin(0)).max())
+    return area2.abs() <= _REL_AREA2 * max(extent, 1e-12) ** 2
+
+
+def triangulate(points: torch.Tensor) -> torch.Tensor:
+    """Delaunay triangulation of a shape, with a consistent orientation.
+
+    Triangles whose area is negligible (doubled area ≤ 1e-10 × squared extent of the
+    shape; qhull can return such slivers for collinear boundary points) are dropped.
+    Every triangle ``(i, j, k)`` is ordered so that its signed area
+    ``(x_j - x_i)(y_k - y_i) - (y_j - y_i)(x_k - x_i)`` is positive (counter-clockwise
+    in a y-up frame, clockwise on screen).
+
+    Args:
+        points: ``(N, 2)`` shape, x, y; N ≥ 3, not all collinear.
+
+    Returns:
+        ``(M, 3)`` long vertex indices.
+
+    Example:
+        >>> triangulate(torch.tensor([[0., 0.], [1., 0.], [0., 1.], [1., 1.]])).shape
+        torch.Size([2, 3])
+    """
+    check_shape(points, ["N", "2"], "points")
+    check_finite(points, "points")
+    if points.shape[0] < 3:
+        raise InputError(f"points: a triangulation needs at least 3 points, got {points.shape[0]}")
+    pts = points.detach().cpu().double()
+    try:
+        simplices = Delaunay(pts.numpy()).simplices
+    except QhullError:
+        raise InputError("points: all collinear or coincident, cannot be triangulated") from None
+    triangles = torch.from_numpy(simplices).long()
+    area2 = _twice_area(pts[triangles])
+    keep = ~_degenerate(area2, pts)
+    triangles, area2 = triangles[keep], area2[keep]
+    flip = area2 < 0
+    triangles[flip] = triangles[flip][:, [0, 2, 1]]
+    return triangles
+
+
+def _expand(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flatten ragged ranges: for ``counts (R,)`` → ``(owner, offset)``, both ``(Σ counts,)``."""
+    owner = torch.repeat_interleave(torch.arange(counts.numel()), counts)
+    starts = torch.cumsum(counts, 0) - counts
+    return owner, torch.arange(owner.numel()) - starts[owner]
+
+
+def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Index of the triangle covering each pixel centre (-1 where none does).
+
+    Not differentiable (a discrete assignment). Triangles are closed, overlaps go to
+    the highest index, zero-area triangles cover nothing, pixels are ``(x, y)`` integer
+    centres; vertices may lie outside the image.
+
+    Args:
+        vertices: ``(B, N, 2)`` pixel x, y.
+        triangles: ``(M, 3)`` long vertex indices.
+        size: ``(H, W)`` of the output raster.
+
+    Returns:
+        ``(B, H, W)`` long triangle index.
+
+    Example:
+        >>> tri = torch.tensor([[0, 1, 2]])
+        >>> rasterize(torch.tensor([[[0., 0.], [3., 0.], [0., 3.]]]), tri, (3, 4))
+        tensor([[[ 0,  0,  0,  0],
+                 [ 0,  0,  0, -1],
+                 [ 0,  0, -1, -1]]])
+    """
+    height, width = _check_size(size)
+    batch, n_tri = vertices.shape[0], triangles.shape[0]
+    with torch.no_grad():
+        v = vertices.detach().cpu().double()[:, triangles.cpu()]  # (B, M, 3, 2)
+        ok = _twice_area(v).abs() > _MIN_AREA2
+        lam = _barycentric_rows(v, ok).reshape(-1, 3, 3)  # λ_a = a x + b y + c
+        # rows of each triangle's bounding box, clipped to the raster
+        ys = v[..., 1].reshape(-1, 3)
+        y0 = ys.amin(1).clamp(-1, height).ceil().clamp(min=0)
+        y1 = ys.amax(1).clamp(-1, height).floor().clamp(max=height - 1)
+        n_rows = torch.where(ok.reshape(-1), y1 - y0 + 1, 0).clamp(min=0).long()
+        tri_of_row, dy = _expand(n_rows)
+        y = y0.long()[tri_of_row] + dy
+        # each row's inside span: a_a x ≥ -(b_a y + c_a) - tol for the three a
+        a, b, c = lam[tri_of_row].unbind(-1)  # (R, 3) each
+        rhs = -_EDGE_TOL - (b * y[:, None] + c)
+        safe_a = torch.where(a == 0, torch.ones_like(a), a)
+        lower = torch.where(a > 0, rhs / safe_a, -math.inf).amax(1)
+        upper = torch.where(a < 0, rhs / safe_a, math.inf).amin(1)
+        never = ((a == 0) & (rhs > 0)).any(1)
+        x0 = lower.clamp(-1, width).ceil().clamp(min=0)
+        x1 = upper.clamp(-1, width).floor().clamp(max=width - 1)
+        n_pix = torch.where(never, 0, x1 - x0 + 1).clamp(min=0).long()
+        first = (torch.div(tri_of_row, n_tri, rounding_mode="floor") * height + y) * width + x0.long()
+        label = tri_of_row % n_tri
+        index = torch.full((batch * height * width,), -1, dtype=torch.long)
+        # expand the spans to pixels, a budget of entries at a time (one chunk unless shapes fold)
+        ends = torch.cumsum(n_pix, 0)
+        total = int(ends[-1]) if ends.numel() else 0
+        cuts = torch.searchsorted(ends, torch.arange(1, total // _SPAN_BUDGET + 1) * _SPAN_BUDGET)
+        bounds = [0, *cuts.tolist(), n_pix.numel()]
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            row, dx = _expand(n_pix[lo:hi])
+            index.scatter_reduce_(0, first[lo:hi][row] + dx, label[lo:hi][row], "amax")
+    return index.view(batch, height, width).to(vertices.device)
+
+
+# --------------------------------------------------------------------------- the warp
+
+
+def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, src_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-triangle affine maps from destination pixels to normalised source coordinates.
+
+    Returns ``(A, ok)``: ``A (B, M, 2, 3)`` with ``A @ (x, y, 1)`` = Σ λ_a(x, y; dst) src_a
+    expressed in the ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``,
+    computed in float64 and differentiable in ``src`` and ``dst``; ``ok (B, M)`` marks
+    the non-degenerate destination triangles.
+    """
+    d = dst.double()[:, triangles]
+    s = src.double()[:, triangles]
+    ok = _twice_area(d.detach()).abs() > _MIN_AREA2
+    affine = s.transpose(-1, -2) @ _barycentric_rows(d, ok)  # (B, M, 2, 3), pixel units
+    height, width = src_size
+    scale = affine.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
+    shift = affine.new_tensor([0.0, 0.0, 1.0])
+    return affine * scale[:, None] - shift, ok
+
+
+def piecewise_affine_warp(
+    image: torch.Tensor,
+    src: torch.Tensor,
+    dst: torch.Tensor,
+    triangles: torch.Tensor,
+    size: tuple[int, int],
+    padding_mode: str = "zeros",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp ``image`` so that its points ``src`` land on ``dst``.
+
+    Output pixel ``p`` inside triangle ``k`` of ``dst`` samples ``image`` (bilinear) at
+    Σ λ_a(p; dst_k) src_{k,a}. Differentiable in ``image``, ``src`` and ``dst``.
+
+    Args:
+        image: ``(B, C, H, W)`` float, H, W ≥ 2.
+        src: ``(B, N, 2)`` pixel x, y of the landmarks in ``image``.
+        dst: ``(B, N, 2)`` pixel x, y of the landmarks in the output.
+        triangles: ``(M, 3)`` long vertex indices.
+        size: ``(h, w)`` of the output.
+        padding_mode: ``"zeros"`` or ``"border"``, for samples outside ``image``.
+
+    Returns:
+        ``(warped, mask)``: ``(B, C, h, w)`` zero outside the triangles of ``dst``, and
+        ``(B, 1, h, w)`` bool, True where a triangle covers the pixel centre.
+
+    Example:
+        >>> image = torch.rand(1, 1, 8, 8)
+        >>> pts = torch.tensor([[[0., 0.], [7., 0.], [0., 7.], [7., 7.]]])
+        >>> out, mask = piecewise_affine_warp(image, pts, pts, triangulate(pts[0]), (8, 8))
+        >>> bool(torch.allclose(out, image, atol=1e-5)), bool(mask.all())
+        (True, True)
+    """
+    check_shape(image, ["B", "C", "H", "W"], "image")
+    _check_image(image, "image")
+    batch = image.shape[0]
+    n_points = _check_landmarks(src, batch, None, "src")
+    _check_landmarks(dst, batch, n_points, "dst")
+    _check_triangles(triangles, n_points)
+    height, width = _check_size(size)
+    _check_padding(padding_mode)
+
+    index = rasterize(dst, triangles, (height, width)).view(-1)
+    inside = (index >= 0).nonzero().squeeze(1)  # (Q,) flat (b, y, x)
+    owner = torch.div(inside, height * width, rounding_mode="floor") * triangles.shape[0] + index[inside]
+    pixel = inside % (height * width)
+    xy1 = torch.stack([pixel % width, torch.div(pixel, width, rounding_mode="floor"), torch.ones_like(pixel)], 1)
+
+    affine, _ = _affine_maps(src, dst, triangles, tuple(image.shape[-2:]))
+    affine = affine.to(image.dtype).reshape(-1, 2, 3)[owner]  # (Q, 2, 3)
+    coords = (affine * xy1.to(image.dtype)[:, None, :]).sum(-1)  # (Q, 2)
+    grid = image.new_full((batch * height * width, 2), -3.0).index_put((inside,), coords)
+    grid = grid.view(batch, height, width, 2)
+    warped = remap(image, grid[..., 0], grid[..., 1], padding_mode=padding_mode, align_corners=True, normalized_coordinates=True)
+    mask = (index >= 0).view(batch, 1, height, width)
+    return warped * mask, mask
+
+
+class ReferenceFrame(nn.Module):
+    """The pixels of a node's mean shape: where shape-free textures live.
+
+    Buffers (``state_dict``): ``points (N, 2)`` reference-frame pixel x, y,
+    ``triangles (M, 3)`` long, ``mask (h, w)`` bool (pixel centres inside a triangle).
+    Derived, rebuilt on construction and after ``load_state_dict`` (not saved):
+    ``pixels (P,)`` flat indices of the mask pixels (row-major), ``pixel_triangle (P,)``,
+    ``barycentric (P, 3)`` and the dense interpolation matrix ``interpolation (P, N)``
+    with ``interpolation @ points`` = the pixel centres.
+
+    Args:
+        points: ``(N, 2)`` vertices in frame pixel coordinates.
+        triangles: ``(M, 3)`` long; ``None`` → :func:`triangulate` of ``points``.
+        size: ``(h, w)`` of the frame.
+
+    Example:
+        >>> frame = ReferenceFrame.from_shape(torch.tensor([[0., 0.], [4., 0.], [0., 4.]]), margin=1)
+        >>> frame.size, frame.n_pixels
+        ((7, 7), 15)
+        >>> frame2 = ReferenceFrame.from_state_dict(frame.state_dict())
+        >>> bool((frame2.interpolation == frame.interpolation).all())
+        True
+    """
+
+    points: torch.Tensor
+    triangles: torch.Tensor
+    mask: torch.Tensor
+    pixels: torch.Tensor
+    pixel_triangle: torch.Tensor
+    barycentric: torch.Tensor
+    interpolation: torch.Tensor
+
+    def __init__(self, points: torch.Tensor, triangles: torch.Tensor | None, size: tuple[int, int]) -> None:
+        super().__init__()
+        check_shape(points, ["N", "2"], "points")
+        check_finite(points, "points")
+        points = points.detach().clone() if points.is_floating_point() else points.float()
+        triangles = triangulate(points) if triangles is None else triangles.detach().clone()
+        _check_triangles(triangles, points.shape[0])
+        bad = _degenerate(_twice_area(points.double()[triangles]), points.double()).nonzero()
+        if bad.numel():
+            raise InputError(f"triangles: triangle {int(bad[0])} has zero area in the reference shape")
+        height, width = _check_size(size)
+        self.register_buffer("points", points)
+        self.register_buffer("triangles", triangles.long())
+        self.register_buffer("mask", torch.zeros(height, width, dtype=torch.bool))
+        for name in ("pixels", "pixel_triangle", "barycentric", "interpolation"):
+            self.register_buffer(name, torch.empty(0), persistent=False)
+        self._build()
+        self.register_load_state_dict_post_hook(ReferenceFrame._rebuild_after_load)
+
+    @classmethod
+    def from_shape(cls, mean_shape: torch.Tensor, triangles: torch.Tensor | None = None, margin: int = 2) -> ReferenceFrame:
+        """A frame holding ``mean_shape`` at its own scale, its bounding box starting at ``margin`` px.
+
+        Args:
+            mean_shape: ``(N, 2)`` x, y in any coordinates (only translated).
+            triangles: ``(M, 3)``; ``None`` → :func:`triangulate` of the mean shape.
+            margin: empty pixels on every side.
+        """
+        check_shape(mean_shape, ["N", "2"], "mean_shape")
+        check_finite(mean_shape, "mean_shape")
+        if margin < 0:
+            raise InputError(f"margin must be >= 0, got {margin}")
+        points = mean_shape - mean_shape.amin(0) + margin
+        far = points.detach().double().amax(0)
+        width, height = (int(math.ceil(float(f) - 1e-9)) + margin + 1 for f in far)
+        return cls(points, triangles, (height, width))
+
+    @classmethod
+    def from_state_dict(cls, state_dict: dict[str, torch.Tensor], prefix: str = "") -> ReferenceFrame:
+        """Rebuild a frame from its ``state_dict`` (sized from the stored buffers)."""
+        try:
+            points, triangles, mask = (state_dict[prefix + k] for k in ("points", "triangles", "mask"))
+        except KeyError as err:
+            raise ModelFileError(f"reference frame state_dict lacks {err.args[0]!r}") from None
+        frame = cls(points, triangles, tuple(mask.shape))
+        frame.load_state_dict({k: state_dict[prefix + k] for k in ("points", "triangles", "mask")})
+        return frame
+
+    def _build(self, expect_mask: torch.Tensor | None = None) -> None:
+        """Rasterise the frame once: mask, per-pixel triangle, barycentrics, interpolation matrix."""
+        height, width = self.mask.shape
+        index = rasterize(self.points[None], self.triangles, (height, width))[0].to(self.points.device)
+        mask = index >= 0
+        if expect_mask is not None and not torch.equal(mask, expect_mask):
+            raise ModelFileError("reference frame state_dict is inconsistent: mask does not match points and triangles")
+        pixels = mask.flatten().nonzero().squeeze(1)
+        if pixels.numel() == 0:
+            raise InputError("reference frame: the triangles cover no pixel centre")
+        tri = index.flatten()[pixels]
+        verts = self.points.double()[self.triangles]
+        rows = _barycentric_rows(verts, torch.ones(verts.shape[0], dtype=torch.bool, device=verts.device))[tri]
+        xy1 = torch.stack([pixels % width, torch.div(pixels, width, rounding_mode="floor"), torch.ones_like(pixels)], 1)
+        bary = (rows @ xy1.double()[:, :, None]).squeeze(-1)  # (P, 3)
+        interp = torch.zeros(pixels.numel(), self.points.shape[0], dtype=torch.float64, device=bary.device)
+        interp.scatter_(1, self.triangles[tri], bary)
+        dtype = self.points.dtype
+        self.mask, self.pixels, self.pixel_triangle = mask, pixels, tri
+        self.barycentric, self.interpolation = bary.to(dtype), interp.to(dtype)
+
+    @staticmethod
+    def _rebuild_after_load(module: nn.Module, incompatible_keys: object) -> None:
+        assert isinstance(module, ReferenceFrame)
+        module._build(expect_mask=module.mask.clone())
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(h, w)`` of the frame."""
+        return (int(self.mask.shape[0]), int(self.mask.shape[1]))
+
+    @property
+    def n_pixels(self) -> int:
+        """P, the number of pixels inside the mask (the length of a texture vector)."""
+        return int(self.pixels.numel())
+
+    def vectorize(self, tex: torch.Tensor) -> torch.Tensor:
+        """``(B, C, h, w)`` texture → ``(B, C, P)`` its mask pixels, row-major."""
+        check_shape(tex, ["B", "C", str(self.size[0]), str(self.size[1])], "texture")
+        return tex.flatten(2).index_select(2, self.pixels)
+
+    def unvectorize(self, vec: torch.Tensor) -> torch.Tensor:
+        """``(B, C, P)`` texture vector → ``(B, C, h, w)`` texture, zero outside the mask."""
+        check_shape(vec, ["B", "C", str(self.n_pixels)], "texture vector")
+        out = vec.new_zeros(*vec.shape[:2], self.size[0] * self.size[1])
+        return out.index_copy(2, self.pixels, vec).view(*vec.shape[:2], *self.size)
+
+    def extra_repr(self) -> str:
+        return f"points={self.points.shape[0]}, triangles={self.triangles.shape[0]}, size={self.size}, pixels={self.n_pixels}"
+
+
+def to_reference(images: torch.Tensor, landmarks: torch.Tensor, frame: ReferenceFrame, padding_mode: str = "zeros") -> torch.Tensor:
+    """Shape-free texture: sample ``images`` at their ``landmarks`` into the frame.
+
+    Frame pixel p (triangle k, barycentric λ) samples the image at Σ λ_a landmarks_a,
+    i.e. ``frame.interpolation @ landmarks``. Differentiable in pixels and landmarks.
+
+    Args:
+        images: ``(B, C, H, W)`` float, H, W ≥ 2.
+        landmarks: ``(B, N, 2)`` pixel x, y in the images (anywhere; outside samples
+            read zeros or the border, see ``padding_mode``).
+        frame: the reference frame.
+        padding_mode: ``"zeros"`` or ``"border"``.
+
+    Returns:
+        ``(B, C, h, w)`` texture, zero outside ``frame.mask``.
+    """
+    check_shape(images, ["B", "C", "H", "W"], "images")
+    _check_image(images, "images")
+    _check_landmarks(landmarks, images.shape[0], frame.points.shape[0], "landmarks")
+    _check_padding(padding_mode)
+    batch, n_points = landmarks.shape[:2]
+    weights = frame.interpolation.to(landmarks.dtype)
+    coords = (weights @ landmarks.transpose(0, 1).reshape(n_points, 2 * batch)).view(-1, batch, 2)
+    coords = coords.permute(1, 0, 2).to(images.dtype)  # (B, P, 2)
+    samples = remap(images, coords[:, None, :, 0], coords[:, None, :, 1], padding_mode=padding_mode, align_corners=True)
+    return frame.unvectorize(samples.squeeze(2))
+
+
+def from_reference(
+    textures: torch.Tensor, landmarks: torch.Tensor, frame: ReferenceFrame, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Paint shape-free textures into images of ``size`` with their shapes at ``landmarks``.
+
+    :func:`piecewise_affine_warp` from ``frame.points`` to ``landmarks``, with the
+    bilinear weights renormalised over the frame's mask, so that the hull's edge pixels
+    do not fade towards the zeros outside the texture (an image pixel none of whose
+    four texture neighbours is inside the mask reads 0). Differentiable in textures and
+    landmarks.
+
+    Args:
+        textures: ``(B, C, h, w)`` in the frame (values outside the mask are ignored).
+        landmarks: ``(B, N, 2)`` pixel x, y in the output images.
+        frame: the reference frame.
+        size: ``(H, W)`` of the output images.
+
+    Returns:
+        ``(images, mask)``: ``(B, C, H, W)`` zero outside the shape, ``(B, 1, H, W)`` bool.
+    """
+    check_shape(textures, ["B", "C", str(frame.size[0]), str(frame.size[1])], "textures")
+    _check_image(textures, "textures")
+    batch, channels = textures.shape[:2]
+    _check_landmarks(landmarks, batch, frame.points.shape[0], "landmarks")
+    weight = frame.mask.to(textures.dtype).expand(batch, 1, *frame.size)
+    src = frame.points.to(landmarks.dtype).expand(batch, -1, -1)
+    warped, mask = piecewise_affine_warp(torch.cat([textures * weight, weight], 1), src, landmarks, frame.triangles, size)
+    value, cover = warped.split([channels, 1], 1)
+    return value / cover.clamp_min(1e-6), mask
+
+
+# --------------------------------------------------------------------------- modules
+
+
+class ToReference(nn.Module):
+    """Module form of :func:`to_reference` for a fixed frame: ``(images, landmarks) → textures``."""
+
+    def __init__(self, frame: ReferenceFrame, padding_mode: str = "zeros") -> None:
+        super().__init__()
+        _check_padding(padding_mode)
+        self.frame, self.padding_mode = frame, padding_mode
+
+    def forward(self, images: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
+        return to_reference(images, landmarks, self.frame, self.padding_mode)
+
+
+class FromReference(nn.Module):
+    """Module form of :func:`from_reference`: ``(textures, landmarks) → (images, mask)`` of ``size``."""
+
+    def __init__(self, frame: ReferenceFrame, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.frame, self.size = frame, _check_size(size)
+
+    def forward(self, textures: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return from_reference(textures, landmarks, self.frame, self.size)
+
+
+class PiecewiseAffineWarp(nn.Module):
+    """Module form of :func:`piecewise_affine_warp` for fixed triangles and output size."""
+
+    triangles: torch.Tensor
+
+    def __init__(self, triangles: torch.Tensor, size: tuple[int, int], padding_mode: str = "zeros") -> None:
+        super().__init__()
+        _check_padding(padding_mode)
+        self.register_buffer("triangles", triangles.detach().clone().long())
+        self.size, self.padding_mode = _check_size(size), padding_mode
+
+    def forward(self, image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return piecewise_affine_warp(image, src, dst, self.triangles, self.size, self.padding_mode)
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _check_size(size: Sequence[int]) -> tuple[int, int]:
+    if len(size) != 2 or any(int(s) != s or s < 1 for s in size):
+        raise InputError(f"size must be two positive integers (h, w), got {tuple(size)}")
+    return int(size[0]), int(size[1])
+
+
+def _check_image(image: torch.Tensor, name: str) -> None:
+    if not image.is_floating_point():
+        raise InputError(f"{name} must be a floating-point tensor, got {image.dtype}")
+    if image.shape[-1] < 2 or image.shape[-2] < 2:
+        raise InputError(f"{name} must be at least 2 x 2 pixels, got {tuple(image.shape[-2:])}")
+    check_finite(image, name)
+
+
+def _check_landmarks(landmarks: torch.Tensor, batch: int, n_points: int | None, name: str) -> int:
+    check_shape(landmarks, ["B", "N", "2"], name)
+    if landmarks.shape[0] != batch:
+        raise InputError(f"{name} has batch {landmarks.shape[0]}, the images have {batch}")
+    if n_points is not None and landmarks.shape[1] != n_points:
+        raise InputError(f"{name} has {landmarks.shape[1]} points, expected {n_points}")
+    if not landmarks.is_floating_point():
+        raise InputError(f"{name} must be a floating-point tensor, got {landmarks.dtype}")
+    check_finite(landmarks, name)
+    return int(landmarks.shape[1])
+
+
+def _check_triangles(triangles: torch.Tensor, n_points: int) -> None:
+    check_shape(triangles, ["M", "3"], "triangles")
+    if triangles.is_floating_point() or triangles.dtype == torch.bool:
+        raise InputError(f"triangles must be an integer tensor, got {triangles.dtype}")
+    if triangles.shape[0] == 0:
+        raise InputError("triangles is empty")
+    if int(triangles.min()) < 0 or int(triangles.max()) >= n_points:
+        raise InputError(f"triangles index points outside [0, {n_points})")
+
+
+def _check_padding(padding_mode: str) -> None:
+    if padding_mode not in ("zeros", "border"):
+        raise InputError(f"padding_mode must be 'zeros' or 'border', got {padding_mode!r}")
