@@ -1,0 +1,246 @@
+r"""Appearance models of one facial area: combined shape + luminance (eq. 1–2), hue and saturation (eq. 3).
+
+**Combined model** (Cootes, Edwards & Taylor). A training set of aligned shapes
+x (2N: x₀, y₀, x₁, y₁, …) and shape-free luminance textures g (P pixels) gets a
+PCA each, ``x ≈ x̄ + P_x b_x`` and ``g ≈ ḡ + P_g b_g``. Shape weights are in
+pixels, texture weights in grey levels, so the shape weights are scaled by
+``W_x = r·I`` with ``r² = Σλ_g / Σλ_x`` (the ratio of the two models' total
+variances) before a third PCA of the concatenation::
+
+    [W_x b_x; b_g] ≈ Q c,   Q = [Q_x; Q_g]
+
+so that one vector c drives both (the paper's eq. 1 and 2)::
+
+    x = x̄ + P_x W_x⁻¹ Q_x c          g = ḡ + P_g Q_g c
+
+The concatenated weights have zero mean over the training set, so the third
+PCA's mean is zero up to rounding; it is kept (and used) for exactness.
+
+**Colour model** (eq. 3): hue and saturation textures get a PCA each,
+``g_i = ḡ_i + P_i b_i``. Hue is an angle: it is modelled as the wrapped
+difference from a per-pixel circular mean hue of the training set (weighted by
+saturation, so near-grey frames do not pull it), and where the saturation is
+below ``min_saturation`` (hue undefined) the difference is taken as 0. Decoded
+hue is wrapped back to (−π, π] and decoded saturation clamped at 0.
+
+Decoding is plain tensor algebra, differentiable in c and b.
+
+Example:
+    >>> import torch
+    >>> shapes, textures = torch.randn(30, 5, 2, dtype=torch.float64), torch.randn(30, 40, dtype=torch.float64)
+    >>> model = AppearanceModel.fit(shapes, textures, variance=1.0)
+    >>> c = model.encode(shapes, textures)
+    >>> x, g = model.decode(c)
+    >>> torch.allclose(x, shapes) and torch.allclose(g, textures)
+    True
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .checks import check_finite, check_shape
+from .color import circular_mean, wrap_angle
+from .errors import FitError, InputError
+from .pca import PCA, BufferModule
+
+__all__ = ["AppearanceModel", "ColourModel"]
+
+
+def _check_pair(a: torch.Tensor, b: torch.Tensor, names: tuple[str, str]) -> None:
+    if a.shape[0] != b.shape[0]:
+        raise InputError(f"{names[0]} and {names[1]} must have the same batch size, got {a.shape[0]} and {b.shape[0]}")
+
+
+class AppearanceModel(BufferModule):
+    """Combined shape + luminance appearance model (eq. 1–2).
+
+    Submodules ``shape`` (PCA of 2N), ``texture`` (PCA of P) and ``combined``
+    (PCA of K_x + K_g → k); buffer ``shape_weight`` () is r.
+    """
+
+    shape_weight: torch.Tensor
+
+    def __init__(self, shape: PCA, texture: PCA, combined: PCA, shape_weight: torch.Tensor) -> None:
+        super().__init__()
+        self.shape = shape
+        self.texture = texture
+        self.combined = combined
+        self.register_buffer("shape_weight", shape_weight)
+
+    @classmethod
+    def empty(cls, dtype: torch.dtype | None = None) -> "AppearanceModel":
+        """An empty model to ``load_state_dict`` into."""
+        return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.ones((), dtype=dtype))
+
+    @classmethod
+    def fit(cls, shapes: torch.Tensor, textures: torch.Tensor, variance: float = 0.98) -> "AppearanceModel":
+        """Fit to a training set.
+
+        Args:
+            shapes: (T, N, 2) aligned shapes (see :func:`facetorch.shape.generalized_procrustes`).
+            textures: (T, P) shape-free luminance textures.
+            variance: fraction of variance kept by each of the three PCAs.
+
+        Raises:
+            InputError: on wrong shapes or non-finite values.
+            FitError: on fewer than 2 frames, or shapes or textures without any variance.
+        """
+        check_shape(shapes, ["T", "N", "2"], "shapes")
+        check_shape(textures, ["T", "P"], "textures")
+        _check_pair(shapes, textures, ("shapes", "textures"))
+        check_finite(shapes, "shapes")
+        check_finite(textures, "textures")
+        shape = PCA.fit(shapes.flatten(1), variance=variance)
+        texture = PCA.fit(textures, variance=variance)
+        if shape.n_components == 0 or texture.n_components == 0:
+            what = "shapes" if shape.n_components == 0 else "textures"
+            raise FitError(f"the training {what} do not vary: an appearance model needs variation in shape and texture")
+        r = (texture.eigenvalues.sum() / shape.eigenvalues.sum()).sqrt()
+        weights = torch.cat([r * shape.project(shapes.flatten(1)), texture.project(textures)], 1)
+        combined = PCA.fit(weights, variance=variance)
+        return cls(shape, texture, combined, r)
+
+    @property
+    def n_points(self) -> int:
+        """Landmarks per shape N."""
+        return self.shape.dim // 2
+
+    @property
+    def n_pixels(self) -> int:
+        """Texture size P."""
+        return self.texture.dim
+
+    @property
+    def n_components(self) -> int:
+        """Appearance parameters k (the length of c)."""
+        return self.combined.n_components
+
+    @property
+    def combined_eigenvalues(self) -> torch.Tensor:
+        """(k,) variances of the appearance parameters c (the metric of Mahalanobis distances on c)."""
+        return self.combined.eigenvalues
+
+    @property
+    def Q(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(Q_x, Q_g)``: (K_x, k) and (K_g, k), the shape and texture rows of the combined eigenvectors."""
+        q = self.combined.components.T
+        return q[: self.shape.n_components], q[self.shape.n_components :]
+
+    def encode(self, shape: torch.Tensor, texture: torch.Tensor) -> torch.Tensor:
+        """Appearance parameters of shapes and textures.
+
+        Args:
+            shape: (B, N, 2) aligned shapes.
+            texture: (B, P) shape-free luminance.
+
+        Returns:
+            (B, k) c.
+        """
+        check_shape(shape, ["B", str(self.n_points), "2"], "shape")
+        check_shape(texture, ["B", str(self.n_pixels)], "texture")
+        _check_pair(shape, texture, ("shape", "texture"))
+        b_x = self.shape.project(shape.flatten(1))
+        b_g = self.texture.project(texture)
+        return self.combined.project(torch.cat([self.shape_weight * b_x, b_g], -1))
+
+    def decode(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shape and texture of appearance parameters (eq. 1–2), differentiable in c.
+
+        Args:
+            c: (B, k).
+
+        Returns:
+            ``(shape, texture)``: (B, N, 2) aligned shapes and (B, P) luminance.
+        """
+        check_shape(c, ["B", str(self.n_components)], "c")
+        weights = self.combined.instance(c)
+        b_x, b_g = weights.split([self.shape.n_components, self.texture.n_components], -1)
+        shape = self.shape.instance(b_x / self.shape_weight).unflatten(-1, (self.n_points, 2))
+        return shape, self.texture.instance(b_g)
+
+    def forward(self, shape: torch.Tensor, texture: torch.Tensor) -> torch.Tensor:
+        """Same as :meth:`encode`."""
+        return self.encode(shape, texture)
+
+    def extra_repr(self) -> str:
+        return f"n_points={self.n_points}, n_pixels={self.n_pixels}, n_components={self.n_components}"
+
+
+class ColourModel(BufferModule):
+    """Hue and saturation PCA models (eq. 3) with a per-pixel hue offset.
+
+    Submodules ``hue`` and ``sat`` (PCA of P); buffers ``hue_offset`` (P,) the
+    circular mean hue per pixel and ``min_saturation`` () the saturation below
+    which hue is ignored.
+    """
+
+    hue_offset: torch.Tensor
+    min_saturation: torch.Tensor
+
+    def __init__(self, hue: PCA, sat: PCA, hue_offset: torch.Tensor, min_saturation: torch.Tensor) -> None:
+        super().__init__()
+        self.hue = hue
+        self.sat = sat
+        self.register_buffer("hue_offset", hue_offset)
+        self.register_buffer("min_saturation", min_saturation)
+
+    @classmethod
+    def empty(cls, dtype: torch.dtype | None = None) -> "ColourModel":
+        """An empty model to ``load_state_dict`` into."""
+        return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.zeros(0, dtype=dtype), torch.zeros((), dtype=dtype))
+
+    @classmethod
+    def fit(cls, hue: torch.Tensor, sat: torch.Tensor, variance: float = 0.98, min_saturation: float = 0.01) -> "ColourModel":
+        """Fit to a training set.
+
+        Args:
+            hue: (T, P) hue textures in radians.
+            sat: (T, P) saturation textures (≥ 0).
+            variance: fraction of variance kept by each PCA.
+            min_saturation: below this saturation a pixel's hue counts as the mean hue.
+                YIQ chroma of RGB in [0, 1] reaches about 0.6; 0.01 is ~2.5 grey levels.
+
+        A texture without any variation gives a PCA with no components (its mean alone).
+        """
+        check_shape(hue, ["T", "P"], "hue")
+        check_shape(sat, ["T", "P"], "sat")
+        if hue.shape != sat.shape:
+            raise InputError(f"hue and sat must have the same shape, got {tuple(hue.shape)} and {tuple(sat.shape)}")
+        check_finite(hue, "hue")
+        check_finite(sat, "sat")
+        offset = circular_mean(hue, weights=sat, dim=0)
+        model = cls(PCA.empty(dtype=hue.dtype), PCA.empty(dtype=hue.dtype), offset, torch.tensor(min_saturation, dtype=hue.dtype))
+        model.hue = PCA.fit(model.hue_difference(hue, sat), variance=variance)
+        model.sat = PCA.fit(sat, variance=variance)
+        return model
+
+    def hue_difference(self, hue: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
+        """(B, P) wrapped hue − offset, 0 where ``sat < min_saturation`` (what the hue PCA models)."""
+        difference = wrap_angle(hue - self.hue_offset)
+        return torch.where(sat >= self.min_saturation, difference, torch.zeros_like(difference))
+
+    @property
+    def n_pixels(self) -> int:
+        """Texture size P."""
+        return int(self.hue_offset.shape[0])
+
+    def encode(self, hue: torch.Tensor, sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, P) hue and saturation → ``(b_hue, b_sat)``, (B, K_hue) and (B, K_sat)."""
+        check_shape(hue, ["B", str(self.n_pixels)], "hue")
+        check_shape(sat, ["B", str(self.n_pixels)], "sat")
+        return self.hue.project(self.hue_difference(hue, sat)), self.sat.project(sat)
+
+    def decode(self, b_hue: torch.Tensor, b_sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(b_hue, b_sat)`` → (B, P) hue in (−π, π] and (B, P) saturation ≥ 0 (eq. 3)."""
+        check_shape(b_hue, ["B", str(self.hue.n_components)], "b_hue")
+        check_shape(b_sat, ["B", str(self.sat.n_components)], "b_sat")
+        hue = wrap_angle(self.hue_offset + self.hue.instance(b_hue))
+        return hue, self.sat.instance(b_sat).clamp_min(0.0)
+
+    def forward(self, hue: torch.Tensor, sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Same as :meth:`encode`."""
+        return self.encode(hue, sat)
+
+    def extra_repr(self) -> str:
+        return f"n_pixels={self.n_pixels}, hue_components={self.hue.n_components}, sat_components={self.sat.n_components}"
