@@ -1,0 +1,147 @@
+"""The ``facetorch`` command line: a thin layer over the library.
+
+Each subcommand is one ``_add_<name>(subparsers)`` block that declares its arguments
+and one ``_<name>(args) -> str`` function that does the work through the library and
+returns a one-line summary. ``main`` prints that line and returns 0; any
+``FacetorchError`` (or an ``OSError`` on a user's path) becomes the single line
+``facetorch: error: <message>`` on stderr and exit status 2, without a traceback.
+Long work shows tqdm progress bars on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from .errors import FacetorchError
+
+__all__ = ["main", "build_parser"]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; return the exit status (0 success, 2 error)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
+        return int(e.code or 0)
+    try:
+        summary = args.run(args)
+    except FacetorchError as e:
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e))
+    print(summary)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="facetorch",
+        description="Hierarchical image-based speech-driven facial animation, in PyTorch.",
+        epilog="Run 'facetorch COMMAND --help' for the options of a command.",
+    )
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
+    for add in (_add_synth, _add_import):
+        add(sub)
+    return parser
+
+
+def _command(
+    sub: argparse._SubParsersAction, name: str, run: Callable[[argparse.Namespace], str],
+    summary: str, description: str, example: str,
+) -> argparse.ArgumentParser:
+    """Declare a subcommand with its help text and an example in the epilog."""
+    parser = sub.add_parser(
+        name, help=summary, description=description, epilog=f"example:\n  {example}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.set_defaults(run=run)
+    return parser
+
+
+# --- facetorch synth ------------------------------------------------------------------------
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "synth", _synth, "generate a synthetic talking-head corpus",
+        "Generate a synthetic speaker saying random speech: 25 fps colour video, 32 kHz audio,\n"
+        "68 iBUG landmarks that are exactly the drawn face, and the ground truth (phone\n"
+        "segments, mouth controls) in meta.json. --speaker fixes the identity (face, colours,\n"
+        "voice); --seed fixes what is said. Writes a corpus folder that 'facetorch train' reads.",
+        "facetorch synth corpus/ --seconds 60 --size 256 --speaker 0 --seed 1",
+    )
+    p.add_argument("out_dir", metavar="OUT_DIR", help="corpus folder to write (replaced if it is a corpus)")
+    p.add_argument("--seconds", type=_positive(float), default=60.0, help="duration in seconds (default 60)")
+    p.add_argument("--size", type=_positive(int), default=256, help="frame height and width in pixels (default 256)")
+    p.add_argument("--speaker", type=int, default=0, help="identity of the speaker (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the speech (default 0)")
+
+
+def _synth(args: argparse.Namespace) -> str:
+    from .corpus import save_corpus
+    from .synthetic import make_corpus
+
+    corpus = make_corpus(seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True)
+    save_corpus(corpus, args.out_dir, progress=True)
+    return f"wrote {args.out_dir}: {_describe(corpus)} (speaker {args.speaker}, seed {args.seed})"
+
+
+# --- facetorch import -----------------------------------------------------------------------
+
+
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "import", _import, "make a corpus from a video and its landmarks",
+        "Make a corpus folder from a video of a speaker (with sound) and per-frame landmarks\n"
+        "(a .npy of shape frames x 68 x 2, pixel x, y; NaN where no face was found, such frames\n"
+        "are marked invalid). The audio track is mixed to mono and resampled to 32 kHz; a\n"
+        "variable-frame-rate video is resampled to a constant rate by its timestamps.",
+        "facetorch import talk.mp4 --landmarks talk.dlib68.npy -o corpus/",
+    )
+    p.add_argument("video", metavar="VIDEO", help="video file with an audio track")
+    p.add_argument("--landmarks", required=True, metavar="L.npy", help="(T, 68, 2) landmarks, one row per frame")
+    p.add_argument("-o", "--out", required=True, metavar="DIR", help="corpus folder to write")
+    p.add_argument("--layout", default="ibug68", help="landmark layout (default ibug68)")
+
+
+def _import(args: argparse.Namespace) -> str:
+    from .corpus import Corpus, save_corpus
+
+    corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
+    save_corpus(corpus, args.out, progress=True)
+    return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
+
+
+# --- helpers --------------------------------------------------------------------------------
+
+
+def _describe(corpus) -> str:
+    h, w = corpus.size
+    return f"{corpus.n_frames} frames {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
+
+
+def _positive(kind: type) -> Callable[[str], float | int]:
+    def parse(text: str) -> float | int:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _fail(message: str) -> int:
+    print(f"facetorch: error: {' '.join(message.split())}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

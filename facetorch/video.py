@@ -1,0 +1,293 @@
+"""Video in and out with PyAV: decoded RGB frames at a constant frame rate, H.264 + AAC out.
+
+Reading. A decoded stream is T frames with presentation times t_0 < t_1 < ... (seconds).
+The rest of facetorch assumes a **constant** frame rate: frame k shows at t_0 + k / fps,
+one-to-one with the audio at that time. A stream is taken as it is when every interval
+t_{i+1} − t_i is within a quarter of a frame of 1 / fps (fps = the stream's nominal rate,
+FFmpeg's ``guessed_rate``). Otherwise — a variable-frame-rate (VFR) file, as phones and
+screen recorders write — it is **resampled to a constant rate by its timestamps**: the
+output grid is τ_k = t_0 + k / fps for k = 0 … round((t_{T−1} − t_0) · fps), and each τ_k
+takes the decoded frame nearest in time (what a player shows then: a frame dropped by the
+recorder is replaced by its neighbour, repeated). The same happens, for any file, when a
+target ``fps`` is asked for. ``frame_rate_plan`` returns the index map, so per-frame data
+made on the decoded frames (landmarks) can follow the frames.
+
+Writing. ``write_video`` streams chunks of frames into H.264 (yuv420p, which needs even
+sizes: odd heights / widths are padded by repeating the last row / column) with an AAC
+mono track, interleaving the audio with the video as it goes, so memory stays bounded by
+one chunk however long the video is. ``lossless=True`` writes RGB H.264 at qp = 0
+(``libx264rgb``; any size) which decodes bit-exactly: corpora use it. Output goes to a
+temporary file beside the target and is renamed only when complete.
+
+Example:
+    >>> import torch
+    >>> times = torch.tensor([0.0, 0.04, 0.12, 0.16], dtype=torch.float64)   # 0.08 s missing
+    >>> index, grid, fps = frame_rate_plan(times, 25.0)
+    >>> index.tolist(), fps
+    ([0, 1, 1, 2, 3], 25.0)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .audio import SAMPLE_RATE, _one_line, atomic_file, load_audio
+from .errors import InputError, MediaError
+
+__all__ = ["read_video", "decode_video", "frame_rate_plan", "read_audio_track", "write_video"]
+
+read_audio_track = load_audio
+"""``read_audio_track(path) -> (wave, sr)``: a video's audio track as (N,) float32 mono at 32 kHz."""
+
+_CFR_TOLERANCE = 0.25
+"""Largest deviation of a frame interval from 1 / fps, in frames, still counted as constant rate."""
+
+_CHUNK = 64
+"""Frames per chunk when a whole (T, H, W, 3) tensor is written."""
+
+
+def frame_rate_plan(
+    timestamps: torch.Tensor, nominal_fps: float, fps: float | None = None
+) -> tuple[torch.Tensor | None, torch.Tensor, float]:
+    """Decide how decoded frames become a constant-rate sequence.
+
+    Args:
+        timestamps: (T,) float64 presentation times of the decoded frames, increasing, s.
+        nominal_fps: the stream's nominal frame rate.
+        fps: a target rate; ``None`` keeps a constant-rate stream as it is and resamples
+            a variable-rate one to ``nominal_fps``.
+
+    Returns:
+        (index, times, fps): ``index`` (T',) int64 decoded frame shown at each output
+        frame, or ``None`` when the frames are kept as they are; ``times`` (T',) float64
+        output times; ``fps`` the output rate.
+    """
+    intervals = torch.diff(timestamps) * nominal_fps
+    if fps is None and bool(((intervals - 1).abs() <= _CFR_TOLERANCE).all()):
+        return None, timestamps, float(nominal_fps)
+    rate = float(fps if fps is not None else nominal_fps)
+    n = int(round(float(timestamps[-1] - timestamps[0]) * rate)) + 1
+    grid = timestamps[0] + torch.arange(n, dtype=torch.float64) / rate
+    midpoints = (timestamps[1:] + timestamps[:-1]) / 2
+    index = torch.searchsorted(midpoints, grid, right=True)
+    return index, grid, rate
+
+
+def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Decode every frame of a file's first video stream, as stored.
+
+    Returns:
+        (frames, timestamps, nominal_fps): frames (T, H, W, 3) uint8 RGB, timestamps (T,)
+        float64 presentation times in s, and the stream's nominal rate.
+
+    Raises:
+        MediaError: naming the file, if it is missing, corrupt, has no video stream or
+            no frames, or its timestamps do not increase.
+    """
+    import av
+
+    path = Path(path)
+    if not path.is_file():
+        raise MediaError(f"{path}: no such video file")
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise MediaError(f"{path}: has no video stream")
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            rate = stream.guessed_rate or stream.average_rate
+            buf, times = None, []
+            bar = tqdm(total=stream.frames or None, desc=f"decode {path.name}", unit="frame", disable=not progress)
+            for frame in container.decode(stream):
+                image = frame.to_ndarray(format="rgb24")
+                if buf is None:
+                    buf = np.empty((max(stream.frames, 1), *image.shape), np.uint8)
+                elif len(times) == len(buf):  # the container under-reported its frame count
+                    buf = np.concatenate([buf, np.empty_like(buf)])
+                if image.shape != buf.shape[1:]:
+                    raise MediaError(f"{path}: frame size changes from {buf.shape[1:3]} to {image.shape[:2]}")
+                buf[len(times)] = image
+                times.append(frame.time)
+                bar.update()
+            bar.close()
+    except MediaError:
+        raise
+    except (av.error.FFmpegError, OSError, ValueError) as e:
+        raise MediaError(f"{path}: unreadable or corrupt video file ({_one_line(e)})") from None
+    if not times:
+        raise MediaError(f"{path}: video stream holds no frames")
+    if rate is None:
+        known = [t for t in times if t is not None]
+        rate = 1 / float(np.median(np.diff(known))) if len(known) > 1 else 25.0
+    rate = float(rate)
+    timestamps = torch.tensor(
+        [t if t is not None else i / rate for i, t in enumerate(times)], dtype=torch.float64
+    )
+    if len(times) > 1 and not bool((torch.diff(timestamps) > 0).all()):
+        raise MediaError(f"{path}: video timestamps do not increase")
+    return torch.from_numpy(buf[: len(times)]), timestamps, rate
+
+
+def read_video(
+    path: str | os.PathLike, fps: float | None = None, *, progress: bool = False
+) -> tuple[torch.Tensor, float, torch.Tensor]:
+    """Read a video as constant-frame-rate RGB frames (see the module docs for VFR files).
+
+    Args:
+        path: any file FFmpeg reads.
+        fps: resample to this rate; ``None`` keeps a constant-rate file's own frames and
+            resamples a variable-rate file to its nominal rate.
+        progress: show a tqdm bar while decoding.
+
+    Returns:
+        (frames, fps, timestamps): frames (T, H, W, 3) uint8 RGB, the frame rate, and
+        (T,) float64 presentation times in seconds.
+
+    Raises:
+        MediaError: as ``decode_video``.
+    """
+    frames, times, nominal = decode_video(path, progress=progress)
+    index, times, rate = frame_rate_plan(times, nominal, fps)
+    return (frames if index is None else frames[index]), rate, times
+
+
+def write_video(
+    path: str | os.PathLike,
+    frames: torch.Tensor | Iterable[torch.Tensor],
+    audio: torch.Tensor | None = None,
+    fps: float = 25.0,
+    sample_rate: int = SAMPLE_RATE,
+    *,
+    lossless: bool = False,
+    crf: int = 18,
+    preset: str = "veryfast",
+    progress: bool = False,
+) -> int:
+    """Encode frames (and a mono soundtrack) to an H.264 + AAC file, atomically.
+
+    Args:
+        path: output file; its suffix picks the container (``.mp4``, ``.mkv``, ...).
+        frames: (T, H, W, 3) uint8 RGB, or an iterable of (t, H, W, 3) uint8 chunks,
+            consumed one at a time (memory bounded by a chunk).
+        audio: (N,) float waveform at ``sample_rate`` in [-1, 1], or ``None`` for no sound.
+        fps: frame rate.
+        sample_rate: audio rate.
+        lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
+        crf: x264 constant rate factor of the lossy path (lower is better, 18 ≈ transparent).
+        preset: x264 speed preset.
+        progress: show a tqdm bar.
+
+    Returns:
+        The number of frames written.
+
+    Raises:
+        InputError: frames or audio of the wrong shape, dtype or values.
+        MediaError: if the file cannot be written; no partial file is left behind.
+    """
+    import av
+
+    path = Path(path)
+    if not fps > 0:
+        raise InputError(f"fps must be positive, got {fps}")
+    sound = _check_audio(audio, path)
+    chunks = _chunks(frames, path)
+    try:
+        first = next(chunks)
+    except StopIteration:
+        raise InputError(f"no frames to write to {path}") from None
+    _, height, width, _ = first.shape
+    rate = Fraction(fps).limit_denominator(100_000)
+    written, sent = 0, 0
+    try:
+        with atomic_file(path) as tmp, av.open(str(tmp), "w") as out:
+            video = out.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
+            video.width, video.height = (width, height) if lossless else (width + width % 2, height + height % 2)
+            video.pix_fmt = "rgb24" if lossless else "yuv420p"
+            video.options = {"qp": "0", "preset": preset} if lossless else {"crf": str(crf), "preset": preset}
+            track = None
+            if sound is not None:
+                track = out.add_stream("aac", rate=int(sample_rate))
+                track.layout = "mono"
+            bar = tqdm(
+                total=frames.shape[0] if isinstance(frames, torch.Tensor) else None,
+                desc=f"encode {path.name}", unit="frame", disable=not progress,
+            )
+            for chunk in _prepend(first, chunks):
+                if chunk.shape[1:3] != (height, width):
+                    raise InputError(f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}")
+                images = chunk.numpy() if lossless else _pad_even(chunk).numpy()
+                for image in images:
+                    frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+                    frame.pts = written
+                    out.mux(video.encode(frame))
+                    written += 1
+                if track is not None:
+                    sent = _send_audio(out, track, sound, sent, round(written / fps * sample_rate), sample_rate)
+                bar.update(len(images))
+            bar.close()
+            out.mux(video.encode(None))
+            if track is not None:
+                _send_audio(out, track, sound, sent, len(sound), sample_rate)
+                out.mux(track.encode(None))
+    except av.error.FFmpegError as e:
+        raise MediaError(f"cannot encode {path}: {_one_line(e)}") from None
+    return written
+
+
+def _check_audio(audio: torch.Tensor | None, path: Path) -> np.ndarray | None:
+    if audio is None:
+        return None
+    if not isinstance(audio, torch.Tensor) or audio.ndim != 1 or not audio.is_floating_point():
+        shape = tuple(audio.shape) if isinstance(audio, torch.Tensor) else type(audio).__name__
+        raise InputError(f"audio for {path} must be a (N,) float tensor, got {shape}")
+    if audio.numel() == 0:
+        raise InputError(f"audio for {path} is empty")
+    if not bool(torch.isfinite(audio).all()):
+        raise InputError(f"audio for {path} holds NaN or infinite samples")
+    return audio.detach().to("cpu", torch.float32).numpy()
+
+
+def _chunks(frames: torch.Tensor | Iterable[torch.Tensor], path: Path) -> Iterator[torch.Tensor]:
+    """Checked (t, H, W, 3) uint8 CPU chunks of a tensor or of an iterable of tensors."""
+    source = frames.split(_CHUNK) if isinstance(frames, torch.Tensor) else frames
+    for chunk in source:
+        chunk = torch.as_tensor(chunk)
+        if chunk.ndim != 4 or chunk.shape[-1] != 3 or chunk.dtype != torch.uint8:
+            raise InputError(
+                f"frames for {path} must be (T, H, W, 3) uint8, got {tuple(chunk.shape)} {chunk.dtype}"
+            )
+        if chunk.shape[0]:
+            yield chunk.cpu().contiguous()
+
+
+def _prepend(first: torch.Tensor, rest: Iterator[torch.Tensor]) -> Iterator[torch.Tensor]:
+    yield first
+    yield from rest
+
+
+def _pad_even(chunk: torch.Tensor) -> torch.Tensor:
+    """Repeat the last row / column so that H and W are even (yuv420p halves the chroma)."""
+    if chunk.shape[1] % 2:
+        chunk = torch.cat([chunk, chunk[:, -1:]], dim=1)
+    if chunk.shape[2] % 2:
+        chunk = torch.cat([chunk, chunk[:, :, -1:]], dim=2)
+    return chunk.contiguous()
+
+
+def _send_audio(out, track, sound: np.ndarray, start: int, stop: int, sample_rate: int) -> int:
+    """Encode samples [start, stop) of the soundtrack; return the new start."""
+    import av
+
+    stop = min(stop, len(sound))
+    if stop > start:
+        frame = av.AudioFrame.from_ndarray(sound[None, start:stop], format="flt", layout="mono")
+        frame.sample_rate, frame.pts = int(sample_rate), start
+        out.mux(track.encode(frame))
+    return max(start, stop)
