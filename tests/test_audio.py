@@ -1,0 +1,119 @@
+"""Audio I/O: decoding, mixing, resampling against scipy, WAV round trips, bad files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+import soundfile as sf
+import torch
+
+from facetorch.audio import SAMPLE_RATE, load_audio, resample_to, save_wav, to_mono
+from facetorch.errors import InputError, MediaError
+from facetorch.video import write_video
+
+
+def _tone(seconds: float, sr: int, hz: float = 440.0) -> torch.Tensor:
+    t = torch.arange(round(seconds * sr), dtype=torch.float64) / sr
+    return (0.5 * torch.sin(2 * math.pi * hz * t)).float()
+
+
+def test_to_mono_is_the_channel_mean():
+    wave = torch.randn(3, 100, dtype=torch.float64)
+    torch.testing.assert_close(to_mono(wave), (wave[0] + wave[1] + wave[2]) / 3)
+    mono = wave[0]
+    assert to_mono(mono) is mono
+    with pytest.raises(InputError):
+        to_mono(torch.zeros(2, 2, 2))
+
+
+@pytest.mark.parametrize("sr", [16_000, 44_100, 48_000])
+def test_resample_to_keeps_a_tone(sr):
+    """A 440 Hz tone resampled to 32 kHz is the 440 Hz tone sampled at 32 kHz (away from the ends)."""
+    out = resample_to(_tone(1.0, sr).double(), sr)
+    ref = _tone(1.0, SAMPLE_RATE).double()
+    assert out.shape[0] == math.ceil(sr * 1.0 * SAMPLE_RATE / sr)
+    mid = slice(1000, -1000)
+    assert (out[mid] - ref[mid]).abs().max() < 2e-3
+    same = torch.zeros(10)
+    assert resample_to(same, SAMPLE_RATE) is same
+
+
+def test_48k_24bit_stereo_wav_matches_scipy(real):
+    """The 24-bit 48 kHz stereo file loads as 32 kHz mono that agrees with resample_poly (2/3)."""
+    path = real / "audio" / "imagine_48k_24bit_stereo.wav"
+    info = sf.info(path)
+    assert (info.samplerate, info.channels, info.subtype) == (48_000, 2, "PCM_24")
+    wave, sr = load_audio(path)
+    assert sr == SAMPLE_RATE and wave.dtype == torch.float32 and wave.ndim == 1
+    assert abs(wave.shape[0] / sr - info.duration) < 1 / sr * 2
+    data, _ = sf.read(path, dtype="float64")
+    ref = scipy.signal.resample_poly(data.mean(axis=1), 2, 3)
+    n = min(len(ref), wave.shape[0])
+    r = np.corrcoef(wave[:n].numpy(), ref[:n])[0, 1]
+    assert r > 0.999
+    assert np.abs(wave[:n].numpy() - ref[:n]).max() < 0.02
+
+
+def test_video_audio_track_loads_as_32k_mono(real):
+    wave, sr = load_audio(real / "video" / "WDA_KatieHill_000.mp4")  # AAC 16 kHz stereo, 8 s
+    assert sr == SAMPLE_RATE and wave.shape == (8 * SAMPLE_RATE,)
+    assert 0.001 < float(wave.abs().mean()) < 1
+
+
+def test_save_wav_round_trip_is_exact(tmp_path):
+    wave = torch.rand(1000) * 2 - 1
+    save_wav(tmp_path / "a.wav", wave, SAMPLE_RATE)
+    back, sr = load_audio(tmp_path / "a.wav")
+    assert sr == SAMPLE_RATE and torch.equal(back, wave)
+    stereo = torch.rand(2, 1000) * 2 - 1
+    save_wav(tmp_path / "s.wav", stereo, SAMPLE_RATE)
+    assert torch.equal(load_audio(tmp_path / "s.wav")[0], stereo.mean(0))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.wav", "s.wav"]  # no temporary left
+
+
+def test_save_wav_refuses_bad_input_and_leaves_nothing(tmp_path):
+    with pytest.raises(InputError, match="NaN"):
+        save_wav(tmp_path / "a.wav", torch.tensor([0.0, float("nan")]), SAMPLE_RATE)
+    with pytest.raises(MediaError, match="nowhere"):
+        save_wav(tmp_path / "nowhere" / "a.wav", torch.zeros(10), SAMPLE_RATE)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _garbage(path):
+    path.write_bytes(b"RIFF\x00garbage" * 50)
+    return path
+
+
+def _write_float_wav(path, data):
+    sf.write(path, np.asarray(data, np.float32), SAMPLE_RATE, subtype="FLOAT")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda p: p / "missing.wav", "no such audio file"),
+        (lambda p: _garbage(p / "x.wav"), "corrupt"),
+        (lambda p: _garbage(p / "x.mp4"), "corrupt"),
+        (lambda p: _write_float_wav(p / "empty.wav", []), "no samples"),
+        (lambda p: _write_float_wav(p / "nan.wav", [0.0, np.nan, 0.1]), "NaN or infinite"),
+        (lambda p: _write_float_wav(p / "inf.wav", [0.0, np.inf]), "NaN or infinite"),
+    ],
+    ids=["missing", "corrupt-wav", "corrupt-mp4", "empty", "nan", "inf"],
+)
+def test_bad_audio_files_raise_one_line_naming_the_file(tmp_path, make, match):
+    path = make(tmp_path)
+    with pytest.raises(MediaError, match=match) as err:
+        load_audio(path)
+    message = str(err.value)
+    assert str(path) in message and "\n" not in message
+
+
+def test_video_without_sound_has_no_audio_stream(tmp_path):
+    path = tmp_path / "silent.mp4"
+    write_video(path, torch.zeros(5, 16, 16, 3, dtype=torch.uint8))
+    with pytest.raises(MediaError, match="no audio stream"):
+        load_audio(path)
