@@ -7,8 +7,8 @@ t_{i+1} − t_i is within a quarter of a frame of 1 / fps (fps = the stream's no
 FFmpeg's ``guessed_rate``). Otherwise — a variable-frame-rate (VFR) file, as phones and
 screen recorders write — it is **resampled to a constant rate by its timestamps**: the
 output grid is τ_k = t_0 + k / fps for k = 0 … round((t_{T−1} − t_0) · fps), and each τ_k
-takes the decoded frame nearest in time (what a player shows then: a frame dropped by the
-recorder is replaced by its neighbour, repeated). The same happens, for any file, when a
+takes the decoded frame nearest in time, the earlier one on a tie (what a player shows
+then: a frame dropped by the recorder is replaced by its predecessor, repeated). The same happens, for any file, when a
 target ``fps`` is asked for. ``frame_rate_plan`` returns the index map, so per-frame data
 made on the decoded frames (landmarks) can follow the frames.
 
@@ -49,6 +49,9 @@ read_audio_track = load_audio
 _CFR_TOLERANCE = 0.25
 """Largest deviation of a frame interval from 1 / fps, in frames, still counted as constant rate."""
 
+_TIE = 1e-3
+"""Times closer than this (in frames) to the midpoint between two frames count as a tie."""
+
 _CHUNK = 64
 """Frames per chunk when a whole (T, H, W, 3) tensor is written."""
 
@@ -76,7 +79,8 @@ def frame_rate_plan(
     n = int(round(float(timestamps[-1] - timestamps[0]) * rate)) + 1
     grid = timestamps[0] + torch.arange(n, dtype=torch.float64) / rate
     midpoints = (timestamps[1:] + timestamps[:-1]) / 2
-    index = torch.searchsorted(midpoints, grid, right=True)
+    # nearest frame; a tie (a single dropped frame) goes to the earlier one, still on screen
+    index = torch.searchsorted(midpoints, grid - _TIE / rate, right=True)
     return index, grid, rate
 
 

@@ -1,0 +1,138 @@
+"""Video I/O: constant-rate reading (VFR resampled by timestamps), H.264 + AAC writing."""
+
+from __future__ import annotations
+
+import math
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from facetorch.audio import SAMPLE_RATE, load_audio
+from facetorch.errors import InputError, MediaError
+from facetorch.video import decode_video, frame_rate_plan, read_video, write_video
+
+
+def _smooth_frames(t: int, h: int, w: int) -> torch.Tensor:
+    """Moving colour gradients: content that lossy H.264 keeps closely."""
+    y, x = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    k = torch.arange(t)[:, None, None]
+    rgb = [(x + 3 * k) * 2, (y + 2 * k) * 2, (x + y + k)]
+    return (torch.stack(rgb, -1) % 256).to(torch.uint8)
+
+
+def _nearest(source: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Brute force: the closest source frame, the first (earlier) one on a tie to 1 µs."""
+    distance = ((grid[:, None] - source[None, :]).abs() * 1e6).round()
+    return distance.argmin(dim=1)
+
+
+def test_frame_rate_plan_keeps_constant_rate_and_fills_gaps():
+    cfr = torch.arange(10, dtype=torch.float64) / 25 + 0.5
+    index, times, fps = frame_rate_plan(cfr, 25.0)
+    assert index is None and times is cfr and fps == 25.0
+    source = torch.tensor([0, 1, 2, 4, 5, 8], dtype=torch.float64) / 30  # frames 3, 6, 7 dropped
+    index, times, fps = frame_rate_plan(source, 30.0)
+    torch.testing.assert_close(times, torch.arange(9, dtype=torch.float64) / 30)
+    assert index.tolist() == _nearest(source, times).tolist()
+
+
+def test_frame_rate_plan_is_nearest_in_time_under_jitter():
+    """Against brute force: jittered timestamps, converted to another rate."""
+    g = torch.Generator().manual_seed(1)
+    source = (torch.arange(200, dtype=torch.float64) + 0.2 * torch.rand(200, generator=g, dtype=torch.float64)) / 30
+    index, times, fps = frame_rate_plan(source, 30.0, fps=25.0)
+    assert fps == 25.0 and torch.allclose(torch.diff(times), torch.full_like(times[1:], 1 / 25))
+    assert times[0] == source[0] and abs(float(times[-1] - source[-1])) <= 0.5 / 25
+    assert torch.equal(index, _nearest(source, times))
+
+
+def test_30fps_clip_keeps_its_rate(real):
+    frames, fps, times = read_video(real / "video" / "retalking_face_4_30fps.mp4")
+    assert fps == 30.0 and frames.shape == (199, 700, 700, 3) and frames.dtype == torch.uint8
+    torch.testing.assert_close(times, torch.arange(199, dtype=torch.float64) / 30)
+
+
+def test_vfr_clip_is_resampled_to_a_constant_rate_by_its_timestamps(real):
+    path = real / "video" / "retalking_face_1_vfr.mp4"
+    decoded, source, nominal = decode_video(path)
+    gaps = torch.diff(source) * nominal
+    assert decoded.shape[0] == 135 and bool((gaps > 1.5).any())  # the file really is VFR
+    frames, fps, times = read_video(path)
+    assert fps == nominal == 30.0
+    n = round(float(source[-1] - source[0]) * 30) + 1
+    assert frames.shape == (n, 700, 700, 3) == (183, 700, 700, 3)
+    torch.testing.assert_close(times, source[0] + torch.arange(n, dtype=torch.float64) / 30)
+    pick = _nearest(source, times)
+    assert torch.equal(frames, decoded[pick])
+    assert pick.unique().numel() == 135  # every decoded frame is used; dropped ones are repeats
+
+
+def test_write_then_read_back(tmp_path):
+    frames, fps = _smooth_frames(20, 48, 64), 25.0
+    tone = (0.5 * torch.sin(2 * math.pi * 440 * torch.arange(SAMPLE_RATE * 20 // 25) / SAMPLE_RATE)).float()
+    path = tmp_path / "out.mp4"
+    assert write_video(path, frames, tone, fps=fps) == 20
+    with av.open(str(path)) as c:
+        v, a = c.streams.video[0], c.streams.audio[0]
+        assert (v.codec_context.name, v.codec_context.pix_fmt, v.average_rate) == ("h264", "yuv420p", 25)
+        assert (a.codec_context.name, a.rate, a.channels) == ("aac", SAMPLE_RATE, 1)
+    back, back_fps, _ = read_video(path)
+    assert back.shape == frames.shape and back_fps == fps
+    assert (back.float() - frames.float()).abs().mean() < 3
+    wave, _ = load_audio(path)
+    assert abs(wave.shape[0] - tone.shape[0]) <= SAMPLE_RATE / fps
+    n = min(wave.shape[0], tone.shape[0])
+    assert np.corrcoef(wave[:n].numpy(), tone[:n].numpy())[0, 1] > 0.99
+    assert [p.name for p in tmp_path.iterdir()] == ["out.mp4"]
+
+
+def test_chunked_input_equals_tensor_input(tmp_path):
+    frames = _smooth_frames(23, 32, 32)
+    write_video(tmp_path / "whole.mp4", frames, lossless=True)
+    write_video(tmp_path / "parts.mp4", (frames[i : i + 5] for i in range(0, 23, 5)), lossless=True)
+    whole, parts = read_video(tmp_path / "whole.mp4")[0], read_video(tmp_path / "parts.mp4")[0]
+    assert torch.equal(whole, frames) and torch.equal(parts, frames)  # lossless: bit-exact
+
+
+def test_odd_sizes_padded_for_h264_and_kept_when_lossless(tmp_path):
+    frames = _smooth_frames(4, 33, 47)
+    write_video(tmp_path / "lossy.mp4", frames)
+    lossy = read_video(tmp_path / "lossy.mp4")[0]
+    assert lossy.shape == (4, 34, 48, 3)
+    assert (lossy[:, :33, :47].float() - frames.float()).abs().mean() < 3
+    write_video(tmp_path / "exact.mp4", frames, lossless=True)
+    assert torch.equal(read_video(tmp_path / "exact.mp4")[0], frames)
+
+
+def test_write_errors_leave_nothing_behind(tmp_path):
+    good = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
+    with pytest.raises(MediaError, match="cannot write"):
+        write_video(tmp_path / "missing-folder" / "out.mp4", good)
+
+    def chunks():
+        yield good
+        yield good.float()  # wrong dtype, discovered after encoding has begun
+
+    with pytest.raises(InputError, match="uint8"):
+        write_video(tmp_path / "out.mp4", chunks())
+    with pytest.raises(InputError, match="NaN"):
+        write_video(tmp_path / "out.mp4", good, torch.tensor([0.0, float("inf")]))
+    with pytest.raises(InputError, match="no frames"):
+        write_video(tmp_path / "out.mp4", iter([]))
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt", "audio-only"])
+def test_bad_video_files_raise_one_line_naming_the_file(tmp_path, real, kind):
+    path = {
+        "missing": tmp_path / "missing.mp4",
+        "corrupt": tmp_path / "x.mp4",
+        "audio-only": real / "audio" / "RD_Radio31_000.wav",
+    }[kind]
+    if kind == "corrupt":
+        path.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    with pytest.raises(MediaError) as err:
+        read_video(path)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
