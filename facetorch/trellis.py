@@ -1,0 +1,458 @@
+r"""The trellis: choosing one training mouth per speech frame (paper section 3.2 and section 4).
+
+The dual HMM decodes new speech into a state sequence ``Q_1 … Q_M`` of the appearance HMM λA
+(50 Hz). Every training frame ``n`` was allocated to one λA state ``alloc[n]`` and carries both
+its mouth appearance ``c_n`` and its speech parameters ``b_n``. **Column t** of the trellis holds
+the training frames allocated to ``Q_t`` (:func:`columns`); picking one cell per column gives a
+mouth trajectory made of real training mouths.
+
+Distances are Mahalanobis under the *inverse* covariances of the states (the paper prints Σ;
+DESIGN.md fixes Σ⁻¹)::
+
+    d_S(t, j) = (b_j − b_t)ᵀ Σ_S⁻¹(Q_t) (b_j − b_t)          speech: training cell j vs input frame t
+    d_A(t; i, j) = (c_i − c_j)ᵀ Σ_A⁻¹(Q_t) (c_i − c_j)       appearance: cell i of column t−1 vs j
+
+**As printed** (:func:`trellis_paper`, eq. 4 and 5)::
+
+    E(j, 1) = d_S(1, j)
+    E(j, t) = [ Σ_{i ∈ column t−1} d_A(t; i, j) ] × d_S(t, j)        t = 2 … M
+
+and each column's pick is the argmin of its own E. The sum over the previous column does not
+depend on any choice, so it has a closed form in that column's size r, mean μ and scatter
+S = Σ_i (c_i − μ)(c_i − μ)ᵀ::
+
+    Σ_i d_A(t; i, j) = tr(Σ_A⁻¹(Q_t) S) + r · (c_j − μ)ᵀ Σ_A⁻¹(Q_t) (c_j − μ)
+
+evaluated once per distinct pair (Q_{t−1}, Q_t) and gathered for every t.
+
+**As a dynamic programme** (:func:`trellis_dp`): the min-sum path over the same columns,
+``Σ_t d_S(t, j_t) + w Σ_{t≥2} d_A(t; j_{t−1}, j_t)``, by the Viterbi recursion with
+back-pointers. Each step needs all P_{t−1} × P_t distances; with the Cholesky factor
+``Σ_A⁻¹(Q_t) = L Lᵀ`` and whitened vectors ``z = (c − μ_{Q_t}) L`` they are
+``|z_i|² + |z_j|² − 2 z_i · z_j``, so ``min_i (D_{t−1}(i) + w d_A)`` is one batched matrix product
+of ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` followed by a row minimum. The whitened
+columns are cached per distinct (Q_{t−1}, Q_t) pair. A cell's cost in the DP's table is its cost
+given its best predecessor, ``d_S(t, j) + w d_A(t; bp(j), j)``: along the chosen path these sum
+to the optimal total.
+
+**Confidence** (section 4, :func:`column_confidence`): per column the costs are normalised to
+sum 1, subtracted from 1 and renormalised; **smoothing** (:func:`smooth`) is the
+confidence-weighted moving mean of the chosen appearance parameters.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+
+from .checks import check_finite, check_shape
+from .errors import InputError
+
+__all__ = [
+    "Columns",
+    "TrellisResult",
+    "columns",
+    "trellis",
+    "trellis_paper",
+    "trellis_dp",
+    "column_confidence",
+    "smooth",
+]
+
+
+class Columns(NamedTuple):
+    """Training frames per state: the trellis columns.
+
+    Attributes:
+        members: (K, P) long, the training-frame indices allocated to each state in increasing
+            order, padded with -1; P is the largest column.
+        counts: (K,) long, the number of frames allocated to each state.
+    """
+
+    members: torch.Tensor
+    counts: torch.Tensor
+
+
+class TrellisResult(NamedTuple):
+    """The chosen cells of a batch of trellises.
+
+    Attributes:
+        index: (B, M) long, the chosen training frame per speech frame; -1 beyond each length.
+        cost: (B, M) the chosen cells' costs (zero beyond each length).
+        confidence: (B, M) the chosen cells' confidences in [0, 1] (zero beyond each length).
+        costs: (B, M, P) the per-column cost table (cell p of column t is training frame
+            ``members[Q_t, p]``); +inf where ``mask`` is False.
+        mask: (B, M, P) bool, True for real cells of real columns.
+    """
+
+    index: torch.Tensor
+    cost: torch.Tensor
+    confidence: torch.Tensor
+    costs: torch.Tensor
+    mask: torch.Tensor
+
+
+def columns(alloc: torch.Tensor, n_states: int) -> Columns:
+    """Group training frames by the state they were allocated to.
+
+    Args:
+        alloc: (N,) long, the λA state of every training frame, in [0, n_states).
+        n_states: number of states K.
+
+    Returns:
+        :class:`Columns` with ``members`` (K, P) padded with -1 and ``counts`` (K,).
+
+    Example:
+        >>> columns(torch.tensor([1, 0, 1, 1]), 3)
+        Columns(members=tensor([[ 1, -1, -1],
+                [ 0,  2,  3],
+                [-1, -1, -1]]), counts=tensor([1, 3, 0]))
+    """
+    check_shape(alloc, ["N"], "alloc")
+    if alloc.dtype not in (torch.int32, torch.int64) or (alloc.numel() and not (0 <= int(alloc.min()) and int(alloc.max()) < n_states)):
+        raise InputError(f"alloc must hold integer states in [0, {n_states})")
+    alloc = alloc.long()
+    counts = torch.bincount(alloc, minlength=n_states)
+    order = torch.argsort(alloc, stable=True)
+    start = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(alloc.numel(), device=alloc.device) - start[alloc[order]]
+    members = torch.full((n_states, max(int(counts.max()) if n_states else 0, 1)), -1, dtype=torch.long, device=alloc.device)
+    members[alloc[order], slot] = order
+    return Columns(members, counts)
+
+
+class _Trellis(NamedTuple):
+    """Validated inputs laid out per cell (internal)."""
+
+    states: torch.Tensor  # (B, M) long; steps beyond a length repeat its last state
+    valid: torch.Tensor  # (B, M) bool, t < lengths[b]
+    lengths: torch.Tensor  # (B,) long
+    cells: torch.Tensor  # (B, M, P) long training-frame index, -1 for padding
+    mask: torch.Tensor  # (B, M, P) bool, real cells of real steps
+    cols: Columns
+    speech_cost: torch.Tensor  # (B, M, P) d_S, +inf at padding cells (finite at steps beyond a length)
+    app_chol: torch.Tensor  # (K, dc, dc) Cholesky factors of Σ_A⁻¹
+    app_mean: torch.Tensor  # (K, dc) column means of c
+    train_app: torch.Tensor  # (N, dc)
+
+
+def trellis_paper(
+    states: torch.Tensor,
+    lengths: torch.Tensor,
+    speech: torch.Tensor,
+    train_speech: torch.Tensor,
+    train_app: torch.Tensor,
+    alloc: torch.Tensor,
+    speech_icov: torch.Tensor,
+    app_icov: torch.Tensor,
+) -> TrellisResult:
+    """The trellis exactly as printed (eq. 4 and 5): each column's argmin of its own cost.
+
+    Args:
+        states: (B, M) long, the Viterbi states of the new speech; anything (e.g. -1) beyond
+            each length.
+        lengths: (B,) long, frames per utterance, 1 ≤ lengths ≤ M.
+        speech: (B, M, ds) the input speech parameters b_S.
+        train_speech: (N, ds) the training speech parameters.
+        train_app: (N, dc) the training mouth appearance parameters c (at 50 Hz).
+        alloc: (N,) long, the λA state each training frame was allocated to.
+        speech_icov: (K, ds, ds) inverse covariances of the λS states.
+        app_icov: (K, dc, dc) inverse covariances of the λA states.
+
+    Returns:
+        :class:`TrellisResult`; ``costs`` holds E of eq. 4 and 5.
+
+    Raises:
+        InputError: wrong shapes, non-finite values, a state outside [0, K), a state with no
+            allocated training frame, or an inverse covariance that is not positive definite.
+    """
+    tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    b, m = tr.states.shape
+    prev = torch.cat([tr.states[:, :1], tr.states[:, :-1]], 1)
+    pairs, pair_of = torch.unique(prev * len(tr.cols.counts) + tr.states, return_inverse=True)
+    k_prev, k_cur = pairs // len(tr.cols.counts), pairs % len(tr.cols.counts)
+    # closed form of Σ_i d_A over the previous column, per pair: tr(A S) + r (c_j − μ)ᵀ A (c_j − μ)
+    members = tr.cols.members[k_prev]  # (U, P) previous column
+    centred = (tr.train_app[members.clamp_min(0)] - tr.app_mean[k_prev][:, None]) * (members >= 0)[..., None]
+    white = centred @ tr.app_chol[k_cur]  # (U, P, dc) whitened under the current state
+    trace = white.pow(2).sum((1, 2))  # tr(A S) = Σ_i |(c_i − μ) L|²
+    cur = tr.cols.members[k_cur].clamp_min(0)
+    offset = (tr.train_app[cur] - tr.app_mean[k_prev][:, None]) @ tr.app_chol[k_cur]
+    spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * offset.pow(2).sum(-1)  # (U, P)
+    factor = spread[pair_of]  # (B, M, P)
+    factor[:, 0] = 1.0  # eq. 4: the first column has speech only
+    costs = tr.speech_cost * factor
+    return _result(tr, costs, costs.argmin(-1))
+
+
+def trellis_dp(
+    states: torch.Tensor,
+    lengths: torch.Tensor,
+    speech: torch.Tensor,
+    train_speech: torch.Tensor,
+    train_app: torch.Tensor,
+    alloc: torch.Tensor,
+    speech_icov: torch.Tensor,
+    app_icov: torch.Tensor,
+    weight: float = 1.0,
+) -> TrellisResult:
+    """The min-sum path through the same columns: speech cost + ``weight`` × appearance jump.
+
+    Minimises ``Σ_t d_S(t, j_t) + weight · Σ_{t≥2} d_A(t; j_{t−1}, j_t)`` over one cell per column
+    (see the module docstring), batched over utterances, with back-pointers.
+
+    Args:
+        states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov:
+            as in :func:`trellis_paper`.
+        weight: weight of the appearance distance to the predecessor (≥ 0; 0 gives the
+            per-column nearest speech).
+
+    Returns:
+        :class:`TrellisResult`; ``costs[b, t, j]`` is cell j's cost given its best predecessor,
+        and ``cost.sum(1)`` is each utterance's optimal total.
+    """
+    if not weight >= 0:
+        raise InputError(f"weight must be ≥ 0, got {weight}")
+    tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    b, m, p = tr.cells.shape
+    k = len(tr.cols.counts)
+    dtype, device = tr.speech_cost.dtype, tr.cells.device
+    prev = torch.cat([tr.states[:, :1], tr.states[:, :-1]], 1)
+    pairs, pair_of = torch.unique(prev * k + tr.states, return_inverse=True)
+    k_prev, k_cur = pairs // k, pairs % k
+
+    def whiten(col: torch.Tensor, under: torch.Tensor) -> torch.Tensor:
+        """Column members of states ``col`` whitened under states ``under``: (n, P, dc), 0 at padding."""
+        members = tr.cols.members[col]
+        centred = tr.train_app[members.clamp_min(0)] - tr.app_mean[under][:, None]
+        return (centred @ tr.app_chol[under]) * (members >= 0)[..., None]
+
+    ones = torch.ones(k, p, 1, dtype=dtype, device=device)
+    every = torch.arange(k, device=device)
+    z_cur = whiten(every, every)  # (K, P, dc)
+    left = torch.cat([z_cur, ones], -1)  # (K, P, dc + 1): [z_j, 1]
+    z_prev = whiten(k_prev, k_cur)  # (U, P, dc)
+    right = torch.cat([-2 * weight * z_prev, weight * z_prev.pow(2).sum(-1, keepdim=True)], -1)
+    cur_norm = weight * z_cur.pow(2).sum(-1)  # (K, P)
+
+    cell = tr.cells >= 0  # steps beyond a length run on (finite, ignored) so no column is empty
+    costs = torch.empty(b, m, p, dtype=dtype, device=device)
+    back = torch.zeros(b, m, p, dtype=torch.long, device=device)
+    rows = torch.arange(b, device=device)
+    total = tr.speech_cost[:, 0]  # D_1, +inf at padding
+    costs[:, 0] = total
+    last = total  # D at each utterance's final frame
+    for t in range(1, m):
+        q, u = tr.states[:, t], pair_of[:, t]
+        shift = total.amin(-1, keepdim=True)
+        rhs = right[u].clone()
+        rhs[..., -1] += total - shift  # D_{t−1}(i) + w |z_i|², +inf at padding
+        best, arg = torch.bmm(left[q], rhs.transpose(1, 2)).min(-1)  # min over i, per j
+        jump = (z_prev[u][rows[:, None], arg] - z_cur[q]).pow(2).sum(-1)
+        local = tr.speech_cost[:, t] + weight * jump
+        total = (tr.speech_cost[:, t] + best + cur_norm[q]).masked_fill(~cell[:, t], float("inf"))
+        costs[:, t] = local
+        back[:, t] = arg
+        last = torch.where((tr.lengths - 1 == t)[:, None], total, last)
+    index = torch.empty(b, m, dtype=torch.long, device=device)
+    final, j = last.argmin(-1), last.argmin(-1)
+    for t in range(m - 1, -1, -1):
+        j = torch.where(tr.lengths - 1 == t, final, j)
+        index[:, t] = j
+        j = back[rows, t, j]
+    return _result(tr, costs, index)
+
+
+def trellis(
+    states: torch.Tensor,
+    lengths: torch.Tensor,
+    speech: torch.Tensor,
+    train_speech: torch.Tensor,
+    train_app: torch.Tensor,
+    alloc: torch.Tensor,
+    speech_icov: torch.Tensor,
+    app_icov: torch.Tensor,
+    method: Literal["paper", "dp"] = "paper",
+    weight: float = 1.0,
+) -> TrellisResult:
+    """Front door: :func:`trellis_paper` (``method="paper"``) or :func:`trellis_dp` (``"dp"``).
+
+    ``weight`` only affects ``"dp"``. Arguments and result as in :func:`trellis_paper`.
+    """
+    args = (states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    if method == "paper":
+        return trellis_paper(*args)
+    if method == "dp":
+        return trellis_dp(*args, weight=weight)
+    raise InputError(f"trellis method must be 'paper' or 'dp', got {method!r}")
+
+
+def column_confidence(costs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Section 4's confidences: per column normalise costs to sum 1, subtract from 1, renormalise.
+
+    For a column of n cells with costs e_j this is ``(1 − e_j / Σe) / (n − 1)``: values in [0, 1]
+    that sum to 1, the cheapest cell the most confident. A one-cell column has confidence 1 (the
+    only choice); a column whose costs are all zero is uniform (1/n); padding is 0.
+
+    Args:
+        costs: (B, M, P) non-negative costs (anything where ``mask`` is False).
+        mask: (B, M, P) bool, the real cells.
+
+    Returns:
+        (B, M, P) confidences.
+
+    Example:
+        >>> column_confidence(torch.tensor([[[1.0, 3.0, 0.0]]]), torch.tensor([[[True, True, False]]]))
+        tensor([[[0.7500, 0.2500, 0.0000]]])
+    """
+    if costs.shape != mask.shape:
+        raise InputError(f"costs {tuple(costs.shape)} and mask {tuple(mask.shape)} must have the same shape")
+    e = costs.masked_fill(~mask, 0.0)
+    n = mask.sum(-1, keepdim=True).to(e.dtype)
+    total = e.sum(-1, keepdim=True)
+    share = torch.where(total > 0, e / total.clamp_min(torch.finfo(e.dtype).tiny), 1.0 / n.clamp_min(1))
+    rest = (1.0 - share) * mask
+    norm = rest.sum(-1, keepdim=True)
+    return torch.where(norm > 0, rest / norm.clamp_min(torch.finfo(e.dtype).tiny), mask.to(e.dtype))
+
+
+def smooth(
+    c: torch.Tensor,
+    confidence: torch.Tensor,
+    window: int = 5,
+    lengths: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Confidence-weighted moving mean over an odd window (section 4).
+
+    ``out_t = Σ_{|s−t| ≤ h} w_s c_s / Σ_{|s−t| ≤ h} w_s`` with ``h = window // 2`` and s limited to
+    the utterance (the window shrinks at the edges). Where every weight in a window is zero the
+    plain mean of that window is used.
+
+    Args:
+        c: (B, M, D) the chosen appearance parameters.
+        confidence: (B, M) non-negative weights (the chosen cells' confidences).
+        window: odd window length in frames (5 at 50 Hz = 100 ms).
+        lengths: (B,) frames per utterance, or None (all M).
+
+    Returns:
+        (B, M, D) smoothed; zero beyond each length.
+
+    Example:
+        >>> smooth(torch.tensor([[[0.0], [3.0], [6.0]]]), torch.tensor([[1.0, 1.0, 2.0]]), window=3)[0, :, 0]
+        tensor([1.5000, 3.7500, 5.0000])
+    """
+    check_shape(c, ["B", "M", "D"], "c")
+    check_shape(confidence, [str(c.shape[0]), str(c.shape[1])], "confidence")
+    if window < 1 or window % 2 == 0:
+        raise InputError(f"smoothing window must be a positive odd number of frames, got {window}")
+    valid = torch.ones_like(confidence, dtype=torch.bool) if lengths is None else _time_mask(lengths, c.shape[1])
+    v = valid.to(c.dtype)
+    w = confidence.to(c.dtype) * v
+
+    def window_sum(x: torch.Tensor) -> torch.Tensor:  # (B, M, E) → (B, M, E)
+        return torch.nn.functional.avg_pool1d(
+            x.transpose(1, 2), window, stride=1, padding=window // 2, count_include_pad=True
+        ).transpose(1, 2)
+
+    sums = window_sum(torch.cat([w[..., None] * c, w[..., None], v[..., None] * c, v[..., None]], -1))
+    d = c.shape[-1]
+    weighted, weight, plain, count = sums[..., :d], sums[..., d:d + 1], sums[..., d + 1:-1], sums[..., -1:]
+    out = torch.where(weight > 0, weighted / weight.clamp_min(torch.finfo(c.dtype).tiny), plain / count.clamp_min(1e-30))
+    return out * v[..., None]
+
+
+def _time_mask(lengths: torch.Tensor, m: int) -> torch.Tensor:
+    lengths = torch.as_tensor(lengths)
+    return torch.arange(m, device=lengths.device) < lengths[:, None]
+
+
+def _cholesky(icov: torch.Tensor, name: str) -> torch.Tensor:
+    chol, info = torch.linalg.cholesky_ex(icov)
+    if bool((info != 0).any()):
+        bad = torch.nonzero(info).flatten().tolist()
+        raise InputError(f"{name} of states {bad} is not positive definite")
+    return chol
+
+
+def _prepare(
+    states: torch.Tensor,
+    lengths: torch.Tensor,
+    speech: torch.Tensor,
+    train_speech: torch.Tensor,
+    train_app: torch.Tensor,
+    alloc: torch.Tensor,
+    speech_icov: torch.Tensor,
+    app_icov: torch.Tensor,
+) -> _Trellis:
+    """Validate, build the columns, lay out cells per step, and compute the speech costs d_S."""
+    check_shape(states, ["B", "M"], "states")
+    b, m = states.shape
+    check_shape(speech, [str(b), str(m), "ds"], "speech")
+    ds = speech.shape[-1]
+    check_shape(train_speech, ["N", str(ds)], "train_speech")
+    n = train_speech.shape[0]
+    check_shape(train_app, [str(n), "dc"], "train_app")
+    dc = train_app.shape[-1]
+    check_shape(alloc, [str(n)], "alloc")
+    check_shape(speech_icov, ["K", str(ds), str(ds)], "speech_icov")
+    k = speech_icov.shape[0]
+    check_shape(app_icov, [str(k), str(dc), str(dc)], "app_icov")
+    if not speech.is_floating_point():
+        raise InputError(f"speech must be floating point, got {speech.dtype}")
+    dtype = speech.dtype
+    train_speech, train_app = train_speech.to(dtype), train_app.to(dtype)
+    speech_icov, app_icov = speech_icov.to(dtype), app_icov.to(dtype)
+    lengths = torch.as_tensor(lengths, dtype=torch.long, device=states.device)
+    check_shape(lengths, [str(b)], "lengths")
+    if b == 0 or bool(((lengths < 1) | (lengths > m)).any()):
+        raise InputError(f"lengths must lie in [1, {m}], got {lengths.tolist()}")
+    valid = _time_mask(lengths, m)
+    speech = torch.where(valid[..., None], speech, 0.0)  # whatever pads the input is not used
+    for x, name in ((speech, "speech"), (train_speech, "train_speech"), (train_app, "train_app"),
+                    (speech_icov, "speech_icov"), (app_icov, "app_icov")):
+        check_finite(x, name)
+    states = states.long()
+    used = states[valid]
+    if bool(((used < 0) | (used >= k)).any()):
+        raise InputError(f"states must lie in [0, {k}) within each length")
+    cols = columns(alloc, k)
+    empty = torch.unique(used[cols.counts[used] == 0]).tolist()
+    if empty:
+        raise InputError(f"states {empty} have no allocated training frame (empty trellis column); remap them first")
+    last = states.gather(1, (lengths - 1)[:, None])
+    states = torch.where(valid, states, last)  # steps beyond a length repeat its last state
+    cells = cols.members[states]
+    mask = (cells >= 0) & valid[..., None]
+
+    # d_S(t, j) under Σ_S⁻¹(Q_t), whitened by its Cholesky factor and centred on the column mean
+    chol = _cholesky(speech_icov, "speech_icov")
+    member_mask = (cols.members >= 0)[..., None]
+    counts = cols.counts.clamp_min(1)[:, None].to(dtype)
+    key_raw = train_speech[cols.members.clamp_min(0)] * member_mask  # (K, P, ds)
+    centre = key_raw.sum(1) / counts
+    keys = ((key_raw - centre[:, None]) @ chol) * member_mask
+    key_norm = keys.pow(2).sum(-1)
+    speech_cost = torch.empty(b, m, cells.shape[-1], dtype=dtype, device=speech.device)
+    flat_states, flat_speech, flat_cost = states.reshape(-1), speech.reshape(-1, ds), speech_cost.view(-1, cells.shape[-1])
+    for state in torch.unique(states).tolist():
+        rows = torch.nonzero(flat_states == state).flatten()
+        query = (flat_speech[rows] - centre[state]) @ chol[state]
+        d = query.pow(2).sum(-1, keepdim=True) + key_norm[state] - 2 * query @ keys[state].T
+        flat_cost[rows] = d.clamp_min(0)
+    speech_cost.masked_fill_(cells < 0, float("inf"))
+
+    app_members = train_app[cols.members.clamp_min(0)] * member_mask
+    app_mean = app_members.sum(1) / counts
+    return _Trellis(states, valid, lengths, cells, mask, cols, speech_cost,
+                    _cholesky(app_icov, "app_icov"), app_mean, train_app)
+
+
+def _result(tr: _Trellis, costs: torch.Tensor, index: torch.Tensor) -> TrellisResult:
+    """Gather the chosen cells' training indices, costs and confidences."""
+    costs = costs.masked_fill(~tr.mask, float("inf"))
+    pick = index[..., None]
+    frames = tr.cells.gather(2, pick)[..., 0].masked_fill(~tr.valid, -1)
+    cost = costs.gather(2, pick)[..., 0].masked_fill(~tr.valid, 0.0)
+    confidence = column_confidence(costs, tr.mask).gather(2, pick)[..., 0]
+    return TrellisResult(frames, cost, confidence, costs, tr.mask)
