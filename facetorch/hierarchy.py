@@ -1,0 +1,418 @@
+r"""The hierarchical face model: one appearance + colour model per facial area.
+
+A :class:`Node` models one area of the face (a set of landmarks of the
+layout): its shapes are rigidly aligned (:mod:`facetorch.shape`), its frames
+are warped to the shape-free reference frame of its mean shape
+(:mod:`facetorch.warp`), converted to YIQ (:mod:`facetorch.color`), and three
+models are fitted: the combined shape + luminance appearance model (eq. 1–2)
+and the hue and saturation models (eq. 3) (:mod:`facetorch.appearance`). A
+node also keeps its mean pose, which places the aligned mean shape back where
+the area sits on average in the training images.
+
+A :class:`Hierarchy` is a tree of nodes. The default for the iBUG-68 layout is
+the paper's: the face (root, all 68 points) with the mouth (points 48–67) as
+its one leaf. Every node is fitted from the same training frames: those marked
+valid in the corpus whose landmarks (of every node) are finite and inside the
+image — a frame with any needed landmark outside ``[-0.5, W − 0.5] ×
+[-0.5, H − 0.5]`` is skipped, as its texture would be partly undefined.
+
+Everything learned is in buffers: ``hierarchy.state_dict()`` with
+``hierarchy.config`` (the tree's node names, JSON-able) rebuilds it by
+:meth:`Hierarchy.from_state`.
+
+Example:
+    >>> import torch
+    >>> from facetorch.hierarchy import Hierarchy
+    >>> def tiny_corpus():  # a 68-point "face" on noise, the mouth opening and closing
+    ...     from facetorch.corpus import Corpus
+    ...     g = torch.Generator().manual_seed(0)
+    ...     base = torch.rand(68, 2, generator=g) * 30 + 17
+    ...     t = 12
+    ...     marks = base + torch.randn(t, 68, 2, generator=g) * 0.5
+    ...     frames = (torch.rand(t, 64, 64, 3, generator=g) * 255).to(torch.uint8)
+    ...     return Corpus(frames, 25.0, torch.zeros(t * 1280), marks, torch.ones(t, dtype=torch.bool))
+    >>> model = Hierarchy.fit(tiny_corpus(), variance=0.9)
+    >>> [node.name for node in model.nodes()], model["mouth"].indices[:3].tolist()
+    (['face', 'mouth'], [48, 49, 50])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from .appearance import AppearanceModel, ColourModel
+from .checks import check_shape
+from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to_yiq, yiq_to_rgb
+from .corpus import Corpus
+from .errors import FitError, InputError, LandmarkError
+from .pca import BufferModule
+from .shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
+from .warp import ReferenceFrame, to_reference
+
+__all__ = ["Node", "Hierarchy"]
+
+_BATCH = 256
+"""Frames warped at once while fitting or encoding many frames."""
+
+
+def _images(frames: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, 3) uint8 or (B, 3, H, W) float in [0, 1] → (B, 3, H, W) float."""
+    if frames.dtype == torch.uint8:
+        check_shape(frames, ["B", "H", "W", "3"], "frames")
+        return frames.permute(0, 3, 1, 2).float() / 255.0
+    if not frames.is_floating_point():
+        raise InputError(f"frames must be uint8 (B, H, W, 3) or float (B, 3, H, W), got {frames.dtype}")
+    check_shape(frames, ["B", "3", "H", "W"], "frames")
+    return frames
+
+
+def _inside(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(B, N, 2) pixel x, y → (B,) bool: every point finite and within the image's extent."""
+    height, width = size
+    x, y = points[..., 0], points[..., 1]
+    ok = (x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)
+    return ok.all(-1)  # NaN compares False
+
+
+def _crop(frames: torch.Tensor, points: torch.Tensor, channels_last: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crop a batch of frames to the pixels bilinear sampling inside the points' hull can read.
+
+    Returns the cropped frames and the points shifted into them; warping the crop
+    gives exactly the texture of the full frames, at a fraction of the conversion cost.
+    """
+    height, width = (frames.shape[1], frames.shape[2]) if channels_last else frames.shape[-2:]
+    lo = points.detach().amin((0, 1)).floor().clamp_min(0).long()
+    hi = (points.detach().amax((0, 1)).floor() + 2).long()
+    x0, y0 = min(int(lo[0]), width - 2), min(int(lo[1]), height - 2)
+    x1, y1 = max(min(int(hi[0]), width), x0 + 2), max(min(int(hi[1]), height), y0 + 2)
+    crop = frames[:, y0:y1, x0:x1] if channels_last else frames[..., y0:y1, x0:x1]
+    return crop, points - points.new_tensor([x0, y0])
+
+
+class Node(BufferModule):
+    """One facial area: landmark indices, reference frame, appearance and colour models, mean pose.
+
+    Buffers: ``indices (N,)`` long, the area's points in the layout;
+    ``mean_rotation (2, 2)`` and ``mean_translation (2,)``, the mean pose (image →
+    aligned, see :mod:`facetorch.shape`). Submodules: ``frame``
+    (:class:`~facetorch.warp.ReferenceFrame` of the mean shape), ``appearance``
+    (:class:`~facetorch.appearance.AppearanceModel`), ``colour``
+    (:class:`~facetorch.appearance.ColourModel`), ``subnodes`` (``nn.ModuleDict``
+    name → child Node; not ``children``, which ``nn.Module`` uses for its own traversal).
+    """
+
+    indices: torch.Tensor
+    mean_rotation: torch.Tensor
+    mean_translation: torch.Tensor
+
+    def __init__(
+        self,
+        name: str,
+        indices: torch.Tensor,
+        frame: ReferenceFrame,
+        appearance: AppearanceModel,
+        colour: ColourModel,
+        mean_rotation: torch.Tensor,
+        mean_translation: torch.Tensor,
+        subnodes: dict[str, Node] | None = None,
+    ) -> None:
+        super().__init__()
+        self.name = name
+        self.register_buffer("indices", indices.long())
+        self.frame = frame
+        self.appearance = appearance
+        self.colour = colour
+        self.register_buffer("mean_rotation", mean_rotation)
+        self.register_buffer("mean_translation", mean_translation)
+        self.subnodes = nn.ModuleDict(subnodes or {})
+
+    @property
+    def n_points(self) -> int:
+        """Landmarks of this area N."""
+        return int(self.indices.numel())
+
+    @property
+    def mean_shape(self) -> torch.Tensor:
+        """(N, 2) the mean aligned shape (centred at the origin)."""
+        return self.appearance.shape.mean.view(-1, 2)
+
+    def positions(self, indices: torch.Tensor | Sequence[int]) -> torch.Tensor:
+        """Where layout points ``indices`` sit in this node's shapes, e.g. a child's points in its parent.
+
+        Raises:
+            InputError: if a point is not part of this node.
+        """
+        wanted = torch.as_tensor(indices, dtype=torch.long)
+        match = wanted[:, None] == self.indices[None, :]
+        if not bool(match.any(1).all()):
+            raise InputError(f"node {self.name!r} does not contain layout points {wanted[~match.any(1)].tolist()}")
+        return match.long().argmax(1)
+
+    # ------------------------------------------------------------------ fitting
+
+    @classmethod
+    def fit(
+        cls,
+        name: str,
+        indices: Sequence[int],
+        frames: torch.Tensor,
+        landmarks: torch.Tensor,
+        variance: float = 0.98,
+        progress: bool = False,
+    ) -> Node:
+        """Fit one node from training frames (all assumed usable; see :meth:`Hierarchy.fit`).
+
+        Args:
+            name: node name.
+            indices: the area's points in the layout.
+            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB.
+            landmarks: (T, L, 2) pixel x, y.
+            variance: fraction of variance kept by every PCA.
+            progress: show a tqdm bar over the texture extraction.
+        """
+        index = torch.as_tensor(list(indices), dtype=torch.long)
+        points = landmarks[:, index]
+        try:
+            aligned, mean, rotation, _ = generalized_procrustes(points.double())
+        except InputError as err:
+            raise FitError(f"node {name!r}: cannot align the training shapes: {err}") from None
+        aligned = aligned.to(landmarks.dtype)
+        mean = aligned.mean(0)  # the shape PCA's mean, the model's mean shape
+        try:
+            frame = ReferenceFrame.from_shape(mean)
+        except InputError as err:
+            raise FitError(f"node {name!r}: the mean shape cannot be triangulated: {err}") from None
+        textures = torch.empty(3, points.shape[0], frame.n_pixels)
+        starts = range(0, points.shape[0], _BATCH)
+        for start in tqdm(starts, desc=f"{name} textures", disable=not progress):
+            chunk = slice(start, start + _BATCH)
+            textures[:, chunk] = _textures(frames[chunk], points[chunk], frame).transpose(0, 1)
+        lum, hue, sat = textures
+        try:
+            appearance = AppearanceModel.fit(aligned, lum, variance=variance)
+            colour = ColourModel.fit(hue, sat, variance=variance)
+        except FitError as err:
+            raise FitError(f"node {name!r}: {err} ({points.shape[0]} training frames)") from None
+        # mean pose: circular-mean rotation, about the mean image centroid of the area
+        angle = circular_mean(rotation_angle(rotation).to(landmarks.dtype))
+        mean_rotation = rotation_matrix(angle)
+        mean_translation = -(mean_rotation @ points.mean((0, 1)))
+        return cls(name, index, frame, appearance, colour, mean_rotation, mean_translation)
+
+    # ------------------------------------------------------------------ analysis
+
+    def extract(self, frames: torch.Tensor, landmarks: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The node's data in frames.
+
+        Args:
+            frames: (B, H, W, 3) uint8 or (B, 3, H, W) float RGB in [0, 1].
+            landmarks: (B, L, 2) pixel x, y of the whole layout.
+
+        Returns:
+            dict with ``shape`` (B, N, 2) aligned to the mean shape, ``lum``, ``hue``,
+            ``sat`` (B, P) shape-free textures, ``rotation`` (B, 2, 2) and ``translation``
+            (B, 2), the poses (``shape = points @ Rᵀ + t``).
+
+        Raises:
+            LandmarkError: on a wrong landmark shape, or points that are not finite or
+                lie outside the image (their texture would be undefined).
+        """
+        points = self._points(frames, landmarks)
+        shape, rotation, translation = procrustes(points, self.mean_shape.to(points.dtype))
+        lum, hue, sat = _textures(frames, points, self.frame).unbind(1)
+        return {"shape": shape, "lum": lum, "hue": hue, "sat": sat, "rotation": rotation, "translation": translation}
+
+    def encode(self, frames: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Model parameters of frames: ``(c, b_hue, b_sat)``, (B, k), (B, K_hue), (B, K_sat)."""
+        data = self.extract(frames, landmarks)
+        c = self.appearance.encode(data["shape"], data["lum"])
+        return (c, *self.colour.encode(data["hue"], data["sat"]))
+
+    def _points(self, frames: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
+        check_shape(landmarks, ["B", "L", "2"], "landmarks")
+        if landmarks.shape[1] <= int(self.indices.max()):
+            raise LandmarkError(f"landmarks have {landmarks.shape[1]} points, node {self.name!r} needs point {int(self.indices.max())}")
+        if landmarks.shape[0] != frames.shape[0]:
+            raise LandmarkError(f"landmarks are for {landmarks.shape[0]} frames, got {frames.shape[0]} frames")
+        points = landmarks[:, self.indices]
+        size = tuple(frames.shape[1:3]) if frames.dtype == torch.uint8 else tuple(frames.shape[-2:])
+        bad = ~_inside(points, size)
+        if bool(bad.any()):
+            raise LandmarkError(
+                f"node {self.name!r}: {int(bad.sum())} of {len(bad)} frames have landmarks that are "
+                f"not finite or outside the {size[1]}x{size[0]} image (first: frame {int(bad.nonzero()[0])})"
+            )
+        return points
+
+    # ------------------------------------------------------------------ synthesis
+
+    def synthesize(self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """RGB texture and shape of model parameters (eq. 1–3), differentiable.
+
+        Args:
+            c: (B, k) appearance parameters.
+            b_hue, b_sat: (B, K_hue), (B, K_sat) colour weights.
+
+        Returns:
+            ``(texture, shape)``: (B, 3, h, w) RGB in the reference frame (zero outside
+            its mask, not clamped to [0, 1]) and (B, N, 2) the aligned shape.
+        """
+        shape, lum = self.appearance.decode(c)
+        hue, sat = self.colour.decode(b_hue, b_sat)
+        i, q = iq_from_hue_saturation(hue, sat)
+        yiq = self.frame.unvectorize(torch.stack([lum, i, q], 1))
+        return yiq_to_rgb(yiq), shape
+
+    def place(self, shape: torch.Tensor, rotation: torch.Tensor | None = None, translation: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 2) aligned shapes → image landmarks, at the given pose or the mean pose."""
+        rotation = self.mean_rotation if rotation is None else rotation
+        translation = self.mean_translation if translation is None else translation
+        return place(shape, rotation.to(shape.dtype), translation.to(shape.dtype))
+
+    def extra_repr(self) -> str:
+        return f"name={self.name!r}, n_points={self.n_points}"
+
+
+def _textures(frames: torch.Tensor, points: torch.Tensor, frame: ReferenceFrame) -> torch.Tensor:
+    """(B, 3, P) shape-free Y, hue, saturation of frames at their node points."""
+    channels_last = frames.dtype == torch.uint8
+    crop, points = _crop(frames, points, channels_last)
+    rgb = to_reference(_images(crop).to(points.dtype), points, frame)
+    y, i, q = frame.vectorize(rgb_to_yiq(rgb)).unbind(1)
+    hue, sat = hue_saturation(i, q)
+    return torch.stack([y, hue, sat], 1)
+
+
+def _tree(node: Node) -> dict[str, Any]:
+    return {"name": node.name, "children": [_tree(child) for child in node.subnodes.values()]}
+
+
+def _skeleton(state_dict: dict[str, torch.Tensor], tree: dict[str, Any], prefix: str) -> Node:
+    """A node (and its children) of the right structure and frame, ready to load ``state_dict``."""
+    dtype = state_dict[prefix + "appearance.shape.mean"].dtype
+    children = {c["name"]: _skeleton(state_dict, c, f"{prefix}subnodes.{c['name']}.") for c in tree["children"]}
+    return Node(
+        tree["name"],
+        torch.zeros(0, dtype=torch.long),
+        ReferenceFrame.from_state_dict(state_dict, prefix + "frame."),
+        AppearanceModel.empty(dtype=dtype),
+        ColourModel.empty(dtype=dtype),
+        torch.eye(2, dtype=dtype),
+        torch.zeros(2, dtype=dtype),
+        children,
+    )
+
+
+class Hierarchy(BufferModule):
+    """A tree of :class:`Node` models; ``hierarchy["mouth"]`` finds a node by name.
+
+    Buffers: ``training_frames (T,)`` long, the corpus frames the models were fitted on.
+    """
+
+    training_frames: torch.Tensor
+
+    def __init__(self, root: Node, layout: str = "ibug68", training_frames: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.root = root
+        self.layout = layout
+        self.register_buffer("training_frames", torch.zeros(0, dtype=torch.long) if training_frames is None else training_frames)
+
+    @classmethod
+    def fit(
+        cls,
+        corpus: Corpus,
+        leaves: Sequence[str] = ("mouth",),
+        variance: float = 0.98,
+        progress: bool = False,
+        root: str = "face",
+    ) -> Hierarchy:
+        """Fit the root and its leaves from a corpus.
+
+        Args:
+            corpus: training corpus; node points come from ``corpus.regions``.
+            leaves: region names of the root's children.
+            variance: fraction of variance kept by every PCA.
+            progress: tqdm bars over the texture extraction.
+            root: region of the root node.
+
+        Raises:
+            FitError: if a region is unknown, or too few frames are usable for a model.
+        """
+        names = [root, *leaves]
+        missing = [n for n in names if n not in corpus.regions]
+        if missing:
+            raise FitError(f"corpus has no region {missing[0]!r}; known: {sorted(corpus.regions)}")
+        needed = sorted({i for n in names for i in corpus.regions[n]})
+        usable = corpus.valid.bool() & _inside(corpus.landmarks[:, needed], corpus.size)
+        used = usable.nonzero().squeeze(1)
+        if used.numel() < 2:
+            raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")
+        whole = used.numel() == corpus.n_frames  # then avoid copying the video
+        frames = corpus.frames if whole else corpus.frames[used]
+        landmarks = corpus.landmarks[used].float()
+        fit = lambda name: Node.fit(name, corpus.regions[name], frames, landmarks, variance, progress)  # noqa: E731
+        top = fit(root)
+        for leaf in leaves:
+            top.subnodes[leaf] = fit(leaf)
+        return cls(top, corpus.layout, used)
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """JSON-able structure (layout, node tree) that with the state dict rebuilds the model."""
+        return {"layout": self.layout, "tree": _tree(self.root)}
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, torch.Tensor], config: dict[str, Any]) -> Hierarchy:
+        """Rebuild a hierarchy from ``state_dict()`` and :attr:`config`."""
+        model = cls(_skeleton(state_dict, config["tree"], "root."), config["layout"])
+        model.load_state_dict(state_dict)
+        return model
+
+    def nodes(self) -> Iterator[Node]:
+        """All nodes, parents before children."""
+        stack = [self.root]
+        while stack:
+            node = stack.pop()
+            yield node
+            stack.extend(reversed(list(node.subnodes.values())))
+
+    def __getitem__(self, name: str) -> Node:
+        for node in self.nodes():
+            if node.name == name:
+                return node
+        raise KeyError(f"hierarchy has no node {name!r}; known: {[n.name for n in self.nodes()]}")
+
+    def parent(self, name: str) -> Node | None:
+        """The parent of node ``name`` (None for the root)."""
+        for node in self.nodes():
+            if name in node.subnodes:
+                return node
+        self[name]  # raises KeyError for unknown names
+        return None
+
+    def encode(
+        self, frames: torch.Tensor, landmarks: torch.Tensor, progress: bool = False
+    ) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Every node's ``(c, b_hue, b_sat)`` of many frames, a batch at a time.
+
+        Args:
+            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB.
+            landmarks: (T, L, 2).
+
+        Returns:
+            node name → ((T, k), (T, K_hue), (T, K_sat)).
+        """
+        parts: dict[str, list[tuple[torch.Tensor, ...]]] = {node.name: [] for node in self.nodes()}
+        for start in tqdm(range(0, frames.shape[0], _BATCH), desc="encode", disable=not progress):
+            chunk = slice(start, start + _BATCH)
+            for node in self.nodes():
+                parts[node.name].append(node.encode(frames[chunk], landmarks[chunk]))
+        return {name: tuple(torch.cat(p, 0) for p in zip(*chunks)) for name, chunks in parts.items()}  # type: ignore[misc]
+
+    def extra_repr(self) -> str:
+        return f"layout={self.layout!r}, training_frames={self.training_frames.numel()}"

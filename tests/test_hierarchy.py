@@ -1,0 +1,182 @@
+import io
+import json
+import math
+
+import pytest
+import torch
+from skimage.draw import polygon
+
+from facetorch.corpus import Corpus
+from facetorch.errors import FitError, LandmarkError
+from facetorch.hierarchy import Hierarchy
+from facetorch.layout import mouth_opening
+from facetorch.shape import rotation_matrix
+from facetorch.warp import to_reference
+
+
+def _landmarks(opening: torch.Tensor, size: int) -> torch.Tensor:
+    """(T,) opening in [0, 1] → (T, 68, 2) iBUG-68-ordered points of a cartoon face, in a 96 px frame scaled to size."""
+    t = opening.shape[0]
+    o = opening[:, None]
+
+    def xy(x, y):
+        x, y = torch.broadcast_tensors(torch.as_tensor(x), torch.as_tensor(y))
+        return torch.stack([x, y], -1).expand(t, -1, -1)
+
+    pts = torch.zeros(t, 68, 2)
+    th = torch.linspace(math.pi, 0, 17)
+    pts[:, 0:17] = xy(48 + 30 * torch.cos(th), 45 + (35 + 4 * o) * torch.sin(th))  # the jaw drops
+    bx = torch.linspace(-8, 8, 5)
+    for k, cx in ((17, 33.0), (22, 63.0)):
+        pts[:, k : k + 5] = xy(cx + bx, 30 - 2 * torch.cos(bx / 8))
+    pts[:, 27:31] = xy(48.0, torch.linspace(36, 54, 4))
+    pts[:, 31:36] = xy(torch.linspace(42, 54, 5), 57.0)
+    ring = torch.linspace(math.pi, -math.pi, 7)[:6]
+    for k, cx in ((36, 35.0), (42, 61.0)):
+        pts[:, k : k + 6] = xy(cx + 6 * torch.cos(ring), 40 - 2.5 * torch.sin(ring))
+    # outer lip 48..59: left corner, upper lip, right corner, lower lip back
+    a = torch.linspace(math.pi, -math.pi, 13)[:12]
+    pts[:, 48:60] = xy(48 + 13 * torch.cos(a), 68 - 5 * torch.sin(a) + (a < 0).float() * 6 * o)
+    # inner lip 60..67: corner, 3 upper, corner, 3 lower; the lower lip drops with the opening
+    b = torch.linspace(math.pi, -math.pi, 9)[:8]
+    pts[:, 60:68] = xy(48 + 9 * torch.cos(b), 68 - 0.3 * torch.sin(b) + 6 * o * (-torch.sin(b)).clamp_min(0) ** 0.5)
+    return pts * (size / 96)
+
+
+def _corpus(t: int = 48, size: int = 96, seed: int = 0) -> tuple[Corpus, torch.Tensor]:
+    """A hand-made talking cartoon: skin, red lips, dark mouth interior, small head motion."""
+    g = torch.Generator().manual_seed(seed)
+    opening = 0.5 + 0.5 * torch.sin(torch.arange(t) * 0.7 + torch.rand(1, generator=g) * 6)
+    pts = _landmarks(opening, size)
+    centre = torch.tensor([48.0, 55.0]) * (size / 96)
+    angle = 0.05 * torch.randn(t, generator=g)
+    shift = 2.0 * torch.randn(t, 2, generator=g)
+    pts = (pts - centre) @ rotation_matrix(angle).transpose(-1, -2) + centre + shift[:, None]
+    frames = torch.zeros(t, size, size, 3)
+    frames[:] = torch.tensor([0.3, 0.4, 0.6])
+    for i in range(t):
+        p = pts[i].numpy()
+        face = list(range(17)) + [26, 25, 24, 23, 22, 21, 20, 19, 18, 17]
+        for idx, colour in ((face, (0.85, 0.62, 0.5)), (list(range(48, 60)), (0.75, 0.3, 0.32)), (list(range(60, 68)), (0.2, 0.05, 0.08))):
+            rr, cc = polygon(p[idx, 1], p[idx, 0], (size, size))
+            frames[i, rr, cc] = torch.tensor(colour)
+    frames = (frames + 0.01 * torch.randn(frames.shape, generator=g)).clamp(0, 1)
+    frames = (frames * 255).round().to(torch.uint8)
+    corpus = Corpus(frames, 25.0, torch.zeros(t * 1280), pts, torch.ones(t, dtype=torch.bool))
+    return corpus, opening
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    corpus, opening = _corpus()
+    return Hierarchy.fit(corpus), corpus, opening
+
+
+def test_structure_and_access(fitted):
+    model, corpus, _ = fitted
+    assert [n.name for n in model.nodes()] == ["face", "mouth"]
+    assert model["face"] is model.root and model.parent("mouth") is model.root and model.parent("face") is None
+    assert model["mouth"].indices.tolist() == list(range(48, 68)) and model["face"].n_points == 68
+    assert model.training_frames.tolist() == list(range(corpus.n_frames))
+    mouth = model["mouth"]
+    assert torch.equal(model.root.positions(mouth.indices), torch.arange(48, 68))
+    with pytest.raises(KeyError, match="no node 'eyes'"):
+        model["eyes"]
+
+
+def test_decoded_mouth_opening_tracks_ground_truth(fitted):
+    model, corpus, opening = fitted
+    mouth = model["mouth"]
+    c, _, _ = mouth.encode(corpus.frames, corpus.landmarks)
+    shape, _ = mouth.appearance.decode(c)
+    full = torch.zeros(len(c), 68, 2)
+    full[:, 48:68] = shape
+    measured = mouth_opening(full)
+    r = torch.corrcoef(torch.stack([measured, opening]))[0, 1]
+    assert r > 0.95
+
+
+def test_extract_and_synthesize_reproduce_training_frames(fitted):
+    model, corpus, _ = fitted
+    for node in model.nodes():
+        data = node.extract(corpus.frames[:4], corpus.landmarks[:4])
+        assert data["shape"].shape == (4, node.n_points, 2) and data["lum"].shape == (4, node.frame.n_pixels)
+        # batch == stacked singles
+        single = node.extract(corpus.frames[2:3], corpus.landmarks[2:3])
+        assert torch.allclose(single["lum"][0], data["lum"][2], atol=1e-6)
+        # the pose maps the landmarks onto the aligned shape, and back
+        points = corpus.landmarks[:4, node.indices]
+        assert torch.allclose(node.place(data["shape"], data["rotation"], data["translation"]), points, atol=1e-3)
+        # synthesis from the frame's parameters is close to the frame's texture
+        texture, shape = node.synthesize(*node.encode(corpus.frames[:4], corpus.landmarks[:4]))
+        images = corpus.frames[:4].permute(0, 3, 1, 2).float() / 255
+        target = to_reference(images, points, node.frame)
+        mse = ((texture - target) ** 2)[..., node.frame.mask].mean()
+        assert float(10 * torch.log10(1 / mse)) > 22
+        assert torch.allclose(shape, data["shape"], atol=0.5)
+    # the mean pose places the mean shape where the area sits on average
+    face = model.root
+    placed = face.place(face.mean_shape[None])[0]
+    assert torch.allclose(placed.mean(0), corpus.landmarks[:, :68].mean((0, 1)), atol=1e-3)
+
+
+def test_state_dict_round_trip(fitted):
+    model, corpus, _ = fitted
+    buf = io.BytesIO()
+    torch.save(model.state_dict(), buf)
+    buf.seek(0)
+    loaded = Hierarchy.from_state(torch.load(buf, weights_only=True), json.loads(json.dumps(model.config)))
+    assert loaded.config == model.config
+    for name, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+    got = loaded.encode(corpus.frames[:3], corpus.landmarks[:3])
+    want = model.encode(corpus.frames[:3], corpus.landmarks[:3])
+    for name in want:
+        for a, b in zip(got[name], want[name]):
+            assert torch.equal(a, b)
+    c = want["mouth"]
+    assert torch.equal(loaded["mouth"].synthesize(*c)[0], model["mouth"].synthesize(*c)[0])
+
+
+def test_synthesis_is_differentiable(fitted):
+    model, _, _ = fitted
+    mouth = model["mouth"].to(torch.float64)
+    try:
+        params = [torch.zeros(1, m.n_components, dtype=torch.float64, requires_grad=True) for m in (mouth.appearance.combined, mouth.colour.hue, mouth.colour.sat)]
+        # only the first pixels, to keep the numerical Jacobian small
+        fn = lambda c, h, s: mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[0][..., mouth.frame.mask][..., :40]  # noqa: E731
+        assert torch.autograd.gradcheck(fn, params)
+    finally:
+        model["mouth"].to(torch.float32)
+
+
+def test_invalid_frames_are_skipped():
+    corpus, _ = _corpus(t=20, size=64)
+    corpus.valid[3] = False
+    corpus.landmarks[5, 50] = torch.tensor([70.0, 30.0])  # a mouth point outside the 64 px image
+    corpus.landmarks[7, 10] = float("nan")
+    model = Hierarchy.fit(corpus, variance=0.9)
+    assert 3 not in model.training_frames and 5 not in model.training_frames and 7 not in model.training_frames
+    assert model.training_frames.numel() == 17
+    assert all(bool(torch.isfinite(p).all()) for p in model.state_dict().values() if p.is_floating_point())
+    with pytest.raises(LandmarkError, match="outside the 64x64 image"):
+        model["mouth"].extract(corpus.frames[4:6], corpus.landmarks[4:6])
+    with pytest.raises(LandmarkError, match="not finite"):
+        model["face"].extract(corpus.frames[7:8], corpus.landmarks[7:8])
+    with pytest.raises(LandmarkError, match="needs point 67"):
+        model["mouth"].extract(corpus.frames[:2], corpus.landmarks[:2, :60])
+
+
+def test_too_few_frames_and_degenerate_shapes():
+    corpus, _ = _corpus(t=6, size=64)
+    corpus.valid[1:] = False
+    with pytest.raises(FitError, match="1 usable frames of 6"):
+        Hierarchy.fit(corpus)
+    corpus.valid[:] = True
+    with pytest.raises(FitError, match="no region 'ears'"):
+        Hierarchy.fit(corpus, leaves=("ears",))
+    flat, _ = _corpus(t=6, size=64)
+    flat.landmarks[:, 48:68, 1] = 40.0  # every mouth point on one line: no triangles
+    flat.landmarks[:, 48:68, 0] = torch.linspace(20, 44, 20)
+    with pytest.raises(FitError, match="node 'mouth'"):
+        Hierarchy.fit(flat)
