@@ -151,8 +151,8 @@ class Corpus:
 
         Frames, landmarks and the validity mask are cut at frames ⌊start_s · fps + ½⌋ and
         ⌊end_s · fps + ½⌋, the audio at the matching samples. In ``meta``, lists with one
-        entry per frame are cut the same way, and lists of segments (dicts with ``start``
-        and ``end`` in seconds, such as phone segments) keep those that overlap the range,
+        entry per frame are cut the same way, and lists of time segments in seconds (dicts
+        with ``start`` and ``end``, or ``[start, end, label]`` triples: phone segments) keep those that overlap the range,
         clipped to it and shifted so that the slice starts at 0; ``meta["invalid_frames"]``
         is recounted and ``meta["slice"]`` records the range taken, in seconds.
 
@@ -420,4 +420,14 @@ def _slice_meta(value: Any, t: int, k0: int, k1: int, t0: float, t1: float) -> A
             for s in value
             if s["end"] > t0 and s["start"] < t1
         ]
+    if isinstance(value, list) and value and all(_is_triple(s) for s in value):
+        return [[max(a, t0) - t0, min(b, t1) - t0, label] for a, b, label in value if b > t0 and a < t1]
     return value
+
+
+def _is_triple(s: Any) -> bool:
+    """A segment written as ``[start, end, label]``."""
+    return (
+        isinstance(s, list) and len(s) == 3 and isinstance(s[2], str)
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in s[:2])
+    )

@@ -33,6 +33,7 @@ def _small_corpus(t: int = 10, size: int = 64) -> Corpus:
         "speaker": 1,
         "truth": {"opening": [i / 10 for i in range(t)], "note": "per-frame lists are cut by slice"},
         "phones": [{"label": "a", "start": 0.0, "end": 0.1}, {"label": "m", "start": 0.1, "end": 0.4}],
+        "words": [[0.0, 0.2, "am"], [0.2, 0.4, "on"]],
     }
     return Corpus(
         frames=torch.randint(0, 256, (t, size, size, 3), dtype=torch.uint8), fps=25.0,
@@ -149,12 +150,26 @@ def test_slice_cuts_frames_audio_and_meta_in_step():
     assert part.meta["truth"]["opening"] == corpus.meta["truth"]["opening"][3:7]
     assert part.meta["truth"]["note"] == corpus.meta["truth"]["note"]
     assert part.meta["phones"] == [{"label": "m", "start": 0.0, "end": pytest.approx(0.16)}]
+    assert part.meta["words"] == [[0.0, pytest.approx(0.08), "am"], [pytest.approx(0.08), pytest.approx(0.16), "on"]]
     assert part.meta["slice"] == pytest.approx([0.12, 0.28])
     assert part.validate() is part
     again = part.slice(0.04, 0.08)
     assert torch.equal(again.frames, corpus.frames[4:5]) and again.meta["slice"] == pytest.approx([0.16, 0.2])
     with pytest.raises(InputError, match="holds no frame"):
         corpus.slice(2.0, 3.0)
+
+
+def test_slice_of_a_synthetic_corpus_keeps_its_ground_truth_in_step():
+    synthetic = pytest.importorskip("facetorch.synthetic", reason="facetorch.synthetic not written yet")
+    corpus = synthetic.make_corpus(seconds=2.0, size=64, speaker=0, seed=0, fps=25.0)
+    part = corpus.slice(0.4, 1.2)
+    truth, cut = corpus.meta["synthetic"], part.meta["synthetic"]
+    assert cut["controls"]["opening"] == truth["controls"]["opening"][10:30]
+    assert cut["phones"][0][0] == 0.0 and cut["phones"][-1][1] == pytest.approx(0.8)
+    inside = [p for p in truth["phones"] if 0.4 < p[0] and p[1] < 1.2]
+    shifted = cut["phones"][1:-1]
+    assert [x for _, _, x in shifted] == [x for _, _, x in inside]
+    assert np.allclose([(a + 0.4, b + 0.4) for a, b, _ in shifted], [(a, b) for a, b, _ in inside])
 
 
 def test_from_video_on_a_real_clip(real):
