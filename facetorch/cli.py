@@ -5,7 +5,8 @@ and one ``_<name>(args) -> str`` function that does the work through the library
 returns a one-line summary. ``main`` prints that line and returns 0; any
 ``FacetorchError`` (or an ``OSError`` on a user's path) becomes the single line
 ``facetorch: error: <message>`` on stderr and exit status 2, without a traceback.
-Long work shows tqdm progress bars on stderr.
+Long work shows tqdm progress bars on stderr. Commands import the library when they
+run, so that ``facetorch --help`` answers at once.
 """
 
 from __future__ import annotations
@@ -13,8 +14,12 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from .errors import FacetorchError
+
+if TYPE_CHECKING:
+    from .corpus import Corpus
 
 __all__ = ["main", "build_parser"]
 
@@ -32,6 +37,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(str(e))
     except OSError as e:
         return _fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e))
+    except KeyboardInterrupt:  # outputs are written atomically: nothing half-done is left
+        _fail("interrupted")
+        return 130
     print(summary)
     return 0
 
@@ -119,7 +127,7 @@ def _import(args: argparse.Namespace) -> str:
 # --- helpers --------------------------------------------------------------------------------
 
 
-def _describe(corpus) -> str:
+def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
     return f"{corpus.n_frames} frames {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
 

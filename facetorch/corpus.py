@@ -150,11 +150,12 @@ class Corpus:
         """The part of the corpus between two times, in seconds, rounded to whole frames.
 
         Frames, landmarks and the validity mask are cut at frames ⌊start_s · fps + ½⌋ and
-        ⌊end_s · fps + ½⌋, the audio at the matching samples. In ``meta``, lists with one
-        entry per frame are cut the same way, and lists of time segments in seconds (dicts
-        with ``start`` and ``end``, or ``[start, end, label]`` triples: phone segments) keep those that overlap the range,
-        clipped to it and shifted so that the slice starts at 0; ``meta["invalid_frames"]``
-        is recounted and ``meta["slice"]`` records the range taken, in seconds.
+        ⌊end_s · fps + ½⌋, the audio at the matching samples. In ``meta``, lists of time
+        segments in seconds (dicts with ``start`` and ``end``, or ``[start, end, label]``
+        triples, as phone segments are) keep those that overlap the range, clipped to it and
+        shifted so that the slice starts at 0; other lists with one entry per frame are cut
+        like the frames; ``meta["invalid_frames"]`` is recounted and ``meta["slice"]``
+        records the range taken, in seconds of the original corpus.
 
         Raises:
             InputError: if the range holds no frame.
@@ -412,8 +413,6 @@ def _slice_meta(value: Any, t: int, k0: int, k1: int, t0: float, t1: float) -> A
     """Cut per-frame lists and time segments in a meta tree (see ``Corpus.slice``)."""
     if isinstance(value, dict):
         return {k: _slice_meta(v, t, k0, k1, t0, t1) for k, v in value.items()}
-    if isinstance(value, list) and len(value) == t:
-        return value[k0:k1]
     if isinstance(value, list) and value and all(isinstance(s, dict) and {"start", "end"} <= s.keys() for s in value):
         return [
             {**s, "start": max(s["start"], t0) - t0, "end": min(s["end"], t1) - t0}
@@ -422,6 +421,8 @@ def _slice_meta(value: Any, t: int, k0: int, k1: int, t0: float, t1: float) -> A
         ]
     if isinstance(value, list) and value and all(_is_triple(s) for s in value):
         return [[max(a, t0) - t0, min(b, t1) - t0, label] for a, b, label in value if b > t0 and a < t1]
+    if isinstance(value, list) and len(value) == t:
+        return value[k0:k1]
     return value
 
 

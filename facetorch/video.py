@@ -171,7 +171,7 @@ def write_video(
     *,
     lossless: bool = False,
     crf: int = 18,
-    preset: str = "veryfast",
+    preset: str = "superfast",
     progress: bool = False,
 ) -> int:
     """Encode frames (and a mono soundtrack) to an H.264 + AAC file, atomically.
@@ -185,7 +185,8 @@ def write_video(
         sample_rate: audio rate.
         lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
         crf: x264 constant rate factor of the lossy path (lower is better, 18 ≈ transparent).
-        preset: x264 speed preset.
+        preset: x264 speed preset; at 256 × 256 on 2 cores "ultrafast" encodes ~2.5× and
+            "superfast" ~1.5× as many frames per second as "veryfast", in larger files.
         progress: show a tqdm bar.
 
     Returns:

@@ -34,6 +34,7 @@ def _small_corpus(t: int = 10, size: int = 64) -> Corpus:
         "truth": {"opening": [i / 10 for i in range(t)], "note": "per-frame lists are cut by slice"},
         "phones": [{"label": "a", "start": 0.0, "end": 0.1}, {"label": "m", "start": 0.1, "end": 0.4}],
         "words": [[0.0, 0.2, "am"], [0.2, 0.4, "on"]],
+        "ticks": [[i / 25, (i + 1) / 25, "tick"] for i in range(t)],  # segments, one per frame
     }
     return Corpus(
         frames=torch.randint(0, 256, (t, size, size, 3), dtype=torch.uint8), fps=25.0,
@@ -150,6 +151,7 @@ def test_slice_cuts_frames_audio_and_meta_in_step():
     assert part.meta["truth"]["opening"] == corpus.meta["truth"]["opening"][3:7]
     assert part.meta["truth"]["note"] == corpus.meta["truth"]["note"]
     assert part.meta["phones"] == [{"label": "m", "start": 0.0, "end": pytest.approx(0.16)}]
+    assert np.allclose([(a, b) for a, b, _ in part.meta["ticks"]], [(i / 25, (i + 1) / 25) for i in range(4)])
     assert part.meta["words"] == [[0.0, pytest.approx(0.08), "am"], [pytest.approx(0.08), pytest.approx(0.16), "on"]]
     assert part.meta["slice"] == pytest.approx([0.12, 0.28])
     assert part.validate() is part
