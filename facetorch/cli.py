@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-from .errors import FacetorchError
+from .errors import FacetorchError, InputError
 
 if TYPE_CHECKING:
     from .corpus import Corpus
@@ -93,6 +94,7 @@ def _synth(args: argparse.Namespace) -> str:
     from .corpus import save_corpus
     from .synthetic import make_corpus
 
+    _check_parent(args.out_dir)
     corpus = make_corpus(seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True)
     save_corpus(corpus, args.out_dir, progress=True)
     return f"wrote {args.out_dir}: {_describe(corpus)} (speaker {args.speaker}, seed {args.seed})"
@@ -119,6 +121,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 def _import(args: argparse.Namespace) -> str:
     from .corpus import Corpus, save_corpus
 
+    _check_parent(args.out)
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
     save_corpus(corpus, args.out, progress=True)
     return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
@@ -130,6 +133,13 @@ def _import(args: argparse.Namespace) -> str:
 def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
     return f"{corpus.n_frames} frames {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
+
+
+def _check_parent(path: str) -> None:
+    """Fail before the long work, not after it, when an output's folder does not exist."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise InputError(f"cannot write {path}: folder {parent} does not exist")
 
 
 def _positive(kind: type) -> Callable[[str], float | int]:

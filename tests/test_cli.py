@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 import types
 
 import pytest
@@ -34,6 +35,12 @@ def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys
     assert status == 2 and out == ""
     assert err.count("\n") == 1 and err.startswith("facetorch: error: ") and str(missing) in err
     assert not (tmp_path / "c").exists()
+
+
+def test_missing_output_folder_fails_before_the_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(make_corpus=None))
+    assert main(["synth", str(tmp_path / "no" / "corpus"), "--seconds", "1"]) == 2  # make_corpus never called
+    assert "does not exist" in capsys.readouterr().err
 
 
 def test_bad_arguments_are_status_2(capsys):
@@ -68,7 +75,7 @@ def test_synth_calls_make_corpus_and_saves_it(tmp_path, monkeypatch, capsys):
         calls.append(dict(seconds=seconds, size=size, speaker=speaker, seed=seed, fps=fps, progress=progress))
         return _tiny_corpus(seconds, size, fps)
 
-    monkeypatch.setitem(__import__("sys").modules, "facetorch.synthetic", types.SimpleNamespace(make_corpus=make_corpus))
+    monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(make_corpus=make_corpus))
     status = main(["synth", str(tmp_path / "s"), "--seconds", "0.4", "--size", "32", "--speaker", "2", "--seed", "7"])
     assert status == 0
     assert calls == [dict(seconds=0.4, size=32, speaker=2, seed=7, fps=25.0, progress=True)]
