@@ -29,6 +29,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+import av
 import numpy as np
 import soundfile as sf
 import torch
@@ -36,7 +37,7 @@ import torchaudio.functional as AF
 
 from .errors import InputError, MediaError
 
-__all__ = ["SAMPLE_RATE", "load_audio", "save_wav", "to_mono", "resample_to"]
+__all__ = ["SAMPLE_RATE", "load_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to", "atomic_file"]
 
 SAMPLE_RATE = 32_000
 """Audio rate of every corpus and of all speech analysis (the paper's 32 kHz)."""
@@ -133,8 +134,6 @@ def _read_soundfile(path: Path) -> tuple[np.ndarray, int, float]:
 
 
 def _read_av(path: Path) -> tuple[np.ndarray, int, float]:
-    import av
-
     try:
         with av.open(str(path)) as container:
             if not container.streams.audio:

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -376,8 +377,6 @@ def _align_audio(wave: torch.Tensor, offset_s: float, n_frames: int, fps: float,
 
 
 def _read_png_frames(folder: Path, progress: bool) -> torch.Tensor:
-    import av
-
     files = sorted(folder.glob("*.png"))
     if not files:
         raise CorpusError(f"{folder}: no frames (expected 000000.png …)")

@@ -34,6 +34,7 @@ from collections.abc import Iterable, Iterator
 from fractions import Fraction
 from pathlib import Path
 
+import av
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -95,8 +96,6 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
         MediaError: naming the file, if it is missing, corrupt, has no video stream or
             no frames, or its timestamps do not increase.
     """
-    import av
-
     path = Path(path)
     if not path.is_file():
         raise MediaError(f"{path}: no such video file")
@@ -196,8 +195,6 @@ def write_video(
         InputError: frames or audio of the wrong shape, dtype or values.
         MediaError: if the file cannot be written; no partial file is left behind.
     """
-    import av
-
     path = Path(path)
     if not fps > 0:
         raise InputError(f"fps must be positive, got {fps}")
@@ -286,10 +283,11 @@ def _pad_even(chunk: torch.Tensor) -> torch.Tensor:
     return chunk.contiguous()
 
 
-def _send_audio(out, track, sound: np.ndarray, start: int, stop: int, sample_rate: int) -> int:
+def _send_audio(
+    out: av.container.OutputContainer, track: av.audio.stream.AudioStream,
+    sound: np.ndarray, start: int, stop: int, sample_rate: int,
+) -> int:
     """Encode samples [start, stop) of the soundtrack; return the new start."""
-    import av
-
     stop = min(stop, len(sound))
     if stop > start:
         frame = av.AudioFrame.from_ndarray(sound[None, start:stop], format="flt", layout="mono")
