@@ -81,7 +81,8 @@ def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
     corners (48, 54). Scale-free, so it compares across speakers and image sizes.
 
     Args:
-        landmarks: (..., 68, 2) pixel x, y.
+        landmarks: (..., 68, 2) pixel x, y of the whole layout, or (..., 20, 2) the mouth
+            region alone (points 48–67 renumbered 0–19, as a mouth model's shapes are).
 
     Returns:
         (...) opening ratio (0 for closed lips).
@@ -92,13 +93,17 @@ def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
         >>> pts[48], pts[54] = torch.tensor([0.0, 0.0]), torch.tensor([10.0, 0.0])
         >>> for top, bottom in [(61, 67), (62, 66), (63, 65)]:
         ...     pts[top], pts[bottom] = torch.tensor([5.0, -1.0]), torch.tensor([5.0, 1.0])
-        >>> round(float(mouth_opening(pts)), 6)
-        0.2
+        >>> round(float(mouth_opening(pts)), 6), round(float(mouth_opening(pts[48:])), 6)
+        (0.2, 0.2)
     """
     import torch
 
-    upper = landmarks[..., [61, 62, 63], :]
-    lower = landmarks[..., [67, 66, 65], :]
+    n = landmarks.shape[-2]
+    if n not in (68, 20):
+        raise ValueError(f"mouth_opening needs (..., 68, 2) or (..., 20, 2) landmarks, got {tuple(landmarks.shape)}")
+    o = 48 if n == 68 else 0
+    upper = landmarks[..., [o + 13, o + 14, o + 15], :]
+    lower = landmarks[..., [o + 19, o + 18, o + 17], :]
     gap = torch.linalg.vector_norm(upper - lower, dim=-1).mean(-1)
-    width = torch.linalg.vector_norm(landmarks[..., 54, :] - landmarks[..., 48, :], dim=-1)
+    width = torch.linalg.vector_norm(landmarks[..., o + 6, :] - landmarks[..., o, :], dim=-1)
     return gap / width
