@@ -13,12 +13,12 @@ i       spread V    F1 290 F2 2300, quieter          slightly open, spread     (
 o       mid-round V F1 480 F2 850                    half open, rounded        (.55, .30, .7, .6)
 u       round V     F1 310 F2 800, quieter           small round opening       (.22, .10, 1, .3)
 m       nasal       low murmur, F2 1000              lips closed               (0, .50, 0, .1)
-n       nasal       low murmur, F2 1500              lips free (tongue)        (.2, .50, 0, .2)
+n       nasal       low murmur, F2 1500              lips free (tongue)        (.15, .50, 0, .15)
 p       stop        closure + low diffuse burst      lips closed               (0, .50, 0, .1)
-t       stop        closure + high (4.5 kHz) burst   lips free                 (.2, .55, 0, .2)
-k       stop        closure + mid (2 kHz) burst      lips free                 (.35, .50, 0, .35)
+t       stop        closure + high (4.5 kHz) burst   lips free                 (.15, .55, 0, .15)
+k       stop        closure + mid (2 kHz) burst      lips free                 (.25, .50, 0, .3)
 f       fricative   weak broad noise 1.5–8 kHz       lower lip to teeth        (.08, .50, 0, .15)
-s       fricative   strong noise around 6.5 kHz      teeth together, spread    (.12, .80, 0, .1)
+s       fricative   noise around 6.5 kHz             teeth together, spread    (.12, .80, 0, .1)
 sh      fricative   noise around 3 kHz               protruded, rounded        (.2, .25, .7, .15)
 ======  ==========  ===============================  =========================================
 
@@ -41,7 +41,7 @@ The mouth at time ``t`` thus depends on the neighbouring phones.
 
 Example:
     >>> script = sample_script(3.0, seed=0)
-    >>> script.end[-1], bool(((script.end - script.start) >= 0.05).all())
+    >>> float(script.end[-1]), bool(((script.end - script.start) >= 0.05).all())
     (3.0, True)
     >>> coarticulate(script, torch.tensor([0.5, 1.0])).shape
     torch.Size([2, 4])
@@ -95,20 +95,20 @@ _NEUTRAL = (500.0, 1500.0, 2500.0, 3500.0)
 _NO_BAND = (1000.0, 1.0)
 
 PHONES: tuple[Phone, ...] = (
-    Phone("sil", "silence", 0.0, 0.0, _NO_BAND, 0.0, _NEUTRAL, (0.0, 0.45, 0.0, 0.0), (0.6, 0.4), (14.0, 14.0), (0.06, 0.25)),
+    Phone("sil", "silence", 0.0, 0.0, _NO_BAND, 0.0, _NEUTRAL, (0.0, 0.45, 0.0, 0.0), (2.0, 0.5), (25.0, 25.0), (0.06, 0.235)),
     Phone("a", "vowel", 0.6, 0.0, _NO_BAND, 0.0, (750.0, 1250.0, 2600.0, 3500.0), (1.0, 0.6, 0.0, 1.0), (1.0, 1.0), (12.0, 14.0), (0.10, 0.22)),
     Phone("e", "vowel", 0.9, 0.0, _NO_BAND, 0.0, (480.0, 1900.0, 2600.0, 3500.0), (0.6, 0.8, 0.0, 0.55), (1.0, 1.0), (12.0, 14.0), (0.09, 0.20)),
     Phone("i", "vowel", 1.4, 0.0, _NO_BAND, 0.0, (290.0, 2300.0, 3000.0, 3700.0), (0.28, 1.0, 0.0, 0.25), (1.0, 1.0), (12.0, 14.0), (0.08, 0.18)),
     Phone("o", "vowel", 0.9, 0.0, _NO_BAND, 0.0, (480.0, 850.0, 2500.0, 3500.0), (0.55, 0.3, 0.7, 0.6), (1.0, 1.2), (12.0, 14.0), (0.09, 0.20)),
     Phone("u", "vowel", 1.4, 0.0, _NO_BAND, 0.0, (310.0, 800.0, 2250.0, 3400.0), (0.22, 0.1, 1.0, 0.3), (1.0, 1.6), (12.0, 14.0), (0.08, 0.18)),
     Phone("m", "nasal", 0.6, 0.0, _NO_BAND, 0.0, (260.0, 1000.0, 2200.0, 3300.0), (0.0, 0.5, 0.0, 0.1), (8.0, 0.5), (35.0, 40.0), (0.06, 0.13)),
-    Phone("n", "nasal", 0.6, 0.0, _NO_BAND, 0.0, (260.0, 1500.0, 2500.0, 3400.0), (0.2, 0.5, 0.0, 0.2), (0.3, 0.2), (25.0, 25.0), (0.06, 0.13)),
+    Phone("n", "nasal", 0.6, 0.0, _NO_BAND, 0.0, (260.0, 1500.0, 2500.0, 3400.0), (0.15, 0.5, 0.0, 0.15), (0.5, 0.2), (25.0, 25.0), (0.06, 0.13)),
     Phone("p", "stop", 0.0, 0.0, (900.0, 1.2), 0.5, (500.0, 900.0, 2200.0, 3300.0), (0.0, 0.5, 0.0, 0.1), (8.0, 0.5), (35.0, 40.0), (0.06, 0.12)),
-    Phone("t", "stop", 0.0, 0.0, (4500.0, 0.5), 0.5, (400.0, 1800.0, 2700.0, 3500.0), (0.2, 0.55, 0.0, 0.2), (0.3, 0.2), (25.0, 25.0), (0.06, 0.12)),
-    Phone("k", "stop", 0.0, 0.0, (2000.0, 0.4), 0.5, (400.0, 2000.0, 2600.0, 3500.0), (0.35, 0.5, 0.0, 0.35), (0.3, 0.2), (25.0, 25.0), (0.06, 0.12)),
+    Phone("t", "stop", 0.0, 0.0, (4500.0, 0.5), 0.5, (400.0, 1800.0, 2700.0, 3500.0), (0.15, 0.55, 0.0, 0.15), (0.5, 0.2), (25.0, 25.0), (0.06, 0.12)),
+    Phone("k", "stop", 0.0, 0.0, (2000.0, 0.4), 0.5, (400.0, 2000.0, 2600.0, 3500.0), (0.25, 0.5, 0.0, 0.3), (0.5, 0.2), (25.0, 25.0), (0.06, 0.12)),
     Phone("f", "fricative", 0.0, 0.06, (4000.0, 1.3), 0.0, (400.0, 1100.0, 2300.0, 3400.0), (0.08, 0.5, 0.0, 0.15), (3.0, 0.5), (30.0, 30.0), (0.08, 0.18)),
-    Phone("s", "fricative", 0.0, 0.2, (6500.0, 0.35), 0.0, (400.0, 1800.0, 2700.0, 3500.0), (0.12, 0.8, 0.0, 0.1), (2.0, 0.7), (25.0, 25.0), (0.08, 0.18)),
-    Phone("sh", "fricative", 0.0, 0.25, (3000.0, 0.4), 0.0, (400.0, 1900.0, 2500.0, 3400.0), (0.2, 0.25, 0.7, 0.15), (2.0, 1.5), (25.0, 20.0), (0.08, 0.18)),
+    Phone("s", "fricative", 0.0, 0.12, (6500.0, 0.35), 0.0, (400.0, 1800.0, 2700.0, 3500.0), (0.12, 0.8, 0.0, 0.1), (2.0, 0.7), (25.0, 25.0), (0.08, 0.18)),
+    Phone("sh", "fricative", 0.0, 0.15, (3000.0, 0.4), 0.0, (400.0, 1900.0, 2500.0, 3400.0), (0.2, 0.25, 0.7, 0.15), (2.0, 1.5), (25.0, 20.0), (0.08, 0.18)),
 )
 """The phone inventory, index = phone id."""
 
@@ -117,7 +117,7 @@ _ID = {name: i for i, name in enumerate(PHONE_NAMES)}
 _VOWELS = [_ID[n] for n in ("a", "e", "i", "o", "u")]
 _CONSONANTS = [_ID[n] for n in ("m", "n", "p", "t", "k", "f", "s", "sh")]
 _MIN_DUR, _MAX_DUR = 0.05, 0.25
-_WINDOW = 8  # neighbouring segments on each side that a frame's mouth can depend on
+_WINDOW = 16  # neighbouring segments on each side that a frame's mouth can depend on
 
 
 @dataclass(frozen=True)
@@ -178,9 +178,11 @@ def _words(rng: np.random.Generator, seconds: float) -> tuple[list[int], list[fl
 def sample_script(seconds: float, seed: int) -> Script:
     """Random speech filling exactly ``seconds``, fixed by ``seed``.
 
-    Nominal durations are drawn from each phone's range; the sequence is cut at the
-    segment boundary nearest ``seconds`` and stretched uniformly to end exactly there
-    (a factor within ``1 ± 0.125 / seconds``), then clipped to [50, 250] ms.
+    Nominal durations are drawn from each phone's range (within [60, 235] ms); the
+    sequence is cut at the segment boundary nearest ``seconds`` and stretched uniformly
+    to end exactly there, by a factor within ``1 ± 0.125 / seconds``, which keeps every
+    phone within [50, 250] ms for recordings of 2 s or more (shorter ones are clipped to
+    that range and the last phone absorbs the difference).
 
     Args:
         seconds: recording length, > 0.
@@ -198,7 +200,6 @@ def sample_script(seconds: float, seed: int) -> Script:
     n = n + 1
     dur = np.clip(np.asarray(durs[:n]) * (seconds / ends[n - 1]), _MIN_DUR, _MAX_DUR)
     end = np.cumsum(dur)
-    end *= seconds / end[-1]
     end[-1] = seconds
     start = np.concatenate([[0.0], end[:-1]])
     return Script(np.asarray(ids[:n], dtype=np.int64), start, end, np.asarray(phrase[:n], dtype=np.int64))
@@ -221,8 +222,8 @@ _SHAPE_SPREAD = torch.tensor([1.0, 0.6, 0.6, 1.0])
 def coarticulate(script: Script, times: torch.Tensor) -> torch.Tensor:
     """Mouth controls at given times by dominance blending of the phone targets.
 
-    Only the ``_WINDOW`` segments on either side of the one containing ``t`` take part
-    (farther dominances are below e^-4 of a neighbour's), so the cost is linear in time.
+    Only the 16 segments on either side of the one containing ``t`` take part (the
+    farther ones change the result by less than 1e-5), so the cost is linear in time.
 
     Args:
         script: the phone sequence.
