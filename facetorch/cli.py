@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'facetorch COMMAND --help' for the options of a command.",
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for add in (_add_synth, _add_import):
+    for add in (_add_synth, _add_import, _add_train, _add_evaluate):
         add(sub)
     return parser
 
@@ -127,6 +127,77 @@ def _import(args: argparse.Namespace) -> str:
     return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
 
 
+# --- facetorch train ------------------------------------------------------------------------
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "train", _train, "train a talking head on a corpus",
+        "Train a speaker's model on a corpus folder (from 'facetorch synth' or 'facetorch import'):\n"
+        "the face -> mouth hierarchy of appearance and colour models, the speech model (MFCC,\n"
+        "CMN, PCA) and the dual HMM of mouth states. Writes one .pt file of plain tensors.",
+        "facetorch train corpus/ -o speaker.pt --states 16 --range 0:60",
+    )
+    p.add_argument("corpus", metavar="CORPUS_DIR", help="corpus folder")
+    p.add_argument("-o", "--out", required=True, metavar="MODEL.pt", help="model file to write")
+    p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states V (default 16)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the HMM initialisation (default 0)")
+    p.add_argument("--range", type=_time_range, default=None, metavar="START:END",
+                   help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty)")
+
+
+def _train(args: argparse.Namespace) -> str:
+    from .corpus import load_corpus
+    from .model import TalkingHead
+
+    _check_parent(args.out)
+    corpus = load_corpus(args.corpus, progress=True)
+    if args.range is not None:
+        start, end = args.range
+        corpus = corpus.slice(start, corpus.duration if end is None else end)
+    head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
+    head.save(args.out)
+    return f"wrote {args.out}: {head.n_states} states, {head.dual.train_app.shape[0]} training frames at 50 Hz, from {_describe(corpus)}"
+
+
+# --- facetorch evaluate ---------------------------------------------------------------------
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "evaluate", _evaluate, "score lip-sync on a held-out corpus",
+        "Drive a trained model with a held-out corpus's audio and compare its mouth with the\n"
+        "recording's: mouth-opening correlation, mouth-landmark distance, per-component\n"
+        "correlation of the appearance parameters; for both trellises and four baselines\n"
+        "(mean mouth, HMM state means, nearest speech frame, ridge regression). Prints the\n"
+        "table; writes all figures as JSON.",
+        "facetorch evaluate speaker.pt heldout/ --json scores.json",
+    )
+    p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
+    p.add_argument("corpus", metavar="CORPUS_DIR", help="held-out corpus folder with landmarks")
+    p.add_argument("--range", type=_time_range, default=None, metavar="START:END", help="evaluate on this part only, in seconds")
+    p.add_argument("--json", metavar="OUT.json", default=None, help="write the figures here (default: beside the model, MODEL.eval.json)")
+
+
+def _evaluate(args: argparse.Namespace) -> str:
+    from .audio import atomic_file
+    from .corpus import load_corpus
+    from .evaluate import evaluate
+    from .model import TalkingHead
+
+    head = TalkingHead.load(args.model)
+    corpus = load_corpus(args.corpus, progress=True)
+    if args.range is not None:
+        start, end = args.range
+        corpus = corpus.slice(start, corpus.duration if end is None else end)
+    result = evaluate(head, corpus)
+    out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
+    with atomic_file(out) as tmp:
+        tmp.write_text(result.to_json())
+    print(result.table())
+    return f"wrote {out}: {result.n_frames} frames scored"
+
+
 # --- helpers --------------------------------------------------------------------------------
 
 
@@ -154,6 +225,21 @@ def _positive(kind: type) -> Callable[[str], float | int]:
 
     parse.__name__ = kind.__name__
     return parse
+
+
+def _time_range(text: str) -> tuple[float, float | None]:
+    """``START:END`` in seconds; an empty START is 0, an empty END the end of the corpus."""
+    start, sep, end = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        a = float(start) if start else 0.0
+        b = float(end) if end else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END in seconds, got {text!r}") from None
+    if a < 0 or (b is not None and b <= a):
+        raise argparse.ArgumentTypeError(f"range must have 0 <= START < END, got {text!r}")
+    return a, b
 
 
 def _fail(message: str) -> int:

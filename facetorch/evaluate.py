@@ -1,0 +1,243 @@
+r"""Lip-sync evaluation on a held-out recording, against baselines measured in the same run.
+
+The model is driven by the held-out audio alone; its mouth trajectory is compared with the
+recording's own mouth, frame by frame at the video rate, on the frames whose landmarks are
+usable. Shapes are compared in the mouth model's aligned frame (each ground-truth mouth is
+rigidly aligned to the model's mean mouth, rotation and translation only), so a small head
+motion does not count as a lip-sync error while scale — the opening — does.
+
+Metrics (per method):
+
+* ``opening_r`` — Pearson correlation of the mouth opening (inner-lip gap / mouth width,
+  :func:`facetorch.layout.mouth_opening`) with the ground truth;
+* ``landmark_px`` — mean distance of the 20 mouth landmarks, in pixels, and ``landmark_rel``
+  the same divided by the mean ground-truth mouth width;
+* ``c_r`` — Pearson correlation of each appearance component with the ground truth's c
+  (encoded by the same mouth model), and ``c_r_mean`` their mean.
+
+Methods: the model with ``trellis="paper"`` and ``trellis="dp"``, and the baselines
+
+* ``mean`` — the mean mouth (c = 0) throughout;
+* ``state_means`` — the λA mean of each λS Viterbi state (Brand-style voice puppetry without
+  the trellis);
+* ``nearest`` — for each speech frame, the training frame whose speech parameters are nearest
+  (Euclidean in b_S), no temporal model;
+* ``ridge`` — ridge regression from a ±3-frame context of b_S to c, its penalty chosen by
+  5-fold cross-validation on the training pairs.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+import torch
+from torch import Tensor
+
+from .corpus import Corpus
+from .errors import InputError
+from .layout import mouth_opening
+from .model import TalkingHead
+from .shape import procrustes
+from .speech import FRAME_RATE, resample_frames
+
+__all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "RidgeRegression", "BASELINES"]
+
+BASELINES = ("mean", "state_means", "nearest", "ridge")
+CONTEXT = 3
+
+
+def pearson(a: Tensor, b: Tensor) -> Tensor:
+    """Pearson correlation along the first dimension.
+
+    Args:
+        a, b: (T, ...) paired samples.
+
+    Returns:
+        (...) correlation; 0 where either side is constant.
+
+    Example:
+        >>> pearson(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([2.0, 4.0, 7.0])).round(decimals=4)
+        tensor(0.9934)
+    """
+    a = a - a.mean(0)
+    b = b - b.mean(0)
+    den = (a.square().sum(0) * b.square().sum(0)).sqrt()
+    return torch.where(den > 0, (a * b).sum(0) / den.clamp(min=torch.finfo(a.dtype).tiny), torch.zeros_like(den))
+
+
+def context_stack(x: Tensor, radius: int = CONTEXT) -> Tensor:
+    """Stack each frame with its ±radius neighbours (edges repeated).
+
+    Args:
+        x: (T, D) frames.
+        radius: frames either side.
+
+    Returns:
+        (T, (2·radius + 1)·D), neighbours in time order.
+
+    Example:
+        >>> context_stack(torch.tensor([[1.0], [2.0], [3.0]]), 1)
+        tensor([[1., 1., 2.],
+                [1., 2., 3.],
+                [2., 3., 3.]])
+    """
+    t = torch.arange(x.shape[0])
+    offsets = torch.arange(-radius, radius + 1)
+    return x[(t[:, None] + offsets).clamp(0, x.shape[0] - 1)].flatten(1)
+
+
+@dataclass
+class RidgeRegression:
+    """Linear map with intercept, ``y ≈ x W + b``, fitted by ridge regression.
+
+    Attributes:
+        weight: (D_in, D_out); bias: (D_out,); alpha: the penalty used.
+    """
+
+    weight: Tensor
+    bias: Tensor
+    alpha: float
+
+    @classmethod
+    def fit(cls, x: Tensor, y: Tensor, alphas: tuple[float, ...] = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0), folds: int = 5) -> RidgeRegression:
+        """Fit, choosing ``alpha`` by contiguous k-fold cross-validation (mean squared error).
+
+        Args:
+            x: (N, D_in) inputs; y: (N, D_out) targets.
+        """
+        x, y = x.double(), y.double()
+        n = x.shape[0]
+        bounds = torch.linspace(0, n, folds + 1).long()
+
+        def solve(xs: Tensor, ys: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
+            mx, my = xs.mean(0), ys.mean(0)
+            xc = xs - mx
+            w = torch.linalg.solve(xc.T @ xc + alpha * xs.shape[0] * torch.eye(xs.shape[1], dtype=xs.dtype), xc.T @ (ys - my))
+            return w, my - mx @ w
+
+        def cv_error(alpha: float) -> float:
+            err = 0.0
+            for f in range(folds):
+                test = torch.zeros(n, dtype=torch.bool)
+                test[bounds[f] : bounds[f + 1]] = True
+                w, b = solve(x[~test], y[~test], alpha)
+                err += float((x[test] @ w + b - y[test]).square().sum())
+            return err
+
+        best = min(alphas, key=cv_error) if n >= 2 * folds else alphas[len(alphas) // 2]
+        w, b = solve(x, y, best)
+        return cls(w.float(), b.float(), best)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """(N, D_in) → (N, D_out)."""
+        return x.to(self.weight.dtype) @ self.weight + self.bias
+
+
+@dataclass
+class MethodScores:
+    """Scores of one method (see the module docstring)."""
+
+    opening_r: float
+    landmark_px: float
+    landmark_rel: float
+    c_r_mean: float
+    c_r: list[float] = field(default_factory=list)
+
+
+@dataclass
+class Evaluation:
+    """Scores of every method on one held-out recording."""
+
+    scores: dict[str, MethodScores]
+    n_frames: int
+    n_fallback: dict[str, int]
+    ridge_alpha: float
+
+    def table(self) -> str:
+        """A plain-text table, one row per method (best model row first)."""
+        head = f"{'method':<13} {'opening r':>9} {'mouth px':>9} {'/ width':>8} {'c r':>6}"
+        rows = [head, "-" * len(head)]
+        for name, s in self.scores.items():
+            rows.append(f"{name:<13} {s.opening_r:>9.3f} {s.landmark_px:>9.2f} {s.landmark_rel:>8.3f} {s.c_r_mean:>6.3f}")
+        return "\n".join(rows)
+
+    def to_json(self) -> str:
+        """All figures as JSON."""
+        return json.dumps(asdict(self), indent=2)
+
+
+def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) -> MethodScores:
+    shape, _ = head.mouth.appearance.decode(c)
+    width = (truth_shape[:, 6] - truth_shape[:, 0]).norm(dim=-1).mean()
+    dist = (shape - truth_shape).norm(dim=-1).mean()
+    per_c = pearson(c, truth_c)
+    return MethodScores(
+        opening_r=float(pearson(mouth_opening(shape), mouth_opening(truth_shape))),
+        landmark_px=float(dist),
+        landmark_rel=float(dist / width),
+        c_r_mean=float(per_c.mean()),
+        c_r=[round(float(v), 4) for v in per_c],
+    )
+
+
+def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
+    """Context-stacked training speech and the paired c, stacking within each training run."""
+    xs, ys, start = [], [], 0
+    for length in head.run_lengths.tolist():
+        xs.append(context_stack(head.dual.train_speech[start : start + length]))
+        ys.append(head.dual.train_app[start : start + length])
+        start += length
+    return torch.cat(xs), torch.cat(ys)
+
+
+def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int = 5, baselines: bool = True) -> Evaluation:
+    """Drive the model with a held-out corpus's audio and score its mouth against the recording.
+
+    Args:
+        head: a trained model.
+        corpus: a held-out recording of the same speaker with landmarks.
+        weight, window: the ``dp`` trellis weight and the smoothing window (as in :meth:`TalkingHead.animate`).
+        baselines: also score :data:`BASELINES`.
+
+    Returns:
+        :class:`Evaluation` (``paper`` and ``dp`` rows first).
+
+    Raises:
+        InputError: if the corpus has fewer than 3 usable frames or another frame rate.
+    """
+    if abs(corpus.fps - head.fps) > 1e-6:
+        raise InputError(f"held-out corpus is at {corpus.fps} fps, the model at {head.fps} fps")
+    mouth = head.mouth
+    points = corpus.landmarks[:, mouth.indices].float()
+    h, w = corpus.size
+    usable = corpus.valid.bool() & torch.isfinite(points).all((1, 2))
+    usable &= (points[..., 0] >= -0.5).all(1) & (points[..., 0] <= w - 0.5).all(1)
+    usable &= (points[..., 1] >= -0.5).all(1) & (points[..., 1] <= h - 0.5).all(1)
+    frames = usable.nonzero().squeeze(1)
+    if frames.numel() < 3:
+        raise InputError(f"held-out corpus has {frames.numel()} usable frames; need at least 3")
+    truth_c = mouth.encode(corpus.frames[frames], corpus.landmarks[frames].float())[0]
+    truth_shape = procrustes(points[frames], mouth.mean_shape)[0]
+
+    b_s = head.speech_parameters(corpus.audio)
+    n_video = corpus.n_frames
+    at_video = lambda c50: resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[frames]  # noqa: E731
+
+    results: dict[str, Tensor] = {}
+    fallback: dict[str, int] = {}
+    for method in ("paper", "dp"):
+        anim = head.animate_speech(b_s, n_video, method, weight=weight, window=window)
+        results[method] = anim.mouth_c[frames]
+        fallback[method] = anim.n_fallback
+    alpha = float("nan")
+    if baselines:
+        decoded = head.dual.decode(b_s)
+        results["mean"] = torch.zeros_like(truth_c)
+        results["state_means"] = at_video(head.dual.appearance.means[decoded.states[0]])
+        nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)
+        results["nearest"] = at_video(head.dual.train_app[nearest])
+        ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
+        results["ridge"] = at_video(ridge(context_stack(b_s[0])))
+        alpha = ridge.alpha
+    scores = {name: _scores(c, head, truth_shape, truth_c) for name, c in results.items()}
+    return Evaluation(scores, int(frames.numel()), fallback, alpha)

@@ -1,0 +1,358 @@
+r"""The trained talking head: hierarchy + speech model + dual HMM, and animation from speech.
+
+Training (:meth:`TalkingHead.fit`) follows the paper's sections 2–3:
+
+1. the hierarchy (face → mouth) is fitted on the corpus frames (:class:`~facetorch.hierarchy.Hierarchy`);
+2. the mouth's appearance parameters c and colour weights (b_hue, b_sat) are encoded for every
+   usable frame and, per run of consecutive usable frames, interpolated linearly from the video
+   rate onto the 50 Hz speech frames that fall inside the run (speech frame j is at j / 50 s,
+   video frame i at i / fps — :mod:`facetorch.speech`'s convention);
+3. the speech model (MFCC → CMN → PCA) is fitted on the corpus audio and gives b_S per speech frame;
+4. the dual HMM is fitted on the paired (c, b_S) runs (:class:`~facetorch.dual_hmm.DualHMM`).
+
+Animation (:meth:`TalkingHead.animate`): new audio → b_S → Viterbi through λS → the trellis over
+the allocated training frames (``"paper"`` or ``"dp"``, :mod:`facetorch.trellis`) → the chosen
+training mouths' c (and their hue/saturation weights) → confidence-weighted smoothing → back to
+the video rate → mouth landmarks (the shape part of c placed at the mouth's mean pose).
+
+Example:
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
+    >>> head = TalkingHead.fit(corpus, states=4, seed=0)
+    >>> anim = head.animate(corpus.audio[: 32000])
+    >>> anim.mouth_c.shape[0], anim.mouth_landmarks.shape
+    (25, torch.Size([25, 20, 2]))
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import Tensor, nn
+
+from .checks import check_finite, check_shape
+from .corpus import SAMPLE_RATE, Corpus
+from .dual_hmm import Decoded, DualHMM
+from .audio import atomic_file
+from .errors import FitError, InputError, ModelFileError
+from .hierarchy import Hierarchy
+from .pca import PCA, BufferModule
+from .speech import FRAME_RATE, SpeechModel, n_speech_frames, resample_frames
+from .trellis import TrellisResult, smooth, trellis
+
+__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+"""Version of the model-file layout written by :meth:`TalkingHead.save`."""
+
+LEAF = "mouth"
+
+
+@dataclass
+class MouthAnimation:
+    """A mouth trajectory generated from speech.
+
+    Attributes:
+        decoded: the dual HMM's states of the speech (50 Hz, batch of one).
+        trellis: the trellis result (chosen training frames, costs, confidences; 50 Hz).
+        mouth_c50: (M, k) smoothed mouth appearance parameters at 50 Hz.
+        mouth_c: (T, k) the same at the video rate.
+        mouth_hue, mouth_sat: (T, K_hue), (T, K_sat) the chosen training frames' colour weights.
+        mouth_shape: (T, 20, 2) decoded mouth shapes in the mouth's aligned frame.
+        mouth_landmarks: (T, 20, 2) the shapes placed in image coordinates (mean mouth pose).
+        fps: video rate of the ``T`` frames.
+    """
+
+    decoded: Decoded
+    trellis: TrellisResult
+    mouth_c50: Tensor
+    mouth_c: Tensor
+    mouth_hue: Tensor
+    mouth_sat: Tensor
+    mouth_shape: Tensor
+    mouth_landmarks: Tensor
+    fps: float
+
+    @property
+    def n_fallback(self) -> int:
+        """Speech frames whose decoded state had no training frame and was replaced."""
+        return int(self.decoded.n_fallback.sum())
+
+
+def _runs(used: Tensor) -> list[tuple[int, int]]:
+    """Maximal runs ``[a, b)`` of consecutive integers in a sorted index tensor."""
+    if used.numel() == 0:
+        return []
+    breaks = (torch.diff(used) != 1).nonzero().squeeze(1) + 1
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), breaks])
+    ends = torch.cat([breaks, torch.tensor([used.numel()])])
+    return [(int(used[s]), int(used[e - 1]) + 1) for s, e in zip(starts, ends)]
+
+
+def interpolate_at(x: Tensor, pos: Tensor) -> Tensor:
+    """Linear interpolation of frames at fractional positions.
+
+    Args:
+        x: (T, D) frames at integer positions 0 … T − 1.
+        pos: (n,) positions in [0, T − 1].
+
+    Returns:
+        (n, D).
+
+    Example:
+        >>> interpolate_at(torch.tensor([[0.0], [2.0]]), torch.tensor([0.0, 0.25, 1.0]))[:, 0]
+        tensor([0.0000, 0.5000, 2.0000])
+    """
+    left = pos.floor().long().clamp(0, max(x.shape[0] - 2, 0))
+    right = (left + 1).clamp(max=x.shape[0] - 1)
+    w = (pos - left).to(x.dtype)[:, None]
+    return x[left] * (1 - w) + x[right] * w
+
+
+def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
+    """Speech frames j with a/fps ≤ j/50 ≤ (b−1)/fps (and j < n_speech)."""
+    j0 = math.ceil(a * FRAME_RATE / fps - 1e-9)
+    j1 = min(math.floor((b - 1) * FRAME_RATE / fps + 1e-9), n_speech - 1)
+    return torch.arange(j0, j1 + 1)
+
+
+class TalkingHead(BufferModule):
+    """A speaker's trained model: :attr:`hierarchy`, :attr:`speech`, :attr:`dual`.
+
+    Buffers:
+        train_hue: (N, K_hue) mouth hue weights of every 50 Hz training frame (paired with
+            ``dual.train_app``).
+        train_sat: (N, K_sat) the same for saturation.
+        background: (H, W, 3) uint8, the frame faces are rendered onto.
+        run_lengths: (R,) long, lengths of the training runs (consecutive usable frames, at
+            50 Hz) whose concatenation is ``dual.train_app`` / ``dual.train_speech``.
+
+    Attributes:
+        fps: the training video's frame rate (animations come out at this rate).
+        n_states: number of dual-HMM states.
+        seed: the seed of the HMM initialisation.
+    """
+
+    train_hue: Tensor
+    train_sat: Tensor
+    background: Tensor
+    run_lengths: Tensor
+
+    def __init__(
+        self,
+        hierarchy: Hierarchy,
+        speech: SpeechModel,
+        dual: DualHMM,
+        train_hue: Tensor,
+        train_sat: Tensor,
+        background: Tensor,
+        run_lengths: Tensor,
+        fps: float = 25.0,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.hierarchy = hierarchy
+        self.speech = speech
+        self.dual = dual
+        self.register_buffer("train_hue", train_hue)
+        self.register_buffer("train_sat", train_sat)
+        self.register_buffer("background", background)
+        self.register_buffer("run_lengths", run_lengths)
+        self.fps = float(fps)
+        self.seed = int(seed)
+
+    @property
+    def n_states(self) -> int:
+        """Number of dual-HMM states."""
+        return self.dual.n_states
+
+    @property
+    def mouth(self):  # -> Node
+        """The mouth leaf node of the hierarchy."""
+        return self.hierarchy[LEAF]
+
+    # ------------------------------------------------------------------ training
+
+    @classmethod
+    def fit(
+        cls,
+        corpus: Corpus,
+        states: int = 16,
+        seed: int = 0,
+        variance: float = 0.98,
+        n_iter: int = 50,
+        progress: bool = False,
+    ) -> TalkingHead:
+        """Train every part of the model from one corpus.
+
+        Args:
+            corpus: the speaker's video, audio and landmarks.
+            states: number of dual-HMM states V.
+            seed: seed of the HMM's k-means++ initialisation.
+            variance: fraction of variance kept by every PCA (appearance, colour, speech).
+            n_iter: Baum–Welch iteration cap.
+            progress: tqdm bars on the long steps.
+
+        Raises:
+            FitError: too few usable frames, or too little speech paired with them.
+        """
+        hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
+        used = hierarchy.training_frames
+        mouth = hierarchy[LEAF]
+        c, b_hue, b_sat = mouth.encode(corpus.frames[used], corpus.landmarks[used].float())
+        params = torch.cat([c, b_hue, b_sat], 1)  # (T_used, k + K_hue + K_sat), in `used` order
+
+        speech = SpeechModel.fit(corpus.audio, variance=variance)
+        b_s = speech(corpus.audio)[0]  # (M, ds)
+
+        app_runs, speech_runs = [], []
+        offset = 0
+        for a, b in _runs(used):
+            run = params[offset : offset + (b - a)]
+            offset += b - a
+            j = _speech_frames_in_run(a, b, corpus.fps, b_s.shape[0])
+            if j.numel() < 2:
+                continue
+            app_runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
+            speech_runs.append(b_s[j])
+        if sum(r.shape[0] for r in app_runs) < 2 * states:
+            raise FitError(f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more")
+        k, k_hue = c.shape[1], b_hue.shape[1]
+        dual = DualHMM.fit(
+            [r[:, :k] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed, progress=progress
+        )
+        paired = torch.cat(app_runs)
+        background = corpus.frames[used[0]].clone()
+        run_lengths = torch.tensor([r.shape[0] for r in app_runs])
+        hue, sat = paired[:, k : k + k_hue], paired[:, k + k_hue :]
+        return cls(hierarchy, speech, dual, hue, sat, background, run_lengths, corpus.fps, seed)
+
+    # ------------------------------------------------------------------ animation
+
+    def speech_parameters(self, wave: Tensor) -> Tensor:
+        """(N,) mono waveform at 32 kHz → (1, M, ds) speech parameters b_S."""
+        check_shape(wave, ["N"], "wave")
+        check_finite(wave, "wave")
+        if wave.numel() < SAMPLE_RATE / self.fps:
+            raise InputError(f"audio of {wave.numel()} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)")
+        return self.speech(wave.to(self.train_hue.dtype))
+
+    def animate(
+        self,
+        wave: Tensor,
+        trellis: Literal["paper", "dp"] = "dp",
+        weight: float = 1.0,
+        window: int = 5,
+    ) -> MouthAnimation:
+        """Mouth animation for new speech.
+
+        Args:
+            wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.audio.load_audio`).
+            trellis: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (min-sum dynamic programme).
+            weight: appearance weight of the ``"dp"`` trellis.
+            window: odd smoothing window at 50 Hz (1 = no smoothing).
+
+        Returns:
+            :class:`MouthAnimation` with T = round(N / 32000 · fps) video frames.
+
+        Raises:
+            InputError: audio shorter than one video frame, NaN/inf samples, bad options.
+        """
+        b_s = self.speech_parameters(wave)
+        return self.animate_speech(b_s, round(wave.numel() / SAMPLE_RATE * self.fps), trellis, weight, window)
+
+    def animate_speech(
+        self, b_s: Tensor, n_frames: int, trellis_method: Literal["paper", "dp"] = "dp", weight: float = 1.0, window: int = 5
+    ) -> MouthAnimation:
+        """:meth:`animate` from speech parameters (1, M, ds) instead of a waveform."""
+        decoded = self.dual.decode(b_s)
+        lengths = torch.tensor([b_s.shape[1]])
+        lam_a, lam_s = self.dual.appearance, self.dual.speech
+        result = trellis(
+            decoded.states, lengths, b_s, self.dual.train_speech, self.dual.train_app, self.dual.alloc,
+            torch.linalg.inv(lam_s.covars), torch.linalg.inv(lam_a.covars), method=trellis_method, weight=weight,
+        )
+        index = result.index[0]
+        chosen = torch.cat([self.dual.train_app[index], self.train_hue[index], self.train_sat[index]], 1)
+        smoothed = smooth(chosen[None], result.confidence, window=window, lengths=lengths)[0]
+        at_video = resample_frames(smoothed, FRAME_RATE, self.fps, n_out=n_frames)
+        k, k_hue = self.dual.train_app.shape[1], self.train_hue.shape[1]
+        c, hue, sat = at_video[:, :k], at_video[:, k : k + k_hue], at_video[:, k + k_hue :]
+        shape, _ = self.mouth.appearance.decode(c)
+        return MouthAnimation(decoded, result, smoothed[:, :k], c, hue, sat, shape, self.mouth.place(shape), self.fps)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """JSON-able structure that, with the state dict, rebuilds the model."""
+        return {
+            "format_version": FORMAT_VERSION,
+            "fps": self.fps,
+            "seed": self.seed,
+            "n_states": self.n_states,
+            "hierarchy": self.hierarchy.config,
+            "speech": {"sample_rate": self.speech.sample_rate, "n_coeffs": self.speech.mfcc.n_coeffs},
+        }
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, Tensor], config: dict[str, Any]) -> TalkingHead:
+        """Rebuild a model from ``state_dict()`` and :attr:`config`."""
+        prefix = "hierarchy."
+        hierarchy = Hierarchy.from_state({k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"])
+        speech = SpeechModel(PCA.empty(), **config["speech"])
+        dtype = state_dict["train_hue"].dtype
+        z = torch.zeros(0, dtype=dtype)
+        empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
+        model = cls(hierarchy, speech, DualHMM.empty(dtype), z, z, empty_frame, no_runs, config["fps"], config["seed"])
+        model.load_state_dict(state_dict)
+        return model
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to one ``.pt`` file, atomically.
+
+        The file is ``torch.save`` of a dict of plain tensors (the state dict), the JSON text of
+        :attr:`config` and the format version — no pickled objects, so :meth:`load` can use
+        ``torch.load(weights_only=True)``.
+        """
+        path = Path(path)
+        payload = {"format": "facetorch.TalkingHead", "format_version": FORMAT_VERSION, "config": json.dumps(self.config), "state": self.state_dict()}
+        with atomic_file(path) as tmp:
+            torch.save(payload, tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TalkingHead:
+        """Read a model written by :meth:`save`.
+
+        Raises:
+            ModelFileError: a missing, truncated or foreign file, another format version, or one
+                holding pickled objects (refused by ``weights_only=True``).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ModelFileError(f"{path}: no such model file")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else "unsafe content"
+            raise ModelFileError(f"{path}: refused, the file holds pickled objects, not plain tensors ({first})") from None
+        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
+            raise ModelFileError(f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})") from None
+        if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":
+            raise ModelFileError(f"{path}: not a facetorch model file")
+        version = payload.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ModelFileError(f"{path}: model file format version {version}, this facetorch reads version {FORMAT_VERSION}")
+        try:
+            return cls.from_state(payload["state"], json.loads(payload["config"]))
+        except (KeyError, RuntimeError, ValueError, TypeError) as err:
+            raise ModelFileError(f"{path}: inconsistent model file ({' '.join(str(err).split())[:120]})") from None
