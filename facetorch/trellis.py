@@ -26,14 +26,17 @@ S = Σ_i (c_i − μ)(c_i − μ)ᵀ::
 evaluated once per distinct pair (Q_{t−1}, Q_t) and gathered for every t.
 
 **As a dynamic programme** (:func:`trellis_dp`): the min-sum path over the same columns,
-``Σ_t d_S(t, j_t) + w Σ_{t≥2} d_A(t; j_{t−1}, j_t)``, by the Viterbi recursion with
-back-pointers. Each step needs all P_{t−1} × P_t distances; with the Cholesky factor
-``Σ_A⁻¹(Q_t) = L Lᵀ`` and whitened vectors ``z = (c − μ_{Q_t}) L`` they are
-``|z_i|² + |z_j|² − 2 z_i · z_j``, so ``min_i (D_{t−1}(i) + w d_A)`` is one batched matrix product
-of ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` followed by a row minimum. The whitened
-columns are cached per distinct (Q_{t−1}, Q_t) pair. A cell's cost in the DP's table is its cost
-given its best predecessor, ``d_S(t, j) + w d_A(t; bp(j), j)``: along the chosen path these sum
-to the optimal total.
+``Σ_t d_S(t, j_t) + w Σ_{t≥2} d_A(t; j_{t−1}, j_t)``, by the Viterbi recursion
+``D_t(j) = d_S(t, j) + min_i [D_{t−1}(i) + w d_A(t; i, j)]``. Each step needs all P_{t−1} × P_t
+distances; with the Cholesky factor ``Σ_A⁻¹(Q_t) = L Lᵀ`` and whitened vectors
+``z = (c − μ_{Q_t}) L`` they are ``|z_i|² + |z_j|² − 2 z_i · z_j``, so the inner minimum is one
+batched matrix product of ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` followed by a row
+minimum. The whitened columns are computed once per state and per distinct (Q_{t−1}, Q_t)
+pair. The forward pass keeps only the values D; the back-pointer of each chosen cell is
+recovered on the way back (one P-vector per step), which is exact and avoids an arg-reduction
+over every P × P matrix. A cell's cost in the DP's table is its cost *given the chosen
+predecessor*, ``d_S(t, j) + w d_A(t; j*_{t−1}, j)``: the chosen cells' costs sum to the optimal
+total, and the confidences compare each chosen mouth with the alternatives in its context.
 
 **Confidence** (section 4, :func:`column_confidence`): per column the costs are normalised to
 sum 1, subtracted from 1 and renormalised; **smoothing** (:func:`smooth`) is the
@@ -110,14 +113,16 @@ def columns(alloc: torch.Tensor, n_states: int) -> Columns:
                 [-1, -1, -1]]), counts=tensor([1, 3, 0]))
     """
     check_shape(alloc, ["N"], "alloc")
-    if alloc.dtype not in (torch.int32, torch.int64) or (alloc.numel() and not (0 <= int(alloc.min()) and int(alloc.max()) < n_states)):
+    in_range = alloc.numel() == 0 or (0 <= int(alloc.min()) and int(alloc.max()) < n_states)
+    if alloc.dtype not in (torch.int32, torch.int64) or not in_range:
         raise InputError(f"alloc must hold integer states in [0, {n_states})")
     alloc = alloc.long()
     counts = torch.bincount(alloc, minlength=n_states)
     order = torch.argsort(alloc, stable=True)
     start = torch.cumsum(counts, 0) - counts
     slot = torch.arange(alloc.numel(), device=alloc.device) - start[alloc[order]]
-    members = torch.full((n_states, max(int(counts.max()) if n_states else 0, 1)), -1, dtype=torch.long, device=alloc.device)
+    width = max(int(counts.max()) if n_states else 0, 1)
+    members = torch.full((n_states, width), -1, dtype=torch.long, device=alloc.device)
     members[alloc[order], slot] = order
     return Columns(members, counts)
 
@@ -132,9 +137,10 @@ class _Trellis(NamedTuple):
     mask: torch.Tensor  # (B, M, P) bool, real cells of real steps
     cols: Columns
     speech_cost: torch.Tensor  # (B, M, P) d_S, +inf at padding cells (finite at steps beyond a length)
-    app_chol: torch.Tensor  # (K, dc, dc) Cholesky factors of Σ_A⁻¹
-    app_mean: torch.Tensor  # (K, dc) column means of c
     train_app: torch.Tensor  # (N, dc)
+    app_chol: torch.Tensor  # (K, dc, dc) Cholesky factors of Σ_A⁻¹
+    app_centre: torch.Tensor  # (K, dc) column means of c
+    app_keys: torch.Tensor  # (K, P, dc) each column whitened under its own state
 
 
 def trellis_paper(
@@ -168,17 +174,13 @@ def trellis_paper(
             allocated training frame, or an inverse covariance that is not positive definite.
     """
     tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
-    b, m = tr.states.shape
-    prev = torch.cat([tr.states[:, :1], tr.states[:, :-1]], 1)
-    pairs, pair_of = torch.unique(prev * len(tr.cols.counts) + tr.states, return_inverse=True)
-    k_prev, k_cur = pairs // len(tr.cols.counts), pairs % len(tr.cols.counts)
+    pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
+    k_prev, k_cur = pairs.unbind(-1)
     # closed form of Σ_i d_A over the previous column, per pair: tr(A S) + r (c_j − μ)ᵀ A (c_j − μ)
-    members = tr.cols.members[k_prev]  # (U, P) previous column
-    centred = (tr.train_app[members.clamp_min(0)] - tr.app_mean[k_prev][:, None]) * (members >= 0)[..., None]
-    white = centred @ tr.app_chol[k_cur]  # (U, P, dc) whitened under the current state
+    prev_centre = tr.app_centre[k_prev]
+    white = _whiten(tr.train_app, tr.cols.members[k_prev], prev_centre, tr.app_chol[k_cur])  # (U, P, dc)
     trace = white.pow(2).sum((1, 2))  # tr(A S) = Σ_i |(c_i − μ) L|²
-    cur = tr.cols.members[k_cur].clamp_min(0)
-    offset = (tr.train_app[cur] - tr.app_mean[k_prev][:, None]) @ tr.app_chol[k_cur]
+    offset = _whiten(tr.train_app, tr.cols.members[k_cur], prev_centre, tr.app_chol[k_cur])
     spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * offset.pow(2).sum(-1)  # (U, P)
     factor = spread[pair_of]  # (B, M, P)
     factor[:, 0] = 1.0  # eq. 4: the first column has speech only
@@ -209,59 +211,65 @@ def trellis_dp(
             per-column nearest speech).
 
     Returns:
-        :class:`TrellisResult`; ``costs[b, t, j]`` is cell j's cost given its best predecessor,
-        and ``cost.sum(1)`` is each utterance's optimal total.
+        :class:`TrellisResult`; ``costs[b, t, j]`` is cell j's cost given the chosen predecessor
+        ``index[b, t − 1]``, and ``cost.sum(1)`` is each utterance's optimal total.
+
+    Example:
+        >>> eye = torch.eye(1)[None].repeat(2, 1, 1)
+        >>> train = torch.tensor([[0.0], [0.1], [5.0], [4.0]])   # frames 0, 1 in state 0; 2, 3 in 1
+        >>> alloc, states, speech = torch.tensor([0, 0, 1, 1]), torch.tensor([[0, 1, 0]]), torch.zeros(1, 3, 1)
+        >>> trellis_dp(states, torch.tensor([3]), speech, train, train, alloc, eye, eye).index
+        tensor([[1, 3, 1]])
+        >>> trellis_paper(states, torch.tensor([3]), speech, train, train, alloc, eye, eye).index
+        tensor([[0, 3, 0]])
     """
     if not weight >= 0:
         raise InputError(f"weight must be ≥ 0, got {weight}")
     tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
     b, m, p = tr.cells.shape
-    k = len(tr.cols.counts)
     dtype, device = tr.speech_cost.dtype, tr.cells.device
-    prev = torch.cat([tr.states[:, :1], tr.states[:, :-1]], 1)
-    pairs, pair_of = torch.unique(prev * k + tr.states, return_inverse=True)
-    k_prev, k_cur = pairs // k, pairs % k
-
-    def whiten(col: torch.Tensor, under: torch.Tensor) -> torch.Tensor:
-        """Column members of states ``col`` whitened under states ``under``: (n, P, dc), 0 at padding."""
-        members = tr.cols.members[col]
-        centred = tr.train_app[members.clamp_min(0)] - tr.app_mean[under][:, None]
-        return (centred @ tr.app_chol[under]) * (members >= 0)[..., None]
-
-    ones = torch.ones(k, p, 1, dtype=dtype, device=device)
-    every = torch.arange(k, device=device)
-    z_cur = whiten(every, every)  # (K, P, dc)
-    left = torch.cat([z_cur, ones], -1)  # (K, P, dc + 1): [z_j, 1]
-    z_prev = whiten(k_prev, k_cur)  # (U, P, dc)
+    pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
+    k_prev, k_cur = pairs.unbind(-1)
+    # whitened under Σ_A⁻¹(Q_t) and centred on Q_t's column: z_cur for column Q_t (per state),
+    # z_prev for column Q_{t−1} (per pair); zero at padding
+    z_cur = tr.app_keys
+    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_chol[k_cur])
+    left = torch.cat([z_cur, torch.ones(*z_cur.shape[:2], 1, dtype=dtype, device=device)], -1)  # [z_j, 1]
     right = torch.cat([-2 * weight * z_prev, weight * z_prev.pow(2).sum(-1, keepdim=True)], -1)
     cur_norm = weight * z_cur.pow(2).sum(-1)  # (K, P)
 
-    cell = tr.cells >= 0  # steps beyond a length run on (finite, ignored) so no column is empty
-    costs = torch.empty(b, m, p, dtype=dtype, device=device)
-    back = torch.zeros(b, m, p, dtype=torch.long, device=device)
-    rows = torch.arange(b, device=device)
-    total = tr.speech_cost[:, 0]  # D_1, +inf at padding
-    costs[:, 0] = total
-    last = total  # D at each utterance's final frame
+    # forward: D_t(j) = d_S(t, j) + min_i D_{t−1}(i) + w d_A(t; i, j), kept relative to its column
+    # minimum (argmins unchanged, float32 stays accurate over long utterances). Steps beyond a
+    # length run on with finite garbage and are ignored.
+    reach = torch.empty(b, m, p, dtype=dtype, device=device)
+    reach[:, 0] = tr.speech_cost[:, 0] - tr.speech_cost[:, 0].amin(-1, keepdim=True)
+    pairwise = torch.empty(b, p, p, dtype=dtype, device=device)  # reused: no large allocation per step
     for t in range(1, m):
-        q, u = tr.states[:, t], pair_of[:, t]
-        shift = total.amin(-1, keepdim=True)
-        rhs = right[u].clone()
-        rhs[..., -1] += total - shift  # D_{t−1}(i) + w |z_i|², +inf at padding
-        best, arg = torch.bmm(left[q], rhs.transpose(1, 2)).min(-1)  # min over i, per j
-        jump = (z_prev[u][rows[:, None], arg] - z_cur[q]).pow(2).sum(-1)
-        local = tr.speech_cost[:, t] + weight * jump
-        total = (tr.speech_cost[:, t] + best + cur_norm[q]).masked_fill(~cell[:, t], float("inf"))
-        costs[:, t] = local
-        back[:, t] = arg
-        last = torch.where((tr.lengths - 1 == t)[:, None], total, last)
+        q = tr.states[:, t]
+        rhs = right[pair_of[:, t]]
+        rhs[..., -1] += reach[:, t - 1]  # D_{t−1}(i) + w |z_i|², +inf at padding
+        torch.bmm(left[q], rhs.transpose(1, 2), out=pairwise)
+        total = tr.speech_cost[:, t] + pairwise.amin(-1) + cur_norm[q]
+        reach[:, t] = total - total.amin(-1, keepdim=True)
+
+    # backward: the best last cell, then each predecessor by its back-pointer, found on the path
+    rows = torch.arange(b, device=device)
+    final = reach[rows, tr.lengths - 1].argmin(-1)
     index = torch.empty(b, m, dtype=torch.long, device=device)
-    final, j = last.argmin(-1), last.argmin(-1)
-    for t in range(m - 1, -1, -1):
+    j = final
+    for t in range(m - 1, 0, -1):
         j = torch.where(tr.lengths - 1 == t, final, j)
         index[:, t] = j
-        j = back[rows, t, j]
-    return _result(tr, costs, index)
+        jump = (z_prev[pair_of[:, t]] - z_cur[tr.states[:, t], j][:, None]).pow(2).sum(-1)
+        j = (reach[:, t - 1] + weight * jump).argmin(-1)
+    index[:, 0] = torch.where(tr.lengths == 1, final, j)
+
+    # each cell's cost given the chosen predecessor: d_S(t, j) + w d_A(t; j*_{t−1}, j)
+    chosen = tr.train_app[tr.cells.gather(2, index[..., None])[..., 0].clamp_min(0)]
+    before = torch.cat([chosen[:, :1], chosen[:, :-1]], 1)
+    jump = _column_distances(before, tr.states, tr.app_centre, tr.app_keys, tr.app_chol)
+    jump[:, 0] = 0.0
+    return _result(tr, tr.speech_cost + weight * jump, index)
 
 
 def trellis(
@@ -358,7 +366,8 @@ def smooth(
     sums = window_sum(torch.cat([w[..., None] * c, w[..., None], v[..., None] * c, v[..., None]], -1))
     d = c.shape[-1]
     weighted, weight, plain, count = sums[..., :d], sums[..., d:d + 1], sums[..., d + 1:-1], sums[..., -1:]
-    out = torch.where(weight > 0, weighted / weight.clamp_min(torch.finfo(c.dtype).tiny), plain / count.clamp_min(1e-30))
+    tiny = torch.finfo(c.dtype).tiny
+    out = torch.where(weight > 0, weighted / weight.clamp_min(tiny), plain / count.clamp_min(tiny))
     return out * v[..., None]
 
 
@@ -425,27 +434,56 @@ def _prepare(
     cells = cols.members[states]
     mask = (cells >= 0) & valid[..., None]
 
-    # d_S(t, j) under Σ_S⁻¹(Q_t), whitened by its Cholesky factor and centred on the column mean
-    chol = _cholesky(speech_icov, "speech_icov")
-    member_mask = (cols.members >= 0)[..., None]
-    counts = cols.counts.clamp_min(1)[:, None].to(dtype)
-    key_raw = train_speech[cols.members.clamp_min(0)] * member_mask  # (K, P, ds)
-    centre = key_raw.sum(1) / counts
-    keys = ((key_raw - centre[:, None]) @ chol) * member_mask
-    key_norm = keys.pow(2).sum(-1)
-    speech_cost = torch.empty(b, m, cells.shape[-1], dtype=dtype, device=speech.device)
-    flat_states, flat_speech, flat_cost = states.reshape(-1), speech.reshape(-1, ds), speech_cost.view(-1, cells.shape[-1])
-    for state in torch.unique(states).tolist():
-        rows = torch.nonzero(flat_states == state).flatten()
-        query = (flat_speech[rows] - centre[state]) @ chol[state]
-        d = query.pow(2).sum(-1, keepdim=True) + key_norm[state] - 2 * query @ keys[state].T
-        flat_cost[rows] = d.clamp_min(0)
+    # d_S(t, j) under Σ_S⁻¹(Q_t) for every cell, and the whitened appearance columns
+    speech_chol = _cholesky(speech_icov, "speech_icov")
+    speech_centre, speech_keys = _column_keys(train_speech, cols.members, speech_chol)
+    speech_cost = _column_distances(speech, states, speech_centre, speech_keys, speech_chol)
     speech_cost.masked_fill_(cells < 0, float("inf"))
+    app_chol = _cholesky(app_icov, "app_icov")
+    app_centre, app_keys = _column_keys(train_app, cols.members, app_chol)
+    return _Trellis(states, valid, lengths, cells, mask, cols, speech_cost, train_app, app_chol, app_centre, app_keys)
 
-    app_members = train_app[cols.members.clamp_min(0)] * member_mask
-    app_mean = app_members.sum(1) / counts
-    return _Trellis(states, valid, lengths, cells, mask, cols, speech_cost,
-                    _cholesky(app_icov, "app_icov"), app_mean, train_app)
+
+def _pairs(states: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distinct (Q_{t−1}, Q_t) pairs (U, 2) and the pair of every step (B, M); step 0 pairs with itself."""
+    prev = torch.cat([states[:, :1], states[:, :-1]], 1)
+    codes, pair_of = torch.unique(prev * k + states, return_inverse=True)
+    return torch.stack([codes // k, codes % k], -1), pair_of
+
+
+def _whiten(values: torch.Tensor, members: torch.Tensor, centre: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
+    """Columns ``members`` (n, P) of ``values`` (N, d) as ``(v − centre) L``: (n, P, d), zero at padding.
+
+    ``centre`` (n, d) and ``chol`` (n, d, d) are per column; with ``Σ⁻¹ = L Lᵀ`` Mahalanobis
+    distances become Euclidean ones between whitened vectors.
+    """
+    return ((values[members.clamp_min(0)] - centre[:, None]) @ chol) * (members >= 0)[..., None]
+
+
+def _column_keys(values: torch.Tensor, members: torch.Tensor, chol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per state: the column mean (K, d) and the column whitened under its own state (K, P, d)."""
+    present = (members >= 0)[..., None]
+    centre = (values[members.clamp_min(0)] * present).sum(1) / present.sum(1).clamp_min(1)
+    return centre, _whiten(values, members, centre, chol)
+
+
+def _column_distances(
+    query: torch.Tensor, states: torch.Tensor, centre: torch.Tensor, keys: torch.Tensor, chol: torch.Tensor
+) -> torch.Tensor:
+    """``(q_t − v_j)ᵀ Σ⁻¹(Q_t) (q_t − v_j)`` for every cell j of column Q_t: (B, M, P).
+
+    ``query`` (B, M, d), ``states`` (B, M); ``centre``, ``keys``, ``chol`` from :func:`_column_keys`.
+    One matrix product per state (a loop over states, not frames); padding cells hold garbage.
+    """
+    b, m, d = query.shape
+    out = torch.empty(b * m, keys.shape[1], dtype=query.dtype, device=query.device)
+    flat_states, flat_query = states.reshape(-1), query.reshape(-1, d)
+    key_norm = keys.pow(2).sum(-1)
+    for state in torch.unique(flat_states).tolist():
+        rows = torch.nonzero(flat_states == state).flatten()
+        q = (flat_query[rows] - centre[state]) @ chol[state]
+        out[rows] = (q.pow(2).sum(-1, keepdim=True) + key_norm[state] - 2 * q @ keys[state].T).clamp_min(0)
+    return out.view(b, m, -1)
 
 
 def _result(tr: _Trellis, costs: torch.Tensor, index: torch.Tensor) -> TrellisResult:

@@ -88,21 +88,19 @@ def test_paper_costs_equal_loop_of_eq_4_and_5(seed):
 
 
 def _brute_force(p: dict, b: int, weight: float):
-    """All paths of utterance b: (best path, best total, D_t(j) per column, best predecessor per cell)."""
+    """All paths of utterance b: (best path, its total, the columns)."""
     length = int(p["lengths"][b])
     cols = [_column(p, int(p["states"][b, t])) for t in range(length)]
     best_total, best_path = float("inf"), None
-    reach = [dict() for _ in range(length)]  # reach[t][j]: cheapest path ending in j at t
     for path in itertools.product(*cols):
         total = 0.0
         for t, j in enumerate(path):
             total += _speech_distance(p, b, t, j)
             if t:
                 total += weight * _app_distance(p, int(p["states"][b, t]), path[t - 1], j)
-            reach[t][j] = min(reach[t].get(j, float("inf")), total)
         if total < best_total:
             best_total, best_path = total, path
-    return best_path, best_total, cols, reach
+    return best_path, best_total, cols
 
 
 @pytest.mark.parametrize("seed, weight", [(s, w) for s in range(8) for w in (0.0, 0.3, 1.0, 5.0)])
@@ -110,17 +108,17 @@ def test_dp_equals_brute_force_over_all_paths(seed, weight):
     p = _problem(seed, b=2, m=4, k=3, n=9, ds=2, dc=2)
     result = trellis_dp(**p, weight=weight)
     for b in range(2):
-        path, total, cols, reach = _brute_force(p, b, weight)
+        path, total, cols = _brute_force(p, b, weight)
         length = len(path)
         assert result.index[b, :length].tolist() == list(path)
         assert float(result.cost[b].sum()) == pytest.approx(total, rel=1e-10)
-        # each cell's cost given its best predecessor
-        for t in range(1, length):
+        # each cell's cost given the chosen predecessor
+        for t in range(length):
             q = int(p["states"][b, t])
             for slot, j in enumerate(cols[t]):
-                via = {i: reach[t - 1][i] + weight * _app_distance(p, q, i, j) for i in cols[t - 1]}
-                i = min(via, key=via.get)
-                expected = _speech_distance(p, b, t, j) + weight * _app_distance(p, q, i, j)
+                expected = _speech_distance(p, b, t, j)
+                if t:
+                    expected += weight * _app_distance(p, q, path[t - 1], j)
                 assert float(result.costs[b, t, slot]) == pytest.approx(expected, rel=1e-9, abs=1e-12)
 
 
