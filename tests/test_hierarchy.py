@@ -84,8 +84,17 @@ def test_structure_and_access(fitted):
         model["eyes"]
 
 
-def test_decoded_mouth_opening_tracks_ground_truth(fitted):
-    model, corpus, opening = fitted
+@pytest.fixture(scope="module")
+def speaker():
+    from facetorch.synthetic import make_corpus
+
+    corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
+    return Hierarchy.fit(corpus), corpus, torch.tensor(corpus.meta["synthetic"]["controls"]["opening"])
+
+
+@pytest.mark.parametrize("data", ["handmade", "synthetic"])
+def test_decoded_mouth_opening_tracks_ground_truth(data, request):
+    model, corpus, opening = request.getfixturevalue("fitted" if data == "handmade" else "speaker")
     mouth = model["mouth"]
     c, _, _ = mouth.encode(corpus.frames, corpus.landmarks)
     shape, _ = mouth.appearance.decode(c)
