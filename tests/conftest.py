@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,21 @@ def real() -> Path:
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     torch.manual_seed(0)
+
+
+@functools.lru_cache(maxsize=None)
+def _synthetic(seconds: float, size: int, speaker: int, seed: int):
+    from facetorch.synthetic import make_corpus
+
+    return make_corpus(seconds=seconds, size=size, speaker=speaker, seed=seed)
+
+
+@pytest.fixture(scope="session")
+def synth():
+    """``synth(seconds=4.0, size=64, speaker=0, seed=0)`` → a synthetic Corpus, generated once per
+    session for each set of arguments (do not modify it in place)."""
+
+    def make(seconds: float = 4.0, size: int = 64, speaker: int = 0, seed: int = 0):
+        return _synthetic(float(seconds), int(size), int(speaker), int(seed))
+
+    return make
