@@ -82,15 +82,13 @@ __all__ = [
     "PiecewiseAffineWarp",
 ]
 
-_EDGE_TOL = 1e-9
-"""Barycentric slack of the inside test: pixel centres on an edge count as inside."""
 _MIN_AREA2 = 1e-9
 """Twice the area (px²) below which a destination triangle is treated as degenerate."""
 _REL_AREA2 = 1e-10
 """Twice the area, relative to the squared extent of the shape, below which
 :func:`triangulate` drops a triangle (and a reference frame refuses it)."""
-_SPAN_BUDGET = 1 << 24
-"""Most (frame, triangle, pixel) entries expanded at once; bounds memory for folded shapes."""
+_MAX_FOLD = 8
+"""Most triangle-pixel entries per output pixel (shapes folded over themselves more often are refused)."""
 
 
 # --------------------------------------------------------------------------- geometry
@@ -161,19 +159,90 @@ def triangulate(points: torch.Tensor) -> torch.Tensor:
     return triangles
 
 
-def _expand(counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flatten ragged ranges: for ``counts (R,)`` → ``(owner, offset)``, both ``(Σ counts,)``."""
-    owner = torch.repeat_interleave(torch.arange(counts.numel()), counts)
-    starts = torch.cumsum(counts, 0) - counts
-    return owner, torch.arange(owner.numel()) - starts[owner]
+class _Raster:
+    """Which pixel centres each destination triangle covers: one entry per (frame, pixel).
+
+    Scan conversion with the top-left rule: row ``y`` of a triangle runs over the pixel
+    centres ``ceil(x_L) ≤ x < ceil(x_R)`` between the crossings of its two edges that
+    span ``y`` (an edge spans ``min(y_a, y_b) ≤ y < max(y_a, y_b)``). A shared edge's
+    crossing is computed from its endpoints in landmark-index order, so it is the same
+    number for both triangles: neighbours neither overlap nor leave gaps, and a pixel
+    centre on a shared edge belongs to exactly one of them. Only folded shapes overlap;
+    there the highest triangle index wins.
+
+    Attributes (CPU tensors): ``tri_of_row`` (frame·M + triangle) and ``y`` per scan row;
+    per entry, grouped by frame: ``row (Q,)``, ``x``, ``pixel`` (flat in its frame),
+    ``flat`` (flat in the batch), ``rank`` (within its frame); ``counts (B,)`` entries per
+    frame; ``mask (B·H·W,)`` bool.
+    """
+
+    def __init__(self, vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
+        height, width = size
+        batch, n_tri = vertices.shape[0], triangles.shape[0]
+        tri = triangles.cpu()
+        with torch.no_grad():
+            v = vertices.detach().cpu().double()[:, tri]  # (B, M, 3, 2)
+            ok = (_twice_area(v).abs() > _MIN_AREA2).reshape(-1)
+            # the three edges, endpoints in landmark-index order: (B·M, 3 edges, 2 ends, 2)
+            ends = torch.tensor([[0, 1], [1, 2], [2, 0]])
+            swap = tri[:, ends[:, 0]] > tri[:, ends[:, 1]]  # (M, 3)
+            ends = torch.where(swap[..., None], ends.flip(1), ends)  # (M, 3, 2)
+            edges = v[:, torch.arange(n_tri)[:, None, None], ends].reshape(-1, 3, 2, 2)
+            ys = v[..., 1].reshape(-1, 3).clamp(-1, height + 1)
+            y0 = ys.amin(1).ceil().clamp(0, height)
+            y1 = ys.amax(1).ceil().clamp(0, height)
+            n_rows = torch.where(ok, y1 - y0, 0).long()
+            self.tri_of_row = torch.repeat_interleave(torch.arange(batch * n_tri), n_rows)
+            first_row = torch.cumsum(n_rows, 0) - n_rows
+            self.y = (y0.long() - first_row).index_select(0, self.tri_of_row) + torch.arange(self.tri_of_row.numel())
+            e = edges.index_select(0, self.tri_of_row)  # (R, 3, 2, 2)
+            xa, ya, xb, yb = e[..., 0, 0], e[..., 0, 1], e[..., 1, 0], e[..., 1, 1]
+            yr = self.y[:, None].double()
+            spans = (torch.minimum(ya, yb) <= yr) & (yr < torch.maximum(ya, yb))
+            cross = xa + (yr - ya) * ((xb - xa) / torch.where(spans, yb - ya, 1.0))
+            x_left = torch.where(spans, cross, math.inf).amin(1).clamp(-1, width + 1).ceil().clamp(0, width)
+            x_right = torch.where(spans, cross, -math.inf).amax(1).clamp(-1, width + 1).ceil().clamp(0, width)
+            n_pix = (x_right - x_left).clamp(min=0).long()
+            total = int(n_pix.sum())
+            if total > _MAX_FOLD * batch * height * width:
+                raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
+            self.row = torch.repeat_interleave(torch.arange(n_pix.numel()), n_pix)
+            first = torch.cumsum(n_pix, 0) - n_pix
+            frame_of_row = torch.div(self.tri_of_row, n_tri, rounding_mode="floor")
+            self.counts = torch.zeros(batch, dtype=torch.long).index_add_(0, frame_of_row, n_pix)
+            frame_first = torch.cumsum(self.counts, 0) - self.counts
+            rank = torch.arange(total)
+            # per row, for its first pixel: [x, flat pixel in frame, flat pixel in batch, rank in frame], less the row's
+            # first entry number, so that adding the entry number gives every pixel's values
+            x_left = x_left.long()
+            pixel = self.y * width + x_left
+            per_row = torch.stack([x_left, pixel, pixel + frame_of_row * (height * width), first - frame_first.index_select(0, frame_of_row)], 1)
+            self.x, self.pixel, self.flat, self.rank = (per_row - first[:, None]).index_select(0, self.row).add_(rank[:, None]).unbind(1)
+            self.mask = torch.zeros(batch * height * width, dtype=torch.bool).index_fill_(0, self.flat, True)
+            if int(self.mask.sum()) < total:  # a folded shape: keep the highest triangle per pixel
+                label = (self.tri_of_row % n_tri).index_select(0, self.row)
+                index = torch.full((batch * height * width,), -1, dtype=torch.long).scatter_reduce_(0, self.flat, label, "amax")
+                keep = (index.index_select(0, self.flat) == label).nonzero().squeeze(1)
+                self.row, self.x, self.pixel, self.flat = (t.index_select(0, keep) for t in (self.row, self.x, self.pixel, self.flat))
+                frame = frame_of_row.index_select(0, self.row)
+                self.counts = torch.bincount(frame, minlength=batch)
+                self.rank = torch.arange(keep.numel()) - (torch.cumsum(self.counts, 0) - self.counts).index_select(0, frame)
+        self.n_tri, self.batch, self.size = n_tri, batch, size
+
+    def triangle_index(self) -> torch.Tensor:
+        """``(B·H·W,)`` long: the covering triangle per pixel, -1 where none."""
+        label = (self.tri_of_row % self.n_tri).index_select(0, self.row)
+        return torch.full((self.mask.numel(),), -1, dtype=torch.long).index_copy_(0, self.flat, label)
 
 
 def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Index of the triangle covering each pixel centre (-1 where none does).
 
-    Not differentiable (a discrete assignment). Triangles are closed, overlaps go to
-    the highest index, zero-area triangles cover nothing, pixels are ``(x, y)`` integer
-    centres; vertices may lie outside the image.
+    Not differentiable (a discrete assignment). Pixel centres are integer ``(x, y)``;
+    edges follow the top-left rule (a centre on a left or top edge is inside, on a right
+    or bottom edge outside), so triangles sharing an edge never both claim a pixel;
+    where a folded shape overlaps itself the highest index wins; zero-area triangles
+    cover nothing; vertices may lie outside the image.
 
     Args:
         vertices: ``(B, N, 2)`` pixel x, y.
@@ -184,59 +253,30 @@ def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, 
         ``(B, H, W)`` long triangle index.
 
     Example:
-        >>> tri = torch.tensor([[0, 1, 2]])
-        >>> rasterize(torch.tensor([[[0., 0.], [3., 0.], [0., 3.]]]), tri, (3, 4))
-        tensor([[[ 0,  0,  0,  0],
-                 [ 0,  0,  0, -1],
-                 [ 0,  0, -1, -1]]])
+        >>> tri = torch.tensor([[0, 1, 2], [1, 3, 2]])
+        >>> rasterize(torch.tensor([[[0., 0.], [4., 0.], [0., 3.], [4., 3.]]]), tri, (4, 5))
+        tensor([[[ 0,  0,  0,  0, -1],
+                 [ 0,  0,  0,  1, -1],
+                 [ 0,  0,  1,  1, -1],
+                 [-1, -1, -1, -1, -1]]])
     """
-    height, width = _check_size(size)
-    batch, n_tri = vertices.shape[0], triangles.shape[0]
-    with torch.no_grad():
-        v = vertices.detach().cpu().double()[:, triangles.cpu()]  # (B, M, 3, 2)
-        ok = _twice_area(v).abs() > _MIN_AREA2
-        lam = _barycentric_rows(v, ok).reshape(-1, 3, 3)  # λ_a = a x + b y + c
-        # rows of each triangle's bounding box, clipped to the raster
-        ys = v[..., 1].reshape(-1, 3)
-        y0 = ys.amin(1).clamp(-1, height).ceil().clamp(min=0)
-        y1 = ys.amax(1).clamp(-1, height).floor().clamp(max=height - 1)
-        n_rows = torch.where(ok.reshape(-1), y1 - y0 + 1, 0).clamp(min=0).long()
-        tri_of_row, dy = _expand(n_rows)
-        y = y0.long()[tri_of_row] + dy
-        # each row's inside span: a_a x ≥ -(b_a y + c_a) - tol for the three a
-        a, b, c = lam[tri_of_row].unbind(-1)  # (R, 3) each
-        rhs = -_EDGE_TOL - (b * y[:, None] + c)
-        safe_a = torch.where(a == 0, torch.ones_like(a), a)
-        lower = torch.where(a > 0, rhs / safe_a, -math.inf).amax(1)
-        upper = torch.where(a < 0, rhs / safe_a, math.inf).amin(1)
-        never = ((a == 0) & (rhs > 0)).any(1)
-        x0 = lower.clamp(-1, width).ceil().clamp(min=0)
-        x1 = upper.clamp(-1, width).floor().clamp(max=width - 1)
-        n_pix = torch.where(never, 0, x1 - x0 + 1).clamp(min=0).long()
-        first = (torch.div(tri_of_row, n_tri, rounding_mode="floor") * height + y) * width + x0.long()
-        label = tri_of_row % n_tri
-        index = torch.full((batch * height * width,), -1, dtype=torch.long)
-        # expand the spans to pixels, a budget of entries at a time (one chunk unless shapes fold)
-        ends = torch.cumsum(n_pix, 0)
-        total = int(ends[-1]) if ends.numel() else 0
-        cuts = torch.searchsorted(ends, torch.arange(1, total // _SPAN_BUDGET + 1) * _SPAN_BUDGET)
-        bounds = [0, *cuts.tolist(), n_pix.numel()]
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            row, dx = _expand(n_pix[lo:hi])
-            index.scatter_reduce_(0, first[lo:hi][row] + dx, label[lo:hi][row], "amax")
-    return index.view(batch, height, width).to(vertices.device)
+    check_shape(vertices, ["B", "N", "2"], "vertices")
+    check_finite(vertices, "vertices")
+    _check_triangles(triangles, vertices.shape[1])
+    size = _check_size(size)
+    return _Raster(vertices, triangles, size).triangle_index().view(vertices.shape[0], *size).to(vertices.device)
 
 
 # --------------------------------------------------------------------------- the warp
 
 
-def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, src_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, src_size: tuple[int, int]) -> torch.Tensor:
     """Per-triangle affine maps from destination pixels to normalised source coordinates.
 
-    Returns ``(A, ok)``: ``A (B, M, 2, 3)`` with ``A @ (x, y, 1)`` = Σ λ_a(x, y; dst) src_a
-    expressed in the ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``,
-    computed in float64 and differentiable in ``src`` and ``dst``; ``ok (B, M)`` marks
-    the non-degenerate destination triangles.
+    ``A (B, M, 2, 3)`` with ``A @ (x, y, 1)`` = Σ λ_a(x, y; dst) src_a, expressed in the
+    ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``; computed in
+    float64, differentiable in ``src`` and ``dst``. Degenerate destination triangles get
+    finite placeholder maps (they own no pixel).
     """
     d = dst.double()[:, triangles]
     s = src.double()[:, triangles]
@@ -245,7 +285,57 @@ def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, 
     height, width = src_size
     scale = affine.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
     shift = affine.new_tensor([0.0, 0.0, 1.0])
-    return affine * scale[:, None] - shift, ok
+    return affine * scale[:, None] - shift
+
+
+class _Covered:
+    """The covered pixels of every frame as a padded list, to sample and paint them.
+
+    ``slot (Q,)`` places raster entry q at ``frame·L + rank``; ``pixel (B, L)`` is the
+    flat pixel of each slot (padding slots: one of the frame's uncovered pixels, painted
+    with zeros); ``valid (B, 1, L)`` marks real slots; ``mask (B, 1, h, w)`` bool.
+    """
+
+    def __init__(self, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
+        self.raster = raster = _Raster(dst, triangles, size)
+        batch, device = dst.shape[0], dst.device
+        counts = raster.counts
+        self.length = length = max(int(counts.max()) if counts.numel() else 0, 1)
+        frame = torch.repeat_interleave(torch.arange(batch), counts)
+        self.slot = frame * length + raster.rank
+        mask = raster.mask.view(batch, -1)
+        spare = mask.view(torch.uint8).argmin(1)  # an uncovered pixel (every frame with padding has one)
+        pixel = spare.repeat_interleave(length).index_copy_(0, self.slot, raster.pixel)
+        self.pixel = pixel.view(batch, length).to(device)
+        self.valid = (torch.arange(length)[None, :] < counts[:, None]).view(batch, 1, length).to(device)
+        self.mask = mask.view(batch, 1, *size).to(device)
+        self.size = size
+
+    def sample(self, image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, padding_mode: str) -> torch.Tensor:
+        """Bilinear samples of ``image`` at the listed pixels' source positions → ``(B, C, L)``, zero at padding.
+
+        Along a scan row the source position is affine in x: ``base_row + x · slope_triangle``.
+        """
+        raster, device = self.raster, image.device
+        affine = _affine_maps(src, dst, triangles, tuple(image.shape[-2:])).to(image.dtype).reshape(-1, 2, 3)
+        per_row = affine.index_select(0, raster.tri_of_row.to(device))  # (R, 2, 3)
+        y = raster.y.to(device=device, dtype=image.dtype)
+        line = torch.cat([per_row[..., 0], per_row[..., 1] * y[:, None] + per_row[..., 2]], 1)  # (R, 4): slope, base
+        g = line.index_select(0, raster.row.to(device))  # (Q, 4)
+        x = raster.x.to(device=device, dtype=image.dtype)[:, None]
+        coords = torch.addcmul(g[:, 2:], g[:, :2], x)  # (Q, 2)
+        grid = image.new_full((image.shape[0] * self.length, 2), -3.0).index_copy(0, self.slot.to(device), coords)
+        samples = nn.functional.grid_sample(
+            image, grid.view(image.shape[0], 1, self.length, 2), mode="bilinear", padding_mode=padding_mode, align_corners=True
+        )
+        return samples.squeeze(2) * self.valid
+
+    def paint(self, samples: torch.Tensor) -> torch.Tensor:
+        """``(B, C, L)`` samples → ``(B, C, h, w)`` image, zero where no triangle covers."""
+        batch, channels = samples.shape[:2]
+        out = samples.new_zeros(batch, channels, self.size[0] * self.size[1])
+        out.scatter_(2, self.pixel[:, None, :].expand(-1, channels, -1), samples)
+        return out.view(batch, channels, *self.size)
 
 
 def piecewise_affine_warp(
@@ -259,7 +349,8 @@ def piecewise_affine_warp(
     """Warp ``image`` so that its points ``src`` land on ``dst``.
 
     Output pixel ``p`` inside triangle ``k`` of ``dst`` samples ``image`` (bilinear) at
-    Σ λ_a(p; dst_k) src_{k,a}. Differentiable in ``image``, ``src`` and ``dst``.
+    Σ λ_a(p; dst_k) src_{k,a}. Only the covered pixels are sampled (a padded per-frame
+    list of them is the ``remap`` map). Differentiable in ``image``, ``src`` and ``dst``.
 
     Args:
         image: ``(B, C, H, W)`` float, H, W ≥ 2.
@@ -275,34 +366,19 @@ def piecewise_affine_warp(
 
     Example:
         >>> image = torch.rand(1, 1, 8, 8)
-        >>> pts = torch.tensor([[[0., 0.], [7., 0.], [0., 7.], [7., 7.]]])
+        >>> pts = torch.tensor([[[-0.5, -0.5], [7.5, -0.5], [-0.5, 7.5], [7.5, 7.5]]])  # the image's outline
         >>> out, mask = piecewise_affine_warp(image, pts, pts, triangulate(pts[0]), (8, 8))
         >>> bool(torch.allclose(out, image, atol=1e-5)), bool(mask.all())
         (True, True)
     """
     check_shape(image, ["B", "C", "H", "W"], "image")
     _check_image(image, "image")
-    batch = image.shape[0]
-    n_points = _check_landmarks(src, batch, None, "src")
-    _check_landmarks(dst, batch, n_points, "dst")
+    n_points = _check_landmarks(src, image.shape[0], None, "src")
+    _check_landmarks(dst, image.shape[0], n_points, "dst")
     _check_triangles(triangles, n_points)
-    height, width = _check_size(size)
     _check_padding(padding_mode)
-
-    index = rasterize(dst, triangles, (height, width)).view(-1)
-    inside = (index >= 0).nonzero().squeeze(1)  # (Q,) flat (b, y, x)
-    owner = torch.div(inside, height * width, rounding_mode="floor") * triangles.shape[0] + index[inside]
-    pixel = inside % (height * width)
-    xy1 = torch.stack([pixel % width, torch.div(pixel, width, rounding_mode="floor"), torch.ones_like(pixel)], 1)
-
-    affine, _ = _affine_maps(src, dst, triangles, tuple(image.shape[-2:]))
-    affine = affine.to(image.dtype).reshape(-1, 2, 3)[owner]  # (Q, 2, 3)
-    coords = (affine * xy1.to(image.dtype)[:, None, :]).sum(-1)  # (Q, 2)
-    grid = image.new_full((batch * height * width, 2), -3.0).index_put((inside,), coords)
-    grid = grid.view(batch, height, width, 2)
-    warped = remap(image, grid[..., 0], grid[..., 1], padding_mode=padding_mode, align_corners=True, normalized_coordinates=True)
-    mask = (index >= 0).view(batch, 1, height, width)
-    return warped * mask, mask
+    covered = _Covered(dst, triangles, _check_size(size))
+    return covered.paint(covered.sample(image, src, dst, triangles, padding_mode)), covered.mask
 
 
 class ReferenceFrame(nn.Module):
@@ -323,7 +399,7 @@ class ReferenceFrame(nn.Module):
     Example:
         >>> frame = ReferenceFrame.from_shape(torch.tensor([[0., 0.], [4., 0.], [0., 4.]]), margin=1)
         >>> frame.size, frame.n_pixels
-        ((7, 7), 15)
+        ((7, 7), 10)
         >>> frame2 = ReferenceFrame.from_state_dict(frame.state_dict())
         >>> bool((frame2.interpolation == frame.interpolation).all())
         True
@@ -490,9 +566,9 @@ def from_reference(
     _check_landmarks(landmarks, batch, frame.points.shape[0], "landmarks")
     weight = frame.mask.to(textures.dtype).expand(batch, 1, *frame.size)
     src = frame.points.to(landmarks.dtype).expand(batch, -1, -1)
-    warped, mask = piecewise_affine_warp(torch.cat([textures * weight, weight], 1), src, landmarks, frame.triangles, size)
-    value, cover = warped.split([channels, 1], 1)
-    return value / cover.clamp_min(1e-6), mask
+    covered = _Covered(landmarks, frame.triangles, _check_size(size))
+    value, cover = covered.sample(torch.cat([textures * weight, weight], 1), src, landmarks, frame.triangles, "zeros").split([channels, 1], 1)
+    return covered.paint(value / cover.clamp_min(1e-6)), covered.mask
 
 
 # --------------------------------------------------------------------------- modules
@@ -550,7 +626,9 @@ def _check_image(image: torch.Tensor, name: str) -> None:
         raise InputError(f"{name} must be a floating-point tensor, got {image.dtype}")
     if image.shape[-1] < 2 or image.shape[-2] < 2:
         raise InputError(f"{name} must be at least 2 x 2 pixels, got {tuple(image.shape[-2:])}")
-    check_finite(image, name)
+    # a sum is NaN or infinite when any element is; a full check only then (overflow)
+    if not math.isfinite(float(image.detach().sum())):
+        check_finite(image, name)
 
 
 def _check_landmarks(landmarks: torch.Tensor, batch: int, n_points: int | None, name: str) -> int:

@@ -1,0 +1,204 @@
+"""Benchmark facetorch.warp against scikit-image and OpenCV piecewise-affine warps.
+
+Material: the three real photos with hand-made iBUG-68 landmarks in
+``../shared/data/real/images`` (Einstein, Breaking Bad, Takeo), each placed in a
+256 × 256 RGB frame with its face 150 px across. The reference frame is the mean of
+their shapes at that scale. Both directions are timed, at batch 1 and batch 64:
+
+* ``to_reference``: photo at its landmarks (+ 0.3 px jitter) → shape-free texture;
+* ``from_reference``: texture → 256 × 256 image at landmarks = the mean shape under a
+  random similarity (±8°, ×0.9–1.1, ±10 px) plus 0.3 px jitter, so that Delaunay of
+  the destination (which scikit-image re-triangulates) usually equals the frame's
+  triangulation; frames where it does not are left out of the comparison.
+
+Peers: scikit-image ``PiecewiseAffineTransform.from_estimate`` + ``warp`` (order 1), and
+OpenCV per-triangle ``warpAffine`` of the bounding box + ``fillConvexPoly`` mask
+(anti-aliased, as the common face-morphing recipe does). The peers have no batch mode:
+their per-frame time is the median over frames (scikit-image on the first 8 frames of a
+batch), ours the median over repeats of the whole batch call divided by the batch size.
+Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of
+our mask eroded by 2 px. The machine is shared, so times are medians of interleaved runs.
+
+Run: ``.venv/bin/python scripts/bench_warp.py`` (about a minute on 2 idle cores).
+The last line is a JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from scipy.ndimage import binary_erosion
+from skimage.transform import PiecewiseAffineTransform, warp
+
+from facetorch.warp import ReferenceFrame, from_reference, to_reference, triangulate
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "images"
+SIZE = 256
+FACE = 150.0
+
+
+def read_pts(path: Path) -> np.ndarray:
+    body = path.read_text().split("{")[1].split("}")[0]
+    return np.array(body.split(), dtype=np.float64).reshape(-1, 2)
+
+
+def faces() -> tuple[np.ndarray, np.ndarray]:
+    """(3, 256, 256, 3) float32 RGB in [0, 1] and (3, 68, 2) landmarks, faces 150 px across."""
+    images, shapes = [], []
+    for stem, ext in (("einstein", "jpg"), ("breakingbad", "jpg"), ("takeo", "ppm")):
+        image = cv2.cvtColor(cv2.imread(str(REAL / f"{stem}.{ext}")), cv2.COLOR_BGR2RGB)
+        pts = read_pts(REAL / f"{stem}.pts")
+        scale = FACE / (pts.max(0) - pts.min(0)).max()
+        centre = (pts.max(0) + pts.min(0)) / 2
+        affine = np.array([[scale, 0, SIZE / 2 - scale * centre[0]], [0, scale, SIZE / 2 - scale * centre[1]]])
+        images.append(cv2.warpAffine(image, affine, (SIZE, SIZE), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR))
+        shapes.append(pts * scale + affine[:, 2])
+    return np.stack(images).astype(np.float32) / 255.0, np.stack(shapes)
+
+
+def similarity(mean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    angle = math.radians(rng.uniform(-8, 8))
+    scale = rng.uniform(0.9, 1.1)
+    rot = scale * np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    centre = mean.mean(0)
+    return (mean - centre) @ rot.T + SIZE / 2 + rng.uniform(-10, 10, 2) + rng.normal(0, 0.3, mean.shape)
+
+
+def skimage_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Pixels at dst ← image at src: skimage maps output coords (dst) to input coords (src)."""
+    tform = PiecewiseAffineTransform.from_estimate(dst, src)
+    return warp(image, tform, output_shape=shape, order=1, mode="constant", cval=0.0, preserve_range=True)
+
+
+def opencv_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    out = np.zeros((*shape, image.shape[2]), dtype=np.float32)
+    for tri in triangles:
+        s, d = src[tri].astype(np.float32), dst[tri].astype(np.float32)
+        sx, sy, sw, sh = cv2.boundingRect(s)
+        dx, dy, dw, dh = cv2.boundingRect(d)
+        # clip the destination box to the output, keep its offset for the affine map
+        x0, y0, x1, y1 = max(dx, 0), max(dy, 0), min(dx + dw, shape[1]), min(dy + dh, shape[0])
+        if x1 <= x0 or y1 <= y0:
+            continue
+        crop = image[max(sy, 0) : sy + sh, max(sx, 0) : sx + sw]
+        if crop.size == 0:
+            continue
+        affine = cv2.getAffineTransform(s - np.float32([max(sx, 0), max(sy, 0)]), d - np.float32([x0, y0]))
+        patch = cv2.warpAffine(crop, affine, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        mask = np.zeros((y1 - y0, x1 - x0, 3), dtype=np.float32)
+        cv2.fillConvexPoly(mask, np.int32(np.round(d - np.float32([x0, y0]))), (1.0, 1.0, 1.0), cv2.LINE_AA, 0)
+        region = out[y0:y1, x0:x1]
+        region *= 1.0 - mask
+        region += patch * mask
+    return out
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1000.0 * float(np.median(times))
+
+
+def per_frame_ms(fn, items: list) -> float:
+    fn(items[0])
+    times = []
+    for item in items:
+        start = time.perf_counter()
+        fn(item)
+        times.append(time.perf_counter() - start)
+    return 1000.0 * float(np.median(times))
+
+
+def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[float, float]:
+    inner = np.stack([binary_erosion(m, iterations=2) for m in masks])
+    diff = np.abs(ours - theirs)[inner]
+    return float(diff.max()), float(diff.mean())
+
+
+def main() -> dict:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    photos, shapes = faces()
+    mean = shapes.mean(0)
+    frame = ReferenceFrame.from_shape(torch.tensor(mean - mean.mean(0), dtype=torch.float32))
+    ref_pts = frame.points.double().numpy()
+    triangles = frame.triangles.numpy()
+    ref_set = {tuple(sorted(t)) for t in triangles.tolist()}
+    h, w = frame.size
+    results: dict = {"bench": "warp", "frame": [h, w], "pixels": frame.n_pixels, "triangles": len(triangles),
+                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()}}
+    print(f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
+          f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}")
+    for batch in (1, 64):
+        pick = np.arange(batch) % 3
+        images_np = photos[pick]
+        lm_np = shapes[pick] + rng.normal(0, 0.3, (batch, 68, 2))
+        dst_np = np.stack([similarity(mean, rng) for _ in range(batch)])
+        images = torch.from_numpy(images_np).permute(0, 3, 1, 2).contiguous()
+        lm = torch.tensor(lm_np, dtype=torch.float32)
+        dst = torch.tensor(dst_np, dtype=torch.float32)
+        tex = to_reference(images, lm, frame)
+        tex_np = tex.permute(0, 2, 3, 1).contiguous().numpy()
+        n_sk = min(batch, 8)
+        row: dict = {}
+
+        # image → texture
+        ours_to = median_ms(lambda: to_reference(images, lm, frame), 7) / batch
+        sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)))
+        cv_to = per_frame_ms(lambda b: opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)), list(range(batch)))
+        sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
+        cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
+        ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
+        row["to_reference"] = {
+            "ours_ms": ours_to, "skimage_ms": sk_to, "opencv_ms": cv_to,
+            "speedup_vs_skimage": sk_to / ours_to, "speedup_vs_opencv": cv_to / ours_to,
+            "vs_skimage_max_mean": agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk]),
+            "vs_opencv_max_mean": agreement(tex_np, cv_out, ref_mask),
+        }
+
+        # texture → image
+        ours_from = median_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+        sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)))
+        cv_from = per_frame_ms(lambda b: opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)), list(range(batch)))
+        out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
+        out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
+        same = [b for b in range(batch) if {tuple(sorted(t)) for t in triangulate(dst[b]).tolist()} == ref_set]
+        sk_same = [b for b in same if b < n_sk]
+        sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in sk_same]) if sk_same else None
+        cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
+        row["from_reference"] = {
+            "ours_ms": ours_from, "skimage_ms": sk_from, "opencv_ms": cv_from,
+            "speedup_vs_skimage": sk_from / ours_from, "speedup_vs_opencv": cv_from / ours_from,
+            "vs_skimage_max_mean": agreement(out_np[sk_same], sk_out, mask_np[sk_same]) if sk_same else None,
+            "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
+            "frames_compared_with_skimage": len(sk_same),
+        }
+        results[f"batch{batch}"] = row
+        for name, r in row.items():
+            sk_cmp = r["vs_skimage_max_mean"]
+            print(f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | skimage {r['skimage_ms']:7.2f} "
+                  f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
+                  f"|diff| skimage max/mean {sk_cmp[0] if sk_cmp else float('nan'):.2e}/{sk_cmp[1] if sk_cmp else float('nan'):.2e}, "
+                  f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}")
+    worst = min(results[f"batch{b}"][d][k] for b in (1, 64) for d in ("to_reference", "from_reference")
+                for k in ("speedup_vs_skimage",))
+    worst_cv = min(results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference"))
+    results["min_speedup_vs_skimage"], results["min_speedup_vs_opencv"] = worst, worst_cv
+    results["targets_met"] = bool(worst >= 50 and worst_cv >= 2)
+    print(f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x)")
+    print(json.dumps(results))
+    return results
+
+
+if __name__ == "__main__":
+    main()
