@@ -6,6 +6,7 @@ import pytest
 import torch
 from skimage.draw import polygon
 
+from facetorch.color import rgb_to_yiq
 from facetorch.corpus import Corpus
 from facetorch.errors import FitError, LandmarkError
 from facetorch.hierarchy import Hierarchy
@@ -116,9 +117,13 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
         # the pose maps the landmarks onto the aligned shape, and back
         points = corpus.landmarks[:4, node.indices]
         assert torch.allclose(node.place(data["shape"], data["rotation"], data["translation"]), points, atol=1e-3)
+        # the textures are those of the whole frames warped to the reference frame (cropping is exact)
+        images = corpus.frames[:4].permute(0, 3, 1, 2).float() / 255
+        yiq = node.frame.vectorize(rgb_to_yiq(to_reference(images, points, node.frame)))
+        assert torch.allclose(data["lum"], yiq[:, 0], atol=2e-5)
+        assert torch.allclose(data["sat"], torch.hypot(yiq[:, 1], yiq[:, 2]), atol=2e-5)
         # synthesis from the frame's parameters is close to the frame's texture
         texture, shape = node.synthesize(*node.encode(corpus.frames[:4], corpus.landmarks[:4]))
-        images = corpus.frames[:4].permute(0, 3, 1, 2).float() / 255
         target = to_reference(images, points, node.frame)
         mse = ((texture - target) ** 2)[..., node.frame.mask].mean()
         assert float(10 * torch.log10(1 / mse)) > 22
