@@ -1,0 +1,778 @@
+r"""Driving a parent node from its leaves (paper section 5): face parameters from a mouth trajectory.
+
+A leaf (the mouth) is animated by its own parameters: appearance ``c_l`` and colour
+weights ``b_hue``, ``b_sat`` per frame. The parent (the face) needs parameters whose
+synthesised face *contains that mouth*. Three ways to get them, each batched over frames:
+
+**Parent approximation** (5.2, :func:`approximation`). Decode the leaf (eq. 1–3), paste it
+into the *mean* parent and project the result into the parent model:
+
+* shape: the leaf's aligned shape is moved into the parent's aligned frame by the rigid
+  transform ``(R, t)`` that takes the leaf's mean shape onto the leaf points of the
+  parent's mean shape (:func:`facetorch.shape.procrustes`, computed once), and replaces
+  those points of the parent mean shape;
+* luminance: the leaf texture is warped (piecewise-affinely, leaf triangles) from the
+  leaf's reference frame onto the leaf points of the parent's reference frame and replaces
+  those pixels of the mean parent texture. Source and destination are fixed, so the warp
+  is a fixed sparse matrix (four bilinear taps per covered parent pixel), built once;
+* ``b_x = P_xᵀ(x − x̄)``, ``b_g = P_gᵀ(g − ḡ)``, ``c = Qᵀ[W_x b_x; b_g]`` (the
+  appearance model's ``encode``);
+* colour: the leaf's chroma (I, Q) — linear, unlike the hue angle — is warped the same
+  way over the mean parent chroma, turned back into hue and saturation and projected
+  by eq. 3.
+
+Several leaves can be pasted before one projection (:class:`ParentApproximation`), which
+is one way of merging facial areas.
+
+**The objective** (:func:`objective`). For parent parameters c, decode the parent shape
+x(c) and luminance g(c); every leaf reference pixel p sits at a fixed barycentric
+position in the leaf's triangles, so at ``q_p = Σ w_pa x_a(c)`` in the parent's aligned
+frame (leaf points of x); find the parent triangle holding ``q_p`` in x(c), and read
+g(c) there (the same barycentric position in the parent's reference frame, bilinear).
+That is the leaf region of the synthesised parent, in the leaf's reference frame, in a
+single interpolation. The data term is a χ²::
+
+    E(c) = Σ_p (g_leaf,p − g_p(c))² / σ²
+
+with σ² the parent texture model's unexplained variance per pixel (what its discarded
+components hold), so one unit per pixel is the model's own noise level. Hue is compared
+as ``2 (1 − cos Δhue)`` (≈ Δhue², smooth across ±π) where the leaf's saturation is
+defined, saturation as a squared difference, each over its model's residual variance.
+
+**Downhill simplex** (5.1, :func:`simplex`): Nelder–Mead on E over c, in whitened
+coordinates ``z = c / √λ`` (λ the combined eigenvalues), from the mean ``z = 0`` with an
+initial simplex of one standard deviation along every axis; it stops when E falls below
+a threshold, when the simplex has collapsed (scipy's ``xatol``/``fatol`` test) or after
+an iteration cap. All frames' simplices advance together (:func:`nelder_mead`, which
+takes exactly scipy's steps). Then b_hue and b_sat the same way, the parent shape held
+at the found c.
+
+**Gradient fitting** (new, :func:`gradient`): ``E(c) + prior · Σ c_k²/λ_k`` (the squared
+Mahalanobis distance of c from the mean; with ``prior = 1`` this is the negative log
+posterior, up to a factor 2, under Gaussian pixel noise of variance σ² and the model's
+Gaussian prior on c), minimised by L-BFGS through the differentiable sampling,
+initialised from the approximation. Colour the same way.
+
+Example:
+    >>> import torch
+    >>> from facetorch.hierarchy import Hierarchy
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=1.0, size=64, seed=1)
+    >>> model = Hierarchy.fit(corpus, variance=0.95)
+    >>> codes = model.encode(corpus.frames, corpus.landmarks)
+    >>> fit = approximation(model, *codes["mouth"])
+    >>> fit.c.shape == codes["face"][0].shape
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Literal, NamedTuple
+
+import torch
+
+from .checks import check_finite, check_shape
+from .color import hue_saturation, iq_from_hue_saturation
+from .errors import InputError
+from .hierarchy import Hierarchy, Node
+from .pca import PCA
+from .shape import procrustes
+
+__all__ = [
+    "ParentFit",
+    "LeafRegion",
+    "ParentApproximation",
+    "approximation",
+    "objective",
+    "nelder_mead",
+    "simplex",
+    "gradient",
+    "fit_parent",
+]
+
+_INSIDE = -1e-6
+"""Barycentric slack: a point whose smallest barycentric coordinate is above this is inside."""
+
+LeafParameters = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+"""A leaf trajectory: ``(c (B, k_l), b_hue (B, K_hue) or None, b_sat (B, K_sat) or None)``."""
+
+
+class ParentFit(NamedTuple):
+    """Parent parameters: ``c`` (B, k), ``b_hue`` (B, K_hue), ``b_sat`` (B, K_sat)."""
+
+    c: torch.Tensor
+    b_hue: torch.Tensor
+    b_sat: torch.Tensor
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _barycentric(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """Barycentric coordinates of ``points (..., 2)`` in triangles ``vertices (..., 3, 2)`` → (..., 3).
+
+    Degenerate triangles give coordinates far outside (never "inside"), without inf or NaN.
+    """
+    a, b, c = vertices.unbind(-2)
+    e1, e2, d = b - a, c - a, points - a
+    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
+    area = cross(e1, e2)
+    ok = area.abs() > 1e-12
+    area = torch.where(ok, area, torch.ones_like(area))
+    l1 = torch.where(ok, cross(d, e2) / area, torch.full_like(area, -1e6))
+    l2 = torch.where(ok, cross(e1, d) / area, torch.full_like(area, -1e6))
+    return torch.stack([1 - l1 - l2, l1, l2], -1)
+
+
+def _locate(points: torch.Tensor, vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+    """Triangle (of ``triangles (M, 3)``) that best holds each point: the one whose smallest barycentric
+    coordinate is largest (the containing one if any). ``points (..., Q, 2)``, ``vertices (..., N, 2)``
+    → (..., Q) long."""
+    lam = _barycentric(points[..., :, None, :], vertices[..., triangles, :][..., None, :, :, :])
+    return lam.amin(-1).argmax(-1)
+
+
+def _taps(xy: torch.Tensor, mask: torch.Tensor, lookup: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear taps of positions in a masked frame, renormalised over the mask.
+
+    Args:
+        xy: (..., 2) pixel x, y in the frame.
+        mask: (h, w) bool, the pixels that hold values.
+        lookup: (h·w,) long, the index of each masked pixel in the value vector.
+
+    Returns:
+        ``(index, weight)``, (..., 4) each: the four neighbours' value indices and their
+        bilinear weights, zero off the mask and summing to 1 (0 if no neighbour is masked);
+        differentiable in ``xy``.
+    """
+    height, width = mask.shape
+    x, y = xy.unbind(-1)
+    x0, y0 = x.detach().floor(), y.detach().floor()
+    fx, fy = x - x0, y - y0
+    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
+    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    inside = (xs >= 0) & (xs <= width - 1) & (ys >= 0) & (ys <= height - 1)
+    flat = (ys.clamp(0, height - 1) * width + xs.clamp(0, width - 1)).long()
+    ok = inside & mask.flatten()[flat]
+    weight = torch.where(ok, weight, torch.zeros_like(weight))
+    weight = weight / weight.sum(-1, keepdim=True).clamp_min(1e-6)
+    return torch.where(ok, lookup[flat], torch.zeros_like(flat)), weight
+
+
+def _gather(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples: ``values (B, C, S)`` at taps ``(B, Q, 4)`` → (B, C, Q)."""
+    batch, channels = values.shape[:2]
+    flat = index.reshape(batch, 1, -1).expand(batch, channels, -1)
+    taps = values.gather(2, flat).view(batch, channels, *index.shape[1:])
+    return (taps * weight[:, None]).sum(-1)
+
+
+def _lookup(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(h·w,) long: position of each listed pixel in ``pixels``, 0 elsewhere (masked off by the caller)."""
+    table = torch.zeros(size[0] * size[1], dtype=torch.long, device=pixels.device)
+    return table.index_copy_(0, pixels, torch.arange(pixels.numel(), device=pixels.device))
+
+
+def _centres(frame_pixels: torch.Tensor, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """(P,) flat pixel indices → (P, 2) pixel-centre x, y."""
+    return torch.stack([frame_pixels % width, torch.div(frame_pixels, width, rounding_mode="floor")], -1).to(dtype)
+
+
+def _unexplained(leaf: PCA, basis: torch.Tensor, eigenvalues: torch.Tensor) -> torch.Tensor:
+    """() per-entry variance of a leaf's data that parent weights leave unexplained in the leaf region.
+
+    The leaf PCA's total variance per entry (the region's variance in the training set)
+    minus what the parent's directions ``basis (D, k)`` over the region's entries, with
+    variances ``eigenvalues (k,)``, explain per entry; floored at 1 % of the former.
+    """
+    total = leaf.total_variance / leaf.dim
+    explained = (basis.pow(2) * eigenvalues).sum(1).mean()
+    return (total - explained).clamp_min(0.01 * total).clamp_min(torch.finfo(total.dtype).tiny)
+
+
+def _scale(pca: PCA) -> torch.Tensor:
+    """(K,) standard deviations of a PCA's weights (floored), the whitening of searches and priors."""
+    eig = pca.eigenvalues
+    floor = (torch.finfo(eig.dtype).eps * eig.max()).clamp_min(torch.finfo(eig.dtype).tiny) if eig.numel() else eig.new_ones(())
+    return eig.clamp_min(floor).sqrt()
+
+
+class LeafRegion:
+    """The fixed geometry between a leaf and its parent node, built once from the two models.
+
+    Attributes (tensors in the parent's dtype):
+        positions: (N_l,) the leaf's points in the parent's shapes.
+        rotation, translation: (2, 2), (2,), leaf-aligned → parent-aligned,
+            ``x_parent = x_leaf @ Rᵀ + t`` (the leaf's mean shape onto the parent mean's leaf points).
+        paste_pixels: (P_c,) parent texture entries covered by the leaf at the mean parent shape.
+        paste_index, paste_weight: (P_c, 4), the bilinear taps (into leaf texture vectors) of
+            those pixels: the fixed warp leaf frame → parent frame, a sparse (P_c, P_l) matrix.
+        candidates: (M_c,) parent triangles with a vertex among the leaf's points.
+        start_triangle: (P_l,) parent triangle holding each leaf pixel at the mean shapes.
+        sub_pixels: (S,) parent texture entries the leaf region can read (a box around the
+            candidates' reference triangles); ``sub_mask (h, w)``, ``sub_lookup (h·w,)``.
+        noise: ``{"lum", "shape", "hue", "sat"}`` → () the per-entry variance of the leaf's data
+            that the parent's parameters cannot explain (the σ² of the data terms).
+    """
+
+    def __init__(self, parent: Node, leaf: Node) -> None:
+        dtype = parent.mean_shape.dtype
+        pframe, lframe = parent.frame, leaf.frame
+        self.parent, self.leaf = parent, leaf
+        self.positions = parent.positions(leaf.indices)
+        _, rotation, translation = procrustes(leaf.mean_shape[None].double(), parent.mean_shape[self.positions].double())
+        self.rotation, self.translation = rotation[0].to(dtype), translation[0].to(dtype)
+
+        # the fixed paste warp: parent-frame pixels inside the leaf's triangles at the parent's leaf points
+        dst = pframe.points.double()[self.positions]
+        centres = _centres(pframe.pixels, pframe.size[1], torch.float64)
+        lo, hi = dst.amin(0) - 1, dst.amax(0) + 1
+        near = ((centres >= lo) & (centres <= hi)).all(-1).nonzero().squeeze(1)
+        tri = _locate(centres[near], dst, lframe.triangles)
+        lam = _barycentric(centres[near], dst[lframe.triangles[tri]])
+        inside = lam.amin(-1) >= _INSIDE
+        src = (lam[inside, :, None] * lframe.points.double()[lframe.triangles[tri[inside]]]).sum(-2)
+        index, weight = _taps(src, lframe.mask, _lookup(lframe.pixels, lframe.size))
+        self.paste_pixels = near[inside]
+        self.paste_index, self.paste_weight = index, weight.to(dtype)
+
+        # the leaf region of a synthesised parent: leaf pixels located in the parent's triangles
+        in_leaf = torch.isin(pframe.triangles, self.positions).any(1)
+        self.candidates = in_leaf.nonzero().squeeze(1)
+        start = lframe.interpolation.double() @ dst  # (P_l, 2) leaf pixels at the parent mean, parent frame
+        self.start_triangle = self.candidates[_locate(start, pframe.points.double(), pframe.triangles[self.candidates])]
+        corners = pframe.points[pframe.triangles[self.candidates]].reshape(-1, 2).double()
+        box_lo, box_hi = corners.amin(0) - 2, corners.amax(0) + 2
+        every = _centres(pframe.pixels, pframe.size[1], torch.float64)
+        self.sub_pixels = ((every >= box_lo) & (every <= box_hi)).all(-1).nonzero().squeeze(1)
+        flat = pframe.pixels[self.sub_pixels]
+        self.sub_mask = torch.zeros(pframe.size[0] * pframe.size[1], dtype=torch.bool).index_fill_(0, flat, True).view(pframe.size)
+        self.sub_lookup = _lookup(flat, pframe.size)
+
+        # the noise of the data terms: what the parent model cannot explain in the leaf region
+        app = parent.appearance
+        q_x, q_g = app.Q
+        shape_basis = (app.shape.components.T @ q_x) / app.shape_weight  # (2 N_p, k)
+        coords = torch.stack([2 * self.positions, 2 * self.positions + 1], 1).flatten()
+        lum_basis = app.texture.components[:, self.paste_pixels].T @ q_g  # (P_c, k)
+        colour = parent.colour
+        self.noise = {
+            "lum": _unexplained(leaf.appearance.texture, lum_basis, app.combined_eigenvalues),
+            "shape": _unexplained(leaf.appearance.shape, shape_basis[coords], app.combined_eigenvalues),
+            "hue": _unexplained(leaf.colour.hue, colour.hue.components[:, self.paste_pixels].T, colour.hue.eigenvalues),
+            "sat": _unexplained(leaf.colour.sat, colour.sat.components[:, self.paste_pixels].T, colour.sat.eigenvalues),
+        }
+
+    # ---------------------------------------------------------------- leaf → parent (paste)
+
+    def place_shape(self, leaf_shape: torch.Tensor) -> torch.Tensor:
+        """(B, N_l, 2) leaf-aligned shapes → (B, N_l, 2) in the parent's aligned frame."""
+        return leaf_shape @ self.rotation.to(leaf_shape.dtype).T + self.translation.to(leaf_shape.dtype)
+
+    def paste(self, leaf_values: torch.Tensor) -> torch.Tensor:
+        """(B, C, P_l) leaf texture vectors → (B, C, P_c) their values at :attr:`paste_pixels`."""
+        batch = leaf_values.shape[0]
+        index = self.paste_index.expand(batch, -1, -1)
+        return _gather(leaf_values, index, self.paste_weight.to(leaf_values.dtype).expand(batch, -1, -1))
+
+    # ---------------------------------------------------------------- parent → leaf (sample)
+
+    def parent_positions(self, parent_shape: torch.Tensor) -> torch.Tensor:
+        """Where each leaf pixel reads the parent's reference frame, for parent shapes.
+
+        Args:
+            parent_shape: (B, N_p, 2) aligned parent shapes.
+
+        Returns:
+            (B, P_l, 2) parent reference-frame x, y; differentiable in the shape. A pixel
+            outside its triangle at the mean is re-located among the candidate triangles;
+            one outside all of them (a folded shape) reads by the least-outside one's map.
+        """
+        triangles = self.parent.frame.triangles
+        q = torch.einsum("pn,bnd->bpd", self.leaf.frame.interpolation.to(parent_shape.dtype), parent_shape[:, self.positions])
+        tri = self.start_triangle.expand(parent_shape.shape[0], -1)
+        batch = torch.arange(parent_shape.shape[0])[:, None, None]
+        lam = _barycentric(q, parent_shape[batch, triangles[tri]])
+        bad = (lam.detach().amin(-1) < _INSIDE).nonzero(as_tuple=True)
+        if bad[0].numel():
+            found = _locate(q.detach()[bad][:, None], parent_shape.detach()[bad[0]], triangles[self.candidates])
+            tri = tri.index_put(bad, self.candidates[found[:, 0]])
+            lam = _barycentric(q, parent_shape[batch, triangles[tri]])
+        corners = self.parent.frame.points.to(parent_shape.dtype)[triangles[tri]]  # (B, P_l, 3, 2)
+        return (lam[..., None] * corners).sum(-2)
+
+    def sample(self, parent_values: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """(B, C, S) parent values on :attr:`sub_pixels` read at ``positions (B, P_l, 2)`` → (B, C, P_l)."""
+        index, weight = _taps(positions, self.sub_mask, self.sub_lookup)
+        return _gather(parent_values, index, weight)
+
+    def decode_parent(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Parent appearance parameters (B, k) → aligned shape (B, N_p, 2) and luminance on the sub pixels (B, S).
+
+        The appearance model's ``decode`` restricted to the pixels the leaf can read.
+        """
+        model = self.parent.appearance
+        check_shape(c, ["B", str(model.n_components)], "parent c")
+        b_x, b_g = model.combined.instance(c).split([model.shape.n_components, model.texture.n_components], -1)
+        shape = model.shape.instance(b_x / model.shape_weight).unflatten(-1, (model.n_points, 2))
+        texture = model.texture
+        return shape, texture.mean[self.sub_pixels] + b_g @ texture.components[:, self.sub_pixels]
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _resolve(model: Hierarchy | Node, leaf: str) -> tuple[Node, Node]:
+    """The parent node and the leaf node called ``leaf``."""
+    if isinstance(model, Hierarchy):
+        try:
+            parent = model.parent(leaf)
+        except KeyError as err:
+            raise InputError(str(err.args[0])) from None
+        if parent is None:
+            raise InputError(f"node {leaf!r} is the root of the hierarchy; it has no parent to drive")
+        return parent, parent.subnodes[leaf]
+    if not isinstance(model, Node):
+        raise InputError(f"expected a Hierarchy or a parent Node, got {type(model).__name__}")
+    if leaf not in model.subnodes:
+        raise InputError(f"node {model.name!r} has no child {leaf!r}; children: {list(model.subnodes)}")
+    return model, model.subnodes[leaf]
+
+
+def _check_params(node: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None, who: str) -> LeafParameters:
+    """Check one node's parameters against its model; missing colour weights become the mean (zeros)."""
+    sizes = {"c": node.appearance.n_components, "b_hue": node.colour.hue.n_components, "b_sat": node.colour.sat.n_components}
+    out = []
+    for name, value in (("c", c), ("b_hue", b_hue), ("b_sat", b_sat)):
+        if value is None and name != "c":
+            value = c.new_zeros(c.shape[0], sizes[name])
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+            raise InputError(f"{who} {name} must be a floating-point tensor, got {getattr(value, 'dtype', type(value).__name__)}")
+        check_shape(value, ["B", str(sizes[name])], f"{who} {name} (node {node.name!r}: {sizes[name]} weights)")
+        if value.shape[0] != c.shape[0]:
+            raise InputError(f"{who} {name} has {value.shape[0]} frames, c has {c.shape[0]}")
+        check_finite(value, f"{who} {name}")
+        out.append(value)
+    return out[0], out[1], out[2]
+
+
+# --------------------------------------------------------------------------- 5.2 approximation
+
+
+class ParentApproximation:
+    """Parent model approximation (5.2) from one or more leaves, with the fixed warps built once.
+
+    Args:
+        parent: the parent node.
+        leaves: names of its children to paste, in order (a later leaf wins where two overlap).
+
+    Calling it with ``{leaf name: (c, b_hue, b_sat)}`` (one entry per leaf; colour weights
+    may be None for the leaf's mean colour) gives the parent's :class:`ParentFit`.
+    """
+
+    def __init__(self, parent: Node, leaves: Sequence[str] = ("mouth",)) -> None:
+        if isinstance(leaves, str):
+            leaves = (leaves,)
+        self.parent = parent
+        self.regions = {name: LeafRegion(*_resolve(parent, name)) for name in leaves}
+        # the mean parent colour, as chroma, onto which leaf chroma is pasted
+        hue, sat = parent.colour.decode(*(parent.mean_shape.new_zeros(1, pca.n_components) for pca in (parent.colour.hue, parent.colour.sat)))
+        self.mean_iq = torch.stack(iq_from_hue_saturation(hue, sat), 1)  # (1, 2, P)
+
+    def __call__(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
+        if set(leaves) != set(self.regions):
+            raise InputError(f"expected parameters for leaves {sorted(self.regions)}, got {sorted(leaves)}")
+        parent = self.parent
+        first = next(iter(leaves.values()))[0]
+        batch, dtype = first.shape[0], first.dtype
+        shape = parent.mean_shape.to(dtype).expand(batch, -1, -1).clone()
+        lum = parent.appearance.texture.mean.to(dtype).expand(batch, -1).clone()
+        iq = self.mean_iq.to(dtype).expand(batch, -1, -1).clone()
+        for name, region in self.regions.items():
+            c, b_hue, b_sat = _check_params(region.leaf, *leaves[name], who=f"leaf {name!r}")
+            if c.shape[0] != batch:
+                raise InputError(f"leaf {name!r} has {c.shape[0]} frames, another leaf has {batch}")
+            leaf_shape, leaf_lum = region.leaf.appearance.decode(c)
+            leaf_hue, leaf_sat = region.leaf.colour.decode(b_hue, b_sat)
+            values = region.paste(torch.cat([leaf_lum[:, None], torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)], 1))
+            shape[:, region.positions] = region.place_shape(leaf_shape)
+            lum[:, region.paste_pixels] = values[:, 0]
+            iq[:, :, region.paste_pixels] = values[:, 1:]
+        c = parent.appearance.encode(shape, lum)
+        return ParentFit(c, *parent.colour.encode(*hue_saturation(iq[:, 0], iq[:, 1])))
+
+
+def approximation(
+    model: Hierarchy | Node,
+    leaf_c: torch.Tensor,
+    leaf_hue: torch.Tensor | None = None,
+    leaf_sat: torch.Tensor | None = None,
+    leaf: str = "mouth",
+) -> ParentFit:
+    """Parent model approximation (5.2): paste the leaf into the mean parent, project.
+
+    Args:
+        model: a hierarchy, or the parent node.
+        leaf_c: (B, k_l) the leaf's appearance parameters.
+        leaf_hue, leaf_sat: (B, K_hue), (B, K_sat) its colour weights (None: its mean colour).
+        leaf: the leaf's name.
+
+    Returns:
+        the parent's :class:`ParentFit`.
+
+    Raises:
+        InputError: unknown leaf, parameters of the wrong size (another model's), or NaN.
+    """
+    parent, _ = _resolve(model, leaf)
+    return ParentApproximation(parent, (leaf,))({leaf: (leaf_c, leaf_hue, leaf_sat)})
+
+
+# --------------------------------------------------------------------------- the objective
+
+
+class _Problem:
+    """The leaf's targets and the data terms of one (parent, leaf) pair, per frame."""
+
+    def __init__(self, parent: Node, leaf: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None) -> None:
+        c, b_hue, b_sat = _check_params(leaf, c, b_hue, b_sat, who=f"leaf {leaf.name!r}")
+        self.region = LeafRegion(parent, leaf)
+        self.target_lum = leaf.appearance.decode(c)[1]
+        hue, self.target_sat = leaf.colour.decode(b_hue, b_sat)
+        self.target_dir = torch.stack([torch.cos(hue), torch.sin(hue)], 1)  # (B, 2, P_l)
+        self.hue_defined = (self.target_sat >= leaf.colour.min_saturation).to(c.dtype)
+        self.target_shape = self.region.place_shape(leaf.appearance.decode(c)[0])
+        self.noise = self.region.noise
+        colour = parent.colour
+        sub = self.region.sub_pixels
+        self.hue_base, self.hue_basis = colour.hue_offset[sub] + colour.hue.mean[sub], colour.hue.components[:, sub]
+        self.sat_base, self.sat_basis = colour.sat.mean[sub], colour.sat.components[:, sub]
+
+    def appearance(self, c: torch.Tensor, rows: torch.Tensor, shape_weight: float) -> torch.Tensor:
+        """(R,) luminance χ² (+ ``shape_weight`` × the leaf-shape χ²) of parent parameters
+        ``c (R, k)`` against frames ``rows (R,)``."""
+        shape, texture = self.region.decode_parent(c)
+        got = self.region.sample(texture[:, None], self.region.parent_positions(shape))[:, 0]
+        value = (self.target_lum[rows] - got).pow(2).sum(-1) / self.noise["lum"]
+        if shape_weight:
+            miss = shape[:, self.region.positions] - self.target_shape[rows]
+            value = value + shape_weight * miss.pow(2).sum((1, 2)) / self.noise["shape"]
+        return value
+
+    def hue(self, b_hue: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """(R,) hue χ², ``2 (1 − cos Δ)`` where the leaf's hue is defined, at fixed read positions."""
+        hue = self.hue_base + b_hue @ self.hue_basis
+        got = self.region.sample(torch.stack([torch.cos(hue), torch.sin(hue)], 1), positions[rows])
+        agreement = (got * self.target_dir[rows]).sum(1)
+        return (2 * (1 - agreement) * self.hue_defined[rows]).sum(-1) / self.noise["hue"]
+
+    def sat(self, b_sat: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+        """(R,) saturation χ² at fixed read positions."""
+        sat = (self.sat_base + b_sat @ self.sat_basis).clamp_min(0)
+        got = self.region.sample(sat[:, None], positions[rows])[:, 0]
+        return (self.target_sat[rows] - got).pow(2).sum(-1) / self.noise["sat"]
+
+
+def objective(
+    model: Hierarchy | Node,
+    c: torch.Tensor,
+    leaf_c: torch.Tensor,
+    leaf: str = "mouth",
+    prior: float = 0.0,
+    shape_weight: float = 0.0,
+) -> torch.Tensor:
+    """The objective of parent parameters: ``E(c) + shape_weight · E_x(c) + prior · d²(c)`` per frame.
+
+    ``E`` is the χ² between the leaf's luminance and the leaf region of the parent
+    synthesised from c, ``E_x`` the χ² between the leaf's shape (placed in the parent's
+    frame) and the parent shape's leaf points (module docstring); ``d²(c) = Σ c_k² / λ_k``.
+    Differentiable in c. The defaults are the simplex's objective (the paper's E).
+
+    Args:
+        model: a hierarchy, or the parent node.
+        c: (B, k) parent appearance parameters.
+        leaf_c: (B, k_l) leaf appearance parameters.
+        leaf: the leaf's name.
+        prior: weight of the Mahalanobis prior.
+        shape_weight: weight of the shape term.
+
+    Returns:
+        (B,) objective values.
+    """
+    parent, node = _resolve(model, leaf)
+    problem = _Problem(parent, node, leaf_c, None, None)
+    c = _check_params(parent, c, None, None, who="parent")[0]
+    if c.shape[0] != leaf_c.shape[0]:
+        raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
+    value = problem.appearance(c, torch.arange(c.shape[0]), shape_weight)
+    return value + prior * parent.appearance.combined.mahalanobis(c, squared=True) if prior else value
+
+
+# --------------------------------------------------------------------------- 5.1 downhill simplex
+
+
+def nelder_mead(
+    f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    x0: torch.Tensor,
+    step: float | torch.Tensor = 1.0,
+    max_iter: int = 1000,
+    threshold: float | None = None,
+    xatol: float = 1e-4,
+    fatol: float = 1e-4,
+    trace: list[torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Batched Nelder–Mead: B independent minimisations advancing together.
+
+    The steps are those of ``scipy.optimize.minimize(method="Nelder-Mead")`` (reflection
+    1, expansion 2, contraction ½, shrink ½; scipy's ``xatol``/``fatol`` convergence test),
+    from the initial simplex ``x0, x0 + step_i e_i``. scipy counts the initial simplex as
+    its first iteration: ``max_iter`` here equals scipy's ``maxiter − 1`` (with ``maxfev`` unlimited).
+
+    Args:
+        f: objective, ``f(x (R, n), rows (R,)) → (R,)``: the value of each point for its frame.
+        x0: (B, n) starting points.
+        step: initial simplex edge, a scalar or (n,).
+        max_iter: most steps per frame.
+        threshold: a frame also stops once its best value is at or below this.
+        xatol, fatol: a frame stops once every vertex is within ``xatol`` (max-norm) of the
+            best and every value within ``fatol`` of the best value.
+        trace: if a list, each step's best values (B,) are appended.
+
+    Returns:
+        ``(x, fx)``: (B, n) best points, (B,) their values; never worse than ``f(x0)``.
+    """
+    batch, n = x0.shape
+    rows = torch.arange(batch, device=x0.device)
+    sim = x0[:, None].repeat(1, n + 1, 1)
+    sim[:, 1:] += torch.diag(torch.as_tensor(step, dtype=x0.dtype, device=x0.device).expand(n))
+    fsim = f(sim.reshape(-1, n), rows.repeat_interleave(n + 1)).view(batch, n + 1)
+    order = torch.sort(fsim, dim=1, stable=True).indices
+    sim, fsim = sim[rows[:, None], order], fsim.gather(1, order)
+    done = torch.zeros(batch, dtype=torch.bool, device=x0.device)
+    for _ in range(max_iter):
+        spread = (sim[:, 1:] - sim[:, :1]).abs().amax((1, 2))
+        done |= (spread <= xatol) & ((fsim[:, 1:] - fsim[:, :1]).abs().amax(1) <= fatol)
+        if threshold is not None:
+            done |= fsim[:, 0] <= threshold
+        if bool(done.all()):
+            break
+        live = (~done).nonzero().squeeze(1)
+        s, fs = sim[live], fsim[live]
+        xbar, worst = s[:, :-1].sum(1) / n, s[:, -1]
+        xr = 2 * xbar - worst
+        fxr = f(xr, live)
+        new_x, new_f = xr.clone(), fxr.clone()
+        expand = fxr < fs[:, 0]
+        if bool(expand.any()):
+            xe = 3 * xbar[expand] - 2 * worst[expand]
+            fxe = f(xe, live[expand])
+            better = fxe < fxr[expand]
+            new_x[expand] = torch.where(better[:, None], xe, xr[expand])
+            new_f[expand] = torch.where(better, fxe, fxr[expand])
+        contract = ~expand & (fxr >= fs[:, -2])
+        shrink = torch.zeros_like(contract)
+        if bool(contract.any()):
+            outside = fxr[contract] < fs[contract, -1]
+            xb, w = xbar[contract], worst[contract]
+            xc = torch.where(outside[:, None], 1.5 * xb - 0.5 * w, 0.5 * xb + 0.5 * w)
+            fxc = f(xc, live[contract])
+            ok = torch.where(outside, fxc <= fxr[contract], fxc < fs[contract, -1])
+            new_x[contract], new_f[contract] = xc, fxc
+            shrink[contract] = ~ok
+        keep = ~shrink
+        s[keep, -1], fs[keep, -1] = new_x[keep], new_f[keep]
+        if bool(shrink.any()):
+            best = s[shrink, :1]
+            moved = best + 0.5 * (s[shrink, 1:] - best)
+            s[shrink, 1:] = moved
+            fs[shrink, 1:] = f(moved.reshape(-1, n), live[shrink].repeat_interleave(n)).view(-1, n)
+        order = torch.sort(fs, dim=1, stable=True).indices
+        sim[live], fsim[live] = s[torch.arange(live.numel())[:, None], order], fs.gather(1, order)
+        if trace is not None:
+            trace.append(fsim[:, 0].clone())
+    return sim[:, 0], fsim[:, 0]
+
+
+def simplex(
+    model: Hierarchy | Node,
+    leaf_c: torch.Tensor,
+    leaf_hue: torch.Tensor | None = None,
+    leaf_sat: torch.Tensor | None = None,
+    leaf: str = "mouth",
+    init: ParentFit | None = None,
+    max_iter: int = 1000,
+    threshold: float | None = None,
+    step: float = 1.0,
+    xatol: float = 1e-4,
+    fatol: float = 1e-4,
+    shape_weight: float = 0.0,
+    trace: list[torch.Tensor] | None = None,
+) -> ParentFit:
+    """Downhill simplex search (5.1) for the parent parameters, batched over frames.
+
+    Nelder–Mead (:func:`nelder_mead`) on the luminance χ² over c, in whitened coordinates
+    ``z = c / √λ``; then on the hue χ² over b_hue and the saturation χ² over b_sat (each
+    whitened by its eigenvalues), the parent shape held at the found c.
+
+    Args:
+        model: a hierarchy, or the parent node.
+        leaf_c, leaf_hue, leaf_sat: the leaf trajectory, (B, k_l), (B, K_hue), (B, K_sat).
+        leaf: the leaf's name.
+        init: starting parameters; None starts from the mean (all zero), as the paper's search.
+        max_iter: most simplex steps per search.
+        threshold: stop once E is at or below this; None: one χ² unit per leaf pixel (the
+            parent model's noise level).
+        step: initial simplex edge in standard deviations.
+        xatol, fatol: scipy's convergence tolerances (in whitened units and χ² units).
+        shape_weight: weight of a leaf-shape term (0: the paper's luminance-only E).
+        trace: if a list, the luminance search's best values per step (B,) are appended.
+
+    Returns:
+        the parent's :class:`ParentFit`.
+    """
+    parent, node = _resolve(model, leaf)
+    with torch.no_grad():
+        problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
+        start = _start(parent, leaf_c, init)
+        if threshold is None:
+            threshold = float(node.frame.n_pixels)
+        options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
+        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], trace, 0.0, shape_weight)
+
+
+def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
+    if init is None:
+        zeros = lambda pca: leaf_c.new_zeros(leaf_c.shape[0], pca.n_components)  # noqa: E731
+        return ParentFit(zeros(parent.appearance.combined), zeros(parent.colour.hue), zeros(parent.colour.sat))
+    c, b_hue, b_sat = _check_params(parent, *init, who="init")
+    if c.shape[0] != leaf_c.shape[0]:
+        raise InputError(f"init has {c.shape[0]} frames, the leaf trajectory has {leaf_c.shape[0]}")
+    return ParentFit(c, b_hue, b_sat)
+
+
+Minimiser = Callable[[Callable[[torch.Tensor, torch.Tensor], torch.Tensor], torch.Tensor, "list[torch.Tensor] | None"], torch.Tensor]
+
+
+def _fit(
+    parent: Node,
+    problem: _Problem,
+    start: ParentFit,
+    minimise: Minimiser,
+    trace: list[torch.Tensor] | None,
+    prior: float = 0.0,
+    shape_weight: float = 0.0,
+) -> ParentFit:
+    """Run a minimiser over the three stages: appearance over c, then hue, then saturation."""
+    models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
+    scales = [_scale(m).to(start.c.dtype) for m in models]
+
+    def whitened(term: Callable[..., torch.Tensor], scale: torch.Tensor, *extra: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        def f(z: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            value = term(z * scale, rows, *extra)
+            return value + prior * z.pow(2).sum(-1) if prior else value
+        return f
+
+    appearance = lambda c, rows: problem.appearance(c, rows, shape_weight)  # noqa: E731
+    c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
+    with torch.no_grad():
+        positions = problem.region.parent_positions(problem.region.decode_parent(c)[0])
+    out = [c.detach()]
+    for stage, term, scale in ((1, problem.hue, scales[1]), (2, problem.sat, scales[2])):
+        x0 = start[stage]
+        out.append(minimise(whitened(term, scale, positions), x0 / scale, None).detach() * scale if x0.shape[1] else x0)
+    return ParentFit(*out)
+
+
+# --------------------------------------------------------------------------- gradient fitting
+
+
+def _lbfgs(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Tensor, max_iter: int, trace: list[torch.Tensor] | None) -> torch.Tensor:
+    """L-BFGS (strong Wolfe) on the sum over frames; each frame keeps its best point seen."""
+    rows = torch.arange(z0.shape[0])
+    z = z0.detach().clone().requires_grad_(True)
+    best, best_f = z0.detach().clone(), f(z0.detach(), rows).detach()
+    if trace is not None:
+        trace.append(best_f.clone())
+    optimiser = torch.optim.LBFGS([z], lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe",
+                                  tolerance_grad=1e-9, tolerance_change=1e-12)
+
+    def closure() -> torch.Tensor:
+        nonlocal best, best_f
+        optimiser.zero_grad()
+        values = f(z, rows)
+        with torch.no_grad():
+            better = values < best_f
+            best = torch.where(better[:, None], z, best)
+            best_f = torch.where(better, values, best_f)
+            if trace is not None:
+                trace.append(best_f.clone())
+        total = values.sum()
+        total.backward()
+        return total
+
+    optimiser.step(closure)
+    return best
+
+
+def gradient(
+    model: Hierarchy | Node,
+    leaf_c: torch.Tensor,
+    leaf_hue: torch.Tensor | None = None,
+    leaf_sat: torch.Tensor | None = None,
+    leaf: str = "mouth",
+    init: ParentFit | None = None,
+    prior: float = 10.0,
+    shape_weight: float = 1.0,
+    max_iter: int = 100,
+    trace: list[torch.Tensor] | None = None,
+) -> ParentFit:
+    """Gradient fitting: the objective plus a Mahalanobis prior, by L-BFGS through the sampling.
+
+    Minimises ``E(c) + shape_weight · E_x(c) + prior · Σ c_k²/λ_k`` (:func:`objective`) in
+    whitened coordinates (then the same for hue
+    over b_hue and saturation over b_sat, with their eigenvalues, the shape held at the
+    found c), all frames at once (the sum of their independent objectives; every frame
+    keeps the best point it has seen, so none ends worse than its start).
+
+    Args:
+        model: a hierarchy, or the parent node.
+        leaf_c, leaf_hue, leaf_sat: the leaf trajectory.
+        leaf: the leaf's name.
+        init: starting parameters; None: :func:`approximation`.
+        prior: weight of the prior. 1 would be the MAP estimate if the residuals were
+            independent per pixel with variance σ²; they are strongly correlated (a few
+            modes span them), so that overfits the leaf region with directions that
+            change the rest of the parent. 10 was chosen on a 4 s, 96 px synthetic corpus
+            (not the evaluation's), where 3–30 all beat the approximation.
+        shape_weight: weight of the leaf-shape term. Luminance alone, compared in
+            shape-free frames, barely constrains the parent's leaf shape; 1 counts it as
+            the χ² it is.
+        max_iter: L-BFGS function evaluations per stage (most).
+        trace: if a list, the luminance stage's best objective per evaluation (B,) is appended.
+
+    Returns:
+        the parent's :class:`ParentFit`.
+    """
+    parent, node = _resolve(model, leaf)
+    with torch.no_grad():
+        problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
+        start = _start(parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf))
+    with torch.enable_grad():
+        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), trace, prior, shape_weight)
+
+
+def fit_parent(
+    method: Literal["approximation", "simplex", "gradient"],
+    model: Hierarchy | Node,
+    leaf_c: torch.Tensor,
+    leaf_hue: torch.Tensor | None = None,
+    leaf_sat: torch.Tensor | None = None,
+    leaf: str = "mouth",
+    **options: object,
+) -> ParentFit:
+    """Parent parameters from a leaf trajectory by ``method`` (options go to that function)."""
+    methods = {"approximation": approximation, "simplex": simplex, "gradient": gradient}
+    if method not in methods:
+        raise InputError(f"method must be one of {sorted(methods)}, got {method!r}")
+    return methods[method](model, leaf_c, leaf_hue, leaf_sat, leaf, **options)  # type: ignore[operator]
