@@ -1,0 +1,220 @@
+r"""Rendering: model parameters → colour video frames over a background.
+
+For a node (the face) and parameters ``c, b_hue, b_sat`` per frame:
+
+1. eq. 1–3 give the aligned shape and the shape-free Y, hue and saturation;
+   ``(I, Q) = sat · (cos hue, sin hue)`` and YIQ → RGB (:meth:`Node.synthesize`);
+2. the shape is placed in the image at the node's mean pose, or at a given pose
+   (rotation, translation per frame, as :meth:`Node.extract` returns them);
+3. the texture is warped piecewise-affinely onto that shape
+   (:func:`facetorch.warp.from_reference`), clamped to [0, 1];
+4. it is blended over the background with a *feathered* mask: the covered pixels,
+   eroded by ``feather`` pixels and blurred by a Gaussian of σ = feather / 2
+   (:func:`kornia.filters.gaussian_blur2d`), so the alpha is ½ a feather inside the hull
+   and ≈ 0 at its edge, where the warped texture meets the background without a seam.
+
+**Merging leaves by pasting** (``leaves=``): each given leaf's own synthesised texture is
+warped the same way into the rendered parent image, at the leaf's shape placed in the
+parent's frame (the rigid map of :class:`facetorch.parent.LeafRegion`) and then by the
+parent's pose, and blended with its own feathered mask. The other way of merging —
+pasting every leaf before the parent is projected — is
+:class:`facetorch.parent.ParentApproximation`.
+
+Long animations stream: :func:`render_chunks` yields uint8 chunks that
+:func:`facetorch.video.write_video` accepts, so memory is bounded by one chunk.
+
+Example:
+    >>> import torch
+    >>> from facetorch.hierarchy import Hierarchy
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=0.4, size=64, seed=2)
+    >>> model = Hierarchy.fit(corpus, variance=0.9)
+    >>> c, b_hue, b_sat = model.encode(corpus.frames, corpus.landmarks)["face"]
+    >>> render(model, c, b_hue, b_sat, corpus.frames[0]).shape
+    torch.Size([10, 64, 64, 3])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+
+import torch
+import torch.nn.functional as F
+from kornia.filters import gaussian_blur2d
+from tqdm.auto import tqdm
+
+from .checks import check_shape
+from .errors import InputError
+from .hierarchy import Hierarchy, Node
+from .parent import LeafParameters, LeafRegion, _check_params
+from .warp import from_reference
+
+__all__ = ["feather_mask", "render", "render_chunks"]
+
+
+def feather_mask(mask: torch.Tensor, feather: float) -> torch.Tensor:
+    """Soft alpha of a coverage mask: eroded by ``feather`` px, blurred by σ = feather / 2.
+
+    Args:
+        mask: (B, 1, H, W) bool or {0, 1}.
+        feather: width in pixels; 0 gives the hard mask.
+
+    Returns:
+        (B, 1, H, W) float alpha in [0, 1], ≈ 0 at and outside the mask's edge.
+    """
+    check_shape(mask, ["B", "1", "H", "W"], "mask")
+    if not (math.isfinite(feather) and feather >= 0):
+        raise InputError(f"feather must be a non-negative number of pixels, got {feather}")
+    alpha = mask.float() if not mask.is_floating_point() else mask
+    radius = int(round(feather))
+    if radius == 0:
+        return alpha
+    eroded = 1 - F.max_pool2d(1 - alpha, 2 * radius + 1, stride=1, padding=radius)
+    sigma = feather / 2
+    size = 2 * math.ceil(3 * sigma) + 1
+    return gaussian_blur2d(eroded, (size, size), (sigma, sigma), border_type="constant")
+
+
+def _background(background: torch.Tensor, batch: int) -> torch.Tensor:
+    """(H, W, 3) or (B, H, W, 3) uint8 → (B, 3, H, W) float in [0, 1]."""
+    if background.dtype != torch.uint8:
+        raise InputError(f"background must be uint8 RGB, got {background.dtype}")
+    if background.dim() == 3:
+        background = background[None]
+    check_shape(background, ["B", "H", "W", "3"], "background")
+    if background.shape[0] not in (1, batch):
+        raise InputError(f"background has {background.shape[0]} frames, the parameters have {batch}")
+    return background.permute(0, 3, 1, 2).float().div(255).expand(batch, -1, -1, -1)
+
+
+def _paint(
+    canvas: torch.Tensor,
+    node: Node,
+    texture: torch.Tensor,
+    landmarks: torch.Tensor,
+    feather: float,
+) -> torch.Tensor:
+    """Blend a node's texture (B, 3, h, w), warped to ``landmarks``, over ``canvas`` (B, 3, H, W)."""
+    image, mask = from_reference(texture.clamp(0, 1), landmarks.to(texture.dtype), node.frame, tuple(canvas.shape[-2:]))
+    alpha = feather_mask(mask, feather).to(canvas.dtype)
+    return canvas + alpha * (image.to(canvas.dtype) - canvas)
+
+
+class _Renderer:
+    """A node and its leaf regions, ready to render batches."""
+
+    def __init__(self, model: Hierarchy | Node, leaves: Mapping[str, LeafParameters] | None) -> None:
+        self.node = model.root if isinstance(model, Hierarchy) else model
+        if not isinstance(self.node, Node):
+            raise InputError(f"expected a Hierarchy or a Node, got {type(model).__name__}")
+        self.leaves = dict(leaves or {})
+        self.regions = {}
+        for name in self.leaves:
+            if name not in self.node.subnodes:
+                raise InputError(f"node {self.node.name!r} has no child {name!r}; children: {list(self.node.subnodes)}")
+            self.regions[name] = LeafRegion(self.node, self.node.subnodes[name])
+
+    def __call__(
+        self,
+        part: slice,
+        params: LeafParameters,
+        background: torch.Tensor,
+        rotation: torch.Tensor | None,
+        translation: torch.Tensor | None,
+        feather: float,
+    ) -> torch.Tensor:
+        node = self.node
+        c, b_hue, b_sat = (p[part] if p is not None else None for p in params)
+        c, b_hue, b_sat = _check_params(node, c, b_hue, b_sat, who=node.name)
+        batch = c.shape[0]
+        per_frame = rotation is not None and rotation.dim() == 3
+        pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
+        canvas = _background(background if background.dim() == 3 else background[part], batch)
+        with torch.no_grad():
+            texture, shape = node.synthesize(c, b_hue, b_sat)
+            canvas = _paint(canvas, node, texture, node.place(shape, *pose), feather)
+            for name, region in self.regions.items():
+                leaf_params = _check_params(region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}")
+                if leaf_params[0].shape[0] != batch:
+                    raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
+                leaf_texture, leaf_shape = region.leaf.synthesize(*leaf_params)
+                landmarks = node.place(region.place_shape(leaf_shape), *pose)
+                canvas = _paint(canvas, region.leaf, leaf_texture, landmarks, feather)
+        return canvas.mul(255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+
+
+def _check_pose(rotation: torch.Tensor | None, translation: torch.Tensor | None, n_frames: int) -> None:
+    if (rotation is None) != (translation is None):
+        raise InputError("give both rotation and translation, or neither (the mean pose)")
+    if rotation is None or translation is None:
+        return
+    if rotation.dim() == 3:
+        check_shape(rotation, [str(n_frames), "2", "2"], "rotation")
+        check_shape(translation, [str(n_frames), "2"], "translation")
+    else:
+        check_shape(rotation, ["2", "2"], "rotation")
+        check_shape(translation, ["2"], "translation")
+
+
+def render_chunks(
+    model: Hierarchy | Node,
+    c: torch.Tensor,
+    b_hue: torch.Tensor | None,
+    b_sat: torch.Tensor | None,
+    background: torch.Tensor,
+    rotation: torch.Tensor | None = None,
+    translation: torch.Tensor | None = None,
+    feather: float = 3.0,
+    leaves: Mapping[str, LeafParameters] | None = None,
+    chunk: int = 64,
+    progress: bool = False,
+) -> Iterator[torch.Tensor]:
+    """Render frames a chunk at a time (for :func:`facetorch.video.write_video`).
+
+    Args:
+        model: a hierarchy (its root is rendered) or a node.
+        c: (T, k) appearance parameters of the node.
+        b_hue, b_sat: (T, K_hue), (T, K_sat) colour weights (None: the mean colour).
+        background: (H, W, 3) one uint8 frame for all, or (T, H, W, 3).
+        rotation, translation: the pose per frame, (T, 2, 2) and (T, 2), or one (2, 2)
+            and (2,) for all; None: the node's mean pose.
+        feather: width of the soft mask edge in pixels.
+        leaves: leaf name → (c, b_hue, b_sat), each (T, ·), pasted over the rendered node.
+        chunk: frames per chunk.
+        progress: show a tqdm bar.
+
+    Yields:
+        (t, H, W, 3) uint8 frames, t ≤ chunk.
+
+    Raises:
+        InputError: on parameters of the wrong size or with NaN, a bad background or pose.
+    """
+    if not isinstance(c, torch.Tensor):
+        raise InputError(f"c must be a tensor, got {type(c).__name__}")
+    check_shape(c, ["T", "K"], "c")
+    if chunk < 1:
+        raise InputError(f"chunk must be a positive number of frames, got {chunk}")
+    n_frames = c.shape[0]
+    _check_pose(rotation, translation, n_frames)
+    if background.dim() == 4 and background.shape[0] != n_frames:
+        raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
+    renderer = _Renderer(model, leaves)
+    for start in tqdm(range(0, n_frames, chunk), desc="render", disable=not progress):
+        yield renderer(slice(start, start + chunk), (c, b_hue, b_sat), background, rotation, translation, feather)
+
+
+def render(
+    model: Hierarchy | Node,
+    c: torch.Tensor,
+    b_hue: torch.Tensor | None,
+    b_sat: torch.Tensor | None,
+    background: torch.Tensor,
+    rotation: torch.Tensor | None = None,
+    translation: torch.Tensor | None = None,
+    feather: float = 3.0,
+    leaves: Mapping[str, LeafParameters] | None = None,
+) -> torch.Tensor:
+    """Render all frames at once: (B, H, W, 3) uint8 (see :func:`render_chunks` for the arguments)."""
+    chunks = list(render_chunks(model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=max(int(c.shape[0]), 1)))
+    return torch.cat(chunks, 0)
