@@ -147,9 +147,13 @@ class MFCC(nn.Module):
             (B, T, n_coeffs) with ``T = n_speech_frames(N)``.
 
         Raises:
-            InputError: non-float or non-finite audio, or a clip shorter than one 20 ms frame.
+            InputError: non-float or non-finite audio, a dtype other than the module's, or a
+                clip shorter than one 20 ms frame.
         """
         wave, lengths = _check_wave(wave, lengths, self.win_length)
+        dtype = self.transform.dct_mat.dtype
+        if wave.dtype != dtype:
+            raise InputError(f"audio is {wave.dtype} but this MFCC module is {dtype}: convert one with .to()")
         n = wave.shape[-1]
         n_frames = n_speech_frames(n, self.sample_rate)
         half = self.win_length // 2

@@ -243,13 +243,13 @@ def trellis_dp(
     # length run on with finite garbage and are ignored.
     reach = torch.empty(b, m, p, dtype=dtype, device=device)
     reach[:, 0] = tr.speech_cost[:, 0] - tr.speech_cost[:, 0].amin(-1, keepdim=True)
+    own = tr.speech_cost + cur_norm[tr.states]  # d_S(t, j) + w |z_j|²
     pairwise = torch.empty(b, p, p, dtype=dtype, device=device)  # reused: no large allocation per step
     for t in range(1, m):
-        q = tr.states[:, t]
-        rhs = right[pair_of[:, t]]
+        rhs = right.index_select(0, pair_of[:, t])
         rhs[..., -1] += reach[:, t - 1]  # D_{t−1}(i) + w |z_i|², +inf at padding
-        torch.bmm(left[q], rhs.transpose(1, 2), out=pairwise)
-        total = tr.speech_cost[:, t] + pairwise.amin(-1) + cur_norm[q]
+        torch.bmm(left.index_select(0, tr.states[:, t]), rhs.transpose(1, 2), out=pairwise)
+        total = own[:, t] + pairwise.amin(-1)
         reach[:, t] = total - total.amin(-1, keepdim=True)
 
     # backward: the best last cell, then each predecessor by its back-pointer, found on the path

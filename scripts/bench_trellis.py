@@ -12,6 +12,7 @@ operations are small, so a busy machine hurts the 2-thread figure most). The las
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import torch
@@ -60,14 +61,19 @@ def naive_dp_steps(p: dict, steps: int) -> float:
     return time.perf_counter() - start
 
 
-def timed(fn, repeat: int = 3) -> float:
+def timed(fn, repeat: int = 3) -> tuple[float, float]:
+    """Best wall-clock and process-CPU seconds of ``repeat`` runs (after one warm-up).
+
+    On a busy machine the CPU time of a 1-thread run is the better estimate of its idle speed.
+    """
     fn()
-    best = float("inf")
+    wall = cpu = float("inf")
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - start)
-    return best
+        wall = min(wall, time.perf_counter() - start)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return wall, cpu
 
 
 def main() -> None:
@@ -78,19 +84,22 @@ def main() -> None:
     print(f"M={M} K={K} N={N} P_max={cols.members.shape[1]} dc={DC} ds={DS}")
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        paper_s = timed(lambda: trellis_paper(**p))
-        dp_s = timed(lambda: trellis_dp(**p), repeat=1)
+        paper_s, paper_cpu = timed(lambda: trellis_paper(**p))
+        dp_s, dp_cpu = timed(lambda: trellis_dp(**p), repeat=1)
         result = trellis_dp(**p)
         c = p["train_app"][result.index[0]][None]
-        smooth_s = timed(lambda: smooth(c, result.confidence))
+        smooth_s, _ = timed(lambda: smooth(c, result.confidence))
         naive_s = naive_dp_steps(p, PEER_STEPS) * (M / PEER_STEPS)
-        print(f"{threads} thread(s): paper {paper_s:.3f} s   dp {dp_s:.3f} s   smooth {smooth_s * 1e3:.1f} ms"
-              f"   naive dp (scaled) {naive_s:.2f} s   dp speedup vs naive {naive_s / dp_s:.1f}x")
+        print(f"{threads} thread(s): paper {paper_s:.3f} s (cpu {paper_cpu:.3f})   dp {dp_s:.3f} s (cpu {dp_cpu:.3f})"
+              f"   smooth {smooth_s * 1e3:.1f} ms   naive dp (scaled) {naive_s:.2f} s"
+              f"   dp speedup vs naive {naive_s / dp_s:.1f}x   load {os.getloadavg()[0]:.1f}")
         figures.update({
-            f"paper_s_{threads}t": round(paper_s, 4), f"dp_s_{threads}t": round(dp_s, 4),
+            f"paper_s_{threads}t": round(paper_s, 4), f"paper_cpu_s_{threads}t": round(paper_cpu, 4),
+            f"dp_s_{threads}t": round(dp_s, 4), f"dp_cpu_s_{threads}t": round(dp_cpu, 4),
             f"smooth_ms_{threads}t": round(smooth_s * 1e3, 2), f"naive_dp_s_{threads}t": round(naive_s, 3),
             f"speedup_dp_vs_naive_{threads}t": round(naive_s / dp_s, 2),
         })
+    figures["load_average"] = round(os.getloadavg()[0], 1)
     print(json.dumps(figures))
 
 

@@ -117,6 +117,8 @@ def test_bad_audio_raises():
         mfcc(torch.full((2 * HOP,), float("inf")))
     with pytest.raises(InputError, match="floating-point"):
         mfcc(torch.zeros(2 * HOP, dtype=torch.int16))
+    with pytest.raises(InputError, match="convert one with"):
+        MFCC()(torch.zeros(2 * HOP, dtype=torch.float64))
 
 
 def test_padded_batch_equals_one_by_one():
