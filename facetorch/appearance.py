@@ -167,6 +167,11 @@ class AppearanceModel(BufferModule):
         return f"n_points={self.n_points}, n_pixels={self.n_pixels}, n_components={self.n_components}"
 
 
+def _hue_difference(hue: torch.Tensor, sat: torch.Tensor, offset: torch.Tensor, min_saturation: torch.Tensor) -> torch.Tensor:
+    difference = wrap_angle(hue - offset)
+    return torch.where(sat >= min_saturation, difference, torch.zeros_like(difference))
+
+
 class ColourModel(BufferModule):
     """Hue and saturation PCA models (eq. 3) with a per-pixel hue offset.
 
@@ -210,15 +215,13 @@ class ColourModel(BufferModule):
         check_finite(hue, "hue")
         check_finite(sat, "sat")
         offset = circular_mean(hue, weights=sat, dim=0)
-        model = cls(PCA.empty(dtype=hue.dtype), PCA.empty(dtype=hue.dtype), offset, torch.tensor(min_saturation, dtype=hue.dtype))
-        model.hue = PCA.fit(model.hue_difference(hue, sat), variance=variance)
-        model.sat = PCA.fit(sat, variance=variance)
-        return model
+        floor = torch.tensor(min_saturation, dtype=hue.dtype)
+        hue_model = PCA.fit(_hue_difference(hue, sat, offset, floor), variance=variance)
+        return cls(hue_model, PCA.fit(sat, variance=variance), offset, floor)
 
     def hue_difference(self, hue: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
         """(B, P) wrapped hue − offset, 0 where ``sat < min_saturation`` (what the hue PCA models)."""
-        difference = wrap_angle(hue - self.hue_offset)
-        return torch.where(sat >= self.min_saturation, difference, torch.zeros_like(difference))
+        return _hue_difference(hue, sat, self.hue_offset, self.min_saturation)
 
     @property
     def n_pixels(self) -> int:
