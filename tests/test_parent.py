@@ -1,0 +1,216 @@
+"""Parent fitting (paper 5.1, 5.2 and gradient fitting) on a small synthetic speaker."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.optimize
+import torch
+
+from facetorch import parent
+from facetorch.color import iq_from_hue_saturation
+from facetorch.errors import InputError
+from facetorch.hierarchy import Hierarchy
+from facetorch.synthetic import make_corpus
+from facetorch.warp import from_reference
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    corpus = make_corpus(seconds=3.0, size=80, speaker=0, seed=3)
+    model = Hierarchy.fit(corpus, leaves=("mouth", "eyes"))
+    codes = model.encode(corpus.frames, corpus.landmarks)
+    return model, codes
+
+
+def _distance(model, a, b):
+    return model.root.appearance.combined.mahalanobis(a - b)
+
+
+# --------------------------------------------------------------------------- approximation
+
+
+def test_approximation_recovers_the_frames_own_face(fitted):
+    model, codes = fitted
+    face_c = codes["face"][0]
+    fit = parent.approximation(model, *codes["mouth"])
+    d_fit = _distance(model, fit.c, face_c).mean()
+    d_mean = _distance(model, torch.zeros_like(face_c), face_c).mean()
+    d_other = _distance(model, face_c.roll(9, 0), face_c).mean()
+    assert d_fit < 0.9 * d_mean and d_fit < 0.7 * d_other
+    # the synthesised face holds the given mouth far better than the mean face does
+    mouth_c = codes["mouth"][0]
+    assert parent.objective(model, fit.c, mouth_c).mean() < 0.2 * parent.objective(model, 0 * fit.c, mouth_c).mean()
+    # and its colour in the mouth region (as chroma I, Q) is far closer to the frame's than the mean's
+    face = model.root
+    pixels = parent.LeafRegion(face, model["mouth"]).paste_pixels
+
+    def chroma(b_hue, b_sat):
+        return torch.stack(iq_from_hue_saturation(*face.colour.decode(b_hue, b_sat)), 1)[..., pixels]
+
+    truth = chroma(*codes["face"][1:])
+    error = (chroma(fit.b_hue, fit.b_sat) - truth).pow(2).mean()
+    assert error < 0.25 * (chroma(0 * fit.b_hue, 0 * fit.b_sat) - truth).pow(2).mean()
+
+
+def test_paste_warp_matches_from_reference(fitted):
+    model, _ = fitted
+    face, mouth = model.root, model["mouth"]
+    region = parent.LeafRegion(face, mouth)
+    texture = torch.rand(2, 1, mouth.frame.n_pixels, dtype=torch.float64)
+    mine = region.paste(texture)
+    image = mouth.frame.unvectorize(texture)
+    dst = face.frame.points.double()[region.positions].expand(2, -1, -1)
+    reference, mask = from_reference(image, dst, mouth.frame, face.frame.size)
+    flat = face.frame.pixels[region.paste_pixels]
+    assert bool(mask.flatten(1)[:, flat].all())
+    torch.testing.assert_close(mine[:, 0], reference.flatten(2)[:, 0, flat], atol=1e-6, rtol=0)
+
+
+def test_approximation_batch_equals_singles_and_float64(fitted):
+    model, codes = fitted
+    mouth = [x[:4] for x in codes["mouth"]]
+    batch = parent.approximation(model, *mouth)
+    singles = [parent.approximation(model, *(x[i : i + 1] for x in mouth)) for i in range(4)]
+    for k in range(3):
+        torch.testing.assert_close(batch[k], torch.cat([s[k] for s in singles]), atol=1e-5, rtol=1e-5)
+    double = parent.approximation(model.double(), *(x.double() for x in mouth))
+    model.float()
+    torch.testing.assert_close(batch.c.double(), double.c, atol=1e-3, rtol=1e-3)
+
+
+def test_joint_approximation_of_two_leaves_uses_both(fitted):
+    model, codes = fitted
+    joint = parent.ParentApproximation(model.root, ("mouth", "eyes"))({n: codes[n] for n in ("mouth", "eyes")})
+    mouth_only = parent.approximation(model, *codes["mouth"])
+    face_c = codes["face"][0]
+    assert _distance(model, joint.c, face_c).mean() < _distance(model, mouth_only.c, face_c).mean()
+
+
+# --------------------------------------------------------------------------- objective
+
+
+def test_objective_is_differentiable(fitted):
+    model, codes = fitted
+    model.double()
+    try:
+        c = codes["face"][0][:2].double().clone().requires_grad_(True)
+        mouth_c = codes["mouth"][0][:2].double()
+        f = lambda x: parent.objective(model, x, mouth_c, prior=2.0, shape_weight=1.0)  # noqa: E731
+        assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
+        assert bool((f(c) < f(torch.zeros_like(c))).all())  # the frame's own face fits its mouth better
+    finally:
+        model.float()
+
+
+# --------------------------------------------------------------------------- downhill simplex
+
+
+def test_nelder_mead_takes_scipys_steps_on_a_known_function():
+    centres = torch.tensor([[1.0, -2.0, 0.5], [0.0, 3.0, -1.0], [2.0, 2.0, 2.0]], dtype=torch.float64)
+
+    def f(x, rows):  # a rotated, badly scaled quadratic plus a quartic, one optimum per frame
+        d = x - centres[rows]
+        return (d[:, 0] + 0.5 * d[:, 1]) ** 2 + 10 * d[:, 1] ** 2 + d[:, 2] ** 4 + d[:, 0] * d[:, 2]
+
+    x0 = torch.zeros(3, 3, dtype=torch.float64)
+    ours, fours = parent.nelder_mead(f, x0, step=0.5, max_iter=200, xatol=1e-8, fatol=1e-10)
+    for i in range(3):
+        fun = lambda x: float(f(torch.from_numpy(x)[None], torch.tensor([i])))  # noqa: E731
+        simplex = np.vstack([np.zeros(3), 0.5 * np.eye(3)])
+        ref = scipy.optimize.minimize(fun, np.zeros(3), method="Nelder-Mead",
+                                      options={"initial_simplex": simplex, "maxiter": 201, "maxfev": 10**9, "xatol": 1e-8, "fatol": 1e-10})
+        np.testing.assert_allclose(ours[i].numpy(), ref.x, atol=1e-10)
+        assert float(fours[i]) == pytest.approx(ref.fun, abs=1e-12)
+
+
+def test_simplex_agrees_with_scipy_on_the_face(fitted):
+    model, codes = fitted
+    model.double()
+    try:
+        mouth_c = codes["mouth"][0][:3].double()
+        face = model.root
+        scale = face.appearance.combined.eigenvalues.sqrt()
+        trace: list[torch.Tensor] = []
+        fit = parent.simplex(model, mouth_c, leaf="mouth", max_iter=40, threshold=0.0, xatol=1e-6, fatol=1e-6, trace=trace)
+        torch.testing.assert_close(parent.objective(model, fit.c, mouth_c), trace[-1])
+        problem = parent._Problem(face, model["mouth"], mouth_c, None, None)  # the objective, built once
+        k = scale.numel()
+        for i in range(3):
+            def fun(z, i=i):
+                c = torch.from_numpy(z)[None] * scale
+                return float(problem.appearance(c, torch.tensor([i]), 0.0))
+            simplex = np.vstack([np.zeros(k), np.eye(k)])
+            ref = scipy.optimize.minimize(fun, np.zeros(k), method="Nelder-Mead",
+                                          options={"initial_simplex": simplex, "maxiter": 41, "maxfev": 10**9, "xatol": 1e-6, "fatol": 1e-6})
+            np.testing.assert_allclose((fit.c[i] / scale).numpy(), ref.x, atol=1e-6)
+        assert all(bool((b <= a).all()) for a, b in zip(trace, trace[1:]))  # the best vertex never worsens
+    finally:
+        model.float()
+
+
+def test_simplex_never_ends_worse_than_its_start(fitted):
+    model, codes = fitted
+    mouth = [x[:4] for x in codes["mouth"]]
+    start = parent.approximation(model, *mouth)
+    for init in (None, start):
+        fit = parent.simplex(model, *mouth, init=init, max_iter=30)
+        begin = parent.objective(model, torch.zeros_like(fit.c) if init is None else init.c, mouth[0])
+        assert bool((parent.objective(model, fit.c, mouth[0]) <= begin + 1e-4).all())
+
+
+# --------------------------------------------------------------------------- gradient fitting
+
+
+def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
+    model, codes = fitted
+    mouth = [x[:10] for x in codes["mouth"]]
+    face_c = codes["face"][0][:10]
+    start = parent.approximation(model, *mouth)
+    trace: list[torch.Tensor] = []
+    fit = parent.gradient(model, *mouth, trace=trace, max_iter=40)
+    objective = lambda c: parent.objective(model, c, mouth[0], prior=10.0, shape_weight=1.0)  # noqa: E731
+    before, after = objective(start.c), objective(fit.c)
+    torch.testing.assert_close(trace[0], before, rtol=1e-4, atol=1e-3)
+    assert bool((after <= before + 1e-3).all()) and float(after.sum()) < 0.9 * float(before.sum())
+    values = torch.stack(trace).sum(1)
+    third = len(values) // 3
+    assert values[-third:].mean() < values[:third].mean()  # downhill, on average over the run
+    assert _distance(model, fit.c, face_c).mean() < _distance(model, start.c, face_c).mean()
+
+
+def test_fit_parent_front_door(fitted):
+    model, codes = fitted
+    mouth = [x[:2] for x in codes["mouth"]]
+    direct = parent.approximation(model, *mouth)
+    via = parent.fit_parent("approximation", model, *mouth)
+    assert all(torch.equal(a, b) for a, b in zip(direct, via))
+    out = parent.fit_parent("gradient", model.root, *mouth, max_iter=5)
+    assert out.c.shape == direct.c.shape and out.b_hue.shape == direct.b_hue.shape
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_input(fitted):
+    model, codes = fitted
+    mouth_c, mouth_hue, mouth_sat = (x[:3] for x in codes["mouth"])
+    with pytest.raises(InputError, match="weights"):  # another model's mouth (other size)
+        parent.approximation(model, torch.zeros(3, mouth_c.shape[1] + 1), mouth_hue, mouth_sat)
+    with pytest.raises(InputError, match="b_hue"):
+        parent.approximation(model, mouth_c, mouth_hue[:, :-1], mouth_sat)
+    with pytest.raises(InputError, match="frames"):
+        parent.simplex(model, mouth_c, mouth_hue[:2], mouth_sat)
+    nan = mouth_c.clone()
+    nan[1, 0] = float("nan")
+    for method in ("approximation", "simplex", "gradient"):
+        with pytest.raises(InputError, match="NaN"):
+            parent.fit_parent(method, model, nan, mouth_hue, mouth_sat)
+    with pytest.raises(InputError, match="brows"):
+        parent.approximation(model, mouth_c, leaf="brows")
+    with pytest.raises(InputError, match="root"):
+        parent.approximation(model, mouth_c, leaf="face")
+    with pytest.raises(InputError, match="method"):
+        parent.fit_parent("newton", model, mouth_c)
+    with pytest.raises(InputError, match="integer|floating"):
+        parent.approximation(model, mouth_c.long())
