@@ -277,39 +277,38 @@ def _background(sp: Speaker, size: int, dtype: torch.dtype) -> torch.Tensor:
     return grad * (1 - 0.25 * r2)
 
 
-def _ellipse_sd(x: torch.Tensor, y: torch.Tensor, a: float | torch.Tensor, b: float | torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-    """Signed distance (pixels, first order) of the level set ``r = 1`` with the gradient of
-    the ellipse ``hypot(x, y)``, ``x = u / a``, ``y = v / b``: (r − 1) · hypot(x, y) / hypot(x/a, y/b)."""
-    return (r - 1) * torch.hypot(x, y) / torch.hypot(x / a, y / b).clamp(min=1e-9)
-
-
 def _draw_head(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, chin: torch.Tensor) -> None:
     """Hair behind, neck, shaded skin of the head and the front hair (the large, full-frame layers).
 
-    Distances here are analytic (no finite differences): these layers cover most pixels.
+    These layers cover most pixels, so their distances are analytic and shared: the head
+    outline function R is computed once, its gradient norm taken as that of the ellipse
+    ``E = hypot(x, y)`` (``|∇E| = hypot(x/a, y/b) / E``), and the face and the two hair
+    masses are the level sets R = 1, 1.03 and 1.1: ``d = (R − level) / |∇E|``.
     """
     dt = img.dtype
     u, v = g.u, g.v
-    skin, hair = _rgb(sp.skin, dt), _rgb(sp.hair, dt)
-    a, top = sp.face_width * size, sp.face_top * size
-
-    def ellipse(grow: float, lift: float) -> torch.Tensor:  # hair masses: the head top, a little larger
-        x, y = u / (grow * a), (v + lift * size) / (grow * top)
-        return _ellipse_sd(x, y, grow * a, grow * top, torch.hypot(x, y))
-
-    _paint(img, _cover(torch.maximum(ellipse(1.1, 0.02), v - 0.05 * size)), hair * 0.8)
-    neck = torch.maximum(u.abs() - sp.neck_width * size, -v)
-    _paint(img, _cover(neck), skin * 0.75)
-
+    skin, hair = _rgb(sp.skin, dt).view(1, 3, 1, 1), _rgb(sp.hair, dt).view(1, 3, 1, 1)
+    a = sp.face_width * size
     radius, x, y, b = _head_radius(sp, size, u, v, chin[:, None, None])
-    face = _cover(_ellipse_sd(x, y, a, b, radius))
-    # Lambert shading of an ellipsoid lit from the upper left
-    nz = (1 - 0.85 * (x * x + y * y)).clamp_(min=0).sqrt_()
-    light = (0.55 + 0.5 * (0.82 * nz - 0.35 * x - 0.45 * y).clamp_(min=0))[:, None]
-    _paint(img, face, light * skin.view(1, 3, 1, 1))
+    r2 = x * x + y * y
+    scale = (r2 / torch.addcmul((x / a) ** 2, y / b, y / b)).sqrt_()  # 1 / |∇E|
 
-    hairline = sp.hairline * size + 0.12 * size * (u / a) ** 2
-    _paint(img, _cover(torch.maximum(ellipse(1.03, 0.01), v - hairline)), light * (0.75 * hair).view(1, 3, 1, 1))
+    def rows(lo: float, hi: float) -> slice:  # the grid rows where some v lies in [lo, hi]
+        hit = torch.nonzero((v.amax((0, 2)) >= lo) & (v.amin((0, 2)) <= hi)).flatten()
+        return slice(int(hit[0]), int(hit[-1]) + 1) if len(hit) else slice(0, 0)
+
+    r = rows(-2 * size, 0.05 * size)
+    _paint(img[..., r, :], _cover(torch.maximum((radius[:, r] - 1.1) * scale[:, r], v[:, r] - 0.05 * size)), 0.8 * hair)
+    r = rows(0.6 * sp.face_bottom * size, 2 * size)  # above, the face hides the neck
+    _paint(img[..., r, :], _cover(torch.maximum(u[:, r].abs() - sp.neck_width * size, -v[:, r])), 0.75 * skin)
+    # Lambert shading of an ellipsoid lit from the upper left
+    nz = (1 - 0.85 * r2).clamp_(min=0).sqrt_()
+    light = (0.55 + 0.5 * (0.82 * nz - 0.35 * x - 0.45 * y).clamp_(min=0))[:, None]
+    _paint(img, _cover((radius - 1) * scale), light * skin)
+    hairline = sp.hairline + 0.13  # lowest point of the hairline, at the temples
+    r = rows(-2 * size, hairline * size)
+    front = torch.maximum((radius[:, r] - 1.03) * scale[:, r], v[:, r] - (sp.hairline * size + 0.12 * size * (u[:, r] / a) ** 2))
+    _paint(img[..., r, :], _cover(front), light[..., r, :] * (0.75 * hair))
 
 
 def _draw_cheek(img: torch.Tensor, g: _Grid, sp: Speaker, size: int) -> None:
@@ -378,14 +377,14 @@ def _draw_mouth(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, m: dict[str
     _paint(img, torch.minimum(aperture, _cover(_sd(m["gl"] * (0.8 + 0.1 * arc) - v))), teeth * 0.85)
 
 
-def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int = 16, progress: bool = False) -> torch.Tensor:
+def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False) -> torch.Tensor:
     """Draw the face for every frame.
 
     Args:
         speaker: identity.
         motion: per-frame controls, blink and pose (T frames).
         size: image height and width in pixels.
-        chunk: frames rendered at once.
+        chunk: frames rendered at once (default: about 2 million pixels' worth).
         progress: show a tqdm bar.
 
     Returns:
@@ -393,6 +392,7 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int = 16, pro
     """
     sp, dt = speaker, torch.float32
     T = motion.controls.shape[0]
+    chunk = chunk or max(1, 2**21 // size**2)
     motion = motion.to(dt)
     pts = landmarks(sp, motion, size)
     mouth = mouth_params(sp, motion.controls, size)

@@ -123,25 +123,24 @@ def synthesize(script: Script, speaker: Speaker, seed: int, n_samples: int, samp
         (N,) float32 waveform, peak ≤ 0.89 + floor.
     """
     tracks = _tracks(script, speaker, n_samples / sample_rate, seed)
-    white = torch.from_numpy(np.random.default_rng([int(seed), 2]).standard_normal((3, n_samples)))
+    white = torch.from_numpy(np.random.default_rng([int(seed), 2]).standard_normal((3, n_samples), dtype=np.float32))
     f0 = _to_samples(tracks["f0"], n_samples, sample_rate)
-    phi = torch.cumsum(2 * math.pi * f0 / sample_rate, 0) % (2 * math.pi)
-    kappa = (speaker.glottal_width / f0) ** 2
+    phi = (torch.cumsum(2 * math.pi * f0 / sample_rate, 0) % (2 * math.pi)).float()  # phase summed in float64
+    kappa = ((speaker.glottal_width / f0) ** 2).float()
     pulse = (torch.exp(kappa * (torch.cos(phi) - 1)) - torch.special.i0e(kappa)) * kappa**0.25
-    voiced = (pulse + speaker.breathiness * white[0]) * _to_samples(tracks["voice"], n_samples, sample_rate)
-    noise = white[1] * _to_samples(tracks["noise"], n_samples, sample_rate)
+    voiced = (pulse + speaker.breathiness * white[0]) * _to_samples(tracks["voice"], n_samples, sample_rate).float()
+    noise = white[1] * _to_samples(tracks["noise"], n_samples, sample_rate).float()
 
-    window = torch.hann_window(_N_FFT, dtype=torch.float64)
+    window = torch.hann_window(_N_FFT)
     spec = torch.stft(torch.stack([voiced, noise]), _N_FFT, _HOP, window=window, return_complex=True)  # (2, K, F)
     n_frames = spec.shape[-1]
     at = torch.round(torch.arange(n_frames) * (_HOP * _GRID / sample_rate)).long().clamp(max=tracks["f0"].shape[0] - 1)
-    omega = torch.linspace(0, math.pi, _N_FFT // 2 + 1, dtype=torch.float64)
+    omega = torch.linspace(0, math.pi, _N_FFT // 2 + 1)
     radiation = 2 * torch.sin(omega / 2)
-    v_env = _formant_envelope(tracks["formants"][at], omega, sample_rate) * radiation  # (F, K)
+    v_env = _formant_envelope(tracks["formants"][at].float(), omega, sample_rate) * radiation  # (F, K)
     freq = omega * (sample_rate / (2 * math.pi))
-    centre, width = tracks["band"][at].T
+    centre, width = tracks["band"][at].float().T
     octaves = torch.log2(freq.clamp(min=1.0))[None] - centre[:, None]
     n_env = torch.exp(-0.5 * (octaves / width[:, None]) ** 2)
     out = torch.istft(spec[0] * v_env.T + spec[1] * n_env.T, _N_FFT, _HOP, window=window, length=n_samples)
-    out = out * (_PEAK / out.abs().max().clamp(min=1e-12)) + _FLOOR * white[2]
-    return out.to(torch.float32)
+    return out * (_PEAK / out.abs().max().clamp(min=1e-12)) + _FLOOR * white[2]
