@@ -1,0 +1,221 @@
+r"""The dual HMM: mouth appearance states decoded from speech (paper section 3.1).
+
+Training pairs one 50 Hz speech vector ``b_n`` (speech PCA weights) with one mouth
+appearance vector ``c_n`` (the 25 fps parameters interpolated to 50 Hz), n = 1 … N.
+
+1. **λA** = (T_A, B_A, π_A): a full-covariance Gaussian HMM fitted on the c sequences by
+   Baum–Welch (:meth:`facetorch.hmm.GaussianHMM.fit`); its posteriors γ_n(k) = P(q_n = k | c).
+2. **λS** shares λA's transitions and initial distribution; its Gaussians are re-estimated
+   from the speech vectors with λA's posteriors as weights (Brand's "voice puppetry" trick)::
+
+       μ_S,k = Σ_n γ_n(k) b_n / Σ_n γ_n(k)
+       Σ_S,k = Σ_n γ_n(k) (b_n − μ_S,k)(b_n − μ_S,k)ᵀ / Σ_n γ_n(k)      (floored)
+
+3. **Allocation**: every training frame n — its c_n and its b_n together — is given to the
+   λA state nearest to c_n in Mahalanobis distance, (c_n − μ_A,k)ᵀ Σ_A,k⁻¹ (c_n − μ_A,k).
+   These groups are the trellis columns (:mod:`facetorch.trellis`).
+4. **Decoding** new speech: Viterbi through λS gives a λA state per 50 Hz frame. A state that
+   received no training frame at allocation cannot fill a trellis column; it is replaced by
+   the non-empty state whose λA mean is nearest in that state's Mahalanobis metric, and the
+   replacements are counted.
+
+Example:
+    >>> import torch
+    >>> g = torch.Generator().manual_seed(0)
+    >>> labels = (torch.arange(400) // 20) % 2                        # two alternating "visemes"
+    >>> app = torch.randn(400, 2, generator=g) * 0.1 + labels[:, None] * 3.0
+    >>> speech = torch.randn(400, 3, generator=g) * 0.1 - labels[:, None] * 2.0
+    >>> dual = DualHMM.fit([app], [speech], n_states=2, seed=0)
+    >>> decoded = dual.decode(speech[None])
+    >>> float((decoded.states[0] == dual.alloc).float().mean())
+    1.0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from .checks import check_finite, check_shape
+from .errors import FitError, InputError
+from .hmm import GaussianHMM, gaussian_mstep
+from .pca import BufferModule
+
+__all__ = ["DualHMM", "Decoded", "mahalanobis_to_states"]
+
+
+class Decoded(NamedTuple):
+    """States of a batch of new speech sequences.
+
+    Attributes:
+        states: (B, M) long, λA states with empty ones replaced (-1 beyond each length).
+        viterbi: (B, M) long, the raw Viterbi states of λS (-1 beyond each length).
+        n_fallback: (B,) long, how many frames had an empty state replaced.
+        log_prob: (B,) log-probability of each Viterbi path under λS.
+    """
+
+    states: Tensor
+    viterbi: Tensor
+    n_fallback: Tensor
+    log_prob: Tensor
+
+
+def mahalanobis_to_states(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
+    """Squared Mahalanobis distance of every vector to every state, under each state's Σ⁻¹.
+
+    Args:
+        x: (N, D) vectors.
+        means: (K, D) state means.
+        covars: (K, D, D) state covariances (positive definite).
+
+    Returns:
+        (N, K) ``(x_n − μ_k)ᵀ Σ_k⁻¹ (x_n − μ_k)``.
+
+    Example:
+        >>> mahalanobis_to_states(torch.tensor([[2.0, 0.0]]), torch.zeros(1, 2), 4 * torch.eye(2)[None])
+        tensor([[1.]])
+    """
+    check_shape(x, ["N", "D"], "x")
+    check_shape(means, ["K", "D"], "means")
+    chol = torch.linalg.cholesky(covars)  # (K, D, D)
+    diff = x[None] - means[:, None]  # (K, N, D)
+    z = torch.linalg.solve_triangular(chol, diff.transpose(1, 2), upper=False)  # (K, D, N)
+    return z.square().sum(1).T
+
+
+def _as_sequences(x: Sequence[Tensor] | Tensor, name: str) -> list[Tensor]:
+    seqs = [x] if isinstance(x, Tensor) and x.dim() == 2 else list(x)
+    if not seqs:
+        raise InputError(f"{name}: no sequences given")
+    for i, s in enumerate(seqs):
+        check_shape(s, ["T", "D"], f"{name}[{i}]")
+        check_finite(s, f"{name}[{i}]")
+    return seqs
+
+
+class DualHMM(BufferModule):
+    """λA on mouth appearance, λS on speech sharing λA's chain, and the training-frame allocation.
+
+    Submodules:
+        appearance: :class:`~facetorch.hmm.GaussianHMM` λA over c (dimension dc).
+        speech: :class:`~facetorch.hmm.GaussianHMM` λS over b_S (dimension ds), same π and T.
+
+    Buffers:
+        train_app: (N, dc) the training appearance vectors c_n (50 Hz, all sequences concatenated).
+        train_speech: (N, ds) the paired speech vectors b_n.
+        alloc: (N,) long, the λA state each training frame is allocated to.
+        fallback: (K,) long, the state each state is replaced by at decoding (itself if non-empty).
+        spread: (2,) the mean squared Mahalanobis distance of the training frames to their
+            allocated state, for speech (under λS) and for appearance (under λA): the typical
+            size of the trellis's two distances, used to put them on one scale.
+    """
+
+    train_app: Tensor
+    train_speech: Tensor
+    alloc: Tensor
+    fallback: Tensor
+    spread: Tensor
+
+    def __init__(self, appearance: GaussianHMM, speech: GaussianHMM, train_app: Tensor, train_speech: Tensor) -> None:
+        super().__init__()
+        self.appearance = appearance
+        self.speech = speech
+        self.register_buffer("train_app", train_app)
+        self.register_buffer("train_speech", train_speech)
+        self.register_buffer("alloc", torch.zeros(0, dtype=torch.long))
+        self.register_buffer("fallback", torch.zeros(0, dtype=torch.long))
+        self.register_buffer("spread", torch.ones(2, dtype=train_app.dtype))
+        if train_app.numel():
+            self._allocate()
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, Tensor]) -> DualHMM:
+        """Rebuild a model from its ``state_dict()`` (the allocation is loaded, not recomputed)."""
+        sub = lambda p: {k[len(p):]: v for k, v in state_dict.items() if k.startswith(p)}  # noqa: E731
+        z = state_dict["train_app"].new_zeros(0, 0)
+        model = cls(GaussianHMM.from_state(sub("appearance.")), GaussianHMM.from_state(sub("speech.")), z, z)
+        model.load_state_dict(state_dict)
+        return model
+
+    @property
+    def n_states(self) -> int:
+        """Number of states K."""
+        return int(self.appearance.means.shape[0])
+
+    @property
+    def counts(self) -> Tensor:
+        """(K,) long, training frames allocated to each state."""
+        return torch.bincount(self.alloc, minlength=self.n_states)
+
+    @classmethod
+    def fit(
+        cls,
+        appearance: Sequence[Tensor] | Tensor,
+        speech: Sequence[Tensor] | Tensor,
+        n_states: int = 16,
+        n_iter: int = 50,
+        tol: float = 1e-3,
+        seed: int = 0,
+        covar_floor: float = 1e-3,
+        progress: bool = False,
+    ) -> DualHMM:
+        """Fit λA on appearance sequences, then λS from the paired speech, then allocate.
+
+        Args:
+            appearance: sequences of mouth appearance parameters, each (T_i, dc) at 50 Hz.
+            speech: the paired speech parameter sequences, each (T_i, ds), same lengths.
+            n_states: number of HMM states V.
+            n_iter, tol, seed, covar_floor, progress: Baum–Welch settings of λA
+                (:meth:`facetorch.hmm.GaussianHMM.fit`); ``covar_floor`` floors λS too.
+
+        Raises:
+            InputError: if the sequences do not pair up or hold NaN.
+            FitError: if there are fewer frames than states.
+        """
+        app = _as_sequences(appearance, "appearance")
+        sp = _as_sequences(speech, "speech")
+        if len(app) != len(sp) or any(a.shape[0] != s.shape[0] for a, s in zip(app, sp)):
+            raise InputError(
+                f"appearance and speech sequences must pair up one to one, got lengths "
+                f"{[a.shape[0] for a in app]} and {[s.shape[0] for s in sp]}"
+            )
+        train_app, train_speech = torch.cat(app), torch.cat(sp)
+        if train_app.shape[0] < n_states:
+            raise FitError(f"{train_app.shape[0]} training frames cannot fit {n_states} HMM states")
+        lam_a = GaussianHMM.fit(app, n_states=n_states, n_iter=n_iter, tol=tol, seed=seed, covar_floor=covar_floor, progress=progress)
+        gamma = torch.cat([lam_a.posteriors(a[None])[0] for a in app])  # (N, K)
+        means, covars = gaussian_mstep(train_speech, gamma, covar_floor=covar_floor)
+        lam_s = GaussianHMM(lam_a.log_pi.clone(), lam_a.log_T.clone(), means, covars)
+        return cls(lam_a, lam_s, train_app, train_speech)
+
+    def _allocate(self) -> None:
+        """Allocate training frames to their nearest λA state; compute the fallback map."""
+        d = mahalanobis_to_states(self.train_app, self.appearance.means, self.appearance.covars)
+        self.alloc = d.argmin(1)
+        counts = torch.bincount(self.alloc, minlength=self.n_states)
+        # distance from state k's mean to every state j's mean, in state k's metric; non-empty j only
+        between = mahalanobis_to_states(self.appearance.means, self.appearance.means, self.appearance.covars).T
+        between = torch.where(counts[None] > 0, between, torch.inf)
+        self.fallback = torch.where(counts > 0, torch.arange(self.n_states), between.argmin(1))
+        rows = torch.arange(self.alloc.numel())
+        speech = mahalanobis_to_states(self.train_speech, self.speech.means, self.speech.covars)[rows, self.alloc]
+        self.spread = torch.stack([speech.mean(), d[rows, self.alloc].mean()])
+
+    def decode(self, speech: Tensor, lengths: Tensor | None = None) -> Decoded:
+        """Viterbi through λS, then empty states replaced by their fallback.
+
+        Args:
+            speech: (B, M, ds) speech parameters b_S of new audio at 50 Hz.
+            lengths: (B,) long valid lengths (default: all M).
+
+        Returns:
+            :class:`Decoded` with ``states`` ready for the trellis.
+        """
+        check_shape(speech, ["B", "M", str(self.train_speech.shape[1])], "speech")
+        path, log_prob = self.speech.decode(speech, lengths)
+        states = torch.where(path >= 0, self.fallback[path.clamp(min=0)], path)
+        n_fallback = ((states != path) & (path >= 0)).sum(1)
+        return Decoded(states, path, n_fallback, log_prob)

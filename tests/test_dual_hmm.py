@@ -1,0 +1,140 @@
+"""Dual HMM: λS re-estimated from speech with λA's posteriors, Mahalanobis allocation, decoding, fallback."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.errors import FitError, InputError
+from facetorch.hmm import GaussianHMM
+
+
+def _problem(n: int = 400, seed: int = 0, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Three "visemes" in runs of 15-40 frames: appearance (2-D) and speech (3-D) both reveal them."""
+    g = torch.Generator().manual_seed(seed)
+    labels, state = [], 0
+    while len(labels) < n:
+        labels += [state] * int(torch.randint(15, 40, (1,), generator=g))
+        state = (state + 1 + int(torch.randint(0, 2, (1,), generator=g))) % 3
+    labels = torch.tensor(labels[:n])
+    app_centres = torch.tensor([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]], dtype=dtype)
+    speech_centres = torch.tensor([[0.0, 0.0, 0.0], [-3.0, 1.0, 0.0], [1.0, -3.0, 2.0]], dtype=dtype)
+    app = app_centres[labels] + 0.5 * torch.randn(n, 2, generator=g, dtype=dtype)
+    speech = speech_centres[labels] + torch.randn(n, 3, generator=g, dtype=dtype) @ torch.tensor(
+        [[1.0, 0.3, 0.0], [0.0, 0.8, 0.2], [0.0, 0.0, 0.6]], dtype=dtype
+    )
+    return app, speech, labels
+
+
+@pytest.fixture(scope="module")
+def fitted() -> tuple[DualHMM, list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+    app, speech, labels = _problem()
+    apps, speeches = list(app.split([220, 180])), list(speech.split([220, 180]))
+    return DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6), apps, speeches, labels
+
+
+def test_speech_model_is_gamma_weighted_moments_of_the_speech(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    gamma = torch.cat([dual.appearance.posteriors(a[None])[0] for a in apps])  # (N, K)
+    b = torch.cat(speeches)
+    for k in range(3):
+        w = gamma[:, k]
+        mean = (w[:, None] * b).sum(0) / w.sum()
+        cov = ((w[:, None] * (b - mean)).T @ (b - mean)) / w.sum()
+        torch.testing.assert_close(dual.speech.means[k], mean)
+        torch.testing.assert_close(dual.speech.covars[k], cov, rtol=1e-6, atol=1e-8)
+    # λS shares λA's chain
+    assert torch.equal(dual.speech.log_pi, dual.appearance.log_pi)
+    assert torch.equal(dual.speech.log_T, dual.appearance.log_T)
+
+
+def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> None:
+    dual, apps, _, labels = fitted
+    c = torch.cat(apps)
+    direct = torch.stack(
+        [((c - mu) @ torch.linalg.inv(cov) * (c - mu)).sum(1) for mu, cov in zip(dual.appearance.means, dual.appearance.covars)], 1
+    )
+    torch.testing.assert_close(mahalanobis_to_states(c, dual.appearance.means, dual.appearance.covars), direct)
+    assert torch.equal(dual.alloc, direct.argmin(1))
+    assert torch.equal(dual.counts, torch.bincount(direct.argmin(1), minlength=3))
+    # the states are the visemes (up to naming)
+    naming = torch.tensor([int(torch.mode(dual.alloc[labels == v]).values) for v in range(3)])
+    assert float((naming[labels] == dual.alloc).double().mean()) > 0.97
+    # spread: mean distance of frames to their own state
+    rows = torch.arange(c.shape[0])
+    assert math.isclose(float(dual.spread[1]), float(direct[rows, dual.alloc].mean()), rel_tol=1e-9)
+
+
+def test_decoding_speech_recovers_the_states_and_batches(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    padded = torch.nn.utils.rnn.pad_sequence(speeches, batch_first=True)
+    lengths = torch.tensor([s.shape[0] for s in speeches])
+    batch = dual.decode(padded, lengths)
+    for i, s in enumerate(speeches):
+        one = dual.decode(s[None])
+        assert torch.equal(batch.states[i, : lengths[i]], one.states[0])
+        assert bool((batch.states[i, lengths[i] :] == -1).all())
+    # the speech alone finds the state each training frame was allocated to, for most frames
+    decoded = torch.cat([batch.states[i, : lengths[i]] for i in range(2)])
+    assert float((decoded == dual.alloc).double().mean()) > 0.9
+    assert int(batch.n_fallback.sum()) == 0 and torch.equal(batch.states, batch.viterbi)
+
+
+def test_state_dict_round_trip(fitted) -> None:
+    dual, _, speeches, _ = fitted
+    again = DualHMM.from_state(dual.state_dict())
+    for key, value in dual.state_dict().items():
+        assert torch.equal(again.state_dict()[key], value), key
+    assert torch.equal(again.decode(speeches[0][None]).states, dual.decode(speeches[0][None]).states)
+
+
+def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() -> None:
+    app, speech, labels = _problem(300, seed=1)
+    eye2, eye3 = torch.eye(2, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    # four states; state 3 sits far from every frame, nearer to state 1 than to 0 or 2
+    app_means = torch.tensor([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0], [30.0, 2.0]], dtype=torch.float64)
+    speech_means = torch.tensor([[0.0, 0.0, 0.0], [-3.0, 1.0, 0.0], [1.0, -3.0, 2.0], [10.0, 10.0, 10.0]], dtype=torch.float64)
+    log_pi = torch.full((4,), -math.log(4), dtype=torch.float64)
+    log_T = torch.full((4, 4), -math.log(4), dtype=torch.float64)
+    lam_a = GaussianHMM(log_pi, log_T, app_means, 0.25 * eye2.expand(4, 2, 2).clone())
+    lam_s = GaussianHMM(log_pi.clone(), log_T.clone(), speech_means, eye3.expand(4, 3, 3).clone())
+    dual = DualHMM(lam_a, lam_s, app, speech)
+    assert dual.counts.tolist()[3] == 0 and bool((dual.counts[:3] > 0).all())
+    assert dual.fallback.tolist() == [0, 1, 2, 1]
+    # speech near state 3's speech mean decodes to state 3, which is replaced by 1, and counted
+    probe = torch.cat([speech[:10], speech_means[3].expand(7, 3), speech[10:20]])
+    out = dual.decode(probe[None])
+    assert int((out.viterbi[0] == 3).sum()) == 7
+    assert bool((out.states[0][out.viterbi[0] == 3] == 1).all())
+    assert int(out.n_fallback[0]) == 7
+    assert bool((out.states[0][out.viterbi[0] != 3] == out.viterbi[0][out.viterbi[0] != 3]).all())
+
+
+def test_float32_matches_float64(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    single = DualHMM.fit([a.float() for a in apps], [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6)
+    assert single.train_app.dtype == torch.float32
+    assert float((single.alloc == dual.alloc).double().mean()) > 0.99
+    torch.testing.assert_close(single.speech.means.double(), dual.speech.means, rtol=1e-3, atol=1e-3)
+
+
+def test_bad_input() -> None:
+    app, speech, _ = _problem(100)
+    with pytest.raises(InputError, match="pair up"):
+        DualHMM.fit(app, speech[:-1], n_states=2)
+    with pytest.raises(InputError, match="pair up"):
+        DualHMM.fit([app, app], [speech], n_states=2)
+    with pytest.raises(FitError, match="cannot fit"):
+        DualHMM.fit(app[:3], speech[:3], n_states=4)
+    bad = speech.clone()
+    bad[5, 1] = float("nan")
+    with pytest.raises(InputError):
+        DualHMM.fit(app, bad, n_states=2)
+    with pytest.raises(InputError):
+        DualHMM.fit([], [], n_states=2)
+    dual = DualHMM.fit(app, speech, n_states=2, seed=0)
+    with pytest.raises(InputError):
+        dual.decode(speech[None, :, :2])  # wrong speech dimension
