@@ -74,13 +74,16 @@ class AppearanceModel(BufferModule):
         return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.ones((), dtype=dtype))
 
     @classmethod
-    def fit(cls, shapes: torch.Tensor, textures: torch.Tensor, variance: float = 0.98) -> "AppearanceModel":
+    def fit(
+        cls, shapes: torch.Tensor, textures: torch.Tensor, variance: float = 0.98, max_components: int | None = None
+    ) -> "AppearanceModel":
         """Fit to a training set.
 
         Args:
             shapes: (T, N, 2) aligned shapes (see :func:`facetorch.shape.generalized_procrustes`).
             textures: (T, P) shape-free luminance textures.
             variance: fraction of variance kept by each of the three PCAs.
+            max_components: at most this many components in each PCA (see :meth:`PCA.fit`).
 
         Raises:
             InputError: on wrong shapes or non-finite values.
@@ -91,14 +94,14 @@ class AppearanceModel(BufferModule):
         _check_pair(shapes, textures, ("shapes", "textures"))
         check_finite(shapes, "shapes")
         check_finite(textures, "textures")
-        shape = PCA.fit(shapes.flatten(1), variance=variance)
-        texture = PCA.fit(textures, variance=variance)
+        shape = PCA.fit(shapes.flatten(1), variance=variance, max_components=max_components)
+        texture = PCA.fit(textures, variance=variance, max_components=max_components)
         if shape.n_components == 0 or texture.n_components == 0:
             what = "shapes" if shape.n_components == 0 else "textures"
             raise FitError(f"the training {what} do not vary: an appearance model needs variation in shape and texture")
         r = (texture.eigenvalues.sum() / shape.eigenvalues.sum()).sqrt()
         weights = torch.cat([r * shape.project(shapes.flatten(1)), texture.project(textures)], 1)
-        combined = PCA.fit(weights, variance=variance)
+        combined = PCA.fit(weights, variance=variance, max_components=max_components)
         return cls(shape, texture, combined, r)
 
     @property
@@ -196,7 +199,14 @@ class ColourModel(BufferModule):
         return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.zeros(0, dtype=dtype), torch.zeros((), dtype=dtype))
 
     @classmethod
-    def fit(cls, hue: torch.Tensor, sat: torch.Tensor, variance: float = 0.98, min_saturation: float = 0.01) -> "ColourModel":
+    def fit(
+        cls,
+        hue: torch.Tensor,
+        sat: torch.Tensor,
+        variance: float = 0.98,
+        min_saturation: float = 0.01,
+        max_components: int | None = None,
+    ) -> "ColourModel":
         """Fit to a training set.
 
         Args:
@@ -205,6 +215,7 @@ class ColourModel(BufferModule):
             variance: fraction of variance kept by each PCA.
             min_saturation: below this saturation a pixel's hue counts as the mean hue.
                 YIQ chroma of RGB in [0, 1] reaches about 0.6; 0.01 is ~2.5 grey levels.
+            max_components: at most this many components in each PCA (see :meth:`PCA.fit`).
 
         A texture without any variation gives a PCA with no components (its mean alone).
         """
@@ -216,8 +227,9 @@ class ColourModel(BufferModule):
         check_finite(sat, "sat")
         offset = circular_mean(hue, weights=sat, dim=0)
         floor = torch.tensor(min_saturation, dtype=hue.dtype)
-        hue_model = PCA.fit(_hue_difference(hue, sat, offset, floor), variance=variance)
-        return cls(hue_model, PCA.fit(sat, variance=variance), offset, floor)
+        hue_model = PCA.fit(_hue_difference(hue, sat, offset, floor), variance=variance, max_components=max_components)
+        sat_model = PCA.fit(sat, variance=variance, max_components=max_components)
+        return cls(hue_model, sat_model, offset, floor)
 
     def hue_difference(self, hue: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
         """(B, P) wrapped hue − offset, 0 where ``sat < min_saturation`` (what the hue PCA models)."""

@@ -54,10 +54,13 @@ from .pca import BufferModule
 from .shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
-__all__ = ["Node", "Hierarchy"]
+__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS"]
 
 _BATCH = 256
 """Frames warped at once while fitting or encoding many frames."""
+
+MAX_COMPONENTS = 100
+"""Default cap on the components of every PCA of a fitted hierarchy (see :meth:`Hierarchy.fit`)."""
 
 
 def _images(frames: torch.Tensor) -> torch.Tensor:
@@ -163,6 +166,7 @@ class Node(BufferModule):
         frames: torch.Tensor,
         landmarks: torch.Tensor,
         variance: float = 0.98,
+        max_components: int | None = None,
         progress: bool = False,
     ) -> Node:
         """Fit one node from training frames (all assumed usable; see :meth:`Hierarchy.fit`).
@@ -173,6 +177,7 @@ class Node(BufferModule):
             frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB.
             landmarks: (T, L, 2) pixel x, y.
             variance: fraction of variance kept by every PCA.
+            max_components: at most this many components in every PCA.
             progress: show a tqdm bar over the texture extraction.
         """
         index = torch.as_tensor(list(indices), dtype=torch.long)
@@ -194,8 +199,8 @@ class Node(BufferModule):
             textures[:, chunk] = _textures(frames[chunk], points[chunk], frame).transpose(0, 1)
         lum, hue, sat = textures
         try:
-            appearance = AppearanceModel.fit(aligned, lum, variance=variance)
-            colour = ColourModel.fit(hue, sat, variance=variance)
+            appearance = AppearanceModel.fit(aligned, lum, variance=variance, max_components=max_components)
+            colour = ColourModel.fit(hue, sat, variance=variance, max_components=max_components)
         except FitError as err:
             raise FitError(f"node {name!r}: {err} ({points.shape[0]} training frames)") from None
         # mean pose: circular-mean rotation, about the mean image centroid of the area
@@ -328,6 +333,7 @@ class Hierarchy(BufferModule):
         corpus: Corpus,
         leaves: Sequence[str] = ("mouth",),
         variance: float = 0.98,
+        max_components: int | None = MAX_COMPONENTS,
         progress: bool = False,
         root: str = "face",
     ) -> Hierarchy:
@@ -337,6 +343,11 @@ class Hierarchy(BufferModule):
             corpus: training corpus; node points come from ``corpus.regions``.
             leaves: region names of the root's children.
             variance: fraction of variance kept by every PCA.
+            max_components: at most this many components in every PCA (None: no cap).
+                Hue and saturation textures are dominated by quantisation noise where
+                colour is flat, so a high variance fraction would need nearly one
+                component per frame; :attr:`PCA.explained_variance_ratio` tells what
+                each model reached.
             progress: tqdm bars over the texture extraction.
             root: region of the root node.
 
@@ -355,7 +366,7 @@ class Hierarchy(BufferModule):
         whole = used.numel() == corpus.n_frames  # then avoid copying the video
         frames = corpus.frames if whole else corpus.frames[used]
         landmarks = corpus.landmarks[used].float()
-        fit = lambda name: Node.fit(name, corpus.regions[name], frames, landmarks, variance, progress)  # noqa: E731
+        fit = lambda name: Node.fit(name, corpus.regions[name], frames, landmarks, variance, max_components, progress)  # noqa: E731
         top = fit(root)
         for leaf in leaves:
             top.subnodes[leaf] = fit(leaf)

@@ -142,6 +142,7 @@ class PCA(BufferModule):
         variance: float = 0.98,
         n_components: int | None = None,
         method: Literal["auto", "svd", "randomized"] = "auto",
+        max_components: int | None = None,
     ) -> "PCA":
         """Fit to data.
 
@@ -153,6 +154,9 @@ class PCA(BufferModule):
             n_components: keep exactly this many components, 1 ≤ K ≤ min(N − 1, D).
             method: ``"svd"`` exact, ``"randomized"`` range finder, ``"auto"``
                 exact when min(N, D) ≤ 1024, else randomised.
+            max_components: with ``variance``, keep at most this many components
+                (noise-dominated data can need nearly min(N, D) for a high fraction;
+                :attr:`explained_variance_ratio` tells what was reached).
 
         Returns:
             the fitted :class:`PCA` in ``data``'s dtype and device.
@@ -177,6 +181,8 @@ class PCA(BufferModule):
             )
         if n_components is None and not 0.0 < variance <= 1.0:
             raise InputError(f"variance must be a fraction in (0, 1], got {variance}")
+        if max_components is not None and max_components < 1:
+            raise InputError(f"max_components must be at least 1, got {max_components}")
 
         mean = data.mean(0)
         x = data - mean
@@ -196,6 +202,8 @@ class PCA(BufferModule):
                 k = _n_for_variance(s.pow(2) / (n - 1), total, variance)
                 if k is not None and 2 * k <= rank:  # the trailing half of a sketch is inaccurate
                     break
+                if max_components is not None and 2 * max_components <= rank:
+                    break
                 if rank >= max_rank // 2:
                     s = vh = None  # needs most of the spectrum: the exact SVD is cheaper
                     break
@@ -211,6 +219,7 @@ class PCA(BufferModule):
             k = 0
         else:
             k = min(_n_for_variance(eigenvalues, total, variance) or len(eigenvalues), int((eigenvalues > tiny).sum()))
+            k = min(k, max_components or k)
         components = _fix_signs(vh[:k]) if k else vh[:0]
         return cls(mean, components.contiguous(), eigenvalues[:k].clone(), torch.tensor(total, dtype=data.dtype))
 

@@ -61,6 +61,17 @@ def test_variance_fraction_respected(variance):
     assert kept - float(pca.explained_variance_ratio[-1]) < variance
 
 
+@pytest.mark.parametrize("method", ["svd", "randomized"])
+def test_max_components_caps_the_variance_rule(method):
+    data = _data(300, 200)
+    full = PCA.fit(data, variance=0.99, method="svd")
+    capped = PCA.fit(data, variance=0.99, max_components=10, method=method)
+    assert full.n_components > 10 and capped.n_components == 10
+    assert torch.allclose(capped.eigenvalues, full.eigenvalues[:10], rtol=1e-6)
+    assert float(capped.explained_variance_ratio.sum()) < 0.99
+    assert PCA.fit(data, variance=0.5, max_components=150).n_components == PCA.fit(data, variance=0.5).n_components
+
+
 def test_project_instance_batch_and_forward():
     data = _data()
     pca = PCA.fit(data, n_components=4)
