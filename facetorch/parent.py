@@ -73,7 +73,8 @@ from typing import Literal, NamedTuple
 import torch
 
 from .checks import check_finite, check_shape
-from .color import hue_saturation, iq_from_hue_saturation
+from .appearance import ColourModel
+from .color import hue_saturation, iq_from_hue_saturation, wrap_angle
 from .errors import InputError
 from .hierarchy import Hierarchy, Node
 from .pca import PCA
@@ -377,31 +378,63 @@ class ParentApproximation:
             leaves = (leaves,)
         self.parent = parent
         self.regions = {name: LeafRegion(*_resolve(parent, name)) for name in leaves}
-        # the mean parent colour, as chroma, onto which leaf chroma is pasted
-        hue, sat = parent.colour.decode(*(parent.mean_shape.new_zeros(1, pca.n_components) for pca in (parent.colour.hue, parent.colour.sat)))
-        self.mean_iq = torch.stack(iq_from_hue_saturation(hue, sat), 1)  # (1, 2, P)
+        app, colour = parent.appearance, parent.colour
+        # the mean parent colour, and its weights: the pasted pixels' changes are added to these
+        zeros = [parent.mean_shape.new_zeros(1, pca.n_components) for pca in (colour.hue, colour.sat)]
+        mean_hue, mean_sat = colour.decode(*zeros)
+        self.base = (app.shape.project(parent.mean_shape.reshape(1, -1)), *colour.encode(mean_hue, mean_sat))
+        # per leaf, the entries it sets (a later leaf wins) and the model rows there:
+        # the projection of the pasted parent is the mean's plus these rows times the change
+        taken_pixels = torch.zeros(parent.frame.n_pixels, dtype=torch.bool)
+        taken_points = torch.zeros(parent.n_points, dtype=torch.bool)
+        self.rows: dict[str, dict[str, torch.Tensor]] = {}
+        for name in reversed(list(self.regions)):
+            region = self.regions[name]
+            keep_pixels, keep_points = ~taken_pixels[region.paste_pixels], ~taken_points[region.positions]
+            taken_pixels[region.paste_pixels] = True
+            taken_points[region.positions] = True
+            pixels, points = region.paste_pixels[keep_pixels], region.positions[keep_points]
+            coords = torch.stack([2 * points, 2 * points + 1], 1).flatten()
+            self.rows[name] = {
+                "keep_pixels": keep_pixels, "keep_points": keep_points,
+                "shape_mean": parent.mean_shape[points], "shape_basis": app.shape.components[:, coords].T,
+                "lum_mean": app.texture.mean[pixels], "lum_basis": app.texture.components[:, pixels].T,
+                "hue_offset": colour.hue_offset[pixels], "hue_basis": colour.hue.components[:, pixels].T,
+                "hue_mean": _hue_difference(colour, mean_hue[0, pixels], mean_sat[0, pixels], colour.hue_offset[pixels]),
+                "sat_mean": mean_sat[0, pixels], "sat_basis": colour.sat.components[:, pixels].T,
+            }
 
     def __call__(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
         if set(leaves) != set(self.regions):
             raise InputError(f"expected parameters for leaves {sorted(self.regions)}, got {sorted(leaves)}")
         parent = self.parent
-        first = next(iter(leaves.values()))[0]
-        batch, dtype = first.shape[0], first.dtype
-        shape = parent.mean_shape.to(dtype).expand(batch, -1, -1).clone()
-        lum = parent.appearance.texture.mean.to(dtype).expand(batch, -1).clone()
-        iq = self.mean_iq.to(dtype).expand(batch, -1, -1).clone()
+        app, colour = parent.appearance, parent.colour
+        b_x, b_hue, b_sat = self.base
+        b_g = 0.0
+        batch = None
         for name, region in self.regions.items():
-            c, b_hue, b_sat = _check_params(region.leaf, *leaves[name], who=f"leaf {name!r}")
-            if c.shape[0] != batch:
+            c, hue_w, sat_w = _check_params(region.leaf, *leaves[name], who=f"leaf {name!r}")
+            if batch is not None and c.shape[0] != batch:
                 raise InputError(f"leaf {name!r} has {c.shape[0]} frames, another leaf has {batch}")
+            batch, rows = c.shape[0], self.rows[name]
             leaf_shape, leaf_lum = region.leaf.appearance.decode(c)
-            leaf_hue, leaf_sat = region.leaf.colour.decode(b_hue, b_sat)
-            values = region.paste(torch.cat([leaf_lum[:, None], torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)], 1))
-            shape[:, region.positions] = region.place_shape(leaf_shape)
-            lum[:, region.paste_pixels] = values[:, 0]
-            iq[:, :, region.paste_pixels] = values[:, 1:]
-        c = parent.appearance.encode(shape, lum)
-        return ParentFit(c, *parent.colour.encode(*hue_saturation(iq[:, 0], iq[:, 1])))
+            leaf_hue, leaf_sat = region.leaf.colour.decode(hue_w, sat_w)
+            chroma = torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)
+            lum, i, q = region.paste(torch.cat([leaf_lum[:, None], chroma], 1))[..., rows["keep_pixels"]].unbind(1)
+            placed = region.place_shape(leaf_shape)[:, rows["keep_points"]]
+            b_x = b_x + (placed - rows["shape_mean"]).flatten(1) @ rows["shape_basis"]
+            b_g = b_g + (lum - rows["lum_mean"]) @ rows["lum_basis"]
+            hue, sat = hue_saturation(i, q)
+            b_hue = b_hue + (_hue_difference(colour, hue, sat, rows["hue_offset"]) - rows["hue_mean"]) @ rows["hue_basis"]
+            b_sat = b_sat + (sat - rows["sat_mean"]) @ rows["sat_basis"]
+        c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g], -1))
+        return ParentFit(c, b_hue.expand(batch, -1), b_sat.expand(batch, -1))
+
+
+def _hue_difference(colour: ColourModel, hue: torch.Tensor, sat: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """:meth:`ColourModel.hue_difference` on a subset of pixels (``offset`` = their hue offsets)."""
+    difference = wrap_angle(hue - offset)
+    return torch.where(sat >= colour.min_saturation, difference, torch.zeros_like(difference))
 
 
 def approximation(
@@ -688,7 +721,10 @@ def _fit(
 
 
 def _lbfgs(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Tensor, max_iter: int, trace: list[torch.Tensor] | None) -> torch.Tensor:
-    """L-BFGS (strong Wolfe) on the sum over frames; each frame keeps its best point seen."""
+    """L-BFGS (strong Wolfe) on the sum over frames; each frame keeps its best point seen.
+
+    ``trace`` (if a list) gets the values (B,) of every evaluation, the start first.
+    """
     rows = torch.arange(z0.shape[0])
     z = z0.detach().clone().requires_grad_(True)
     best, best_f = z0.detach().clone(), f(z0.detach(), rows).detach()
@@ -706,7 +742,7 @@ def _lbfgs(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Te
             best = torch.where(better[:, None], z, best)
             best_f = torch.where(better, values, best_f)
             if trace is not None:
-                trace.append(best_f.clone())
+                trace.append(values.detach().clone())
         total = values.sum()
         total.backward()
         return total
@@ -749,7 +785,7 @@ def gradient(
             shape-free frames, barely constrains the parent's leaf shape; 1 counts it as
             the χ² it is.
         max_iter: L-BFGS function evaluations per stage (most).
-        trace: if a list, the luminance stage's best objective per evaluation (B,) is appended.
+        trace: if a list, the appearance stage's objective at every evaluation (B,) is appended.
 
     Returns:
         the parent's :class:`ParentFit`.
