@@ -640,6 +640,7 @@ def simplex(
     xatol: float = 1e-4,
     fatol: float = 1e-4,
     shape_weight: float = 0.0,
+    colour: bool = True,
     trace: list[torch.Tensor] | None = None,
 ) -> ParentFit:
     """Downhill simplex search (5.1) for the parent parameters, batched over frames.
@@ -659,6 +660,7 @@ def simplex(
         step: initial simplex edge in standard deviations.
         xatol, fatol: scipy's convergence tolerances (in whitened units and χ² units).
         shape_weight: weight of a leaf-shape term (0: the paper's luminance-only E).
+        colour: also search b_hue and b_sat (else they stay at ``init``'s, or the mean).
         trace: if a list, the luminance search's best values per step (B,) are appended.
 
     Returns:
@@ -671,7 +673,7 @@ def simplex(
         if threshold is None:
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
-        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], trace, 0.0, shape_weight)
+        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], trace, 0.0, shape_weight, colour)
 
 
 def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
@@ -695,8 +697,9 @@ def _fit(
     trace: list[torch.Tensor] | None,
     prior: float = 0.0,
     shape_weight: float = 0.0,
+    colour: bool = True,
 ) -> ParentFit:
-    """Run a minimiser over the three stages: appearance over c, then hue, then saturation."""
+    """Run a minimiser over the three stages: appearance over c, then (if ``colour``) hue, then saturation."""
     models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
     scales = [_scale(m).to(start.c.dtype) for m in models]
 
@@ -713,7 +716,8 @@ def _fit(
     out = [c.detach()]
     for stage, term, scale in ((1, problem.hue, scales[1]), (2, problem.sat, scales[2])):
         x0 = start[stage]
-        out.append(minimise(whitened(term, scale, positions), x0 / scale, None).detach() * scale if x0.shape[1] else x0)
+        searched = colour and x0.shape[1] > 0
+        out.append(minimise(whitened(term, scale, positions), x0 / scale, None).detach() * scale if searched else x0)
     return ParentFit(*out)
 
 
@@ -761,6 +765,7 @@ def gradient(
     prior: float = 10.0,
     shape_weight: float = 1.0,
     max_iter: int = 100,
+    colour: bool = True,
     trace: list[torch.Tensor] | None = None,
 ) -> ParentFit:
     """Gradient fitting: the objective plus a Mahalanobis prior, by L-BFGS through the sampling.
@@ -785,6 +790,7 @@ def gradient(
             shape-free frames, barely constrains the parent's leaf shape; 1 counts it as
             the χ² it is.
         max_iter: L-BFGS function evaluations per stage (most).
+        colour: also fit b_hue and b_sat (else they stay at the initialisation's).
         trace: if a list, the appearance stage's objective at every evaluation (B,) is appended.
 
     Returns:
@@ -795,7 +801,7 @@ def gradient(
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
         start = _start(parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf))
     with torch.enable_grad():
-        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), trace, prior, shape_weight)
+        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), trace, prior, shape_weight, colour)
 
 
 def fit_parent(

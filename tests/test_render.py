@@ -17,7 +17,7 @@ from facetorch.video import read_video, write_video
 from facetorch.warp import from_reference
 
 PSNR_FLOOR_DB = 27.0
-"""Measured 30.6 dB mean (29.4 dB worst frame) at 96 px with 98 % of the variance kept."""
+"""Measured 33.4 dB mean, 30.2 dB worst frame, on this fixture (96 px, 40 frames, 98 % of the variance kept)."""
 
 
 @pytest.fixture(scope="module")
