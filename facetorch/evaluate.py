@@ -18,8 +18,9 @@ Metrics (per method):
 Methods: the model with ``trellis="paper"`` and ``trellis="dp"``, and the baselines
 
 * ``mean`` — the mean mouth (c = 0) throughout;
-* ``state_means`` — the λA mean of each λS Viterbi state (Brand-style voice puppetry without
-  the trellis);
+* ``state_means`` — the mean mouth of each λS Viterbi state (Brand-style voice puppetry without
+  the trellis): λA's means, extended to every component of c with λA's posteriors γ of the
+  training frames when λA models only the leading components (:func:`state_means`);
 * ``nearest`` — for each speech frame, the training frame whose speech parameters are nearest
   (Euclidean in b_S), no temporal model;
 * ``ridge`` — ridge regression from a ±3-frame context of b_S to c, its penalty chosen by
@@ -40,7 +41,7 @@ from .model import TalkingHead
 from .shape import procrustes
 from .speech import FRAME_RATE, resample_frames
 
-__all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "RidgeRegression", "BASELINES"]
+__all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "state_means", "RidgeRegression", "BASELINES"]
 
 BASELINES = ("mean", "state_means", "nearest", "ridge")
 CONTEXT = 3
@@ -180,12 +181,19 @@ def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) 
     )
 
 
+def state_means(head: TalkingHead) -> Tensor:
+    """(K, k) the γ-weighted mean of the training c in every λA state (λA's means when it models all of c)."""
+    runs = head.dual.train_app.split(head.run_lengths.tolist())
+    gamma = torch.cat([head.dual.appearance.posteriors(r[None])[0] for r in runs])  # (N, K)
+    return (gamma.T @ head.train_c) / gamma.sum(0).clamp_min(torch.finfo(gamma.dtype).tiny)[:, None]
+
+
 def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
     """Context-stacked training speech and the paired c, stacking within each training run."""
     xs, ys, start = [], [], 0
     for length in head.run_lengths.tolist():
         xs.append(context_stack(head.dual.train_speech[start : start + length]))
-        ys.append(head.dual.train_app[start : start + length])
+        ys.append(head.train_c[start : start + length])
         start += length
     return torch.cat(xs), torch.cat(ys)
 
@@ -233,9 +241,9 @@ def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int
     if baselines:
         decoded = head.dual.decode(b_s)
         results["mean"] = torch.zeros_like(truth_c)
-        results["state_means"] = at_video(head.dual.appearance.means[decoded.states[0]])
+        results["state_means"] = at_video(state_means(head)[decoded.states[0]])
         nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)
-        results["nearest"] = at_video(head.dual.train_app[nearest])
+        results["nearest"] = at_video(head.train_c[nearest])
         ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
         results["ridge"] = at_video(ridge(context_stack(b_s[0])))
         alpha = ridge.alpha

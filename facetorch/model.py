@@ -26,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -124,12 +125,43 @@ def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
     return torch.arange(j0, j1 + 1)
 
 
+def _digest(config: str, state: dict[str, Tensor]) -> str:
+    """SHA-256 of the config text and every tensor's name, dtype, shape and bytes, in key order."""
+    h = hashlib.sha256(config.encode())
+    for name in sorted(state):
+        t = state[name].detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel) -> tuple[list[Tensor], list[Tensor]]:
+    """Per run of consecutive usable frames: mouth ``[c, b_hue, b_sat]`` interpolated onto the
+    run's 50 Hz speech frames, and those frames' b_S (runs shorter than 2 speech frames dropped)."""
+    used = hierarchy.training_frames
+    c, b_hue, b_sat = hierarchy[LEAF].encode(corpus.frames[used], corpus.landmarks[used].float())
+    params = torch.cat([c, b_hue, b_sat], 1)  # (T_used, k + K_hue + K_sat), in `used` order
+    b_s = speech(corpus.audio)[0]  # (M, ds)
+    app_runs, speech_runs = [], []
+    offset = 0
+    for a, b in _runs(used):
+        run = params[offset : offset + (b - a)]
+        offset += b - a
+        j = _speech_frames_in_run(a, b, corpus.fps, b_s.shape[0])
+        if j.numel() < 2:
+            continue
+        app_runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
+        speech_runs.append(b_s[j])
+    return app_runs, speech_runs
+
+
 class TalkingHead(BufferModule):
     """A speaker's trained model: :attr:`hierarchy`, :attr:`speech`, :attr:`dual`.
 
     Buffers:
-        train_hue: (N, K_hue) mouth hue weights of every 50 Hz training frame (paired with
-            ``dual.train_app``).
+        train_c: (N, k) mouth appearance parameters of every 50 Hz training frame (paired with
+            ``dual.train_speech``; ``dual.train_app`` is its leading components).
+        train_hue: (N, K_hue) mouth hue weights of the same frames.
         train_sat: (N, K_sat) the same for saturation.
         background: (H, W, 3) uint8, the frame faces are rendered onto.
         run_lengths: (R,) long, lengths of the training runs (consecutive usable frames, at
@@ -141,6 +173,7 @@ class TalkingHead(BufferModule):
         seed: the seed of the HMM initialisation.
     """
 
+    train_c: Tensor
     train_hue: Tensor
     train_sat: Tensor
     background: Tensor
@@ -151,6 +184,7 @@ class TalkingHead(BufferModule):
         hierarchy: Hierarchy,
         speech: SpeechModel,
         dual: DualHMM,
+        train_c: Tensor,
         train_hue: Tensor,
         train_sat: Tensor,
         background: Tensor,
@@ -162,6 +196,7 @@ class TalkingHead(BufferModule):
         self.hierarchy = hierarchy
         self.speech = speech
         self.dual = dual
+        self.register_buffer("train_c", train_c)
         self.register_buffer("train_hue", train_hue)
         self.register_buffer("train_sat", train_sat)
         self.register_buffer("background", background)
@@ -188,7 +223,10 @@ class TalkingHead(BufferModule):
         states: int = 16,
         seed: int = 0,
         variance: float = 0.98,
+        speech_variance: float | None = None,
+        app_components: int | None = None,
         n_iter: int = 50,
+        covar_floor: float = 1e-3,
         progress: bool = False,
     ) -> TalkingHead:
         """Train every part of the model from one corpus.
@@ -197,43 +235,64 @@ class TalkingHead(BufferModule):
             corpus: the speaker's video, audio and landmarks.
             states: number of dual-HMM states V.
             seed: seed of the HMM's k-means++ initialisation.
-            variance: fraction of variance kept by every PCA (appearance, colour, speech).
+            variance: fraction of variance kept by the appearance and colour PCAs.
+            speech_variance: fraction kept by the speech PCA (default: ``variance``).
+            app_components: how many leading mouth appearance components λA models (and the
+                allocation and the trellis's appearance distance use); None for all of c.
+                The animation always outputs the whole c of the chosen training frames.
             n_iter: Baum–Welch iteration cap.
+            covar_floor: relative covariance floor of λA and λS.
             progress: tqdm bars on the long steps.
 
         Raises:
             FitError: too few usable frames, or too little speech paired with them.
         """
+        if app_components is not None and app_components < 1:
+            raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
-        used = hierarchy.training_frames
-        mouth = hierarchy[LEAF]
-        c, b_hue, b_sat = mouth.encode(corpus.frames[used], corpus.landmarks[used].float())
-        params = torch.cat([c, b_hue, b_sat], 1)  # (T_used, k + K_hue + K_sat), in `used` order
-
-        speech = SpeechModel.fit(corpus.audio, variance=variance)
-        b_s = speech(corpus.audio)[0]  # (M, ds)
-
-        app_runs, speech_runs = [], []
-        offset = 0
-        for a, b in _runs(used):
-            run = params[offset : offset + (b - a)]
-            offset += b - a
-            j = _speech_frames_in_run(a, b, corpus.fps, b_s.shape[0])
-            if j.numel() < 2:
-                continue
-            app_runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
-            speech_runs.append(b_s[j])
+        speech = SpeechModel.fit(corpus.audio, variance=variance if speech_variance is None else speech_variance)
+        app_runs, speech_runs = _paired_runs(corpus, hierarchy, speech)
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more")
-        k, k_hue = c.shape[1], b_hue.shape[1]
-        dual = DualHMM.fit(
-            [r[:, :k] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed, progress=progress
-        )
+        return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[hierarchy.training_frames[0]].clone(), corpus.fps,
+                              states=states, seed=seed, app_components=app_components, n_iter=n_iter, covar_floor=covar_floor, progress=progress)
+
+    @classmethod
+    def from_pairs(
+        cls,
+        hierarchy: Hierarchy,
+        speech: SpeechModel,
+        app_runs: list[Tensor],
+        speech_runs: list[Tensor],
+        background: Tensor,
+        fps: float,
+        states: int = 16,
+        seed: int = 0,
+        app_components: int | None = None,
+        n_iter: int = 50,
+        covar_floor: float = 1e-3,
+        progress: bool = False,
+    ) -> TalkingHead:
+        """The dual-HMM step of :meth:`fit`, from fitted models and paired training runs.
+
+        Args:
+            app_runs: runs of 50 Hz mouth parameters ``[c, b_hue, b_sat]`` (T_i, k + K_hue + K_sat).
+            speech_runs: the paired speech parameters (T_i, ds).
+            background: (H, W, 3) uint8 frame to render onto.
+            Others: as in :meth:`fit`.
+        """
+        mouth = hierarchy[LEAF]
+        k = mouth.appearance.n_components
+        k_hue = mouth.colour.hue.n_components
+        m = k if app_components is None else app_components
+        if not 1 <= m <= k:
+            raise InputError(f"app_components must lie in [1, {k}] (the mouth model's components), got {app_components}")
+        dual = DualHMM.fit([r[:, :m] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
+                           covar_floor=covar_floor, progress=progress)
         paired = torch.cat(app_runs)
-        background = corpus.frames[used[0]].clone()
         run_lengths = torch.tensor([r.shape[0] for r in app_runs])
-        hue, sat = paired[:, k : k + k_hue], paired[:, k + k_hue :]
-        return cls(hierarchy, speech, dual, hue, sat, background, run_lengths, corpus.fps, seed)
+        c, hue, sat = paired[:, :k], paired[:, k : k + k_hue], paired[:, k + k_hue :]
+        return cls(hierarchy, speech, dual, c, hue, sat, background, run_lengths, fps, seed)
 
     # ------------------------------------------------------------------ animation
 
@@ -257,7 +316,9 @@ class TalkingHead(BufferModule):
         Args:
             wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.audio.load_audio`).
             trellis: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (min-sum dynamic programme).
-            weight: appearance weight of the ``"dp"`` trellis.
+            weight: relative appearance weight of the ``"dp"`` trellis: both distances are
+                divided by their typical within-state size (:attr:`DualHMM.spread`), so 1
+                weighs a typical jump between mouths like a typical speech mismatch.
             window: odd smoothing window at 50 Hz (1 = no smoothing).
 
         Returns:
@@ -273,18 +334,25 @@ class TalkingHead(BufferModule):
         self, b_s: Tensor, n_frames: int, trellis_method: Literal["paper", "dp"] = "dp", weight: float = 1.0, window: int = 5
     ) -> MouthAnimation:
         """:meth:`animate` from speech parameters (1, M, ds) instead of a waveform."""
+        check_shape(b_s, ["1", "M", str(self.dual.train_speech.shape[1])], "b_s")
+        if n_frames < 1:
+            raise InputError(f"n_frames must be at least 1, got {n_frames}")
+        if not weight >= 0:
+            raise InputError(f"weight must be ≥ 0, got {weight}")
         decoded = self.dual.decode(b_s)
         lengths = torch.tensor([b_s.shape[1]])
         lam_a, lam_s = self.dual.appearance, self.dual.speech
+        speech_spread, app_spread = self.dual.spread.tolist()
         result = trellis(
             decoded.states, lengths, b_s, self.dual.train_speech, self.dual.train_app, self.dual.alloc,
-            torch.linalg.inv(lam_s.covars), torch.linalg.inv(lam_a.covars), method=trellis_method, weight=weight,
+            torch.linalg.inv(lam_s.covars), torch.linalg.inv(lam_a.covars), method=trellis_method,
+            weight=weight * speech_spread / app_spread,
         )
         index = result.index[0]
-        chosen = torch.cat([self.dual.train_app[index], self.train_hue[index], self.train_sat[index]], 1)
+        chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)
         smoothed = smooth(chosen[None], result.confidence, window=window, lengths=lengths)[0]
         at_video = resample_frames(smoothed, FRAME_RATE, self.fps, n_out=n_frames)
-        k, k_hue = self.dual.train_app.shape[1], self.train_hue.shape[1]
+        k, k_hue = self.train_c.shape[1], self.train_hue.shape[1]
         c, hue, sat = at_video[:, :k], at_video[:, k : k + k_hue], at_video[:, k + k_hue :]
         shape, _ = self.mouth.appearance.decode(c)
         return MouthAnimation(decoded, result, smoothed[:, :k], c, hue, sat, shape, self.mouth.place(shape), self.fps)
@@ -309,10 +377,10 @@ class TalkingHead(BufferModule):
         prefix = "hierarchy."
         hierarchy = Hierarchy.from_state({k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"])
         speech = SpeechModel(PCA.empty(), **config["speech"])
-        dtype = state_dict["train_hue"].dtype
-        z = torch.zeros(0, dtype=dtype)
+        dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
+        z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
         empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
-        model = cls(hierarchy, speech, DualHMM.empty(dtype), z, z, empty_frame, no_runs, config["fps"], config["seed"])
+        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"])
         model.load_state_dict(state_dict)
         return model
 
@@ -320,11 +388,14 @@ class TalkingHead(BufferModule):
         """Write the model to one ``.pt`` file, atomically.
 
         The file is ``torch.save`` of a dict of plain tensors (the state dict), the JSON text of
-        :attr:`config` and the format version — no pickled objects, so :meth:`load` can use
-        ``torch.load(weights_only=True)``.
+        :attr:`config`, the format version and a SHA-256 of config and tensors — no pickled
+        objects, so :meth:`load` can use ``torch.load(weights_only=True)`` and refuse a file
+        whose contents were altered.
         """
         path = Path(path)
-        payload = {"format": "facetorch.TalkingHead", "format_version": FORMAT_VERSION, "config": json.dumps(self.config), "state": self.state_dict()}
+        config, state = json.dumps(self.config), self.state_dict()
+        payload = {"format": "facetorch.TalkingHead", "format_version": FORMAT_VERSION, "config": config, "state": state,
+                   "sha256": _digest(config, state)}
         with atomic_file(path) as tmp:
             torch.save(payload, tmp)
         return path
@@ -334,8 +405,8 @@ class TalkingHead(BufferModule):
         """Read a model written by :meth:`save`.
 
         Raises:
-            ModelFileError: a missing, truncated or foreign file, another format version, or one
-                holding pickled objects (refused by ``weights_only=True``).
+            ModelFileError: a missing, truncated, tampered or foreign file, another format
+                version, or one holding pickled objects (refused by ``weights_only=True``).
         """
         path = Path(path)
         if not path.is_file():
@@ -352,7 +423,12 @@ class TalkingHead(BufferModule):
         version = payload.get("format_version")
         if version != FORMAT_VERSION:
             raise ModelFileError(f"{path}: model file format version {version}, this facetorch reads version {FORMAT_VERSION}")
+        state, config = payload.get("state"), payload.get("config")
+        if not (isinstance(state, dict) and isinstance(config, str) and all(isinstance(v, Tensor) for v in state.values())):
+            raise ModelFileError(f"{path}: inconsistent model file (no state dict of tensors and config text)")
+        if payload.get("sha256") != _digest(config, state):
+            raise ModelFileError(f"{path}: refused, the model's checksum does not match its contents (tampered or corrupt)")
         try:
-            return cls.from_state(payload["state"], json.loads(payload["config"]))
+            return cls.from_state(state, json.loads(config))
         except (KeyError, RuntimeError, ValueError, TypeError) as err:
             raise ModelFileError(f"{path}: inconsistent model file ({' '.join(str(err).split())[:120]})") from None

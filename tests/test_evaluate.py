@@ -1,0 +1,94 @@
+"""Held-out lip-sync evaluation: metrics against references, baselines, the trained model beats the mean mouth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from _trained import corpora, trained
+from facetorch.errors import InputError
+from facetorch.evaluate import BASELINES, Evaluation, RidgeRegression, context_stack, evaluate, pearson, state_means
+
+
+@pytest.fixture(scope="module")
+def result() -> Evaluation:
+    return evaluate(trained(), corpora()[1])
+
+
+def test_every_method_is_scored_and_the_model_beats_the_mean_mouth(result: Evaluation) -> None:
+    assert list(result.scores) == ["paper", "dp", *BASELINES]
+    assert result.n_frames == corpora()[1].n_frames
+    mean = result.scores["mean"]
+    assert mean.opening_r == 0.0  # a constant opening does not correlate
+    for method in ("paper", "dp"):
+        s = result.scores[method]
+        assert s.opening_r > 0.3, (method, s.opening_r)
+        assert s.c_r_mean > mean.c_r_mean
+        assert np.isfinite([s.landmark_px, s.landmark_rel]).all()
+    assert result.n_fallback == {"paper": 0, "dp": 0}
+
+
+def test_table_and_json(result: Evaluation) -> None:
+    lines = result.table().splitlines()
+    assert len(lines) == 2 + len(result.scores)
+    assert [line.split()[0] for line in lines[2:]] == list(result.scores)
+    data = json.loads(result.to_json())
+    assert data["scores"]["dp"]["opening_r"] == result.scores["dp"].opening_r
+    assert len(data["scores"]["dp"]["c_r"]) == trained().train_c.shape[1]
+
+
+def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> None:
+    head, test = trained(), corpora()[1]
+    from facetorch.shape import procrustes
+
+    truth = procrustes(test.landmarks[:, head.mouth.indices].float(), head.mouth.mean_shape)[0]
+    mean_shape = head.mouth.appearance.decode(torch.zeros(1, head.train_c.shape[1]))[0]
+    dist = (truth - mean_shape).norm(dim=-1).mean()
+    assert result.scores["mean"].landmark_px == pytest.approx(float(dist), rel=1e-5)
+
+
+def test_state_means_are_the_appearance_hmm_means() -> None:
+    head = trained()
+    # λA models all of c here, so the γ-weighted means of c are λA's (converged) M-step means
+    torch.testing.assert_close(state_means(head), head.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std()))
+
+
+def test_pearson_matches_numpy() -> None:
+    a, b = torch.randn(50, 3, dtype=torch.float64), torch.randn(50, 3, dtype=torch.float64)
+    b[:, 1] += 2 * a[:, 1]
+    ref = [np.corrcoef(a[:, i].numpy(), b[:, i].numpy())[0, 1] for i in range(3)]
+    torch.testing.assert_close(pearson(a, b), torch.tensor(ref, dtype=torch.float64))
+    assert float(pearson(torch.ones(5), torch.arange(5.0))) == 0.0
+
+
+def test_context_stack_is_a_clamped_window() -> None:
+    x = torch.arange(12.0).reshape(6, 2)
+    out = context_stack(x, 2)
+    for t in range(6):
+        ref = torch.cat([x[min(max(t + o, 0), 5)] for o in range(-2, 3)])
+        assert torch.equal(out[t], ref)
+
+
+def test_ridge_recovers_a_linear_map_and_matches_the_normal_equations() -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(400, 5, generator=g, dtype=torch.float64)
+    w, b = torch.randn(5, 2, generator=g, dtype=torch.float64), torch.tensor([1.0, -2.0], dtype=torch.float64)
+    y = x @ w + b + 0.01 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+    ridge = RidgeRegression.fit(x, y)
+    assert ridge.alpha == 1e-2  # the least penalty wins on almost noise-free data
+    xc = x - x.mean(0)
+    ref = torch.linalg.solve(xc.T @ xc + ridge.alpha * 400 * torch.eye(5, dtype=torch.float64), xc.T @ (y - y.mean(0)))
+    torch.testing.assert_close(ridge.weight.double(), ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ridge(x).double(), x @ ref + (y.mean(0) - x.mean(0) @ ref), rtol=1e-4, atol=1e-4)
+
+
+def test_bad_held_out_corpus() -> None:
+    head, test = trained(), corpora()[1]
+    with pytest.raises(InputError, match="fps"):
+        evaluate(head, type(test)(test.frames, 30.0, test.audio, test.landmarks, test.valid))
+    few = test.slice(0, 0.08)
+    with pytest.raises(InputError, match="usable frames"):
+        evaluate(head, few)

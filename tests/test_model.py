@@ -1,0 +1,183 @@
+"""TalkingHead: training, animation from speech, exact save/load round trips, refused model files, bad input."""
+
+from __future__ import annotations
+
+import io
+import json
+import pickle
+
+import pytest
+import torch
+
+from _trained import corpora, trained
+from facetorch.corpus import SAMPLE_RATE
+from facetorch.errors import InputError, ModelFileError
+from facetorch.model import FORMAT_VERSION, TalkingHead, _digest, interpolate_at
+
+
+@pytest.fixture(scope="module")
+def head() -> TalkingHead:
+    return trained()
+
+
+@pytest.fixture(scope="module")
+def saved(head: TalkingHead, tmp_path_factory: pytest.TempPathFactory):
+    return head.save(tmp_path_factory.mktemp("model") / "speaker.pt")
+
+
+def test_training_pairs_every_50hz_frame(head: TalkingHead) -> None:
+    n = head.dual.train_app.shape[0]
+    train, _ = corpora()
+    # every frame is usable, so one run covering the 50 Hz frames of the whole clip
+    assert head.run_lengths.tolist() == [n]
+    assert n == round(train.duration * 50) - 1  # speech frames j with j / 50 ≤ (T − 1) / 25
+    assert head.train_c.shape == (n, head.mouth.appearance.n_components)
+    assert torch.equal(head.dual.train_app, head.train_c)  # λA models all of c by default
+    assert head.train_hue.shape == (n, head.mouth.colour.hue.n_components)
+    # the 50 Hz c are the 25 fps c interpolated: even frames are the video frames themselves
+    c25 = head.mouth.encode(train.frames, train.landmarks.float())[0]
+    torch.testing.assert_close(head.train_c[::2], c25[: head.train_c[::2].shape[0]], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(head.train_c[1::2], (c25[:-1] + c25[1:])[: head.train_c[1::2].shape[0]] / 2, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("seconds", [1.0, 0.05, 0.061, 1.3])
+def test_animation_has_one_frame_per_video_frame(head: TalkingHead, seconds: float) -> None:
+    wave = corpora()[1].audio[: round(seconds * SAMPLE_RATE)]
+    anim = head.animate(wave)
+    t = round(wave.numel() / SAMPLE_RATE * head.fps)
+    assert anim.mouth_c.shape == (t, head.train_c.shape[1])
+    assert anim.mouth_landmarks.shape == (t, 20, 2) and anim.mouth_shape.shape == (t, 20, 2)
+    assert anim.mouth_hue.shape == (t, head.train_hue.shape[1]) and anim.mouth_sat.shape == (t, head.train_sat.shape[1])
+    assert bool(torch.isfinite(anim.mouth_landmarks).all())
+
+
+def test_chosen_mouths_are_training_mouths_and_smoothing_is_optional(head: TalkingHead) -> None:
+    wave = corpora()[1].audio[: 2 * SAMPLE_RATE]
+    for method in ("paper", "dp"):
+        anim = head.animate(wave, trellis=method, window=1)
+        index = anim.trellis.index[0]
+        torch.testing.assert_close(anim.mouth_c50, head.train_c[index])  # no smoothing: the training mouths themselves
+        # every chosen frame belongs to its decoded state's column
+        assert torch.equal(head.dual.alloc[index], anim.decoded.states[0])
+        smoothed = head.animate(wave, trellis=method, window=5)
+        assert smoothed.mouth_c50.shape == anim.mouth_c50.shape
+        assert float(smoothed.mouth_c50.diff(dim=0).abs().mean()) < float(anim.mouth_c50.diff(dim=0).abs().mean())
+
+
+def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> None:
+    wave = corpora()[1].audio[: SAMPLE_RATE]
+    anim = head.animate(wave, trellis="dp", weight=0.0, window=1)
+    speech = head.speech_parameters(wave)[0]
+    states = anim.decoded.states[0]
+    icov = torch.linalg.inv(head.dual.speech.covars)
+    for t in range(0, speech.shape[0], 7):
+        cells = (head.dual.alloc == states[t]).nonzero()[:, 0]
+        diff = head.dual.train_speech[cells] - speech[t]
+        d = ((diff @ icov[states[t]]) * diff).sum(1)
+        assert int(anim.trellis.index[0, t]) == int(cells[d.argmin()])
+
+
+def test_silence_and_tiny_audio(head: TalkingHead) -> None:
+    anim = head.animate(torch.zeros(SAMPLE_RATE))
+    assert anim.mouth_c.shape[0] == 25 and bool(torch.isfinite(anim.mouth_c).all())
+    one_frame = SAMPLE_RATE // 25
+    assert head.animate(corpora()[1].audio[:one_frame]).mouth_c.shape[0] == 1
+    with pytest.raises(InputError, match="shorter than one video frame"):
+        head.animate(corpora()[1].audio[: one_frame - 1])
+    with pytest.raises(InputError):
+        head.animate(torch.zeros(0))
+
+
+def test_bad_animation_input(head: TalkingHead) -> None:
+    wave = corpora()[1].audio[:SAMPLE_RATE].clone()
+    with pytest.raises(InputError, match="trellis method"):
+        head.animate(wave, trellis="beam")
+    with pytest.raises(InputError, match="window"):
+        head.animate(wave, window=4)
+    with pytest.raises(InputError, match="weight"):
+        head.animate(wave, weight=-1.0)
+    with pytest.raises(InputError):
+        head.animate(wave[None])  # (1, N): one waveform is (N,)
+    wave[100] = float("nan")
+    with pytest.raises(InputError):
+        head.animate(wave)
+
+
+def test_save_load_round_trips_exactly(head: TalkingHead, saved) -> None:
+    again = TalkingHead.load(saved)
+    a, b = head.state_dict(), again.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
+    assert again.config == head.config
+    wave = corpora()[1].audio
+    for method in ("paper", "dp"):
+        x, y = head.animate(wave, trellis=method), again.animate(wave, trellis=method)
+        assert torch.equal(x.trellis.index, y.trellis.index)
+        assert torch.equal(x.mouth_landmarks, y.mouth_landmarks)
+
+
+def _payload(path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+def test_refused_model_files(saved, tmp_path) -> None:
+    data = saved.read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 2])
+    tampered = tmp_path / "tampered.pt"
+    flipped = bytearray(data)
+    for i in range(len(flipped) // 3, len(flipped) // 3 + 64):
+        flipped[i] ^= 0xFF
+    tampered.write_bytes(bytes(flipped))
+    other = tmp_path / "other-version.pt"
+    payload = _payload(saved)
+    payload["format_version"] = FORMAT_VERSION + 1
+    torch.save(payload, other)
+    pickled = tmp_path / "pickled.pt"
+    payload = _payload(saved)
+    payload["config"] = io.BytesIO(b"an object, not plain data")
+    torch.save(payload, pickled)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    inconsistent = tmp_path / "inconsistent.pt"
+    payload = _payload(saved)
+    payload["config"] = json.dumps({**json.loads(payload["config"]), "hierarchy": {}})
+    payload["sha256"] = _digest(payload["config"], payload["state"])  # consistent checksum, inconsistent model
+    torch.save(payload, inconsistent)
+    edited = tmp_path / "edited.pt"
+    payload = _payload(saved)
+    payload["state"]["train_c"][0, 0] += 1.0
+    torch.save(payload, edited)
+    raw_pickle = tmp_path / "raw.pt"
+    raw_pickle.write_bytes(pickle.dumps({"format": "facetorch.TalkingHead"}))
+    cases = {
+        truncated: "truncated or corrupt",
+        tampered: "corrupt",
+        edited: "checksum does not match",
+        other: f"version {FORMAT_VERSION + 1}",
+        pickled: "pickled objects",
+        foreign: "not a facetorch model file",
+        inconsistent: "inconsistent",
+        raw_pickle: "pickled objects|truncated or corrupt",
+        tmp_path / "missing.pt": "no such model file",
+    }
+    for path, message in cases.items():
+        with pytest.raises(ModelFileError, match=message) as err:
+            TalkingHead.load(path)
+        assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_fit_options_are_checked() -> None:
+    train, _ = corpora()
+    with pytest.raises(InputError, match="app_components"):
+        TalkingHead.fit(train, states=2, app_components=0)  # refused before any fitting
+
+
+def test_interpolate_at_matches_numpy() -> None:
+    import numpy as np
+
+    x = torch.randn(7, 3, dtype=torch.float64)
+    pos = torch.tensor([0.0, 0.5, 2.25, 5.9, 6.0], dtype=torch.float64)
+    ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[:, d].numpy()) for d in range(3)], 1)
+    torch.testing.assert_close(interpolate_at(x, pos), torch.from_numpy(ref))
