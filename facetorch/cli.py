@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'facetorch COMMAND --help' for the options of a command.",
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for add in (_add_synth, _add_import, _add_train, _add_evaluate):
+    for add in (_add_synth, _add_import, _add_train, _add_evaluate, _add_annotate, _add_track):
         add(sub)
     return parser
 
@@ -196,6 +196,88 @@ def _evaluate(args: argparse.Namespace) -> str:
         tmp.write_text(result.to_json())
     print(result.table())
     return f"wrote {out}: {result.n_frames} frames scored"
+
+
+# --- facetorch annotate ---------------------------------------------------------------------
+
+
+def _add_annotate(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "annotate", _annotate, "68 landmarks on every frame with dlib",
+        "Find the face in every frame of a video with dlib's detector and put the 68 iBUG\n"
+        "points on it with dlib's shape predictor. Frames without a face get NaN (and count\n"
+        "as invalid in 'facetorch import'). Needs the extra: pip install 'facetorch[landmarks]'.",
+        "facetorch annotate talk.mp4 -o talk.dlib68.npy",
+    )
+    p.add_argument("video", metavar="VIDEO", help="video file")
+    p.add_argument("-o", "--out", required=True, metavar="L.npy", help="(T, 68, 2) landmarks to write")
+    p.add_argument("--upsample", type=int, default=1, help="detector upsampling: 0 for close-ups (faster), 1 (default) finds smaller faces")
+
+
+def _annotate(args: argparse.Namespace) -> str:
+    import numpy as np
+
+    from .annotate import annotate_video
+    from .audio import atomic_file
+
+    _check_parent(args.out)
+    landmarks, report = annotate_video(args.video, upsample=args.upsample, progress=True)
+    with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
+        np.save(f, landmarks.numpy())
+    return f"wrote {args.out}: {report}"
+
+
+# --- facetorch track ------------------------------------------------------------------------
+
+
+def _add_track(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "track", _track, "track 68 landmarks from a few keyframes (appearance model)",
+        "Build an appearance model of the face from a few annotated keyframes (K.npz with\n"
+        "'frames' (K,) and 'landmarks' (K, 68, 2)) and fit it to every frame, each from the\n"
+        "previous one. With --refine, fit every frame near another annotation (e.g. the output\n"
+        "of 'facetorch annotate') to remove its jitter; keyframes then default to varied\n"
+        "frames of it. Frames whose fit fails are written as NaN (invalid for 'facetorch import').",
+        "facetorch track talk.mp4 --keyframes keys.npz -o talk.npy",
+    )
+    p.add_argument("video", metavar="VIDEO", help="video file")
+    p.add_argument("--keyframes", metavar="K.npz", help="annotated keyframes (required without --refine)")
+    p.add_argument("-o", "--out", required=True, metavar="L.npy", help="(T, 68, 2) landmarks to write")
+    p.add_argument("--method", choices=("gradient", "simplex"), default="gradient", help="optimiser (default gradient)")
+    p.add_argument("--refine", metavar="L.npy", help="(T, 68, 2) landmarks to refine")
+
+
+def _track(args: argparse.Namespace) -> str:
+    import numpy as np
+
+    from .audio import atomic_file
+    from .corpus import _load_landmarks
+    from .errors import LandmarkError
+    from .track import load_keyframes, select_keyframes, track
+    from .video import read_video
+
+    if args.keyframes is None and args.refine is None:
+        raise InputError("track needs --keyframes K.npz (or --refine L.npy to take them from)")
+    _check_parent(args.out)
+    frames, _, _ = read_video(args.video, progress=True)
+    n_frames, size = frames.shape[0], tuple(frames.shape[1:3])
+    guide = None
+    if args.refine is not None:
+        guide, name = _load_landmarks(args.refine)
+        if tuple(guide.shape[:2]) != (n_frames, 68):
+            raise LandmarkError(f"{name} has shape {tuple(guide.shape)}, video {args.video} needs ({n_frames}, 68, 2)")
+    if args.keyframes is not None:
+        keys, marks = load_keyframes(args.keyframes, n_frames, size)
+    else:
+        keys = select_keyframes(guide, min(100, max(2, n_frames // 2)))
+        marks = guide[keys]
+    result = track(frames, keys, marks, method=args.method, refine=guide, progress=True)
+    landmarks = result.landmarks.clone()
+    landmarks[result.failed] = float("nan")
+    with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
+        np.save(f, landmarks.numpy())
+    return (f"wrote {args.out}: {n_frames} frames from {keys.numel()} keyframes ({args.method}), "
+            f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {int(result.failed.sum())} failed frames")
 
 
 # --- helpers --------------------------------------------------------------------------------

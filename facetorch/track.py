@@ -1,0 +1,521 @@
+r"""The appearance-model tracker: landmarks for every frame from a few annotated keyframes.
+
+The paper annotates its training video semi-automatically with a downhill-simplex
+appearance-model tracker. Here the model is built from K keyframes (hand-made
+landmarks, or :mod:`facetorch.annotate`'s output) and every other frame is fitted,
+starting from its neighbour's result.
+
+**Model** (:class:`TrackerModel`). The keyframe shapes are rigidly aligned (generalised
+Procrustes, no scale, :mod:`facetorch.shape`); their PCA keeps ``variance`` of the shape
+variation, with whitened modes :math:`\phi_k \sqrt{\lambda_k}`. A frame's landmarks are
+
+.. math::  L(p) = \bigl(\bar x + \textstyle\sum_k b_k \phi_k \sqrt{\lambda_k}\bigr) R(\theta)^\top + c,
+           \qquad p = (\theta, c_x, c_y, b_1 \dots b_K)
+
+with :math:`c` the image centroid of the points. The luminance (Y of YIQ) of each
+keyframe is warped to the shape-free frame of the mean shape (:func:`facetorch.warp.to_reference`)
+and gets a PCA :math:`\bar g + P_g b_g`. All work happens on a crop of the frame
+resized so that the mean shape covers about ``pixels`` pixels (antialiased), which sets
+the cost of a fit and not the video's resolution.
+
+**Objective.** For parameters p the image is sampled at :math:`L(p)` into the reference
+frame, :math:`g(p)`. The texture parameters are solved in closed form — the projection
+onto the texture subspace (with a constant, for a global brightness change) — so the
+residual is that of "projecting out" the appearance variation:
+
+.. math::  r(p) = (I - B B^\top)(g(p) - \bar g), \qquad B = \mathrm{orth}[P_g, \mathbf 1]
+
+.. math::  E(p) = \overline{r^2} + \alpha \textstyle\sum_k b_k^2 \,/\, P
+           \;[+\; \beta\, \overline{\max(0, \lVert L(p) - D \rVert - \rho)^2}]
+
+with a Gaussian shape prior α and, when refining another annotation D, a trust region:
+points may move up to ρ from D freely, farther at a quadratic cost β. Parameters are scaled so that one unit of each moves the points by
+about one working pixel (the angle by 1 / the shape's RMS radius, the shape weights in
+standard deviations), which both optimisers need.
+
+**Optimisers** (``method``):
+
+* ``"simplex"`` — Nelder–Mead over p (the paper's downhill simplex; SciPy's, one frame
+  at a time: the search is sequential in its nature and in the tracking order);
+* ``"gradient"`` — L-BFGS with a strong-Wolfe line search, the gradient of E taken
+  through the differentiable warp (:func:`~facetorch.warp.to_reference` is
+  differentiable in the landmarks; bilinear sampling gives the image gradient).
+
+The gradient fit reaches a lower E in a fraction of the time of the simplex (see
+``scripts/bench_track.py``), so it is the default.
+
+**Order.** Tracking starts at the first keyframe and runs forward to the last frame and
+backward to the first, each frame initialised from the previous one's result. Keyframe
+landmarks are kept as given (the annotation is the truth) and restart the search.
+Under ``refine`` every frame is fitted, from halfway between its neighbour's result and
+the other annotation (continuity without drift), and held near the annotation; its
+texture subspace keeps less variance (0.9), so that it cannot absorb the annotation's
+jitter. Measured on WDA_KatieHill_000 (40 frames, 20 keyframes from dlib's output): the
+mean |second difference| of the mouth points drops by ~5 % at 0.9 px from dlib's —
+modest, as most of that figure is the mouth's own motion. A frame fails when its fit error (RMS residual, grey levels of
+0–255) exceeds ``fail_factor`` times the median of the fitted frames, or its points
+leave the image; the next frame then restarts from the last good result.
+
+Paper departure: its tracker searches the combined appearance parameters c; with a
+handful of keyframes c ties texture to shape too tightly (K − 1 joint modes), so the
+texture here is free within its subspace and solved exactly for every candidate shape.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.optimize
+from scipy.spatial import ConvexHull
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from .checks import check_shape
+from .color import rgb_to_yiq
+from .errors import FitError, InputError, LandmarkError
+from .pca import PCA, BufferModule
+from .shape import generalized_procrustes, procrustes, rotation_angle, rotation_matrix
+from .warp import ReferenceFrame, to_reference
+
+__all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
+
+METHODS = ("gradient", "simplex")
+
+_REFINE_TEXTURE_VARIANCE = 0.9
+"""Texture variance kept when refining another annotation."""
+
+_MARGIN = 0.25
+"""Crop margin around the points, as a fraction of their extent."""
+
+
+@dataclass
+class Track:
+    """Result of :func:`track`.
+
+    Attributes:
+        landmarks: (T, N, 2) float32 pixel x, y.
+        error: (T,) RMS texture residual of each frame's fit, grey levels (0–255).
+        failed: (T,) bool, frames whose fit is not trusted.
+        keyframes: (K,) long, the keyframes the model was built from.
+        method: the optimiser used.
+    """
+
+    landmarks: torch.Tensor
+    error: torch.Tensor
+    failed: torch.Tensor
+    keyframes: torch.Tensor
+    method: str
+
+
+class TrackerModel(BufferModule):
+    """Shape PCA + projected-out luminance subspace of a face, fitted from keyframes.
+
+    Buffers: ``mean (N, 2)`` centred mean shape and ``modes (K, N, 2)`` whitened shape
+    modes, in working pixels; ``texture_mean (P,)``; ``texture_basis (P, J)``
+    orthonormal (texture PCA + constant); ``scale ()`` working pixels per image pixel.
+    Submodule ``frame``, the reference frame of the mean shape.
+    """
+
+    mean: torch.Tensor
+    modes: torch.Tensor
+    texture_mean: torch.Tensor
+    texture_basis: torch.Tensor
+    scale: torch.Tensor
+
+    def __init__(self, mean: torch.Tensor, modes: torch.Tensor, frame: ReferenceFrame,
+                 texture_mean: torch.Tensor, texture_basis: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        self.frame = frame
+        for name, value in (("mean", mean), ("modes", modes), ("texture_mean", texture_mean),
+                            ("texture_basis", texture_basis), ("scale", scale)):
+            self.register_buffer(name, value)
+
+    @classmethod
+    def fit(cls, frames: torch.Tensor, landmarks: torch.Tensor, variance: float = 1.0, pixels: int = 4000,
+            texture_variance: float | None = None) -> TrackerModel:
+        """Build the model from keyframes.
+
+        Args:
+            frames: (K, H, W, 3) uint8 RGB keyframes, K ≥ 2.
+            landmarks: (K, N, 2) their pixel x, y (finite, inside the image).
+            variance: fraction of shape variance kept (1.0: all K − 1 modes).
+            texture_variance: fraction of texture variance kept; ``None``: as ``variance``.
+            pixels: about how many pixels the working face (the reference frame) has;
+                faces larger than that are worked on downscaled.
+
+        Raises:
+            FitError: fewer than 2 keyframes, or keyframes whose shapes or textures do not vary.
+        """
+        check_shape(frames, ["K", "H", "W", "3"], "frames")
+        check_shape(landmarks, ["K", "N", "2"], "landmarks")
+        if frames.shape[0] < 2:
+            raise FitError(f"the tracker needs at least 2 keyframes, got {frames.shape[0]}")
+        aligned, mean, _, _ = generalized_procrustes(landmarks.double())
+        hull = ConvexHull(mean.numpy()).volume
+        scale = min(1.0, math.sqrt(pixels / max(hull, 1.0)))
+        shapes = PCA.fit(aligned.flatten(1) * scale, variance=variance)
+        if shapes.n_components == 0:
+            raise FitError("the keyframe shapes do not vary: a tracker model needs varied keyframes")
+        mean = shapes.mean.view(-1, 2)
+        modes = (shapes.components * shapes.eigenvalues.sqrt()[:, None]).view(-1, *mean.shape)
+        frame = ReferenceFrame.from_shape(mean)
+        model = cls(mean, modes, frame, torch.zeros(frame.n_pixels, dtype=torch.float64),
+                    torch.zeros(frame.n_pixels, 0, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64))
+        crops = [model.crop(f, p) for f, p in zip(frames, landmarks)]
+        textures = torch.cat([model.texture(grey, points[None]) for grey, points in crops]).double()
+        texture = PCA.fit(textures, variance=variance if texture_variance is None else texture_variance)
+        ones = torch.ones(frame.n_pixels, 1, dtype=texture.components.dtype)
+        basis, _ = torch.linalg.qr(torch.cat([texture.components.T, ones], 1))
+        model.texture_mean, model.texture_basis = texture.mean, basis
+        return model.float()
+
+    @property
+    def n_modes(self) -> int:
+        """Shape modes K (parameters are 3 + K)."""
+        return int(self.modes.shape[0])
+
+    @property
+    def radius(self) -> float:
+        """RMS radius of the mean shape, working pixels."""
+        return float(self.mean.pow(2).sum(-1).mean().sqrt())
+
+    # ---------------------------------------------------------------- geometry
+
+    def landmarks(self, params: torch.Tensor) -> torch.Tensor:
+        """(B, 3 + K) scaled parameters → (B, N, 2) working-pixel landmarks (see the module docs)."""
+        angle = params[:, 0] / self.radius
+        shape = self.mean + torch.einsum("bk,knd->bnd", params[:, 3:], self.modes)
+        return shape @ rotation_matrix(angle).transpose(-1, -2) + params[:, None, 1:3]
+
+    def params(self, landmarks: torch.Tensor) -> torch.Tensor:
+        """(B, N, 2) working-pixel landmarks → (B, 3 + K) the parameters of their closest model shape."""
+        aligned, rotation, _ = procrustes(landmarks, self.mean)
+        flat = self.modes.flatten(1)
+        b = torch.linalg.lstsq(flat.T, (aligned - self.mean).flatten(1).T).solution.T
+        angle = -rotation_angle(rotation) * self.radius
+        return torch.cat([angle[:, None], landmarks.mean(1), b], 1)
+
+    def crop(self, frame: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Working image of one frame around ``points``: ``(grey (1, 1, h, w), points in it)``.
+
+        ``frame`` is (H, W, 3) uint8; the crop (points' box + margin) is converted to Y
+        and resized by :attr:`scale` with antialiasing.
+        """
+        box = _box(points, frame.shape[:2])
+        x0, y0, x1, y1 = box
+        rgb = frame[y0:y1, x0:x1].permute(2, 0, 1)[None].float() / 255.0
+        grey = rgb_to_yiq(rgb)[:, :1]
+        return self._resize(grey), self.to_work(points, box)
+
+    def _resize(self, grey: torch.Tensor) -> torch.Tensor:
+        s = float(self.scale)
+        if s >= 1.0:
+            return grey
+        size = [max(2, round(n * s)) for n in grey.shape[-2:]]
+        return F.interpolate(grey, size=size, mode="bilinear", antialias=True, align_corners=False)
+
+    def to_work(self, points: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
+        """Image pixel x, y → working pixel x, y of the crop ``box`` (pixel centres map to pixel centres)."""
+        s = float(self.scale)
+        shifted = points - points.new_tensor(box[:2])
+        return shifted if s >= 1.0 else (shifted + 0.5) * s - 0.5
+
+    def to_image(self, points: torch.Tensor, box: tuple[int, int, int, int]) -> torch.Tensor:
+        """Inverse of :meth:`to_work`."""
+        s = float(self.scale)
+        shifted = points if s >= 1.0 else (points + 0.5) / s - 0.5
+        return shifted + points.new_tensor(box[:2])
+
+    # ---------------------------------------------------------------- objective
+
+    def texture(self, grey: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """(B, P) shape-free luminance of ``grey (1, 1, h, w)`` at ``points (B, N, 2)``."""
+        image = grey.expand(points.shape[0], -1, -1, -1)
+        return self.frame.vectorize(to_reference(image, points.to(grey.dtype), self.frame, "border"))[:, 0]
+
+    def residual(self, grey: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+        """(B, P) texture residual after projecting out the texture subspace, differentiable."""
+        d = self.texture(grey, self.landmarks(params)) - self.texture_mean
+        return d - (d @ self.texture_basis) @ self.texture_basis.T
+
+    def objective(self, grey: torch.Tensor, params: torch.Tensor, prior: float,
+                  guide: torch.Tensor | None = None, trust: float = 0.0, radius: float = 0.0) -> torch.Tensor:
+        """(B,) E(p) of the module docs; ``guide (N, 2)`` working-pixel points of the trust region."""
+        energy = self.residual(grey, params).pow(2).mean(-1) + prior * params[:, 3:].pow(2).sum(-1) / self.frame.n_pixels
+        if guide is not None:
+            excess = ((self.landmarks(params) - guide).pow(2).sum(-1) + 1e-12).sqrt() - radius
+            energy = energy + trust * excess.clamp_min(0).pow(2).mean(-1)
+        return energy
+
+
+# --------------------------------------------------------------------------- fitting one frame
+
+
+def _fit_gradient(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
+    x = x0.clone().requires_grad_(True)
+    optimiser = torch.optim.LBFGS([x], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
+                                  tolerance_grad=1e-9, tolerance_change=1e-12)
+
+    def closure() -> torch.Tensor:
+        optimiser.zero_grad()
+        value = energy(x[None])[0]
+        value.backward()
+        return value
+
+    optimiser.step(closure)
+    return x.detach()
+
+
+def _fit_simplex(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
+    dim = x0.numel()
+    start = x0.double().numpy()
+    simplex = np.vstack([start, start + np.eye(dim)])
+
+    def f(v: np.ndarray) -> float:
+        with torch.no_grad():
+            return float(energy(torch.from_numpy(v).to(x0.dtype)[None])[0])
+
+    result = scipy.optimize.minimize(f, start, method="Nelder-Mead", options={
+        "initial_simplex": simplex, "maxfev": iterations * dim, "xatol": 1e-2, "fatol": 1e-9})
+    return torch.from_numpy(result.x).to(x0.dtype)
+
+
+_FITTERS = {"gradient": (_fit_gradient, 10), "simplex": (_fit_simplex, 60)}
+"""method → (fitter, its default iteration budget: L-BFGS iterations, or function evaluations per parameter)."""
+
+
+# --------------------------------------------------------------------------- tracking
+
+
+def track(
+    frames: torch.Tensor,
+    keyframes: torch.Tensor,
+    keyframe_landmarks: torch.Tensor,
+    method: str = "gradient",
+    refine: torch.Tensor | None = None,
+    *,
+    variance: float = 1.0,
+    texture_variance: float | None = None,
+    pixels: int = 4000,
+    prior: float = 1e-3,
+    trust: float = 1e-2,
+    radius: float = 1.0,
+    iterations: int | None = None,
+    fail_factor: float = 3.0,
+    progress: bool = False,
+) -> Track:
+    """Track a face through a video from a few annotated keyframes.
+
+    Args:
+        frames: (T, H, W, 3) uint8 RGB.
+        keyframes: (K,) long frame indices, distinct, K ≥ 2.
+        keyframe_landmarks: (K, N, 2) their pixel x, y.
+        method: ``"gradient"`` (L-BFGS through the warp) or ``"simplex"`` (Nelder–Mead).
+        refine: optional (T, N, 2) landmarks of another annotation (NaN rows allowed) to
+            refine: every frame is fitted and held near them by the trust region.
+        variance, texture_variance: shape and texture variance kept by the model;
+            ``texture_variance=None`` is ``variance`` when tracking and 0.9 when refining
+            (the annotation's jitter is in its textures: a smaller subspace cannot follow it).
+        pixels: size of the working face, see :meth:`TrackerModel.fit`.
+        prior: weight α of the shape prior.
+        trust: weight β of the trust region (only with ``refine``): the squared distance
+            (working pixels) by which points lie farther than ``radius`` from the annotation.
+        radius: image pixels a point may move from the annotation without cost.
+        iterations: optimiser budget (L-BFGS iterations, or simplex evaluations per
+            parameter); ``None`` for the method's default.
+        fail_factor: a fit whose error exceeds this many times the median fails.
+        progress: tqdm bar over the frames.
+
+    Returns:
+        A :class:`Track`.
+
+    Raises:
+        InputError: an unknown method, or frames / landmarks of the wrong shape.
+        LandmarkError: keyframes out of range, repeated, or with unusable landmarks.
+    """
+    if method not in _FITTERS:
+        raise InputError(f"method must be one of {METHODS}, got {method!r}")
+    check_shape(frames, ["T", "H", "W", "3"], "frames")
+    keyframes, keyframe_landmarks = _check_keyframes(keyframes, keyframe_landmarks, frames.shape[:3], "keyframes")
+    n_frames = frames.shape[0]
+    if refine is not None:
+        check_shape(refine, [str(n_frames), str(keyframe_landmarks.shape[1]), "2"], "refine landmarks")
+    fitter, budget = _FITTERS[method]
+    budget = budget if iterations is None else iterations
+    if texture_variance is None and refine is not None:
+        texture_variance = _REFINE_TEXTURE_VARIANCE
+    model = TrackerModel.fit(frames[keyframes], keyframe_landmarks, variance, pixels, texture_variance)
+
+    out = torch.full((n_frames, keyframe_landmarks.shape[1], 2), math.nan)
+    error = torch.full((n_frames,), math.nan)
+    pinned = torch.zeros(n_frames, dtype=torch.bool)
+    if refine is None:
+        out[keyframes], pinned[keyframes] = keyframe_landmarks.float(), True
+    first = int(keyframes.min())
+    order = [*range(first, n_frames), *range(first - 1, -1, -1)]
+    good = keyframe_landmarks[int(keyframes.argmin())].float()
+    with _one_thread():
+        _run(model, frames, order, out, error, pinned, refine, good, first, fitter, budget, prior, trust, radius, progress, method)
+    fitted = ~pinned & torch.isfinite(error)
+    median = error[fitted].median() if bool(fitted.any()) else torch.tensor(math.inf)
+    failed = ~pinned & ((error > fail_factor * median) | ~torch.isfinite(error) | ~_inside_all(out, frames.shape[1:3]))
+    return Track(out, error, failed, keyframes, method)
+
+
+def _run(model: TrackerModel, frames: torch.Tensor, order: list[int], out: torch.Tensor, error: torch.Tensor,
+         pinned: torch.Tensor, refine: torch.Tensor | None, good: torch.Tensor, first: int, fitter, budget: int,
+         prior: float, trust: float, radius: float, progress: bool, method: str) -> None:
+    """Fit the frames in ``order``, writing ``out`` and ``error`` in place."""
+    for t in tqdm(order, desc=f"track ({method})", disable=not progress):
+        if t == first - 1:  # the backward pass starts again from the first keyframe
+            good = out[first]
+        guide = refine[t].float() if refine is not None and bool(torch.isfinite(refine[t]).all()) else None
+        start = out[t] if pinned[t] else (good if guide is None else (good + guide) / 2)
+        grey, init = model.crop(frames[t], start)
+        box = _box(start, frames.shape[1:3])
+        work_guide = None if guide is None else model.to_work(guide, box)
+        energy = lambda p: model.objective(grey, p, prior, work_guide, trust, radius * float(model.scale))  # noqa: E731
+        x0 = model.params(init[None])[0]
+        x = x0 if pinned[t] else fitter(energy, x0, budget)
+        with torch.no_grad():
+            error[t] = model.residual(grey, x[None]).pow(2).mean().sqrt() * 255.0
+            if not pinned[t]:
+                out[t] = model.to_image(model.landmarks(x[None])[0], box)
+        if _inside(out[t], frames.shape[1:3]):
+            good = out[t]
+
+
+@contextlib.contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run on one intra-op thread: a frame's tensors are small, and on a busy machine
+    waiting for a second thread at every op costs more than it gains (measured ~4x)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+# --------------------------------------------------------------------------- keyframes
+
+
+def load_keyframes(path: str | os.PathLike, n_frames: int, size: tuple[int, int], n_points: int = 68) -> tuple[torch.Tensor, torch.Tensor]:
+    """Read a keyframes file: ``.npz`` with ``frames`` (K,) int and ``landmarks`` (K, N, 2) float.
+
+    Args:
+        path: the file.
+        n_frames: frames in the video the keyframes are for.
+        size: (H, W) of its frames.
+        n_points: points per shape of the layout.
+
+    Returns:
+        ``(frames (K,) long, landmarks (K, N, 2) float32)``.
+
+    Raises:
+        LandmarkError: unreadable file, missing arrays, wrong shapes or layout, frames
+            out of range or repeated, landmarks not finite or outside the frame.
+    """
+    name = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in ("frames", "landmarks") if k in data}
+    except FileNotFoundError:
+        raise LandmarkError(f"{name}: no such keyframes file") from None
+    except (OSError, ValueError) as e:
+        raise LandmarkError(f"{name}: unreadable keyframes file ({' '.join(str(e).split())})") from None
+    missing = [k for k in ("frames", "landmarks") if k not in arrays]
+    if missing:
+        raise LandmarkError(f"{name}: keyframes file lacks the array {missing[0]!r} (needs 'frames' and 'landmarks')")
+    frames, landmarks = arrays["frames"], arrays["landmarks"]
+    if frames.ndim != 1 or not np.issubdtype(frames.dtype, np.integer):
+        raise LandmarkError(f"{name}: 'frames' must be a (K,) integer array, got {frames.shape} {frames.dtype}")
+    if landmarks.ndim != 3 or landmarks.shape[1:] != (n_points, 2) or not np.issubdtype(landmarks.dtype, np.number):
+        raise LandmarkError(f"{name}: 'landmarks' must be (K, {n_points}, 2) numbers, got {landmarks.shape} {landmarks.dtype}")
+    return _check_keyframes(torch.from_numpy(frames.astype(np.int64)), torch.from_numpy(landmarks.astype(np.float32)),
+                            (n_frames, *size), name)
+
+
+def _check_keyframes(frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...], name: str) -> tuple[torch.Tensor, torch.Tensor]:
+    n_frames, height, width = (int(v) for v in video)
+    frames = torch.as_tensor(frames).long().reshape(-1)
+    if landmarks.ndim != 3 or landmarks.shape[0] != frames.numel() or landmarks.shape[-1] != 2:
+        raise LandmarkError(f"{name}: {frames.numel()} keyframes but landmarks of shape {tuple(landmarks.shape)}")
+    if frames.numel() < 2:
+        raise LandmarkError(f"{name}: the tracker needs at least 2 keyframes, got {frames.numel()}")
+    bad = (frames < 0) | (frames >= n_frames)
+    if bool(bad.any()):
+        raise LandmarkError(f"{name}: keyframe {int(frames[bad][0])} is outside the video's {n_frames} frames")
+    if frames.unique().numel() != frames.numel():
+        raise LandmarkError(f"{name}: keyframes are repeated")
+    inside = _inside_all(landmarks, (height, width))
+    if not bool(inside.all()):
+        k = int((~inside).nonzero()[0])
+        raise LandmarkError(f"{name}: landmarks of keyframe {int(frames[k])} are not finite or outside the {width}x{height} frame")
+    return frames, landmarks.float()
+
+
+def select_keyframes(landmarks: torch.Tensor, k: int) -> torch.Tensor:
+    """``k`` varied frames of an annotation, to build a model from (e.g. of :mod:`facetorch.annotate`'s output).
+
+    Farthest-point sampling of the rigidly aligned shapes, from the frame nearest the
+    mean shape: each pick is the frame farthest from those picked. Frames with NaN are skipped.
+
+    Args:
+        landmarks: (T, N, 2).
+        k: keyframes wanted (at most the number of finite frames).
+
+    Returns:
+        (k,) long frame indices, sorted.
+
+    Example:
+        >>> shapes = torch.randn(1, 5, 2).repeat(10, 1, 1) * 10
+        >>> shapes[3, 0] += 5.0
+        >>> 3 in select_keyframes(shapes, 2).tolist()
+        True
+    """
+    check_shape(landmarks, ["T", "N", "2"], "landmarks")
+    usable = torch.isfinite(landmarks).flatten(1).all(1).nonzero().squeeze(1)
+    if k > usable.numel() or k < 1:
+        raise LandmarkError(f"cannot select {k} keyframes from {usable.numel()} annotated frames")
+    aligned, mean, _, _ = generalized_procrustes(landmarks[usable].double())
+    flat = aligned.flatten(1)
+    picked = [int((flat - mean.flatten()).norm(dim=1).argmin())]
+    distance = (flat - flat[picked[0]]).norm(dim=1)
+    for _ in range(k - 1):
+        picked.append(int(distance.argmax()))
+        distance = torch.minimum(distance, (flat - flat[picked[-1]]).norm(dim=1))
+    return usable[torch.tensor(sorted(picked))]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _box(points: torch.Tensor, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """Integer crop (x0, y0, x1, y1) around ``points (N, 2)`` with a margin, inside the image."""
+    lo, hi = points.amin(0), points.amax(0)
+    pad = (hi - lo) * _MARGIN + 2
+    height, width = int(size[0]), int(size[1])
+    x0 = int(max(0, math.floor(float(lo[0] - pad[0]))))
+    y0 = int(max(0, math.floor(float(lo[1] - pad[1]))))
+    x1 = int(min(width, math.ceil(float(hi[0] + pad[0])) + 1))
+    y1 = int(min(height, math.ceil(float(hi[1] + pad[1])) + 1))
+    return x0, y0, max(x1, x0 + 2), max(y1, y0 + 2)
+
+
+def _inside_all(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(..., N, 2) → (...) bool: every point finite and within the image."""
+    height, width = int(size[0]), int(size[1])
+    x, y = points[..., 0], points[..., 1]
+    return ((x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)).all(-1)
+
+
+def _inside(points: torch.Tensor, size: tuple[int, int]) -> bool:
+    return bool(_inside_all(points, size))
