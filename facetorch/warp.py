@@ -113,9 +113,8 @@ def _barycentric_rows(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         ok: ``(...)`` bool, triangles to solve; the others get a unit denominator so that
             neither the values nor their gradients become infinite.
     """
-    x, y = v.unbind(-1)
-    x1, x2 = x.roll(-1, -1), x.roll(-2, -1)
-    y1, y2 = y.roll(-1, -1), y.roll(-2, -1)
+    nxt = v[..., [1, 2, 0, 2, 0, 1], :]  # vertices a+1 and a+2 for a = 0, 1, 2
+    (x1, y1), (x2, y2) = nxt[..., :3, :].unbind(-1), nxt[..., 3:, :].unbind(-1)
     rows = torch.stack([y1 - y2, x2 - x1, x1 * y2 - x2 * y1], dim=-1)
     area2 = _twice_area(v)
     return rows / torch.where(ok, area2, torch.ones_like(area2))[..., None, None]
@@ -177,8 +176,8 @@ class _Raster:
 
     Attributes (CPU tensors): ``tri_of_row`` (frame·M + triangle) and ``y`` per scan row;
     per entry, grouped by frame: ``row (Q,)``, ``x``, ``pixel`` (flat in its frame),
-    ``flat`` (flat in the batch), ``rank`` (within its frame); ``counts (B,)`` entries per
-    frame; ``mask (B·H·W,)`` bool.
+    ``flat`` (flat in the batch), ``slot`` (``frame·L + rank in frame``, L = ``length``,
+    the most entries of a frame); ``counts (B,)`` entries per frame; ``mask (B·H·W,)``.
     """
 
     def __init__(self, vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
@@ -188,11 +187,14 @@ class _Raster:
         with torch.no_grad():
             v = vertices.detach().cpu().double()[:, tri]  # (B, M, 3, 2)
             ok = (_twice_area(v).abs() > _MIN_AREA2).reshape(-1)
-            # the three edges, endpoints in landmark-index order: (B·M, 3 edges, 2 ends, 2)
+            # the three edges, endpoints in landmark-index order, as lines x = c + k·y spanning
+            # y_lo ≤ y < y_hi: planes (y_lo, y_hi, c, k) of (B·M, 3); a shared edge gets identical numbers
             ends = torch.tensor([[0, 1], [1, 2], [2, 0]])
-            swap = tri[:, ends[:, 0]] > tri[:, ends[:, 1]]  # (M, 3)
-            ends = torch.where(swap[..., None], ends.flip(1), ends)  # (M, 3, 2)
-            edges = v[:, torch.arange(n_tri)[:, None, None], ends].reshape(-1, 3, 2, 2)
+            ends = torch.where((tri[:, ends[:, 0]] > tri[:, ends[:, 1]])[..., None], ends.flip(1), ends)  # (M, 3, 2)
+            e = v[:, torch.arange(n_tri)[:, None, None], ends]  # (B, M, 3, 2 ends, 2)
+            (xa, ya), (xb, yb) = e[..., 0, :].unbind(-1), e[..., 1, :].unbind(-1)
+            slope = (xb - xa) / torch.where(ya == yb, 1.0, yb - ya)
+            lines = torch.stack([torch.minimum(ya, yb), torch.maximum(ya, yb), xa - slope * ya, slope]).reshape(4, batch * n_tri, 3)
             ys = v[..., 1].reshape(-1, 3).clamp(-1, height + 1)
             y0 = ys.amin(1).ceil().clamp(0, height)
             y1 = ys.amax(1).ceil().clamp(0, height)
@@ -200,11 +202,10 @@ class _Raster:
             self.tri_of_row = torch.repeat_interleave(torch.arange(batch * n_tri), n_rows)
             first_row = torch.cumsum(n_rows, 0) - n_rows
             self.y = (y0.long() - first_row).index_select(0, self.tri_of_row) + torch.arange(self.tri_of_row.numel())
-            e = edges.index_select(0, self.tri_of_row)  # (R, 3, 2, 2)
-            xa, ya, xb, yb = e[..., 0, 0], e[..., 0, 1], e[..., 1, 0], e[..., 1, 1]
+            y_lo, y_hi, c, k = lines.index_select(1, self.tri_of_row)  # (R, 3) each
             yr = self.y[:, None].double()
-            spans = (torch.minimum(ya, yb) <= yr) & (yr < torch.maximum(ya, yb))
-            cross = xa + (yr - ya) * ((xb - xa) / torch.where(spans, yb - ya, 1.0))
+            spans = (y_lo <= yr) & (yr < y_hi)
+            cross = torch.addcmul(c, k, yr)
             x_left = torch.where(spans, cross, math.inf).amin(1).clamp(-1, width + 1).ceil().clamp(0, width)
             x_right = torch.where(spans, cross, -math.inf).amax(1).clamp(-1, width + 1).ceil().clamp(0, width)
             n_pix = (x_right - x_left).clamp(min=0).long()
@@ -215,23 +216,28 @@ class _Raster:
             first = torch.cumsum(n_pix, 0) - n_pix
             frame_of_row = torch.div(self.tri_of_row, n_tri, rounding_mode="floor")
             self.counts = torch.zeros(batch, dtype=torch.long).index_add_(0, frame_of_row, n_pix)
+            self.length = max(int(self.counts.max()) if batch else 0, 1)
             frame_first = torch.cumsum(self.counts, 0) - self.counts
+            # per row, the value at its first pixel less the row's first entry number: adding the
+            # entry number then gives every pixel's value (1-D gathers: much faster than row gathers)
             rank = torch.arange(total)
-            # per row, for its first pixel: [x, flat pixel in frame, flat pixel in batch, rank in frame], less the row's
-            # first entry number, so that adding the entry number gives every pixel's values
-            x_left = x_left.long()
+            x_left = x_left.long() - first
             pixel = self.y * width + x_left
-            per_row = torch.stack([x_left, pixel, pixel + frame_of_row * (height * width), first - frame_first.index_select(0, frame_of_row)], 1)
-            self.x, self.pixel, self.flat, self.rank = (per_row - first[:, None]).index_select(0, self.row).add_(rank[:, None]).unbind(1)
+            spread = lambda per_row: per_row.index_select(0, self.row).add_(rank)  # noqa: E731
+            self.x, self.pixel = spread(x_left), spread(pixel)
+            self.flat = spread(pixel + frame_of_row * (height * width))
+            self.slot = spread(frame_of_row * self.length - frame_first.index_select(0, frame_of_row))
             self.mask = torch.zeros(batch * height * width, dtype=torch.bool).index_fill_(0, self.flat, True)
-            if int(self.mask.sum()) < total:  # a folded shape: keep the highest triangle per pixel
+            if int(torch.count_nonzero(self.mask)) < total:  # a folded shape: keep the highest triangle per pixel
                 label = (self.tri_of_row % n_tri).index_select(0, self.row)
                 index = torch.full((batch * height * width,), -1, dtype=torch.long).scatter_reduce_(0, self.flat, label, "amax")
                 keep = (index.index_select(0, self.flat) == label).nonzero().squeeze(1)
                 self.row, self.x, self.pixel, self.flat = (t.index_select(0, keep) for t in (self.row, self.x, self.pixel, self.flat))
                 frame = frame_of_row.index_select(0, self.row)
                 self.counts = torch.bincount(frame, minlength=batch)
-                self.rank = torch.arange(keep.numel()) - (torch.cumsum(self.counts, 0) - self.counts).index_select(0, frame)
+                self.length = max(int(self.counts.max()) if batch else 0, 1)
+                rank_in_frame = torch.arange(keep.numel()) - (torch.cumsum(self.counts, 0) - self.counts).index_select(0, frame)
+                self.slot = frame * self.length + rank_in_frame
         self.n_tri, self.batch, self.size = n_tri, batch, size
 
     def triangle_index(self) -> torch.Tensor:
@@ -304,10 +310,9 @@ class _Covered:
     def __init__(self, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
         self.raster = raster = _Raster(dst, triangles, size)
         batch, device = dst.shape[0], dst.device
+        self.length = length = raster.length
+        self.slot = raster.slot
         counts = raster.counts
-        self.length = length = max(int(counts.max()) if counts.numel() else 0, 1)
-        frame = torch.repeat_interleave(torch.arange(batch), counts)
-        self.slot = frame * length + raster.rank
         mask = raster.mask.view(batch, -1)
         spare = mask.view(torch.uint8).argmin(1)  # an uncovered pixel (every frame with padding has one)
         pixel = spare.repeat_interleave(length).index_copy_(0, self.slot, raster.pixel)
@@ -324,11 +329,10 @@ class _Covered:
         raster, device = self.raster, image.device
         affine = _affine_maps(src, dst, triangles, tuple(image.shape[-2:])).to(image.dtype).reshape(-1, 2, 3)
         per_row = affine.index_select(0, raster.tri_of_row.to(device))  # (R, 2, 3)
-        y = raster.y.to(device=device, dtype=image.dtype)
-        line = torch.cat([per_row[..., 0], per_row[..., 1] * y[:, None] + per_row[..., 2]], 1)  # (R, 4): slope, base
-        g = line.index_select(0, raster.row.to(device))  # (Q, 4)
-        x = raster.x.to(device=device, dtype=image.dtype)[:, None]
-        coords = torch.addcmul(g[:, 2:], g[:, :2], x)  # (Q, 2)
+        y = raster.y.to(device=device, dtype=image.dtype)[:, None]
+        slope, base = per_row[..., 0].t().contiguous(), torch.addcmul(per_row[..., 2], per_row[..., 1], y).t().contiguous()
+        row, x = raster.row.to(device), raster.x.to(device=device, dtype=image.dtype)
+        coords = torch.stack([torch.addcmul(base[i].index_select(0, row), slope[i].index_select(0, row), x) for i in (0, 1)], 1)
         grid = image.new_full((image.shape[0] * self.length, 2), -3.0).index_copy(0, self.slot.to(device), coords)
         samples = nn.functional.grid_sample(
             image, grid.view(image.shape[0], 1, self.length, 2), mode="bilinear", padding_mode=padding_mode, align_corners=True

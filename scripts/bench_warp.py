@@ -7,17 +7,19 @@ their shapes at that scale. Both directions are timed, at batch 1 and batch 64:
 
 * ``to_reference``: photo at its landmarks (+ 0.3 px jitter) → shape-free texture;
 * ``from_reference``: texture → 256 × 256 image at landmarks = the mean shape under a
-  random similarity (±8°, ×0.9–1.1, ±10 px) plus 0.3 px jitter, so that Delaunay of
-  the destination (which scikit-image re-triangulates) usually equals the frame's
-  triangulation; frames where it does not are left out of the comparison.
+  random similarity (±8°, ×0.9–1.1, ±10 px) plus 0.3 px jitter. scikit-image
+  re-triangulates the destination, so it is compared only on the pixels that both
+  assign to the same three landmarks.
 
 Peers: scikit-image ``PiecewiseAffineTransform.from_estimate`` + ``warp`` (order 1), and
 OpenCV per-triangle ``warpAffine`` of the bounding box + ``fillConvexPoly`` mask
 (anti-aliased, as the common face-morphing recipe does). The peers have no batch mode:
-their per-frame time is the median over frames (scikit-image on the first 8 frames of a
-batch), ours the median over repeats of the whole batch call divided by the batch size.
+they are called frame by frame, and their time is the best of 7 passes over the batch
+(scikit-image: 2 passes over its first 8 frames) divided by the number of frames; ours
+is the best of 7 calls on the whole batch divided by the batch size. Best-of timings are used because the machine may be
+shared: the least disturbed run is the closest to the code's own cost, for every method.
 Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of
-our mask eroded by 2 px. The machine is shared, so times are medians of interleaved runs.
+our mask eroded by 2 px.
 
 Run: ``.venv/bin/python scripts/bench_warp.py`` (about a minute on 2 idle cores).
 The last line is a JSON object with the figures.
@@ -34,9 +36,10 @@ import cv2
 import numpy as np
 import torch
 from scipy.ndimage import binary_erosion
+from scipy.spatial import Delaunay
 from skimage.transform import PiecewiseAffineTransform, warp
 
-from facetorch.warp import ReferenceFrame, from_reference, to_reference, triangulate
+from facetorch.warp import ReferenceFrame, from_reference, rasterize, to_reference
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "images"
 SIZE = 256
@@ -99,24 +102,20 @@ def opencv_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: 
     return out
 
 
-def median_ms(fn, repeats: int) -> float:
+def best_ms(fn, repeats: int) -> float:
+    """Best of ``repeats`` calls (the least disturbed by other processes), after a warm-up call."""
     fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return 1000.0 * float(np.median(times))
+    return 1000.0 * min(times)
 
 
-def per_frame_ms(fn, items: list) -> float:
-    fn(items[0])
-    times = []
-    for item in items:
-        start = time.perf_counter()
-        fn(item)
-        times.append(time.perf_counter() - start)
-    return 1000.0 * float(np.median(times))
+def per_frame_ms(fn, items: list, rounds: int) -> float:
+    """A peer called frame by frame: best of ``rounds`` passes over ``items``, per frame."""
+    return best_ms(lambda: [fn(item) for item in items], rounds) / len(items)
 
 
 def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[float, float]:
@@ -125,7 +124,10 @@ def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[
     return float(diff.max()), float(diff.mean())
 
 
-def main() -> dict:
+def main(threads: int | None = None) -> dict:
+    if threads:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     photos, shapes = faces()
@@ -133,7 +135,6 @@ def main() -> dict:
     frame = ReferenceFrame.from_shape(torch.tensor(mean - mean.mean(0), dtype=torch.float32))
     ref_pts = frame.points.double().numpy()
     triangles = frame.triangles.numpy()
-    ref_set = {tuple(sorted(t)) for t in triangles.tolist()}
     h, w = frame.size
     results: dict = {"bench": "warp", "frame": [h, w], "pixels": frame.n_pixels, "triangles": len(triangles),
                      "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()}}
@@ -153,9 +154,9 @@ def main() -> dict:
         row: dict = {}
 
         # image → texture
-        ours_to = median_ms(lambda: to_reference(images, lm, frame), 7) / batch
-        sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)))
-        cv_to = per_frame_ms(lambda b: opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)), list(range(batch)))
+        ours_to = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
+        sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
+        cv_to = per_frame_ms(lambda b: opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)), list(range(batch)), 7)
         sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
         cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
         ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
@@ -167,21 +168,29 @@ def main() -> dict:
         }
 
         # texture → image
-        ours_from = median_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
-        sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)))
-        cv_from = per_frame_ms(lambda b: opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)), list(range(batch)))
+        ours_from = best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+        sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2)
+        cv_from = per_frame_ms(lambda b: opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)), list(range(batch)), 7)
         out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
         out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
-        same = [b for b in range(batch) if {tuple(sorted(t)) for t in triangulate(dst[b]).tolist()} == ref_set]
-        sk_same = [b for b in same if b < n_sk]
-        sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in sk_same]) if sk_same else None
+        # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
+        # pixels that both assign to the same triangle (the same three landmarks)
+        index = rasterize(dst[:n_sk], frame.triangles, (SIZE, SIZE)).numpy()
+        same = np.zeros((n_sk, SIZE, SIZE), dtype=bool)
+        yx = np.stack(np.meshgrid(np.arange(SIZE), np.arange(SIZE), indexing="ij"), -1).reshape(-1, 2)
+        for b in range(n_sk):
+            tess = Delaunay(dst_np[b])
+            theirs = np.sort(tess.simplices[tess.find_simplex(yx[:, ::-1].astype(float))], 1)
+            ours_tri = np.sort(triangles[index[b].reshape(-1)], 1)
+            same[b] = ((theirs == ours_tri).all(1) & (index[b].reshape(-1) >= 0)).reshape(SIZE, SIZE)
+        sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)])
         cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
         row["from_reference"] = {
             "ours_ms": ours_from, "skimage_ms": sk_from, "opencv_ms": cv_from,
             "speedup_vs_skimage": sk_from / ours_from, "speedup_vs_opencv": cv_from / ours_from,
-            "vs_skimage_max_mean": agreement(out_np[sk_same], sk_out, mask_np[sk_same]) if sk_same else None,
+            "vs_skimage_max_mean": agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same),
             "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
-            "frames_compared_with_skimage": len(sk_same),
+            "share_of_pixels_compared_with_skimage": float((mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)),
         }
         results[f"batch{batch}"] = row
         for name, r in row.items():
@@ -201,4 +210,8 @@ def main() -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: their own)")
+    main(parser.parse_args().threads)
