@@ -2,12 +2,14 @@
 
 Usage::
 
-    .venv/bin/python scripts/bench_synth.py [--seconds 60] [--repeats 1]
+    .venv/bin/python scripts/bench_synth.py [--seconds 60] [--repeats 1] [--threads N]
 
 Prints one line per size and, last, one JSON object with the figures: wall time of
 ``make_corpus`` (best of ``--repeats``), of its voice alone, frames per second, and the
 ratio of the 30 s target to the time (> 1 means faster than the target). The machine's
-load average is included because the renderer shares its cores with whatever else runs.
+load average is included because the renderer shares its cores with whatever else runs:
+on an oversubscribed machine torch's intra-op threads wait for each other at every
+operation, and ``--threads 1`` is then much faster than the default.
 """
 
 from __future__ import annotations
@@ -41,7 +43,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (default: torch's choice)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     frames = round(args.seconds * 25)
     scale = 60.0 / args.seconds  # report as if 60 s
 

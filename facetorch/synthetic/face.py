@@ -28,7 +28,8 @@ geometry.
 (negative inside). Dividing by its gradient norm on the pixel grid gives a
 first-order signed distance ``d = f / |∇f|`` in pixels, and the coverage
 ``α = clamp(½ − d, 0, 1)`` (a 1-pixel ramp) anti-aliases the edges; regions are
-intersected by ``max`` of distances. Layers are composited back to front
+intersected by ``max`` of distances. (The large head and hair layers use an analytic
+gradient instead, see ``_draw_head``.) Layers are composited back to front
 (background, hair, neck, shaded skin, brows, eyes, nose, lips, mouth cavity,
 teeth) on (B, H, W) grids of a chunk of frames; the small features are evaluated
 only in their bounding boxes.

@@ -15,6 +15,11 @@ Two sources are mixed, each with its own time-varying spectral envelope:
 * **Noise.** White noise shaped by a Gaussian band in log-frequency (fricatives,
   stop bursts and aspiration).
 
+The articulators shape the sound: the coarticulated mouth posture at time ``t``
+(:func:`.phones.coarticulate`) moves F1 up with the opening and F2 down with the
+rounding, relative to the phone's canonical posture, and a wider opening is louder
+(``× 0.75 + 0.5 · opening``). The face shows the same posture ``lead_ms`` earlier.
+
 The pitch contour is the speaker's mean ``f0`` moved by two slow sinusoids and a
 declination that restarts with each phrase. Source amplitudes, formants and noise
 bands are step functions of the phone sequence on a 1 ms grid, smoothed by short
@@ -35,7 +40,7 @@ import math
 import numpy as np
 import torch
 
-from .phones import PHONES, Script
+from .phones import PHONES, Script, coarticulate
 from .speaker import Speaker
 
 __all__ = ["synthesize"]
@@ -83,11 +88,19 @@ def _tracks(script: Script, speaker: Speaker, seconds: float, seed: int) -> dict
     declination = 2.0 * torch.exp(-(t - phrase_start) / 1.5) - 1.0
     semitones = 1.2 * torch.sin(2 * math.pi * 0.21 * t + phase[0]) + 0.8 * torch.sin(2 * math.pi * 0.53 * t + phase[1])
     f0 = speaker.f0 * 2 ** ((semitones + declination) / 12)
+    # the articulators' actual posture (coarticulated) moves the formants away from the phone's
+    # canonical values: a wider opening raises F1, more rounding lowers F2; it is also louder
+    posture = coarticulate(script, t)  # (M, 4) opening, width, rounding, jaw at time t
+    canonical = torch.tensor([p.target for p in PHONES], dtype=torch.float64)[phone]
+    deviation = _gauss_smooth(posture - canonical, 12.0)
+    formants = _gauss_smooth(formants, 12.0)
+    formants[:, 0] *= (1 + 0.5 * deviation[:, 0]).clamp(min=0.6)
+    formants[:, 1] *= (1 - 0.25 * deviation[:, 2]).clamp(min=0.6)
     return {
-        "voice": _gauss_smooth(col("voice")[:, None], 6.0)[:, 0],
+        "voice": _gauss_smooth(col("voice")[:, None], 6.0)[:, 0] * (0.75 + 0.5 * posture[:, 0]),
         "noise": _gauss_smooth(noise[:, None], 1.5)[:, 0],
         "f0": f0,
-        "formants": _gauss_smooth(formants, 12.0),
+        "formants": formants,
         "band": _gauss_smooth(band, 4.0),
     }
 
