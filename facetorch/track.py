@@ -287,7 +287,7 @@ def _fit_simplex(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
     return torch.from_numpy(result.x).to(x0.dtype)
 
 
-_FITTERS = {"gradient": (_fit_gradient, 10), "simplex": (_fit_simplex, 60)}
+_FITTERS = {"gradient": (_fit_gradient, 10), "simplex": (_fit_simplex, 30)}
 """method → (fitter, its default iteration budget: L-BFGS iterations, or function evaluations per parameter)."""
 
 

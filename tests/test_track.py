@@ -1,0 +1,173 @@
+"""The AAM tracker: synthetic ground truth, the objective's gradient, real refinement, keyframe errors, CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from facetorch.cli import main
+from facetorch.corpus import Corpus
+from facetorch.errors import InputError, LandmarkError
+from facetorch.track import TrackerModel, load_keyframes, select_keyframes, track
+from facetorch.video import read_video, write_video
+
+
+def _errors(result, truth: torch.Tensor) -> torch.Tensor:
+    """(T,) mean landmark error per frame, pixels."""
+    return (result.landmarks - truth).norm(dim=-1).mean(-1)
+
+
+def test_tracks_the_synthetic_speaker_from_5_keyframes_within_a_pixel(synth):
+    corpus = synth(seconds=2.0, size=128)
+    truth = corpus.landmarks
+    keys = select_keyframes(truth, 5)  # varied frames, as a user would pick them
+    frames = corpus.frames.clone()
+    broken = 30  # a frame of noise: the fit must fail there, and the tracker recover after it
+    assert broken not in keys.tolist()
+    frames[broken] = torch.randint(0, 256, frames[broken].shape, dtype=torch.uint8)
+    result = track(frames, keys, truth[keys])
+    error = _errors(result, truth)
+    tracked = torch.ones(corpus.n_frames, dtype=torch.bool)
+    tracked[keys] = False
+    tracked[broken] = False
+    assert float(error[tracked].mean()) < 1.0
+    assert torch.equal(result.landmarks[keys], truth[keys])  # keyframes are kept as given
+    assert bool(result.failed[broken]) and int(result.failed.sum()) <= 2
+    assert float(error[broken + 2:].mean()) < 1.0  # recovered
+
+
+def test_simplex_tracks_too(synth):
+    corpus = synth(seconds=1.0, size=64)
+    keys = select_keyframes(corpus.landmarks, 5)
+    result = track(corpus.frames, keys, corpus.landmarks[keys], method="simplex")
+    rest = torch.ones(corpus.n_frames, dtype=torch.bool)
+    rest[keys] = False
+    assert float(_errors(result, corpus.landmarks)[rest].mean()) < 1.0 and result.method == "simplex"
+
+
+def _model(synth) -> tuple[TrackerModel, torch.Tensor, torch.Tensor]:
+    corpus = synth(seconds=1.0, size=64)
+    keys = torch.tensor([0, 6, 12, 18, 24])
+    return TrackerModel.fit(corpus.frames[keys], corpus.landmarks[keys]).double(), corpus.frames, corpus.landmarks
+
+
+def test_parameters_and_landmarks_round_trip(synth):
+    model, _, _ = _model(synth)
+    params = torch.randn(3, 3 + model.n_modes, dtype=torch.float64)
+    assert torch.allclose(model.params(model.landmarks(params)), params, atol=1e-8)
+
+
+def test_objective_gradient_through_the_warp_matches_finite_differences(synth):
+    model, frames, landmarks = _model(synth)
+    grey, points = model.crop(frames[3], landmarks[3])
+    grey = grey.double()
+    guide = points.double() + 0.7
+    x = model.params(points.double()[None]).requires_grad_(True)
+    energy = lambda p: model.objective(grey, p, 1e-3, guide, 1e-2, 0.5)  # noqa: E731
+    energy(x).sum().backward()
+    step = 1e-5
+    numeric = torch.stack([
+        (energy(x.detach() + step * e) - energy(x.detach() - step * e)).squeeze() / (2 * step)
+        for e in torch.eye(x.shape[1], dtype=torch.float64)[:, None]
+    ])
+    assert torch.allclose(x.grad[0], numeric, rtol=1e-4, atol=1e-9)
+
+
+def _jitter(points: torch.Tensor) -> float:
+    """Mean |second difference| over time of the mouth points (48-67), pixels."""
+    mouth = points[:, 48:68]
+    return float((mouth[2:] - 2 * mouth[1:-1] + mouth[:-2]).norm(dim=-1).mean())
+
+
+def test_refinement_lowers_dlib_jitter_on_a_real_clip_and_stays_near_it(real):
+    # the first 40 frames (1.6 s) of the 512 px clip, to keep the test fast; the tracker
+    # works on a crop resized to ~4000 face pixels, so resolution costs only the crop
+    frames, _, _ = read_video(real / "video" / "WDA_KatieHill_000.mp4")
+    dlib = torch.from_numpy(np.load(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"))
+    frames, dlib = frames[:40], dlib[:40]
+    keys = select_keyframes(dlib, 20)
+    result = track(frames, keys, dlib[keys], refine=dlib)
+    distance = (result.landmarks - dlib).norm(dim=-1)
+    assert _jitter(result.landmarks) < _jitter(dlib)
+    assert float(distance.mean()) < 2.0
+    assert not bool(result.failed.any())
+
+
+def test_select_keyframes_picks_the_extremes_and_skips_missing_frames():
+    base = torch.randn(1, 10, 2, dtype=torch.float64) * 10
+    shapes = base.repeat(30, 1, 1)
+    shapes[7, :3] += 4.0
+    shapes[19, 5:] -= 4.0
+    shapes[11] = float("nan")
+    picked = select_keyframes(shapes, 3).tolist()
+    assert 7 in picked and 19 in picked and 11 not in picked and picked == sorted(picked)
+    with pytest.raises(LandmarkError, match="cannot select 40"):
+        select_keyframes(shapes, 40)
+
+
+def _keyframes(path, frames, landmarks) -> None:
+    np.savez(path, frames=np.asarray(frames), landmarks=np.asarray(landmarks, dtype=np.float32))
+
+
+@pytest.mark.parametrize("frames, landmarks, message", [
+    ([0, 5], np.full((2, 5, 2), 10.0), r"'landmarks' must be \(K, 68, 2\)"),  # another layout
+    ([0, 30], np.full((2, 68, 2), 10.0), "keyframe 30 is outside the video's 25 frames"),
+    ([0, 0], np.full((2, 68, 2), 10.0), "repeated"),
+    ([0, 5, 9], np.full((2, 68, 2), 10.0), "3 keyframes but landmarks of shape"),
+    ([0, 5], np.full((2, 68, 2), 90.0), "outside the 64x64 frame"),
+    ([0.0, 5.0], np.full((2, 68, 2), 10.0), "'frames' must be a \\(K,\\) integer array"),
+])
+def test_bad_keyframes_are_one_line_errors_naming_the_file(tmp_path, frames, landmarks, message):
+    path = tmp_path / "keys.npz"
+    _keyframes(path, frames, landmarks)
+    with pytest.raises(LandmarkError, match=message) as info:
+        load_keyframes(path, 25, (64, 64))
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_keyframes_file_missing_or_incomplete(tmp_path):
+    with pytest.raises(LandmarkError, match="no such keyframes file"):
+        load_keyframes(tmp_path / "none.npz", 25, (64, 64))
+    np.savez(tmp_path / "half.npz", frames=np.arange(2))
+    with pytest.raises(LandmarkError, match="lacks the array 'landmarks'"):
+        load_keyframes(tmp_path / "half.npz", 25, (64, 64))
+
+
+def test_unknown_method_and_too_few_keyframes(synth):
+    corpus = synth(seconds=1.0, size=64)
+    with pytest.raises(InputError, match="method must be one of"):
+        track(corpus.frames, torch.tensor([0, 5]), corpus.landmarks[[0, 5]], method="newton")
+    with pytest.raises(LandmarkError, match="at least 2 keyframes"):
+        track(corpus.frames, torch.tensor([3]), corpus.landmarks[[3]])
+
+
+def test_cli_track_writes_landmarks_that_import_accepts(tmp_path, synth, capsys):
+    corpus = synth(seconds=1.0, size=64)
+    video = tmp_path / "talk.mp4"
+    write_video(video, corpus.frames, corpus.audio, fps=corpus.fps, lossless=True)
+    keys = [0, 8, 16, 24]
+    _keyframes(tmp_path / "keys.npz", keys, corpus.landmarks[keys].numpy())
+    out = tmp_path / "talk.npy"
+    assert main(["track", str(video), "--keyframes", str(tmp_path / "keys.npz"), "-o", str(out)]) == 0
+    summary = capsys.readouterr().out
+    assert "25 frames from 4 keyframes" in summary and "failed frames" in summary
+    landmarks = np.load(out)
+    assert landmarks.shape == (25, 68, 2) and landmarks.dtype == np.float32
+    assert float(np.nanmean(np.linalg.norm(landmarks - corpus.landmarks.numpy(), axis=-1))) < 1.0
+    imported = Corpus.from_video(video, out)
+    assert imported.n_frames == 25 and torch.allclose(imported.landmarks, torch.from_numpy(landmarks), equal_nan=True)
+
+
+def test_cli_track_refuses_keyframes_of_another_video(tmp_path, synth, capsys):
+    corpus = synth(seconds=1.0, size=64)
+    video = tmp_path / "talk.mp4"
+    write_video(video, corpus.frames, corpus.audio, fps=corpus.fps, lossless=True)
+    _keyframes(tmp_path / "keys.npz", [0, 40], corpus.landmarks[[0, 1]].numpy())
+    status = main(["track", str(video), "--keyframes", str(tmp_path / "keys.npz"), "-o", str(tmp_path / "o.npy")])
+    err = capsys.readouterr().err
+    last = err.strip().split("\r")[-1].splitlines()[-1]  # after the decoding progress bar
+    assert status == 2 and last.startswith("facetorch: error: ") and "keys.npz" in last and "outside the video's 25 frames" in last
+    assert not (tmp_path / "o.npy").exists()
+    assert main(["track", str(video), "-o", str(tmp_path / "o.npy")]) == 2
+    assert "needs --keyframes" in capsys.readouterr().err
