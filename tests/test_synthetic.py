@@ -182,8 +182,13 @@ def test_eyes_close_with_the_blink(big):
 
 
 def test_jaw_follows_the_opening(long):
+    opening = mouth_opening(long.landmarks)
     drop = (long.landmarks[:, 8] - long.landmarks[:, 30]).norm(dim=-1)
-    assert corr(drop, mouth_opening(long.landmarks)) > 0.8
+    assert corr(drop, opening) > 0.8
+    # the recorded controls are the drawn ones
+    controls = long.meta["synthetic"]["controls"]
+    assert corr(torch.tensor(controls["opening"]), opening) > 0.95
+    assert corr(torch.tensor(controls["jaw"]), drop) > 0.99
 
 
 def test_landmarks_follow_the_recorded_head_motion(long):
