@@ -4,9 +4,11 @@ Model: K = 16 states, N = 9000 training frames (~560 per column), dc = 10 appear
 ds = 10 speech dimensions, a sticky state sequence (mean run 4 frames). Peer: a plain DP that
 forms every step's P × P distances from explicit differences (what one writes first), timed
 over the first 100 steps and scaled to M. Timed with 1 and with 2 torch threads (per-step
-operations are small, so a busy machine hurts the 2-thread figure most). The last line is JSON.
+operations are small: on a busy machine OpenMP's spinning threads can make the 2-thread run
+many times slower unless OMP_WAIT_POLICY=PASSIVE, which the JSON records). The last line is JSON.
 
     .venv/bin/python scripts/bench_trellis.py
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/bench_trellis.py
 """
 
 from __future__ import annotations
@@ -61,19 +63,20 @@ def naive_dp_steps(p: dict, steps: int) -> float:
     return time.perf_counter() - start
 
 
-def timed(fn, repeat: int = 3) -> tuple[float, float]:
-    """Best wall-clock and process-CPU seconds of ``repeat`` runs (after one warm-up).
+def timed(fn, repeat: int = 3, warm_up: bool = True):
+    """(best wall-clock s, best process-CPU s, last result) of ``repeat`` runs.
 
     On a busy machine the CPU time of a 1-thread run is the better estimate of its idle speed.
     """
-    fn()
+    if warm_up:
+        fn()
     wall = cpu = float("inf")
     for _ in range(repeat):
         start, start_cpu = time.perf_counter(), time.process_time()
-        fn()
+        result = fn()
         wall = min(wall, time.perf_counter() - start)
         cpu = min(cpu, time.process_time() - start_cpu)
-    return wall, cpu
+    return wall, cpu, result
 
 
 def main() -> None:
@@ -84,11 +87,10 @@ def main() -> None:
     print(f"M={M} K={K} N={N} P_max={cols.members.shape[1]} dc={DC} ds={DS}")
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        paper_s, paper_cpu = timed(lambda: trellis_paper(**p))
-        dp_s, dp_cpu = timed(lambda: trellis_dp(**p), repeat=1)
-        result = trellis_dp(**p)
+        paper_s, paper_cpu, _ = timed(lambda: trellis_paper(**p))  # also warms up the allocator
+        dp_s, dp_cpu, result = timed(lambda: trellis_dp(**p), repeat=1, warm_up=False)
         c = p["train_app"][result.index[0]][None]
-        smooth_s, _ = timed(lambda: smooth(c, result.confidence))
+        smooth_s, _, _ = timed(lambda: smooth(c, result.confidence))
         naive_s = naive_dp_steps(p, PEER_STEPS) * (M / PEER_STEPS)
         print(f"{threads} thread(s): paper {paper_s:.3f} s (cpu {paper_cpu:.3f})   dp {dp_s:.3f} s (cpu {dp_cpu:.3f})"
               f"   smooth {smooth_s * 1e3:.1f} ms   naive dp (scaled) {naive_s:.2f} s"
@@ -100,6 +102,7 @@ def main() -> None:
             f"speedup_dp_vs_naive_{threads}t": round(naive_s / dp_s, 2),
         })
     figures["load_average"] = round(os.getloadavg()[0], 1)
+    figures["omp_wait_policy"] = os.environ.get("OMP_WAIT_POLICY", "default")
     print(json.dumps(figures))
 
 
