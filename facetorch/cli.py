@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'facetorch COMMAND --help' for the options of a command.",
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for add in (_add_synth, _add_import, _add_train, _add_evaluate, _add_annotate, _add_track):
+    for add in (_add_synth, _add_import, _add_demo, _add_train, _add_evaluate, _add_annotate, _add_track):
         add(sub)
     return parser
 
@@ -125,6 +125,35 @@ def _import(args: argparse.Namespace) -> str:
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
     save_corpus(corpus, args.out, progress=True)
     return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
+
+
+# --- facetorch demo -------------------------------------------------------------------------
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "demo", _demo, "the whole pipeline on a synthetic speaker",
+        "Make a synthetic speaker, train on one recording of it, animate another recording's\n"
+        "audio alone, and write OUT_DIR/demo.mp4 (the animation, with sound),\n"
+        "OUT_DIR/comparison.mp4 (recording left, animation right), OUT_DIR/speaker.pt and\n"
+        "OUT_DIR/lipsync.json; prints the held-out lip-sync table. No data needed.",
+        "facetorch demo demo/ --train-seconds 40 --size 128",
+    )
+    p.add_argument("out_dir", metavar="OUT_DIR", nargs="?", default="demo", help="output folder (default ./demo)")
+    p.add_argument("--train-seconds", type=_positive(float), default=40.0, help="training recording length (default 40)")
+    p.add_argument("--test-seconds", type=_positive(float), default=10.0, help="test recording length (default 10)")
+    p.add_argument("--size", type=_positive(int), default=128, help="frame size in pixels (default 128)")
+    p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states (default 16)")
+    p.add_argument("--speaker", type=int, default=0, help="synthetic identity (default 0)")
+
+
+def _demo(args: argparse.Namespace) -> str:
+    from .demo import run_demo
+
+    _check_parent(args.out_dir)
+    result = run_demo(args.out_dir, args.train_seconds, args.test_seconds, args.size, args.states, args.speaker, progress=True)
+    print(result.evaluation.table())
+    return f"wrote {result.video}, {result.comparison}, {result.model} and {result.scores}"
 
 
 # --- facetorch train ------------------------------------------------------------------------
