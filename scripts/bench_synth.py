@@ -6,7 +6,8 @@ Usage::
 
 Prints one line per size and, last, one JSON object with the figures: wall time of
 ``make_corpus`` (best of ``--repeats``), of its voice alone, frames per second, and the
-ratio of the 30 s target to the time (> 1 means faster than the target). The machine's
+ratio of the 30 s target to the time (> 1 means faster than the target), and the CPU
+time of the process (with one thread, the wall time it would take on an idle core). The machine's
 load average is included because the renderer shares its cores with whatever else runs:
 on an oversubscribed machine torch's intra-op threads wait for each other at every
 operation, and ``--threads 1`` is then much faster than the default.
@@ -30,13 +31,14 @@ TARGET_S = 30.0
 """Issue 2: a 60 s, 256 px corpus in under 30 s on 2 cores."""
 
 
-def best_of(repeats: int, fn) -> float:
-    times = []
+def best_of(repeats: int, fn) -> tuple[float, float]:
+    """Best wall time and the process CPU time of that run, in seconds."""
+    runs = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        runs.append((time.perf_counter() - t0, time.process_time() - c0))
+    return min(runs)
 
 
 def main() -> None:
@@ -51,11 +53,12 @@ def main() -> None:
     scale = 60.0 / args.seconds  # report as if 60 s
 
     make_corpus(seconds=1.0, size=64)  # warm-up
-    voice_s = best_of(args.repeats, lambda: synthesize(sample_script(args.seconds, 0), make_speaker(0), 0, round(args.seconds * SAMPLE_RATE), SAMPLE_RATE))
+    voice_s, _ = best_of(args.repeats, lambda: synthesize(sample_script(args.seconds, 0), make_speaker(0), 0, round(args.seconds * SAMPLE_RATE), SAMPLE_RATE))
     out = {"bench": "synth", "seconds": args.seconds, "threads": torch.get_num_threads(), "load_avg_1min": os.getloadavg()[0], "voice_s": round(voice_s, 3)}
     for size in (256, 128):
-        t = best_of(args.repeats, lambda: make_corpus(seconds=args.seconds, size=size, speaker=0, seed=0))
+        t, cpu = best_of(args.repeats, lambda: make_corpus(seconds=args.seconds, size=size, speaker=0, seed=0))
         out[f"ours_s_{size}"] = round(t, 3)
+        out[f"cpu_s_{size}"] = round(cpu, 3)
         out[f"frames_per_s_{size}"] = round(frames / t, 1)
         out[f"target_ratio_{size}"] = round(TARGET_S / (t * scale), 2)
         print(f"{args.seconds:g} s at {size} px: {t:.2f} s, {frames / t:.0f} frames/s, target/time {TARGET_S / (t * scale):.2f}")
