@@ -1,0 +1,154 @@
+"""Benchmark facetorch.hmm against hmmlearn's GaussianHMM (full covariances, K = 32, D = 10).
+
+Three jobs, on data sampled from a random sticky 32-state model:
+  * decode one 100 000-frame sequence (Viterbi, emissions included);
+  * decode 64 sequences of 1000 frames;
+  * fit 20 EM iterations on those 64 × 1000 frames from the same initial model
+    (our k-means++ initialisation, handed to hmmlearn with init_params=""; tol = 0 so both
+    run all 20 iterations; hmmlearn without its covariance prior, ours with a negligible floor,
+    so the two runs should follow the same log-likelihood path).
+
+hmmlearn runs on one core, so by default torch does too (``--threads``). Paths are compared with hmmlearn's in float64 (and float32 agreement is reported). Timings are
+the best of ``--repeat`` runs. The last line printed is one JSON object with all figures.
+
+    .venv/bin/python scripts/bench_hmm.py [--repeat 3] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import numpy as np
+import torch
+from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
+
+from facetorch.hmm import GaussianHMM
+
+K, D = 32, 10
+
+
+def random_model(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    trans = rng.dirichlet(np.ones(K), size=K) * 0.2 + np.eye(K) * 0.8
+    a = rng.normal(size=(K, D, D)) / np.sqrt(D)
+    return {
+        "startprob": np.full(K, 1 / K),
+        "transmat": trans / trans.sum(1, keepdims=True),
+        "means": rng.normal(scale=2.0, size=(K, D)),
+        "covars": a @ a.transpose(0, 2, 1) + 0.3 * np.eye(D),
+    }
+
+
+def sample(model: dict[str, np.ndarray], n: int, rng: np.random.Generator) -> np.ndarray:
+    cdf = np.cumsum(model["transmat"], 1)
+    u = rng.random(n)
+    states = np.empty(n, dtype=np.int64)
+    s = int(rng.integers(K))
+    for t in range(n):
+        states[t] = s
+        s = min(int(np.searchsorted(cdf[s], u[t])), K - 1)
+    chol = np.linalg.cholesky(model["covars"])
+    noise = np.einsum("nde,ne->nd", chol[states], rng.normal(size=(n, D)))
+    return model["means"][states] + noise
+
+
+def hmmlearn_model(p: dict[str, np.ndarray], **kw) -> HmmlearnHMM:
+    m = HmmlearnHMM(n_components=K, covariance_type="full", init_params="", **kw)
+    m.startprob_, m.transmat_, m.means_, m.covars_ = p["startprob"], p["transmat"], p["means"], p["covars"]
+    return m
+
+
+def ours(p: dict[str, np.ndarray], dtype: torch.dtype) -> GaussianHMM:
+    t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
+    return GaussianHMM(t(p["startprob"]).log(), t(p["transmat"]).log(), t(p["means"]), t(p["covars"]))
+
+
+def best(fn, repeat: int) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return min(times), out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads; 0 keeps torch's default")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    rng = np.random.default_rng(0)
+    truth = random_model(rng)
+    long_x = sample(truth, 100_000, rng)
+    batch_x = sample(truth, 64_000, rng)
+    lengths = np.full(64, 1000)
+    fig: dict[str, object] = {"bench": "hmm", "K": K, "D": D, "torch_threads": torch.get_num_threads()}
+
+    ref = hmmlearn_model(truth)
+    m32, m64 = ours(truth, torch.float32), ours(truth, torch.float64)
+    long32, long64 = torch.as_tensor(long_x, dtype=torch.float32), torch.as_tensor(long_x)
+    batch32 = torch.as_tensor(batch_x, dtype=torch.float32).view(64, 1000, D)
+    batch64 = torch.as_tensor(batch_x).view(64, 1000, D)
+
+    t_ref, (lp_ref, path_ref) = best(lambda: ref.decode(long_x, algorithm="viterbi"), args.repeat)
+    t_ours, (path32, _) = best(lambda: m32.decode(long32), args.repeat)
+    t_ours64, (path64, lp64) = best(lambda: m64.decode(long64), args.repeat)
+    fig |= {
+        "single_hmmlearn_s": t_ref,
+        "single_ours_s": t_ours,
+        "single_ours_f64_s": t_ours64,
+        "single_speedup": t_ref / t_ours,
+        "single_paths_identical_f64": bool((path64[0].numpy() == path_ref).all()),
+        "single_log_prob_diff_f64": float(lp64[0]) - lp_ref,
+        "single_agreement_f32": float((path32[0].numpy() == path_ref).mean()),
+    }
+
+    t_ref, (lp_ref, path_ref) = best(lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), args.repeat)
+    t_ours, (path32, _) = best(lambda: m32.decode(batch32), args.repeat)
+    t_ours64, (path64, lp64) = best(lambda: m64.decode(batch64), args.repeat)
+    fig |= {
+        "batch_hmmlearn_s": t_ref,
+        "batch_ours_s": t_ours,
+        "batch_ours_f64_s": t_ours64,
+        "batch_speedup": t_ref / t_ours,
+        "batch_paths_identical_f64": bool((path64.reshape(-1).numpy() == path_ref).all()),
+        "batch_log_prob_diff_f64": float(lp64.sum()) - lp_ref,
+        "batch_agreement_f32": float((path32.reshape(-1).numpy() == path_ref).mean()),
+    }
+
+    init = GaussianHMM.fit(batch32, n_states=K, n_iter=0, seed=0, covar_floor=1e-6)
+    start = {
+        "startprob": init.log_pi.exp().double().numpy(),
+        "transmat": init.log_T.exp().double().numpy(),
+        "means": init.means.double().numpy(),
+        "covars": init.covars.double().numpy(),
+    }
+    fit_ref = hmmlearn_model(start, n_iter=20, tol=0.0, covars_prior=0.0)
+    start_t = time.perf_counter()
+    fit_ref.fit(batch_x, lengths)
+    t_ref = time.perf_counter() - start_t
+    t_ours, fitted = best(lambda: GaussianHMM.fit(batch32, n_states=K, n_iter=20, tol=0.0, covar_floor=1e-6), args.repeat)
+    history = fitted.monitor.log_likelihood
+    fig |= {
+        "fit_hmmlearn_s": t_ref,
+        "fit_ours_s": t_ours,
+        "fit_speedup": t_ref / t_ours,
+        "fit_iterations_ours": len(history),
+        "fit_final_log_likelihood_ours": history[-1],
+        "fit_final_log_likelihood_hmmlearn": float(fit_ref.monitor_.history[-1]),
+        "fit_monotone_ours": all(b >= a - 1e-6 * abs(a) for a, b in zip(history, history[1:])),
+    }
+
+    for job in ("single", "batch", "fit"):
+        print(f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
+              f"speed-up {fig[job + '_speedup']:.2f}x")
+    print(json.dumps(fig))
+
+
+if __name__ == "__main__":
+    main()
