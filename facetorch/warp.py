@@ -94,6 +94,10 @@ _REL_AREA2 = 1e-10
 :func:`triangulate` drops a triangle (and a reference frame refuses it)."""
 _MAX_FOLD = 8
 """Most triangle-pixel entries per output pixel (shapes folded over themselves more often are refused)."""
+_BLOCK = 8
+"""Frames warped together: bigger batches run block by block into the full outputs, which keeps
+the per-pixel temporaries small enough to be reused from block to block instead of being
+allocated afresh (on a 2-core machine the fresh pages, not the arithmetic, dominated at batch 64)."""
 
 
 # --------------------------------------------------------------------------- geometry
@@ -229,8 +233,8 @@ class _Raster:
             self.slot = spread(frame_of_row * self.length - frame_first.index_select(0, frame_of_row))
             self.mask = torch.zeros(batch * height * width, dtype=torch.bool).index_fill_(0, self.flat, True)
             if int(torch.count_nonzero(self.mask)) < total:  # a folded shape: keep the highest triangle per pixel
-                label = (self.tri_of_row % n_tri).index_select(0, self.row)
-                index = torch.full((batch * height * width,), -1, dtype=torch.long).scatter_reduce_(0, self.flat, label, "amax")
+                label = (self.tri_of_row % n_tri).int().index_select(0, self.row)
+                index = torch.full((batch * height * width,), -1, dtype=torch.int32).scatter_reduce_(0, self.flat, label, "amax")
                 keep = (index.index_select(0, self.flat) == label).nonzero().squeeze(1)
                 self.row, self.x, self.pixel, self.flat = (t.index_select(0, keep) for t in (self.row, self.x, self.pixel, self.flat))
                 frame = frame_of_row.index_select(0, self.row)
@@ -299,6 +303,20 @@ def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, 
     return affine * scale[:, None] - shift
 
 
+def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``fn`` on blocks of ``_BLOCK`` frames of the ``batched`` tensors, results written into full-batch outputs."""
+    batch = batched[0].shape[0]
+    if batch <= _BLOCK:
+        return fn(*batched)
+    outs: tuple[torch.Tensor, ...] = ()
+    for lo in range(0, batch, _BLOCK):
+        results = fn(*(t[lo : lo + _BLOCK] for t in batched))
+        outs = outs or tuple(r.new_empty((batch, *r.shape[1:])) for r in results)
+        for out, r in zip(outs, results):
+            out[lo : lo + _BLOCK] = r
+    return outs
+
+
 class _Covered:
     """The covered pixels of every frame as a padded list, to sample and paint them.
 
@@ -337,7 +355,7 @@ class _Covered:
         samples = nn.functional.grid_sample(
             image, grid.view(image.shape[0], 1, self.length, 2), mode="bilinear", padding_mode=padding_mode, align_corners=True
         )
-        return samples.squeeze(2) * self.valid
+        return samples.squeeze(2).mul_(self.valid)  # grid_sample's backward does not need its output
 
     def paint(self, samples: torch.Tensor) -> torch.Tensor:
         """``(B, C, L)`` samples → ``(B, C, h, w)`` image, zero where no triangle covers."""
@@ -386,8 +404,14 @@ def piecewise_affine_warp(
     _check_landmarks(dst, image.shape[0], n_points, "dst")
     _check_triangles(triangles, n_points)
     _check_padding(padding_mode)
-    covered = _Covered(dst, triangles, _check_size(size))
-    return covered.paint(covered.sample(image, src, dst, triangles, padding_mode)), covered.mask
+    size = _check_size(size)
+
+    def warp_block(image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        covered = _Covered(dst, triangles, size)
+        return covered.paint(covered.sample(image, src, dst, triangles, padding_mode)), covered.mask
+
+    warped, mask = _in_blocks(warp_block, image, src, dst)
+    return warped, mask
 
 
 class ReferenceFrame(nn.Module):
@@ -547,8 +571,12 @@ def to_reference(images: torch.Tensor, landmarks: torch.Tensor, frame: Reference
     normalised = landmarks.to(images.dtype) * images.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)]) - 1
     weights = frame.interpolation.to(images.dtype)
     grid = (weights @ normalised.transpose(0, 1).reshape(n_points, 2 * batch)).view(-1, batch, 2).transpose(0, 1)
-    samples = nn.functional.grid_sample(images, grid[:, None], mode="bilinear", padding_mode=padding_mode, align_corners=True)
-    return frame.unvectorize(samples.squeeze(2))
+
+    def sample_block(images: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor]:
+        samples = nn.functional.grid_sample(images, grid[:, None], mode="bilinear", padding_mode=padding_mode, align_corners=True)
+        return (frame.unvectorize(samples.squeeze(2)),)
+
+    return _in_blocks(sample_block, images, grid)[0]
 
 
 def from_reference(
@@ -575,11 +603,18 @@ def from_reference(
     _check_image(textures, "textures")
     batch, channels = textures.shape[:2]
     _check_landmarks(landmarks, batch, frame.points.shape[0], "landmarks")
-    weight = frame.mask.to(textures.dtype).expand(batch, 1, *frame.size)
-    src = frame.points.to(landmarks.dtype).expand(batch, -1, -1)
-    covered = _Covered(landmarks, frame.triangles, _check_size(size))
-    value, cover = covered.sample(torch.cat([textures * weight, weight], 1), src, landmarks, frame.triangles, "zeros").split([channels, 1], 1)
-    return covered.paint(value / cover.clamp_min(1e-6)), covered.mask
+    size = _check_size(size)
+    weight = frame.mask.to(textures.dtype)
+
+    def paint_block(textures: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        covered = _Covered(landmarks, frame.triangles, size)
+        src = frame.points.to(landmarks.dtype).expand(landmarks.shape[0], -1, -1)
+        both = torch.cat([textures * weight, weight.expand(textures.shape[0], 1, -1, -1)], 1)
+        value, cover = covered.sample(both, src, landmarks, frame.triangles, "zeros").split([channels, 1], 1)
+        return covered.paint(value / cover.clamp_min(1e-6)), covered.mask
+
+    images, mask = _in_blocks(paint_block, textures, landmarks)
+    return images, mask
 
 
 # --------------------------------------------------------------------------- modules

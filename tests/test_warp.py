@@ -221,16 +221,22 @@ def test_agrees_with_scikit_image_inside_the_hull(frame: ReferenceFrame, directi
 
 
 def test_batch_equals_stacked_singles(frame: ReferenceFrame) -> None:
-    images = torch.rand(3, 2, 60, 60, dtype=torch.float64)
-    lm = torch.stack([similarity(frame.points, a, s, (10.0 + a, 9.0)) for a, s in ((0.1, 1.3), (-0.3, 1.5), (0.5, 1.1))])
+    batch = 11  # more than one block of frames
+    images = torch.rand(batch, 2, 60, 60, dtype=torch.float64)
+    poses = torch.rand(batch, 2, dtype=torch.float64)
+    lm = torch.stack([similarity(frame.points, float(a) - 0.5, 1.1 + 0.4 * float(s), (10.0, 9.0)) for a, s in poses])
     lm = lm + 0.3 * torch.randn_like(lm)
     tex = to_reference(images, lm, frame)
-    singles = torch.cat([to_reference(images[b : b + 1], lm[b : b + 1], frame) for b in range(3)])
+    singles = torch.cat([to_reference(images[b : b + 1], lm[b : b + 1], frame) for b in range(batch)])
     assert torch.allclose(tex, singles, atol=1e-12)
     out, mask = from_reference(tex, lm, frame, (60, 60))
-    pairs = [from_reference(tex[b : b + 1], lm[b : b + 1], frame, (60, 60)) for b in range(3)]
+    pairs = [from_reference(tex[b : b + 1], lm[b : b + 1], frame, (60, 60)) for b in range(batch)]
     assert torch.allclose(out, torch.cat([p[0] for p in pairs]), atol=1e-12)
     assert torch.equal(mask, torch.cat([p[1] for p in pairs]))
+    # gradients flow through the blocks
+    lm.requires_grad_(True)
+    from_reference(tex, lm, frame, (60, 60))[0].sum().backward()
+    assert bool(torch.isfinite(lm.grad).all()) and bool((lm.grad.abs().sum((1, 2)) > 0).all())
 
 
 # ------------------------------------------------------------------ gradients
