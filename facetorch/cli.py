@@ -176,14 +176,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> str:
-    from .corpus import load_corpus
     from .model import TalkingHead
 
     _check_parent(args.out)
-    corpus = load_corpus(args.corpus, progress=True)
-    if args.range is not None:
-        start, end = args.range
-        corpus = corpus.slice(start, corpus.duration if end is None else end)
+    corpus = _load_range(args)
     head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
     head.save(args.out)
     return f"wrote {args.out}: {head.n_states} states, {head.dual.train_app.shape[0]} training frames at 50 Hz, from {_describe(corpus)}"
@@ -210,15 +206,11 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def _evaluate(args: argparse.Namespace) -> str:
     from .audio import atomic_file
-    from .corpus import load_corpus
     from .evaluate import evaluate
     from .model import TalkingHead
 
     head = TalkingHead.load(args.model)
-    corpus = load_corpus(args.corpus, progress=True)
-    if args.range is not None:
-        start, end = args.range
-        corpus = corpus.slice(start, corpus.duration if end is None else end)
+    corpus = _load_range(args)
     result = evaluate(head, corpus)
     out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
     with atomic_file(out) as tmp:
@@ -315,6 +307,17 @@ def _track(args: argparse.Namespace) -> str:
 def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
     return f"{corpus.n_frames} frames {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
+
+
+def _load_range(args: argparse.Namespace) -> Corpus:
+    """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) if given."""
+    from .corpus import load_corpus
+
+    corpus = load_corpus(args.corpus, progress=True)
+    if args.range is None:
+        return corpus
+    start, end = args.range
+    return corpus.slice(start, corpus.duration if end is None else end)
 
 
 def _check_parent(path: str) -> None:
