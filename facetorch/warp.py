@@ -317,6 +317,23 @@ def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return outs
 
 
+def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rasterise ``dst`` and paint ``sample(covered, block)``'s ``(b, C, L)`` samples, ``_BLOCK`` frames at a time.
+
+    Every block is painted straight into its slice of the ``(B, C, h, w)`` output (dtype and
+    device of ``like``, C = ``like.shape[1]``); returns it and the ``(B, 1, h, w)`` mask.
+    """
+    batch, channels = dst.shape[0], like.shape[1]
+    out = like.new_zeros(batch, channels, size[0] * size[1])
+    mask = torch.empty(batch, 1, *size, dtype=torch.bool, device=dst.device)
+    for lo in range(0, batch, _BLOCK):
+        block = slice(lo, min(lo + _BLOCK, batch))
+        covered = _Covered(dst[block], triangles, size)
+        covered.paint(sample(covered, block), out[block])
+        mask[block] = covered.mask
+    return out.view(batch, channels, *size), mask
+
+
 class _Covered:
     """The covered pixels of every frame as a padded list, to sample and paint them.
 
@@ -357,12 +374,9 @@ class _Covered:
         )
         return samples.squeeze(2).mul_(self.valid)  # grid_sample's backward does not need its output
 
-    def paint(self, samples: torch.Tensor) -> torch.Tensor:
-        """``(B, C, L)`` samples → ``(B, C, h, w)`` image, zero where no triangle covers."""
-        batch, channels = samples.shape[:2]
-        out = samples.new_zeros(batch, channels, self.size[0] * self.size[1])
-        out.scatter_(2, self.pixel[:, None, :].expand(-1, channels, -1), samples)
-        return out.view(batch, channels, *self.size)
+    def paint(self, samples: torch.Tensor, out: torch.Tensor) -> None:
+        """Write ``(B, C, L)`` samples into ``out (B, C, h·w)``, zeros, at their pixels."""
+        out.scatter_(2, self.pixel[:, None, :].expand(-1, samples.shape[1], -1), samples)
 
 
 def piecewise_affine_warp(
@@ -406,12 +420,10 @@ def piecewise_affine_warp(
     _check_padding(padding_mode)
     size = _check_size(size)
 
-    def warp_block(image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        covered = _Covered(dst, triangles, size)
-        return covered.paint(covered.sample(image, src, dst, triangles, padding_mode)), covered.mask
+    def sample(covered: _Covered, block: slice) -> torch.Tensor:
+        return covered.sample(image[block], src[block], dst[block], triangles, padding_mode)
 
-    warped, mask = _in_blocks(warp_block, image, src, dst)
-    return warped, mask
+    return _paint_in_blocks(sample, dst, triangles, size, image)
 
 
 class ReferenceFrame(nn.Module):
@@ -606,15 +618,14 @@ def from_reference(
     size = _check_size(size)
     weight = frame.mask.to(textures.dtype)
 
-    def paint_block(textures: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        covered = _Covered(landmarks, frame.triangles, size)
-        src = frame.points.to(landmarks.dtype).expand(landmarks.shape[0], -1, -1)
-        both = torch.cat([textures * weight, weight.expand(textures.shape[0], 1, -1, -1)], 1)
-        value, cover = covered.sample(both, src, landmarks, frame.triangles, "zeros").split([channels, 1], 1)
-        return covered.paint(value / cover.clamp_min(1e-6)), covered.mask
+    def sample(covered: _Covered, block: slice) -> torch.Tensor:
+        dst = landmarks[block]
+        src = frame.points.to(dst.dtype).expand(dst.shape[0], -1, -1)
+        both = torch.cat([textures[block] * weight, weight.expand(dst.shape[0], 1, -1, -1)], 1)
+        value, cover = covered.sample(both, src, dst, frame.triangles, "zeros").split([channels, 1], 1)
+        return value / cover.clamp_min(1e-6)
 
-    images, mask = _in_blocks(paint_block, textures, landmarks)
-    return images, mask
+    return _paint_in_blocks(sample, landmarks, frame.triangles, size, textures)
 
 
 # --------------------------------------------------------------------------- modules

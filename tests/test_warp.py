@@ -252,12 +252,13 @@ def test_gradcheck_to_reference() -> None:
 
 def test_gradcheck_from_reference_and_the_general_warp() -> None:
     small = ReferenceFrame.from_shape(SHAPE[:6] * 0.3, margin=1).double()
-    tex = torch.rand(2, 2, *small.size, dtype=torch.float64, requires_grad=True)
-    lm = similarity(small.points, 0.3, 1.2, (1.1, 1.4)).expand(2, -1, -1) + 0.2 * torch.randn(2, 6, 2, dtype=torch.float64)
+    batch = 10  # more than one block of frames
+    tex = torch.rand(batch, 2, *small.size, dtype=torch.float64, requires_grad=True)
+    lm = similarity(small.points, 0.3, 1.2, (1.1, 1.4)).expand(batch, -1, -1) + 0.2 * torch.randn(batch, 6, 2, dtype=torch.float64)
     lm.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda t, p: from_reference(t, p, small, (14, 14))[0], (tex, lm), fast_mode=True)
-    src = (small.points[None] + 0.3 * torch.randn(2, 6, 2, dtype=torch.float64)).requires_grad_(True)
-    image = torch.rand(2, 1, *small.size, dtype=torch.float64, requires_grad=True)
+    src = (small.points[None] + 0.3 * torch.randn(batch, 6, 2, dtype=torch.float64)).requires_grad_(True)
+    image = torch.rand(batch, 1, *small.size, dtype=torch.float64, requires_grad=True)
     warp_ = lambda i, s, d: piecewise_affine_warp(i, s, d, small.triangles, (14, 14))[0]  # noqa: E731
     assert torch.autograd.gradcheck(warp_, (image, src, lm), fast_mode=True)
 
