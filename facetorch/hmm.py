@@ -39,7 +39,11 @@ variance of the training frames (a constant feature takes the largest variance, 
 data unit variance): clipping the eigenvalues of the data-scaled covariance is the exact
 maximiser under that constraint, so EM stays monotone while no covariance can become
 singular. States that receive less than one frame of posterior mass are re-seeded at the
-frames the model explains worst.
+frames the model explains worst (the one kind of iteration that may lower the likelihood).
+
+The per-step tensors of the recursions are small; on a busy machine ``torch.set_num_threads(1)``
+spares each op a wait for a second thread (Viterbi segments stay below ATen's parallel grain
+size of their own accord).
 
 Example (the forward–backward example of Wikipedia, as in hmmlearn's tests):
     >>> import torch
@@ -97,8 +101,10 @@ _TOL_ULPS = 256
 # ----------------------------------------------------------------------------- emissions
 
 
-def _chunks(n: int, per_row: int) -> range:
-    return range(0, n, max(1, _CHUNK // max(1, per_row)))
+def _chunks(n: int, per_row: int) -> list[slice]:
+    """Slices of n rows, each holding at most ``_CHUNK`` elements of per_row each (at least one row)."""
+    step = max(1, _CHUNK // max(1, per_row))
+    return [slice(i, i + step) for i in range(0, n, step)]
 
 
 def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
@@ -131,9 +137,9 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     const = -0.5 * (d * math.log(2 * math.pi) + 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1))
     flat = x.reshape(-1, d)
     out = flat.new_empty(flat.shape[0], k)
-    for i in _chunks(flat.shape[0], k * d):
-        y = torch.addmm(-bias, flat[i : i + _CHUNK // (k * d) or None] - centre, weight)
-        out[i : i + y.shape[0]] = const - 0.5 * y.square_().view(-1, k, d).sum(-1)
+    for rows in _chunks(flat.shape[0], k * d):
+        y = torch.addmm(-bias, flat[rows] - centre, weight)
+        out[rows] = const - 0.5 * y.square_().view(-1, k, d).sum(-1)
     return out.view(*x.shape[:-1], k)
 
 
@@ -171,15 +177,12 @@ def gaussian_mstep(x: Tensor, weights: Tensor, covar_floor: float = 1e-3) -> tup
     k = weights.shape[1]
     row = weights.sum(1)
     scale = _floor_scale(x, row)
-    pooled = row @ x / row.sum().clamp_min(torch.finfo(x.dtype).tiny)
-    mass = weights.sum(0)
-    empty = mass <= torch.finfo(x.dtype).eps * row.sum()
-    safe = torch.where(empty, row[:, None], weights)  # empty states: pooled estimate
+    empty = weights.sum(0) <= torch.finfo(x.dtype).eps * row.sum()
+    safe = torch.where(empty, row[:, None], weights)  # empty states: the pooled estimate
     safe_mass = safe.sum(0).clamp_min(torch.finfo(x.dtype).tiny)
-    means = torch.where(empty[:, None], pooled, safe.T @ x / safe_mass[:, None])
+    means = safe.T @ x / safe_mass[:, None]
     scatter = x.new_zeros(k, d, d)
-    for i in _chunks(n, k * d):
-        rows = slice(i, i + max(1, _CHUNK // (k * d)))
+    for rows in _chunks(n, k * d):
         diff = x[rows][None] - means[:, None]  # (K, n, D), two-pass for float32 accuracy
         scatter += (diff * safe[rows].T[..., None]).transpose(1, 2) @ diff
     covars = scatter / safe_mass[:, None, None]

@@ -8,8 +8,10 @@ Three jobs, on data sampled from a random sticky 32-state model:
     run all 20 iterations; hmmlearn without its covariance prior, ours with a negligible floor,
     so the two runs should follow the same log-likelihood path).
 
-hmmlearn runs on one core, so by default torch does too (``--threads``). Paths are compared with hmmlearn's in float64 (and float32 agreement is reported). Timings are
-the best of ``--repeat`` runs. The last line printed is one JSON object with all figures.
+hmmlearn's recursions run on one core, so by default torch and numpy's BLAS do too
+(``--threads``; on a busy machine multi-threaded small ops mostly wait for each other). Paths are compared with hmmlearn's in float64 (and float32 agreement is reported). Timings are
+the best of ``--repeat`` runs (hmmlearn's fit: one run), as wall time and as process CPU time
+(the fairer figure on an oversubscribed machine). The last line printed is one JSON object with all figures.
 
     .venv/bin/python scripts/bench_hmm.py [--repeat 3] [--threads N]
 """
@@ -24,6 +26,7 @@ import warnings
 import numpy as np
 import torch
 from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
+from threadpoolctl import threadpool_limits
 
 from facetorch.hmm import GaussianHMM
 
@@ -65,23 +68,35 @@ def ours(p: dict[str, np.ndarray], dtype: torch.dtype) -> GaussianHMM:
     return GaussianHMM(t(p["startprob"]).log(), t(p["transmat"]).log(), t(p["means"]), t(p["covars"]))
 
 
-def best(fn, repeat: int) -> tuple[float, object]:
-    times, out = [], None
+def best(fn, repeat: int) -> tuple[float, float, object]:
+    """Best wall and process-CPU seconds of ``repeat`` calls, and the last result."""
+    wall, cpu, out = [], [], None
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - start)
-    return min(times), out
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return min(wall), min(cpu), out
+
+
+def report(fig: dict[str, object], job: str) -> None:
+    print(f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
+          f"speed-up {fig[job + '_speedup']:.2f}x wall, {fig[job + '_cpu_speedup']:.2f}x CPU time", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads; 0 keeps torch's default")
+    parser.add_argument("--threads", type=int, default=1, help="threads for torch and numpy's BLAS; 0 keeps the defaults")
     args = parser.parse_args()
+    warnings.filterwarnings("ignore")
     if args.threads:
         torch.set_num_threads(args.threads)
-    warnings.filterwarnings("ignore")
+    with threadpool_limits(limits=args.threads or None):
+        run(args.repeat)
+
+
+def run(repeat: int) -> None:
     rng = np.random.default_rng(0)
     truth = random_model(rng)
     long_x = sample(truth, 100_000, rng)
@@ -95,31 +110,35 @@ def main() -> None:
     batch32 = torch.as_tensor(batch_x, dtype=torch.float32).view(64, 1000, D)
     batch64 = torch.as_tensor(batch_x).view(64, 1000, D)
 
-    t_ref, (lp_ref, path_ref) = best(lambda: ref.decode(long_x, algorithm="viterbi"), args.repeat)
-    t_ours, (path32, _) = best(lambda: m32.decode(long32), args.repeat)
-    t_ours64, (path64, lp64) = best(lambda: m64.decode(long64), args.repeat)
+    t_ref, c_ref, (lp_ref, path_ref) = best(lambda: ref.decode(long_x, algorithm="viterbi"), repeat)
+    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(long32), repeat)
+    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(long64), repeat)
     fig |= {
         "single_hmmlearn_s": t_ref,
         "single_ours_s": t_ours,
         "single_ours_f64_s": t_ours64,
         "single_speedup": t_ref / t_ours,
+        "single_cpu_speedup": c_ref / c_ours,
         "single_paths_identical_f64": bool((path64[0].numpy() == path_ref).all()),
         "single_log_prob_diff_f64": float(lp64[0]) - lp_ref,
         "single_agreement_f32": float((path32[0].numpy() == path_ref).mean()),
     }
+    report(fig, "single")
 
-    t_ref, (lp_ref, path_ref) = best(lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), args.repeat)
-    t_ours, (path32, _) = best(lambda: m32.decode(batch32), args.repeat)
-    t_ours64, (path64, lp64) = best(lambda: m64.decode(batch64), args.repeat)
+    t_ref, c_ref, (lp_ref, path_ref) = best(lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), repeat)
+    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(batch32), repeat)
+    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(batch64), repeat)
     fig |= {
         "batch_hmmlearn_s": t_ref,
         "batch_ours_s": t_ours,
         "batch_ours_f64_s": t_ours64,
         "batch_speedup": t_ref / t_ours,
+        "batch_cpu_speedup": c_ref / c_ours,
         "batch_paths_identical_f64": bool((path64.reshape(-1).numpy() == path_ref).all()),
         "batch_log_prob_diff_f64": float(lp64.sum()) - lp_ref,
         "batch_agreement_f32": float((path32.reshape(-1).numpy() == path_ref).mean()),
     }
+    report(fig, "batch")
 
     init = GaussianHMM.fit(batch32, n_states=K, n_iter=0, seed=0, covar_floor=1e-6)
     start = {
@@ -129,24 +148,21 @@ def main() -> None:
         "covars": init.covars.double().numpy(),
     }
     fit_ref = hmmlearn_model(start, n_iter=20, tol=0.0, covars_prior=0.0)
-    start_t = time.perf_counter()
-    fit_ref.fit(batch_x, lengths)
-    t_ref = time.perf_counter() - start_t
-    t_ours, fitted = best(lambda: GaussianHMM.fit(batch32, n_states=K, n_iter=20, tol=0.0, covar_floor=1e-6), args.repeat)
+    t_ref, c_ref, _ = best(lambda: fit_ref.fit(batch_x, lengths), 1)
+    t_ours, c_ours, fitted = best(lambda: GaussianHMM.fit(batch32, n_states=K, n_iter=20, tol=0.0, covar_floor=1e-6), repeat)
     history = fitted.monitor.log_likelihood
     fig |= {
         "fit_hmmlearn_s": t_ref,
         "fit_ours_s": t_ours,
         "fit_speedup": t_ref / t_ours,
+        "fit_cpu_speedup": c_ref / c_ours,
         "fit_iterations_ours": len(history),
         "fit_final_log_likelihood_ours": history[-1],
         "fit_final_log_likelihood_hmmlearn": float(fit_ref.monitor_.history[-1]),
         "fit_monotone_ours": all(b >= a - 1e-6 * abs(a) for a, b in zip(history, history[1:])),
     }
 
-    for job in ("single", "batch", "fit"):
-        print(f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
-              f"speed-up {fig[job + '_speedup']:.2f}x")
+    report(fig, "fit")
     print(json.dumps(fig))
 
 
