@@ -82,7 +82,7 @@ def _jitter(points: torch.Tensor) -> float:
 
 def test_refinement_lowers_dlib_jitter_on_a_real_clip_and_stays_near_it(real):
     # the first 40 frames (1.6 s) of the 512 px clip, to keep the test fast; the tracker
-    # works on a crop resized to ~4000 face pixels, so resolution costs only the crop
+    # works on a crop resized to ~3000 face pixels, so resolution costs only the crop
     frames, _, _ = read_video(real / "video" / "WDA_KatieHill_000.mp4")
     dlib = torch.from_numpy(np.load(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"))
     frames, dlib = frames[:40], dlib[:40]
