@@ -54,9 +54,10 @@ landmarks are kept as given (the annotation is the truth) and restart the search
 Under ``refine`` every frame is fitted, from halfway between its neighbour's result and
 the other annotation (continuity without drift), and held near the annotation; its
 texture subspace keeps less variance (0.9), so that it cannot absorb the annotation's
-jitter. Measured on WDA_KatieHill_000 (40 frames, 20 keyframes from dlib's output): the
-mean |second difference| of the mouth points drops by ~5 % at 0.9 px from dlib's —
-modest, as most of that figure is the mouth's own motion. A frame fails when its fit error (RMS residual, grey levels of
+jitter. Measured on WDA_KatieHill_000 (all 200 frames, 100 keyframes from dlib's
+output): the mean |second difference| of the mouth points drops from 4.17 to 3.84 px
+(−8 %) at a mean 0.78 px from dlib's points — modest, as most of that figure is the
+mouth's own motion. A frame fails when its fit error (RMS residual, grey levels of
 0–255) exceeds ``fail_factor`` times the median of the fitted frames, or its points
 leave the image; the next frame then restarts from the last good result.
 
@@ -72,7 +73,6 @@ import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import scipy.optimize
