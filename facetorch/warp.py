@@ -18,12 +18,16 @@ Two directions matter for appearance models:
   dense ``(P, N)`` interpolation matrix ``W`` (three non-zeros per row).
 * :func:`from_reference` (a case of :func:`piecewise_affine_warp`) — texture → image at
   landmarks: the destination triangles move with every frame, so every frame is
-  rasterised: each triangle's pixel rows are enumerated from its bounding box, each
-  row's inside span is solved from the three edge inequalities :math:`\lambda_a \ge 0`
-  (no per-pixel point-in-triangle test), and all frames and triangles are processed
-  as one flat tensor. The per-pixel triangle index is discrete; the sampling positions
-  are ``A_k @ (x, y, 1)`` with the per-triangle affine map ``A_k = S_k L_k(dst)``, so
-  they carry gradient to both the ``src`` and the ``dst`` landmarks.
+  scan-converted: each triangle's pixel rows come from its bounding box, each row's
+  span lies between the crossings of the two edges that span it (no per-pixel
+  point-in-triangle test), and all frames, triangles and rows are one flat tensor.
+  Only the covered pixels are then sampled, from a padded per-frame list. The
+  per-pixel triangle index is discrete; the sampling positions are ``A_k @ (x, y, 1)``
+  with the per-triangle affine map ``A_k = S_k L_k(dst)`` (``L_k`` the barycentric
+  rows of the destination triangle, ``S_k`` its source vertices), so they carry
+  gradient to both the ``src`` and the ``dst`` landmarks. Batches run in blocks of 8
+  frames, painted straight into the full output, so that the per-pixel temporaries
+  are reused rather than allocated afresh for every frame of a large batch.
 
 Sampling is bilinear with the pixel-map convention of
 :func:`kornia.geometry.transform.remap` with ``align_corners=True`` (pixel centres at
@@ -38,9 +42,11 @@ Conventions:
     - Pixel coordinates are ``(x, y)`` = (column, row); pixel centres sit at integer
       coordinates, pixel ``(0, 0)`` is the centre of the top-left pixel, so an image of
       width ``W`` spans ``x`` in ``[-0.5, W - 0.5]``.
-    - Triangles are closed: a pixel centre on an edge is inside. Where triangles
-      overlap or share an edge, the one with the highest index wins (the map is
-      continuous across shared edges, so only folded-over shapes see the rule).
+    - Pixel centres on an edge follow the top-left rule of GPU rasterisers: inside on a
+      left edge (or a horizontal top edge), outside on a right or bottom one; so a
+      pixel on an edge shared by two triangles belongs to exactly one of them, and the
+      right/bottom outline of a shape is open. Where a folded shape overlaps itself,
+      the triangle with the highest index wins (more than 8-fold overlap raises).
     - Output pixels whose centre lies outside every destination triangle are zero and
       ``False`` in the returned mask; textures are zero outside the frame's mask.
     - Samples that fall outside the input image read zeros (``padding_mode="zeros"``,
@@ -390,8 +396,8 @@ def piecewise_affine_warp(
     """Warp ``image`` so that its points ``src`` land on ``dst``.
 
     Output pixel ``p`` inside triangle ``k`` of ``dst`` samples ``image`` (bilinear) at
-    Σ λ_a(p; dst_k) src_{k,a}. Only the covered pixels are sampled (a padded per-frame
-    list of them is the ``remap`` map). Differentiable in ``image``, ``src`` and ``dst``.
+    Σ λ_a(p; dst_k) src_{k,a}. Only the covered pixels are sampled. Differentiable in
+    ``image``, ``src`` and ``dst``.
 
     Args:
         image: ``(B, C, H, W)`` float, H, W ≥ 2.
@@ -430,7 +436,8 @@ class ReferenceFrame(nn.Module):
     """The pixels of a node's mean shape: where shape-free textures live.
 
     Buffers (``state_dict``): ``points (N, 2)`` reference-frame pixel x, y,
-    ``triangles (M, 3)`` long, ``mask (h, w)`` bool (pixel centres inside a triangle).
+    ``triangles (M, 3)`` long, ``mask (h, w)`` bool (pixel centres inside a triangle,
+    top-left rule on the edges, as :func:`rasterize`).
     Derived, rebuilt on construction and after ``load_state_dict`` (not saved):
     ``pixels (P,)`` flat indices of the mask pixels (row-major), ``pixel_triangle (P,)``,
     ``barycentric (P, 3)`` and the dense interpolation matrix ``interpolation (P, N)``
