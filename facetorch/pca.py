@@ -11,9 +11,10 @@ their variances λ₁ ≥ … ≥ λ_K (``eigenvalues``, unbiased: divided by N 
 Fitting centres the data and takes its SVD ``X − x̄ = U S Vᵀ``: the components
 are the rows of Vᵀ, ``λ = S² / (N − 1)``. K is either given, or the smallest
 number of components whose eigenvalues sum to at least ``variance`` of the
-total variance. Face textures have D (pixels) ≫ N (frames) and need few
-components, so for large data an exact SVD is wasteful: ``method="auto"``
-switches to a randomised range finder (Halko, Martinsson & Tropp 2011; two
+total variance (optionally capped at ``max_components``). The exact SVD
+first reduces the long side by a QR decomposition. Face textures have many
+pixels and frames but need comparatively few components, so for large data
+(min(N, D) > 256) an exact SVD is wasteful: ``method="auto"`` switches to a randomised range finder (Halko, Martinsson & Tropp 2011; two
 power iterations, seeded so fits are reproducible) of rank at least 64 and
 twice the number of components kept (it doubles until the variance fraction is
 reached within its first half), and falls back to the exact SVD if the rank
@@ -49,7 +50,7 @@ from .errors import FitError, InputError
 
 __all__ = ["BufferModule", "PCA"]
 
-_EXACT_MAX = 1024
+_EXACT_MAX = 256
 """``method="auto"`` uses the exact SVD when min(N, D) is at most this."""
 
 _OVERSAMPLE = 10
@@ -77,6 +78,21 @@ def _fix_signs(components: torch.Tensor) -> torch.Tensor:
     """Flip each row so that its largest-magnitude entry is positive."""
     pivot = components.gather(1, components.abs().argmax(1, keepdim=True))
     return components * torch.where(pivot < 0, -1.0, 1.0).to(components.dtype)
+
+
+def _exact_svd(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Singular values (r,) and right vectors (r, D) of x (N, D), r = min(N, D).
+
+    The long side is first reduced by a QR decomposition, and the SVD taken of the
+    small triangular factor: the same result as ``torch.linalg.svd(x)``, faster for
+    the very tall or wide matrices of frames × pixels.
+    """
+    if x.shape[0] >= x.shape[1]:
+        _, s, vh = torch.linalg.svd(torch.linalg.qr(x).R)
+        return s, vh
+    q, r = torch.linalg.qr(x.T)
+    _, s, vh = torch.linalg.svd(r.T)
+    return s, vh @ q.T
 
 
 def _randomized_svd(x: torch.Tensor, rank: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,7 +169,7 @@ class PCA(BufferModule):
                 never kept, so data without variance gives K = 0.
             n_components: keep exactly this many components, 1 ≤ K ≤ min(N − 1, D).
             method: ``"svd"`` exact, ``"randomized"`` range finder, ``"auto"``
-                exact when min(N, D) ≤ 1024, else randomised.
+                exact when min(N, D) ≤ 256, else randomised.
             max_components: with ``variance``, keep at most this many components
                 (noise-dominated data can need nearly min(N, D) for a high fraction;
                 :attr:`explained_variance_ratio` tells what was reached).
@@ -209,7 +225,7 @@ class PCA(BufferModule):
                     break
                 rank = min(2 * rank, max_rank)
         if s is None:
-            _, s, vh = torch.linalg.svd(x, full_matrices=False)
+            s, vh = _exact_svd(x)
 
         eigenvalues = s.pow(2) / (n - 1)
         tiny = torch.finfo(data.dtype).eps * max(n, d) * float(eigenvalues[0]) if len(eigenvalues) else 0.0
