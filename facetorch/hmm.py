@@ -338,12 +338,9 @@ def _viterbi_run(d: Tensor, log_T: Tensor, lb: Tensor) -> Tensor:
     return torch.stack(out)
 
 
-
-
-def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: Tensor) -> Tensor:
-    """Re-run segment ``rows`` of delta (L, R, K) in place from δ_0 = d until each meets its stored δ.
-
-    Returns the rows (bool, like ``rows``) that never met theirs: their final δ changed."""
+def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: Tensor) -> None:
+    """Re-run segment ``rows`` of delta (L, R, K) in place from δ_0 = d until each meets its
+    stored δ (from there on the two differ by a constant, which no argmax sees)."""
     open_ = torch.ones(len(rows), dtype=torch.bool, device=rows.device)
     for t in range(delta.shape[0]):
         if t:
@@ -352,7 +349,6 @@ def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: T
         delta[t, rows] = d
         if not bool(open_.any()):
             break
-    return open_
 
 
 def _backtrack(delta: Tensor, log_T_t: Tensor, state: Tensor, last: Tensor) -> Tensor:
