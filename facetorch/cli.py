@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'facetorch COMMAND --help' for the options of a command.",
     )
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for add in (_add_synth, _add_import, _add_demo, _add_train, _add_evaluate, _add_annotate, _add_track):
+    for add in (_add_synth, _add_import, _add_demo, _add_train, _add_animate, _add_evaluate, _add_annotate, _add_track):
         add(sub)
     return parser
 
@@ -183,6 +183,41 @@ def _train(args: argparse.Namespace) -> str:
     head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
     head.save(args.out)
     return f"wrote {args.out}: {head.n_states} states, {head.dual.train_app.shape[0]} training frames at 50 Hz, from {_describe(corpus)}"
+
+
+# --- facetorch animate ----------------------------------------------------------------------
+
+
+def _add_animate(sub: argparse._SubParsersAction) -> None:
+    p = _command(
+        sub, "animate", _animate, "animate a trained talking head from speech",
+        "Drive a trained model with new speech: the dual HMM and the trellis pick the mouth,\n"
+        "the mouth drives the whole face (parent approximation, downhill simplex or gradient\n"
+        "fitting), and the face is rendered over the model's background into an H.264 + AAC\n"
+        "video with the speech as its sound. AUDIO is a WAV/FLAC of any rate and width or any\n"
+        "media file whose audio track is used. --params writes per-frame face_landmarks\n"
+        "(T, 68, 2), mouth_landmarks (T, 20, 2), mouth_c and face_c to an .npz.",
+        "facetorch animate speaker.pt speech.wav -o talk.mp4 --params talk.npz",
+    )
+    p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
+    p.add_argument("audio", metavar="AUDIO", help="speech: WAV/FLAC, or a video/audio file with a sound track")
+    p.add_argument("-o", "--out", required=True, metavar="OUT.mp4", help="video to write")
+    p.add_argument("--trellis", choices=("paper", "dp"), default="dp", help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
+    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",
+                   help="how the mouth drives the face (default approximation, the fastest)")
+    p.add_argument("--params", metavar="OUT.npz", default=None, help="also write the per-frame landmarks and parameters here")
+
+
+def _animate(args: argparse.Namespace) -> str:
+    from .pipeline import animate_file
+
+    for out in (args.out, args.params):
+        if out is not None:
+            _check_parent(out)
+    s = animate_file(args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True)
+    also = f" and {args.params}" if args.params else ""
+    return (f"wrote {args.out}{also}: {s['frames']} frames at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
+            f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)")
 
 
 # --- facetorch evaluate ---------------------------------------------------------------------

@@ -1,0 +1,207 @@
+r"""The product chain as plain functions: speech → mouth → face → frames → video.
+
+:func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a waveform: the
+mouth trajectory (dual HMM, trellis, smoothing; :meth:`TalkingHead.animate`), then the face
+parameters that carry that mouth (:func:`facetorch.parent.fit_parent`: the approximation,
+the downhill simplex or gradient fitting), then the face landmarks: the face shape of each
+frame's c (eq. 1, ``x = x̄ + Q_s c``) placed at the face's mean pose — the pose the frames
+are rendered at, so the landmarks lie on the rendered pixels.
+
+The mouth landmarks of an :class:`Animation` are the **mouth points of the face
+landmarks** (points 48–67), not the mouth model's own placement
+(``anim.mouth.mouth_landmarks``): the video shows the face synthesised from the face c,
+whose mouth is the projection of the generated mouth into the face model, so these are
+the points that match what is drawn. The two differ by what the face model cannot
+represent of the generated mouth (and by the mouth's mean pose against the face's).
+
+:func:`render` streams the frames (uint8 chunks over the model's background) and
+:func:`animate_file` is the whole job on files — model, audio in; H.264 + AAC video and an
+``.npz`` of the trajectories out, each written atomically — as a picklable top-level function
+of paths for process pools and dask clusters.
+
+Example:
+    >>> from facetorch.model import TalkingHead
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
+    >>> head = TalkingHead.fit(corpus, states=4, seed=0, n_iter=5)
+    >>> anim = animate(head, corpus.audio[:32000])
+    >>> anim.face_landmarks.shape, anim.mouth_landmarks.shape, anim.face_c.shape[0]
+    (torch.Size([25, 68, 2]), torch.Size([25, 20, 2]), 25)
+    >>> next(render(head, anim, chunk=8)).shape
+    torch.Size([8, 64, 64, 3])
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from .audio import SAMPLE_RATE, atomic_file, load_audio
+from .model import MouthAnimation, TalkingHead
+from .parent import ParentFit, fit_parent
+from .render import render_chunks
+from .video import write_video
+
+__all__ = ["Animation", "animate", "render", "animate_file", "NPZ_KEYS"]
+
+NPZ_KEYS = ("face_landmarks", "mouth_landmarks", "mouth_c", "face_c")
+"""Arrays of the ``.npz`` that :func:`animate_file` writes, one row per video frame."""
+
+
+@dataclass
+class Animation:
+    """A whole-face animation from speech, at the video rate.
+
+    Attributes:
+        mouth: the mouth trajectory (:class:`~facetorch.model.MouthAnimation`; 50 Hz detail too).
+        face: the face parameters (c (T, k), b_hue (T, K_hue), b_sat (T, K_sat)).
+        face_landmarks: (T, 68, 2) pixel x, y of the face shape of ``face.c`` at the face's mean pose.
+        mouth_landmarks: (T, 20, 2) the mouth points of ``face_landmarks`` (see the module notes).
+        fps: video frame rate.
+    """
+
+    mouth: MouthAnimation
+    face: ParentFit
+    face_landmarks: torch.Tensor
+    mouth_landmarks: torch.Tensor
+    fps: float
+
+    @property
+    def n_frames(self) -> int:
+        """Video frames T."""
+        return int(self.face.c.shape[0])
+
+    @property
+    def mouth_c(self) -> torch.Tensor:
+        """(T, k_mouth) mouth appearance parameters at the video rate."""
+        return self.mouth.mouth_c
+
+    @property
+    def face_c(self) -> torch.Tensor:
+        """(T, k_face) face appearance parameters."""
+        return self.face.c
+
+    @property
+    def face_hue(self) -> torch.Tensor:
+        """(T, K_hue) face hue weights."""
+        return self.face.b_hue
+
+    @property
+    def face_sat(self) -> torch.Tensor:
+        """(T, K_sat) face saturation weights."""
+        return self.face.b_sat
+
+
+def animate(
+    head: TalkingHead,
+    wave: torch.Tensor,
+    trellis: Literal["paper", "dp"] = "dp",
+    parent: Literal["approximation", "simplex", "gradient"] = "approximation",
+    **parent_options: Any,
+) -> Animation:
+    """Animate the whole face from speech.
+
+    Args:
+        head: a trained talking head.
+        wave: (N,) mono waveform at 32 kHz (:func:`facetorch.audio.load_audio`).
+        trellis: ``"dp"`` or ``"paper"`` (:meth:`TalkingHead.animate`).
+        parent: how the face is driven by the mouth (:func:`facetorch.parent.fit_parent`).
+        parent_options: passed to that method (e.g. ``max_iter``, ``prior``).
+
+    Returns:
+        :class:`Animation` of T = round(N / 32000 · fps) frames.
+
+    Raises:
+        InputError: audio shorter than a frame or not finite, an unknown method or option.
+    """
+    mouth = head.animate(wave, trellis=trellis)
+    face = fit_parent(parent, head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat, **parent_options)
+    root = head.hierarchy.root
+    shape, _ = root.appearance.decode(face.c)
+    face_landmarks = root.place(shape.detach())
+    mouth_points = root.positions(head.mouth.indices)
+    return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
+
+
+def render(head: TalkingHead, anim: Animation, chunk: int = 64, progress: bool = False) -> Iterator[torch.Tensor]:
+    """Frames of an animation over the model's background, a chunk at a time.
+
+    Yields:
+        (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.video.write_video`.
+    """
+    return render_chunks(head.hierarchy, anim.face.c, anim.face.b_hue, anim.face.b_sat, head.background,
+                         chunk=chunk, progress=progress)
+
+
+@functools.lru_cache(maxsize=2)
+def _cached_model(path: str, mtime_ns: int, size: int) -> TalkingHead:
+    """A model file read once per worker process (keyed by path, modification time and size)."""
+    return TalkingHead.load(path)
+
+
+def _load_model(path: str | os.PathLike) -> TalkingHead:
+    path = Path(path).resolve()
+    try:
+        stat = path.stat()
+    except OSError:
+        return TalkingHead.load(path)  # raises the one-line ModelFileError
+    return _cached_model(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+def animate_file(
+    model_path: str | os.PathLike,
+    audio_path: str | os.PathLike,
+    out_mp4: str | os.PathLike,
+    out_npz: str | os.PathLike | None = None,
+    trellis: Literal["paper", "dp"] = "dp",
+    parent: Literal["approximation", "simplex", "gradient"] = "approximation",
+    progress: bool = False,
+) -> dict[str, Any]:
+    """One file's job: animate an audio file with a model file, write the video (and parameters).
+
+    The video (H.264 + AAC, the model's fps, streamed a chunk at a time) and the ``.npz``
+    (:data:`NPZ_KEYS`, float32) are each written to a temporary file and renamed when
+    complete, so an output that exists is whole; the ``.npz`` is written first, the video
+    last. A model file is read once per process (cached by path and modification time).
+
+    Args:
+        model_path: a model from :meth:`TalkingHead.save`.
+        audio_path: WAV/FLAC of any rate and width, or any media file with an audio track.
+        out_mp4: the video to write.
+        out_npz: the parameters to write, or None.
+        trellis, parent: as :func:`animate`.
+        progress: tqdm bars for the rendering.
+
+    Returns:
+        a JSON-able summary: paths, ``frames``, ``audio_seconds``, ``seconds`` (wall time)
+        and ``realtime_factor`` (audio seconds per wall second).
+
+    Raises:
+        ModelFileError, MediaError, InputError: one-line messages naming the file.
+    """
+    start = time.perf_counter()
+    head = _load_model(model_path)
+    wave, _ = load_audio(audio_path)
+    with torch.no_grad():  # gradient fitting re-enables autograd for its own search
+        anim = animate(head, wave, trellis=trellis, parent=parent)
+    if out_npz is not None:
+        arrays = {"face_landmarks": anim.face_landmarks, "mouth_landmarks": anim.mouth_landmarks,
+                  "mouth_c": anim.mouth_c, "face_c": anim.face_c}
+        with atomic_file(out_npz) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **{k: v.detach().to(torch.float32).numpy() for k, v in arrays.items()})
+    frames = write_video(out_mp4, render(head, anim, progress=progress), wave, fps=anim.fps)
+    seconds = time.perf_counter() - start
+    audio_seconds = wave.numel() / SAMPLE_RATE
+    return {
+        "audio": str(audio_path), "video": str(out_mp4), "params": None if out_npz is None else str(out_npz),
+        "frames": frames, "fps": anim.fps, "audio_seconds": audio_seconds, "seconds": seconds,
+        "realtime_factor": audio_seconds / seconds,
+    }

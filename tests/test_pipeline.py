@@ -1,0 +1,152 @@
+"""The product chain: animate (lengths, landmarks on the rendered face), render (chunks), animate_file
+(video frames, fps and sound read back with PyAV; the npz), and the ``facetorch animate`` command."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import soundfile as sf
+import torch
+
+from facetorch.audio import SAMPLE_RATE, load_audio
+from facetorch.cli import main
+from facetorch.errors import InputError, MediaError
+from facetorch.model import TalkingHead
+from facetorch.parent import approximation
+from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render
+from facetorch.render import render_chunks
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_head(synth) -> TalkingHead:
+    """4 s of the synthetic speaker at 64 px, 4 states (shared with test_batch.py)."""
+    return TalkingHead.fit(synth(4.0, 64, 0, 0), states=4, seed=0, n_iter=10)
+
+
+def cut(src: Path, dst: Path, seconds: float) -> Path:
+    """The first ``seconds`` of a sound file, with its rate, channels and sample width kept."""
+    info = sf.info(src)
+    data, sr = sf.read(src, frames=int(seconds * info.samplerate), dtype="float64", always_2d=True)
+    sf.write(dst, data, sr, subtype=info.subtype)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def head(synth) -> TalkingHead:
+    return tiny_head(synth)
+
+
+@pytest.fixture(scope="module")
+def model_path(head, tmp_path_factory) -> Path:
+    return head.save(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def imagine(real, tmp_path_factory) -> Path:
+    """2 s of the real 48 kHz 24-bit stereo recording."""
+    return cut(real / "audio" / "imagine_48k_24bit_stereo.wav", tmp_path_factory.mktemp("audio") / "imagine.wav", 2.0)
+
+
+def test_animate_lengths_and_landmarks(head, synth):
+    wave = synth(4.0, 64, 0, 0).audio[: int(1.7 * SAMPLE_RATE)]
+    anim = animate(head, wave)
+    t = round(1.7 * head.fps)
+    assert anim.n_frames == t and anim.fps == head.fps == 25.0
+    assert anim.face_c.shape[0] == anim.face_hue.shape[0] == anim.face_sat.shape[0] == anim.mouth_c.shape[0] == t
+    assert anim.face_landmarks.shape == (t, 68, 2) and bool(torch.isfinite(anim.face_landmarks).all())
+    # the face is the approximation of the mouth trajectory, its landmarks its shape at the mean pose
+    expected = approximation(head.hierarchy, anim.mouth_c, anim.mouth.mouth_hue, anim.mouth.mouth_sat)
+    torch.testing.assert_close(anim.face_c, expected.c)
+    assert torch.equal(anim.mouth_landmarks, anim.face_landmarks[:, 48:68])
+    # the face's mouth lies on the mouth the speech generated (within a pixel or two at 64 px) ...
+    error = (anim.mouth_landmarks - anim.mouth.mouth_landmarks).norm(dim=-1).mean()
+    assert error < 1.5
+    # ... and follows its movement: closer to it than the mean mouth is
+    mean_mouth = anim.mouth.mouth_landmarks.mean(0)
+    assert error < (anim.mouth.mouth_landmarks - mean_mouth).norm(dim=-1).mean() or error < 0.3
+
+
+def test_animate_other_methods_and_options(head, synth):
+    wave = synth(4.0, 64, 0, 0).audio[SAMPLE_RATE : SAMPLE_RATE + 19200]
+    base = animate(head, wave)
+    for parent in ("simplex", "gradient"):
+        anim = animate(head, wave, trellis="paper", parent=parent, max_iter=3)
+        assert anim.face_landmarks.shape == (15, 68, 2) and bool(torch.isfinite(anim.face_c).all())
+    fitted = animate(head, wave, parent="gradient", max_iter=8)
+    assert not torch.equal(fitted.face_c, base.face_c)  # the option reached the fit
+    with pytest.raises(InputError, match="method must be one of"):
+        animate(head, wave, parent="nearest")
+    with pytest.raises(InputError, match="shorter than one video frame"):
+        animate(head, wave[:100])
+
+
+def test_render_streams_the_frames(head, synth):
+    anim = animate(head, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE])
+    chunks = list(render(head, anim, chunk=10))
+    assert [c.shape[0] for c in chunks] == [10, 10, 5]
+    whole = torch.cat(chunks)
+    assert whole.shape == (25, 64, 64, 3) and whole.dtype == torch.uint8
+    reference = torch.cat(list(render_chunks(head.hierarchy, anim.face_c, anim.face_hue, anim.face_sat, head.background, chunk=25)))
+    assert torch.equal(whole, reference)
+    assert not torch.equal(whole[0], head.background)  # a face was drawn
+
+
+def _read_back(path: Path) -> tuple[int, float, float, float]:
+    """(frames, fps, audio seconds, video seconds) of a written file, decoded with PyAV."""
+    with av.open(str(path)) as c:
+        v, a = c.streams.video[0], c.streams.audio[0]
+        assert (v.codec_context.name, a.codec_context.name) == ("h264", "aac")
+        fps = float(v.average_rate)
+        n = sum(1 for _ in c.decode(video=0))
+    wave, _ = load_audio(path)
+    return n, fps, wave.numel() / SAMPLE_RATE, n / fps
+
+
+def test_animate_file_writes_video_and_parameters(model_path, head, imagine, tmp_path):
+    out, npz = tmp_path / "talk.mp4", tmp_path / "talk.npz"
+    summary = animate_file(model_path, imagine, out, npz)
+    wave, _ = load_audio(imagine)
+    t = round(wave.numel() / SAMPLE_RATE * 25)
+    assert t == 50 and summary["frames"] == t and summary["realtime_factor"] > 0
+    frames, fps, audio_s, video_s = _read_back(out)
+    assert (frames, fps) == (t, 25.0)
+    assert abs(audio_s - wave.numel() / SAMPLE_RATE) <= 1 / 25 and abs(audio_s - video_s) <= 1 / 25
+    saved = np.load(npz)
+    assert sorted(saved.files) == sorted(NPZ_KEYS)
+    assert saved["face_landmarks"].shape == (t, 68, 2) and saved["mouth_landmarks"].shape == (t, 20, 2)
+    reference = animate(head, wave)
+    for key in NPZ_KEYS:
+        np.testing.assert_allclose(saved[key], getattr(reference, key).numpy(), rtol=1e-5, atol=1e-4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.mp4", "talk.npz"]  # no temporary left
+
+
+def test_animate_file_errors_name_the_file_and_leave_nothing(model_path, tmp_path):
+    broken = tmp_path / "broken.wav"
+    broken.write_bytes(b"RIFF not really a wave file")
+    with pytest.raises(MediaError, match="broken.wav"):
+        animate_file(model_path, broken, tmp_path / "b.mp4", tmp_path / "b.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.wav"]
+
+
+def test_cli_animate_end_to_end(model_path, real, tmp_path, capsys):
+    out, npz = tmp_path / "cli.mp4", tmp_path / "cli.npz"
+    video = real / "video" / "retalking_face_5.mp4"  # the audio track of a video (4.87 s, 44.1 kHz AAC)
+    status = main(["animate", str(model_path), str(video), "-o", str(out), "--trellis", "paper", "--params", str(npz)])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    assert captured.out.count("\n") == 1 and captured.out.startswith(f"wrote {out} and {npz}: ")
+    t = round(load_audio(video)[0].numel() / SAMPLE_RATE * 25)
+    assert _read_back(out)[:2] == (t, 25.0) and np.load(npz)["face_c"].shape[0] == t
+
+
+def test_cli_animate_missing_audio_is_one_line(model_path, tmp_path, capsys):
+    missing = tmp_path / "nothing.wav"
+    status = main(["animate", str(model_path), str(missing), "-o", str(tmp_path / "x.mp4")])
+    out, err = capsys.readouterr()
+    assert status == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("facetorch: error: ") and str(missing) in err
+    assert list(tmp_path.iterdir()) == []
