@@ -15,7 +15,9 @@ Metrics (per method):
 * ``c_r`` — Pearson correlation of each appearance component with the ground truth's c
   (encoded by the same mouth model), and ``c_r_mean`` their mean.
 
-Methods: the model with ``trellis="paper"`` and ``trellis="dp"``, and the baselines
+Methods: the model with ``trellis="paper"`` and ``trellis="dp"``, and the baselines — each
+fed the same speech parameters as the model, aligned by its audio-visual lag
+(:meth:`TalkingHead.aligned`), and trained on the same pairs:
 
 * ``mean`` — the mean mouth (c = 0) throughout;
 * ``state_means`` — the mean mouth of each λS Viterbi state (Brand-style voice puppetry without
@@ -239,6 +241,7 @@ def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int
         fallback[method] = anim.n_fallback
     alpha = float("nan")
     if baselines:
+        b_s = head.aligned(b_s)  # the baselines see the speech exactly as the model does
         decoded = head.dual.decode(b_s)
         results["mean"] = torch.zeros_like(truth_c)
         results["state_means"] = at_video(state_means(head)[decoded.states[0]])

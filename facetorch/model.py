@@ -8,9 +8,30 @@ Training (:meth:`TalkingHead.fit`) follows the paper's sections 2–3:
    rate onto the 50 Hz speech frames that fall inside the run (speech frame j is at j / 50 s,
    video frame i at i / fps — :mod:`facetorch.speech`'s convention);
 3. the speech model (MFCC → CMN → PCA) is fitted on the corpus audio and gives b_S per speech frame;
-4. the dual HMM is fitted on the paired (c, b_S) runs (:class:`~facetorch.dual_hmm.DualHMM`).
+4. the mouth at 50 Hz frame t is paired with the speech at t + L, L the audio-visual lag
+   (:func:`estimate_lag`), and the dual HMM is fitted on the paired (c, b_S) runs
+   (:class:`~facetorch.dual_hmm.DualHMM`).
 
-Animation (:meth:`TalkingHead.animate`): new audio → b_S → Viterbi through λS → the trellis over
+Choices beyond the paper (measured in ``notes/lipsync_log.md`` of the project, reported in the
+README; all settings of :meth:`TalkingHead.fit`):
+
+* **Audio-visual lag.** Lips move before the sound they make (40–80 ms for the synthetic
+  speaker, similar for people). The paper pairs speech and mouth at the same instant, so
+  every λS Gaussian mixes the speech of a phone with the mouth of the next one; pairing the
+  mouth at t with the speech at t + L, L chosen on the training pairs by a linear fit
+  (0–120 ms), lifted held-out mouth-opening correlation from 0.62 to 0.91 (dp) on the
+  synthetic speaker. New speech is aligned the same way (:meth:`TalkingHead.aligned`).
+* **Speech PCA keeps every cepstrum** by default (``speech_variance=1``): 98 % of the CMN'd
+  MFCC variance is held by the first 4–5 coefficients (the spectral slope), and the formant
+  detail that tells phones apart lives in the rest.
+* **Relative dp weight.** The dp trellis adds a speech distance and an appearance distance of
+  different sizes (they grow with the dimensions); each is divided by its typical
+  within-state size (:attr:`DualHMM.spread`), so ``weight=1`` balances them.
+* ``app_components`` lets λA model only the leading mouth components (the rest can be
+  texture noise that dominates full-covariance Mahalanobis distances); at 64 px the mouth
+  model keeps 6 components and using all of them measured best, so the default is all.
+
+Animation (:meth:`TalkingHead.animate`): new audio → b_S (aligned by the lag) → Viterbi through λS → the trellis over
 the allocated training frames (``"paper"`` or ``"dp"``, :mod:`facetorch.trellis`) → the chosen
 training mouths' c (and their hue/saturation weights) → confidence-weighted smoothing → back to
 the video rate → mouth landmarks (the shape part of c placed at the mouth's mean pose).
@@ -49,7 +70,7 @@ from .pca import PCA, BufferModule
 from .speech import FRAME_RATE, SpeechModel, n_speech_frames, resample_frames
 from .trellis import TrellisResult, smooth, trellis
 
-__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION"]
+__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "MAX_LAG", "estimate_lag"]
 
 FORMAT_VERSION = 1
 """Version of the model-file layout written by :meth:`TalkingHead.save`."""
@@ -125,6 +146,42 @@ def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
     return torch.arange(j0, j1 + 1)
 
 
+MAX_LAG = 6
+"""Largest audio-visual lag :func:`estimate_lag` considers: 6 frames at 50 Hz = 120 ms."""
+
+
+def estimate_lag(app_runs: list[Tensor], speech_runs: list[Tensor], n_app: int, max_lag: int = MAX_LAG) -> int:
+    """The audio-visual lag L (50 Hz frames) at which one speech frame best predicts the mouth.
+
+    For L = 0 … ``max_lag`` the mouth parameters c(t) (first ``n_app`` columns of the runs)
+    are regressed linearly on [b_S(t + L), 1] by least squares, pooled over the runs; the L
+    with the smallest residual variance relative to the variance of c wins.
+
+    Args:
+        app_runs: runs of 50 Hz mouth parameters (T_i, ≥ n_app).
+        speech_runs: the same frames' speech parameters (T_i, ds).
+        n_app: how many leading columns of ``app_runs`` are c.
+        max_lag: largest lag tried.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> s = torch.randn(300, 2, generator=g)
+        >>> c = torch.cat([s[2:] @ torch.tensor([[1.0], [2.0]]), torch.zeros(2, 1)])   # c(t) = f(b(t + 2))
+        >>> estimate_lag([c], [s], 1)
+        2
+    """
+    def unexplained(lag: int) -> float:
+        pairs = [(a[: a.shape[0] - lag, :n_app], b[lag:]) for a, b in zip(app_runs, speech_runs) if a.shape[0] - lag >= 2]
+        y = torch.cat([a for a, _ in pairs]).double()
+        x = torch.cat([b for _, b in pairs]).double()
+        x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
+        residual = y - x @ torch.linalg.lstsq(x, y).solution
+        return float(residual.square().sum() / (y - y.mean(0)).square().sum())
+
+    lags = [lag for lag in range(max_lag + 1) if any(a.shape[0] - lag >= 2 for a in app_runs)]
+    return min(lags, key=unexplained)
+
+
 def _digest(config: str, state: dict[str, Tensor]) -> str:
     """SHA-256 of the config text and every tensor's name, dtype, shape and bytes, in key order."""
     h = hashlib.sha256(config.encode())
@@ -171,6 +228,8 @@ class TalkingHead(BufferModule):
         fps: the training video's frame rate (animations come out at this rate).
         n_states: number of dual-HMM states.
         seed: the seed of the HMM initialisation.
+        lag: the audio-visual lag in 50 Hz frames: the mouth at time t is paired with (and
+            generated from) the speech at t + lag (:func:`estimate_lag`).
     """
 
     train_c: Tensor
@@ -191,6 +250,7 @@ class TalkingHead(BufferModule):
         run_lengths: Tensor,
         fps: float = 25.0,
         seed: int = 0,
+        lag: int = 0,
     ) -> None:
         super().__init__()
         self.hierarchy = hierarchy
@@ -203,6 +263,7 @@ class TalkingHead(BufferModule):
         self.register_buffer("run_lengths", run_lengths)
         self.fps = float(fps)
         self.seed = int(seed)
+        self.lag = int(lag)
 
     @property
     def n_states(self) -> int:
@@ -223,8 +284,9 @@ class TalkingHead(BufferModule):
         states: int = 16,
         seed: int = 0,
         variance: float = 0.98,
-        speech_variance: float | None = None,
+        speech_variance: float = 1.0,
         app_components: int | None = None,
+        lag: int | None = None,
         n_iter: int = 50,
         covar_floor: float = 1e-3,
         progress: bool = False,
@@ -236,10 +298,13 @@ class TalkingHead(BufferModule):
             states: number of dual-HMM states V.
             seed: seed of the HMM's k-means++ initialisation.
             variance: fraction of variance kept by the appearance and colour PCAs.
-            speech_variance: fraction kept by the speech PCA (default: ``variance``).
+            speech_variance: fraction kept by the speech PCA (default 1: every cepstrum, see
+                the module docstring).
             app_components: how many leading mouth appearance components λA models (and the
                 allocation and the trellis's appearance distance use); None for all of c.
                 The animation always outputs the whole c of the chosen training frames.
+            lag: audio-visual lag in 50 Hz frames (mouth at t ↔ speech at t + lag); None
+                estimates it from the training pairs in [0, MAX_LAG] (:func:`estimate_lag`).
             n_iter: Baum–Welch iteration cap.
             covar_floor: relative covariance floor of λA and λS.
             progress: tqdm bars on the long steps.
@@ -250,12 +315,15 @@ class TalkingHead(BufferModule):
         if app_components is not None and app_components < 1:
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
-        speech = SpeechModel.fit(corpus.audio, variance=variance if speech_variance is None else speech_variance)
+        speech = SpeechModel.fit(corpus.audio, variance=speech_variance)
         app_runs, speech_runs = _paired_runs(corpus, hierarchy, speech)
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more")
+        if lag is None:
+            lag = estimate_lag(app_runs, speech_runs, hierarchy[LEAF].appearance.n_components)
         return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[hierarchy.training_frames[0]].clone(), corpus.fps,
-                              states=states, seed=seed, app_components=app_components, n_iter=n_iter, covar_floor=covar_floor, progress=progress)
+                              states=states, seed=seed, app_components=app_components, lag=lag, n_iter=n_iter,
+                              covar_floor=covar_floor, progress=progress)
 
     @classmethod
     def from_pairs(
@@ -269,6 +337,7 @@ class TalkingHead(BufferModule):
         states: int = 16,
         seed: int = 0,
         app_components: int | None = None,
+        lag: int = 0,
         n_iter: int = 50,
         covar_floor: float = 1e-3,
         progress: bool = False,
@@ -277,7 +346,9 @@ class TalkingHead(BufferModule):
 
         Args:
             app_runs: runs of 50 Hz mouth parameters ``[c, b_hue, b_sat]`` (T_i, k + K_hue + K_sat).
-            speech_runs: the paired speech parameters (T_i, ds).
+            speech_runs: the speech parameters of the same 50 Hz frames (T_i, ds); each run's
+                mouth at t is paired with its speech at t + ``lag`` (runs left with fewer
+                than 2 pairs are dropped).
             background: (H, W, 3) uint8 frame to render onto.
             Others: as in :meth:`fit`.
         """
@@ -287,12 +358,19 @@ class TalkingHead(BufferModule):
         m = k if app_components is None else app_components
         if not 1 <= m <= k:
             raise InputError(f"app_components must lie in [1, {k}] (the mouth model's components), got {app_components}")
+        if lag < 0:
+            raise InputError(f"lag must be ≥ 0 frames, got {lag}")
+        keep = [i for i, r in enumerate(app_runs) if r.shape[0] - lag >= 2]
+        if not keep:
+            raise FitError(f"no training run is longer than the audio-visual lag of {lag} frames + 1")
+        app_runs = [app_runs[i][: app_runs[i].shape[0] - lag] for i in keep]
+        speech_runs = [speech_runs[i][lag:] for i in keep]
         dual = DualHMM.fit([r[:, :m] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
                            covar_floor=covar_floor, progress=progress)
         paired = torch.cat(app_runs)
         run_lengths = torch.tensor([r.shape[0] for r in app_runs])
         c, hue, sat = paired[:, :k], paired[:, k : k + k_hue], paired[:, k + k_hue :]
-        return cls(hierarchy, speech, dual, c, hue, sat, background, run_lengths, fps, seed)
+        return cls(hierarchy, speech, dual, c, hue, sat, background, run_lengths, fps, seed, lag)
 
     # ------------------------------------------------------------------ animation
 
@@ -303,6 +381,15 @@ class TalkingHead(BufferModule):
         if wave.numel() < SAMPLE_RATE / self.fps:
             raise InputError(f"audio of {wave.numel()} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)")
         return self.speech(wave.to(self.train_hue.dtype))
+
+    def aligned(self, b_s: Tensor) -> Tensor:
+        """Speech parameters (B, M, ds) moved ``lag`` frames earlier: frame t holds b_S(t + lag).
+
+        The mouth of frame t is generated from the speech that follows it, as in training;
+        the last ``lag`` frames repeat the final speech frame.
+        """
+        index = (torch.arange(b_s.shape[1]) + self.lag).clamp(max=b_s.shape[1] - 1)
+        return b_s[:, index]
 
     def animate(
         self,
@@ -339,6 +426,7 @@ class TalkingHead(BufferModule):
             raise InputError(f"n_frames must be at least 1, got {n_frames}")
         if not weight >= 0:
             raise InputError(f"weight must be ≥ 0, got {weight}")
+        b_s = self.aligned(b_s)
         decoded = self.dual.decode(b_s)
         lengths = torch.tensor([b_s.shape[1]])
         lam_a, lam_s = self.dual.appearance, self.dual.speech
@@ -366,6 +454,7 @@ class TalkingHead(BufferModule):
             "format_version": FORMAT_VERSION,
             "fps": self.fps,
             "seed": self.seed,
+            "lag": self.lag,
             "n_states": self.n_states,
             "hierarchy": self.hierarchy.config,
             "speech": {"sample_rate": self.speech.sample_rate, "n_coeffs": self.speech.mfcc.n_coeffs},
@@ -380,7 +469,7 @@ class TalkingHead(BufferModule):
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
         empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
-        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"])
+        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"], config["lag"])
         model.load_state_dict(state_dict)
         return model
 

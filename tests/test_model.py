@@ -30,7 +30,8 @@ def test_training_pairs_every_50hz_frame(head: TalkingHead) -> None:
     train, _ = corpora()
     # every frame is usable, so one run covering the 50 Hz frames of the whole clip
     assert head.run_lengths.tolist() == [n]
-    assert n == round(train.duration * 50) - 1  # speech frames j with j / 50 ≤ (T − 1) / 25
+    # speech frames j with j / 50 ≤ (T − 1) / 25, less the last `lag` mouths (their speech is past the end)
+    assert n == round(train.duration * 50) - 1 - head.lag
     assert head.train_c.shape == (n, head.mouth.appearance.n_components)
     assert torch.equal(head.dual.train_app, head.train_c)  # λA models all of c by default
     assert head.train_hue.shape == (n, head.mouth.colour.hue.n_components)
@@ -67,7 +68,7 @@ def test_chosen_mouths_are_training_mouths_and_smoothing_is_optional(head: Talki
 def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> None:
     wave = corpora()[1].audio[: SAMPLE_RATE]
     anim = head.animate(wave, trellis="dp", weight=0.0, window=1)
-    speech = head.speech_parameters(wave)[0]
+    speech = head.aligned(head.speech_parameters(wave))[0]
     states = anim.decoded.states[0]
     icov = torch.linalg.inv(head.dual.speech.covars)
     for t in range(0, speech.shape[0], 7):
@@ -75,6 +76,23 @@ def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> N
         diff = head.dual.train_speech[cells] - speech[t]
         d = ((diff @ icov[states[t]]) * diff).sum(1)
         assert int(anim.trellis.index[0, t]) == int(cells[d.argmin()])
+
+
+def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead) -> None:
+    lead_ms = corpora()[0].meta["synthetic"]["lead_ms"]  # the synthetic mouth leads its sound by this
+    assert 1 <= head.lag <= 5 and abs(head.lag * 20 - lead_ms) <= 40, (head.lag, lead_ms)
+    # training pairs: the mouth at t with the speech at t + lag
+    train = corpora()[0]
+    b = head.speech_parameters(train.audio)[0]
+    torch.testing.assert_close(head.dual.train_speech, b[head.lag : head.lag + head.dual.train_speech.shape[0]])
+    # animation: frame t is driven by b_S(t + lag), the end repeating the last frame
+    x = torch.arange(5.0).reshape(1, 5, 1)
+    expected = torch.tensor([min(t + head.lag, 4) for t in range(5)], dtype=torch.float32)
+    assert torch.equal(head.aligned(x)[0, :, 0], expected)
+    # a lag chosen by hand is used as given
+    fixed = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+                                   [head.dual.train_speech], train.frames[0], 25.0, states=3, lag=0, n_iter=3)
+    assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
 
 
 def test_silence_and_tiny_audio(head: TalkingHead) -> None:
