@@ -1,0 +1,37 @@
+"""Synthetic corpora for the scripts, cached under /tmp (generation is the slow part).
+
+A cached corpus is ``torch.save`` of its plain tensors and JSON text, read back with
+``weights_only=True``; it is rebuilt whenever the file is missing or unreadable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from facetorch.corpus import Corpus
+from facetorch.synthetic import make_corpus
+
+CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
+
+
+def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int = 0) -> Corpus:
+    """``make_corpus(seconds, size, speaker, seed)``, from the cache when it is there."""
+    path = CACHE / f"synthetic-{seconds:g}s-{size}px-speaker{speaker}-seed{seed}.pt"
+    try:
+        d = torch.load(path, weights_only=True)
+        return Corpus(d["frames"], d["fps"], d["audio"], d["landmarks"], d["valid"], d["layout"],
+                      json.loads(d["regions"]), json.loads(d["meta"]))
+    except (OSError, RuntimeError, KeyError, EOFError):
+        pass
+    corpus = make_corpus(seconds=seconds, size=size, speaker=speaker, seed=seed)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save({"frames": corpus.frames, "fps": corpus.fps, "audio": corpus.audio, "landmarks": corpus.landmarks,
+                "valid": corpus.valid, "layout": corpus.layout, "regions": json.dumps(corpus.regions),
+                "meta": json.dumps(corpus.meta)}, tmp)
+    tmp.replace(path)
+    return corpus
