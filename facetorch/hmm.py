@@ -132,14 +132,15 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     eye = torch.eye(d, dtype=covars.dtype, device=covars.device).expand(k, d, d)
     prec = torch.linalg.solve_triangular(chol, eye, upper=False)  # L⁻¹ (K, D, D)
     centre = means.mean(0)
-    weight = prec.permute(2, 0, 1).reshape(d, k * d)  # x ↦ (L_k⁻¹ x)_k for all k at once
-    bias = torch.einsum("ked,kd->ke", prec, means - centre).reshape(k * d)
+    # x ↦ (L_k⁻¹ x)_e for all (e, k) at once, e-major so that the sum over e adds rows of K
+    weight = prec.permute(2, 1, 0).reshape(d, d * k)
+    bias = torch.einsum("ked,kd->ek", prec, means - centre).reshape(d * k)
     const = -0.5 * (d * math.log(2 * math.pi) + 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1))
     flat = x.reshape(-1, d)
     out = flat.new_empty(flat.shape[0], k)
     for rows in _chunks(flat.shape[0], k * d):
         y = torch.addmm(-bias, flat[rows] - centre, weight)
-        out[rows] = const - 0.5 * y.square_().view(-1, k, d).sum(-1)
+        out[rows] = const - 0.5 * y.square_().view(-1, d, k).sum(1)
     return out.view(*x.shape[:-1], k)
 
 
@@ -207,8 +208,11 @@ class ForwardBackward(NamedTuple):
     """(B,) log P(x | λ)."""
 
 
-def _check_chain(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Validate the arguments of the recursions; returns lengths (B,) and the valid mask (B, T)."""
+def _check_chain(
+    log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Validate the arguments of the recursions: lengths (B,), valid mask (B, T), and log_b with
+    its padding set to 0 (so that nothing beyond a length can produce NaN)."""
     check_shape(log_b, ["B", "T", "K"], "log_b")
     b, t, k = log_b.shape
     check_shape(log_pi, [str(k)], "log_pi")
@@ -220,9 +224,10 @@ def _check_chain(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor |
     if t == 0 or bool((lengths < 1).any()) or bool((lengths > t).any()):
         raise InputError(f"lengths must lie in [1, {t}], got {lengths.tolist()}")
     valid = torch.arange(t, device=log_b.device) < lengths[:, None]
-    if bool(torch.isnan(log_b[valid]).any()) or bool(torch.isnan(log_T).any() | torch.isnan(log_pi).any()):
+    log_b = torch.where(valid[..., None], log_b, 0)
+    if bool(torch.isnan(log_b).any() | torch.isnan(log_T).any() | torch.isnan(log_pi).any()):
         raise InputError("log_b, log_T or log_pi hold NaN values")
-    return lengths, valid
+    return lengths, valid, log_b
 
 
 def _shift(x: Tensor, shifts: Tensor) -> Tensor:
@@ -265,8 +270,8 @@ def _sequence_log_likelihood(alpha: Tensor, shift: Tensor, lengths: Tensor, vali
 
 def _forward_log_likelihood(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor) -> Tensor:
     """log P(x | λ) (B,) by the forward pass alone."""
-    lengths, valid = _check_chain(log_pi, log_T, log_b, lengths)
-    lb = torch.where(valid.T[..., None], log_b.transpose(0, 1), 0)
+    lengths, valid, log_b = _check_chain(log_pi, log_T, log_b, lengths)
+    lb = log_b.transpose(0, 1)
     alpha, shift = _forward(log_pi, log_T.exp(), lb)
     return _sequence_log_likelihood(alpha, shift, lengths, valid.T)
 
@@ -286,10 +291,10 @@ def forward_backward(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tens
     Raises:
         InputError: on shape mismatches, lengths outside [1, T], or NaN.
     """
-    lengths, valid = _check_chain(log_pi, log_T, log_b, lengths)
+    lengths, valid, log_b = _check_chain(log_pi, log_T, log_b, lengths)
     n_t = log_b.shape[1]
     valid_tm = valid.T
-    lb = torch.where(valid_tm[..., None], log_b.transpose(0, 1), 0)  # (T, B, K), padding → 0
+    lb = log_b.transpose(0, 1)  # (T, B, K)
     trans = log_T.exp()
     alpha, shift = _forward(log_pi, trans, lb)
     pad = n_t - lengths
@@ -390,9 +395,8 @@ def viterbi(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
     Raises:
         InputError: on shape mismatches, lengths outside [1, T], or NaN.
     """
-    lengths, valid = _check_chain(log_pi, log_T, log_b, lengths)
+    lengths, valid, lb_bt = _check_chain(log_pi, log_T, log_b, lengths)
     b, n_t, k = log_b.shape
-    lb_bt = torch.where(valid[..., None], log_b, 0)
     n_seg = max(1, min(_GRAIN // (b * k * k), n_t // _MIN_SEGMENT))
     seg = -(-n_t // n_seg)
     r = b * n_seg
