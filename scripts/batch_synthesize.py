@@ -1,0 +1,233 @@
+"""Batch synthesis: every audio file of a folder → a talking-head video and its parameters.
+
+    .venv/bin/python scripts/batch_synthesize.py MODEL.pt IN_DIR OUT_DIR [--workers N]
+        [--executor process|dask] [--scheduler ADDRESS] [--trellis dp|paper] [--parent ...]
+
+Each audio or media file ``IN_DIR/<stem>.<ext>`` (wav, flac, mp3, m4a, mp4, …) becomes
+``OUT_DIR/<stem>.mp4`` (H.264 + AAC) and ``OUT_DIR/<stem>.npz`` by
+:func:`facetorch.pipeline.animate_file`, a plain function of paths. Both outputs are
+written to temporary files and renamed when complete, so a file whose two outputs exist
+is done: a second run skips it (resuming after an interruption never counts a
+half-written file). A file that fails is reported on one line (file: reason) and the
+batch goes on; the exit status is 1 if any file failed, else 0.
+
+Executors: ``process`` (default) — a ``concurrent.futures`` pool of spawned processes, each
+with ``torch.set_num_threads(max(1, cores // workers))`` (one worker, or one file to do, runs
+in the calling process instead); ``dask`` — the same function
+mapped over a ``dask.distributed`` cluster at ``--scheduler ADDRESS`` (or, without one, a
+``LocalCluster(n_workers=N, threads_per_worker=1)``); dask is part of the ``dev`` and ``dask``
+extras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from facetorch.errors import FacetorchError, InputError
+from facetorch.model import TalkingHead
+from facetorch.pipeline import animate_file
+
+MEDIA_SUFFIXES = frozenset({
+    ".wav", ".flac", ".aif", ".aiff", ".mp3", ".m4a", ".aac", ".ogg", ".oga", ".opus", ".wma",
+    ".mp4", ".m4v", ".mov", ".mkv", ".webm", ".avi",
+})
+"""File name endings taken as audio (or media with an audio track)."""
+
+
+@dataclass
+class Job:
+    """One input file and its two outputs."""
+
+    audio: Path
+    video: Path
+    params: Path
+
+    @property
+    def complete(self) -> bool:
+        """Both outputs exist (each is renamed into place only when whole)."""
+        return self.video.is_file() and self.params.is_file()
+
+
+@dataclass
+class BatchSummary:
+    """What a batch did. ``done``: summaries of :func:`animate_file`; ``failed``: (file, reason)."""
+
+    done: list[dict[str, Any]] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
+    failed: list[tuple[Path, str]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def files_per_second(self) -> float:
+        return len(self.done) / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def exit_status(self) -> int:
+        return 1 if self.failed else 0
+
+    def line(self) -> str:
+        audio = sum(d["audio_seconds"] for d in self.done)
+        return (f"{len(self.done)} synthesised, {len(self.skipped)} skipped (already complete), {len(self.failed)} failed "
+                f"in {self.seconds:.1f} s: {self.files_per_second:.3f} files/s, "
+                f"{audio / self.seconds if self.seconds > 0 else 0.0:.2f}x real time over {audio:.1f} s of audio")
+
+
+def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
+    """The media files of ``in_dir`` (not hidden, sorted by name) with their outputs in ``out_dir``.
+
+    Raises:
+        InputError: ``in_dir`` is not a folder, or two inputs share a stem (their outputs would collide).
+    """
+    if not in_dir.is_dir():
+        raise InputError(f"{in_dir}: no such input folder")
+    files = sorted(p for p in in_dir.iterdir() if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MEDIA_SUFFIXES)
+    stems: dict[str, Path] = {}
+    for p in files:
+        if p.stem in stems:
+            raise InputError(f"{stems[p.stem].name} and {p.name} in {in_dir} would both write {p.stem}.mp4; rename one")
+        stems[p.stem] = p
+    return [Job(p, out_dir / f"{p.stem}.mp4", out_dir / f"{p.stem}.npz") for p in files]
+
+
+def _reason(error: BaseException) -> str:
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def _serial_futures(jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Future]]:
+    """One worker: the jobs in this process, one after another (no pool to spawn)."""
+    for job in jobs:
+        future: Future = Future()
+        try:
+            future.set_result(animate_file(model, job.audio, job.video, job.params, **options))
+        except Exception as e:  # noqa: BLE001 — handed on like a pool's future
+            future.set_exception(e)
+        yield job, future
+
+
+def _process_futures(jobs: list[Job], model: Path, workers: int, options: dict[str, str]) -> Iterator[tuple[Job, Future]]:
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=torch.set_num_threads, initargs=(threads,)) as pool:
+        futures = {pool.submit(animate_file, model, j.audio, j.video, j.params, **options): j for j in jobs}
+        for future in as_completed(futures):
+            yield futures[future], future
+
+
+def _dask_futures(jobs: list[Job], model: Path, workers: int, scheduler: str | None, options: dict[str, str]) -> Iterator[tuple[Job, Any]]:
+    from dask.distributed import Client, LocalCluster, as_completed as dask_completed
+
+    cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None)
+    try:
+        with Client(scheduler or cluster) as client:
+            n_workers = max(1, len(client.scheduler_info()["workers"]))
+            client.run(torch.set_num_threads, max(1, (os.cpu_count() or 1) // n_workers))
+            futures = {client.submit(animate_file, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
+            for future in dask_completed(list(futures)):
+                yield futures[future], future
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+def run_batch(
+    model: str | os.PathLike,
+    in_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    workers: int = 1,
+    executor: str = "process",
+    scheduler: str | None = None,
+    trellis: str = "dp",
+    parent: str = "approximation",
+    progress: bool = False,
+    report=None,
+) -> BatchSummary:
+    """Synthesise every media file of ``in_dir`` into ``out_dir``, skipping complete outputs.
+
+    Args:
+        model: model file (:meth:`facetorch.model.TalkingHead.save`).
+        in_dir, out_dir: input and output folders (``out_dir`` is created).
+        workers: processes (or dask workers of a local cluster); with one (or one file to
+            do) the work runs in this process, with its torch threads.
+        executor: ``"process"`` or ``"dask"``.
+        scheduler: a dask scheduler address (``tcp://host:8786``); None: a local cluster.
+        trellis, parent: as :func:`facetorch.pipeline.animate_file`.
+        progress: one overall tqdm bar.
+        report: called with each failure's one-line message (file: reason) as it happens.
+
+    Returns:
+        :class:`BatchSummary`.
+
+    Raises:
+        InputError: a bad folder, worker count or executor (before any work starts).
+        ModelFileError: the model file is missing or refused.
+    """
+    if workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
+    if executor not in ("process", "dask"):
+        raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
+    model, in_dir, out_dir = Path(model).resolve(), Path(in_dir), Path(out_dir)
+    TalkingHead.load(model)  # a bad model file fails the batch at once, not once per file
+    jobs = find_jobs(in_dir, out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = BatchSummary(skipped=[j.audio for j in jobs if j.complete])
+    todo = [j for j in jobs if not j.complete]
+    start = time.perf_counter()
+    options = {"trellis": trellis, "parent": parent}
+    if todo:
+        if executor == "dask":
+            results = _dask_futures(todo, model, workers, scheduler, options)
+        elif min(workers, len(todo)) == 1:
+            results = _serial_futures(todo, model, options)
+        else:
+            results = _process_futures(todo, model, min(workers, len(todo)), options)
+        with tqdm(total=len(todo), desc="batch", unit="file", disable=not progress) as bar:
+            for job, future in results:
+                try:
+                    summary.done.append(future.result())
+                except (FacetorchError, OSError) as e:
+                    reason = _reason(e)
+                    summary.failed.append((job.audio, reason))
+                    if report is not None:
+                        report(f"failed: {reason}" if str(job.audio) in reason else f"failed: {job.audio}: {reason}")
+                bar.update()
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("model", metavar="MODEL.pt")
+    p.add_argument("in_dir", metavar="IN_DIR", help="folder of audio (or media) files")
+    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1) // 2), help="worker processes (default cores / 2)")
+    p.add_argument("--executor", choices=("process", "dask"), default="process")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None, help="dask scheduler address (default: a local cluster)")
+    p.add_argument("--trellis", choices=("paper", "dp"), default="dp")
+    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation")
+    args = p.parse_args(argv)
+    report = lambda line: tqdm.write(f"batch_synthesize: {line}", file=sys.stderr)  # noqa: E731 (above the bar)
+    try:
+        summary = run_batch(args.model, args.in_dir, args.out_dir, args.workers, args.executor, args.scheduler,
+                            args.trellis, args.parent, progress=True, report=report)
+    except (FacetorchError, OSError) as e:
+        print(f"batch_synthesize: error: {_reason(e)}", file=sys.stderr)
+        return 2
+    print(summary.line())
+    return summary.exit_status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

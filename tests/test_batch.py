@@ -1,0 +1,109 @@
+"""scripts/batch_synthesize.py: a folder of audio → videos + npz; failures reported and skipped,
+resumable (complete outputs skipped, a missing half redone), the dask path on a local cluster."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from facetorch.audio import SAMPLE_RATE, save_wav
+from facetorch.errors import InputError, ModelFileError
+from test_pipeline import cut, tiny_head
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "batch_synthesize.py"
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("batch_synthesize", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+batch = _load_script()
+
+
+@pytest.fixture(scope="module")
+def model_path(synth, tmp_path_factory) -> Path:
+    return tiny_head(synth).save(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def in_dir(real, synth, tmp_path_factory) -> Path:
+    """Three short speech files of three kinds, one corrupt file, and things that are not inputs."""
+    d = tmp_path_factory.mktemp("in")
+    cut(real / "audio" / "imagine_48k_24bit_stereo.wav", d / "imagine_48k_24bit_stereo.wav", 1.2)  # 24-bit stereo 48 kHz
+    cut(real / "audio" / "RD_Radio31_000.wav", d / "radio.flac", 1.0)  # 16 kHz stereo, as FLAC
+    save_wav(d / "synthetic.wav", synth(4.0, 64, 0, 0).audio[: SAMPLE_RATE], SAMPLE_RATE)  # 32 kHz float
+    (d / "corrupt.wav").write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk" * 10)
+    (d / "notes.txt").write_text("not audio")
+    (d / ".hidden.wav").write_bytes(b"a half-copied file")
+    return d
+
+
+def test_batch_reports_the_corrupt_file_and_resumes(model_path, in_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    status = batch.main([str(model_path), str(in_dir), str(out), "--workers", "2"])
+    captured = capsys.readouterr()
+    assert status == 1
+    failures = [line for line in captured.err.splitlines() if line.startswith("batch_synthesize: failed:")]
+    assert len(failures) == 1 and str(in_dir / "corrupt.wav") in failures[0]
+    assert "3 synthesised, 0 skipped (already complete), 1 failed" in captured.out and "files/s" in captured.out
+    stems = ["imagine_48k_24bit_stereo", "radio", "synthetic"]
+    assert sorted(p.name for p in out.iterdir()) == sorted([f"{s}.mp4" for s in stems] + [f"{s}.npz" for s in stems])
+    frames = {s: np.load(out / f"{s}.npz")["face_c"].shape[0] for s in stems}
+    assert frames == {"imagine_48k_24bit_stereo": 30, "radio": 25, "synthetic": 25}
+    # the second run skips the three (and reports the corrupt file again)
+    again = batch.run_batch(model_path, in_dir, out, workers=2)  # one file to do: no pool
+    assert (len(again.done), len(again.skipped), len(again.failed), again.exit_status) == (0, 3, 1, 1)
+    # an output pair with a half missing is not done: exactly that file is redone
+    (out / "radio.npz").unlink()
+    redo = batch.run_batch(model_path, in_dir, out, workers=1)
+    assert [Path(d["audio"]).name for d in redo.done] == ["radio.flac"] and len(redo.skipped) == 2
+
+
+def test_batch_on_a_dask_local_cluster_matches(model_path, in_dir, tmp_path):
+    """Two dask workers at a scheduler address, the same per-file function, the same outputs.
+
+    The workers are threads of this process (``processes=False``): spawning two worker
+    processes that each import torch costs more than the two files' work."""
+    distributed = pytest.importorskip("dask.distributed")
+    good = tmp_path / "in"
+    good.mkdir()
+    for name in ("radio.flac", "synthetic.wav"):
+        shutil.copy(in_dir / name, good / name)
+    dask_out, process_out = tmp_path / "dask", tmp_path / "process"
+    threads = torch.get_num_threads()  # the workers set it, and they share this process
+    try:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+            summary = batch.run_batch(model_path, good, dask_out, workers=2, executor="dask", scheduler=cluster.scheduler_address)
+            assert len(cluster.scheduler_info["workers"]) == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert (len(summary.done), summary.exit_status) == (2, 0) and summary.files_per_second > 0
+    batch.run_batch(model_path, good, process_out, workers=1)
+    for stem in ("radio", "synthetic"):
+        a, b = np.load(dask_out / f"{stem}.npz"), np.load(process_out / f"{stem}.npz")
+        for key in a.files:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-4)  # thread counts differ
+
+
+def test_batch_bad_arguments(model_path, tmp_path):
+    with pytest.raises(InputError, match="no such input folder"):
+        batch.run_batch(model_path, tmp_path / "none", tmp_path / "out")
+    (tmp_path / "a.wav").write_bytes(b"")
+    (tmp_path / "a.mp3").write_bytes(b"")
+    with pytest.raises(InputError, match="would both write a.mp4"):
+        batch.run_batch(model_path, tmp_path, tmp_path / "out")
+    with pytest.raises(InputError, match="workers"):
+        batch.run_batch(model_path, tmp_path, tmp_path / "out", workers=0)
+    with pytest.raises(ModelFileError, match="no such model file"):
+        batch.run_batch(tmp_path / "none.pt", tmp_path, tmp_path / "out")
+    assert batch.main([str(tmp_path / "none.pt"), str(tmp_path), str(tmp_path / "out")]) == 2
