@@ -10,7 +10,7 @@ is the best *linear* prediction of the face c from the mouth c, least squares fi
 all training frames (in-sample): what any method that sees only the mouth can hope for.
 
 Usage:
-    python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real]
+    python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real | --no-synthetic]
 
 The last printed line is one JSON object with every figure.
 """
@@ -103,13 +103,15 @@ def main() -> None:
     parser.add_argument("--simplex-iter", type=int, default=1000)
     parser.add_argument("--gradient-iter", type=int, default=100)
     parser.add_argument("--no-real", action="store_true", help="skip the real clip")
+    parser.add_argument("--no-synthetic", action="store_true", help="skip the synthetic speaker")
     args = parser.parse_args()
     torch.manual_seed(0)
 
     results = []
-    synthetic = make_corpus(seconds=args.seconds, size=args.size, speaker=0, seed=0)
-    results.append(evaluate(f"synthetic speaker 0, {args.seconds:g} s", synthetic, args.frames, args.simplex_iter, args.gradient_iter))
-    show(results[-1])
+    if not args.no_synthetic:
+        synthetic = make_corpus(seconds=args.seconds, size=args.size, speaker=0, seed=0)
+        results.append(evaluate(f"synthetic speaker 0, {args.seconds:g} s", synthetic, args.frames, args.simplex_iter, args.gradient_iter))
+        show(results[-1])
     if not args.no_real:
         real = Corpus.from_video(REAL / "video" / "WDA_KatieHill_000.mp4", REAL / "landmarks" / "WDA_KatieHill_000.dlib68.npy")
         results.append(evaluate("WDA_KatieHill_000", real, args.frames, args.simplex_iter, args.gradient_iter))
