@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -124,10 +125,9 @@ def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[
     return float(diff.max()), float(diff.mean())
 
 
-def main(threads: int | None = None) -> dict:
-    if threads:
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(threads)
+def main(threads: int = 1) -> dict:
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     photos, shapes = faces()
@@ -137,9 +137,11 @@ def main(threads: int | None = None) -> dict:
     triangles = frame.triangles.numpy()
     h, w = frame.size
     results: dict = {"bench": "warp", "frame": [h, w], "pixels": frame.n_pixels, "triangles": len(triangles),
-                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()}}
+                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
+                     "load_average": list(os.getloadavg())}
     print(f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
-          f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}")
+          f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
+          f"load average {os.getloadavg()[0]:.1f}")
     for batch in (1, 64):
         pick = np.arange(batch) % 3
         images_np = photos[pick]
@@ -203,6 +205,7 @@ def main(threads: int | None = None) -> dict:
                 for k in ("speedup_vs_skimage",))
     worst_cv = min(results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference"))
     results["min_speedup_vs_skimage"], results["min_speedup_vs_opencv"] = worst, worst_cv
+    results["load_average_after"] = list(os.getloadavg())
     results["targets_met"] = bool(worst >= 50 and worst_cv >= 2)
     print(f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x)")
     print(json.dumps(results))
@@ -213,5 +216,5 @@ if __name__ == "__main__":
     import argparse
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: their own)")
+    parser.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (default 1)")
     main(parser.parse_args().threads)
