@@ -533,10 +533,10 @@ class GaussianHMM(nn.Module):
         means: (K, D) state means.
         covars: (K, D, D) state covariances.
 
-    Construct with :meth:`fit`, from parameters ``GaussianHMM(log_pi, log_T, means, covars)``
-    (e.g. the dual HMM's λS), :meth:`empty` (then
-    ``load_state_dict``) or :meth:`from_state`. After :meth:`fit`, ``monitor`` is the
-    :class:`FitMonitor` of the run (not part of the state).
+    Construct with :meth:`fit`; from parameters, ``GaussianHMM(log_pi, log_T, means, covars)``
+    (e.g. the dual HMM's λS); with :meth:`empty` (K, D), then ``load_state_dict``; or with
+    :meth:`from_state`. After :meth:`fit`, ``monitor`` is the :class:`FitMonitor` of the run
+    (not part of the state).
 
     Sequences are passed as a padded tensor (B, T, D) with ``lengths`` (B,), a single
     sequence (T, D), or a list of (T_i, D) tensors.
