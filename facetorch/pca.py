@@ -228,7 +228,8 @@ class PCA(BufferModule):
             s, vh = _exact_svd(x)
 
         eigenvalues = s.pow(2) / (n - 1)
-        tiny = torch.finfo(data.dtype).eps * max(n, d) * float(eigenvalues[0]) if len(eigenvalues) else 0.0
+        # numerically zero: singular values below eps · max(N, D) · s₁ (so eigenvalues below its square)
+        tiny = (torch.finfo(data.dtype).eps * max(n, d)) ** 2 * float(eigenvalues[0]) if len(eigenvalues) else 0.0
         if n_components is not None:
             k = n_components
         elif total == 0.0:

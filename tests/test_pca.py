@@ -72,6 +72,15 @@ def test_max_components_caps_the_variance_rule(method):
     assert PCA.fit(data, variance=0.5, max_components=150).n_components == PCA.fit(data, variance=0.5).n_components
 
 
+def test_small_but_real_components_are_kept_in_float32():
+    # one strong direction and 59 with ~2e-4 of its variance, in a wide float32 matrix:
+    # all real, and needed for 99.9 %
+    scales = torch.cat([torch.ones(1), torch.full((59,), 0.015)])
+    data = (torch.randn(400, 60) * scales) @ torch.linalg.qr(torch.randn(3000, 60)).Q.T
+    pca = PCA.fit(data, variance=0.999)
+    assert float(pca.explained_variance_ratio.sum()) >= 0.999
+
+
 def test_project_instance_batch_and_forward():
     data = _data()
     pca = PCA.fit(data, n_components=4)
