@@ -22,8 +22,7 @@ import torch
 from .audio import atomic_file
 from .evaluate import Evaluation, evaluate
 from .model import TalkingHead
-from .parent import approximation
-from .render import render_chunks
+from .pipeline import animate, render
 from .synthetic import make_corpus
 from .video import write_video
 
@@ -67,9 +66,8 @@ def run_demo(
     head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
     model_path = head.save(out / "speaker.pt")
 
-    anim = head.animate(test.audio, trellis="dp")
-    face = approximation(head.hierarchy, anim.mouth_c, anim.mouth_hue, anim.mouth_sat)
-    frames = torch.cat(list(render_chunks(head.hierarchy, face.c, face.b_hue, face.b_sat, head.background, progress=progress)))
+    anim = animate(head, test.audio, trellis="dp", parent="approximation")
+    frames = torch.cat(list(render(head, anim, progress=progress)))
     video = out / "demo.mp4"
     write_video(video, frames, test.audio, fps=head.fps)
     comparison = out / "comparison.mp4"
