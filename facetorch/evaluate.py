@@ -40,7 +40,7 @@ from .corpus import Corpus
 from .errors import InputError
 from .layout import mouth_opening
 from .model import TalkingHead
-from .shape import procrustes
+from .shape import inside_image, procrustes
 from .speech import FRAME_RATE, resample_frames
 
 __all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "state_means", "RidgeRegression", "BASELINES"]
@@ -192,12 +192,8 @@ def state_means(head: TalkingHead) -> Tensor:
 
 def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
     """Context-stacked training speech and the paired c, stacking within each training run."""
-    xs, ys, start = [], [], 0
-    for length in head.run_lengths.tolist():
-        xs.append(context_stack(head.dual.train_speech[start : start + length]))
-        ys.append(head.train_c[start : start + length])
-        start += length
-    return torch.cat(xs), torch.cat(ys)
+    runs = head.dual.train_speech.split(head.run_lengths.tolist())
+    return torch.cat([context_stack(r) for r in runs]), head.train_c
 
 
 def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int = 5, baselines: bool = True) -> Evaluation:
@@ -219,10 +215,7 @@ def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int
         raise InputError(f"held-out corpus is at {corpus.fps} fps, the model at {head.fps} fps")
     mouth = head.mouth
     points = corpus.landmarks[:, mouth.indices].float()
-    h, w = corpus.size
-    usable = corpus.valid.bool() & torch.isfinite(points).all((1, 2))
-    usable &= (points[..., 0] >= -0.5).all(1) & (points[..., 0] <= w - 0.5).all(1)
-    usable &= (points[..., 1] >= -0.5).all(1) & (points[..., 1] <= h - 0.5).all(1)
+    usable = corpus.valid.bool() & inside_image(points, corpus.size)
     frames = usable.nonzero().squeeze(1)
     if frames.numel() < 3:
         raise InputError(f"held-out corpus has {frames.numel()} usable frames; need at least 3")

@@ -51,7 +51,7 @@ from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to
 from .corpus import Corpus
 from .errors import FitError, InputError, LandmarkError
 from .pca import BufferModule
-from .shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
+from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
 __all__ = ["Node", "Hierarchy", "MAX_COMPONENTS"]
@@ -72,14 +72,6 @@ def _images(frames: torch.Tensor) -> torch.Tensor:
         raise InputError(f"frames must be uint8 (B, H, W, 3) or float (B, 3, H, W), got {frames.dtype}")
     check_shape(frames, ["B", "3", "H", "W"], "frames")
     return frames
-
-
-def _inside(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(B, N, 2) pixel x, y → (B,) bool: every point finite and within the image's extent."""
-    height, width = size
-    x, y = points[..., 0], points[..., 1]
-    ok = (x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)
-    return ok.all(-1)  # NaN compares False
 
 
 def _crop(frames: torch.Tensor, points: torch.Tensor, channels_last: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -246,7 +238,7 @@ class Node(BufferModule):
             raise LandmarkError(f"landmarks are for {landmarks.shape[0]} frames, got {frames.shape[0]} frames")
         points = landmarks[:, self.indices]
         size = tuple(frames.shape[1:3]) if frames.dtype == torch.uint8 else tuple(frames.shape[-2:])
-        bad = ~_inside(points, size)
+        bad = ~inside_image(points, size)
         if bool(bad.any()):
             raise LandmarkError(
                 f"node {self.name!r}: {int(bad.sum())} of {len(bad)} frames have landmarks that are "
@@ -359,7 +351,7 @@ class Hierarchy(BufferModule):
         if missing:
             raise FitError(f"corpus has no region {missing[0]!r}; known: {sorted(corpus.regions)}")
         needed = sorted({i for n in names for i in corpus.regions[n]})
-        usable = corpus.valid.bool() & _inside(corpus.landmarks[:, needed], corpus.size)
+        usable = corpus.valid.bool() & inside_image(corpus.landmarks[:, needed], corpus.size)
         used = usable.nonzero().squeeze(1)
         if used.numel() < 2:
             raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")

@@ -40,7 +40,7 @@ import torch
 from .checks import check_finite, check_shape
 from .errors import InputError
 
-__all__ = ["rotation_matrix", "rotation_angle", "procrustes", "generalized_procrustes", "place"]
+__all__ = ["rotation_matrix", "rotation_angle", "procrustes", "generalized_procrustes", "place", "inside_image"]
 
 
 def rotation_matrix(angle: torch.Tensor) -> torch.Tensor:
@@ -151,3 +151,25 @@ def generalized_procrustes(
             break
     aligned, rotation, translation = procrustes(shapes, mean)
     return aligned, mean, rotation, translation
+
+
+def inside_image(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Whether every point of each shape is finite and within an image's extent.
+
+    Pixel centres are at integer coordinates, so the extent of an ``(H, W)`` image is
+    ``[-0.5, W − 0.5] × [-0.5, H − 0.5]``; NaN compares False.
+
+    Args:
+        points: (..., N, 2) pixel x, y.
+        size: (H, W) of the image.
+
+    Returns:
+        (...) bool.
+
+    Example:
+        >>> inside_image(torch.tensor([[[0.0, 0.0], [3.5, 1.0]], [[0.0, 0.0], [3.6, 1.0]]]), (2, 4))
+        tensor([ True, False])
+    """
+    height, width = int(size[0]), int(size[1])
+    x, y = points[..., 0], points[..., 1]
+    return ((x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)).all(-1)

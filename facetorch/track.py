@@ -85,7 +85,7 @@ from .checks import check_shape
 from .color import rgb_to_yiq
 from .errors import FitError, InputError, LandmarkError
 from .pca import PCA, BufferModule
-from .shape import generalized_procrustes, procrustes, rotation_angle, rotation_matrix
+from .shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
 __all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
@@ -369,7 +369,7 @@ def track(
         _run(model, frames, order, out, error, pinned, refine, good, first, fitter, budget, prior, trust, radius, progress, method)
     fitted = ~pinned & torch.isfinite(error)
     median = error[fitted].median() if bool(fitted.any()) else torch.tensor(math.inf)
-    failed = ~pinned & ((error > fail_factor * median) | ~torch.isfinite(error) | ~_inside_all(out, frames.shape[1:3]))
+    failed = ~pinned & ((error > fail_factor * median) | ~torch.isfinite(error) | ~inside_image(out, frames.shape[1:3]))
     return Track(out, error, failed, keyframes, method)
 
 
@@ -392,7 +392,7 @@ def _run(model: TrackerModel, frames: torch.Tensor, order: list[int], out: torch
             error[t] = model.residual(grey, x[None]).pow(2).mean().sqrt() * 255.0
             if not pinned[t]:
                 out[t] = model.to_image(model.landmarks(x[None])[0], box)
-        if _inside(out[t], frames.shape[1:3]):
+        if bool(inside_image(out[t], frames.shape[1:3])):
             good = out[t]
 
 
@@ -459,7 +459,7 @@ def _check_keyframes(frames: torch.Tensor, landmarks: torch.Tensor, video: tuple
         raise LandmarkError(f"{name}: keyframe {int(frames[bad][0])} is outside the video's {n_frames} frames")
     if frames.unique().numel() != frames.numel():
         raise LandmarkError(f"{name}: keyframes are repeated")
-    inside = _inside_all(landmarks, (height, width))
+    inside = inside_image(landmarks, (height, width))
     if not bool(inside.all()):
         k = int((~inside).nonzero()[0])
         raise LandmarkError(f"{name}: landmarks of keyframe {int(frames[k])} are not finite or outside the {width}x{height} frame")
@@ -512,14 +512,3 @@ def _box(points: torch.Tensor, size: tuple[int, int]) -> tuple[int, int, int, in
     x1 = int(min(width, math.ceil(float(hi[0] + pad[0])) + 1))
     y1 = int(min(height, math.ceil(float(hi[1] + pad[1])) + 1))
     return x0, y0, max(x1, x0 + 2), max(y1, y0 + 2)
-
-
-def _inside_all(points: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(..., N, 2) → (...) bool: every point finite and within the image."""
-    height, width = int(size[0]), int(size[1])
-    x, y = points[..., 0], points[..., 1]
-    return ((x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)).all(-1)
-
-
-def _inside(points: torch.Tensor, size: tuple[int, int]) -> bool:
-    return bool(_inside_all(points, size))
