@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 
+import torch
+
 from _corpora import synthetic_corpus
 from facetorch.model import TalkingHead
 
@@ -25,13 +27,12 @@ def main() -> None:
     args = p.parse_args()
     head = TalkingHead.fit(synthetic_corpus(args.seconds, args.size, 0, 1), states=args.states, seed=0)
     dual = head.dual
-    speech_hits = mouth_hits = start = 0
-    for length in head.run_lengths.tolist():
-        run = slice(start, start + length)
-        speech_hits += int((dual.decode(dual.train_speech[run][None]).states[0] == dual.alloc[run]).sum())
-        mouth_hits += int((dual.appearance.decode(dual.train_app[run][None])[0][0] == dual.alloc[run]).sum())
-        start += length
-    n = start
+    runs = head.run_lengths.tolist()
+    speech_states = torch.cat([dual.decode(r[None]).states[0] for r in dual.train_speech.split(runs)])
+    mouth_states = torch.cat([dual.appearance.decode(r[None])[0][0] for r in dual.train_app.split(runs)])
+    n = dual.alloc.numel()
+    speech_hits = int((speech_states == dual.alloc).sum())
+    mouth_hits = int((mouth_states == dual.alloc).sum())
     print(f"{n} training frames at 50 Hz, {dual.n_states} states")
     print(f"lambda_S Viterbi of the training speech = allocated state: {speech_hits / n:.3f}")
     print(f"lambda_A Viterbi of the mouth parameters = allocated state: {mouth_hits / n:.3f}")
