@@ -5,6 +5,9 @@ Gaussian of its hidden state q_t, and moves from state i to j with probability A
 
     log b_t(k) = −½ [D log 2π + log|Σ_k| + (x_t − μ_k)ᵀ Σ_k⁻¹ (x_t − μ_k)]     (Cholesky Σ = L Lᵀ)
 
+which :func:`gaussian_log_prob` computes for all K states at once as one matrix product of the
+frame's quadratic monomials.
+
 Everything is batched over B sequences of different lengths, padded to (B, T, ·) with a
 ``lengths`` (B,) tensor; positions at or beyond a sequence's length are ignored. The
 recursions loop over time only, each step a few tensor operations on all sequences.
@@ -83,6 +86,9 @@ __all__ = [
 _CHUNK = 1 << 22
 """Elements of the largest intermediate (frames × K × D) built at once."""
 
+_BLOCK = 1 << 18
+"""Elements of the block of monomials :func:`gaussian_log_prob` builds at once (stays in cache)."""
+
 _GRAIN = 16384
 """Viterbi cuts sequences into segments until a step's (rows, K, K) tensor holds about this many
 elements: below ATen's parallel grain size (32 768), because an op that wakes a second thread
@@ -101,9 +107,9 @@ _TOL_ULPS = 256
 # ----------------------------------------------------------------------------- emissions
 
 
-def _chunks(n: int, per_row: int) -> list[slice]:
-    """Slices of n rows, each holding at most ``_CHUNK`` elements of per_row each (at least one row)."""
-    step = max(1, _CHUNK // max(1, per_row))
+def _chunks(n: int, per_row: int, budget: int = _CHUNK) -> list[slice]:
+    """Slices of n rows, each holding at most ``budget`` elements of per_row each (at least one row)."""
+    step = max(1, budget // max(1, per_row))
     return [slice(i, i + step) for i in range(0, n, step)]
 
 
@@ -116,8 +122,15 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
         covars: (K, D, D) symmetric positive definite.
 
     Returns:
-        (..., K) log N(x | μ_k, Σ_k), computed as −½(D log 2π + log|Σ| + ‖L⁻¹(x − μ)‖²) with
-        one matrix product per chunk of frames (memory bounded by ``_CHUNK``).
+        (..., K) log N(x | μ_k, Σ_k). With P_k = Σ_k⁻¹ and frames and means taken relative to
+        the centre c of the means (z = x − c, ν_k = μ_k − c), the quadratic form expands into
+        monomials of z::
+
+            (z − ν)ᵀ P (z − ν) = Σ_{i≤j} (2 − [i = j]) P_ij z_i z_j − 2 νᵀP z + νᵀP ν
+
+        so all K densities of a frame are one matrix product of its D(D + 3)/2 monomials
+        (z_i z_j for i ≤ j, then z) with a fixed (D(D + 3)/2, K) matrix: a small output per
+        frame instead of a (K, D) whitened difference, in cache-sized blocks of frames (``_BLOCK``).
 
     Raises:
         InputError: on shape mismatches or a covariance that is not positive definite.
@@ -129,18 +142,28 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     chol, info = torch.linalg.cholesky_ex(covars)
     if bool((info > 0).any()):
         raise InputError(f"covars[{int(info.nonzero()[0])}] is not positive definite")
-    eye = torch.eye(d, dtype=covars.dtype, device=covars.device).expand(k, d, d)
-    prec = torch.linalg.solve_triangular(chol, eye, upper=False)  # L⁻¹ (K, D, D)
+    prec = torch.cholesky_inverse(chol)  # P_k (K, D, D)
     centre = means.mean(0)
-    # x ↦ (L_k⁻¹ x)_e for all (e, k) at once, e-major so that the sum over e adds rows of K
-    weight = prec.permute(2, 1, 0).reshape(d, d * k)
-    bias = torch.einsum("ked,kd->ek", prec, means - centre).reshape(d * k)
-    const = -0.5 * (d * math.log(2 * math.pi) + 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1))
+    nu = means - centre
+    p_nu = (prec @ nu[..., None])[..., 0]  # P_k ν_k (K, D)
+    i, j = torch.triu_indices(d, d, device=x.device)
+    quadratic = prec[:, i, j] * torch.where(i == j, 1.0, 2.0).to(prec.dtype)  # (K, D(D+1)/2)
+    weight = -0.5 * torch.cat([quadratic, -2 * p_nu], 1).T  # (D(D+3)/2, K)
+    log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    bias = -0.5 * (d * math.log(2 * math.pi) + log_det + (nu * p_nu).sum(-1))
     flat = x.reshape(-1, d)
     out = flat.new_empty(flat.shape[0], k)
-    for rows in _chunks(flat.shape[0], k * d):
-        y = torch.addmm(-bias, flat[rows] - centre, weight)
-        out[rows] = const - 0.5 * y.square_().view(-1, d, k).sum(1)
+    n_quad = d * (d + 1) // 2
+    chunks = _chunks(len(flat), n_quad + d, _BLOCK)
+    block = flat.new_empty(len(flat[chunks[0]]) if chunks else 0, n_quad + d)  # reused by every chunk
+    for rows in chunks:
+        m = block[: len(flat[rows])]
+        z = torch.sub(flat[rows], centre, out=m[:, n_quad:])
+        col = 0
+        for a in range(d):  # z_a z_b for b ≥ a
+            torch.mul(z[:, a : a + 1], z[:, a:], out=m[:, col : col + d - a])
+            col += d - a
+        torch.addmm(bias, m, weight, out=out[rows])
     return out.view(*x.shape[:-1], k)
 
 
@@ -334,13 +357,16 @@ def _maxplus(d: Tensor, log_T: Tensor) -> Tensor:
 
 def _viterbi_run(d: Tensor, log_T: Tensor, lb: Tensor) -> Tensor:
     """δ (L, R, K) for every step of lb (L, R, K) from δ_0 = d (R, K), renormalised now and then."""
-    out = [d]
-    for t in range(1, lb.shape[0]):
-        d = _maxplus(d, log_T) + lb[t]
+    delta = torch.empty_like(lb)
+    delta[0] = d
+    work = lb.new_empty(d.shape[0], *log_T.shape)  # (R, K, K): δ_{t−1}(i) + log A_ij
+    for t, (prev, now) in enumerate(zip(delta[:-1], delta[1:]), 1):
+        torch.add(prev.unsqueeze(-1), log_T, out=work)
+        torch.amax(work, dim=1, out=now)
+        now += lb[t]
         if t % _RENORM == 0:
-            d = _normalised(d)
-        out.append(d)
-    return torch.stack(out)
+            now -= now.amax(-1, keepdim=True)
+    return delta
 
 
 def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: Tensor) -> None:
@@ -356,14 +382,23 @@ def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: T
             break
 
 
-def _backtrack(delta: Tensor, log_T_t: Tensor, state: Tensor, last: Tensor) -> Tensor:
-    """States (L, R) of rows of delta (L, R, K) ending in ``state`` (R,) at positions ``last`` (R,)."""
-    states = [state]
-    for t in range(delta.shape[0] - 1, 0, -1):
-        step = torch.argmax(delta[t - 1] + log_T_t.index_select(0, state), -1)
-        state = torch.where(last >= t, step, state)
-        states.append(state)
-    return torch.stack(states[::-1])
+def _backtrack(delta: Tensor, log_T_t: Tensor, last: Tensor) -> Tensor:
+    """States (L, R) of rows of delta (L, R, K), each backtracked from its best final state at
+    its own last position ``last`` (R,) (−1: none); states after ``last`` are meaningless."""
+    rows = torch.arange(delta.shape[1], device=delta.device)
+    best = delta[last.clamp_min(0), rows].argmax(-1)
+    ends = {int(t): (last == t).nonzero()[:, 0] for t in last.unique()}
+    path = torch.empty(delta.shape[:2], dtype=torch.long, device=delta.device)
+    path[-1] = best  # any valid state for the rows that end earlier
+    work = torch.empty_like(delta[0])
+    for t in range(delta.shape[0] - 1, -1, -1):
+        if t in ends:  # sequences ending here start from their best final state
+            path[t, ends[t]] = best[ends[t]]
+        if t:
+            torch.index_select(log_T_t, 0, path[t], out=work)
+            work += delta[t - 1]
+            torch.argmax(work, -1, out=path[t - 1])
+    return path
 
 
 def _backtrack_refine(delta: Tensor, log_T_t: Tensor, rows: Tensor, state: Tensor, path: Tensor) -> None:
@@ -424,8 +459,7 @@ def viterbi(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
     # Backtrack every segment from a guess (its own best final state), then re-backtrack each
     # segment from the state its successor's path asks for until nothing changes.
     log_T_t = log_T.T.contiguous()
-    state = delta[last.clamp_min(0), index].argmax(-1)
-    path = _backtrack(delta, log_T_t, state, last)
+    path = _backtrack(delta, log_T_t, last)
     leads = torch.zeros_like(first)
     leads[:-1] = follows[1:]
     while True:

@@ -169,7 +169,7 @@ def test_gaussian_log_prob_matches_torch_distributions(monkeypatch: pytest.Monke
     x = 100 + torch.randn(2, 40, 3, generator=g, dtype=F64)  # far from the origin: centring matters
     means = means + 100
     ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[..., None, :])
-    monkeypatch.setattr(hmm, "_CHUNK", 7 * 15)  # several chunks of 7 frames
+    monkeypatch.setattr(hmm, "_BLOCK", 7 * 9)  # several blocks of 7 frames (9 monomials each)
     torch.testing.assert_close(gaussian_log_prob(x, means, covars), ref)
     torch.testing.assert_close(gaussian_log_prob(x.float(), means.float(), covars.float()), ref.float(), atol=1e-3, rtol=1e-4)
     with pytest.raises(InputError, match=r"covars\[2\] is not positive definite"):
