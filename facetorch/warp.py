@@ -20,14 +20,16 @@ Two directions matter for appearance models:
   landmarks: the destination triangles move with every frame, so every frame is
   scan-converted: each triangle's pixel rows come from its bounding box, each row's
   span lies between the crossings of the two edges that span it (no per-pixel
-  point-in-triangle test), and all frames, triangles and rows are one flat tensor.
-  Only the covered pixels are then sampled, from a padded per-frame list. The
-  per-pixel triangle index is discrete; the sampling positions are ``A_k @ (x, y, 1)``
-  with the per-triangle affine map ``A_k = S_k L_k(dst)`` (``L_k`` the barycentric
-  rows of the destination triangle, ``S_k`` its source vertices), so they carry
-  gradient to both the ``src`` and the ``dst`` landmarks. Batches run in blocks of 8
-  frames, painted straight into the full output, so that the per-pixel temporaries
-  are reused rather than allocated afresh for every frame of a large batch.
+  point-in-triangle test), and all frames, triangles and rows are one flat tensor whose
+  pixels each keep the highest scan row covering them (a single ``scatter_reduce``,
+  which also settles where a folded shape overlaps itself). The per-pixel triangle is
+  discrete; the sampling positions are affine along every scan row, ``base + x·slope``
+  from the per-triangle map ``p ↦ J_k p + t_k`` (a closed-form 2 × 2 solve per
+  triangle, see :func:`_affine_maps`), so they carry gradient to both the ``src`` and the
+  ``dst`` landmarks. One gather of the four numbers per scan row gives the sampling
+  grid of the shapes' bounding box, and one ``grid_sample`` fills it. Batches run in
+  blocks of 8 frames, painted straight into the full output, so that the per-pixel
+  temporaries are reused rather than allocated afresh for every frame of a large batch.
 
 Sampling is bilinear with the pixel-map convention of
 :func:`kornia.geometry.transform.remap` with ``align_corners=True`` (pixel centres at
@@ -174,20 +176,24 @@ def triangulate(points: torch.Tensor) -> torch.Tensor:
 
 
 class _Raster:
-    """Which pixel centres each destination triangle covers: one entry per (frame, pixel).
+    """The scan row covering every pixel centre in the bounding box of the destination shapes.
 
     Scan conversion with the top-left rule: row ``y`` of a triangle runs over the pixel
     centres ``ceil(x_L) ≤ x < ceil(x_R)`` between the crossings of its two edges that
     span ``y`` (an edge spans ``min(y_a, y_b) ≤ y < max(y_a, y_b)``). A shared edge's
     crossing is computed from its endpoints in landmark-index order, so it is the same
     number for both triangles: neighbours neither overlap nor leave gaps, and a pixel
-    centre on a shared edge belongs to exactly one of them. Only folded shapes overlap;
-    there the highest triangle index wins.
+    centre on a shared edge belongs to exactly one of them. The scan rows of all frames
+    and triangles form one ``(B, M, T)`` table (T: the most rows of any triangle), and
+    their pixels one flat list; every pixel takes the highest row number listing it (one
+    ``scatter_reduce`` "amax"), i.e. the highest triangle index, which settles the
+    overlaps of folded shapes at no extra cost.
 
-    Attributes (CPU tensors): ``tri_of_row`` (frame·M + triangle) and ``y`` per scan row;
-    per entry, grouped by frame: ``row (Q,)``, ``x``, ``pixel`` (flat in its frame),
-    ``flat`` (flat in the batch), ``slot`` (``frame·L + rank in frame``, L = ``length``,
-    the most entries of a frame); ``counts (B,)`` entries per frame; ``mask (B·H·W,)``.
+    Attributes: ``box = (y0, y1, x0, x1)``, the rows ``y0 ≤ y < y1`` and columns
+    ``x0 ≤ x < x1`` holding every frame's triangles (clamped to the image, at least one
+    pixel); ``ok (B, M)``, the triangles of non-negligible area; ``y (B, M, T)`` float64, the image row of every scan row; ``key (B, y1 - y0,
+    x1 - x0)`` long (CPU), 1 + the flat ``(B, M, T)`` number of the scan row covering each
+    pixel, 0 where none.
     """
 
     def __init__(self, vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
@@ -195,65 +201,56 @@ class _Raster:
         batch, n_tri = vertices.shape[0], triangles.shape[0]
         tri = triangles.cpu()
         with torch.no_grad():
-            v = vertices.detach().cpu().double()[:, tri]  # (B, M, 3, 2)
-            ok = (_twice_area(v).abs() > _MIN_AREA2).reshape(-1)
-            # the three edges, endpoints in landmark-index order, as lines x = c + k·y spanning
-            # y_lo ≤ y < y_hi: planes (y_lo, y_hi, c, k) of (B·M, 3); a shared edge gets identical numbers
-            ends = torch.tensor([[0, 1], [1, 2], [2, 0]])
-            ends = torch.where((tri[:, ends[:, 0]] > tri[:, ends[:, 1]])[..., None], ends.flip(1), ends)  # (M, 3, 2)
-            e = v[:, torch.arange(n_tri)[:, None, None], ends]  # (B, M, 3, 2 ends, 2)
-            (xa, ya), (xb, yb) = e[..., 0, :].unbind(-1), e[..., 1, :].unbind(-1)
+            points = vertices.detach().cpu().double()
+            v = points.index_select(1, tri.flatten()).view(batch, n_tri, 3, 2)
+            self.ok = ok = _twice_area(v).abs() > _MIN_AREA2  # (B, M)
+            # the three edges, endpoints in landmark-index order (so that a shared edge gets
+            # identical numbers), as lines x = c + k·y spanning y_lo ≤ y < y_hi: (B, M, 3, 1) each
+            nxt = tri.roll(-1, 1)
+            ends = torch.stack([torch.minimum(tri, nxt), torch.maximum(tri, nxt)], -1)  # (M, 3, 2)
+            e = points.index_select(1, ends.flatten()).view(batch, n_tri, 3, 2, 2, 1)
+            (xa, ya), (xb, yb) = e[..., 0, :, :].unbind(-2), e[..., 1, :, :].unbind(-2)
             slope = (xb - xa) / torch.where(ya == yb, 1.0, yb - ya)
-            lines = torch.stack([torch.minimum(ya, yb), torch.maximum(ya, yb), xa - slope * ya, slope]).reshape(4, batch * n_tri, 3)
-            ys = v[..., 1].reshape(-1, 3).clamp(-1, height + 1)
-            y0 = ys.amin(1).ceil().clamp(0, height)
-            y1 = ys.amax(1).ceil().clamp(0, height)
-            n_rows = torch.where(ok, y1 - y0, 0).long()
-            self.tri_of_row = torch.repeat_interleave(torch.arange(batch * n_tri), n_rows)
-            first_row = torch.cumsum(n_rows, 0) - n_rows
-            self.y = (y0.long() - first_row).index_select(0, self.tri_of_row) + torch.arange(self.tri_of_row.numel())
-            y_lo, y_hi, c, k = lines.index_select(1, self.tri_of_row)  # (R, 3) each
-            yr = self.y[:, None].double()
-            spans = (y_lo <= yr) & (yr < y_hi)
-            cross = torch.addcmul(c, k, yr)
-            x_left = torch.where(spans, cross, math.inf).amin(1).clamp(-1, width + 1).ceil().clamp(0, width)
-            x_right = torch.where(spans, cross, -math.inf).amax(1).clamp(-1, width + 1).ceil().clamp(0, width)
-            n_pix = (x_right - x_left).clamp(min=0).long()
+            y_lo, y_hi, c = torch.minimum(ya, yb), torch.maximum(ya, yb), xa - slope * ya
+            # every triangle's rows ceil(min y) ≤ y < ceil(max y) and the box, clamped to the image
+            limit = torch.tensor([width, height], dtype=torch.float64)
+            low = torch.minimum(v.amin(2).clamp(min=-1).ceil().clamp(min=0), limit)  # (B, M, 2) x, y
+            high = torch.minimum(v.amax(2).clamp(min=-1).ceil().clamp(min=0), limit)
+            n_rows = torch.where(ok, high[..., 1] - low[..., 1], 0)
+            x0, y0, x1, y1, tall = (int(t) for t in torch.cat([low.flatten(0, 1).amin(0), high.flatten(0, 1).amax(0), n_rows.amax()[None]]).tolist())
+            x0, y0 = min(x0, width - 1), min(y0, height - 1)
+            x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+            self.box = (y0, y1, x0, x1)
+            step = torch.arange(tall, dtype=torch.float64)
+            self.y = low[..., 1, None] + step  # (B, M, T)
+            y = self.y[:, :, None, :]
+            spans = (y_lo <= y) & (y < y_hi)  # (B, M, 3, T)
+            cross = torch.addcmul(c, slope, y)
+            x_left = torch.where(spans, cross, math.inf).amin(2).clamp(x0, x1).ceil()  # (B, M, T)
+            x_right = torch.where(spans, cross, -math.inf).amax(2).clamp(x0, x1).ceil()
+            n_pix = torch.where(step < n_rows[..., None], x_right - x_left, 0).clamp(min=0).long().flatten()
             total = int(n_pix.sum())
             if total > _MAX_FOLD * batch * height * width:
                 raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
-            self.row = torch.repeat_interleave(torch.arange(n_pix.numel()), n_pix)
-            first = torch.cumsum(n_pix, 0) - n_pix
-            frame_of_row = torch.div(self.tri_of_row, n_tri, rounding_mode="floor")
-            self.counts = torch.zeros(batch, dtype=torch.long).index_add_(0, frame_of_row, n_pix)
-            self.length = max(int(self.counts.max()) if batch else 0, 1)
-            frame_first = torch.cumsum(self.counts, 0) - self.counts
-            # per row, the value at its first pixel less the row's first entry number: adding the
-            # entry number then gives every pixel's value (1-D gathers: much faster than row gathers)
-            rank = torch.arange(total)
-            x_left = x_left.long() - first
-            pixel = self.y * width + x_left
-            spread = lambda per_row: per_row.index_select(0, self.row).add_(rank)  # noqa: E731
-            self.x, self.pixel = spread(x_left), spread(pixel)
-            self.flat = spread(pixel + frame_of_row * (height * width))
-            self.slot = spread(frame_of_row * self.length - frame_first.index_select(0, frame_of_row))
-            self.mask = torch.zeros(batch * height * width, dtype=torch.bool).index_fill_(0, self.flat, True)
-            if int(torch.count_nonzero(self.mask)) < total:  # a folded shape: keep the highest triangle per pixel
-                label = (self.tri_of_row % n_tri).int().index_select(0, self.row)
-                index = torch.full((batch * height * width,), -1, dtype=torch.int32).scatter_reduce_(0, self.flat, label, "amax")
-                keep = (index.index_select(0, self.flat) == label).nonzero().squeeze(1)
-                self.row, self.x, self.pixel, self.flat = (t.index_select(0, keep) for t in (self.row, self.x, self.pixel, self.flat))
-                frame = frame_of_row.index_select(0, self.row)
-                self.counts = torch.bincount(frame, minlength=batch)
-                self.length = max(int(self.counts.max()) if batch else 0, 1)
-                rank_in_frame = torch.arange(keep.numel()) - (torch.cumsum(self.counts, 0) - self.counts).index_select(0, frame)
-                self.slot = frame * self.length + rank_in_frame
-        self.n_tri, self.batch, self.size = n_tri, batch, size
+            # list the pixels: every scan row's flat index in the (B, box) raster at its first pixel,
+            # less the row's first entry number; adding the entry number gives every pixel
+            box_h, box_w = y1 - y0, x1 - x0
+            offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
+            start = torch.add(x_left, self.y, alpha=box_w).add_(offset[:, None, None]).long().flatten()
+            start -= torch.cumsum(n_pix, 0) - n_pix
+            row = torch.repeat_interleave(n_pix)
+            flat = start.index_select(0, row).add_(torch.arange(total))
+            key = torch.zeros(batch * box_h * box_w, dtype=torch.long).scatter_reduce_(0, flat, row.add_(1), "amax")
+            self.key = key.view(batch, box_h, box_w)
+        self.n_tri, self.rows = n_tri, tall
 
-    def triangle_index(self) -> torch.Tensor:
-        """``(B·H·W,)`` long: the covering triangle per pixel, -1 where none."""
-        label = (self.tri_of_row % self.n_tri).index_select(0, self.row)
-        return torch.full((self.mask.numel(),), -1, dtype=torch.long).index_copy_(0, self.flat, label)
+    def triangle_index(self, size: tuple[int, int]) -> torch.Tensor:
+        """``(B, H, W)`` long: the covering triangle per pixel of the whole image, -1 where none."""
+        y0, y1, x0, x1 = self.box
+        index = torch.full((self.key.shape[0], *size), -1)
+        label = torch.div(self.key - 1, max(self.rows, 1), rounding_mode="floor").remainder_(self.n_tri)
+        index[:, y0:y1, x0:x1] = torch.where(self.key > 0, label, -1)
+        return index
 
 
 def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -285,28 +282,38 @@ def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, 
     check_finite(vertices, "vertices")
     _check_triangles(triangles, vertices.shape[1])
     size = _check_size(size)
-    return _Raster(vertices, triangles, size).triangle_index().view(vertices.shape[0], *size).to(vertices.device)
+    return _Raster(vertices, triangles, size).triangle_index(size).to(vertices.device)
 
 
 # --------------------------------------------------------------------------- the warp
 
 
-def _affine_maps(src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, src_size: tuple[int, int]) -> torch.Tensor:
+def _affine_maps(
+    src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, ok: torch.Tensor, src_size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-triangle affine maps from destination pixels to normalised source coordinates.
 
-    ``A (B, M, 2, 3)`` with ``A @ (x, y, 1)`` = Σ λ_a(x, y; dst) src_a, expressed in the
-    ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``; computed in
-    float64, differentiable in ``src`` and ``dst``. Degenerate destination triangles get
-    finite placeholder maps (they own no pixel).
+    The map of triangle k sends ``p = (x, y)`` to ``Σ λ_a(p; dst_k) src_{k,a} = J_k p + t_k``.
+    With the edge vectors ``E = (d_1 - d_0, d_2 - d_0)`` and ``F = (s_1 - s_0, s_2 - s_0)``
+    as rows, ``J^T = E^{-1} F = adj(E) F / det E`` and ``t = s_0 - J d_0``; both are then
+    expressed in the ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``.
+    Computed in float64, differentiable in ``src`` and ``dst``; the destination triangles
+    not ``ok (B, M)`` (degenerate: they own no pixel) get finite placeholder maps.
+
+    Returns:
+        ``(J^T (B, M, 2, 2), t (B, M, 2))``: row 0 of ``J^T`` is ``∂/∂x``, row 1 ``∂/∂y``.
     """
-    d = dst.double()[:, triangles]
-    s = src.double()[:, triangles]
-    ok = _twice_area(d.detach()).abs() > _MIN_AREA2
-    affine = s.transpose(-1, -2) @ _barycentric_rows(d, ok)  # (B, M, 2, 3), pixel units
+    batch, n_tri, index = dst.shape[0], triangles.shape[0], triangles.flatten()
+    d = dst.double().index_select(1, index).view(batch, n_tri, 3, 2)
+    s = src.double().index_select(1, index).view(batch, n_tri, 3, 2)
+    edges, spokes = d[..., 1:, :] - d[..., :1, :], s[..., 1:, :] - s[..., :1, :]  # E, F: (B, M, 2, 2)
+    adjugate = edges.flip((-2, -1)).transpose(-2, -1) * edges.new_tensor([[1.0, -1.0], [-1.0, 1.0]])
+    det = (edges[..., 0, :] * adjugate[..., :, 0]).sum(-1)
+    jacobian_t = adjugate @ spokes / torch.where(ok.to(det.device), det, 1.0)[..., None, None]
+    shift = s[..., 0, :] - (d[..., :1, :] @ jacobian_t).squeeze(-2)
     height, width = src_size
-    scale = affine.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
-    shift = affine.new_tensor([0.0, 0.0, 1.0])
-    return affine * scale[:, None] - shift
+    scale = d.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
+    return jacobian_t * scale, shift * scale - 1
 
 
 def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -324,65 +331,44 @@ def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rasterise ``dst`` and paint ``sample(covered, block)``'s ``(b, C, L)`` samples, ``_BLOCK`` frames at a time.
+    """Rasterise ``dst`` and paint ``sample(raster, block)``'s ``(b, C, box)`` samples, ``_BLOCK`` frames at a time.
 
-    Every block is painted straight into its slice of the ``(B, C, h, w)`` output (dtype and
+    Every block is painted straight into its box of the ``(B, C, h, w)`` output (dtype and
     device of ``like``, C = ``like.shape[1]``); returns it and the ``(B, 1, h, w)`` mask.
     """
     batch, channels = dst.shape[0], like.shape[1]
-    out = like.new_zeros(batch, channels, size[0] * size[1])
-    mask = torch.empty(batch, 1, *size, dtype=torch.bool, device=dst.device)
+    out = like.new_zeros(batch, channels, *size)
+    mask = torch.zeros(batch, 1, *size, dtype=torch.bool, device=dst.device)
     for lo in range(0, batch, _BLOCK):
         block = slice(lo, min(lo + _BLOCK, batch))
-        covered = _Covered(dst[block], triangles, size)
-        covered.paint(sample(covered, block), out[block])
-        mask[block] = covered.mask
-    return out.view(batch, channels, *size), mask
+        raster = _Raster(dst[block], triangles, size)
+        y0, y1, x0, x1 = raster.box
+        out[block, :, y0:y1, x0:x1] = sample(raster, block)
+        mask[block, 0, y0:y1, x0:x1] = raster.key > 0
+    return out, mask
 
 
-class _Covered:
-    """The covered pixels of every frame as a padded list, to sample and paint them.
+def _sample(image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, raster: _Raster, padding_mode: str) -> torch.Tensor:
+    """Bilinear samples of ``image`` over the raster's box → ``(B, C, box_h, box_w)``, zero where no triangle covers.
 
-    ``slot (Q,)`` places raster entry q at ``frame·L + rank``; ``pixel (B, L)`` is the
-    flat pixel of each slot (padding slots: one of the frame's uncovered pixels, painted
-    with zeros); ``valid (B, 1, L)`` marks real slots; ``mask (B, 1, h, w)`` bool.
+    Along a scan row at height y the source position is affine in x: ``base + x · slope``
+    with ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every
+    scan row form a ``(4, 1 + B·M·T)`` table, one gather by ``raster.key`` reads them for
+    every pixel of the box (column 0 sends uncovered pixels far outside the image).
     """
-
-    def __init__(self, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
-        self.raster = raster = _Raster(dst, triangles, size)
-        batch, device = dst.shape[0], dst.device
-        self.length = length = raster.length
-        self.slot = raster.slot
-        counts = raster.counts
-        mask = raster.mask.view(batch, -1)
-        spare = mask.view(torch.uint8).argmin(1)  # an uncovered pixel (every frame with padding has one)
-        pixel = spare.repeat_interleave(length).index_copy_(0, self.slot, raster.pixel)
-        self.pixel = pixel.view(batch, length).to(device)
-        self.valid = (torch.arange(length)[None, :] < counts[:, None]).view(batch, 1, length).to(device)
-        self.mask = mask.view(batch, 1, *size).to(device)
-        self.size = size
-
-    def sample(self, image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, padding_mode: str) -> torch.Tensor:
-        """Bilinear samples of ``image`` at the listed pixels' source positions → ``(B, C, L)``, zero at padding.
-
-        Along a scan row the source position is affine in x: ``base_row + x · slope_triangle``.
-        """
-        raster, device = self.raster, image.device
-        affine = _affine_maps(src, dst, triangles, tuple(image.shape[-2:])).to(image.dtype).reshape(-1, 2, 3)
-        per_row = affine.index_select(0, raster.tri_of_row.to(device))  # (R, 2, 3)
-        y = raster.y.to(device=device, dtype=image.dtype)[:, None]
-        slope, base = per_row[..., 0].t().contiguous(), torch.addcmul(per_row[..., 2], per_row[..., 1], y).t().contiguous()
-        row, x = raster.row.to(device), raster.x.to(device=device, dtype=image.dtype)
-        coords = torch.stack([torch.addcmul(base[i].index_select(0, row), slope[i].index_select(0, row), x) for i in (0, 1)], 1)
-        grid = image.new_full((image.shape[0] * self.length, 2), -3.0).index_copy(0, self.slot.to(device), coords)
-        samples = nn.functional.grid_sample(
-            image, grid.view(image.shape[0], 1, self.length, 2), mode="bilinear", padding_mode=padding_mode, align_corners=True
-        )
-        return samples.squeeze(2).mul_(self.valid)  # grid_sample's backward does not need its output
-
-    def paint(self, samples: torch.Tensor, out: torch.Tensor) -> None:
-        """Write ``(B, C, L)`` samples into ``out (B, C, h·w)``, zeros, at their pixels."""
-        out.scatter_(2, self.pixel[:, None, :].expand(-1, samples.shape[1], -1), samples)
+    y0, y1, x0, x1 = raster.box
+    dtype, device = image.dtype, image.device
+    jacobian_t, shift = (t.to(dtype) for t in _affine_maps(src, dst, triangles, raster.ok, tuple(image.shape[-2:])))
+    y = raster.y.to(device=device, dtype=dtype)[..., None]  # (B, M, T, 1)
+    base = torch.addcmul(shift[:, :, None], jacobian_t[:, :, None, 1], y)  # (B, M, T, 2)
+    rows = torch.cat([base, jacobian_t[:, :, None, 0].expand_as(base)], -1).view(-1, 4)
+    table = torch.cat([rows.new_tensor([[-5.0], [-5.0], [0.0], [0.0]]), rows.t()], 1)
+    key = raster.key.to(device)
+    taps = table.index_select(1, key.flatten())  # (4, B·box_h·box_w)
+    x = torch.arange(x0, x1, dtype=dtype, device=device).repeat(key.numel() // (x1 - x0))
+    grid = torch.addcmul(taps[:2], taps[2:], x).view(2, *key.shape).permute(1, 2, 3, 0)
+    samples = nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+    return samples if padding_mode == "zeros" else samples * (key > 0)[:, None]
 
 
 def piecewise_affine_warp(
@@ -396,7 +382,7 @@ def piecewise_affine_warp(
     """Warp ``image`` so that its points ``src`` land on ``dst``.
 
     Output pixel ``p`` inside triangle ``k`` of ``dst`` samples ``image`` (bilinear) at
-    Σ λ_a(p; dst_k) src_{k,a}. Only the covered pixels are sampled. Differentiable in
+    Σ λ_a(p; dst_k) src_{k,a}. Only the bounding box of ``dst`` is sampled. Differentiable in
     ``image``, ``src`` and ``dst``.
 
     Args:
@@ -426,8 +412,8 @@ def piecewise_affine_warp(
     _check_padding(padding_mode)
     size = _check_size(size)
 
-    def sample(covered: _Covered, block: slice) -> torch.Tensor:
-        return covered.sample(image[block], src[block], dst[block], triangles, padding_mode)
+    def sample(raster: _Raster, block: slice) -> torch.Tensor:
+        return _sample(image[block], src[block], dst[block], triangles, raster, padding_mode)
 
     return _paint_in_blocks(sample, dst, triangles, size, image)
 
@@ -625,11 +611,11 @@ def from_reference(
     size = _check_size(size)
     weight = frame.mask.to(textures.dtype)
 
-    def sample(covered: _Covered, block: slice) -> torch.Tensor:
+    def sample(raster: _Raster, block: slice) -> torch.Tensor:
         dst = landmarks[block]
         src = frame.points.to(dst.dtype).expand(dst.shape[0], -1, -1)
         both = torch.cat([textures[block] * weight, weight.expand(dst.shape[0], 1, -1, -1)], 1)
-        value, cover = covered.sample(both, src, dst, frame.triangles, "zeros").split([channels, 1], 1)
+        value, cover = _sample(both, src, dst, frame.triangles, raster, "zeros").split([channels, 1], 1)
         return value / cover.clamp_min(1e-6)
 
     return _paint_in_blocks(sample, landmarks, frame.triangles, size, textures)
