@@ -8,10 +8,15 @@ For a node (the face) and parameters ``c, b_hue, b_sat`` per frame:
    (rotation, translation per frame, as :meth:`Node.extract` returns them);
 3. the texture is warped piecewise-affinely onto that shape
    (:func:`facetorch.warp.from_reference`), clamped to [0, 1];
-4. it is blended over the background with a *feathered* mask: the covered pixels,
-   eroded by ``feather`` pixels and blurred by a Gaussian of σ = feather / 2
-   (:func:`kornia.filters.gaussian_blur2d`), so the alpha is ½ a feather inside the hull
-   and ≈ 0 at its edge, where the warped texture meets the background without a seam.
+4. it is blended over the background with a *feathered* alpha that belongs to the
+   texture: the reference frame's mask, eroded by ``feather`` pixels and blurred by a
+   Gaussian of σ = feather / 2 (:func:`feather_mask`, with
+   :func:`kornia.filters.gaussian_blur2d`), computed once and warped with the colour as
+   a fourth channel, so that it is ≈ 0 at the edge of the shape's hull and 1 half a
+   feather inside, where the warped texture meets the background without a seam.
+   Only the landmarks' bounding box is warped and blended (into a copy of the uint8
+   background), so the cost follows the face's area, not the image's; a pixel can
+   differ by one level between batchings (the crop's corner moves the warp's rounding).
 
 **Merging leaves by pasting** (``leaves=``): each given leaf's own synthesised texture is
 warped the same way into the rendered parent image, at the leaf's shape placed in the
@@ -76,35 +81,58 @@ def feather_mask(mask: torch.Tensor, feather: float) -> torch.Tensor:
     return gaussian_blur2d(eroded, (size, size), (sigma, sigma), border_type="constant")
 
 
-def _background(background: torch.Tensor, batch: int) -> torch.Tensor:
-    """(H, W, 3) or (B, H, W, 3) uint8 → (B, 3, H, W) float in [0, 1]."""
+def _canvas(background: torch.Tensor, part: slice, batch: int) -> torch.Tensor:
+    """(H, W, 3) or (T, H, W, 3) uint8 → a fresh (B, H, W, 3) uint8 canvas for frames ``part``."""
     if background.dtype != torch.uint8:
         raise InputError(f"background must be uint8 RGB, got {background.dtype}")
     if background.dim() == 3:
         background = background[None]
     check_shape(background, ["B", "H", "W", "3"], "background")
-    if background.shape[0] not in (1, batch):
+    if background.shape[0] == 1:
+        return background.expand(batch, -1, -1, -1).clone()
+    if background[part].shape[0] != batch:
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {batch}")
-    return background.permute(0, 3, 1, 2).float().div(255).expand(batch, -1, -1, -1)
+    return background[part].clone()
 
 
-def _paint(
-    canvas: torch.Tensor,
-    node: Node,
-    texture: torch.Tensor,
-    landmarks: torch.Tensor,
-    feather: float,
-) -> torch.Tensor:
-    """Blend a node's texture (B, 3, h, w), warped to ``landmarks``, over ``canvas`` (B, 3, H, W)."""
-    image, mask = from_reference(texture.clamp(0, 1), landmarks.to(texture.dtype), node.frame, tuple(canvas.shape[-2:]))
-    alpha = feather_mask(mask, feather).to(canvas.dtype)
-    return canvas + alpha * (image.to(canvas.dtype) - canvas)
+def _texture_alpha(node: Node, feather: float) -> torch.Tensor:
+    """(1, 1, h, w) feathered alpha of a node's reference frame (outside the frame counts as outside).
+
+    The alpha belongs to the texture: warped with it, it is ≈ 0 at the edge of the
+    shape's hull and 1 half a feather inside, whatever the frame's shape.
+    """
+    radius = max(int(round(feather)), 0) if math.isfinite(feather) else 0
+    mask = F.pad(node.frame.mask[None, None].float(), (radius,) * 4)
+    alpha = feather_mask(mask, feather)
+    return alpha[..., radius : alpha.shape[-2] - radius, radius : alpha.shape[-1] - radius]
+
+
+def _paint(canvas: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch.Tensor, landmarks: torch.Tensor) -> None:
+    """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas`` in place.
+
+    ``canvas`` is (B, H, W, 3) uint8. Only the pixels of the landmarks' bounding box
+    (over the batch) are touched: the warp paints an image of that size, at landmarks
+    moved to its corner, and the blend works on that crop alone.
+    """
+    height, width = canvas.shape[1:3]
+    points = landmarks.detach()
+    x0, y0 = (max(int(v), 0) for v in points.amin((0, 1)).floor().tolist())
+    x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height)))
+    if x1 <= x0 or y1 <= y0:
+        return
+    rgba = torch.cat([texture.clamp(0, 1), alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)], 1)
+    corner = torch.tensor([x0, y0], dtype=texture.dtype)
+    image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
+    region = canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # a (B, 3, h', w') view of the canvas
+    under = region.to(image.dtype).div_(255)
+    colour, weight = image.split([3, 1], 1)
+    region.copy_(under.add_(weight * (colour - under)).mul_(255).round_().clamp_(0, 255))
 
 
 class _Renderer:
     """A node and its leaf regions, ready to render batches."""
 
-    def __init__(self, model: Hierarchy | Node, leaves: Mapping[str, LeafParameters] | None) -> None:
+    def __init__(self, model: Hierarchy | Node, leaves: Mapping[str, LeafParameters] | None, feather: float) -> None:
         self.node = model.root if isinstance(model, Hierarchy) else model
         if not isinstance(self.node, Node):
             raise InputError(f"expected a Hierarchy or a Node, got {type(model).__name__}")
@@ -114,6 +142,8 @@ class _Renderer:
             if name not in self.node.subnodes:
                 raise InputError(f"node {self.node.name!r} has no child {name!r}; children: {list(self.node.subnodes)}")
             self.regions[name] = LeafRegion(self.node, self.node.subnodes[name])
+        self.alpha = _texture_alpha(self.node, feather)
+        self.leaf_alpha = {name: _texture_alpha(region.leaf, feather) for name, region in self.regions.items()}
 
     def __call__(
         self,
@@ -122,7 +152,6 @@ class _Renderer:
         background: torch.Tensor,
         rotation: torch.Tensor | None,
         translation: torch.Tensor | None,
-        feather: float,
     ) -> torch.Tensor:
         node = self.node
         c, b_hue, b_sat = (p[part] if p is not None else None for p in params)
@@ -130,18 +159,17 @@ class _Renderer:
         batch = c.shape[0]
         per_frame = rotation is not None and rotation.dim() == 3
         pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
-        canvas = _background(background if background.dim() == 3 else background[part], batch)
+        canvas = _canvas(background, part, batch)
         with torch.no_grad():
             texture, shape = node.synthesize(c, b_hue, b_sat)
-            canvas = _paint(canvas, node, texture, node.place(shape, *pose), feather)
+            _paint(canvas, node, texture, self.alpha, node.place(shape, *pose))
             for name, region in self.regions.items():
                 leaf_params = _check_params(region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}")
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
                 leaf_texture, leaf_shape = region.leaf.synthesize(*leaf_params)
-                landmarks = node.place(region.place_shape(leaf_shape), *pose)
-                canvas = _paint(canvas, region.leaf, leaf_texture, landmarks, feather)
-        return canvas.mul(255).round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+                _paint(canvas, region.leaf, leaf_texture, self.leaf_alpha[name], node.place(region.place_shape(leaf_shape), *pose))
+        return canvas
 
 
 def _check_pose(rotation: torch.Tensor | None, translation: torch.Tensor | None, n_frames: int) -> None:
@@ -199,9 +227,9 @@ def render_chunks(
     _check_pose(rotation, translation, n_frames)
     if background.dim() == 4 and background.shape[0] != n_frames:
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
-    renderer = _Renderer(model, leaves)
+    renderer = _Renderer(model, leaves, feather)
     for start in tqdm(range(0, n_frames, chunk), desc="render", disable=not progress):
-        yield renderer(slice(start, start + chunk), (c, b_hue, b_sat), background, rotation, translation, feather)
+        yield renderer(slice(start, start + chunk), (c, b_hue, b_sat), background, rotation, translation)
 
 
 def render(
