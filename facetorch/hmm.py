@@ -247,8 +247,9 @@ def _check_chain(
     if t == 0 or bool((lengths < 1).any()) or bool((lengths > t).any()):
         raise InputError(f"lengths must lie in [1, {t}], got {lengths.tolist()}")
     valid = torch.arange(t, device=log_b.device) < lengths[:, None]
-    log_b = torch.where(valid[..., None], log_b, 0)
-    if bool(torch.isnan(log_b).any() | torch.isnan(log_T).any() | torch.isnan(log_pi).any()):
+    if not bool(valid.all()):
+        log_b = torch.where(valid[..., None], log_b, 0)
+    if bool(torch.stack([log_b.amax(), log_T.amax(), log_pi.amax()]).isnan().any()):  # max propagates NaN
         raise InputError("log_b, log_T or log_pi hold NaN values")
     return lengths, valid, log_b
 
@@ -357,15 +358,16 @@ def _maxplus(d: Tensor, log_T: Tensor) -> Tensor:
 
 def _viterbi_run(d: Tensor, log_T: Tensor, lb: Tensor) -> Tensor:
     """δ (L, R, K) for every step of lb (L, R, K) from δ_0 = d (R, K), renormalised now and then."""
-    delta = torch.empty_like(lb)
+    delta = lb.new_empty(lb.shape)
     delta[0] = d
     work = lb.new_empty(d.shape[0], *log_T.shape)  # (R, K, K): δ_{t−1}(i) + log A_ij
-    for t, (prev, now) in enumerate(zip(delta[:-1], delta[1:]), 1):
-        torch.add(prev.unsqueeze(-1), log_T, out=work)
-        torch.amax(work, dim=1, out=now)
-        now += lb[t]
+    cols, rows, lbs = delta.unsqueeze(-1).unbind(0), delta.unbind(0), lb.unbind(0)
+    for t in range(1, len(lbs)):
+        torch.add(cols[t - 1], log_T, out=work)
+        torch.amax(work, dim=1, out=rows[t])
+        rows[t].add_(lbs[t])
         if t % _RENORM == 0:
-            now -= now.amax(-1, keepdim=True)
+            rows[t].sub_(rows[t].amax(-1, keepdim=True))
     return delta
 
 
@@ -385,19 +387,19 @@ def _viterbi_refine(delta: Tensor, rows: Tensor, d: Tensor, log_T: Tensor, lb: T
 def _backtrack(delta: Tensor, log_T_t: Tensor, last: Tensor) -> Tensor:
     """States (L, R) of rows of delta (L, R, K), each backtracked from its best final state at
     its own last position ``last`` (R,) (−1: none); states after ``last`` are meaningless."""
-    rows = torch.arange(delta.shape[1], device=delta.device)
-    best = delta[last.clamp_min(0), rows].argmax(-1)
+    best = delta[last.clamp_min(0), torch.arange(delta.shape[1], device=delta.device)].argmax(-1)
     ends = {int(t): (last == t).nonzero()[:, 0] for t in last.unique()}
     path = torch.empty(delta.shape[:2], dtype=torch.long, device=delta.device)
     path[-1] = best  # any valid state for the rows that end earlier
     work = torch.empty_like(delta[0])
-    for t in range(delta.shape[0] - 1, -1, -1):
+    states, deltas = path.unbind(0), delta.unbind(0)
+    for t in range(len(states) - 1, -1, -1):
         if t in ends:  # sequences ending here start from their best final state
-            path[t, ends[t]] = best[ends[t]]
+            states[t][ends[t]] = best[ends[t]]
         if t:
-            torch.index_select(log_T_t, 0, path[t], out=work)
-            work += delta[t - 1]
-            torch.argmax(work, -1, out=path[t - 1])
+            torch.index_select(log_T_t, 0, states[t], out=work)
+            work.add_(deltas[t - 1])
+            torch.argmax(work, -1, out=states[t - 1])
     return path
 
 
@@ -435,7 +437,8 @@ def viterbi(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
     n_seg = max(1, min(_GRAIN // (b * k * k), n_t // _MIN_SEGMENT))
     seg = -(-n_t // n_seg)
     r = b * n_seg
-    lb = nn.functional.pad(lb_bt, (0, 0, 0, n_seg * seg - n_t)).view(r, seg, k).transpose(0, 1).contiguous()
+    padded = nn.functional.pad(lb_bt, (0, 0, 0, n_seg * seg - n_t)) if n_seg * seg > n_t else lb_bt
+    lb = padded.view(r, seg, k).transpose(0, 1)  # time-major (seg, R, K) view
     index = torch.arange(r, device=log_b.device)
     part = index % n_seg
     last = (lengths[index // n_seg] - part * seg).clamp(0, seg) - 1  # last valid position per row, −1: none
