@@ -534,10 +534,12 @@ def _batch(
     if dtype is not None:
         x = x.to(dtype)
     valid = torch.arange(x.shape[1], device=x.device) < lengths[:, None]
-    bad = ~torch.isfinite(x[valid])
-    if bool(bad.any()):
-        raise InputError(f"x holds {int(bad.any(-1).sum())} frames with NaN or infinite features")
-    return torch.where(valid[..., None], x, 0), lengths, valid
+    if not bool(valid.all()):
+        x = torch.where(valid[..., None], x, 0)
+    if not bool(torch.stack([x.amax(), x.amin()]).isfinite().all()):  # max and min propagate NaN
+        bad = ~torch.isfinite(x).all(-1)
+        raise InputError(f"x holds {int(bad.sum())} frames with NaN or infinite features")
+    return x, lengths, valid
 
 
 def _kmeans(x: Tensor, k: int, generator: torch.Generator, n_iter: int = 25) -> Tensor:
