@@ -184,16 +184,15 @@ class _Raster:
     crossing is computed from its endpoints in landmark-index order, so it is the same
     number for both triangles: neighbours neither overlap nor leave gaps, and a pixel
     centre on a shared edge belongs to exactly one of them. The scan rows of all frames
-    and triangles form one ``(B, M, T)`` table (T: the most rows of any triangle), and
-    their pixels one flat list; every pixel takes the highest row number listing it (one
-    ``scatter_reduce`` "amax"), i.e. the highest triangle index, which settles the
-    overlaps of folded shapes at no extra cost.
+    and triangles form one flat list, and so do their pixels; every pixel takes the
+    highest row number listing it (one ``scatter_reduce`` "amax"), i.e. the highest
+    triangle index, which settles the overlaps of folded shapes at no extra cost.
 
     Attributes: ``box = (y0, y1, x0, x1)``, the rows ``y0 ≤ y < y1`` and columns
     ``x0 ≤ x < x1`` holding every frame's triangles (clamped to the image, at least one
-    pixel); ``ok (B, M)``, the triangles of non-negligible area; ``y (B, M, T)`` float64, the image row of every scan row; ``key (B, y1 - y0,
-    x1 - x0)`` long (CPU), 1 + the flat ``(B, M, T)`` number of the scan row covering each
-    pixel, 0 where none.
+    pixel); ``ok (B, M)``, the triangles of non-negligible area; per scan row (R,),
+    ``tri_of_row`` (frame·M + triangle) and ``y`` (float64); ``key (B, y1 - y0, x1 - x0)``
+    long (CPU), 1 + the number of the scan row covering each pixel, 0 where none.
     """
 
     def __init__(self, vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
@@ -216,19 +215,22 @@ class _Raster:
             limit = torch.tensor([width, height], dtype=torch.float64)
             low = torch.minimum(v.amin(2).clamp(min=-1).ceil().clamp(min=0), limit)  # (B, M, 2) x, y
             high = torch.minimum(v.amax(2).clamp(min=-1).ceil().clamp(min=0), limit)
-            n_rows = torch.where(ok, high[..., 1] - low[..., 1], 0)
-            x0, y0, x1, y1, tall = (int(t) for t in torch.cat([low.flatten(0, 1).amin(0), high.flatten(0, 1).amax(0), n_rows.amax()[None]]).tolist())
+            x0, y0, x1, y1 = (int(t) for t in torch.cat([low.flatten(0, 1).amin(0), high.flatten(0, 1).amax(0)]).tolist())
             x0, y0 = min(x0, width - 1), min(y0, height - 1)
             x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
             self.box = (y0, y1, x0, x1)
-            step = torch.arange(tall, dtype=torch.float64)
-            self.y = low[..., 1, None] + step  # (B, M, T)
-            y = self.y[:, :, None, :]
-            spans = (y_lo <= y) & (y < y_hi)  # (B, M, 3, T)
+            # the scan rows of all frames and triangles: one flat list, (R,) each
+            n_rows = torch.where(ok, high[..., 1] - low[..., 1], 0).long().flatten()
+            self.tri_of_row = torch.repeat_interleave(n_rows)
+            first_row = torch.cumsum(n_rows, 0) - n_rows
+            self.y = (low[..., 1].flatten() - first_row).index_select(0, self.tri_of_row) + torch.arange(self.tri_of_row.numel())
+            y_lo, y_hi, c, slope = torch.stack([y_lo, y_hi, c, slope]).view(4, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            y = self.y[:, None]
+            spans = (y_lo <= y) & (y < y_hi)  # (R, 3)
             cross = torch.addcmul(c, slope, y)
-            x_left = torch.where(spans, cross, math.inf).amin(2).clamp(x0, x1).ceil()  # (B, M, T)
-            x_right = torch.where(spans, cross, -math.inf).amax(2).clamp(x0, x1).ceil()
-            n_pix = torch.where(step < n_rows[..., None], x_right - x_left, 0).clamp(min=0).long().flatten()
+            x_left = torch.where(spans, cross, math.inf).amin(1).clamp(x0, x1).ceil()  # (R,)
+            x_right = torch.where(spans, cross, -math.inf).amax(1).clamp(x0, x1).ceil()
+            n_pix = (x_right - x_left).clamp(min=0).long()
             total = int(n_pix.sum())
             if total > _MAX_FOLD * batch * height * width:
                 raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
@@ -236,20 +238,21 @@ class _Raster:
             # less the row's first entry number; adding the entry number gives every pixel
             box_h, box_w = y1 - y0, x1 - x0
             offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
-            start = torch.add(x_left, self.y, alpha=box_w).add_(offset[:, None, None]).long().flatten()
+            offset = offset.repeat_interleave(n_tri).index_select(0, self.tri_of_row)
+            start = torch.add(x_left, self.y, alpha=box_w).add_(offset).long()
             start -= torch.cumsum(n_pix, 0) - n_pix
             row = torch.repeat_interleave(n_pix)
             flat = start.index_select(0, row).add_(torch.arange(total))
             key = torch.zeros(batch * box_h * box_w, dtype=torch.long).scatter_reduce_(0, flat, row.add_(1), "amax")
             self.key = key.view(batch, box_h, box_w)
-        self.n_tri, self.rows = n_tri, tall
+        self.n_tri = n_tri
 
     def triangle_index(self, size: tuple[int, int]) -> torch.Tensor:
         """``(B, H, W)`` long: the covering triangle per pixel of the whole image, -1 where none."""
         y0, y1, x0, x1 = self.box
         index = torch.full((self.key.shape[0], *size), -1)
-        label = torch.div(self.key - 1, max(self.rows, 1), rounding_mode="floor").remainder_(self.n_tri)
-        index[:, y0:y1, x0:x1] = torch.where(self.key > 0, label, -1)
+        label = torch.cat([torch.tensor([-1]), self.tri_of_row % self.n_tri]).index_select(0, self.key.flatten())
+        index[:, y0:y1, x0:x1] = label.view_as(self.key)
         return index
 
 
@@ -353,20 +356,21 @@ def _sample(image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, triangles
 
     Along a scan row at height y the source position is affine in x: ``base + x · slope``
     with ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every
-    scan row form a ``(4, 1 + B·M·T)`` table, one gather by ``raster.key`` reads them for
+    scan row form a ``(4, 1 + R)`` table, and one gather by ``raster.key`` reads them for
     every pixel of the box (column 0 sends uncovered pixels far outside the image).
     """
     y0, y1, x0, x1 = raster.box
     dtype, device = image.dtype, image.device
     jacobian_t, shift = (t.to(dtype) for t in _affine_maps(src, dst, triangles, raster.ok, tuple(image.shape[-2:])))
-    y = raster.y.to(device=device, dtype=dtype)[..., None]  # (B, M, T, 1)
-    base = torch.addcmul(shift[:, :, None], jacobian_t[:, :, None, 1], y)  # (B, M, T, 2)
-    rows = torch.cat([base, jacobian_t[:, :, None, 0].expand_as(base)], -1).view(-1, 4)
+    tri_of_row = raster.tri_of_row.to(device)
+    per_row = torch.cat([shift, jacobian_t.flatten(-2)], -1).flatten(0, 1).index_select(0, tri_of_row)  # (R, 6)
+    base = torch.addcmul(per_row[:, :2], per_row[:, 4:], raster.y.to(device=device, dtype=dtype)[:, None])
+    rows = torch.cat([base, per_row[:, 2:4]], 1)  # (R, 4)
     table = torch.cat([rows.new_tensor([[-5.0], [-5.0], [0.0], [0.0]]), rows.t()], 1)
     key = raster.key.to(device)
-    taps = table.index_select(1, key.flatten())  # (4, B·box_h·box_w)
-    x = torch.arange(x0, x1, dtype=dtype, device=device).repeat(key.numel() // (x1 - x0))
-    grid = torch.addcmul(taps[:2], taps[2:], x).view(2, *key.shape).permute(1, 2, 3, 0)
+    taps = table.index_select(1, key.flatten()).view(4, *key.shape)  # (4, B, box_h, box_w)
+    x = torch.arange(x0, x1, dtype=dtype, device=device)
+    grid = torch.addcmul(taps[:2], taps[2:], x).permute(1, 2, 3, 0)
     samples = nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
     return samples if padding_mode == "zeros" else samples * (key > 0)[:, None]
 
