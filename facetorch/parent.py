@@ -67,6 +67,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Literal, NamedTuple
 
@@ -86,6 +87,7 @@ __all__ = [
     "ParentApproximation",
     "approximation",
     "objective",
+    "leaf_objective",
     "nelder_mead",
     "simplex",
     "gradient",
@@ -215,7 +217,10 @@ class LeafRegion:
         sub_pixels: (S,) parent texture entries the leaf region can read (a box around the
             candidates' reference triangles); ``sub_mask (h, w)``, ``sub_lookup (h·w,)``.
         noise: ``{"lum", "shape", "hue", "sat"}`` → () the per-entry variance of the leaf's data
-            that the parent's parameters cannot explain (the σ² of the data terms).
+            that the parent's parameters cannot explain (the σ² of the data terms), and
+            ``"leaf"`` → (k_l,) the same per leaf mode; built on first use (:attr:`noise`).
+        leaf_offset: (k_l,) the leaf parameters of the mean parent's leaf region (built on
+            first use).
     """
 
     def __init__(self, parent: Node, leaf: Node) -> None:
@@ -251,20 +256,6 @@ class LeafRegion:
         flat = pframe.pixels[self.sub_pixels]
         self.sub_mask = torch.zeros(pframe.size[0] * pframe.size[1], dtype=torch.bool).index_fill_(0, flat, True).view(pframe.size)
         self.sub_lookup = _lookup(flat, pframe.size)
-
-        # the noise of the data terms: what the parent model cannot explain in the leaf region
-        app = parent.appearance
-        q_x, q_g = app.Q
-        shape_basis = (app.shape.components.T @ q_x) / app.shape_weight  # (2 N_p, k)
-        coords = torch.stack([2 * self.positions, 2 * self.positions + 1], 1).flatten()
-        lum_basis = app.texture.components[:, self.paste_pixels].T @ q_g  # (P_c, k)
-        colour = parent.colour
-        self.noise = {
-            "lum": _unexplained(leaf.appearance.texture, lum_basis, app.combined_eigenvalues),
-            "shape": _unexplained(leaf.appearance.shape, shape_basis[coords], app.combined_eigenvalues),
-            "hue": _unexplained(leaf.colour.hue, colour.hue.components[:, self.paste_pixels].T, colour.hue.eigenvalues),
-            "sat": _unexplained(leaf.colour.sat, colour.sat.components[:, self.paste_pixels].T, colour.sat.eigenvalues),
-        }
 
     # ---------------------------------------------------------------- leaf → parent (paste)
 
@@ -308,6 +299,56 @@ class LeafRegion:
         """(B, C, S) parent values on :attr:`sub_pixels` read at ``positions (B, P_l, 2)`` → (B, C, P_l)."""
         index, weight = _taps(positions, self.sub_mask, self.sub_lookup)
         return _gather(parent_values, index, weight)
+
+    def leaf_parameters(self, c: torch.Tensor) -> torch.Tensor:
+        """The leaf model's reading of the parent: (B, k) parent parameters → (B, k_l) leaf parameters.
+
+        The leaf points of the parent shape x(c), rigidly aligned to the leaf's mean shape
+        (as the leaf's own frames are), and the parent luminance read in the leaf's
+        reference frame (:meth:`sample`), encoded by the leaf's appearance model.
+        Differentiable in c.
+        """
+        shape, texture = self.decode_parent(c)
+        lum = self.sample(texture[:, None], self.parent_positions(shape))[:, 0]
+        points = procrustes(shape[:, self.positions], self.leaf.mean_shape.to(c.dtype))[0]
+        return self.leaf.appearance.encode(points, lum)
+
+    @functools.cached_property
+    def leaf_offset(self) -> torch.Tensor:
+        """(k_l,) the leaf parameters of the mean parent's leaf region (the mean leaf's are 0)."""
+        with torch.no_grad():
+            return self.leaf_parameters(self.parent.mean_shape.new_zeros(1, self.parent.appearance.n_components))[0]
+
+    @functools.cached_property
+    def noise(self) -> dict[str, torch.Tensor]:
+        """The variances of the data terms: what the parent's parameters cannot explain of the leaf.
+
+        Per leaf mode j (``"leaf"``, (k_l,)): the leaf's training variance λ_l,j minus the
+        variance of the parent's reading of it, ``m(c) =`` :meth:`leaf_parameters`, under the
+        parent's prior c ~ N(0, Λ), taken at the sigma points ``c = ±√λ_k e_k``
+        (``Var m_j ≈ Σ_k ((m_j(+) − m_j(−)) / 2)²``, exact for a linear m); floored at 1 %
+        of λ_l,j. Per leaf pixel (``"lum"``) and leaf-shape coordinate (``"shape"``): that
+        residual carried to the leaf's luminance and shape through its model,
+        ``Σ_j ν_j ‖Q_g,j‖² / P_l`` and ``Σ_j ν_j ‖Q_x,j‖² / (r² · 2 N_l)``. Hue and saturation:
+        the leaf's per-pixel variance minus what the parent's colour modes explain over the
+        pasted pixels, floored at 1 %.
+        """
+        app, leaf_app, colour = self.parent.appearance, self.leaf.appearance, self.parent.colour
+        with torch.no_grad():
+            scale = _scale(app.combined).to(self.parent.mean_shape.dtype)
+            k = scale.numel()
+            reading = self.leaf_parameters(torch.cat([torch.diag(scale), -torch.diag(scale)]))
+            spread = ((reading[:k] - reading[k:]) / 2).pow(2).sum(0)
+            eig = leaf_app.combined_eigenvalues
+            leaf = (eig - spread).clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
+            q_x, q_g = leaf_app.Q
+            return {
+                "leaf": leaf,
+                "lum": (leaf * q_g.pow(2).sum(0)).sum() / leaf_app.n_pixels,
+                "shape": (leaf * q_x.pow(2).sum(0)).sum() / (leaf_app.shape_weight**2 * 2 * leaf_app.n_points),
+                "hue": _unexplained(self.leaf.colour.hue, colour.hue.components[:, self.paste_pixels].T, colour.hue.eigenvalues),
+                "sat": _unexplained(self.leaf.colour.sat, colour.sat.components[:, self.paste_pixels].T, colour.sat.eigenvalues),
+            }
 
     def decode_parent(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Parent appearance parameters (B, k) → aligned shape (B, N_p, 2) and luminance on the sub pixels (B, S).
@@ -471,6 +512,7 @@ class _Problem:
     def __init__(self, parent: Node, leaf: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None) -> None:
         c, b_hue, b_sat = _check_params(leaf, c, b_hue, b_sat, who=f"leaf {leaf.name!r}")
         self.region = LeafRegion(parent, leaf)
+        self.target_c = c
         self.target_lum = leaf.appearance.decode(c)[1]
         hue, self.target_sat = leaf.colour.decode(b_hue, b_sat)
         self.target_dir = torch.stack([torch.cos(hue), torch.sin(hue)], 1)  # (B, 2, P_l)
@@ -492,6 +534,12 @@ class _Problem:
             miss = shape[:, self.region.positions] - self.target_shape[rows]
             value = value + shape_weight * miss.pow(2).sum((1, 2)) / self.noise["shape"]
         return value
+
+    def leaf(self, c: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """(R,) χ² between the leaf's parameters and the leaf model's reading of the parent
+        ``c (R, k)`` (centred on the mean parent's), over the unexplained variance per leaf mode."""
+        miss = self.target_c[rows] - (self.region.leaf_parameters(c) - self.region.leaf_offset)
+        return (miss.pow(2) / self.noise["leaf"]).sum(-1)
 
     def hue(self, b_hue: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """(R,) hue χ², ``2 (1 − cos Δ)`` where the leaf's hue is defined, at fixed read positions."""
@@ -540,6 +588,34 @@ def objective(
         raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
     value = problem.appearance(c, torch.arange(c.shape[0]), shape_weight)
     return value + prior * parent.appearance.combined.mahalanobis(c, squared=True) if prior else value
+
+
+def leaf_objective(model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str = "mouth", prior: float = 1.0) -> torch.Tensor:
+    """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c)`` per frame.
+
+    ``m(c)`` is the leaf model's reading of the parent synthesised from c (its leaf shape
+    and luminance encoded by the leaf model, :meth:`LeafRegion.leaf_parameters`), centred
+    on the mean parent's; ``ν`` the variance per leaf mode that the parent leaves
+    unexplained (:attr:`LeafRegion.noise`); ``d²(c) = Σ c_k² / λ_k``. With ``prior = 1``
+    this is twice the negative log posterior of c given the leaf parameters, under the
+    parent's Gaussian prior and Gaussian leaf-mode noise. Differentiable in c.
+
+    Args:
+        model: a hierarchy, or the parent node.
+        c: (B, k) parent appearance parameters.
+        leaf_c: (B, k_l) leaf appearance parameters.
+        leaf: the leaf's name.
+        prior: weight of the Mahalanobis prior.
+
+    Returns:
+        (B,) objective values.
+    """
+    parent, node = _resolve(model, leaf)
+    problem = _Problem(parent, node, leaf_c, None, None)
+    c = _check_params(parent, c, None, None, who="parent")[0]
+    if c.shape[0] != leaf_c.shape[0]:
+        raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
+    return problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(c, squared=True)
 
 
 # --------------------------------------------------------------------------- 5.1 downhill simplex
@@ -673,7 +749,8 @@ def simplex(
         if threshold is None:
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
-        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], trace, 0.0, shape_weight, colour)
+        appearance = lambda c, rows: problem.appearance(c, rows, shape_weight)  # noqa: E731
+        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], appearance, trace, 0.0, colour)
 
 
 def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
@@ -694,12 +771,13 @@ def _fit(
     problem: _Problem,
     start: ParentFit,
     minimise: Minimiser,
+    appearance: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     trace: list[torch.Tensor] | None,
     prior: float = 0.0,
-    shape_weight: float = 0.0,
     colour: bool = True,
 ) -> ParentFit:
-    """Run a minimiser over the three stages: appearance over c, then (if ``colour``) hue, then saturation."""
+    """Run a minimiser over the three stages: ``appearance(c, rows)`` over c, then (if ``colour``)
+    hue, then saturation."""
     models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
     scales = [_scale(m).to(start.c.dtype) for m in models]
 
@@ -709,7 +787,6 @@ def _fit(
             return value + prior * z.pow(2).sum(-1) if prior else value
         return f
 
-    appearance = lambda c, rows: problem.appearance(c, rows, shape_weight)  # noqa: E731
     c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
     with torch.no_grad():
         positions = problem.region.parent_positions(problem.region.decode_parent(c)[0])
@@ -762,33 +839,26 @@ def gradient(
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
     init: ParentFit | None = None,
-    prior: float = 10.0,
-    shape_weight: float = 1.0,
+    prior: float = 1.0,
     max_iter: int = 100,
     colour: bool = True,
     trace: list[torch.Tensor] | None = None,
 ) -> ParentFit:
-    """Gradient fitting: the objective plus a Mahalanobis prior, by L-BFGS through the sampling.
+    """Gradient fitting: the MAP parent parameters given the leaf, by L-BFGS through the sampling.
 
-    Minimises ``E(c) + shape_weight · E_x(c) + prior · Σ c_k²/λ_k`` (:func:`objective`) in
-    whitened coordinates (then the same for hue
-    over b_hue and saturation over b_sat, with their eigenvalues, the shape held at the
-    found c), all frames at once (the sum of their independent objectives; every frame
-    keeps the best point it has seen, so none ends worse than its start).
+    Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k c_k²/λ_k``,
+    in whitened coordinates, all frames at once (the sum of their independent objectives;
+    every frame keeps the best point it has seen, so none ends worse than its start). Then
+    hue over b_hue and saturation over b_sat (pixel χ², the shape held at the found c) with
+    the same prior weight.
 
     Args:
         model: a hierarchy, or the parent node.
         leaf_c, leaf_hue, leaf_sat: the leaf trajectory.
         leaf: the leaf's name.
         init: starting parameters; None: :func:`approximation`.
-        prior: weight of the prior. 1 would be the MAP estimate if the residuals were
-            independent per pixel with variance σ²; they are strongly correlated (a few
-            modes span them), so that overfits the leaf region with directions that
-            change the rest of the parent. 10 was chosen on a 4 s, 96 px synthetic corpus
-            (not the evaluation's), where 3–30 all beat the approximation.
-        shape_weight: weight of the leaf-shape term. Luminance alone, compared in
-            shape-free frames, barely constrains the parent's leaf shape; 1 counts it as
-            the χ² it is.
+        prior: weight of the Mahalanobis prior; 1 is the MAP estimate (the data term's
+            variances are the parent model's own unexplained variances, not a tuning knob).
         max_iter: L-BFGS function evaluations per stage (most).
         colour: also fit b_hue and b_sat (else they stay at the initialisation's).
         trace: if a list, the appearance stage's objective at every evaluation (B,) is appended.
@@ -801,7 +871,7 @@ def gradient(
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
         start = _start(parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf))
     with torch.enable_grad():
-        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), trace, prior, shape_weight, colour)
+        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), problem.leaf, trace, prior, colour)
 
 
 def fit_parent(

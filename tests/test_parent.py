@@ -162,6 +162,44 @@ def test_simplex_never_ends_worse_than_its_start(fitted):
 # --------------------------------------------------------------------------- gradient fitting
 
 
+def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
+    model, codes = fitted
+    model.double()
+    try:
+        face, mouth = model.root, model["mouth"]
+        region = parent.LeafRegion(face, mouth)
+        lam = face.appearance.combined.eigenvalues
+        m = lambda c: region.leaf_parameters(c[None])[0]  # noqa: E731
+        jac = torch.autograd.functional.jacobian(m, torch.zeros_like(lam))  # (k_l, k)
+        eig = mouth.appearance.combined_eigenvalues
+        explained = (jac.pow(2) * lam).sum(1)  # diag(J Λ Jᵀ): exact for a linear reading
+        torch.testing.assert_close(region.noise["leaf"], (eig - explained).clamp_min(0.01 * eig), rtol=0.05, atol=1e-3 * float(eig.max()))
+        torch.testing.assert_close(region.leaf_offset, m(torch.zeros_like(lam)))
+        # calibrated: the frames' own face c fits their mouths' luminance at about one unit per pixel
+        per_pixel = parent.objective(model, codes["face"][0].double(), codes["mouth"][0].double()).mean() / mouth.frame.n_pixels
+        assert 0.3 < float(per_pixel) < 3.0
+    finally:
+        model.float()
+
+
+def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):
+    model, codes = fitted
+    model.double()
+    try:
+        c = codes["face"][0][:2].double().clone().requires_grad_(True)
+        mouth_c = codes["mouth"][0][:2].double()
+        f = lambda x: parent.leaf_objective(model, x, mouth_c, prior=0.5)  # noqa: E731
+        assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
+        # the frames' own face c: about a χ² with k_l + k degrees of freedom, far below the mean face's
+        face_c, leaf_c = codes["face"][0].double(), codes["mouth"][0].double()
+        at_truth = parent.leaf_objective(model, face_c, leaf_c).mean()
+        dof = face_c.shape[1] + leaf_c.shape[1]
+        assert 0.3 * dof < float(at_truth) < 3 * dof
+        assert float(at_truth) < 0.5 * float(parent.leaf_objective(model, 0 * face_c, leaf_c).mean())
+    finally:
+        model.float()
+
+
 def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
     model, codes = fitted
     mouth = [x[:10] for x in codes["mouth"]]
@@ -169,7 +207,7 @@ def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
     start = parent.approximation(model, *mouth)
     trace: list[torch.Tensor] = []
     fit = parent.gradient(model, *mouth, trace=trace, max_iter=40)
-    objective = lambda c: parent.objective(model, c, mouth[0], prior=10.0, shape_weight=1.0)  # noqa: E731
+    objective = lambda c: parent.leaf_objective(model, c, mouth[0])  # noqa: E731
     before, after = objective(start.c), objective(fit.c)
     torch.testing.assert_close(trace[0], before, rtol=1e-4, atol=1e-3)
     assert bool((after <= before + 1e-3).all()) and float(after.sum()) < 0.9 * float(before.sum())
@@ -177,6 +215,26 @@ def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
     third = len(values) // 3
     assert values[-third:].mean() < values[:third].mean()  # downhill, on average over the run
     assert _distance(model, fit.c, face_c).mean() < _distance(model, start.c, face_c).mean()
+
+
+def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
+    # the leaf's reading of the parent is nearly linear, m(c) ≈ m(0) + J c; with the prior
+    # c ~ N(0, Λ) and noise N(0, diag ν) the minimiser is (Jᵀ N⁻¹ J + Λ⁻¹)⁻¹ Jᵀ N⁻¹ c_l
+    model, codes = fitted
+    model.double()
+    try:
+        mouth_c = codes["mouth"][0][:6].double()
+        region = parent.LeafRegion(model.root, model["mouth"])
+        lam = model.root.appearance.combined.eigenvalues
+        jac = torch.autograd.functional.jacobian(lambda c: region.leaf_parameters(c[None])[0], torch.zeros_like(lam))
+        weighted = jac.T / region.noise["leaf"]
+        closed = torch.linalg.solve(weighted @ jac + torch.diag(1 / lam), weighted @ mouth_c.T).T
+        fit = parent.gradient(model, mouth_c, colour=False)
+        whitened = (fit.c - closed) / lam.sqrt()
+        assert float(whitened.abs().max()) < 0.1
+        assert bool((parent.leaf_objective(model, fit.c, mouth_c) <= parent.leaf_objective(model, closed, mouth_c) + 1e-6).all())
+    finally:
+        model.float()
 
 
 def test_fit_parent_front_door(fitted):
