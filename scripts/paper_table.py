@@ -5,9 +5,18 @@ encoded from the frame) drive each parent-fitting method of ``facetorch.parent``
 recovered face c is compared with the frame's own face c by the Mahalanobis distance
 under the face model's combined eigenvalues, d = sqrt(Σ (ĉ_k − c_k)² / λ_k). Reported:
 mean and variance of d (and of d²), seconds per frame (the fastest of repeated runs
-for the approximation, one run for the searches). For reference, the "oracle" row
-is the best *linear* prediction of the face c from the mouth c, least squares fitted on
-all training frames (in-sample): what any method that sees only the mouth can hope for.
+for the approximation, one run for the searches).
+
+The face c also holds what the mouth does not determine (the synthetic speaker's
+blinks and head motion, the real speaker's eyes and brows), so no method that sees only
+the mouth can reach d = 0. Reference rows bound what is achievable: the mean face
+(c = 0); the best *linear* prediction of the face c from the mouth c, least squares on
+all training frames (in-sample, the empirical conditional mean under a joint Gaussian),
+and the same held out (each evaluated frame predicted from a fit without it and its
+two neighbours either side); the mean face c of the k nearest training frames in mouth
+c (whitened by the mouth's eigenvalues; held out the same way), a nonlinear bound.
+On the synthetic speaker the mean d is also split into frames with a blink under way
+(ground-truth blink > 0.05) and the rest.
 
 Usage:
     python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real | --no-synthetic]
@@ -62,10 +71,11 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
     rows["simplex"] = (fit.c, seconds)
     fit, seconds = _timed(lambda: parent.gradient(model, *drive, max_iter=gradient_iter, colour=False))
     rows["gradient"] = (fit.c, seconds)
-    design = torch.cat([mouth[0], torch.ones(mouth[0].shape[0], 1)], 1)
-    weights = torch.linalg.lstsq(design.double(), face[0].double()).solution.float()
-    rows["oracle linear (in-sample)"] = (design[pick] @ weights, float("nan"))
-    rows["mean face (c = 0)"] = (torch.zeros_like(truth), float("nan"))
+    for method, c in _oracles(face[0], mouth[0], model["mouth"].appearance.combined.eigenvalues, pick).items():
+        rows[method] = (c, float("nan"))
+
+    blink = corpus.meta.get("synthetic", {}).get("blink")
+    blinking = None if blink is None else torch.tensor(blink)[model.training_frames][pick] > 0.05
 
     table = {}
     for method, (c, seconds) in rows.items():
@@ -75,24 +85,60 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
             "d2_mean": float(d.pow(2).mean()), "d2_var": float(d.pow(2).var()),
             "s_per_frame": seconds / n_frames, "frames_per_s": n_frames / seconds if seconds == seconds else None,
         }
+        if blinking is not None:
+            table[method] |= {"d_mean_blink": float(d[blinking].mean()), "d_mean_rest": float(d[~blinking].mean())}
     return {
         "name": name, "frames": corpus.n_frames, "size": list(corpus.size), "fit_s": fit_s,
         "k_face": metric.n_components, "k_mouth": model["mouth"].appearance.n_components,
         "face_pixels": model.root.frame.n_pixels, "mouth_pixels": model["mouth"].frame.n_pixels,
-        "methods": table,
+        "blink_frames": None if blinking is None else int(blinking.sum()), "methods": table,
+    }
+
+
+def _oracles(face_c: torch.Tensor, mouth_c: torch.Tensor, mouth_eig: torch.Tensor, pick: torch.Tensor, knn: int = 20) -> dict[str, torch.Tensor]:
+    """Reference predictions of the face c at ``pick`` from the mouth c of all T training frames.
+
+    ``face_c (T, k)``, ``mouth_c (T, k_l)`` → name → (len(pick), k). Held-out fits leave out
+    each evaluated frame and its two neighbours either side (one least squares per frame, batched).
+    """
+    design = torch.cat([mouth_c, torch.ones(mouth_c.shape[0], 1)], 1).double()
+    target = face_c.double()
+    weights = torch.linalg.lstsq(design, target).solution
+    frames = torch.arange(face_c.shape[0])
+    keep = ((frames[None] - pick[:, None]).abs() > 2).double()[..., None]  # (F, T, 1)
+    held = torch.linalg.lstsq(keep * design, keep * target).solution  # (F, k_l + 1, k)
+    z = mouth_c / mouth_eig.sqrt()
+    distance = torch.cdist(z[pick], z).masked_fill(keep[..., 0] == 0, float("inf"))
+    near = distance.topk(knn, largest=False).indices
+    return {
+        "mean face (c = 0)": torch.zeros_like(face_c[pick]),
+        "oracle linear (in-sample)": (design[pick] @ weights).to(face_c.dtype),
+        "oracle linear (held out)": torch.einsum("fi,fik->fk", design[pick], held).to(face_c.dtype),
+        f"oracle {knn}-NN (held out)": face_c[near].mean(1),
     }
 
 
 def show(result: dict) -> None:
     print(f"\n{result['name']}: {result['frames']} frames {result['size'][1]}x{result['size'][0]}, "
           f"face k={result['k_face']} ({result['face_pixels']} px), mouth k={result['k_mouth']} ({result['mouth_pixels']} px)")
-    print(f"{'method':28s} {'mean d':>8s} {'var d':>8s} {'mean d²':>9s} {'var d²':>9s} {'s/frame':>10s}")
+    split = result["blink_frames"] is not None
+    extra = f" {'d blink':>8s} {'d rest':>8s}" if split else ""
+    print(f"{'method':31s} {'mean d':>8s} {'var d':>8s} {'mean d²':>9s} {'var d²':>9s} {'s/frame':>10s}{extra}")
     for method, row in result["methods"].items():
-        print(f"{method:28s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} {row['s_per_frame']:10.2e}")
+        extra = f" {row['d_mean_blink']:8.3f} {row['d_mean_rest']:8.3f}" if split else ""
+        print(f"{method:31s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} {row['s_per_frame']:10.2e}{extra}")
+    if split:
+        print(f"({result['blink_frames']} of the frames have a blink under way)")
     m = result["methods"]
+    lower = lambda method: 100 * (1 - m[method]["d_mean"] / m["approximation"]["d_mean"])  # noqa: E731
     print(f"approximation {m['approximation']['frames_per_s']:.0f} frames/s "
-          f"({m['approximation (warps prebuilt)']['frames_per_s']:.0f} with the warps built once); gradient mean d "
-          f"{100 * (1 - m['gradient']['d_mean'] / m['approximation']['d_mean']):+.1f} % lower than the approximation")
+          f"({m['approximation (warps prebuilt)']['frames_per_s']:.0f} with the warps built once)")
+    print(f"mean d lower than the approximation's: gradient {lower('gradient'):+.1f} %; in-sample linear oracle "
+          f"{lower('oracle linear (in-sample)'):+.1f} %, held-out linear {lower('oracle linear (held out)'):+.1f} %, "
+          f"held-out k-NN {lower('oracle 20-NN (held out)'):+.1f} %")
+    best = max(lower(k) for k in m if k.startswith("oracle"))
+    if best < 20:
+        print(f"-> 20 % below the approximation is out of reach here: the best oracle from the mouth c is only {best:.1f} % below it")
 
 
 def main() -> None:
