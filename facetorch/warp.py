@@ -113,8 +113,8 @@ allocated afresh (on a 2-core machine the fresh pages, not the arithmetic, domin
 
 def _twice_area(v: torch.Tensor) -> torch.Tensor:
     """Signed doubled area of triangles ``v: (..., 3, 2)`` → ``(...)``; > 0 when (x, y) turn left."""
-    d1, d2 = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :]
-    return d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    d = v[..., 1:, :] - v[..., :1, :]
+    return d[..., 0, 0] * d[..., 1, 1] - d[..., 0, 1] * d[..., 1, 0]
 
 
 def _barycentric_rows(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
@@ -204,42 +204,43 @@ class _Raster:
             v = points.index_select(1, tri.flatten()).view(batch, n_tri, 3, 2)
             self.ok = ok = _twice_area(v).abs() > _MIN_AREA2  # (B, M)
             # the three edges, endpoints in landmark-index order (so that a shared edge gets
-            # identical numbers), as lines x = c + k·y spanning y_lo ≤ y < y_hi: (B, M, 3, 1) each
+            # identical numbers), as lines x = c + k·y spanning y_lo ≤ y < y_hi: (B, M, 3) each
             nxt = tri.roll(-1, 1)
-            ends = torch.stack([torch.minimum(tri, nxt), torch.maximum(tri, nxt)], -1)  # (M, 3, 2)
-            e = points.index_select(1, ends.flatten()).view(batch, n_tri, 3, 2, 2, 1)
-            (xa, ya), (xb, yb) = e[..., 0, :, :].unbind(-2), e[..., 1, :, :].unbind(-2)
+            ends = torch.stack([torch.minimum(tri, nxt), torch.maximum(tri, nxt)])  # (2, M, 3)
+            a, b = points.index_select(1, ends.flatten()).view(batch, 2, n_tri, 3, 2).unbind(1)
+            (xa, ya), (xb, yb) = a.unbind(-1), b.unbind(-1)
             slope = (xb - xa) / torch.where(ya == yb, 1.0, yb - ya)
-            y_lo, y_hi, c = torch.minimum(ya, yb), torch.maximum(ya, yb), xa - slope * ya
-            # every triangle's rows ceil(min y) ≤ y < ceil(max y) and the box, clamped to the image
-            limit = torch.tensor([width, height], dtype=torch.float64)
-            low = torch.minimum(v.amin(2).clamp(min=-1).ceil().clamp(min=0), limit)  # (B, M, 2) x, y
-            high = torch.minimum(v.amax(2).clamp(min=-1).ceil().clamp(min=0), limit)
-            x0, y0, x1, y1 = (int(t) for t in torch.cat([low.flatten(0, 1).amin(0), high.flatten(0, 1).amax(0)]).tolist())
-            x0, y0 = min(x0, width - 1), min(y0, height - 1)
-            x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+            c = xa - slope * ya
+            # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
+            # within the image, and the box holding them all
+            extent = torch.stack([v.amin(2), v.amax(2)]).clamp_(-1, max(height, width) + 1).ceil_()  # (2, B, M, 2)
+            x0, y0, x1, y1 = (int(t) for t in torch.cat([extent[0].flatten(0, 1).amin(0), extent[1].flatten(0, 1).amax(0)]).tolist())
+            x0, y0 = min(max(x0, 0), width - 1), min(max(y0, 0), height - 1)
+            x1, y1 = max(min(x1, width), x0 + 1), max(min(y1, height), y0 + 1)
             self.box = (y0, y1, x0, x1)
-            # the scan rows of all frames and triangles: one flat list, (R,) each
-            n_rows = torch.where(ok, high[..., 1] - low[..., 1], 0).long().flatten()
+            box_h, box_w = y1 - y0, x1 - x0
+            first, stop = extent[..., 1].clamp_(0, height)
+            n_rows = torch.where(ok, stop - first, 0).long().flatten()
+            # the scan rows of all frames and triangles, one flat list: every row gathers its
+            # triangle's lines, first row less its own number, and frame offset in the (B, box) raster
             self.tri_of_row = torch.repeat_interleave(n_rows)
-            first_row = torch.cumsum(n_rows, 0) - n_rows
-            self.y = (low[..., 1].flatten() - first_row).index_select(0, self.tri_of_row) + torch.arange(self.tri_of_row.numel())
-            y_lo, y_hi, c, slope = torch.stack([y_lo, y_hi, c, slope]).view(4, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            first = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
+            offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
+            per_triangle = [torch.minimum(ya, yb), torch.maximum(ya, yb), c, slope, first[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
+            y_lo, y_hi, c, slope, first, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            self.y = first[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
             y = self.y[:, None]
             spans = (y_lo <= y) & (y < y_hi)  # (R, 3)
             cross = torch.addcmul(c, slope, y)
-            x_left = torch.where(spans, cross, math.inf).amin(1).clamp(x0, x1).ceil()  # (R,)
-            x_right = torch.where(spans, cross, -math.inf).amax(1).clamp(x0, x1).ceil()
-            n_pix = (x_right - x_left).clamp(min=0).long()
+            ends = torch.stack([torch.where(spans, cross, math.inf).amin(1), torch.where(spans, cross, -math.inf).amax(1)])
+            x_left, x_right = ends.clamp_(x0, x1).ceil_()  # (R,) each
+            n_pix = (x_right - x_left).clamp_(min=0).long()
             total = int(n_pix.sum())
             if total > _MAX_FOLD * batch * height * width:
                 raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
             # list the pixels: every scan row's flat index in the (B, box) raster at its first pixel,
             # less the row's first entry number; adding the entry number gives every pixel
-            box_h, box_w = y1 - y0, x1 - x0
-            offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
-            offset = offset.repeat_interleave(n_tri).index_select(0, self.tri_of_row)
-            start = torch.add(x_left, self.y, alpha=box_w).add_(offset).long()
+            start = torch.add(x_left, self.y, alpha=box_w).add_(offset[:, 0]).long()
             start -= torch.cumsum(n_pix, 0) - n_pix
             row = torch.repeat_interleave(n_pix)
             flat = start.index_select(0, row).add_(torch.arange(total))
@@ -298,25 +299,24 @@ def _affine_maps(
 
     The map of triangle k sends ``p = (x, y)`` to ``Σ λ_a(p; dst_k) src_{k,a} = J_k p + t_k``.
     With the edge vectors ``E = (d_1 - d_0, d_2 - d_0)`` and ``F = (s_1 - s_0, s_2 - s_0)``
-    as rows, ``J^T = E^{-1} F = adj(E) F / det E`` and ``t = s_0 - J d_0``; both are then
-    expressed in the ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``.
-    Computed in float64, differentiable in ``src`` and ``dst``; the destination triangles
-    not ``ok (B, M)`` (degenerate: they own no pixel) get finite placeholder maps.
+    as rows, ``E J^T = F`` (one batched 2 × 2 solve) and ``t = s_0 - J d_0``. The source
+    points are first put in the ``[-1, 1]`` (``align_corners=True``) coordinates of
+    ``grid_sample``, so the maps come out in them. Computed in float64, differentiable in
+    ``src`` and ``dst``; the destination triangles not ``ok (B, M)`` (degenerate: they own
+    no pixel) solve the identity instead, which keeps values and gradients finite.
 
     Returns:
         ``(J^T (B, M, 2, 2), t (B, M, 2))``: row 0 of ``J^T`` is ``∂/∂x``, row 1 ``∂/∂y``.
     """
-    batch, n_tri, index = dst.shape[0], triangles.shape[0], triangles.flatten()
-    d = dst.double().index_select(1, index).view(batch, n_tri, 3, 2)
-    s = src.double().index_select(1, index).view(batch, n_tri, 3, 2)
-    edges, spokes = d[..., 1:, :] - d[..., :1, :], s[..., 1:, :] - s[..., :1, :]  # E, F: (B, M, 2, 2)
-    adjugate = edges.flip((-2, -1)).transpose(-2, -1) * edges.new_tensor([[1.0, -1.0], [-1.0, 1.0]])
-    det = (edges[..., 0, :] * adjugate[..., :, 0]).sum(-1)
-    jacobian_t = adjugate @ spokes / torch.where(ok.to(det.device), det, 1.0)[..., None, None]
-    shift = s[..., 0, :] - (d[..., :1, :] @ jacobian_t).squeeze(-2)
+    batch, n_tri = dst.shape[0], triangles.shape[0]
     height, width = src_size
-    scale = d.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
-    return jacobian_t * scale, shift * scale - 1
+    scale = torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=torch.float64, device=dst.device)
+    corners = torch.stack([dst.double(), src.double() * scale - 1]).index_select(2, triangles.flatten()).view(2, batch, n_tri, 3, 2)
+    d, s = corners  # (B, M, 3, 2) each
+    edges, spokes = corners[..., 1:, :] - corners[..., :1, :]  # E, F: (B, M, 2, 2) each
+    ok = ok.to(dst.device)[..., None, None]
+    jacobian_t = torch.linalg.solve(torch.where(ok, edges, torch.eye(2, dtype=torch.float64, device=dst.device)), spokes)
+    return jacobian_t, s[..., 0, :] - (d[..., :1, :] @ jacobian_t).squeeze(-2)
 
 
 def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
