@@ -131,6 +131,9 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
         so all K densities of a frame are one matrix product of its D(D + 3)/2 monomials
         (z_i z_j for i ≤ j, then z) with a fixed (D(D + 3)/2, K) matrix: a small output per
         frame instead of a (K, D) whitened difference, in cache-sized blocks of frames (``_BLOCK``).
+        The expansion loses a little more to rounding than whitening by L_k⁻¹ would, but only
+        for states far from the frame, whose densities are negligible anyway. Differentiable
+        in x, means and covars.
 
     Raises:
         InputError: on shape mismatches or a covariance that is not positive definite.
@@ -152,6 +155,10 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     bias = -0.5 * (d * math.log(2 * math.pi) + log_det + (nu * p_nu).sum(-1))
     flat = x.reshape(-1, d)
+    if torch.is_grad_enabled() and (x.requires_grad or means.requires_grad or covars.requires_grad):
+        z = flat - centre  # autograd cannot record the in-place blocks below: one product instead
+        monomials = torch.cat([z[:, a : a + 1] * z[:, a:] for a in range(d)] + [z], 1)
+        return torch.addmm(bias, monomials, weight).view(*x.shape[:-1], k)
     out = flat.new_empty(flat.shape[0], k)
     n_quad = d * (d + 1) // 2
     chunks = _chunks(len(flat), n_quad + d, _BLOCK)

@@ -85,6 +85,25 @@ def test_viterbi_and_forward_equal_brute_force(k: int, n_t: int) -> None:
             torch.testing.assert_close(fb.xi_sum[i], xi, atol=1e-12, rtol=0)
 
 
+def test_mixed_lengths_equal_brute_force() -> None:
+    """Each sequence of a padded batch is decoded from its own end (no per-step masking): every
+    prefix must still give the brute-force best path, score and likelihood."""
+    g = torch.Generator().manual_seed(11)
+    k, n_t = 3, 6
+    lengths = torch.tensor([6, 1, 4, 2, 5, 3])
+    for _ in range(8):
+        log_pi, log_T = random_chain(k, g)
+        lb = 2 * torch.randn(len(lengths), n_t, k, generator=g, dtype=F64)
+        lb[torch.arange(n_t) >= lengths[:, None]] = float("nan")
+        path, log_prob = viterbi(log_pi, log_T, lb, lengths)
+        fb = forward_backward(log_pi, log_T, lb, lengths)
+        for i, n in enumerate(lengths.tolist()):
+            paths, score = all_paths(log_pi, log_T, lb[i, :n])
+            assert path[i].tolist() == paths[score.argmax()].tolist() + [-1] * (n_t - n)
+            assert float(log_prob[i]) == pytest.approx(float(score.max()), abs=1e-12)
+            assert float(fb.log_likelihood[i]) == pytest.approx(float(torch.logsumexp(score, 0)), abs=1e-12)
+
+
 def test_wikipedia_reference_values() -> None:
     """The forward-backward example of Wikipedia as used in hmmlearn's own tests."""
     log_pi = torch.tensor([0.5, 0.5], dtype=F64).log()
@@ -174,6 +193,31 @@ def test_gaussian_log_prob_matches_torch_distributions(monkeypatch: pytest.Monke
     torch.testing.assert_close(gaussian_log_prob(x.float(), means.float(), covars.float()), ref.float(), atol=1e-3, rtol=1e-4)
     with pytest.raises(InputError, match=r"covars\[2\] is not positive definite"):
         gaussian_log_prob(x, means, covars.index_fill(0, torch.tensor([2]), 0.0))
+    # differentiable (through its own unblocked branch, which must give the same values)
+    inputs = (x[0, :4].clone().requires_grad_(), means[:2].clone().requires_grad_(), covars[:2].clone().requires_grad_())
+    torch.testing.assert_close(gaussian_log_prob(*inputs), ref[0, :4, :2], rtol=1e-12, atol=0)
+    sym = lambda x, m, c: gaussian_log_prob(x, m, (c + c.mT) / 2)  # noqa: E731
+    assert torch.autograd.gradcheck(sym, inputs)
+
+
+def test_gaussian_log_prob_float32_on_ill_conditioned_states() -> None:
+    """Narrow states (covariance eigenvalues down to 1e-3, the floor's regime) far from the origin:
+    where a state competes for a frame, the float32 densities are as close to float64 as those of
+    torch.distributions (which whitens by Cholesky) are."""
+    g = torch.Generator().manual_seed(12)
+    k, d = 6, 5
+    q = torch.linalg.qr(torch.randn(k, d, d, generator=g, dtype=F64))[0]
+    covars = (q * torch.logspace(0, -3, d, dtype=F64)) @ q.mT
+    means = 50 + 3 * torch.randn(k, d, generator=g, dtype=F64)
+    pick = torch.randint(k, (800,), generator=g)
+    x = means[pick] + torch.tensor([0.3, 0.03], dtype=F64).repeat(400)[:, None] * torch.randn(800, d, generator=g, dtype=F64)
+    ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[:, None])
+    peer = torch.distributions.MultivariateNormal(means.float(), covars.float()).log_prob(x.float()[:, None])
+    ours = gaussian_log_prob(x.float(), means.float(), covars.float())
+    competing = ref >= ref.amax(1, keepdim=True) - 50
+    peer_err = (peer.double() - ref)[competing].abs().max()
+    assert float((ours.double() - ref)[competing].abs().max()) <= 4 * float(peer_err) + 1e-3
+    torch.testing.assert_close(gaussian_log_prob(x, means, covars), ref, rtol=1e-10, atol=1e-10)
 
 
 def test_gaussian_mstep_weighted_estimates_and_floor() -> None:
