@@ -24,15 +24,18 @@ float32 stays exact over 10⁵ frames and nothing can underflow)::
 The backward pass runs on sequences shifted to end together, so neither pass needs
 per-step masking; the ξ sums are one batched matrix product, accumulated in float64.
 
-**Viterbi** keeps δ_t(j) = max_i [δ_{t−1}(i) + log A_ij] + log b_t(j) (one broadcast add
-and a max per step) and backtracks along the path only, q_{t−1} = argmax_i δ_{t−1}(i) +
-log A_{i q_t}, exactly as hmmlearn does. A long sequence is cut into segments that run
-as one batch; a segment started from a guessed δ becomes parallel (equal up to a constant)
-to the true δ once the max-plus products forget their start ("rank convergence", Maleki,
-Musuvathi & Mytkowicz, PPoPP 2014), so each segment is re-run from its predecessor's final
-δ only until it meets its stored values, and likewise the backtrack of each segment only
-until it meets its stored path. The result is the sequential one (states are compared
-exactly; δ up to a few hundred ulps); a sequence that never forgets just costs more rounds.
+**Viterbi** keeps δ_t(j) = max_i [δ_{t−1}(i) + log A_ij] + log b_t(j) (one broadcast add and
+a max per step) and backtracks along the path only, q_{t−1} = argmax_i δ_{t−1}(i) +
+log A_{i q_t}, exactly as hmmlearn does: one (B, K) sum and argmax per step, instead of
+back-pointers from an argmax over (B, K, K) in every forward step. All sequences run to the
+longest length (padding emits log b = 0) and each is backtracked from its own last frame, so
+neither pass masks per step. A long sequence is cut into segments that run as one batch; a
+segment started from a guessed δ becomes parallel (equal up to a constant) to the true δ
+once the max-plus products forget their start ("rank convergence", Maleki, Musuvathi &
+Mytkowicz, PPoPP 2014), so each segment is re-run from its predecessor's final δ only until
+it meets its stored values, and likewise the backtrack of each segment only until it meets
+its stored path. The result is the sequential one (states are compared exactly; δ up to a
+few hundred ulps); a sequence that never forgets just costs more rounds.
 
 **Baum–Welch** (:meth:`GaussianHMM.fit`): k-means++ initial means from a seed, the data
 covariance for every state, uniform π and A; then EM, where the M-step is
