@@ -340,6 +340,11 @@ def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: t
     device of ``like``, C = ``like.shape[1]``); returns it and the ``(B, 1, h, w)`` mask.
     """
     batch, channels = dst.shape[0], like.shape[1]
+    if batch <= _BLOCK:  # one block: pad its box out to the full size
+        raster = _Raster(dst, triangles, size)
+        y0, y1, x0, x1 = raster.box
+        margins = (x0, size[1] - x1, y0, size[0] - y1)
+        return nn.functional.pad(sample(raster, slice(None)), margins), nn.functional.pad((raster.key > 0)[:, None], margins)
     out = like.new_zeros(batch, channels, *size)
     mask = torch.zeros(batch, 1, *size, dtype=torch.bool, device=dst.device)
     for lo in range(0, batch, _BLOCK):
