@@ -14,12 +14,17 @@ their shapes at that scale. Both directions are timed, at batch 1 and batch 64:
 Peers: scikit-image ``PiecewiseAffineTransform.from_estimate`` + ``warp`` (order 1), and
 OpenCV per-triangle ``warpAffine`` of the bounding box + ``fillConvexPoly`` mask
 (anti-aliased, as the common face-morphing recipe does). The peers have no batch mode:
-they are called frame by frame, and their time is the best of 7 passes over the batch
-(scikit-image: 2 passes over its first 8 frames) divided by the number of frames; ours
-is the best of 7 calls on the whole batch divided by the batch size. Best-of timings are used because the machine may be
-shared: the least disturbed run is the closest to the code's own cost, for every method.
+they are called frame by frame. Ours (one call on the whole batch) and OpenCV (one pass
+over the batch) are timed in turn (30 rounds at batch 1, 7 at batch 64), and each keeps
+its best round, divided by the number of frames: interleaving exposes both to the same
+load, and the best round is the least disturbed one, so the ratio stays meaningful on a
+shared machine. scikit-image, far slower, gets its best of 2 passes over the first 8 frames.
 Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of
 our mask eroded by 2 px.
+
+Threads: torch and OpenCV run with ``--threads`` (default 1); when torch's own default
+differs (it uses every core), ours is timed once more with that default, which is what a
+user gets without calling ``torch.set_num_threads``.
 
 Run: ``.venv/bin/python scripts/bench_warp.py`` (about a minute on 2 idle cores).
 The last line is a JSON object with the figures.
@@ -45,6 +50,7 @@ from facetorch.warp import ReferenceFrame, from_reference, rasterize, to_referen
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "images"
 SIZE = 256
 FACE = 150.0
+DEFAULT_THREADS = torch.get_num_threads()
 
 
 def read_pts(path: Path) -> np.ndarray:
@@ -105,13 +111,20 @@ def opencv_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: 
 
 def best_ms(fn, repeats: int) -> float:
     """Best of ``repeats`` calls (the least disturbed by other processes), after a warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+    return interleaved({"fn": fn}, repeats)["fn"]
+
+
+def interleaved(fns: dict, rounds: int) -> dict:
+    """Best time (ms) of each function over ``rounds`` rounds that call them in turn, after a warm-up."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return 1000.0 * min(times)
+    best = dict.fromkeys(fns, math.inf)
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            best[name] = min(best[name], 1000.0 * (time.perf_counter() - start))
+    return best
 
 
 def per_frame_ms(fn, items: list, rounds: int) -> float:
@@ -137,7 +150,7 @@ def main(threads: int = 1) -> dict:
     triangles = frame.triangles.numpy()
     h, w = frame.size
     results: dict = {"bench": "warp", "frame": [h, w], "pixels": frame.n_pixels, "triangles": len(triangles),
-                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
+                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads(), "torch_default": DEFAULT_THREADS},
                      "load_average": list(os.getloadavg())}
     print(f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
           f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
@@ -153,12 +166,14 @@ def main(threads: int = 1) -> dict:
         tex = to_reference(images, lm, frame)
         tex_np = tex.permute(0, 2, 3, 1).contiguous().numpy()
         n_sk = min(batch, 8)
+        rounds = 30 if batch == 1 else 7
         row: dict = {}
 
         # image → texture
-        ours_to = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
+        best = interleaved({"ours": lambda: to_reference(images, lm, frame),
+                            "opencv": lambda: [opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)]}, rounds)
+        ours_to, cv_to = best["ours"] / batch, best["opencv"] / batch
         sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
-        cv_to = per_frame_ms(lambda b: opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)), list(range(batch)), 7)
         sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
         cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
         ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
@@ -170,9 +185,10 @@ def main(threads: int = 1) -> dict:
         }
 
         # texture → image
-        ours_from = best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+        best = interleaved({"ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
+                            "opencv": lambda: [opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)]}, rounds)
+        ours_from, cv_from = best["ours"] / batch, best["opencv"] / batch
         sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2)
-        cv_from = per_frame_ms(lambda b: opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)), list(range(batch)), 7)
         out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
         out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
         # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
@@ -194,6 +210,11 @@ def main(threads: int = 1) -> dict:
             "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
             "share_of_pixels_compared_with_skimage": float((mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)),
         }
+        if DEFAULT_THREADS != threads:  # what a user gets without choosing a thread count
+            torch.set_num_threads(DEFAULT_THREADS)
+            row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
+            row["from_reference"]["ours_ms_default_threads"] = best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+            torch.set_num_threads(threads)
         results[f"batch{batch}"] = row
         for name, r in row.items():
             sk_cmp = r["vs_skimage_max_mean"]
@@ -201,13 +222,16 @@ def main(threads: int = 1) -> dict:
                   f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
                   f"|diff| skimage max/mean {sk_cmp[0] if sk_cmp else float('nan'):.2e}/{sk_cmp[1] if sk_cmp else float('nan'):.2e}, "
                   f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}")
+            if "ours_ms_default_threads" in r:
+                print(f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame with torch's default {DEFAULT_THREADS} threads")
     worst = min(results[f"batch{b}"][d][k] for b in (1, 64) for d in ("to_reference", "from_reference")
                 for k in ("speedup_vs_skimage",))
     worst_cv = min(results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference"))
     results["min_speedup_vs_skimage"], results["min_speedup_vs_opencv"] = worst, worst_cv
     results["load_average_after"] = list(os.getloadavg())
     results["targets_met"] = bool(worst >= 50 and worst_cv >= 2)
-    print(f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x)")
+    print(f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x); "
+          f"load average now {os.getloadavg()[0]:.1f}")
     print(json.dumps(results))
     return results
 

@@ -239,6 +239,30 @@ def test_batch_equals_stacked_singles(frame: ReferenceFrame) -> None:
     assert bool(torch.isfinite(lm.grad).all()) and bool((lm.grad.abs().sum((1, 2)) > 0).all())
 
 
+def test_folded_warp_samples_each_pixel_through_its_own_triangle(frame: ReferenceFrame) -> None:
+    # brute force: every covered pixel samples at Σ λ_a(p; dst_k) src_{k,a} for the triangle k
+    # rasterize gives it, including where the folded destination overlaps itself
+    dst = similarity(frame.points, 0.2, 1.3, (9.0, 7.0))
+    dst[10] = dst[2] + 0.6 * (dst[2] - dst[10])  # an inner point pulled out across the ring: triangles flip
+    src = similarity(frame.points, -0.1, 1.1, (6.0, 5.0))
+    v = dst[frame.triangles]
+    flipped = ((v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (v[:, 2, 0] - v[:, 0, 0])) < 0
+    assert bool(flipped.any())
+    image = smooth_images(1, 2, 50, 50)
+    out, mask = piecewise_affine_warp(image, src[None], dst[None], frame.triangles, (56, 56))
+    index = rasterize(dst[None], frame.triangles, (56, 56))[0].flatten()
+    assert torch.equal(mask.flatten(), index >= 0)
+    lam = barycentric(dst, frame.triangles, (56, 56))  # (P, M, 3)
+    covered = (index >= 0).nonzero().squeeze(1)
+    own = lam[covered, index[covered]]  # (Q, 3)
+    pos = (own[:, :, None] * src[frame.triangles[index[covered]]]).sum(1)  # (Q, 2)
+    expected = remap(image, pos[None, None, :, 0], pos[None, None, :, 1], align_corners=True)[0, :, 0]
+    assert torch.allclose(out.flatten(2)[0][:, covered], expected, atol=1e-10)
+    # more pixel-triangle claims than covered pixels: the fold is real
+    claims = ((lam > 1e-9).all(-1)).sum(1)
+    assert int(claims.max()) >= 2
+
+
 # ------------------------------------------------------------------ gradients
 
 
