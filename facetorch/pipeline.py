@@ -131,14 +131,20 @@ def animate(
     return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
 
 
-def render(head: TalkingHead, anim: Animation, chunk: int = 64, progress: bool = False) -> Iterator[torch.Tensor]:
+def render(head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool = False, workers: int = 1) -> Iterator[torch.Tensor]:
     """Frames of an animation over the model's background, a chunk at a time.
+
+    Args:
+        head, anim: the model and its animation.
+        chunk: frames per chunk.
+        progress: a tqdm bar.
+        workers: threads rendering chunks at the same time (:func:`facetorch.render.render_chunks`).
 
     Yields:
         (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.video.write_video`.
     """
     return render_chunks(head.hierarchy, anim.face.c, anim.face.b_hue, anim.face.b_sat, head.background,
-                         chunk=chunk, progress=progress)
+                         chunk=chunk, progress=progress, workers=workers)
 
 
 @functools.lru_cache(maxsize=2)
@@ -197,7 +203,10 @@ def animate_file(
                   "mouth_c": anim.mouth_c, "face_c": anim.face_c}
         with atomic_file(out_npz) as tmp, open(tmp, "wb") as f:
             np.savez(f, **{k: v.detach().to(torch.float32).numpy() for k, v in arrays.items()})
-    frames = write_video(out_mp4, render(head, anim, progress=progress), wave, fps=anim.fps)
+    # as many rendering threads as torch threads, while x264 (on one thread, the least CPU a
+    # frame) encodes on the encoder's thread
+    chunks = render(head, anim, progress=progress, workers=torch.get_num_threads())
+    frames = write_video(out_mp4, chunks, wave, fps=anim.fps, preset="ultrafast", threads=1)
     seconds = time.perf_counter() - start
     audio_seconds = wave.numel() / SAMPLE_RATE
     return {

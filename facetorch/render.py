@@ -42,7 +42,10 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -124,9 +127,9 @@ def _paint(canvas: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
     image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
     region = canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # a (B, 3, h', w') view of the canvas
-    under = region.to(image.dtype).div_(255)
+    under = region.to(image.dtype)  # 0..255
     colour, weight = image.split([3, 1], 1)
-    region.copy_(under.add_(weight * (colour - under)).mul_(255).round_().clamp_(0, 255))
+    region.copy_(under.addcmul_(weight, colour.mul(255).sub_(under)).round_())  # within 0..255: a convex blend
 
 
 class _Renderer:
@@ -197,6 +200,7 @@ def render_chunks(
     leaves: Mapping[str, LeafParameters] | None = None,
     chunk: int = 64,
     progress: bool = False,
+    workers: int = 1,
 ) -> Iterator[torch.Tensor]:
     """Render frames a chunk at a time (for :func:`facetorch.video.write_video`).
 
@@ -211,9 +215,12 @@ def render_chunks(
         leaves: leaf name → (c, b_hue, b_sat), each (T, ·), pasted over the rendered node.
         chunk: frames per chunk.
         progress: show a tqdm bar.
+        workers: chunks rendered at the same time, each by its own thread with one torch
+            thread (the operators release the GIL); at most ``2 · workers`` chunks are
+            held. 1 renders on the calling thread with its torch threads.
 
     Yields:
-        (t, H, W, 3) uint8 frames, t ≤ chunk.
+        (t, H, W, 3) uint8 frames, t ≤ chunk, in order; the same for any ``workers``.
 
     Raises:
         InputError: on parameters of the wrong size or with NaN, a bad background or pose.
@@ -223,13 +230,41 @@ def render_chunks(
     check_shape(c, ["T", "K"], "c")
     if chunk < 1:
         raise InputError(f"chunk must be a positive number of frames, got {chunk}")
+    if workers < 1:
+        raise InputError(f"workers must be a positive number of threads, got {workers}")
     n_frames = c.shape[0]
     _check_pose(rotation, translation, n_frames)
     if background.dim() == 4 and background.shape[0] != n_frames:
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
     renderer = _Renderer(model, leaves, feather)
-    for start in tqdm(range(0, n_frames, chunk), desc="render", disable=not progress):
-        yield renderer(slice(start, start + chunk), (c, b_hue, b_sat), background, rotation, translation)
+    parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)]
+    chunks = _ordered_map(lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation), parts, workers)
+    yield from tqdm(chunks, total=len(parts), desc="render", disable=not progress)
+
+
+def _ordered_map(fn: Callable[[Any], torch.Tensor], items: Sequence[Any], workers: int) -> Iterator[torch.Tensor]:
+    """``map(fn, items)``; with ``workers`` > 1 on as many threads, one torch thread each, ``2 · workers`` ahead."""
+    if workers == 1:
+        yield from map(fn, items)
+        return
+    caller_threads = torch.get_num_threads()
+
+    def one_thread(item: Any) -> torch.Tensor:
+        torch.set_num_threads(1)  # this thread's intra-op team: two workers, not two teams of two, on two cores
+        return fn(item)
+
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="render")
+    try:
+        pending: deque[Future[torch.Tensor]] = deque()
+        for item in items:
+            pending.append(pool.submit(one_thread, item))
+            if len(pending) == 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        pool.shutdown(cancel_futures=True)
+        torch.set_num_threads(caller_threads)  # new threads take the last count set: give them the caller's back
 
 
 def render(

@@ -30,7 +30,9 @@ Example:
 from __future__ import annotations
 
 import os
+from collections import deque
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from fractions import Fraction
 from pathlib import Path
 
@@ -171,6 +173,7 @@ def write_video(
     lossless: bool = False,
     crf: int = 18,
     preset: str = "superfast",
+    threads: int = 0,
     progress: bool = False,
 ) -> int:
     """Encode frames (and a mono soundtrack) to an H.264 + AAC file, atomically.
@@ -184,8 +187,13 @@ def write_video(
         sample_rate: audio rate.
         lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
         crf: x264 constant rate factor of the lossy path (lower is better, 18 ≈ transparent).
-        preset: x264 speed preset; at 256 × 256 on 2 cores "ultrafast" encodes ~2.5× and
-            "superfast" ~1.5× as many frames per second as "veryfast", in larger files.
+        preset: x264 speed preset. At 256 × 256 (rendered faces, crf 18, swscale's RGB →
+            yuv420p included) "veryfast" takes 0.80 ms of CPU a frame, "superfast" 0.72,
+            "ultrafast" 0.48 at the same PSNR (≈ 42 dB) in a 1.4× larger file than
+            "superfast"'s (4.7× "veryfast"'s).
+        threads: x264 threads; 0 lets x264 choose (frame threads for every core), 1 spends
+            the least CPU per frame (0.41 ms with "ultrafast"), for when other threads keep the
+            cores busy.
         progress: show a tqdm bar.
 
     Returns:
@@ -198,6 +206,8 @@ def write_video(
     path = Path(path)
     if not fps > 0:
         raise InputError(f"fps must be positive, got {fps}")
+    if threads < 0:
+        raise InputError(f"threads must be 0 (x264 chooses) or a positive number, got {threads}")
     sound = _check_audio(audio, path)
     chunks = _chunks(frames, path)
     try:
@@ -206,41 +216,79 @@ def write_video(
         raise InputError(f"no frames to write to {path}") from None
     _, height, width, _ = first.shape
     rate = Fraction(fps).limit_denominator(100_000)
-    written, sent = 0, 0
     try:
         with atomic_file(path) as tmp, av.open(str(tmp), "w") as out:
             video = out.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
             video.width, video.height = (width, height) if lossless else (width + width % 2, height + height % 2)
             video.pix_fmt = "rgb24" if lossless else "yuv420p"
-            video.options = {"qp": "0", "preset": preset} if lossless else {"crf": str(crf), "preset": preset}
+            quality = {"qp": "0"} if lossless else {"crf": str(crf)}
+            video.options = {**quality, "preset": preset, "threads": str(threads)}
             track = None
             if sound is not None:
                 track = out.add_stream("aac", rate=int(sample_rate))
                 track.layout = "mono"
+                track.options = {"aac_coder": "fast"}  # 2.5x less CPU than the default "twoloop" search
+            encoder = _Encoder(out, video, track, sound, fps, sample_rate)
             bar = tqdm(
                 total=frames.shape[0] if isinstance(frames, torch.Tensor) else None,
                 desc=f"encode {path.name}", unit="frame", disable=not progress,
             )
-            for chunk in _prepend(first, chunks):
-                if chunk.shape[1:3] != (height, width):
-                    raise InputError(f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}")
-                images = chunk.numpy() if lossless else _pad_even(chunk).numpy()
-                for image in images:
-                    frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-                    frame.pts = written
-                    out.mux(video.encode(frame))
-                    written += 1
-                if track is not None:
-                    sent = _send_audio(out, track, sound, sent, round(written / fps * sample_rate), sample_rate)
-                bar.update(len(images))
+            # the chunks are made (rendered) on this thread while the previous one is encoded
+            # on the encoder's: PyAV lets go of the GIL in swscale and x264
+            with ThreadPoolExecutor(1, thread_name_prefix="encode") as pool:
+                pending: deque[Future[None]] = deque()
+                for chunk in _prepend(first, chunks):
+                    if chunk.shape[1:3] != (height, width):
+                        raise InputError(f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}")
+                    images = chunk.numpy() if lossless else _pad_even(chunk).numpy()
+                    pending.append(pool.submit(encoder.frames, images))
+                    if len(pending) == 2:
+                        pending.popleft().result()
+                    bar.update(len(images))
+                while pending:
+                    pending.popleft().result()
             bar.close()
-            out.mux(video.encode(None))
-            if track is not None:
-                _send_audio(out, track, sound, sent, len(sound), sample_rate)
-                out.mux(track.encode(None))
+            encoder.finish()
     except av.error.FFmpegError as e:
         raise MediaError(f"cannot encode {path}: {_one_line(e)}") from None
-    return written
+    return encoder.written
+
+
+class _Encoder:
+    """The video and audio encoders of an open container, fed chunk by chunk on one thread."""
+
+    def __init__(self, out: av.container.OutputContainer, video: av.video.stream.VideoStream,
+                 track: av.audio.stream.AudioStream | None, sound: np.ndarray | None, fps: float, sample_rate: int) -> None:
+        self.out, self.video, self.track, self.sound = out, video, track, sound
+        self.fps, self.sample_rate = fps, sample_rate
+        self.written = self.sent = 0
+
+    def frames(self, images: np.ndarray) -> None:
+        """Encode (t, H, W, 3) uint8 RGB frames, then the sound up to their end."""
+        for image in images:
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+            frame.pts = self.written
+            self.out.mux(self.video.encode(frame))
+            self.written += 1
+        self._sound(round(self.written / self.fps * self.sample_rate))
+
+    def finish(self) -> None:
+        """Flush the video encoder, the rest of the sound, and the audio encoder."""
+        self.out.mux(self.video.encode(None))
+        if self.track is not None:
+            self._sound(len(self.sound))
+            self.out.mux(self.track.encode(None))
+
+    def _sound(self, stop: int) -> None:
+        """Encode samples [sent, stop) of the soundtrack."""
+        if self.track is None:
+            return
+        stop = min(stop, len(self.sound))
+        if stop > self.sent:
+            frame = av.AudioFrame.from_ndarray(self.sound[None, self.sent : stop], format="flt", layout="mono")
+            frame.sample_rate, frame.pts = int(self.sample_rate), self.sent
+            self.out.mux(self.track.encode(frame))
+        self.sent = max(self.sent, stop)
 
 
 def _check_audio(audio: torch.Tensor | None, path: Path) -> np.ndarray | None:
@@ -281,16 +329,3 @@ def _pad_even(chunk: torch.Tensor) -> torch.Tensor:
     if chunk.shape[2] % 2:
         chunk = torch.cat([chunk, chunk[:, :, -1:]], dim=2)
     return chunk.contiguous()
-
-
-def _send_audio(
-    out: av.container.OutputContainer, track: av.audio.stream.AudioStream,
-    sound: np.ndarray, start: int, stop: int, sample_rate: int,
-) -> int:
-    """Encode samples [start, stop) of the soundtrack; return the new start."""
-    stop = min(stop, len(sound))
-    if stop > start:
-        frame = av.AudioFrame.from_ndarray(sound[None, start:stop], format="flt", layout="mono")
-        frame.sample_rate, frame.pts = int(sample_rate), start
-        out.mux(track.encode(frame))
-    return max(start, stop)

@@ -2,17 +2,25 @@
 
 Target: 3 minutes of audio with the parent approximation, end to end (model and audio
 loading, mouth animation, face fitting, rendering, H.264 + AAC encoding), at least 20×
-faster than real time on 2 cores; peak memory printed; a longer audio (``--long-seconds``,
-3600 for the hour) shows whether memory stays bounded.
+faster than real time on 2 cores (≤ 9 s); peak memory printed; a longer audio
+(``--long-seconds 3600``: the hour) shows whether memory stays bounded.
 
 The model is trained once on a synthetic corpus at 256 px (cached under /tmp, not timed).
 The driving audio is held-out speech of the same speaker, tiled to the length wanted.
-Each measurement runs :func:`facetorch.pipeline.animate_file` in a fresh process, so its
-peak resident memory (``ru_maxrss``) is its own. The named peer measured in the same run is
-the encoder alone: ``write_video`` of as many pre-rendered 256 × 256 frames with the same
-audio (the floor any renderer feeding libx264 has).
+Every measurement runs in a fresh process, so its peak resident memory (``ru_maxrss``) is
+its own:
 
-    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 720] [--threads 2]
+* the **breakdown**: each stage of the job timed on its own (wall and CPU seconds, the
+  rendering also per frame on one thread); the video stages (RGB → yuv420p by swscale,
+  H.264, AAC and muxing) on 256 of the rendered frames cycled to the full length;
+* **ours**: :func:`facetorch.pipeline.animate_file`, the whole job;
+* the named peer: the encoder alone, ``write_video`` of as many pre-rendered frames with
+  the same audio (the floor any renderer feeding libx264 has).
+
+Other processes on the machine inflate wall times (and two-thread runs most): the load
+average is printed with the figures.
+
+    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2]
 
 The LAST printed line is one JSON object with the figures.
 """
@@ -27,12 +35,16 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
 SIZE = 256
+SAMPLE = 256
+"""Rendered frames the video stages are timed on, cycled to the full length."""
 
 
 def _model(train_seconds: float) -> Path:
@@ -60,12 +72,90 @@ def _audio(seconds: float, folder: Path) -> Path:
     return path
 
 
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]) -> Any:
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = fn()
+    stages[name] = {"wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu}
+    return result
+
+
+def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
+    """Each stage of animate_file on its own, in the order the job runs them."""
+    torch.set_num_threads(threads)
+    import av
+    import numpy as np
+
+    from facetorch.audio import SAMPLE_RATE, load_audio
+    from facetorch.model import TalkingHead
+    from facetorch.parent import fit_parent
+    from facetorch.pipeline import animate, render
+
+    stages: dict[str, dict[str, float]] = {}
+    with torch.no_grad():
+        head = _timed(stages, "model load", lambda: TalkingHead.load(model))
+        wave, _ = _timed(stages, "audio load", lambda: load_audio(audio))
+        n_frames = round(wave.numel() / SAMPLE_RATE * head.fps)
+        b_s = _timed(stages, "speech features", lambda: head.speech_parameters(wave))
+        _timed(stages, "state decoding", lambda: head.dual.decode(head.aligned(b_s)))
+        mouth = _timed(stages, "decoding + trellis dp + smoothing", lambda: head.animate_speech(b_s, n_frames, "dp"))
+        _timed(stages, "decoding + trellis paper + smoothing", lambda: head.animate_speech(b_s, n_frames, "paper"))
+        _timed(stages, "parent approximation", lambda: fit_parent("approximation", head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat))
+        anim = animate(head, wave)
+        sample: list[torch.Tensor] = []
+
+        def render_all(workers: int) -> None:
+            for chunk in render(head, anim, workers=workers):
+                if sum(map(len, sample)) < SAMPLE:
+                    sample.append(chunk)
+
+        _timed(stages, "render, 1 thread", lambda: render_all(1))
+        _timed(stages, f"render, {threads} threads", lambda: render_all(threads))
+    frames = torch.cat(sample)[:SAMPLE].numpy()
+    cycle = [frames[i % len(frames)] for i in range(n_frames)]
+    _timed(stages, "RGB -> yuv420p (swscale)", lambda: [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in cycle[:SAMPLE]])
+    stages["RGB -> yuv420p (swscale)"] = {k: v * n_frames / SAMPLE for k, v in stages["RGB -> yuv420p (swscale)"].items()}
+    yuv = [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in frames]
+
+    def h264() -> None:
+        with av.open(str(Path(folder) / "video-only.mp4"), "w") as out:
+            stream = out.add_stream("libx264", rate=25)
+            stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+            stream.options = {"crf": "18", "preset": "superfast"}
+            for i in range(n_frames):
+                frame = yuv[i % len(yuv)]
+                frame.pts = i
+                out.mux(stream.encode(frame))
+            out.mux(stream.encode(None))
+
+    def aac() -> None:
+        sound = wave.numpy()[None]
+        with av.open(str(Path(folder) / "audio-only.mp4"), "w") as out:
+            track = out.add_stream("aac", rate=SAMPLE_RATE)
+            track.layout = "mono"
+            step = SAMPLE_RATE // 25 * 32
+            for start in range(0, sound.shape[1], step):
+                frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(sound[:, start : start + step]), format="flt", layout="mono")
+                frame.sample_rate, frame.pts = SAMPLE_RATE, start
+                out.mux(track.encode(frame))
+            out.mux(track.encode(None))
+
+    _timed(stages, "H.264 encode + mux (yuv420p in)", h264)
+    _timed(stages, "AAC encode + mux", aac)
+    print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
+
+
 def _child(model: str, audio: str, out: str, threads: int) -> None:
     torch.set_num_threads(threads)
     from facetorch.pipeline import animate_file
 
+    cpu = time.process_time()
     summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"))
-    summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    summary["cpu_s"] = time.process_time() - cpu
+    summary["peak_rss_mb"] = _peak_rss_mb()
     print(json.dumps(summary))
 
 
@@ -79,10 +169,10 @@ def _encoder_child(audio: str, out: str, frames: int, threads: int) -> None:
     still = (torch.rand(1, SIZE, SIZE, 3, generator=g) * 255).to(torch.uint8)
     chunk = still.expand(64, -1, -1, -1).clone()
     shifts = lambda: (torch.roll(chunk, s, 2)[: min(64, frames - s * 64)] for s in range(0, (frames + 63) // 64))  # noqa: E731
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     write_video(out, shifts(), wave, fps=25.0)
-    print(json.dumps({"seconds": time.perf_counter() - start, "frames": frames,
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    print(json.dumps({"seconds": time.perf_counter() - start, "cpu_s": time.process_time() - cpu, "frames": frames,
+                      "peak_rss_mb": _peak_rss_mb()}))
 
 
 def _run(*args: str) -> dict:
@@ -93,45 +183,67 @@ def _run(*args: str) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=180.0, help="audio of the main measurement")
-    p.add_argument("--long-seconds", type=float, default=720.0, help="audio of the memory check (3600: the hour); 0 skips it")
+    p.add_argument("--long-seconds", type=float, default=0.0, help="audio of the memory check (3600: the hour); 0 skips it")
     p.add_argument("--train-seconds", type=float, default=30.0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-breakdown", action="store_true", help="only the end-to-end runs")
     p.add_argument("--child", nargs=3, metavar=("MODEL", "AUDIO", "OUT"), help=argparse.SUPPRESS)
+    p.add_argument("--breakdown-child", nargs=3, metavar=("MODEL", "AUDIO", "FOLDER"), help=argparse.SUPPRESS)
     p.add_argument("--encoder-child", nargs=3, metavar=("AUDIO", "OUT", "FRAMES"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
         return _child(*args.child, args.threads)
+    if args.breakdown_child:
+        return _breakdown_child(*args.breakdown_child, args.threads)
     if args.encoder_child:
         audio, out, frames = args.encoder_child
         return _encoder_child(audio, out, int(frames), args.threads)
 
     model = _model(args.train_seconds)
+    threads = ["--threads", str(args.threads)]
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        runs = {}
-        for seconds in [args.seconds] + ([args.long_seconds] if args.long_seconds > 0 else []):
-            audio = _audio(seconds, folder)
-            ours = _run("--child", str(model), str(audio), str(folder / "out.mp4"), "--threads", str(args.threads))
-            encoder = _run("--encoder-child", str(audio), str(folder / "enc.mp4"), str(ours["frames"]), "--threads", str(args.threads))
-            runs[seconds] = (ours, encoder)
-    cpu = os.cpu_count()
-    print(f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, dp trellis; {args.threads} torch threads, {cpu} cores; "
-          f"load average {os.getloadavg()[0]:.1f}")
-    for seconds, (ours, encoder) in runs.items():
-        print(f"{seconds:6.0f} s of audio: animate_file {ours['seconds']:7.1f} s = {ours['realtime_factor']:6.1f}x real time "
-              f"(target >= 20x: {'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB; "
-              f"peer encoder alone {encoder['seconds']:.1f} s ({seconds / encoder['seconds']:.1f}x real time), "
-              f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}")
-    main_run, encoder = runs[args.seconds]
-    figures = {"bench": "pipeline", "size": SIZE, "threads": args.threads, "audio_s": args.seconds,
-               "seconds": round(main_run["seconds"], 2), "realtime_factor": round(main_run["realtime_factor"], 2),
-               "peak_rss_mb": round(main_run["peak_rss_mb"]), "encoder_s": round(encoder["seconds"], 2),
-               "ours_vs_encoder": round(main_run["seconds"] / encoder["seconds"], 2), "target_realtime": 20.0,
-               "load_average": round(os.getloadavg()[0], 1)}
-    if args.long_seconds > 0:
-        long_run = runs[args.long_seconds][0]
-        figures.update({"long_audio_s": args.long_seconds, "long_realtime_factor": round(long_run["realtime_factor"], 2),
-                        "long_peak_rss_mb": round(long_run["peak_rss_mb"])})
+        audio = _audio(args.seconds, folder)
+        breakdown = None if args.no_breakdown else _run("--breakdown-child", str(model), str(audio), str(folder), *threads)
+        ours = _run("--child", str(model), str(audio), str(folder / "out.mp4"), *threads)
+        encoder = _run("--encoder-child", str(audio), str(folder / "enc.mp4"), str(ours["frames"]), *threads)
+        long_run = None
+        if args.long_seconds > 0:
+            long_run = _run("--child", str(model), str(_audio(args.long_seconds, folder)), str(folder / "long.mp4"), *threads)
+    load_after = os.getloadavg()[0]
+
+    frames = ours["frames"]
+    print(f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, dp trellis; {args.threads} torch threads, "
+          f"{os.cpu_count()} cores; load average {load_before:.1f} before, {load_after:.1f} after")
+    if breakdown is not None:
+        print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
+        for name, t in breakdown["stages"].items():
+            per_frame = f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame" if name.startswith(("render", "RGB", "H.264")) else ""
+            print(f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU{per_frame}")
+    target = args.seconds / 20
+    print(f"{args.seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
+          f"{ours['realtime_factor']:5.1f}x real time (target >= 20x, <= {target:.1f} s: "
+          f"{'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB")
+    print(f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s ({args.seconds / encoder['seconds']:.1f}x real time); "
+          f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}")
+    if long_run is not None:
+        print(f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = {long_run['realtime_factor']:5.1f}x real time, "
+              f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
+              f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio)")
+    figures: dict[str, Any] = {
+        "bench": "pipeline", "size": SIZE, "threads": args.threads, "audio_s": args.seconds, "frames": frames,
+        "seconds": round(ours["seconds"], 2), "cpu_s": round(ours["cpu_s"], 2), "realtime_factor": round(ours["realtime_factor"], 2),
+        "peak_rss_mb": round(ours["peak_rss_mb"]), "encoder_s": round(encoder["seconds"], 2),
+        "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2), "target_realtime": 20.0,
+        "load_average_before": round(load_before, 1), "load_average_after": round(load_after, 1),
+    }
+    if breakdown is not None:
+        figures["stages_wall_s"] = {k: round(v["wall_s"], 3) for k, v in breakdown["stages"].items()}
+        figures["stages_cpu_s"] = {k: round(v["cpu_s"], 3) for k, v in breakdown["stages"].items()}
+    if long_run is not None:
+        figures.update({"long_audio_s": args.long_seconds, "long_seconds": round(long_run["seconds"], 1),
+                        "long_realtime_factor": round(long_run["realtime_factor"], 2), "long_peak_rss_mb": round(long_run["peak_rss_mb"])})
     print(json.dumps(figures))
 
 

@@ -60,6 +60,11 @@ def test_batch_equals_singles_and_chunks(fitted):
     chunks = list(render_chunks(model, *codes["face"], corpus.frames, *pose, chunk=16))
     assert [c.shape[0] for c in chunks] == [16, 16, 8]
     assert torch.equal(torch.cat(chunks), whole)
+    # chunks rendered by three threads at once come back in order, and the caller keeps its torch threads
+    threads = torch.get_num_threads()
+    threaded = list(render_chunks(model, *codes["face"], corpus.frames, *pose, chunk=8, workers=3))
+    assert [c.shape[0] for c in threaded] == [8] * 5 and torch.equal(torch.cat(threaded), whole)
+    assert torch.get_num_threads() == threads
 
 
 def test_feather_mask_against_scipy_erosion():
@@ -116,3 +121,7 @@ def test_bad_input(fitted):
         render(model, c, b_hue, b_sat, corpus.frames[0], leaves={"eyes": codes["mouth"]})
     with pytest.raises(InputError, match="feather"):
         render(model, c, b_hue, b_sat, corpus.frames[0], feather=-1.0)
+    with pytest.raises(InputError, match="workers"):
+        next(render_chunks(model, c, b_hue, b_sat, corpus.frames[0], workers=0))
+    with pytest.raises(InputError, match="NaN"):  # a worker's error reaches the caller
+        list(render_chunks(model, c.clone().fill_(float("nan")), b_hue, b_sat, corpus.frames[0], chunk=8, workers=2))

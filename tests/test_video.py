@@ -69,11 +69,12 @@ def test_vfr_clip_is_resampled_to_a_constant_rate_by_its_timestamps(real):
     assert pick.unique().numel() == 135  # every decoded frame is used; dropped ones are repeats
 
 
-def test_write_then_read_back(tmp_path):
+@pytest.mark.parametrize("preset, threads", [("superfast", 0), ("ultrafast", 1)])
+def test_write_then_read_back(tmp_path, preset, threads):
     frames, fps = _smooth_frames(20, 48, 64), 25.0
     tone = (0.5 * torch.sin(2 * math.pi * 440 * torch.arange(SAMPLE_RATE * 20 // 25) / SAMPLE_RATE)).float()
     path = tmp_path / "out.mp4"
-    assert write_video(path, frames, tone, fps=fps) == 20
+    assert write_video(path, frames, tone, fps=fps, preset=preset, threads=threads) == 20
     with av.open(str(path)) as c:
         v, a = c.streams.video[0], c.streams.audio[0]
         assert (v.codec_context.name, v.codec_context.pix_fmt, v.average_rate) == ("h264", "yuv420p", 25)
@@ -121,6 +122,8 @@ def test_write_errors_leave_nothing_behind(tmp_path):
         write_video(tmp_path / "out.mp4", good, torch.tensor([0.0, float("inf")]))
     with pytest.raises(InputError, match="no frames"):
         write_video(tmp_path / "out.mp4", iter([]))
+    with pytest.raises(InputError, match="threads"):
+        write_video(tmp_path / "out.mp4", good, threads=-1)
     assert list(tmp_path.iterdir()) == []
 
 
