@@ -2,16 +2,19 @@
 
 Three jobs, on data sampled from a random sticky 32-state model:
   * decode one 100 000-frame sequence (Viterbi, emissions included);
-  * decode 64 sequences of 1000 frames;
+  * decode 64 sequences of 1000 frames, and where that time goes: emissions (ours and
+    hmmlearn's), our forward max-plus loop and our backtrack;
   * fit 20 EM iterations on those 64 × 1000 frames from the same initial model
     (our k-means++ initialisation, handed to hmmlearn with init_params=""; tol = 0 so both
     run all 20 iterations; hmmlearn without its covariance prior, ours with a negligible floor,
     so the two runs should follow the same log-likelihood path).
 
 hmmlearn's recursions run on one core, so by default torch and numpy's BLAS do too
-(``--threads``; on a busy machine multi-threaded small ops mostly wait for each other). Paths are compared with hmmlearn's in float64 (and float32 agreement is reported). Timings are
-the best of ``--repeat`` runs (hmmlearn's fit: one run), as wall time and as process CPU time
-(the fairer figure on an oversubscribed machine). The last line printed is one JSON object with all figures.
+(``--threads``; on a busy machine multi-threaded small ops mostly wait for each other). Paths
+are compared with hmmlearn's in float64 (and float32 agreement is reported). Timings are the
+best of ``--repeat`` runs (hmmlearn's fit: one run), as wall time and as process CPU time (the
+fairer figure on an oversubscribed machine), with the load average at the start and the end.
+The last line printed is one JSON object with all figures.
 
     .venv/bin/python scripts/bench_hmm.py [--repeat 3] [--threads N]
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
@@ -28,6 +32,7 @@ import torch
 from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
 from threadpoolctl import threadpool_limits
 
+from facetorch import hmm
 from facetorch.hmm import GaussianHMM
 
 K, D = 32, 10
@@ -102,7 +107,8 @@ def run(repeat: int) -> None:
     long_x = sample(truth, 100_000, rng)
     batch_x = sample(truth, 64_000, rng)
     lengths = np.full(64, 1000)
-    fig: dict[str, object] = {"bench": "hmm", "K": K, "D": D, "torch_threads": torch.get_num_threads()}
+    fig: dict[str, object] = {"bench": "hmm", "K": K, "D": D, "torch_threads": torch.get_num_threads(), "loadavg_start": os.getloadavg()}
+    print(f"K = {K}, D = {D}, torch threads {torch.get_num_threads()}, load average {os.getloadavg()}", flush=True)
 
     ref = hmmlearn_model(truth)
     m32, m64 = ours(truth, torch.float32), ours(truth, torch.float64)
@@ -140,6 +146,23 @@ def run(repeat: int) -> None:
     }
     report(fig, "batch")
 
+    # where the batch decode's time goes (float32): emissions, the forward max-plus loop, the backtrack
+    log_b = m32.log_emission(batch32)
+    lb = log_b.transpose(0, 1)
+    delta = hmm._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb)
+    last = torch.full((64,), 999)
+    log_T_t = m32.log_T.T.contiguous()
+    fig |= {
+        "batch_hmmlearn_emissions_s": best(lambda: ref._compute_log_likelihood(batch_x), repeat)[0],
+        "batch_ours_emissions_s": best(lambda: m32.log_emission(batch32), repeat)[0],
+        "batch_ours_viterbi_s": best(lambda: hmm.viterbi(m32.log_pi, m32.log_T, log_b), repeat)[0],
+        "batch_ours_forward_s": best(lambda: hmm._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb), repeat)[0],
+        "batch_ours_backtrack_s": best(lambda: hmm._backtrack(delta, log_T_t, last), repeat)[0],
+    }
+    print("        where it goes: hmmlearn emissions {batch_hmmlearn_emissions_s:.3f} s; ours emissions "
+          "{batch_ours_emissions_s:.3f} s, viterbi {batch_ours_viterbi_s:.3f} s (forward loop {batch_ours_forward_s:.3f} s, "
+          "backtrack {batch_ours_backtrack_s:.3f} s)".format(**fig), flush=True)
+
     init = GaussianHMM.fit(batch32, n_states=K, n_iter=0, seed=0, covar_floor=1e-6)
     start = {
         "startprob": init.log_pi.exp().double().numpy(),
@@ -163,6 +186,8 @@ def run(repeat: int) -> None:
     }
 
     report(fig, "fit")
+    fig["loadavg_end"] = os.getloadavg()
+    print(f"load average at the end {fig['loadavg_end']}")
     print(json.dumps(fig))
 
 
