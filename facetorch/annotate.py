@@ -78,7 +78,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .errors import FacetorchError, InputError
+from .errors import FacetorchError, InputError, LandmarkError
 from .video import read_video
 
 __all__ = [
@@ -280,9 +280,12 @@ def annotate_video(
     Raises:
         MissingExtraError: without ``facetorch[landmarks]`` (checked before decoding).
         MediaError: if the video cannot be read.
+        LandmarkError: if no frame has a face (such landmarks could train nothing).
     """
     _dlib()
     frames, fps, _ = read_video(path, progress=progress)
     landmarks = annotate_frames(frames, upsample, threshold, progress, ensemble)
     missing = (~torch.isfinite(landmarks).flatten(1).all(1)).nonzero().squeeze(1)
+    if missing.numel() == frames.shape[0]:
+        raise LandmarkError(f"{path}: no face found in any of its {frames.shape[0]} frames")
     return landmarks, AnnotationReport(int(frames.shape[0]), float(fps), tuple(missing.tolist()))

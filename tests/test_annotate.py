@@ -1,5 +1,5 @@
 """dlib annotation: hand-made stills (300-W error), the mirror permutation, re-boxing, the stored dlib output,
-a faceless video, the missing extra, CLI."""
+a faceless video and one with faceless frames, the missing extra, CLI."""
 
 from __future__ import annotations
 
@@ -11,9 +11,11 @@ import pytest
 import torch
 
 from facetorch import annotate
-from facetorch.annotate import MissingExtraError, annotate_image, annotate_video, box_from_landmarks, predictor_path
+from facetorch.annotate import (
+    MissingExtraError, annotate_frames, annotate_image, annotate_video, box_from_landmarks, predictor_path,
+)
 from facetorch.cli import main
-from facetorch.errors import FacetorchError, InputError
+from facetorch.errors import FacetorchError, InputError, LandmarkError
 from facetorch.video import read_video, write_video
 
 
@@ -97,20 +99,37 @@ def test_video_frames_match_the_stored_dlib_annotation(real):
         assert float(np.linalg.norm(annotate_image(frames[t]) - stored[t], axis=1).mean()) < 2.0
 
 
-def test_a_video_without_a_face_gives_nan_and_a_report(tmp_path, capsys):
+def test_a_video_without_a_face_is_refused_and_nothing_is_written(tmp_path, capsys):
     _need_extra()
     g = torch.Generator().manual_seed(0)
     noise = torch.randint(0, 256, (6, 96, 96, 3), dtype=torch.uint8, generator=g)
     video = tmp_path / "noise.mp4"
     write_video(video, noise, fps=25.0)
-    landmarks, report = annotate_video(video)
-    assert landmarks.shape == (6, 68, 2) and bool(torch.isnan(landmarks).all())
-    assert report.n_frames == 6 and report.missing == tuple(range(6)) and "6 without a face" in str(report)
+    assert bool(torch.isnan(annotate_frames(noise)).all())  # frame by frame: NaN where no face
+    with pytest.raises(LandmarkError, match=r"noise\.mp4: no face found in any of its 6 frames"):
+        annotate_video(video)
     out = tmp_path / "noise.npy"
+    assert main(["annotate", str(video), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    errors = [line for line in err.replace("\r", "\n").splitlines() if "error" in line]  # not the progress bars
+    assert len(errors) == 1 and errors[0].endswith("noise.mp4: no face found in any of its 6 frames")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["noise.mp4"]  # nothing written, no leftovers
+
+
+def test_a_video_with_some_faceless_frames_gives_nan_rows_and_a_report(tmp_path, real, capsys):
+    _need_extra()
+    frames, fps, _ = read_video(real / "video" / "WDA_KatieHill_000.mp4")
+    blank = torch.zeros_like(frames[:2])
+    clip = torch.cat([frames[:3], blank])  # 3 faces, then 2 black frames
+    video = tmp_path / "clip.mp4"
+    write_video(video, clip, fps=float(fps))
+    landmarks, report = annotate_video(video)
+    assert landmarks.shape == (5, 68, 2) and report.missing == (3, 4) and "2 without a face" in str(report)
+    assert bool(torch.isfinite(landmarks[:3]).all()) and bool(torch.isnan(landmarks[3:]).all())
+    out = tmp_path / "clip.npy"
     assert main(["annotate", str(video), "-o", str(out)]) == 0
-    assert "6 frames at 25 fps, 6 without a face" in capsys.readouterr().out
-    assert np.isnan(np.load(out)).all()
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # atomic: no leftovers
+    assert "2 without a face" in capsys.readouterr().out
+    assert np.array_equal(np.load(out), landmarks.numpy(), equal_nan=True)
 
 
 def test_bad_image_is_a_one_line_error():
