@@ -204,12 +204,13 @@ class _Raster:
             v = points.index_select(1, tri.flatten()).view(batch, n_tri, 3, 2)
             self.ok = ok = _twice_area(v).abs() > _MIN_AREA2  # (B, M)
             # the three edges, endpoints in landmark-index order (so that a shared edge gets
-            # identical numbers), as lines x = c + k·y spanning y_lo ≤ y < y_hi: (B, M, 3) each
+            # identical numbers), as lines x = c + k·y spanning min(y_a, y_b) ≤ y < max(y_a, y_b):
+            # (B, M, 3) each; a horizontal edge spans no row, so its line (inf or NaN) is never read
             nxt = tri.roll(-1, 1)
             ends = torch.stack([torch.minimum(tri, nxt), torch.maximum(tri, nxt)])  # (2, M, 3)
             a, b = points.index_select(1, ends.flatten()).view(batch, 2, n_tri, 3, 2).unbind(1)
             (xa, ya), (xb, yb) = a.unbind(-1), b.unbind(-1)
-            slope = (xb - xa) / torch.where(ya == yb, 1.0, yb - ya)
+            slope = (xb - xa) / (yb - ya)
             c = xa - slope * ya
             # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
             # within the image, and the box holding them all
@@ -226,11 +227,11 @@ class _Raster:
             self.tri_of_row = torch.repeat_interleave(n_rows)
             first = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
             offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
-            per_triangle = [torch.minimum(ya, yb), torch.maximum(ya, yb), c, slope, first[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
-            y_lo, y_hi, c, slope, first, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            per_triangle = [ya, yb, c, slope, first[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
+            ya, yb, c, slope, first, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
             self.y = first[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
             y = self.y[:, None]
-            spans = (y_lo <= y) & (y < y_hi)  # (R, 3)
+            spans = (ya <= y) ^ (yb <= y)  # (R, 3): y between the endpoints, the lower one included
             cross = torch.addcmul(c, slope, y)
             ends = torch.stack([torch.where(spans, cross, math.inf).amin(1), torch.where(spans, cross, -math.inf).amax(1)])
             x_left, x_right = ends.clamp_(x0, x1).ceil_()  # (R,) each
