@@ -79,7 +79,7 @@ def _peak_rss_mb() -> float:
 def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]) -> Any:
     wall, cpu = time.perf_counter(), time.process_time()
     result = fn()
-    stages[name] = {"wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu}
+    stages[name] = {"wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu, "peak_rss_mb": _peak_rss_mb()}
     return result
 
 
@@ -112,19 +112,22 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
                 if sum(map(len, sample)) < SAMPLE:
                     sample.append(chunk)
 
+        torch.set_num_threads(1)
         _timed(stages, "render, 1 thread", lambda: render_all(1))
-        _timed(stages, f"render, {threads} threads", lambda: render_all(threads))
+        torch.set_num_threads(threads)
+        _timed(stages, f"render, {threads} worker threads", lambda: render_all(threads))
     frames = torch.cat(sample)[:SAMPLE].numpy()
     cycle = [frames[i % len(frames)] for i in range(n_frames)]
     _timed(stages, "RGB -> yuv420p (swscale)", lambda: [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in cycle[:SAMPLE]])
-    stages["RGB -> yuv420p (swscale)"] = {k: v * n_frames / SAMPLE for k, v in stages["RGB -> yuv420p (swscale)"].items()}
+    for key in ("wall_s", "cpu_s"):
+        stages["RGB -> yuv420p (swscale)"][key] *= n_frames / SAMPLE
     yuv = [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in frames]
 
     def h264() -> None:
         with av.open(str(Path(folder) / "video-only.mp4"), "w") as out:
             stream = out.add_stream("libx264", rate=25)
             stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
-            stream.options = {"crf": "18", "preset": "superfast"}
+            stream.options = {"crf": "18", "preset": "ultrafast", "threads": "1"}  # as animate_file
             for i in range(n_frames):
                 frame = yuv[i % len(yuv)]
                 frame.pts = i
@@ -136,6 +139,7 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
         with av.open(str(Path(folder) / "audio-only.mp4"), "w") as out:
             track = out.add_stream("aac", rate=SAMPLE_RATE)
             track.layout = "mono"
+            track.options = {"aac_coder": "fast"}
             step = SAMPLE_RATE // 25 * 32
             for start in range(0, sound.shape[1], step):
                 frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(sound[:, start : start + step]), format="flt", layout="mono")
@@ -220,7 +224,7 @@ def main() -> None:
         print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
         for name, t in breakdown["stages"].items():
             per_frame = f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame" if name.startswith(("render", "RGB", "H.264")) else ""
-            print(f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU{per_frame}")
+            print(f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}")
     target = args.seconds / 20
     print(f"{args.seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
           f"{ours['realtime_factor']:5.1f}x real time (target >= 20x, <= {target:.1f} s: "
