@@ -223,13 +223,14 @@ class _Raster:
             first, stop = extent[..., 1].clamp_(0, height)
             n_rows = torch.where(ok, stop - first, 0).long().flatten()
             # the scan rows of all frames and triangles, one flat list: every row gathers its
-            # triangle's lines, first row less its own number, and frame offset in the (B, box) raster
+            # triangle's lines, ``origin`` (its first row's y less that row's number in the list)
+            # and its frame's offset in the (B, box) raster
             self.tri_of_row = torch.repeat_interleave(n_rows)
-            first = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
+            origin = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
             offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
-            per_triangle = [ya, yb, c, slope, first[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
-            ya, yb, c, slope, first, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
-            self.y = first[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
+            per_triangle = [ya, yb, c, slope, origin[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
+            ya, yb, c, slope, origin, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            self.y = origin[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
             y = self.y[:, None]
             spans = (ya <= y) ^ (yb <= y)  # (R, 3): y between the endpoints, the lower one included
             cross = torch.addcmul(c, slope, y)
@@ -345,7 +346,8 @@ def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: t
         raster = _Raster(dst, triangles, size)
         y0, y1, x0, x1 = raster.box
         margins = (x0, size[1] - x1, y0, size[0] - y1)
-        return nn.functional.pad(sample(raster, slice(None)), margins), nn.functional.pad((raster.key > 0)[:, None], margins)
+        mask = (raster.key > 0).to(dst.device)[:, None]
+        return nn.functional.pad(sample(raster, slice(None)), margins), nn.functional.pad(mask, margins)
     out = like.new_zeros(batch, channels, *size)
     mask = torch.zeros(batch, 1, *size, dtype=torch.bool, device=dst.device)
     for lo in range(0, batch, _BLOCK):
