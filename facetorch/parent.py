@@ -34,24 +34,41 @@ single interpolation. The data term is a χ²::
 
     E(c) = Σ_p (g_leaf,p − g_p(c))² / σ²
 
-with σ² the parent texture model's unexplained variance per pixel (what its discarded
-components hold), so one unit per pixel is the model's own noise level. Hue is compared
+with σ² the leaf luminance the parent cannot explain, per pixel (below), so one unit
+per pixel is the noise level: the frames' own face c sit at about that. Hue is compared
 as ``2 (1 − cos Δhue)`` (≈ Δhue², smooth across ±π) where the leaf's saturation is
 defined, saturation as a squared difference, each over its model's residual variance.
+
+**The leaf's reading of the parent** (:meth:`LeafRegion.leaf_parameters`): the same
+region, with the parent shape's leaf points rigidly aligned to the leaf's mean shape,
+encoded by the leaf's own appearance model: ``m(c)``, (k_l,) leaf parameters, nearly
+linear in c. Under the parent's prior c ~ N(0, Λ) its spread per leaf mode is
+``Σ_k ((m_j(√λ_k e_k) − m_j(−√λ_k e_k)) / 2)²`` (sigma points); the leaf's own training
+variance λ_l,j minus that is what the parent leaves unexplained, ν_j (floored at 1 %).
+Carried to pixels through the leaf's model, ``σ² = Σ_j ν_j ‖Q_g,j‖² / P_l``.
 
 **Downhill simplex** (5.1, :func:`simplex`): Nelder–Mead on E over c, in whitened
 coordinates ``z = c / √λ`` (λ the combined eigenvalues), from the mean ``z = 0`` with an
 initial simplex of one standard deviation along every axis; it stops when E falls below
-a threshold, when the simplex has collapsed (scipy's ``xatol``/``fatol`` test) or after
-an iteration cap. All frames' simplices advance together (:func:`nelder_mead`, which
-takes exactly scipy's steps). Then b_hue and b_sat the same way, the parent shape held
-at the found c.
+a threshold (by default the noise level, one unit per leaf pixel), when the simplex has
+collapsed (scipy's ``xatol``/``fatol`` test) or after an iteration cap. All frames'
+simplices advance together (:func:`nelder_mead`, which takes exactly scipy's steps). Then
+b_hue and b_sat the same way, the parent shape held at the found c. E has no prior: the
+parent modes that barely touch the leaf region are left wherever the search puts them,
+so below the noise level it only fits noise with them.
 
-**Gradient fitting** (new, :func:`gradient`): ``E(c) + prior · Σ c_k²/λ_k`` (the squared
-Mahalanobis distance of c from the mean; with ``prior = 1`` this is the negative log
-posterior, up to a factor 2, under Gaussian pixel noise of variance σ² and the model's
-Gaussian prior on c), minimised by L-BFGS through the differentiable sampling,
-initialised from the approximation. Colour the same way.
+**Gradient fitting** (new, :func:`gradient`): the MAP estimate of c given the leaf
+parameters (:func:`leaf_objective`)::
+
+    Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k c_k² / λ_k
+
+with ``prior = 1`` twice the negative log posterior under the parent's Gaussian prior
+and Gaussian noise ν per leaf mode (the leaf's shape and luminance, compared in the
+leaf model's coordinates, where their residuals are nearly independent, unlike the
+pixels'), minimised by L-BFGS through the differentiable sampling, initialised from
+the approximation. Its target is the conditional mean of the face given the mouth, so
+it cannot recover what the mouth does not determine (blinks, say). Colour: the pixel
+χ² of hue and saturation with the same prior.
 
 Example:
     >>> import torch
@@ -183,16 +200,22 @@ def _centres(frame_pixels: torch.Tensor, width: int, dtype: torch.dtype) -> torc
     return torch.stack([frame_pixels % width, torch.div(frame_pixels, width, rounding_mode="floor")], -1).to(dtype)
 
 
-def _unexplained(leaf: PCA, basis: torch.Tensor, eigenvalues: torch.Tensor) -> torch.Tensor:
-    """() per-entry variance of a leaf's data that parent weights leave unexplained in the leaf region.
+def _unexplained(read: Callable[[torch.Tensor], torch.Tensor], scale: torch.Tensor, leaf: PCA) -> torch.Tensor:
+    """(K_l,) per leaf mode, the variance of a leaf's data that a parent's weights leave unexplained.
 
-    The leaf PCA's total variance per entry (the region's variance in the training set)
-    minus what the parent's directions ``basis (D, k)`` over the region's entries, with
-    variances ``eigenvalues (k,)``, explain per entry; floored at 1 % of the former.
+    ``read`` maps parent weights (R, K) to the parent's reading of the leaf data (R, D);
+    the parent's prior has standard deviations ``scale (K,)``; ``leaf`` is the leaf's PCA
+    of that data (orthonormal components U, eigenvalues λ_l). The reading's spread in the
+    leaf's modes is taken at the sigma points ``±scale_k e_k``, ``δ_k = U (r(+) − r(−)) / 2``
+    (exact for a linear reading), and ``ν_j = λ_l,j − Σ_k δ_k,j²``, floored at 1 % of λ_l,j.
     """
-    total = leaf.total_variance / leaf.dim
-    explained = (basis.pow(2) * eigenvalues).sum(1).mean()
-    return (total - explained).clamp_min(0.01 * total).clamp_min(torch.finfo(total.dtype).tiny)
+    k = scale.numel()
+    eig = leaf.eigenvalues
+    spread = eig.new_zeros(())
+    if k:
+        reading = read(torch.cat([torch.diag(scale), -torch.diag(scale)]))
+        spread = (((reading[:k] - reading[k:]) / 2) @ leaf.components.T).pow(2).sum(0)
+    return (eig - spread).clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
 
 
 def _scale(pca: PCA) -> torch.Tensor:
@@ -300,18 +323,44 @@ class LeafRegion:
         index, weight = _taps(positions, self.sub_mask, self.sub_lookup)
         return _gather(parent_values, index, weight)
 
-    def leaf_parameters(self, c: torch.Tensor) -> torch.Tensor:
-        """The leaf model's reading of the parent: (B, k) parent parameters → (B, k_l) leaf parameters.
+    def leaf_reading(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The leaf region of the parent synthesised from c, as the leaf's own data.
 
-        The leaf points of the parent shape x(c), rigidly aligned to the leaf's mean shape
-        (as the leaf's own frames are), and the parent luminance read in the leaf's
-        reference frame (:meth:`sample`), encoded by the leaf's appearance model.
-        Differentiable in c.
+        Args:
+            c: (B, k) parent appearance parameters.
+
+        Returns:
+            ``(shape, lum)``: (B, N_l, 2) the parent shape's leaf points rigidly aligned to
+            the leaf's mean shape (as the leaf's own frames are), and (B, P_l) the parent
+            luminance read in the leaf's reference frame (:meth:`sample`). Differentiable in c.
         """
         shape, texture = self.decode_parent(c)
         lum = self.sample(texture[:, None], self.parent_positions(shape))[:, 0]
-        points = procrustes(shape[:, self.positions], self.leaf.mean_shape.to(c.dtype))[0]
-        return self.leaf.appearance.encode(points, lum)
+        return procrustes(shape[:, self.positions], self.leaf.mean_shape.to(c.dtype))[0], lum
+
+    def leaf_parameters(self, c: torch.Tensor) -> torch.Tensor:
+        """The leaf model's reading of the parent: (B, k) parent c → (B, k_l) the leaf appearance
+        parameters of :meth:`leaf_reading`. Differentiable in c."""
+        return self.leaf.appearance.encode(*self.leaf_reading(c))
+
+    def colour_reading(self, b_hue: torch.Tensor, b_sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The parent's colour in the leaf region, as the leaf's colour data, at the mean parent shape.
+
+        Args:
+            b_hue, b_sat: (B, K_hue), (B, K_sat) parent colour weights.
+
+        Returns:
+            ``(hue, sat)``: (B, P_l) each, the hue as the leaf's hue model sees it (its
+            difference from the leaf's offset, 0 where the saturation is below the leaf's
+            floor) and the saturation.
+        """
+        colour = self.parent.colour
+        sub = self.sub_pixels
+        hue = colour.hue_offset[sub] + colour.hue.mean[sub] + b_hue @ colour.hue.components[:, sub]
+        sat = (colour.sat.mean[sub] + b_sat @ colour.sat.components[:, sub]).clamp_min(0)
+        positions = self.parent_positions(self.parent.mean_shape[None]).expand(b_hue.shape[0], -1, -1)
+        cos, sin, sat = self.sample(torch.stack([torch.cos(hue), torch.sin(hue), sat], 1), positions).unbind(1)
+        return self.leaf.colour.hue_difference(torch.atan2(sin, cos), sat), sat
 
     @functools.cached_property
     def leaf_offset(self) -> torch.Tensor:
@@ -323,31 +372,37 @@ class LeafRegion:
     def noise(self) -> dict[str, torch.Tensor]:
         """The variances of the data terms: what the parent's parameters cannot explain of the leaf.
 
-        Per leaf mode j (``"leaf"``, (k_l,)): the leaf's training variance λ_l,j minus the
-        variance of the parent's reading of it, ``m(c) =`` :meth:`leaf_parameters`, under the
-        parent's prior c ~ N(0, Λ), taken at the sigma points ``c = ±√λ_k e_k``
-        (``Var m_j ≈ Σ_k ((m_j(+) − m_j(−)) / 2)²``, exact for a linear m); floored at 1 %
-        of λ_l,j. Per leaf pixel (``"lum"``) and leaf-shape coordinate (``"shape"``): that
-        residual carried to the leaf's luminance and shape through its model,
-        ``Σ_j ν_j ‖Q_g,j‖² / P_l`` and ``Σ_j ν_j ‖Q_x,j‖² / (r² · 2 N_l)``. Hue and saturation:
-        the leaf's per-pixel variance minus what the parent's colour modes explain over the
-        pasted pixels, floored at 1 %.
+        ``"leaf"`` (k_l,): per leaf appearance mode, the leaf's training variance minus the
+        variance of :meth:`leaf_parameters` under the parent's prior (:func:`_unexplained`).
+        ``"lum"``, ``"shape"`` (): that residual carried to the leaf's pixels and shape
+        coordinates through its model, ``Σ_j ν_j ‖Q_g,j‖² / P_l`` and
+        ``Σ_j ν_j ‖Q_x,j‖² / (r² · 2 N_l)``. ``"hue"``, ``"sat"`` (): per leaf pixel, the
+        same for the parent's colour read at the mean shape (:meth:`colour_reading`)
+        against the leaf's colour PCAs, ``Σ_j ν_j / P_l``. Each per-entry variance is
+        floored at 1 % of the leaf's.
         """
-        app, leaf_app, colour = self.parent.appearance, self.leaf.appearance, self.parent.colour
+        app, colour = self.parent.appearance, self.parent.colour
+        leaf_app, leaf_colour = self.leaf.appearance, self.leaf.colour
+        dtype = self.parent.mean_shape.dtype
+        scale, hue_scale, sat_scale = (_scale(pca).to(dtype) for pca in (app.combined, colour.hue, colour.sat))
+        hue_zero, sat_zero = hue_scale.new_zeros(1, hue_scale.numel()), sat_scale.new_zeros(1, sat_scale.numel())
+        k_l = leaf_app.n_components
+        modes = PCA(scale.new_zeros(k_l), torch.eye(k_l, dtype=dtype), leaf_app.combined_eigenvalues, leaf_app.combined_eigenvalues.sum())
+
+        def per_entry(total: torch.Tensor, pca: PCA) -> torch.Tensor:
+            return (total / pca.dim).clamp_min(0.01 * pca.total_variance / pca.dim).clamp_min(torch.finfo(dtype).tiny)
+
         with torch.no_grad():
-            scale = _scale(app.combined).to(self.parent.mean_shape.dtype)
-            k = scale.numel()
-            reading = self.leaf_parameters(torch.cat([torch.diag(scale), -torch.diag(scale)]))
-            spread = ((reading[:k] - reading[k:]) / 2).pow(2).sum(0)
-            eig = leaf_app.combined_eigenvalues
-            leaf = (eig - spread).clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
+            leaf = _unexplained(self.leaf_parameters, scale, modes)
             q_x, q_g = leaf_app.Q
+            hue = _unexplained(lambda b: self.colour_reading(b, sat_zero.expand(b.shape[0], -1))[0], hue_scale, leaf_colour.hue)
+            sat = _unexplained(lambda b: self.colour_reading(hue_zero.expand(b.shape[0], -1), b)[1], sat_scale, leaf_colour.sat)
             return {
                 "leaf": leaf,
-                "lum": (leaf * q_g.pow(2).sum(0)).sum() / leaf_app.n_pixels,
-                "shape": (leaf * q_x.pow(2).sum(0)).sum() / (leaf_app.shape_weight**2 * 2 * leaf_app.n_points),
-                "hue": _unexplained(self.leaf.colour.hue, colour.hue.components[:, self.paste_pixels].T, colour.hue.eigenvalues),
-                "sat": _unexplained(self.leaf.colour.sat, colour.sat.components[:, self.paste_pixels].T, colour.sat.eigenvalues),
+                "lum": per_entry((leaf * q_g.pow(2).sum(0)).sum(), leaf_app.texture),
+                "shape": per_entry((leaf * q_x.pow(2).sum(0)).sum() / leaf_app.shape_weight**2, leaf_app.shape),
+                "hue": per_entry(hue.sum(), leaf_colour.hue),
+                "sat": per_entry(sat.sum(), leaf_colour.sat),
             }
 
     def decode_parent(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -732,7 +787,7 @@ def simplex(
         init: starting parameters; None starts from the mean (all zero), as the paper's search.
         max_iter: most simplex steps per search.
         threshold: stop once E is at or below this; None: one χ² unit per leaf pixel (the
-            parent model's noise level).
+            noise level, :attr:`LeafRegion.noise`).
         step: initial simplex edge in standard deviations.
         xatol, fatol: scipy's convergence tolerances (in whitened units and χ² units).
         shape_weight: weight of a leaf-shape term (0: the paper's luminance-only E).

@@ -96,8 +96,12 @@ def test_objective_is_differentiable(fitted):
     try:
         c = codes["face"][0][:2].double().clone().requires_grad_(True)
         mouth_c = codes["mouth"][0][:2].double()
-        f = lambda x: parent.objective(model, x, mouth_c, prior=2.0, shape_weight=1.0)  # noqa: E731
+        problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)  # objective's terms, built once
+        rows = torch.arange(2)
+        f = lambda x: problem.appearance(x, rows, 1.0)  # noqa: E731
         assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
+        full = parent.objective(model, c, mouth_c, prior=2.0, shape_weight=1.0)
+        torch.testing.assert_close(full, f(c) + 2.0 * model.root.appearance.combined.mahalanobis(c, squared=True))
         assert bool((f(c) < f(torch.zeros_like(c))).all())  # the frame's own face fits its mouth better
     finally:
         model.float()
@@ -188,8 +192,11 @@ def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):
     try:
         c = codes["face"][0][:2].double().clone().requires_grad_(True)
         mouth_c = codes["mouth"][0][:2].double()
-        f = lambda x: parent.leaf_objective(model, x, mouth_c, prior=0.5)  # noqa: E731
+        problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)
+        f = lambda x: problem.leaf(x, torch.arange(2))  # noqa: E731
         assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
+        prior = 0.5 * model.root.appearance.combined.mahalanobis(c, squared=True)
+        torch.testing.assert_close(parent.leaf_objective(model, c, mouth_c, prior=0.5), f(c) + prior)
         # the frames' own face c: about a χ² with k_l + k degrees of freedom, far below the mean face's
         face_c, leaf_c = codes["face"][0].double(), codes["mouth"][0].double()
         at_truth = parent.leaf_objective(model, face_c, leaf_c).mean()
