@@ -110,12 +110,15 @@ def _texture_alpha(node: Node, feather: float) -> torch.Tensor:
     return alpha[..., radius : alpha.shape[-2] - radius, radius : alpha.shape[-1] - radius]
 
 
-def _paint(canvas: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch.Tensor, landmarks: torch.Tensor) -> None:
-    """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas`` in place.
+def _paint(
+    canvas: torch.Tensor, under: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch.Tensor, landmarks: torch.Tensor
+) -> None:
+    """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas``.
 
-    ``canvas`` is (B, H, W, 3) uint8. Only the pixels of the landmarks' bounding box
-    (over the batch) are touched: the warp paints an image of that size, at landmarks
-    moved to its corner, and the blend works on that crop alone.
+    ``canvas`` (B, H, W, 3) uint8 is written in place; ``under`` (1 or B, H, W, 3) uint8
+    holds the pixels blended over (one background for all, or the canvas itself). Only
+    the landmarks' bounding box (over the batch) is touched: the warp paints an image of
+    that size, at landmarks moved to its corner, and the blend works on that crop alone.
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
@@ -123,13 +126,15 @@ def _paint(canvas: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch
     x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height)))
     if x1 <= x0 or y1 <= y0:
         return
-    rgba = torch.cat([texture.clamp(0, 1), alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)], 1)
+    rgba = torch.cat([texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)], 1)
+    # colour in 0.5 .. 255.5 (the warp's weights sum to one, so it commutes with the offset):
+    # the truncating cast to uint8 of the blend below then rounds
+    rgba[:, :3].clamp_(0, 1).mul_(255).add_(0.5)
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
     image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
-    region = canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # a (B, 3, h', w') view of the canvas
-    under = region.to(image.dtype)  # 0..255
     colour, weight = image.split([3, 1], 1)
-    region.copy_(under.addcmul_(weight, colour.mul(255).sub_(under)).round_())  # within 0..255: a convex blend
+    base = under[:, y0:y1, x0:x1].permute(0, 3, 1, 2).to(image.dtype).add_(0.5)
+    canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(torch.lerp(base.expand_as(colour), colour, weight))
 
 
 class _Renderer:
@@ -165,13 +170,13 @@ class _Renderer:
         canvas = _canvas(background, part, batch)
         with torch.no_grad():
             texture, shape = node.synthesize(c, b_hue, b_sat)
-            _paint(canvas, node, texture, self.alpha, node.place(shape, *pose))
+            _paint(canvas, background[None] if background.dim() == 3 else canvas, node, texture, self.alpha, node.place(shape, *pose))
             for name, region in self.regions.items():
                 leaf_params = _check_params(region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}")
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
                 leaf_texture, leaf_shape = region.leaf.synthesize(*leaf_params)
-                _paint(canvas, region.leaf, leaf_texture, self.leaf_alpha[name], node.place(region.place_shape(leaf_shape), *pose))
+                _paint(canvas, canvas, region.leaf, leaf_texture, self.leaf_alpha[name], node.place(region.place_shape(leaf_shape), *pose))
         return canvas
 
 
