@@ -86,11 +86,8 @@ __all__ = [
     "viterbi",
 ]
 
-_CHUNK = 1 << 22
-"""Elements of the largest intermediate (frames × K × D) built at once."""
-
 _BLOCK = 1 << 18
-"""Elements of the block of monomials :func:`gaussian_log_prob` builds at once (stays in cache)."""
+"""Elements of the block of monomials (frames × D(D + 3)/2) built at once: it stays in cache."""
 
 _GRAIN = 16384
 """Viterbi cuts sequences into segments until a step's (rows, K, K) tensor holds about this many
@@ -110,10 +107,15 @@ _TOL_ULPS = 256
 # ----------------------------------------------------------------------------- emissions
 
 
-def _chunks(n: int, per_row: int, budget: int = _CHUNK) -> list[slice]:
-    """Slices of n rows, each holding at most ``budget`` elements of per_row each (at least one row)."""
-    step = max(1, budget // max(1, per_row))
+def _chunks(n: int, per_row: int) -> list[slice]:
+    """Slices of n rows, each holding at most ``_BLOCK`` elements of per_row each (at least one row)."""
+    step = max(1, _BLOCK // max(1, per_row))
     return [slice(i, i + step) for i in range(0, n, step)]
+
+
+def _monomials(z: Tensor) -> Tensor:
+    """The D(D + 3)/2 monomials (n, ·) of frames z (n, D): z_a z_b for a ≤ b (row-major), then z."""
+    return torch.cat([z[:, a : a + 1] * z[:, a:] for a in range(z.shape[1])] + [z], 1)
 
 
 def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
@@ -159,12 +161,11 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     bias = -0.5 * (d * math.log(2 * math.pi) + log_det + (nu * p_nu).sum(-1))
     flat = x.reshape(-1, d)
     if torch.is_grad_enabled() and (x.requires_grad or means.requires_grad or covars.requires_grad):
-        z = flat - centre  # autograd cannot record the in-place blocks below: one product instead
-        monomials = torch.cat([z[:, a : a + 1] * z[:, a:] for a in range(d)] + [z], 1)
-        return torch.addmm(bias, monomials, weight).view(*x.shape[:-1], k)
+        # autograd cannot record the in-place blocks below: one product instead
+        return torch.addmm(bias, _monomials(flat - centre), weight).view(*x.shape[:-1], k)
     out = flat.new_empty(flat.shape[0], k)
     n_quad = d * (d + 1) // 2
-    chunks = _chunks(len(flat), n_quad + d, _BLOCK)
+    chunks = _chunks(len(flat), n_quad + d)
     block = flat.new_empty(len(flat[chunks[0]]) if chunks else 0, n_quad + d)  # reused by every chunk
     for rows in chunks:
         m = block[: len(flat[rows])]
@@ -214,17 +215,27 @@ def gaussian_mstep(x: Tensor, weights: Tensor, covar_floor: float = 1e-3) -> tup
     empty = weights.sum(0) <= torch.finfo(x.dtype).eps * row.sum()
     safe = torch.where(empty, row[:, None], weights)  # empty states: the pooled estimate
     safe_mass = safe.sum(0).clamp_min(torch.finfo(x.dtype).tiny)
-    means = safe.T @ x / safe_mass[:, None]
-    scatter = x.new_zeros(k, d, d)
-    for rows in _chunks(n, k * d):
-        diff = x[rows][None] - means[:, None]  # (K, n, D), two-pass for float32 accuracy
-        scatter += (diff * safe[rows].T[..., None]).transpose(1, 2) @ diff
-    covars = scatter / safe_mass[:, None, None]
-    root = scale.sqrt()
+    # first and second moments about the pooled mean c of all states at once, as one product of
+    # weights and monomials (z_a z_b for a ≤ b, z) per block; Σ_k = E_k[(x − c)(x − c)ᵀ] −
+    # (μ_k − c)(μ_k − c)ᵀ cancels for a narrow state far from c, so the sums are taken in float64
+    wide = torch.promote_types(x.dtype, torch.float64)
+    centre = (row @ x / row.sum().clamp_min(torch.finfo(x.dtype).tiny)).to(wide)
+    n_quad = d * (d + 1) // 2
+    moments = torch.zeros(k, n_quad + d, dtype=wide, device=x.device)
+    for rows in _chunks(n, n_quad + d):
+        moments.addmm_(safe[rows].T.to(wide), _monomials(x[rows].to(wide) - centre))
+    moments /= safe_mass.to(wide)[:, None]
+    nu = moments[:, n_quad:]
+    i, j = torch.triu_indices(d, d, device=x.device)
+    second = moments.new_empty(k, d, d)
+    second[:, i, j] = moments[:, :n_quad]
+    second[:, j, i] = moments[:, :n_quad]
+    covars = second - nu[:, :, None] * nu[:, None, :]
+    root = scale.to(wide).sqrt()
     unit = root[:, None] * root[None, :]
     evals, evecs = torch.linalg.eigh(covars / unit)
     covars = (evecs * evals.clamp_min(covar_floor)[..., None, :]) @ evecs.mT * unit
-    return means, (covars + covars.mT) / 2
+    return (centre + nu).to(x.dtype), ((covars + covars.mT) / 2).to(x.dtype)
 
 
 # ----------------------------------------------------------------------------- recursions
