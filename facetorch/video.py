@@ -15,9 +15,11 @@ made on the decoded frames (landmarks) can follow the frames.
 Writing. ``write_video`` streams chunks of frames into H.264 (yuv420p, which needs even
 sizes: odd heights / widths are padded by repeating the last row / column) with an AAC
 mono track, interleaving the audio with the video as it goes, so memory stays bounded by
-one chunk however long the video is. ``lossless=True`` writes RGB H.264 at qp = 0
-(``libx264rgb``; any size) which decodes bit-exactly: corpora use it. Output goes to a
-temporary file beside the target and is renamed only when complete.
+a few chunks however long the video is. A chunk is encoded on a thread of its own while
+the next one is made (PyAV lets go of the GIL in swscale and x264), so an iterable must
+not overwrite a chunk it has yielded: two are held at most. ``lossless=True`` writes RGB
+H.264 at qp = 0 (``libx264rgb``; any size) which decodes bit-exactly: corpora use it.
+Output goes to a temporary file beside the target and is renamed only when complete.
 
 Example:
     >>> import torch
