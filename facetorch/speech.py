@@ -27,6 +27,16 @@ functions with modules beside them, in the style of ``torchaudio.functional`` / 
 3. **Speech PCA** (``SpeechModel``): the CMN'd MFCCs of the training speech are modelled by a PCA;
    its weights are the speech parameters ``b_S`` of equations (4) and (5).
 
+**Dynamic features** (``deltas``, ``with_deltas``; the standard speech-recognition front end, HTK,
+a departure from the paper that :class:`~facetorch.dual_hmm.DualHMM` offers for decoding): regression
+deltas over ±2 frames (±40 ms), each utterance's ends replicated::
+
+    Δx[t] = Σ_{θ=1..2} θ (x[t+θ] − x[t−θ]) / (2 Σ_{θ=1..2} θ²)
+
+and ΔΔ = Δ(Δx), which reaches ±80 ms. They are linear in x and act along time, so the deltas of
+b_S are the (uncentred) PCA projections of the cepstra's deltas: adding them after the PCA
+leaves b_S itself — and so the trellis's speech distances — as the paper defines them.
+
 **Timing convention** (used by every function here and by the rest of the library): speech frame
 ``j`` is *centred* at ``t = j / 50`` s (``center=True``: the first window is centred on sample 0,
 the part before it reflected), and video frame ``i`` is at ``t = i / fps``. A clip of ``N`` samples
@@ -54,6 +64,9 @@ __all__ = [
     "MFCC",
     "mfcc",
     "cepstral_mean_norm",
+    "DELTA_RADIUS",
+    "deltas",
+    "with_deltas",
     "resample_frames",
     "n_speech_frames",
     "SpeechModel",
@@ -202,6 +215,69 @@ def cepstral_mean_norm(x: torch.Tensor, lengths: torch.Tensor | None = None) -> 
     valid = _frame_mask(x, lengths)[..., None]
     mean = (x * valid).sum(1, keepdim=True) / valid.sum(1, keepdim=True).clamp_min(1)
     return (x - mean) * valid
+
+
+DELTA_RADIUS = 2
+"""Frames either side of the regression deltas (±40 ms at 50 Hz, HTK's customary window)."""
+
+
+def deltas(x: torch.Tensor, lengths: torch.Tensor | None = None, radius: int = DELTA_RADIUS) -> torch.Tensor:
+    """Regression deltas along time (HTK), each utterance's ends replicated.
+
+    ``Δx[t] = Σ_{θ=1..radius} θ (x[t+θ] − x[t−θ]) / (2 Σ θ²)`` with ``t ± θ`` clamped into the
+    utterance's valid frames: ``torchaudio.functional.compute_deltas(win_length=2·radius + 1)``
+    with time as the middle axis, and a zero-padded batch treated as one by one.
+
+    Args:
+        x: (B, T, D) features.
+        lengths: (B,) valid frames per utterance, or None (all T).
+        radius: frames either side (≥ 1).
+
+    Returns:
+        (B, T, D); zero beyond each length.
+
+    Example:
+        >>> deltas(torch.tensor([[[0.0], [1.0], [2.0], [3.0], [4.0]]]))[0, :, 0]
+        tensor([0.5000, 0.8000, 1.0000, 0.8000, 0.5000])
+    """
+    if x.ndim != 3:
+        raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
+    if radius < 1:
+        raise InputError(f"delta radius must be at least 1 frame, got {radius}")
+    valid = _frame_mask(x, lengths)
+    last = (valid.sum(1, keepdim=True) - 1).clamp_min(0)  # (B, 1) each utterance's last frame
+    t = torch.arange(x.shape[1], device=x.device)
+    out = torch.zeros_like(x)
+    for theta in range(1, radius + 1):
+        ahead = torch.minimum(t + theta, last)[..., None].expand_as(x)
+        behind = torch.minimum((t - theta).clamp_min(0), last)[..., None].expand_as(x)
+        out += theta * (x.gather(1, ahead) - x.gather(1, behind))
+    return out / (2 * sum(theta * theta for theta in range(1, radius + 1))) * valid[..., None]
+
+
+def with_deltas(x: torch.Tensor, order: int, lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """Features followed by their first ``order`` deltas: ``[x, Δx, ΔΔx][: order + 1]`` concatenated.
+
+    Args:
+        x: (B, T, D) features.
+        order: 0 (x alone), 1 (x, Δx) or 2 (x, Δx, ΔΔx).
+        lengths: (B,) valid frames per utterance, or None (all T).
+
+    Returns:
+        (B, T, D · (1 + order)); zero beyond each length.
+
+    Example:
+        >>> with_deltas(torch.zeros(1, 4, 12), 2).shape
+        torch.Size([1, 4, 36])
+    """
+    if order not in (0, 1, 2):
+        raise InputError(f"delta order must be 0, 1 or 2, got {order}")
+    if x.ndim != 3:
+        raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
+    parts = [x * _frame_mask(x, lengths)[..., None]]
+    for _ in range(order):
+        parts.append(deltas(parts[-1], lengths))
+    return torch.cat(parts, -1)
 
 
 def resample_frames(

@@ -17,9 +17,11 @@ from facetorch.speech import (
     N_MELS,
     SpeechModel,
     cepstral_mean_norm,
+    deltas,
     mfcc,
     n_speech_frames,
     resample_frames,
+    with_deltas,
 )
 
 SR = 32000
@@ -206,3 +208,36 @@ def test_speech_model_fit_forward_and_state(real):
 def test_speech_model_on_silence_is_finite():
     model = SpeechModel.fit(0.1 * torch.randn(SR, dtype=torch.float64), n_components=3)
     assert torch.isfinite(model(torch.zeros(SR // 4, dtype=torch.float64))).all()
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_deltas_match_torchaudio_and_batch_by_length(radius):
+    x = torch.randn(3, 25, 4, dtype=torch.float64)
+    lengths = torch.tensor([25, 9, 1])
+    out = deltas(x, lengths, radius)
+    for i, n in enumerate(lengths.tolist()):
+        ref = AF.compute_deltas(x[i, :n].T, win_length=2 * radius + 1, mode="replicate").T
+        torch.testing.assert_close(out[i, :n], ref, atol=1e-12, rtol=0)
+        assert bool((out[i, n:] == 0).all())
+    # a linear ramp has Δ = its slope wherever the window stays inside
+    ramp = (3.0 * torch.arange(12, dtype=torch.float64) - 1.0).reshape(1, 12, 1)
+    torch.testing.assert_close(deltas(ramp, radius=radius)[0, radius:-radius, 0], torch.full((12 - 2 * radius,), 3.0, dtype=torch.float64))
+
+
+def test_with_deltas_orders_and_bad_input():
+    x = torch.randn(2, 10, 3, dtype=torch.float64)
+    lengths = torch.tensor([10, 6])
+    torch.testing.assert_close(with_deltas(x, 0), x)
+    full = with_deltas(x, 2, lengths)
+    assert full.shape == (2, 10, 9)
+    d1 = deltas(x, lengths)
+    torch.testing.assert_close(full[..., 3:6], d1)
+    torch.testing.assert_close(full[..., 6:], deltas(d1, lengths))
+    torch.testing.assert_close(with_deltas(x, 1, lengths), full[..., :6])
+    assert bool((full[1, 6:] == 0).all())
+    with pytest.raises(InputError, match="order"):
+        with_deltas(x, 3)
+    with pytest.raises(InputError, match="shape"):
+        with_deltas(x[0], 1)
+    with pytest.raises(InputError, match="radius"):
+        deltas(x, radius=0)
