@@ -8,14 +8,26 @@ appearance vector ``c_n`` (the 25 fps parameters interpolated to 50 Hz), n = 1 �
 2. **λS** shares λA's transitions and initial distribution; its Gaussians are re-estimated
    from the speech vectors with λA's posteriors as weights (Brand's "voice puppetry" trick)::
 
-       μ_S,k = Σ_n γ_n(k) b_n / Σ_n γ_n(k)
-       Σ_S,k = Σ_n γ_n(k) (b_n − μ_S,k)(b_n − μ_S,k)ᵀ / Σ_n γ_n(k)      (floored)
+       μ_S,k = Σ_n γ_n(k) s_n / Σ_n γ_n(k)
+       Σ_S,k = Σ_n γ_n(k) (s_n − μ_S,k)(s_n − μ_S,k)ᵀ / Σ_n γ_n(k)      (floored)
 
+   where s_n is b_n (``speech_deltas=0``, the default and the paper's λS) or, as an option,
+   b_n with its regression deltas Δb_n (``speech_deltas=1``) and ΔΔb_n (``2``) over ±2 frames
+   within its run (:func:`facetorch.speech.with_deltas`; a departure, the usual speech front
+   end). The deltas let λS see ±40/80 ms of the neighbouring sounds, on which the mouth state
+   depends (coarticulation). On the synthetic speaker (60 s, 16 states) they raise the share
+   of training speech frames decoded into their allocated state from 0.34 to 0.67 (``2``), but
+   on held-out speech only from 0.29 to 0.33, and the dp trellis's held-out mouth-opening
+   correlation falls from 0.94 to 0.92 — hence not the default (``scripts/dual_hmm_agreement.py``).
+   The b_S block of λS (``speech_means``, ``speech_covars``: each state Gaussian's marginal
+   on b_n) is what the trellis's speech distance uses, so equations (4) and (5) compare b_S
+   as the paper defines it whatever λS observes.
 3. **Allocation**: every training frame n — its c_n and its b_n together — is given to the
    λA state nearest to c_n in Mahalanobis distance, (c_n − μ_A,k)ᵀ Σ_A,k⁻¹ (c_n − μ_A,k).
    These groups are the trellis columns (:mod:`facetorch.trellis`).
-4. **Decoding** new speech: Viterbi through λS gives a λA state per 50 Hz frame. A state that
-   received no training frame at allocation cannot fill a trellis column; it is replaced by
+4. **Decoding** new speech (its b_S, and deltas taken the same way if λS observes them):
+   Viterbi through λS gives a λA state per 50 Hz frame. A state that received no training
+   frame at allocation cannot fill a trellis column; it is replaced by
    the non-empty state whose λA mean is nearest in that state's Mahalanobis metric, and the
    replacements are counted.
 
@@ -43,6 +55,7 @@ from .checks import check_finite, check_shape
 from .errors import FitError, InputError
 from .hmm import GaussianHMM, gaussian_mstep
 from .pca import BufferModule
+from .speech import with_deltas
 
 __all__ = ["DualHMM", "Decoded", "mahalanobis_to_states"]
 
@@ -101,7 +114,8 @@ class DualHMM(BufferModule):
 
     Submodules:
         appearance: :class:`~facetorch.hmm.GaussianHMM` λA over c (dimension dc).
-        speech: :class:`~facetorch.hmm.GaussianHMM` λS over b_S (dimension ds), same π and T.
+        speech: :class:`~facetorch.hmm.GaussianHMM` λS over b_S and its deltas (dimension
+            ds · (1 + ``speech_deltas``)), same π and T.
 
     Buffers:
         train_app: (N, dc) the training appearance vectors c_n (50 Hz, all sequences concatenated).
@@ -146,6 +160,26 @@ class DualHMM(BufferModule):
         return int(self.appearance.means.shape[0])
 
     @property
+    def speech_deltas(self) -> int:
+        """Orders of deltas λS observes beside b_S (0: b_S alone, as the paper; 2: Δ and ΔΔ)."""
+        return self.speech.n_features // max(self.train_speech.shape[1], 1) - 1
+
+    @property
+    def speech_means(self) -> Tensor:
+        """(K, ds) λS's state means of b_S alone (the b_S block of its means)."""
+        return self.speech.means[:, : self.train_speech.shape[1]]
+
+    @property
+    def speech_covars(self) -> Tensor:
+        """(K, ds, ds) λS's state covariances of b_S alone (the marginal block; the trellis's Σ_S)."""
+        ds = self.train_speech.shape[1]
+        return self.speech.covars[:, :ds, :ds]
+
+    def speech_observations(self, speech: Tensor, lengths: Tensor | None = None) -> Tensor:
+        """(B, M, ds) b_S → (B, M, ds · (1 + speech_deltas)), what λS observes (deltas per sequence)."""
+        return with_deltas(speech, self.speech_deltas, lengths)
+
+    @property
     def counts(self) -> Tensor:
         """(K,) long, training frames allocated to each state."""
         return torch.bincount(self.alloc, minlength=self.n_states)
@@ -160,6 +194,7 @@ class DualHMM(BufferModule):
         tol: float = 1e-3,
         seed: int = 0,
         covar_floor: float = 1e-3,
+        speech_deltas: int = 0,
         progress: bool = False,
     ) -> DualHMM:
         """Fit λA on appearance sequences, then λS from the paired speech, then allocate.
@@ -170,11 +205,15 @@ class DualHMM(BufferModule):
             n_states: number of HMM states V.
             n_iter, tol, seed, covar_floor, progress: Baum–Welch settings of λA
                 (:meth:`facetorch.hmm.GaussianHMM.fit`); ``covar_floor`` floors λS too.
+            speech_deltas: orders of deltas of the speech λS observes besides it: 0 (default)
+                none, the paper's λS; 1 Δ; 2 Δ and ΔΔ (see the module docstring).
 
         Raises:
             InputError: if the sequences do not pair up or hold NaN.
             FitError: if there are fewer frames than states.
         """
+        if speech_deltas not in (0, 1, 2):
+            raise InputError(f"speech_deltas must be 0, 1 or 2, got {speech_deltas}")
         app = _as_sequences(appearance, "appearance")
         sp = _as_sequences(speech, "speech")
         if len(app) != len(sp) or any(a.shape[0] != s.shape[0] for a, s in zip(app, sp)):
@@ -187,7 +226,8 @@ class DualHMM(BufferModule):
             raise FitError(f"{train_app.shape[0]} training frames cannot fit {n_states} HMM states")
         lam_a = GaussianHMM.fit(app, n_states=n_states, n_iter=n_iter, tol=tol, seed=seed, covar_floor=covar_floor, progress=progress)
         gamma = torch.cat([lam_a.posteriors(a[None])[0] for a in app])  # (N, K)
-        means, covars = gaussian_mstep(train_speech, gamma, covar_floor=covar_floor)
+        observed = torch.cat([with_deltas(s[None], speech_deltas)[0] for s in sp])  # (N, ds · (1 + deltas))
+        means, covars = gaussian_mstep(observed, gamma, covar_floor=covar_floor)
         lam_s = GaussianHMM(lam_a.log_pi.clone(), lam_a.log_T.clone(), means, covars)
         return cls(lam_a, lam_s, train_app, train_speech)
 
@@ -201,11 +241,11 @@ class DualHMM(BufferModule):
         between = torch.where(counts[None] > 0, between, torch.inf)
         self.fallback = torch.where(counts > 0, torch.arange(self.n_states), between.argmin(1))
         rows = torch.arange(self.alloc.numel())
-        speech = mahalanobis_to_states(self.train_speech, self.speech.means, self.speech.covars)[rows, self.alloc]
+        speech = mahalanobis_to_states(self.train_speech, self.speech_means, self.speech_covars)[rows, self.alloc]
         self.spread = torch.stack([speech.mean(), d[rows, self.alloc].mean()])
 
     def decode(self, speech: Tensor, lengths: Tensor | None = None) -> Decoded:
-        """Viterbi through λS, then empty states replaced by their fallback.
+        """Viterbi through λS (of b_S and its deltas), then empty states replaced by their fallback.
 
         Args:
             speech: (B, M, ds) speech parameters b_S of new audio at 50 Hz.
@@ -215,7 +255,7 @@ class DualHMM(BufferModule):
             :class:`Decoded` with ``states`` ready for the trellis.
         """
         check_shape(speech, ["B", "M", str(self.train_speech.shape[1])], "speech")
-        path, log_prob = self.speech.decode(speech, lengths)
+        path, log_prob = self.speech.decode(self.speech_observations(speech, lengths), lengths)
         states = torch.where(path >= 0, self.fallback[path.clamp(min=0)], path)
         n_fallback = ((states != path) & (path >= 0)).sum(1)
         return Decoded(states, path, n_fallback, log_prob)

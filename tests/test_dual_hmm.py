@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import torchaudio.functional as AF
 
 from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.errors import FitError, InputError
@@ -33,22 +34,49 @@ def _problem(n: int = 400, seed: int = 0, dtype: torch.dtype = torch.float64) ->
 def fitted() -> tuple[DualHMM, list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
     app, speech, labels = _problem()
     apps, speeches = list(app.split([220, 180])), list(speech.split([220, 180]))
-    return DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6), apps, speeches, labels
+    return DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2), apps, speeches, labels
 
 
-def test_speech_model_is_gamma_weighted_moments_of_the_speech(fitted) -> None:
+def _weighted_moments(x: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    mean = (w[:, None] * x).sum(0) / w.sum()
+    return mean, ((w[:, None] * (x - mean)).T @ (x - mean)) / w.sum()
+
+
+def test_speech_model_is_gamma_weighted_moments_of_the_speech_and_its_deltas(fitted) -> None:
     dual, apps, speeches, _ = fitted
+    assert dual.speech_deltas == 2 and dual.speech.n_features == 9
     gamma = torch.cat([dual.appearance.posteriors(a[None])[0] for a in apps])  # (N, K)
+    # what λS observes: b, Δb, ΔΔb per run (torchaudio's deltas, ends replicated, as reference)
+    delta = lambda x: AF.compute_deltas(x.T, win_length=5, mode="replicate").T  # noqa: E731
+    observed = torch.cat([torch.cat([s, delta(s), delta(delta(s))], 1) for s in speeches])
     b = torch.cat(speeches)
     for k in range(3):
-        w = gamma[:, k]
-        mean = (w[:, None] * b).sum(0) / w.sum()
-        cov = ((w[:, None] * (b - mean)).T @ (b - mean)) / w.sum()
+        mean, cov = _weighted_moments(observed, gamma[:, k])
         torch.testing.assert_close(dual.speech.means[k], mean)
         torch.testing.assert_close(dual.speech.covars[k], cov, rtol=1e-6, atol=1e-8)
+        # the b_S block, which the trellis uses, is the γ-weighted moments of b alone
+        mean, cov = _weighted_moments(b, gamma[:, k])
+        torch.testing.assert_close(dual.speech_means[k], mean)
+        torch.testing.assert_close(dual.speech_covars[k], cov, rtol=1e-6, atol=1e-8)
     # λS shares λA's chain
     assert torch.equal(dual.speech.log_pi, dual.appearance.log_pi)
     assert torch.equal(dual.speech.log_T, dual.appearance.log_T)
+
+
+def test_without_deltas_lambda_s_is_the_papers(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    plain = DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6)  # the default: no deltas
+    assert plain.speech_deltas == 0 and plain.speech.n_features == 3
+    assert torch.equal(plain.alloc, dual.alloc)  # λA and the allocation do not depend on the speech
+    gamma = torch.cat([plain.appearance.posteriors(a[None])[0] for a in apps])
+    for k in range(3):
+        mean, cov = _weighted_moments(torch.cat(speeches), gamma[:, k])
+        torch.testing.assert_close(plain.speech.means[k], mean)
+        torch.testing.assert_close(plain.speech.covars[k], cov, rtol=1e-6, atol=1e-8)
+    assert torch.equal(plain.speech_covars, plain.speech.covars)
+    # decoding is Viterbi through λS of b alone
+    path, _ = plain.speech.decode(speeches[0][None])
+    assert torch.equal(plain.decode(speeches[0][None]).viterbi, path)
 
 
 def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> None:
@@ -115,7 +143,7 @@ def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() 
 
 def test_float32_matches_float64(fitted) -> None:
     dual, apps, speeches, _ = fitted
-    single = DualHMM.fit([a.float() for a in apps], [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6)
+    single = DualHMM.fit([a.float() for a in apps], [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2)
     assert single.train_app.dtype == torch.float32
     assert float((single.alloc == dual.alloc).double().mean()) > 0.99
     torch.testing.assert_close(single.speech.means.double(), dual.speech.means, rtol=1e-3, atol=1e-3)
@@ -127,6 +155,8 @@ def test_bad_input() -> None:
         DualHMM.fit(app, speech[:-1], n_states=2)
     with pytest.raises(InputError, match="pair up"):
         DualHMM.fit([app, app], [speech], n_states=2)
+    with pytest.raises(InputError, match="speech_deltas"):
+        DualHMM.fit(app, speech, n_states=2, speech_deltas=3)
     with pytest.raises(FitError, match="cannot fit"):
         DualHMM.fit(app[:3], speech[:3], n_states=4)
     bad = speech.clone()
