@@ -24,6 +24,10 @@ README; all settings of :meth:`TalkingHead.fit`):
 * **Speech PCA keeps every cepstrum** by default (``speech_variance=1``): 98 % of the CMN'd
   MFCC variance is held by the first 4–5 coefficients (the spectral slope), and the formant
   detail that tells phones apart lives in the rest.
+* ``speech_deltas`` (option, default 0 = the paper's λS) lets λS observe Δ (1) or Δ and ΔΔ (2)
+  of b_S besides b_S (:class:`~facetorch.dual_hmm.DualHMM`); the trellis still compares b_S
+  alone. Measured on the synthetic speaker it makes λS agree more often with the allocation
+  on the training speech but hardly on held-out speech, and lowers the dp lip-sync slightly.
 * **Relative dp weight.** The dp trellis adds a speech distance and an appearance distance of
   different sizes (they grow with the dimensions); each is divided by its typical
   within-state size (:attr:`DualHMM.spread`), so ``weight=1`` balances them.
@@ -70,10 +74,17 @@ from .pca import PCA, BufferModule
 from .speech import FRAME_RATE, SpeechModel, n_speech_frames, resample_frames
 from .trellis import TrellisResult, smooth, trellis
 
-__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "MAX_LAG", "estimate_lag"]
+__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
 
-FORMAT_VERSION = 1
-"""Version of the model-file layout written by :meth:`TalkingHead.save`."""
+FORMAT_VERSION = 2
+"""Version of the model-file layout written by :meth:`TalkingHead.save`.
+
+Version 2: λS may observe b_S with its deltas (``speech_deltas``,
+:class:`~facetorch.dual_hmm.DualHMM`), which older readers would not apply. Version 1 files
+(λS of b_S alone) load and behave as before: the number of deltas is read from λS's dimension."""
+
+READABLE_VERSIONS = (1, 2)
+"""Model-file versions :meth:`TalkingHead.load` reads."""
 
 LEAF = "mouth"
 
@@ -285,6 +296,7 @@ class TalkingHead(BufferModule):
         seed: int = 0,
         variance: float = 0.98,
         speech_variance: float = 1.0,
+        speech_deltas: int = 0,
         app_components: int | None = None,
         lag: int | None = None,
         n_iter: int = 50,
@@ -300,6 +312,8 @@ class TalkingHead(BufferModule):
             variance: fraction of variance kept by the appearance and colour PCAs.
             speech_variance: fraction kept by the speech PCA (default 1: every cepstrum, see
                 the module docstring).
+            speech_deltas: deltas of b_S that λS observes besides b_S: 0 (default) none, the
+                paper's λS; 1 Δ; 2 Δ and ΔΔ (:class:`~facetorch.dual_hmm.DualHMM`).
             app_components: how many leading mouth appearance components λA models (and the
                 allocation and the trellis's appearance distance use); None for all of c.
                 The animation always outputs the whole c of the chosen training frames.
@@ -323,7 +337,7 @@ class TalkingHead(BufferModule):
             lag = estimate_lag(app_runs, speech_runs, hierarchy[LEAF].appearance.n_components)
         return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[hierarchy.training_frames[0]].clone(), corpus.fps,
                               states=states, seed=seed, app_components=app_components, lag=lag, n_iter=n_iter,
-                              covar_floor=covar_floor, progress=progress)
+                              covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress)
 
     @classmethod
     def from_pairs(
@@ -340,6 +354,7 @@ class TalkingHead(BufferModule):
         lag: int = 0,
         n_iter: int = 50,
         covar_floor: float = 1e-3,
+        speech_deltas: int = 0,
         progress: bool = False,
     ) -> TalkingHead:
         """The dual-HMM step of :meth:`fit`, from fitted models and paired training runs.
@@ -366,7 +381,7 @@ class TalkingHead(BufferModule):
         app_runs = [app_runs[i][: app_runs[i].shape[0] - lag] for i in keep]
         speech_runs = [speech_runs[i][lag:] for i in keep]
         dual = DualHMM.fit([r[:, :m] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
-                           covar_floor=covar_floor, progress=progress)
+                           covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress)
         paired = torch.cat(app_runs)
         run_lengths = torch.tensor([r.shape[0] for r in app_runs])
         c, hue, sat = paired[:, :k], paired[:, k : k + k_hue], paired[:, k + k_hue :]
@@ -429,11 +444,10 @@ class TalkingHead(BufferModule):
         b_s = self.aligned(b_s)
         decoded = self.dual.decode(b_s)
         lengths = torch.tensor([b_s.shape[1]])
-        lam_a, lam_s = self.dual.appearance, self.dual.speech
         speech_spread, app_spread = self.dual.spread.tolist()
         result = trellis(
             decoded.states, lengths, b_s, self.dual.train_speech, self.dual.train_app, self.dual.alloc,
-            torch.linalg.inv(lam_s.covars), torch.linalg.inv(lam_a.covars), method=trellis_method,
+            torch.linalg.inv(self.dual.speech_covars), torch.linalg.inv(self.dual.appearance.covars), method=trellis_method,
             weight=weight * speech_spread / app_spread,
         )
         index = result.index[0]
@@ -510,8 +524,9 @@ class TalkingHead(BufferModule):
         if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":
             raise ModelFileError(f"{path}: not a facetorch model file")
         version = payload.get("format_version")
-        if version != FORMAT_VERSION:
-            raise ModelFileError(f"{path}: model file format version {version}, this facetorch reads version {FORMAT_VERSION}")
+        if version not in READABLE_VERSIONS:
+            raise ModelFileError(f"{path}: model file format version {version}, this facetorch reads versions "
+                                 f"{', '.join(map(str, READABLE_VERSIONS))}")
         state, config = payload.get("state"), payload.get("config")
         if not (isinstance(state, dict) and isinstance(config, str) and all(isinstance(v, Tensor) for v in state.values())):
             raise ModelFileError(f"{path}: inconsistent model file (no state dict of tensors and config text)")

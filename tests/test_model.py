@@ -70,7 +70,7 @@ def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> N
     anim = head.animate(wave, trellis="dp", weight=0.0, window=1)
     speech = head.aligned(head.speech_parameters(wave))[0]
     states = anim.decoded.states[0]
-    icov = torch.linalg.inv(head.dual.speech.covars)
+    icov = torch.linalg.inv(head.dual.speech_covars)
     for t in range(0, speech.shape[0], 7):
         cells = (head.dual.alloc == states[t]).nonzero()[:, 0]
         diff = head.dual.train_speech[cells] - speech[t]
@@ -137,6 +137,33 @@ def test_save_load_round_trips_exactly(head: TalkingHead, saved) -> None:
 
 def _payload(path) -> dict:
     return torch.load(path, weights_only=True)
+
+
+def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved, tmp_path) -> None:
+    # a version-1 file: its λS observes b_S alone (no deltas); here the current model with a
+    # λS that observes its b_S and Δb_S, cut back to the b_S block and written as version 1
+    payload = _payload(saved)
+    with_delta = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+                                        [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3, speech_deltas=1)
+    assert with_delta.dual.speech_deltas == 1
+    state = {k: v for k, v in payload["state"].items()}
+    ds = head.dual.train_speech.shape[1]
+    state["dual.speech.means"] = with_delta.dual.speech.means[:, :ds].contiguous()
+    state["dual.speech.covars"] = with_delta.dual.speech_covars.contiguous()
+    for name in ("log_pi", "log_T"):
+        state[f"dual.speech.{name}"] = with_delta.dual.speech.state_dict()[name]
+    for name in ("log_pi", "log_T", "means", "covars"):
+        state[f"dual.appearance.{name}"] = with_delta.dual.appearance.state_dict()[name]
+    for name in ("alloc", "fallback", "spread"):
+        state[f"dual.{name}"] = getattr(with_delta.dual, name)
+    old = tmp_path / "version-1.pt"
+    torch.save({**payload, "format_version": 1, "state": state, "sha256": _digest(payload["config"], state)}, old)
+    loaded = TalkingHead.load(old)
+    assert loaded.dual.speech_deltas == 0
+    b = head.aligned(head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
+    path, _ = loaded.dual.speech.decode(b)
+    assert torch.equal(loaded.dual.decode(b).viterbi, path)  # Viterbi of b_S alone
+    assert loaded.animate(corpora()[1].audio[:SAMPLE_RATE]).mouth_c.shape[0] == 25
 
 
 def test_refused_model_files(saved, tmp_path) -> None:
