@@ -1,11 +1,22 @@
-"""Dual-HMM state agreement on the synthetic speaker (issue 4).
+"""Dual-HMM state agreement on the synthetic speaker (issue 4): how often λS, decoding speech,
+lands in the λA state the mouth of that frame is allocated to.
 
-Trains the talking head on 60 s of the synthetic speaker (seed 1, 64 px, 16 states; corpora
-cached as in lipsync_table.py) and decodes the training speech of every run through λS: how
-often is the Viterbi state the very state the frame was allocated to? For comparison, the same
-for λA's own Viterbi path on the mouth parameters. The LAST printed line is one JSON object.
+Trains the talking head on 60 s of the synthetic speaker (seed 1, 64 px; corpora cached as in
+lipsync_table.py) with TalkingHead.fit's defaults (or ``--states``), then reports, for the
+default and, in a table, for other numbers of states and for λS observing the deltas of b_S
+(``speech_deltas``; the hierarchy, speech model, lag and training pairs are shared):
 
-    .venv/bin/python scripts/dual_hmm_agreement.py [--seconds 60] [--size 64] [--states 16]
+* ``train``: the training speech of every run decoded through λS = the frame's allocated state;
+* ``±2``: the same, allowing the allocated state of any frame within ±2 frames (40 ms);
+* ``mouth``: λA's own Viterbi path on the training mouth = the allocated state;
+* ``held-out``: 20 s of other speech by the same speaker (seed 2): λS's Viterbi states of its
+  speech (aligned by the lag) = the λA state nearest (Mahalanobis) to its own mouth, encoded
+  by the trained mouth model. The training figure of a λS that observes many dimensions can
+  be high because each state's Gaussian fits its own ~200 training frames; this one cannot.
+
+The LAST printed line is one JSON object.
+
+    .venv/bin/python scripts/dual_hmm_agreement.py [--seconds 60] [--test-seconds 20] [--size 64] [--states 16]
 """
 
 from __future__ import annotations
@@ -16,28 +27,77 @@ import json
 import torch
 
 from _corpora import synthetic_corpus
+from facetorch.corpus import Corpus
+from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.model import TalkingHead
+from facetorch.speech import FRAME_RATE, resample_frames
+
+ALTERNATIVES = ((4, 0), (8, 0), (8, 2), (16, 1), (16, 2), (32, 0), (32, 2))
+"""(states, speech_deltas) fitted beside the default."""
+
+
+def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float]:
+    """The four figures of the module docstring for one dual HMM trained on ``head``'s pairs."""
+    runs = head.run_lengths.tolist()
+    alloc = dual.alloc
+    speech = torch.cat([dual.decode(r[None]).states[0] for r in dual.train_speech.split(runs)])
+    mouth = torch.cat([dual.appearance.decode(r[None])[0][0] for r in dual.train_app.split(runs)])
+    near = torch.zeros_like(alloc, dtype=torch.bool)
+    for run in torch.arange(alloc.numel()).split(runs):
+        for shift in range(-2, 3):
+            near[run] |= speech[run] == alloc[run[(torch.arange(run.numel()) + shift).clamp(0, run.numel() - 1)]]
+    # held out: the test mouth encoded by the trained model, at 50 Hz, beside its speech at t + lag
+    c = head.mouth.encode(test.frames, test.landmarks.float())[0][:, : dual.train_app.shape[1]]
+    b = head.aligned(head.speech_parameters(test.audio))[0]
+    n = min(resample_frames(c, test.fps, FRAME_RATE).shape[0], b.shape[0] - head.lag)
+    c50 = resample_frames(c, test.fps, FRAME_RATE, n_out=n).to(dual.train_app.dtype)
+    test_alloc = mahalanobis_to_states(c50, dual.appearance.means, dual.appearance.covars).argmin(1)
+    test_speech = dual.decode(b[None, :n]).states[0]
+    return {
+        "train": float((speech == alloc).double().mean()),
+        "within_2": float(near.double().mean()),
+        "mouth": float((mouth == alloc).double().mean()),
+        "held_out": float((test_speech == test_alloc).double().mean()),
+    }
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--test-seconds", type=float, default=20.0)
     p.add_argument("--size", type=int, default=64)
-    p.add_argument("--states", type=int, default=16)
+    p.add_argument("--states", type=int, default=None, help="dual-HMM states (default: TalkingHead.fit's)")
     args = p.parse_args()
-    head = TalkingHead.fit(synthetic_corpus(args.seconds, args.size, 0, 1), states=args.states, seed=0)
-    dual = head.dual
-    runs = head.run_lengths.tolist()
-    speech_states = torch.cat([dual.decode(r[None]).states[0] for r in dual.train_speech.split(runs)])
-    mouth_states = torch.cat([dual.appearance.decode(r[None])[0][0] for r in dual.train_app.split(runs)])
-    n = dual.alloc.numel()
-    speech_hits = int((speech_states == dual.alloc).sum())
-    mouth_hits = int((mouth_states == dual.alloc).sum())
-    print(f"{n} training frames at 50 Hz, {dual.n_states} states")
-    print(f"lambda_S Viterbi of the training speech = allocated state: {speech_hits / n:.3f}")
-    print(f"lambda_A Viterbi of the mouth parameters = allocated state: {mouth_hits / n:.3f}")
-    print(json.dumps({"table": "dual_hmm_agreement", "frames": n, "states": dual.n_states,
-                      "speech_agreement": round(speech_hits / n, 4), "mouth_agreement": round(mouth_hits / n, 4)}))
+    options = {} if args.states is None else {"states": args.states}
+    head = TalkingHead.fit(synthetic_corpus(args.seconds, args.size, 0, 1), seed=0, **options)
+    test = synthetic_corpus(args.test_seconds, args.size, 0, 2)
+    default_deltas = head.dual.speech_deltas
+    rows = {(head.n_states, default_deltas): agreement(head, head.dual, test)}
+    # the alternatives share the default's hierarchy, speech model and (already lag-paired) runs
+    app_runs = list(torch.cat([head.train_c, head.train_hue, head.train_sat], 1).split(head.run_lengths.tolist()))
+    speech_runs = list(head.dual.train_speech.split(head.run_lengths.tolist()))
+    for states, deltas in ALTERNATIVES:
+        if (states, deltas) not in rows:
+            other = TalkingHead.from_pairs(head.hierarchy, head.speech, app_runs, speech_runs, head.background, head.fps,
+                                           states=states, seed=0, lag=0, speech_deltas=deltas)
+            rows[(states, deltas)] = agreement(head, other.dual, test)
+    n = head.dual.alloc.numel()
+    default = rows[(head.n_states, default_deltas)]
+    print(f"{n} training frames at 50 Hz ({args.seconds:g} s, seed 1), held out {args.test_seconds:g} s (seed 2), "
+          f"{args.size} px, audio-visual lag {head.lag} frames")
+    print(f"default ({head.n_states} states, speech_deltas={default_deltas}): lambda_S Viterbi of the training speech "
+          f"= allocated state on {default['train']:.3f} of frames (lambda_A on the mouth: {default['mouth']:.3f}); "
+          f"held-out speech {default['held_out']:.3f}")
+    print(f"\n{'states':>6} {'deltas':>6} {'train':>7} {'±2':>7} {'mouth':>7} {'held-out':>9}")
+    for (states, deltas), r in sorted(rows.items()):
+        mark = "  <- default" if (states, deltas) == (head.n_states, default_deltas) else ""
+        print(f"{states:>6} {deltas:>6} {r['train']:>7.3f} {r['within_2']:>7.3f} {r['mouth']:>7.3f} {r['held_out']:>9.3f}{mark}")
+    print(json.dumps({
+        "table": "dual_hmm_agreement", "frames": n, "states": head.n_states, "speech_deltas": default_deltas,
+        "speech_agreement": round(default["train"], 4), "mouth_agreement": round(default["mouth"], 4),
+        "held_out_agreement": round(default["held_out"], 4),
+        "rows": [{"states": s, "speech_deltas": d, **{k: round(v, 4) for k, v in r.items()}} for (s, d), r in sorted(rows.items())],
+    }))
 
 
 if __name__ == "__main__":
