@@ -20,7 +20,7 @@ its own:
 Other processes on the machine inflate wall times (and two-thread runs most): the load
 average is printed with the figures.
 
-    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2]
+    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2] [--trellis dp|paper]
 
 The LAST printed line is one JSON object with the figures.
 """
@@ -152,12 +152,12 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
     print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
 
 
-def _child(model: str, audio: str, out: str, threads: int) -> None:
+def _child(model: str, audio: str, out: str, threads: int, trellis: str) -> None:
     torch.set_num_threads(threads)
     from facetorch.pipeline import animate_file
 
     cpu = time.process_time()
-    summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"))
+    summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis)
     summary["cpu_s"] = time.process_time() - cpu
     summary["peak_rss_mb"] = _peak_rss_mb()
     print(json.dumps(summary))
@@ -190,13 +190,14 @@ def main() -> None:
     p.add_argument("--long-seconds", type=float, default=0.0, help="audio of the memory check (3600: the hour); 0 skips it")
     p.add_argument("--train-seconds", type=float, default=30.0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--trellis", choices=["dp", "paper"], default="dp", help="trellis of the end-to-end runs")
     p.add_argument("--no-breakdown", action="store_true", help="only the end-to-end runs")
     p.add_argument("--child", nargs=3, metavar=("MODEL", "AUDIO", "OUT"), help=argparse.SUPPRESS)
     p.add_argument("--breakdown-child", nargs=3, metavar=("MODEL", "AUDIO", "FOLDER"), help=argparse.SUPPRESS)
     p.add_argument("--encoder-child", nargs=3, metavar=("AUDIO", "OUT", "FRAMES"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
-        return _child(*args.child, args.threads)
+        return _child(*args.child, args.threads, args.trellis)
     if args.breakdown_child:
         return _breakdown_child(*args.breakdown_child, args.threads)
     if args.encoder_child:
@@ -204,7 +205,7 @@ def main() -> None:
         return _encoder_child(audio, out, int(frames), args.threads)
 
     model = _model(args.train_seconds)
-    threads = ["--threads", str(args.threads)]
+    threads = ["--threads", str(args.threads), "--trellis", args.trellis]
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -218,7 +219,7 @@ def main() -> None:
     load_after = os.getloadavg()[0]
 
     frames = ours["frames"]
-    print(f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, dp trellis; {args.threads} torch threads, "
+    print(f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; {args.threads} torch threads, "
           f"{os.cpu_count()} cores; load average {load_before:.1f} before, {load_after:.1f} after")
     if breakdown is not None:
         print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
@@ -236,7 +237,7 @@ def main() -> None:
               f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
               f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio)")
     figures: dict[str, Any] = {
-        "bench": "pipeline", "size": SIZE, "threads": args.threads, "audio_s": args.seconds, "frames": frames,
+        "bench": "pipeline", "size": SIZE, "threads": args.threads, "trellis": args.trellis, "audio_s": args.seconds, "frames": frames,
         "seconds": round(ours["seconds"], 2), "cpu_s": round(ours["cpu_s"], 2), "realtime_factor": round(ours["realtime_factor"], 2),
         "peak_rss_mb": round(ours["peak_rss_mb"]), "encoder_s": round(encoder["seconds"], 2),
         "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2), "target_realtime": 20.0,
