@@ -104,7 +104,9 @@ class MFCC(nn.Module):
 
     A thin wrapper of ``torchaudio.transforms.MFCC(log_mels=True)`` that fixes the paper's analysis
     (20 ms Hamming windows, 20 ms hop), drops c0, puts time before coefficients, checks its input,
-    and can treat a zero-padded batch of clips of different lengths exactly as one by one.
+    and can treat a zero-padded batch of clips of different lengths exactly as one by one. Long
+    audio is analysed in blocks of ``block_frames`` frames (30 s), so memory stays that of a block
+    beyond the input and output; the blocks give the same frames as one whole analysis.
 
     Args:
         sample_rate: audio rate in Hz.
@@ -124,6 +126,7 @@ class MFCC(nn.Module):
         self.n_coeffs = int(n_coeffs)
         self.win_length = _hop(sample_rate)
         self.n_fft = 1 << (self.win_length - 1).bit_length()
+        self.block_frames = 1500  # frames analysed at once (30 s): an hour of audio needs no hour-long STFT
         self.transform = torchaudio.transforms.MFCC(
             sample_rate=self.sample_rate,
             n_mfcc=self.n_coeffs + 1,
@@ -167,17 +170,28 @@ class MFCC(nn.Module):
         dtype = self.transform.dct_mat.dtype
         if wave.dtype != dtype:
             raise InputError(f"audio is {wave.dtype} but this MFCC module is {dtype}: convert one with .to()")
-        n = wave.shape[-1]
-        n_frames = n_speech_frames(n, self.sample_rate)
-        half = self.win_length // 2
-        # reflect each clip about its own last sample, so that padding never enters a window
-        pos = torch.arange(n + half, device=wave.device)
-        end = lengths[:, None] - 1
-        idx = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0)
-        wave = wave.gather(1, idx)
-        coeffs = self.transform(wave)[:, 1:, :n_frames].transpose(1, 2)
+        n_frames = n_speech_frames(wave.shape[-1], self.sample_rate)
+        out = wave.new_empty(wave.shape[0], n_frames, self.n_coeffs)
+        for start in range(0, n_frames, self.block_frames):
+            stop = min(start + self.block_frames, n_frames)
+            out[:, start:stop] = self._block(wave, lengths, start, stop)
         valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, self.sample_rate)[:, None]
-        return coeffs * valid[..., None]
+        return out * valid[..., None]
+
+    def _block(self, wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+        """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs).
+
+        The samples they see (±half a window about each centre ``j · hop``) are cut out with one
+        frame to spare before ``start``, whose window would see the cut (it is dropped), and with
+        each clip reflected about its own last sample past its end, so that padding never
+        enters a window; the first block keeps the STFT's own reflection at sample 0.
+        """
+        hop, half = self.win_length, self.win_length // 2
+        first = max(start - 1, 0)
+        pos = torch.arange(first * hop, (stop - 1) * hop + half, device=wave.device)
+        end = lengths[:, None] - 1
+        segment = wave.gather(1, torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0).expand(wave.shape[0], -1))
+        return self.transform(segment)[:, 1:, start - first:stop - first].transpose(1, 2)
 
 
 def mfcc(

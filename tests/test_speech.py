@@ -137,6 +137,18 @@ def test_padded_batch_equals_one_by_one():
     torch.testing.assert_close(mfcc(stacked), torch.cat([mfcc(a), mfcc(a.flip(0))]))
 
 
+@pytest.mark.parametrize("block", [2, 3, 7])
+def test_blocks_give_the_frames_of_one_whole_analysis(block):
+    g = torch.Generator().manual_seed(3)
+    batch = 0.1 * torch.randn(2, SR // 2 + 123, dtype=torch.float64, generator=g)
+    lengths = torch.tensor([batch.shape[1], SR // 4 + 5])
+    whole = MFCC().double()
+    whole.block_frames = 10**9
+    blocked = MFCC().double()
+    blocked.block_frames = block
+    torch.testing.assert_close(blocked(batch, lengths), whole(batch, lengths), atol=1e-10, rtol=0)
+
+
 def test_cmn_is_zero_mean_per_utterance_respecting_lengths():
     x = torch.randn(3, 20, 12, dtype=torch.float64) + 5.0
     lengths = torch.tensor([20, 7, 13])
