@@ -610,6 +610,16 @@ class _Problem:
         return (self.target_sat[rows] - got).pow(2).sum(-1) / self.noise["sat"]
 
 
+def _frame_problem(model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str) -> tuple[Node, _Problem, torch.Tensor]:
+    """The parent node, the fitting problem of ``leaf_c`` (B, k_l) and the checked parent ``c`` (B, k)."""
+    parent, node = _resolve(model, leaf)
+    problem = _Problem(parent, node, leaf_c, None, None)
+    c = _check_params(parent, c, None, None, who="parent")[0]
+    if c.shape[0] != leaf_c.shape[0]:
+        raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
+    return parent, problem, c
+
+
 def objective(
     model: Hierarchy | Node,
     c: torch.Tensor,
@@ -636,11 +646,7 @@ def objective(
     Returns:
         (B,) objective values.
     """
-    parent, node = _resolve(model, leaf)
-    problem = _Problem(parent, node, leaf_c, None, None)
-    c = _check_params(parent, c, None, None, who="parent")[0]
-    if c.shape[0] != leaf_c.shape[0]:
-        raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
+    parent, problem, c = _frame_problem(model, c, leaf_c, leaf)
     value = problem.appearance(c, torch.arange(c.shape[0]), shape_weight)
     return value + prior * parent.appearance.combined.mahalanobis(c, squared=True) if prior else value
 
@@ -665,11 +671,7 @@ def leaf_objective(model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tenso
     Returns:
         (B,) objective values.
     """
-    parent, node = _resolve(model, leaf)
-    problem = _Problem(parent, node, leaf_c, None, None)
-    c = _check_params(parent, c, None, None, who="parent")[0]
-    if c.shape[0] != leaf_c.shape[0]:
-        raise InputError(f"parent c has {c.shape[0]} frames, leaf c has {leaf_c.shape[0]}")
+    parent, problem, c = _frame_problem(model, c, leaf_c, leaf)
     return problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(c, squared=True)
 
 
