@@ -113,9 +113,21 @@ def _chunks(n: int, per_row: int) -> list[slice]:
     return [slice(i, i + step) for i in range(0, n, step)]
 
 
-def _monomials(z: Tensor) -> Tensor:
-    """The D(D + 3)/2 monomials (n, ·) of frames z (n, D): z_a z_b for a ≤ b (row-major), then z."""
-    return torch.cat([z[:, a : a + 1] * z[:, a:] for a in range(z.shape[1])] + [z], 1)
+def _monomials(z: Tensor, out: Tensor | None = None) -> Tensor:
+    """The D(D + 3)/2 monomials (n, ·) of frames z (n, D): z_a z_b for a ≤ b (row-major), then z.
+
+    With ``out`` (n, D(D + 3)/2), written into it in place (autograd cannot record that); ``z``
+    may then be ``out``'s own last D columns.
+    """
+    d = z.shape[1]
+    if out is None:
+        return torch.cat([z[:, a : a + 1] * z[:, a:] for a in range(d)] + [z], 1)
+    col = 0
+    for a in range(d):
+        torch.mul(z[:, a : a + 1], z[:, a:], out=out[:, col : col + d - a])
+        col += d - a
+    out[:, col:].copy_(z)
+    return out
 
 
 def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
@@ -169,11 +181,7 @@ def gaussian_log_prob(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     block = flat.new_empty(len(flat[chunks[0]]) if chunks else 0, n_quad + d)  # reused by every chunk
     for rows in chunks:
         m = block[: len(flat[rows])]
-        z = torch.sub(flat[rows], centre, out=m[:, n_quad:])
-        col = 0
-        for a in range(d):  # z_a z_b for b ≥ a
-            torch.mul(z[:, a : a + 1], z[:, a:], out=m[:, col : col + d - a])
-            col += d - a
+        _monomials(torch.sub(flat[rows], centre, out=m[:, n_quad:]), out=m)
         torch.addmm(bias, m, weight, out=out[rows])
     return out.view(*x.shape[:-1], k)
 
