@@ -240,7 +240,8 @@ def deltas(x: torch.Tensor, lengths: torch.Tensor | None = None, radius: int = D
 
     ``Δx[t] = Σ_{θ=1..radius} θ (x[t+θ] − x[t−θ]) / (2 Σ θ²)`` with ``t ± θ`` clamped into the
     utterance's valid frames: ``torchaudio.functional.compute_deltas(win_length=2·radius + 1)``
-    with time as the middle axis, and a zero-padded batch treated as one by one.
+    with time as the middle axis, after each utterance's last frame is repeated over its
+    padding, so that a zero-padded batch is treated as one by one.
 
     Args:
         x: (B, T, D) features.
@@ -261,12 +262,9 @@ def deltas(x: torch.Tensor, lengths: torch.Tensor | None = None, radius: int = D
     valid = _frame_mask(x, lengths)
     last = (valid.sum(1, keepdim=True) - 1).clamp_min(0)  # (B, 1) each utterance's last frame
     t = torch.arange(x.shape[1], device=x.device)
-    out = torch.zeros_like(x)
-    for theta in range(1, radius + 1):
-        ahead = torch.minimum(t + theta, last)[..., None].expand_as(x)
-        behind = torch.minimum((t - theta).clamp_min(0), last)[..., None].expand_as(x)
-        out += theta * (x.gather(1, ahead) - x.gather(1, behind))
-    return out / (2 * sum(theta * theta for theta in range(1, radius + 1))) * valid[..., None]
+    filled = x.gather(1, torch.minimum(t, last)[..., None].expand_as(x))  # its last frame over its padding
+    out = torchaudio.functional.compute_deltas(filled.transpose(1, 2), win_length=2 * radius + 1)
+    return out.transpose(1, 2) * valid[..., None]
 
 
 def with_deltas(x: torch.Tensor, order: int, lengths: torch.Tensor | None = None) -> torch.Tensor:
