@@ -84,6 +84,24 @@ def best(fn, repeat: int) -> tuple[float, float, object]:
     return min(wall), min(cpu), out
 
 
+def decode_figures(job: str, reference, m32: GaussianHMM, m64: GaussianHMM, x32: torch.Tensor, x64: torch.Tensor, repeat: int) -> dict:
+    """hmmlearn's Viterbi (``reference()`` → (log-prob, path)) against ours in float32 and float64 on
+    the same frames: times, speed-ups, and whether the paths are hmmlearn's."""
+    t_ref, c_ref, (lp_ref, path_ref) = best(reference, repeat)
+    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(x32), repeat)
+    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(x64), repeat)
+    return {
+        f"{job}_hmmlearn_s": t_ref,
+        f"{job}_ours_s": t_ours,
+        f"{job}_ours_f64_s": t_ours64,
+        f"{job}_speedup": t_ref / t_ours,
+        f"{job}_cpu_speedup": c_ref / c_ours,
+        f"{job}_paths_identical_f64": bool((path64.reshape(-1).numpy() == path_ref).all()),
+        f"{job}_log_prob_diff_f64": float(lp64.sum()) - lp_ref,
+        f"{job}_agreement_f32": float((path32.reshape(-1).numpy() == path_ref).mean()),
+    }
+
+
 def report(fig: dict[str, object], job: str) -> None:
     print(f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
           f"speed-up {fig[job + '_speedup']:.2f}x wall, {fig[job + '_cpu_speedup']:.2f}x CPU time", flush=True)
@@ -116,34 +134,9 @@ def run(repeat: int) -> None:
     batch32 = torch.as_tensor(batch_x, dtype=torch.float32).view(64, 1000, D)
     batch64 = torch.as_tensor(batch_x).view(64, 1000, D)
 
-    t_ref, c_ref, (lp_ref, path_ref) = best(lambda: ref.decode(long_x, algorithm="viterbi"), repeat)
-    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(long32), repeat)
-    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(long64), repeat)
-    fig |= {
-        "single_hmmlearn_s": t_ref,
-        "single_ours_s": t_ours,
-        "single_ours_f64_s": t_ours64,
-        "single_speedup": t_ref / t_ours,
-        "single_cpu_speedup": c_ref / c_ours,
-        "single_paths_identical_f64": bool((path64[0].numpy() == path_ref).all()),
-        "single_log_prob_diff_f64": float(lp64[0]) - lp_ref,
-        "single_agreement_f32": float((path32[0].numpy() == path_ref).mean()),
-    }
+    fig |= decode_figures("single", lambda: ref.decode(long_x, algorithm="viterbi"), m32, m64, long32, long64, repeat)
     report(fig, "single")
-
-    t_ref, c_ref, (lp_ref, path_ref) = best(lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), repeat)
-    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(batch32), repeat)
-    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(batch64), repeat)
-    fig |= {
-        "batch_hmmlearn_s": t_ref,
-        "batch_ours_s": t_ours,
-        "batch_ours_f64_s": t_ours64,
-        "batch_speedup": t_ref / t_ours,
-        "batch_cpu_speedup": c_ref / c_ours,
-        "batch_paths_identical_f64": bool((path64.reshape(-1).numpy() == path_ref).all()),
-        "batch_log_prob_diff_f64": float(lp64.sum()) - lp_ref,
-        "batch_agreement_f32": float((path32.reshape(-1).numpy() == path_ref).mean()),
-    }
+    fig |= decode_figures("batch", lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), m32, m64, batch32, batch64, repeat)
     report(fig, "batch")
 
     # where the batch decode's time goes (float32): emissions, the forward max-plus loop, the backtrack
