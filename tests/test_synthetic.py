@@ -13,7 +13,8 @@ from matplotlib.path import Path as PolyPath
 
 from facetorch.errors import InputError
 from facetorch.layout import IBUG68, mouth_opening
-from facetorch.synthetic import PHONE_NAMES, make_corpus
+from facetorch.synthetic import PHONE_NAMES, make_corpus, make_speaker
+from facetorch.synthetic.face import FaceMotion, landmarks, render
 from facetorch.synthetic.motion import MAX_ANGLE, MAX_SHIFT
 from facetorch.synthetic.phones import PHONES, coarticulate, sample_script
 
@@ -162,6 +163,32 @@ def test_lip_colour_under_the_lip_landmarks(big):
         for outer, inner in ((51, 62), (57, 66)):
             lip = pixel(f, (L[outer] + L[inner]) / 2)
             assert lip[0] / lip[1] > 1.15 * (cheek[0] / cheek[1]), (i, outer)
+
+
+def test_small_features_are_box_filtered():
+    """Each pixel of the mouth and eyes is its box's coverage: it matches the same faces drawn at
+    8x the size (every length, and the pose's shift, scaled) averaged over 8 x 8 blocks.
+    With a one-pixel coverage ramp on the pixel grid alone, the lips, a nearly closed gap and the
+    lash lines (thinner than a pixel) came out up to 60-90 grey levels off (p99 31 and 56)."""
+    speaker, size, s = make_speaker(0), 64, 8
+    g = torch.Generator().manual_seed(0)
+    n = 8
+    controls = torch.rand(n, 4, generator=g)
+    controls[:, 0] = torch.tensor([0.0, 0.35, 0.5, 0.8]).repeat(2)  # closed, or teeth fully shown at both sizes
+    pose = torch.rand(n, 3, generator=g) * 2 - 1  # sub-pixel shifts and rotations
+    motion = FaceMotion(controls, torch.rand(n, generator=g) * 0.5, pose)
+    # pixel centre x of the big image is at (x + 1/2)/s − 1/2 of the small one: scale the shift, offset the centre
+    big_pose = pose.clone()
+    big_pose[:, :2] = pose[:, :2] * s + (s - 1) * (0.5 - torch.tensor(speaker.face_centre))
+    big = render(speaker, FaceMotion(controls, motion.blink, big_pose), size * s).double()
+    reference = big.unflatten(1, (size, s)).unflatten(3, (size, s)).mean((2, 4))
+    out = render(speaker, motion, size).double()
+    marks = landmarks(speaker, motion, size)
+    for idx in (slice(48, 68), slice(36, 42), slice(42, 48)):
+        lo = (marks[:, idx].amin((0, 1)) - 2).long().tolist()
+        hi = (marks[:, idx].amax((0, 1)) + 3).long().tolist()
+        err = (out - reference)[:, lo[1] : hi[1], lo[0] : hi[0]].abs()
+        assert float(err.mean()) < 0.6 and float(err.flatten().quantile(0.99)) < 8, idx
 
 
 def test_eyes_close_with_the_blink(big):

@@ -23,16 +23,25 @@ the jaw outline 0–16, the brows' upper edges 17–26, bridge and base 27–35,
 lid curves 36–47), moved by the head pose ``p = c + d + R(θ) q``: exactly the drawn
 geometry.
 
-**Rendering.** Each output pixel is mapped back into the face frame,
+**Rendering.** Each sample point is mapped back into the face frame,
 ``q = R(θ)ᵀ (p − c − d)``, and every shape is a level-set function ``f`` of ``q``
-(negative inside). Dividing by its gradient norm on the pixel grid gives a
-first-order signed distance ``d = f / |∇f|`` in pixels, and the coverage
-``α = clamp(½ − d, 0, 1)`` (a 1-pixel ramp) anti-aliases the edges; regions are
-intersected by ``max`` of distances. (The large head and hair layers use an analytic
-gradient instead, see ``_draw_head``.) Layers are composited back to front
-(background, hair, neck, shaded skin, brows, eyes, nose, lips, mouth cavity,
-teeth) on (B, H, W) grids of a chunk of frames; the small features are evaluated
-only in their bounding boxes.
+(negative inside). Dividing by its gradient norm on the sample grid gives a
+first-order signed distance ``d = f / |∇f|``, and the coverage
+``α = clamp(½ − d / h, 0, 1)``, a ramp one sample spacing ``h`` wide, anti-aliases
+the edges; regions are intersected by ``max`` of distances. That ramp is the exact
+coverage of a sample cell only by a single straight edge: where two edges are less
+than a cell apart (a lip, the gap of a nearly closed mouth, a lash line) the ``max``
+over-covers the cell, by an amount that depends on where the thin shape falls within
+the cell, so a sub-pixel head motion would change how dark the feature looks. The
+small features (eyes and brows, nose, mouth) are therefore drawn on
+``SUPERSAMPLE × SUPERSAMPLE`` sub-pixel samples (``h = 1 / SUPERSAMPLE`` px) over
+what is already painted, and each pixel is the mean of its samples, i.e. the pixel
+box's coverage to within a few per cent of a pixel even for shapes thinner than a
+pixel. (The large head and hair layers, whose outlines are straight at the scale of
+a pixel, use one sample per pixel and an analytic gradient, see ``_draw_head``.)
+Layers are composited back to front (background, hair, neck, shaded skin, brows,
+eyes, nose, lips, mouth cavity, teeth) on (B, H, W) grids of a chunk of frames; the
+small features are evaluated only in their bounding boxes.
 """
 
 from __future__ import annotations
@@ -46,7 +55,12 @@ from tqdm.auto import tqdm
 from .motion import MAX_SHIFT
 from .speaker import Speaker
 
-__all__ = ["FaceMotion", "mouth_params", "landmarks", "render"]
+__all__ = ["FaceMotion", "mouth_params", "landmarks", "render", "SUPERSAMPLE"]
+
+SUPERSAMPLE = 4
+"""Sub-pixel samples per pixel side of the small features (eyes, brows, nose, mouth)."""
+_SAMPLES = 2**21
+"""Sample points evaluated at once (frames of a chunk are drawn in groups of about this many)."""
 
 _JAW_SPAN = 0.2  # radians above the horizontal at which the jaw outline (points 0 and 16) starts
 _OUTER_UPPER_S = (-1.0, -0.62, -0.28, 0.0, 0.28, 0.62, 1.0)  # points 48..54
@@ -229,15 +243,6 @@ def _to_image(q: torch.Tensor, pose: torch.Tensor, centre: tuple[float, float]) 
 # ----------------------------------------------------------------------------- rendering
 
 
-def _sd(f: torch.Tensor) -> torch.Tensor:
-    """First-order signed distance (pixels) of a level-set function on (B, h, w): f / |∇f|."""
-    gy, gx = torch.gradient(f, dim=(1, 2))
-    return f / torch.hypot(gx, gy).clamp(min=1e-6)
-
-
-def _cover(d: torch.Tensor) -> torch.Tensor:
-    """Coverage of a pixel at signed distance ``d`` (1-pixel linear ramp)."""
-    return (0.5 - d).clamp_(0, 1)
 
 
 def _paint(img: torch.Tensor, alpha: torch.Tensor, colour: torch.Tensor) -> None:
@@ -246,16 +251,33 @@ def _paint(img: torch.Tensor, alpha: torch.Tensor, colour: torch.Tensor) -> None
 
 
 class _Grid:
-    """Face-frame coordinates (u, v), each (B, h, w), of a pixel box for a chunk of frames."""
+    """Face-frame coordinates (u, v), each (B, n·h, n·w), of the n × n sample points of each pixel of a box.
 
-    def __init__(self, pose: torch.Tensor, centre: tuple[float, float], box: tuple[int, int, int, int]) -> None:
+    The samples of pixel (x, y) sit at ``x + (i + ½)/n − ½``, i = 0 … n − 1 (and likewise in y):
+    the centres of the n × n equal cells of the pixel, spaced ``step = 1/n`` px.
+    """
+
+    def __init__(self, pose: torch.Tensor, centre: tuple[float, float], box: tuple[int, int, int, int], n: int = 1) -> None:
         x0, y0, x1, y1 = box
         a = torch.deg2rad(pose[:, 2])[:, None, None]
         c, s = torch.cos(a), torch.sin(a)
-        X = torch.arange(x0, x1, dtype=pose.dtype)[None, None, :] - (centre[0] + pose[:, 0, None, None])
-        Y = torch.arange(y0, y1, dtype=pose.dtype)[None, :, None] - (centre[1] + pose[:, 1, None, None])
+        sub = (torch.arange(n, dtype=pose.dtype) + 0.5) / n - 0.5
+        xs = (torch.arange(x0, x1, dtype=pose.dtype)[:, None] + sub).flatten()
+        ys = (torch.arange(y0, y1, dtype=pose.dtype)[:, None] + sub).flatten()
+        X = xs[None, None, :] - (centre[0] + pose[:, 0, None, None])
+        Y = ys[None, :, None] - (centre[1] + pose[:, 1, None, None])
         self.u = c * X + s * Y
         self.v = c * Y - s * X
+        self.step = 1.0 / n
+
+    def sd(self, f: torch.Tensor) -> torch.Tensor:
+        """First-order signed distance (pixels) of a level-set function sampled on the grid: f / |∇f|."""
+        gy, gx = torch.gradient(f, dim=(1, 2))  # per sample step
+        return f * self.step / torch.hypot(gx, gy).clamp(min=1e-6 * self.step)
+
+    def cover(self, d: torch.Tensor) -> torch.Tensor:
+        """Coverage of a sample's cell at signed distance ``d`` pixels (a ramp one sample spacing wide)."""
+        return (0.5 - d / self.step).clamp_(0, 1)
 
 
 def _box(pts: torch.Tensor, margin: float, size: int) -> tuple[int, int, int, int]:
@@ -299,17 +321,17 @@ def _draw_head(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, chin: torch.
         return slice(int(hit[0]), int(hit[-1]) + 1) if len(hit) else slice(0, 0)
 
     r = rows(-2 * size, 0.05 * size)
-    _paint(img[..., r, :], _cover(torch.maximum((radius[:, r] - 1.1) * scale[:, r], v[:, r] - 0.05 * size)), 0.8 * hair)
+    _paint(img[..., r, :], g.cover(torch.maximum((radius[:, r] - 1.1) * scale[:, r], v[:, r] - 0.05 * size)), 0.8 * hair)
     r = rows(0.6 * sp.face_bottom * size, 2 * size)  # above, the face hides the neck
-    _paint(img[..., r, :], _cover(torch.maximum(u[:, r].abs() - sp.neck_width * size, -v[:, r])), 0.75 * skin)
+    _paint(img[..., r, :], g.cover(torch.maximum(u[:, r].abs() - sp.neck_width * size, -v[:, r])), 0.75 * skin)
     # Lambert shading of an ellipsoid lit from the upper left
     nz = (1 - 0.85 * r2).clamp_(min=0).sqrt_()
     light = (0.55 + 0.5 * (0.82 * nz - 0.35 * x - 0.45 * y).clamp_(min=0))[:, None]
-    _paint(img, _cover((radius - 1) * scale), light * skin)
+    _paint(img, g.cover((radius - 1) * scale), light * skin)
     hairline = sp.hairline + 0.13  # lowest point of the hairline, at the temples
     r = rows(-2 * size, hairline * size)
     front = torch.maximum((radius[:, r] - 1.03) * scale[:, r], v[:, r] - (sp.hairline * size + 0.12 * size * (u[:, r] / a) ** 2))
-    _paint(img[..., r, :], _cover(front), light[..., r, :] * (0.75 * hair))
+    _paint(img[..., r, :], g.cover(front), light[..., r, :] * (0.75 * hair))
 
 
 def _draw_cheek(img: torch.Tensor, g: _Grid, sp: Speaker, size: int) -> None:
@@ -324,8 +346,8 @@ def _draw_eye(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, blink: torch.
     bx, by = side * (sp.eye_x + 0.005) * size, (sp.eye_y - sp.brow_gap) * size
     s = (g.u - bx) / (sp.brow_width * size)
     centre, thick = _brow(sp, size, s, side)
-    brow = torch.maximum(_sd((g.v - by - centre).abs() - thick / 2), (s.abs() - 1) * sp.brow_width * size)
-    _paint(img, _cover(brow), _rgb(sp.hair, dt) * 0.85)
+    brow = torch.maximum(g.sd((g.v - by - centre).abs() - thick / 2), (s.abs() - 1) * sp.brow_width * size)
+    _paint(img, g.cover(brow), _rgb(sp.hair, dt) * 0.85)
 
     ex, ey = side * sp.eye_x * size, sp.eye_y * size
     half = sp.eye_width * size
@@ -333,14 +355,14 @@ def _draw_eye(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, blink: torch.
     up, lo = _lids(sp, size, s, blink[:, None, None])
     v = g.v - ey
     side_limit = (g.u - ex).abs() - half
-    open_ = _cover(torch.maximum(torch.maximum(_sd(up - v), _sd(v - lo)), side_limit))
+    open_ = g.cover(torch.maximum(torch.maximum(g.sd(up - v), g.sd(v - lo)), side_limit))
     _paint(img, open_, torch.tensor([0.93, 0.91, 0.88], dtype=dt))
     ir = sp.iris * size
     r = torch.hypot(g.u - ex, v + 0.15 * sp.eye_upper * size)
-    _paint(img, torch.minimum(open_, _cover(r - ir)), _rgb(sp.iris_colour, dt))
-    _paint(img, torch.minimum(open_, _cover(r - 0.45 * ir)), torch.tensor([0.05, 0.04, 0.04], dtype=dt))
-    lash = torch.maximum(_sd((v - up).abs() - 0.012 * size), side_limit)
-    _paint(img, _cover(lash), _rgb(sp.hair, dt) * 0.5)
+    _paint(img, torch.minimum(open_, g.cover(r - ir)), _rgb(sp.iris_colour, dt))
+    _paint(img, torch.minimum(open_, g.cover(r - 0.45 * ir)), torch.tensor([0.05, 0.04, 0.04], dtype=dt))
+    lash = torch.maximum(g.sd((v - up).abs() - 0.012 * size), side_limit)
+    _paint(img, g.cover(lash), _rgb(sp.hair, dt) * 0.5)
 
 
 def _draw_nose(img: torch.Tensor, g: _Grid, sp: Speaker, size: int) -> None:
@@ -348,14 +370,14 @@ def _draw_nose(img: torch.Tensor, g: _Grid, sp: Speaker, size: int) -> None:
     skin = _rgb(sp.skin, img.dtype)
     mid, half_len = (sp.eye_y + sp.nose_tip) * size / 2, (sp.nose_tip - sp.eye_y) * size / 2
     bridge = torch.maximum(g.u.abs() - 0.004 * size, (g.v - mid).abs() - half_len)
-    _paint(img, 0.35 * _cover(bridge), skin * 0.6)
+    _paint(img, 0.35 * g.cover(bridge), skin * 0.6)
     half = sp.nose_width * size
     s = g.u / half
     base = _nose_base(sp, size, s)
     nostril = torch.hypot((g.u.abs() - 0.5 * half) / (0.012 * size), (g.v - base + 0.007 * size) / (0.006 * size)) - 1
-    _paint(img, 0.8 * _cover(_sd(nostril)), skin * 0.25)
-    stroke = torch.maximum(_sd((g.v - base).abs() - 0.003 * size), (s.abs() - 1) * half)
-    _paint(img, 0.6 * _cover(stroke), skin * 0.5)
+    _paint(img, 0.8 * g.cover(g.sd(nostril)), skin * 0.25)
+    stroke = torch.maximum(g.sd((g.v - base).abs() - 0.003 * size), (s.abs() - 1) * half)
+    _paint(img, 0.6 * g.cover(stroke), skin * 0.5)
 
 
 def _draw_mouth(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, m: dict[str, torch.Tensor]) -> None:
@@ -365,17 +387,25 @@ def _draw_mouth(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, m: dict[str
     s = g.u / m["w"]
     v = g.v - sp.mouth_y * size
     ou, iu, il, ol = _lips(m, s, sp.cupid_bow)
-    lips = torch.maximum(torch.maximum(_sd(ou - v), _sd(v - ol)), g.u.abs() - m["w"])
+    lips = torch.maximum(torch.maximum(g.sd(ou - v), g.sd(v - ol)), g.u.abs() - m["w"])
     shade = (0.95 + 0.12 * torch.tanh(v / (0.01 * size)))[:, None]  # upper lip in shadow
-    _paint(img, _cover(lips), shade * _rgb(sp.lip, dt).view(1, 3, 1, 1))
-    aperture = _cover(torch.maximum(torch.maximum(_sd(iu - v), _sd(v - il)), g.u.abs() - m["rho"] * m["w"]))
+    _paint(img, g.cover(lips), shade * _rgb(sp.lip, dt).view(1, 3, 1, 1))
+    aperture = g.cover(torch.maximum(torch.maximum(g.sd(iu - v), g.sd(v - il)), g.u.abs() - m["rho"] * m["w"]))
     _paint(img, aperture, torch.tensor([0.2, 0.06, 0.07], dtype=dt))
     # incisor edges: shallow arcs, so the teeth show in the middle of the opening only,
     # and not at all until the lips are 2 pixels apart
     teeth, arc = torch.tensor([0.88, 0.86, 0.8], dtype=dt), (s / m["rho"]) ** 2
     aperture = aperture * ((m["gu"] + m["gl"]) / 2).clamp(max=1)
-    _paint(img, torch.minimum(aperture, _cover(_sd(v + m["gu"] * (0.6 - 0.25 * arc)))), teeth)
-    _paint(img, torch.minimum(aperture, _cover(_sd(m["gl"] * (0.8 + 0.1 * arc) - v))), teeth * 0.85)
+    _paint(img, torch.minimum(aperture, g.cover(g.sd(v + m["gu"] * (0.6 - 0.25 * arc)))), teeth)
+    _paint(img, torch.minimum(aperture, g.cover(g.sd(m["gl"] * (0.8 + 0.1 * arc) - v))), teeth * 0.85)
+
+
+def _supersampled(img: torch.Tensor, g: _Grid, draw) -> None:
+    """Draw onto the n × n samples of every pixel of ``img`` (B, 3, h, w) and store their means, in place."""
+    n = round(1 / g.step)
+    samples = img.repeat_interleave(n, -2).repeat_interleave(n, -1)
+    draw(samples, g)
+    img.copy_(torch.nn.functional.avg_pool2d(samples, n))
 
 
 def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False) -> torch.Tensor:
@@ -421,6 +451,10 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = 
         _draw_cheek(img[..., y0:y1, x0:x1], _Grid(pose, centre, box), sp, size)
         for idx, margin, draw in regions:
             x0, y0, x1, y1 = box = _box(pts[a:b, idx], margin, size)
-            draw(img[..., y0:y1, x0:x1], _Grid(pose, centre, box), a, b)
+            group = max(1, _SAMPLES // ((x1 - x0) * (y1 - y0) * SUPERSAMPLE**2))
+            for c in range(a, b, group):
+                d = min(c + group, b)
+                _supersampled(img[c - a : d - a, :, y0:y1, x0:x1], _Grid(pose[c - a : d - a], centre, box, SUPERSAMPLE),
+                              lambda im, g: draw(im, g, c, d))
         frames[a:b] = img.mul_(255).round_().clamp_(0, 255).permute(0, 2, 3, 1).to(torch.uint8)
     return frames
