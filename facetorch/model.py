@@ -412,6 +412,7 @@ class TalkingHead(BufferModule):
         trellis: Literal["paper", "dp"] = "dp",
         weight: float = 1.0,
         window: int = 5,
+        return_costs: bool = False,
     ) -> MouthAnimation:
         """Mouth animation for new speech.
 
@@ -422,6 +423,8 @@ class TalkingHead(BufferModule):
                 divided by their typical within-state size (:attr:`DualHMM.spread`), so 1
                 weighs a typical jump between mouths like a typical speech mismatch.
             window: odd smoothing window at 50 Hz (1 = no smoothing).
+            return_costs: keep the trellis's (1, M, P) cost tables in the result, to look at
+                (M speech frames × the largest column: leave off for long audio).
 
         Returns:
             :class:`MouthAnimation` with T = round(N / 32000 · fps) video frames.
@@ -430,10 +433,16 @@ class TalkingHead(BufferModule):
             InputError: audio shorter than one video frame, NaN/inf samples, bad options.
         """
         b_s = self.speech_parameters(wave)
-        return self.animate_speech(b_s, round(wave.numel() / SAMPLE_RATE * self.fps), trellis, weight, window)
+        return self.animate_speech(b_s, round(wave.numel() / SAMPLE_RATE * self.fps), trellis, weight, window, return_costs)
 
     def animate_speech(
-        self, b_s: Tensor, n_frames: int, trellis_method: Literal["paper", "dp"] = "dp", weight: float = 1.0, window: int = 5
+        self,
+        b_s: Tensor,
+        n_frames: int,
+        trellis_method: Literal["paper", "dp"] = "dp",
+        weight: float = 1.0,
+        window: int = 5,
+        return_costs: bool = False,
     ) -> MouthAnimation:
         """:meth:`animate` from speech parameters (1, M, ds) instead of a waveform."""
         check_shape(b_s, ["1", "M", str(self.dual.train_speech.shape[1])], "b_s")
@@ -448,7 +457,7 @@ class TalkingHead(BufferModule):
         result = trellis(
             decoded.states, lengths, b_s, self.dual.train_speech, self.dual.train_app, self.dual.alloc,
             torch.linalg.inv(self.dual.speech_covars), torch.linalg.inv(self.dual.appearance.covars), method=trellis_method,
-            weight=weight * speech_spread / app_spread,
+            weight=weight * speech_spread / app_spread, return_costs=return_costs,
         )
         index = result.index[0]
         chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)

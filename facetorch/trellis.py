@@ -38,6 +38,14 @@ over every P × P matrix. A cell's cost in the DP's table is its cost *given the
 predecessor*, ``d_S(t, j) + w d_A(t; j*_{t−1}, j)``: the chosen cells' costs sum to the optimal
 total, and the confidences compare each chosen mouth with the alternatives in its context.
 
+**Memory.** Nothing of size M × P (speech frames × the largest column) is held at once: the
+steps are taken in blocks of at most ``_BLOCK_CELLS`` cells, each block's costs made, used
+and dropped. The dynamic programme's forward pass keeps the values D of the block it is in
+and of each block's last step (a checkpoint); the way back recomputes a block's values from
+the checkpoint before it — the forward pass is run once more on every block but the last,
+and an hour of speech takes the memory of a block. The per-cell tables are returned only if
+asked for (``return_costs=True``, to look at a trellis).
+
 **Confidence** (section 4, :func:`column_confidence`): per column the costs are normalised to
 sum 1, subtracted from 1 and renormalised; **smoothing** (:func:`smooth`) is the
 confidence-weighted moving mean of the chosen appearance parameters.
@@ -85,15 +93,15 @@ class TrellisResult(NamedTuple):
         cost: (B, M) the chosen cells' costs (zero beyond each length).
         confidence: (B, M) the chosen cells' confidences in [0, 1] (zero beyond each length).
         costs: (B, M, P) the per-column cost table (cell p of column t is training frame
-            ``members[Q_t, p]``); +inf where ``mask`` is False.
-        mask: (B, M, P) bool, True for real cells of real columns.
+            ``members[Q_t, p]``), +inf where ``mask`` is False; None unless asked for.
+        mask: (B, M, P) bool, True for real cells of real columns; None unless asked for.
     """
 
     index: torch.Tensor
     cost: torch.Tensor
     confidence: torch.Tensor
-    costs: torch.Tensor
-    mask: torch.Tensor
+    costs: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
 
 
 def columns(alloc: torch.Tensor, n_states: int) -> Columns:
@@ -127,20 +135,42 @@ def columns(alloc: torch.Tensor, n_states: int) -> Columns:
     return Columns(members, counts)
 
 
+_BLOCK_CELLS = 1 << 22
+"""Cells (utterances × steps × largest column) whose costs are held at once: 4 Mi, 16 MB a table in float32."""
+
+
 class _Trellis(NamedTuple):
-    """Validated inputs laid out per cell (internal)."""
+    """Validated inputs, with what every block of steps needs (internal)."""
 
     states: torch.Tensor  # (B, M) long; steps beyond a length repeat its last state
     valid: torch.Tensor  # (B, M) bool, t < lengths[b]
     lengths: torch.Tensor  # (B,) long
-    cells: torch.Tensor  # (B, M, P) long training-frame index, -1 for padding
-    mask: torch.Tensor  # (B, M, P) bool, real cells of real steps
+    speech: torch.Tensor  # (B, M, ds), zero beyond each length
     cols: Columns
-    speech_cost: torch.Tensor  # (B, M, P) d_S, +inf at padding cells (finite at steps beyond a length)
+    speech_chol: torch.Tensor  # (K, ds, ds) Cholesky factors of Σ_S⁻¹
+    speech_centre: torch.Tensor  # (K, ds) column means of b
+    speech_keys: torch.Tensor  # (K, P, ds) each column's b whitened under its own state
     train_app: torch.Tensor  # (N, dc)
     app_chol: torch.Tensor  # (K, dc, dc) Cholesky factors of Σ_A⁻¹
     app_centre: torch.Tensor  # (K, dc) column means of c
     app_keys: torch.Tensor  # (K, P, dc) each column whitened under its own state
+    steps: int  # steps per block
+
+    def blocks(self) -> list[tuple[int, int]]:
+        """The blocks of steps ``[t0, t1)`` covering 0 … M."""
+        m = self.states.shape[1]
+        return [(t0, min(t0 + self.steps, m)) for t0 in range(0, m, self.steps)]
+
+    def cells(self, t0: int, t1: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Steps ``[t0, t1)``: training frame of every cell (B, S, P), -1 at padding, and the real cells."""
+        cells = self.cols.members[self.states[:, t0:t1]]
+        return cells, (cells >= 0) & self.valid[:, t0:t1, None]
+
+    def speech_cost(self, t0: int, t1: int) -> torch.Tensor:
+        """d_S(t, j) of steps ``[t0, t1)``: (B, S, P), +inf at padding cells (finite beyond a length)."""
+        states = self.states[:, t0:t1]
+        cost = _column_distances(self.speech[:, t0:t1], states, self.speech_centre, self.speech_keys, self.speech_chol)
+        return cost.masked_fill_(self.cols.members[states] < 0, float("inf"))
 
 
 def trellis_paper(
@@ -152,6 +182,7 @@ def trellis_paper(
     alloc: torch.Tensor,
     speech_icov: torch.Tensor,
     app_icov: torch.Tensor,
+    return_costs: bool = False,
 ) -> TrellisResult:
     """The trellis exactly as printed (eq. 4 and 5): each column's argmin of its own cost.
 
@@ -165,9 +196,10 @@ def trellis_paper(
         alloc: (N,) long, the λA state each training frame was allocated to.
         speech_icov: (K, ds, ds) inverse covariances of the λS states.
         app_icov: (K, dc, dc) inverse covariances of the λA states.
+        return_costs: also return the (B, M, P) tables ``costs`` (E of eq. 4 and 5) and ``mask``.
 
     Returns:
-        :class:`TrellisResult`; ``costs`` holds E of eq. 4 and 5.
+        :class:`TrellisResult`.
 
     Raises:
         InputError: wrong shapes, non-finite values, a state outside [0, K), a state with no
@@ -182,10 +214,14 @@ def trellis_paper(
     trace = white.pow(2).sum((1, 2))  # tr(A S) = Σ_i |(c_i − μ) L|²
     offset = _whiten(tr.train_app, tr.cols.members[k_cur], prev_centre, tr.app_chol[k_cur])
     spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * offset.pow(2).sum(-1)  # (U, P)
-    factor = spread[pair_of]  # (B, M, P)
-    factor[:, 0] = 1.0  # eq. 4: the first column has speech only
-    costs = tr.speech_cost * factor
-    return _result(tr, costs, costs.argmin(-1))
+    parts = []
+    for t0, t1 in tr.blocks():
+        factor = spread[pair_of[:, t0:t1]]  # (B, S, P)
+        if t0 == 0:
+            factor[:, 0] = 1.0  # eq. 4: the first column has speech only
+        costs = tr.speech_cost(t0, t1) * factor
+        parts.append(_pick(tr, t0, t1, costs, costs.argmin(-1), return_costs))
+    return _join(parts)
 
 
 def trellis_dp(
@@ -198,21 +234,23 @@ def trellis_dp(
     speech_icov: torch.Tensor,
     app_icov: torch.Tensor,
     weight: float = 1.0,
+    return_costs: bool = False,
 ) -> TrellisResult:
     """The min-sum path through the same columns: speech cost + ``weight`` × appearance jump.
 
     Minimises ``Σ_t d_S(t, j_t) + weight · Σ_{t≥2} d_A(t; j_{t−1}, j_t)`` over one cell per column
-    (see the module docstring), batched over utterances, with back-pointers.
+    (see the module docstring), batched over utterances, in blocks of steps.
 
     Args:
         states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov:
             as in :func:`trellis_paper`.
         weight: weight of the appearance distance to the predecessor (≥ 0; 0 gives the
             per-column nearest speech).
+        return_costs: also return the (B, M, P) tables ``costs`` and ``mask``;
+            ``costs[b, t, j]`` is cell j's cost given the chosen predecessor ``index[b, t − 1]``.
 
     Returns:
-        :class:`TrellisResult`; ``costs[b, t, j]`` is cell j's cost given the chosen predecessor
-        ``index[b, t − 1]``, and ``cost.sum(1)`` is each utterance's optimal total.
+        :class:`TrellisResult`; ``cost.sum(1)`` is each utterance's optimal total.
 
     Example:
         >>> eye = torch.eye(1)[None].repeat(2, 1, 1)
@@ -226,8 +264,9 @@ def trellis_dp(
     if not weight >= 0:
         raise InputError(f"weight must be ≥ 0, got {weight}")
     tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
-    b, m, p = tr.cells.shape
-    dtype, device = tr.speech_cost.dtype, tr.cells.device
+    b, m = tr.states.shape
+    p = tr.cols.members.shape[1]
+    dtype, device = tr.speech.dtype, tr.states.device
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
     k_prev, k_cur = pairs.unbind(-1)
     # whitened under Σ_A⁻¹(Q_t) and centred on Q_t's column: z_cur for column Q_t (per state),
@@ -237,39 +276,63 @@ def trellis_dp(
     left = torch.cat([z_cur, torch.ones(*z_cur.shape[:2], 1, dtype=dtype, device=device)], -1)  # [z_j, 1]
     right = torch.cat([-2 * weight * z_prev, weight * z_prev.pow(2).sum(-1, keepdim=True)], -1)
     cur_norm = weight * z_cur.pow(2).sum(-1)  # (K, P)
-
-    # forward: D_t(j) = d_S(t, j) + min_i D_{t−1}(i) + w d_A(t; i, j), kept relative to its column
-    # minimum (argmins unchanged, float32 stays accurate over long utterances). Steps beyond a
-    # length run on with finite garbage and are ignored.
-    reach = torch.empty(b, m, p, dtype=dtype, device=device)
-    reach[:, 0] = tr.speech_cost[:, 0] - tr.speech_cost[:, 0].amin(-1, keepdim=True)
-    own = tr.speech_cost + cur_norm[tr.states]  # d_S(t, j) + w |z_j|²
     pairwise = torch.empty(b, p, p, dtype=dtype, device=device)  # reused: no large allocation per step
-    for t in range(1, m):
-        rhs = right.index_select(0, pair_of[:, t])
-        rhs[..., -1] += reach[:, t - 1]  # D_{t−1}(i) + w |z_i|², +inf at padding
-        torch.bmm(left.index_select(0, tr.states[:, t]), rhs.transpose(1, 2), out=pairwise)
-        total = own[:, t] + pairwise.amin(-1)
-        reach[:, t] = total - total.amin(-1, keepdim=True)
 
-    # backward: the best last cell, then each predecessor by its back-pointer, found on the path
-    rows = torch.arange(b, device=device)
-    final = reach[rows, tr.lengths - 1].argmin(-1)
+    def forward(before: torch.Tensor | None, t0: int, t1: int) -> torch.Tensor:
+        """D_t of steps [t0, t1) (B, S, P) from D_{t0−1} (``before``; None at t0 = 0).
+
+        D_t(j) = d_S(t, j) + min_i D_{t−1}(i) + w d_A(t; i, j), kept relative to its column minimum
+        (argmins unchanged, float32 stays accurate over long utterances). Steps beyond a length
+        run on with finite garbage and are ignored.
+        """
+        reach = torch.empty(b, t1 - t0, p, dtype=dtype, device=device)
+        own = tr.speech_cost(t0, t1)
+        if t0 == 0:
+            reach[:, 0] = own[:, 0] - own[:, 0].amin(-1, keepdim=True)
+        own += cur_norm[tr.states[:, t0:t1]]  # d_S(t, j) + w |z_j|²
+        for t in range(max(t0, 1), t1):
+            rhs = right.index_select(0, pair_of[:, t])
+            rhs[..., -1] += reach[:, t - 1 - t0] if t > t0 else before  # D_{t−1}(i) + w |z_i|², +inf at padding
+            torch.bmm(left.index_select(0, tr.states[:, t]), rhs.transpose(1, 2), out=pairwise)
+            total = own[:, t - t0] + pairwise.amin(-1)
+            reach[:, t - t0] = total - total.amin(-1, keepdim=True)
+        return reach
+
+    # forward, keeping D of each block's last step (the checkpoint the next block starts from)
+    blocks = tr.blocks()
+    starts: list[torch.Tensor | None] = [None]
+    for t0, t1 in blocks:
+        reach = forward(starts[-1], t0, t1)
+        starts.append(reach[:, -1])
+
+    # backward, block by block from the last (whose D is still there): each utterance's best last
+    # cell, then each predecessor by its back-pointer, found on the path
+    ends = set((tr.lengths - 1).tolist())
     index = torch.empty(b, m, dtype=torch.long, device=device)
-    j = final
-    for t in range(m - 1, 0, -1):
-        j = torch.where(tr.lengths - 1 == t, final, j)
-        index[:, t] = j
-        jump = (z_prev[pair_of[:, t]] - z_cur[tr.states[:, t], j][:, None]).pow(2).sum(-1)
-        j = (reach[:, t - 1] + weight * jump).argmin(-1)
-    index[:, 0] = torch.where(tr.lengths == 1, final, j)
+    j = torch.zeros(b, dtype=torch.long, device=device)
+    for block in range(len(blocks) - 1, -1, -1):
+        t0, t1 = blocks[block]
+        if block < len(blocks) - 1:
+            reach = forward(starts[block], t0, t1)
+        for t in range(t1 - 1, t0 - 1, -1):
+            if t in ends:
+                j = torch.where(tr.lengths - 1 == t, reach[:, t - t0].argmin(-1), j)
+            index[:, t] = j
+            if t > 0:
+                jump = (z_prev[pair_of[:, t]] - z_cur[tr.states[:, t], j][:, None]).pow(2).sum(-1)
+                j = ((reach[:, t - 1 - t0] if t > t0 else starts[block]) + weight * jump).argmin(-1)
+    del reach
 
     # each cell's cost given the chosen predecessor: d_S(t, j) + w d_A(t; j*_{t−1}, j)
-    chosen = tr.train_app[tr.cells.gather(2, index[..., None])[..., 0].clamp_min(0)]
+    chosen = tr.train_app[tr.cols.members[tr.states, index].clamp_min(0)]  # (B, M, dc)
     before = torch.cat([chosen[:, :1], chosen[:, :-1]], 1)
-    jump = _column_distances(before, tr.states, tr.app_centre, tr.app_keys, tr.app_chol)
-    jump[:, 0] = 0.0
-    return _result(tr, tr.speech_cost + weight * jump, index)
+    parts = []
+    for t0, t1 in blocks:
+        jump = _column_distances(before[:, t0:t1], tr.states[:, t0:t1], tr.app_centre, tr.app_keys, tr.app_chol)
+        if t0 == 0:
+            jump[:, 0] = 0.0
+        parts.append(_pick(tr, t0, t1, tr.speech_cost(t0, t1) + weight * jump, index[:, t0:t1], return_costs))
+    return _join(parts)
 
 
 def trellis(
@@ -283,6 +346,7 @@ def trellis(
     app_icov: torch.Tensor,
     method: Literal["paper", "dp"] = "paper",
     weight: float = 1.0,
+    return_costs: bool = False,
 ) -> TrellisResult:
     """Front door: :func:`trellis_paper` (``method="paper"``) or :func:`trellis_dp` (``"dp"``).
 
@@ -290,9 +354,9 @@ def trellis(
     """
     args = (states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
     if method == "paper":
-        return trellis_paper(*args)
+        return trellis_paper(*args, return_costs=return_costs)
     if method == "dp":
-        return trellis_dp(*args, weight=weight)
+        return trellis_dp(*args, weight=weight, return_costs=return_costs)
     raise InputError(f"trellis method must be 'paper' or 'dp', got {method!r}")
 
 
@@ -394,7 +458,7 @@ def _prepare(
     speech_icov: torch.Tensor,
     app_icov: torch.Tensor,
 ) -> _Trellis:
-    """Validate, build the columns, lay out cells per step, and compute the speech costs d_S."""
+    """Validate, build the columns and whiten them under their states."""
     check_shape(states, ["B", "M"], "states")
     b, m = states.shape
     check_shape(speech, [str(b), str(m), "ds"], "speech")
@@ -431,17 +495,15 @@ def _prepare(
         raise InputError(f"states {empty} have no allocated training frame (empty trellis column); remap them first")
     last = states.gather(1, (lengths - 1)[:, None])
     states = torch.where(valid, states, last)  # steps beyond a length repeat its last state
-    cells = cols.members[states]
-    mask = (cells >= 0) & valid[..., None]
 
-    # d_S(t, j) under Σ_S⁻¹(Q_t) for every cell, and the whitened appearance columns
+    # the whitened speech and appearance columns (d_S and d_A are made from them block by block)
     speech_chol = _cholesky(speech_icov, "speech_icov")
     speech_centre, speech_keys = _column_keys(train_speech, cols.members, speech_chol)
-    speech_cost = _column_distances(speech, states, speech_centre, speech_keys, speech_chol)
-    speech_cost.masked_fill_(cells < 0, float("inf"))
     app_chol = _cholesky(app_icov, "app_icov")
     app_centre, app_keys = _column_keys(train_app, cols.members, app_chol)
-    return _Trellis(states, valid, lengths, cells, mask, cols, speech_cost, train_app, app_chol, app_centre, app_keys)
+    steps = max(1, _BLOCK_CELLS // (b * cols.members.shape[1]))
+    return _Trellis(states, valid, lengths, speech, cols, speech_chol, speech_centre, speech_keys,
+                    train_app, app_chol, app_centre, app_keys, steps)
 
 
 def _pairs(states: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -486,11 +548,18 @@ def _column_distances(
     return out.view(b, m, -1)
 
 
-def _result(tr: _Trellis, costs: torch.Tensor, index: torch.Tensor) -> TrellisResult:
-    """Gather the chosen cells' training indices, costs and confidences."""
-    costs = costs.masked_fill(~tr.mask, float("inf"))
+def _pick(tr: _Trellis, t0: int, t1: int, costs: torch.Tensor, index: torch.Tensor, return_costs: bool) -> TrellisResult:
+    """Steps ``[t0, t1)``: the chosen cells' training frames, costs and confidences from the block's costs."""
+    cells, mask = tr.cells(t0, t1)
+    valid = tr.valid[:, t0:t1]
+    costs = costs.masked_fill(~mask, float("inf"))
     pick = index[..., None]
-    frames = tr.cells.gather(2, pick)[..., 0].masked_fill(~tr.valid, -1)
-    cost = costs.gather(2, pick)[..., 0].masked_fill(~tr.valid, 0.0)
-    confidence = column_confidence(costs, tr.mask).gather(2, pick)[..., 0]
-    return TrellisResult(frames, cost, confidence, costs, tr.mask)
+    frames = cells.gather(2, pick)[..., 0].masked_fill(~valid, -1)
+    cost = costs.gather(2, pick)[..., 0].masked_fill(~valid, 0.0)
+    confidence = column_confidence(costs, mask).gather(2, pick)[..., 0]
+    return TrellisResult(frames, cost, confidence, *((costs, mask) if return_costs else ()))
+
+
+def _join(parts: list[TrellisResult]) -> TrellisResult:
+    """The blocks' results side by side in time."""
+    return TrellisResult(*(None if field[0] is None else torch.cat(field, 1) for field in zip(*parts)))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import facetorch.trellis
 from facetorch.errors import InputError
 from facetorch.trellis import column_confidence, columns, smooth, trellis, trellis_dp, trellis_paper
 
@@ -68,7 +69,7 @@ def test_columns_group_frames_by_state():
 @pytest.mark.parametrize("seed", range(5))
 def test_paper_costs_equal_loop_of_eq_4_and_5(seed):
     p = _problem(seed)
-    result = trellis_paper(**p)
+    result = trellis_paper(**p, return_costs=True)
     for b in range(len(p["lengths"])):
         for t in range(int(p["lengths"][b])):
             q = int(p["states"][b, t])
@@ -106,7 +107,7 @@ def _brute_force(p: dict, b: int, weight: float):
 @pytest.mark.parametrize("seed, weight", [(s, w) for s in range(8) for w in (0.0, 0.3, 1.0, 5.0)])
 def test_dp_equals_brute_force_over_all_paths(seed, weight):
     p = _problem(seed, b=2, m=4, k=3, n=9, ds=2, dc=2)
-    result = trellis_dp(**p, weight=weight)
+    result = trellis_dp(**p, weight=weight, return_costs=True)
     for b in range(2):
         path, total, cols = _brute_force(p, b, weight)
         length = len(path)
@@ -125,18 +126,34 @@ def test_dp_equals_brute_force_over_all_paths(seed, weight):
 @pytest.mark.parametrize("method", ["paper", "dp"])
 def test_batch_of_mixed_lengths_equals_one_by_one(method):
     p = _problem(11, b=4, m=9, k=5, n=60, ds=4, dc=3)
-    batch = trellis(**p, method=method, weight=0.7)
+    batch = trellis(**p, method=method, weight=0.7, return_costs=True)
     for b in range(4):
         n = int(p["lengths"][b])
         single = dict(p, states=p["states"][b:b + 1, :n], lengths=p["lengths"][b:b + 1],
                       speech=p["speech"][b:b + 1, :n])
-        one = trellis(**single, method=method, weight=0.7)
+        one = trellis(**single, method=method, weight=0.7, return_costs=True)
         assert batch.index[b, :n].tolist() == one.index[0].tolist()
         torch.testing.assert_close(batch.cost[b, :n], one.cost[0])
         torch.testing.assert_close(batch.confidence[b, :n], one.confidence[0])
         width = one.costs.shape[-1]
         torch.testing.assert_close(batch.costs[b, :n, :width], one.costs[0])
         assert bool((batch.index[b, n:] == -1).all()) and bool((batch.confidence[b, n:] == 0).all())
+
+
+@pytest.mark.parametrize("method", ["paper", "dp"])
+@pytest.mark.parametrize("steps", [1, 2, 3, 5])
+def test_blocks_of_steps_equal_one_block(method, steps, monkeypatch):
+    """Long input is taken a block of steps at a time (the dp recomputing its values from
+    checkpoints on the way back): any block size gives the one-block result."""
+    p = _problem(12, b=3, m=11, k=4, n=40, ds=3, dc=2)
+    whole = trellis(**p, method=method, weight=0.7, return_costs=True)
+    p_width = int(torch.bincount(p["alloc"]).max())
+    monkeypatch.setattr(facetorch.trellis, "_BLOCK_CELLS", steps * 3 * p_width)
+    blocked = trellis(**p, method=method, weight=0.7, return_costs=True)
+    assert blocked.index.tolist() == whole.index.tolist()
+    for a, b in zip(blocked, whole):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert trellis(**p, method=method, weight=0.7).costs is None  # the tables only when asked for
 
 
 @pytest.mark.parametrize("method", ["paper", "dp"])
