@@ -57,6 +57,7 @@ import math
 import os
 import pickle
 import zipfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -389,13 +390,26 @@ class TalkingHead(BufferModule):
 
     # ------------------------------------------------------------------ animation
 
-    def speech_parameters(self, wave: Tensor) -> Tensor:
-        """(N,) mono waveform at 32 kHz → (1, M, ds) speech parameters b_S."""
-        check_shape(wave, ["N"], "wave")
-        check_finite(wave, "wave")
-        if wave.numel() < SAMPLE_RATE / self.fps:
-            raise InputError(f"audio of {wave.numel()} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)")
-        return self.speech(wave.to(self.train_hue.dtype))
+    def speech_parameters(self, wave: Tensor | Iterable[Tensor]) -> Tensor:
+        """(N,) mono waveform at 32 kHz, or its consecutive (n_i,) pieces → (1, M, ds) speech parameters b_S.
+
+        Pieces (e.g. :func:`facetorch.audio.stream_audio` of a file) are analysed as they come,
+        so long audio is never held whole.
+        """
+        return self._speech(wave)[0]
+
+    def _speech(self, wave: Tensor | Iterable[Tensor]) -> tuple[Tensor, int]:
+        """b_S (1, M, ds) and the number of samples N, checked to span a video frame."""
+        dtype = self.train_hue.dtype
+        if isinstance(wave, Tensor):
+            check_shape(wave, ["N"], "wave")
+            check_finite(wave, "wave")
+            b_s, n = None, wave.numel()
+        else:
+            b_s, n = self.speech.stream(piece.to(dtype) if isinstance(piece, Tensor) else piece for piece in wave)
+        if n < SAMPLE_RATE / self.fps:
+            raise InputError(f"audio of {n} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)")
+        return (self.speech(wave.to(dtype)) if b_s is None else b_s), n
 
     def aligned(self, b_s: Tensor) -> Tensor:
         """Speech parameters (B, M, ds) moved ``lag`` frames earlier: frame t holds b_S(t + lag).
@@ -408,7 +422,7 @@ class TalkingHead(BufferModule):
 
     def animate(
         self,
-        wave: Tensor,
+        wave: Tensor | Iterable[Tensor],
         trellis: Literal["paper", "dp"] = "dp",
         weight: float = 1.0,
         window: int = 5,
@@ -417,7 +431,8 @@ class TalkingHead(BufferModule):
         """Mouth animation for new speech.
 
         Args:
-            wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.audio.load_audio`).
+            wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.audio.load_audio`), or
+                its consecutive pieces (:func:`facetorch.audio.stream_audio`), read once.
             trellis: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (min-sum dynamic programme).
             weight: relative appearance weight of the ``"dp"`` trellis: both distances are
                 divided by their typical within-state size (:attr:`DualHMM.spread`), so 1
@@ -432,8 +447,8 @@ class TalkingHead(BufferModule):
         Raises:
             InputError: audio shorter than one video frame, NaN/inf samples, bad options.
         """
-        b_s = self.speech_parameters(wave)
-        return self.animate_speech(b_s, round(wave.numel() / SAMPLE_RATE * self.fps), trellis, weight, window, return_costs)
+        b_s, n = self._speech(wave)
+        return self.animate_speech(b_s, round(n / SAMPLE_RATE * self.fps), trellis, weight, window, return_costs)
 
     def animate_speech(
         self,

@@ -48,7 +48,7 @@ parameters land one-to-one on the 50 Hz speech frames (frame ``i`` of video is s
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 import torchaudio
@@ -178,8 +178,59 @@ class MFCC(nn.Module):
         valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, self.sample_rate)[:, None]
         return out * valid[..., None]
 
-    def _block(self, wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int) -> torch.Tensor:
-        """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs).
+    def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
+        """MFCCs of one long clip read as consecutive pieces, analysed a block at a time as they come.
+
+        The frames are those of ``self(torch.cat(list(pieces)))``, but only the samples of the
+        frames not analysed yet are held (a block of frames and the piece being read), so an hour
+        of audio streamed from a file (:func:`facetorch.audio.stream_audio`) needs the memory of
+        a block.
+
+        Args:
+            pieces: (n_i,) float waveforms at ``sample_rate``, of any sizes, that make up the clip.
+
+        Returns:
+            (mfcc, N): (1, T, n_coeffs) with ``T = n_speech_frames(N)``, and the clip's N samples.
+
+        Raises:
+            InputError: as :meth:`forward`, for any piece, or for a clip shorter than one frame.
+
+        Example:
+            >>> wave = torch.randn(40_000)
+            >>> whole, (pieces, n) = MFCC()(wave), MFCC().stream(wave.split(7_000))
+            >>> n, torch.allclose(whole, pieces, atol=1e-5)
+            (40000, True)
+        """
+        hop, half, dtype = self.win_length, self.win_length // 2, self.transform.dct_mat.dtype
+        out: list[torch.Tensor] = []
+        held: list[torch.Tensor] = []  # the pieces of samples offset … total − 1
+        offset, total, start = 0, 0, 0  # start: the next frame to analyse
+        for piece in pieces:
+            if not isinstance(piece, torch.Tensor) or piece.ndim != 1:
+                raise InputError(f"audio pieces must be (n,) tensors, got {tuple(getattr(piece, 'shape', ())) or type(piece).__name__}")
+            if piece.dtype != dtype:
+                raise InputError(f"audio is {piece.dtype} but this MFCC module is {dtype}: convert one with .to()")
+            check_finite(piece, "audio")
+            held.append(piece)
+            total += piece.numel()
+            ready = (total - half) // hop + 1  # frames whose windows lie in the samples read
+            if ready - start < self.block_frames:
+                continue
+            wave, length = torch.cat(held)[None], torch.tensor([total])
+            while ready - start >= self.block_frames:
+                out.append(self._block(wave, length, start, start + self.block_frames, offset))
+                start += self.block_frames
+            keep = (start - 1) * hop  # the next block starts with one frame to spare
+            held, offset = [wave[0, keep - offset:]], keep
+        if total < self.win_length:
+            raise InputError(f"audio is shorter than one speech frame ({self.win_length} samples = 20 ms): {total} samples")
+        wave, length, n_frames = torch.cat(held)[None], torch.tensor([total]), n_speech_frames(total, self.sample_rate)
+        out += [self._block(wave, length, t, min(t + self.block_frames, n_frames), offset)
+                for t in range(start, n_frames, self.block_frames)]
+        return torch.cat(out, 1), total
+
+    def _block(self, wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int, offset: int = 0) -> torch.Tensor:
+        """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs); ``wave[:, 0]`` is sample ``offset``.
 
         The samples they see (±half a window about each centre ``j · hop``) are cut out with one
         frame to spare before ``start``, whose window would see the cut (it is dropped), and with
@@ -190,7 +241,8 @@ class MFCC(nn.Module):
         first = max(start - 1, 0)
         pos = torch.arange(first * hop, (stop - 1) * hop + half, device=wave.device)
         end = lengths[:, None] - 1
-        segment = wave.gather(1, torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0).expand(wave.shape[0], -1))
+        index = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0) - offset
+        segment = wave.gather(1, index.expand(wave.shape[0], -1))
         return self.transform(segment)[:, 1:, start - first:stop - first].transpose(1, 2)
 
 
@@ -394,6 +446,15 @@ class SpeechModel(nn.Module):
         """
         frames = None if lengths is None else n_speech_frames(torch.as_tensor(lengths), self.sample_rate)
         return cepstral_mean_norm(self.mfcc(wave, lengths), frames)
+
+    def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
+        """Speech parameters b_S of one clip read as consecutive pieces (:meth:`MFCC.stream`).
+
+        Returns:
+            (b_S, N): (1, T, k), as :meth:`forward` of the whole clip, and its N samples.
+        """
+        frames, n = self.mfcc.stream(pieces)
+        return self.pca.project(cepstral_mean_norm(frames)), n
 
     def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """Speech parameters b_S: (B, N) or (N,) waveform → (B, T, k); zero beyond each length.

@@ -95,6 +95,17 @@ def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead) -> None:
     assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
 
 
+def test_audio_read_in_pieces_animates_as_the_whole(head: TalkingHead) -> None:
+    wave = corpora()[1].audio[: round(2.3 * SAMPLE_RATE)]
+    whole = head.animate(wave)
+    pieces = head.animate(iter(wave.split(9_999)))  # pieces as a file streams them, never cut on a frame
+    assert torch.equal(pieces.trellis.index, whole.trellis.index)
+    torch.testing.assert_close(pieces.mouth_c, whole.mouth_c)
+    torch.testing.assert_close(head.speech_parameters(wave.split(777)), head.speech_parameters(wave))
+    with pytest.raises(InputError, match="shorter than one video frame"):
+        head.animate(iter([wave[:700], wave[:500]]))
+
+
 def test_silence_and_tiny_audio(head: TalkingHead) -> None:
     anim = head.animate(torch.zeros(SAMPLE_RATE))
     assert anim.mouth_c.shape[0] == 25 and bool(torch.isfinite(anim.mouth_c).all())

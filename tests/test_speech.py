@@ -149,6 +149,35 @@ def test_blocks_give_the_frames_of_one_whole_analysis(block):
     torch.testing.assert_close(blocked(batch, lengths), whole(batch, lengths), atol=1e-10, rtol=0)
 
 
+@pytest.mark.parametrize("block", [2, 3, 7])
+@pytest.mark.parametrize("tail", [0, 1, 319, 320, 321, 639])
+def test_stream_of_pieces_gives_the_frames_of_the_whole_clip(block, tail):
+    """Pieces of any size (one sample, part of a frame, several blocks), clip ends at every phase of
+    the frame grid: the streamed analysis is the whole one."""
+    g = torch.Generator().manual_seed(tail)
+    wave = 0.1 * torch.randn(20 * 640 + tail, dtype=torch.float64, generator=g)
+    whole = MFCC().double()
+    streamed = MFCC().double()
+    streamed.block_frames = block
+    sizes = [1, 640, 5, 3000, 641, 2]
+    pieces = list(wave.split([*sizes, wave.numel() - sum(sizes)]))
+    frames, n = streamed.stream(iter(pieces))
+    assert n == wave.numel()
+    torch.testing.assert_close(frames, whole(wave), atol=1e-10, rtol=0)
+
+
+def test_stream_bad_pieces():
+    mfcc = MFCC()
+    with pytest.raises(InputError, match="shorter than one speech frame"):
+        mfcc.stream([torch.zeros(300), torch.zeros(300)])
+    with pytest.raises(InputError, match="NaN"):
+        mfcc.stream([torch.zeros(3000), torch.tensor([0.0, float("nan")])])
+    with pytest.raises(InputError, match="float64 but this MFCC module is torch.float32"):
+        mfcc.stream([torch.zeros(3000, dtype=torch.float64)])
+    with pytest.raises(InputError, match=r"\(n,\) tensors"):
+        mfcc.stream([torch.zeros(2, 3000)])
+
+
 def test_cmn_is_zero_mean_per_utterance_respecting_lengths():
     x = torch.randn(3, 20, 12, dtype=torch.float64) + 5.0
     lengths = torch.tensor([20, 7, 13])
