@@ -12,6 +12,12 @@ function that can be used alone:
    polyphase filter at the ratio target/sr reduced by their gcd), skipped when the rate
    already matches, so a 32 kHz mono float file loads bit-exactly.
 
+Long files are read a block at a time: ``stream_audio`` yields the same signal in blocks of
+a fixed length (30 s by default) while holding about one block of the file, however long
+it is; the resampling is carried across the blocks exactly (a block's filter sees the
+samples of its neighbours, see ``_resample_stream``). ``load_audio`` is the concatenation
+of these blocks.
+
 Example:
     >>> import torch
     >>> stereo = torch.stack([torch.ones(480), -torch.ones(480)])      # (C, N) at 48 kHz
@@ -24,25 +30,35 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import itertools
+import math
 import os
+import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import av
 import numpy as np
 import soundfile as sf
 import torch
+import torchaudio
 import torchaudio.functional as AF
 
 from .errors import InputError, MediaError
 
-__all__ = ["SAMPLE_RATE", "load_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to", "atomic_file"]
+__all__ = [
+    "SAMPLE_RATE", "load_audio", "stream_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to",
+    "atomic_file",
+]
 
 SAMPLE_RATE = 32_000
 """Audio rate of every corpus and of all speech analysis (the paper's 32 kHz)."""
 
 _SOUNDFILE_SUFFIXES = frozenset({".wav", ".flac", ".aif", ".aiff"})
+
+_READ_FRAMES = 1 << 16
+"""Frames per piece read from a file (about 1.4 s at 48 kHz), the unit of its checks."""
 
 
 def to_mono(wave: torch.Tensor) -> torch.Tensor:
@@ -52,13 +68,13 @@ def to_mono(wave: torch.Tensor) -> torch.Tensor:
         wave: (C, N) channels first, or (N,) already mono (returned as is).
 
     Returns:
-        (N,) mono waveform, same dtype.
+        (N,) mono waveform, same dtype; a view of ``wave`` when it has one channel.
     """
     if wave.ndim == 1:
         return wave
     if wave.ndim != 2:
         raise InputError(f"wave must have shape (N,) or (C, N), got {tuple(wave.shape)}")
-    return wave.mean(dim=0)
+    return wave[0] if wave.shape[0] == 1 else wave.mean(dim=0)
 
 
 def resample_to(wave: torch.Tensor, sr: int, target: int = SAMPLE_RATE) -> torch.Tensor:
@@ -82,6 +98,9 @@ def resample_to(wave: torch.Tensor, sr: int, target: int = SAMPLE_RATE) -> torch
 def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE) -> tuple[torch.Tensor, int]:
     """Read an audio file (or a video's audio track) as mono float32 at ``sample_rate``.
 
+    The concatenation of ``stream_audio``'s blocks: the file is decoded and resampled a
+    block at a time, so only the result is ever whole.
+
     Args:
         path: WAV/FLAC/AIFF of any width and rate, or any container FFmpeg reads
             (mp4, m4a, mkv, ...) whose first audio stream is used.
@@ -94,9 +113,43 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE) -> tuple
         MediaError: naming the file, if it is missing, unreadable or corrupt, has no
             audio stream, holds no samples, or holds NaN / infinite samples.
     """
-    data, sr, _ = read_audio_channels(path)
-    wave = resample_to(to_mono(torch.from_numpy(data)), sr, sample_rate)
-    return wave.to(torch.float32), int(sample_rate)
+    blocks = list(stream_audio(path, sample_rate))
+    return (blocks[0] if len(blocks) == 1 else torch.cat(blocks)), int(sample_rate)
+
+
+def stream_audio(
+    path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, block_samples: int = 960_000
+) -> Iterator[torch.Tensor]:
+    """Read an audio file (or a video's audio track) as consecutive mono float32 blocks.
+
+    The same signal as ``load_audio(path, sample_rate)[0]`` (to float32 rounding), cut
+    into blocks of exactly ``block_samples`` samples but the last, while holding about one
+    block of the file at a time however long it is. The default, 30 s at 32 kHz, is a
+    whole number of 20 ms speech frames (1500 × 640 samples).
+
+    Args:
+        path: as ``load_audio``.
+        sample_rate: output rate (default 32 kHz).
+        block_samples: samples per block.
+
+    Yields:
+        (n,) float32 blocks at ``sample_rate``, n = ``block_samples`` but for the last.
+
+    Raises:
+        InputError: on the first ``next``, for a rate or block length that is not a
+            positive integer.
+        MediaError: as ``load_audio``: on the first ``next`` if the file is missing,
+            unreadable or has no audio stream; NaN / infinite samples when the block
+            holding them is reached; a file without samples at the end.
+    """
+    for name, value in (("sample_rate", sample_rate), ("block_samples", block_samples)):
+        if int(value) != value or value <= 0:
+            raise InputError(f"{name} must be a positive integer, got {value}")
+    pieces = _decode(Path(path))
+    sr, _ = next(pieces)
+    per_block = math.ceil(block_samples * sr / sample_rate)  # input samples making about one block
+    mono = (to_mono(piece) for piece in _regroup(pieces, per_block))
+    yield from _regroup(_resample_stream(mono, sr, int(sample_rate)), int(block_samples))
 
 
 def read_audio_channels(path: str | os.PathLike) -> tuple[np.ndarray, int, float]:
@@ -110,57 +163,120 @@ def read_audio_channels(path: str | os.PathLike) -> tuple[np.ndarray, int, float
     Raises:
         MediaError: as ``load_audio``.
     """
-    path = Path(path)
+    pieces = _decode(Path(path))
+    sr, start = next(pieces)
+    return torch.cat(list(pieces), dim=1).numpy(), sr, start
+
+
+def _resample_stream(pieces: Iterable[torch.Tensor], sr: int, target: int) -> Iterator[torch.Tensor]:
+    """``resample_to`` of the concatenation of (n,) float32 pieces, computed piece by piece.
+
+    torchaudio's resampler is a strided convolution: with o = sr / g and m = target / g
+    (g their gcd), output samples j·m … j·m + m − 1 ("group" j) are m filters applied to
+    the input samples x[j·o − w, j·o + o + w) of the zero-padded signal, w the filter's
+    half-width. So group j can be made once the input reaches j·o + o + w; and resampling
+    a segment that starts at a multiple of o, s = i·o, gives for its k-th group the whole
+    signal's group i + k, the filter phase being the same, as soon as k·o ≥ w (its own
+    zero padding is out of reach). The stream keeps the input from ⌈w / o⌉ groups before
+    the next one to emit, resamples it with each new piece, and emits the groups complete
+    so far; at the end, the rest up to ⌈N · target / sr⌉ samples.
+    """
+    if sr == target:
+        yield from pieces
+        return
+    resample = torchaudio.transforms.Resample(sr, target, dtype=torch.float32)  # AF.resample's kernel
+    o, m = sr // resample.gcd, target // resample.gcd
+    reach, held = math.ceil(resample.width / o), torch.zeros(0, dtype=torch.float32)
+    first = done = total = 0  # group at which ``held`` starts, groups emitted, input samples seen
+    for piece in pieces:
+        held, total = torch.cat([held, piece]), total + piece.shape[0]
+        ready = (total - resample.width) // o  # groups with all their input
+        if ready > done:
+            yield resample(held)[(done - first) * m : (ready - first) * m]
+            done, start = ready, max(0, ready - reach)
+            held, first = held[(start - first) * o :], start
+    end = -(-total * m // o)  # ⌈N · target / sr⌉
+    if end > done * m:
+        yield resample(held)[(done - first) * m : end - first * m]
+
+
+def _regroup(pieces: Iterable[torch.Tensor], size: int) -> Iterator[torch.Tensor]:
+    """Consecutive pieces of any lengths (last dimension) as blocks of ``size``, the last one shorter."""
+    held: list[torch.Tensor] = []
+    count = 0
+    for piece in pieces:
+        while piece.shape[-1]:
+            take = piece[..., : size - count]
+            held.append(take)
+            count += take.shape[-1]
+            piece = piece[..., take.shape[-1] :]
+            if count == size:
+                yield held[0] if len(held) == 1 else torch.cat(held, dim=-1)
+                held, count = [], 0
+    if held:
+        yield torch.cat(held, dim=-1)
+
+
+def _decode(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
+    """Yield ``(sr, start)``, then the file's audio as stored: checked (C, n) float32 pieces.
+
+    ``start`` is the presentation time of the first sample in seconds (see
+    ``read_audio_channels``); pieces are ``_READ_FRAMES`` long but the last.
+    """
     if not path.is_file():
         raise MediaError(f"{path}: no such audio file")
-    if path.suffix.lower() in _SOUNDFILE_SUFFIXES:
-        data, sr, start = _read_soundfile(path)
-    else:
-        data, sr, start = _read_av(path)
-    if data.shape[1] == 0:
+    pieces = _read_soundfile(path) if path.suffix.lower() in _SOUNDFILE_SUFFIXES else _read_av(path)
+    sr, start = next(pieces)
+    yield sr, start
+    count = 0
+    for piece in pieces:
+        finite = torch.isfinite(piece).all(dim=0)
+        if not bool(finite.all()):  # an error: the rest is read only to count them
+            at = count + int((~finite).nonzero()[0])
+            bad = sum(int((~torch.isfinite(p)).sum()) for p in itertools.chain([piece], pieces))
+            raise MediaError(f"{path}: audio holds {bad} NaN or infinite samples (the first at {at / sr:.3f} s)")
+        count += piece.shape[1]
+        yield piece
+    if count == 0:
         raise MediaError(f"{path}: audio holds no samples")
-    bad = int(np.count_nonzero(~np.isfinite(data)))
-    if bad:
-        raise MediaError(f"{path}: audio holds {bad} NaN or infinite samples")
-    return data, sr, start
 
 
-def _read_soundfile(path: Path) -> tuple[np.ndarray, int, float]:
+def _read_soundfile(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
     try:
-        data, sr = sf.read(path, dtype="float32", always_2d=True)
+        with sf.SoundFile(path) as file:
+            yield int(file.samplerate), 0.0
+            for data in file.blocks(_READ_FRAMES, dtype="float32", always_2d=True):
+                yield torch.from_numpy(data).T
     except (sf.LibsndfileError, RuntimeError) as e:
         raise MediaError(f"{path}: unreadable or corrupt audio file ({_one_line(e)})") from None
-    return np.ascontiguousarray(data.T), int(sr), 0.0
 
 
-def _read_av(path: Path) -> tuple[np.ndarray, int, float]:
+def _read_av(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
     try:
         with av.open(str(path)) as container:
             if not container.streams.audio:
                 raise MediaError(f"{path}: has no audio stream")
             stream = container.streams.audio[0]
             sr = int(stream.rate)
+            # AAC decoders emit whole 1024-sample frames: the padding past the stream's end is cut
+            known = stream.duration is not None and stream.time_base is not None
+            left = max(1, round(float(stream.duration * stream.time_base) * sr)) if known else sys.maxsize
+            frames = container.decode(stream)
+            first = next(frames, None)  # the track starts at its time
+            yield sr, float(first.time or 0.0) if first is not None else 0.0
+            frames = itertools.chain([] if first is None else [first], frames, [None])  # None: flush
             # planar float, channels kept: mixing and rate conversion are ours (see module docs)
             to_float = av.AudioResampler(format="fltp", layout=stream.layout, rate=sr)
-            chunks, start = [], None
-            for frame in container.decode(stream):
-                if start is None:
-                    start = float(frame.time or 0.0)
-                chunks += [f.to_ndarray() for f in to_float.resample(frame)]
-            chunks += [f.to_ndarray() for f in to_float.resample(None)]
-            duration = stream.duration
-            time_base = stream.time_base
+            decoded = (torch.from_numpy(out.to_ndarray()) for frame in frames for out in to_float.resample(frame))
+            for piece in _regroup(decoded, _READ_FRAMES):
+                piece = piece[:, :left]
+                left -= piece.shape[1]
+                if piece.shape[1]:
+                    yield piece
     except MediaError:
         raise
     except (av.error.FFmpegError, OSError, ValueError) as e:
         raise MediaError(f"{path}: unreadable or corrupt media file ({_one_line(e)})") from None
-    if not chunks:
-        raise MediaError(f"{path}: audio holds no samples")
-    data = np.concatenate(chunks, axis=1).astype(np.float32, copy=False)
-    if duration is not None and time_base is not None:
-        # AAC decoders emit whole 1024-sample frames: cut the padding past the stream's end
-        data = data[:, : max(1, round(float(duration * time_base) * sr))]
-    return data, sr, start or 0.0
 
 
 def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:

@@ -14,8 +14,9 @@ made on the decoded frames (landmarks) can follow the frames.
 
 Writing. ``write_video`` streams chunks of frames into H.264 (yuv420p, which needs even
 sizes: odd heights / widths are padded by repeating the last row / column) with an AAC
-mono track, interleaving the audio with the video as it goes, so memory stays bounded by
-a few chunks however long the video is. A chunk is encoded on a thread of its own while
+mono track, interleaving the audio with the video as it goes: after each chunk of frames,
+the sound up to its end. The sound may come as blocks too (``stream_audio``'s), drawn only
+as the video reaches them, so memory stays bounded by a few chunks however long the video is. A chunk is encoded on a thread of its own while
 the next one is made (PyAV lets go of the GIL in swscale and x264), so an iterable must
 not overwrite a chunk it has yielded: two are held at most. ``lossless=True`` writes RGB
 H.264 at qp = 0 (``libx264rgb``; any size) which decodes bit-exactly: corpora use it.
@@ -31,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -168,7 +170,7 @@ def read_video(
 def write_video(
     path: str | os.PathLike,
     frames: torch.Tensor | Iterable[torch.Tensor],
-    audio: torch.Tensor | None = None,
+    audio: torch.Tensor | Iterable[torch.Tensor] | None = None,
     fps: float = 25.0,
     sample_rate: int = SAMPLE_RATE,
     *,
@@ -184,7 +186,9 @@ def write_video(
         path: output file; its suffix picks the container (``.mp4``, ``.mkv``, ...).
         frames: (T, H, W, 3) uint8 RGB, or an iterable of (t, H, W, 3) uint8 chunks,
             consumed one at a time (memory bounded by a chunk).
-        audio: (N,) float waveform at ``sample_rate`` in [-1, 1], or ``None`` for no sound.
+        audio: (N,) float waveform at ``sample_rate`` in [-1, 1], or an iterable of (n,)
+            float blocks of it (any sizes, drawn as the video advances, on the encoding
+            thread), or ``None`` for no sound.
         fps: frame rate.
         sample_rate: audio rate.
         lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
@@ -202,7 +206,8 @@ def write_video(
         The number of frames written.
 
     Raises:
-        InputError: frames or audio of the wrong shape, dtype or values.
+        InputError: frames or audio of the wrong shape, dtype or values (a tensor's at once,
+            blocks' as they are drawn), or no audio samples at all.
         MediaError: if the file cannot be written; no partial file is left behind.
     """
     path = Path(path)
@@ -210,7 +215,7 @@ def write_video(
         raise InputError(f"fps must be positive, got {fps}")
     if threads < 0:
         raise InputError(f"threads must be 0 (x264 chooses) or a positive number, got {threads}")
-    sound = _check_audio(audio, path)
+    sound = _soundtrack(audio, path)
     chunks = _chunks(frames, path)
     try:
         first = next(chunks)
@@ -260,10 +265,12 @@ class _Encoder:
     """The video and audio encoders of an open container, fed chunk by chunk on one thread."""
 
     def __init__(self, out: av.container.OutputContainer, video: av.video.stream.VideoStream,
-                 track: av.audio.stream.AudioStream | None, sound: np.ndarray | None, fps: float, sample_rate: int) -> None:
+                 track: av.audio.stream.AudioStream | None, sound: Iterator[np.ndarray] | None,
+                 fps: float, sample_rate: int) -> None:
         self.out, self.video, self.track, self.sound = out, video, track, sound
         self.fps, self.sample_rate = fps, sample_rate
         self.written = self.sent = 0
+        self.held = np.zeros(0, np.float32)  # the drawn block's samples not yet encoded
 
     def frames(self, images: np.ndarray) -> None:
         """Encode (t, H, W, 3) uint8 RGB frames, then the sound up to their end."""
@@ -278,32 +285,50 @@ class _Encoder:
         """Flush the video encoder, the rest of the sound, and the audio encoder."""
         self.out.mux(self.video.encode(None))
         if self.track is not None:
-            self._sound(len(self.sound))
+            self._sound(math.inf)
             self.out.mux(self.track.encode(None))
 
-    def _sound(self, stop: int) -> None:
-        """Encode samples [sent, stop) of the soundtrack."""
+    def _sound(self, stop: float) -> None:
+        """Encode the soundtrack up to sample ``stop`` (or its end), drawing blocks as needed."""
         if self.track is None:
             return
-        stop = min(stop, len(self.sound))
-        if stop > self.sent:
-            frame = av.AudioFrame.from_ndarray(self.sound[None, self.sent : stop], format="flt", layout="mono")
+        while self.sent < stop:
+            while not self.held.size:  # (skipping empty blocks)
+                block = next(self.sound, None)
+                if block is None:
+                    return
+                self.held = block
+            samples = self.held[: min(stop - self.sent, self.held.size)]
+            frame = av.AudioFrame.from_ndarray(samples[None], format="flt", layout="mono")
             frame.sample_rate, frame.pts = int(self.sample_rate), self.sent
             self.out.mux(self.track.encode(frame))
-        self.sent = max(self.sent, stop)
+            self.sent += samples.size
+            self.held = self.held[samples.size :]
 
 
-def _check_audio(audio: torch.Tensor | None, path: Path) -> np.ndarray | None:
+def _soundtrack(audio: torch.Tensor | Iterable[torch.Tensor] | None, path: Path) -> Iterator[np.ndarray] | None:
+    """The sound as checked (n,) float32 blocks: a whole waveform checked now, blocks as drawn."""
     if audio is None:
         return None
-    if not isinstance(audio, torch.Tensor) or audio.ndim != 1 or not audio.is_floating_point():
-        shape = tuple(audio.shape) if isinstance(audio, torch.Tensor) else type(audio).__name__
-        raise InputError(f"audio for {path} must be a (N,) float tensor, got {shape}")
-    if audio.numel() == 0:
+    if isinstance(audio, (torch.Tensor, np.ndarray)):
+        return iter(list(_sound_blocks([audio], path)))
+    if not isinstance(audio, Iterable):
+        raise InputError(f"audio for {path} must be a (N,) float tensor or blocks of one, got {type(audio).__name__}")
+    return _sound_blocks(audio, path)
+
+
+def _sound_blocks(blocks: Iterable[torch.Tensor], path: Path) -> Iterator[np.ndarray]:
+    total = 0
+    for block in blocks:
+        block = torch.as_tensor(block)
+        if block.ndim != 1 or not block.is_floating_point():
+            raise InputError(f"audio for {path} must be (N,) float, got {tuple(block.shape)} {block.dtype}")
+        if not bool(torch.isfinite(block).all()):
+            raise InputError(f"audio for {path} holds NaN or infinite samples")
+        total += block.numel()
+        yield block.detach().to("cpu", torch.float32).contiguous().numpy()
+    if total == 0:
         raise InputError(f"audio for {path} is empty")
-    if not bool(torch.isfinite(audio).all()):
-        raise InputError(f"audio for {path} holds NaN or infinite samples")
-    return audio.detach().to("cpu", torch.float32).numpy()
 
 
 def _chunks(frames: torch.Tensor | Iterable[torch.Tensor], path: Path) -> Iterator[torch.Tensor]:

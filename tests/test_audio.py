@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import math
 
+import av
 import numpy as np
 import pytest
 import scipy.signal
 import soundfile as sf
 import torch
+import torchaudio.functional as AF
 
-from facetorch.audio import SAMPLE_RATE, load_audio, resample_to, save_wav, to_mono
+from facetorch.audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, stream_audio, to_mono
 from facetorch.errors import InputError, MediaError
 from facetorch.video import write_video
 
@@ -25,6 +27,7 @@ def test_to_mono_is_the_channel_mean():
     torch.testing.assert_close(to_mono(wave), (wave[0] + wave[1] + wave[2]) / 3)
     mono = wave[0]
     assert to_mono(mono) is mono
+    assert to_mono(mono[None]).data_ptr() == mono.data_ptr()  # one channel: a view, not a copy
     with pytest.raises(InputError):
         to_mono(torch.zeros(2, 2, 2))
 
@@ -92,6 +95,75 @@ def _write_float_wav(path, data):
     return path
 
 
+def _blocks(path, block_samples, sample_rate=SAMPLE_RATE):
+    """stream_audio's blocks, checked to be block_samples long but the last, and concatenated."""
+    blocks = list(stream_audio(path, sample_rate, block_samples))
+    assert all(b.shape == (block_samples,) and b.dtype == torch.float32 for b in blocks[:-1])
+    assert 0 < blocks[-1].shape[0] <= block_samples
+    return torch.cat(blocks)
+
+
+@pytest.mark.parametrize("channels", [1, 2])
+@pytest.mark.parametrize("sr", [44_100, 48_000, 16_000, 22_050])
+def test_stream_audio_blocks_are_the_whole_file_resampled(tmp_path, sr, channels):
+    """Blocks of 3 samples (less than the filter's reach), 100 and the default all equal
+    torchaudio's resampling of the whole file's channel mean, and so does load_audio."""
+    data = np.random.default_rng(sr + channels).uniform(-1, 1, (sr // 20 + 7, channels)).astype(np.float32)
+    path = tmp_path / "noise.wav"
+    sf.write(path, data, sr, subtype="FLOAT")
+    whole = AF.resample(torch.from_numpy(data).mean(dim=1), sr, SAMPLE_RATE)
+    assert whole.shape == (math.ceil(data.shape[0] * SAMPLE_RATE / sr),)
+    for block_samples in (3, 100):
+        torch.testing.assert_close(_blocks(path, block_samples), whole, atol=1e-6, rtol=0)
+    torch.testing.assert_close(load_audio(path)[0], whole, atol=1e-6, rtol=0)
+
+
+def test_stream_audio_of_the_24bit_48k_stereo_file(real):
+    path = real / "audio" / "imagine_48k_24bit_stereo.wav"
+    data, sr = sf.read(path, dtype="float32", always_2d=True)
+    channels, sr_stored, start = read_audio_channels(path)
+    assert (sr_stored, start) == (sr, 0.0) and np.array_equal(channels, data.T)
+    whole = AF.resample(torch.from_numpy(data).mean(dim=1), sr, SAMPLE_RATE)
+    torch.testing.assert_close(_blocks(path, 32_000), whole, atol=1e-6, rtol=0)
+    torch.testing.assert_close(load_audio(path)[0], whole, atol=1e-6, rtol=0)
+
+
+def _pyav_track(path) -> tuple[torch.Tensor, int]:
+    """Independent decode of a container's first audio track, whole: (C, N) float32 and its rate."""
+    with av.open(str(path)) as c:
+        stream = c.streams.audio[0]
+        planar = av.AudioResampler(format="fltp", layout=stream.layout, rate=stream.rate)
+        parts = [f.to_ndarray() for frame in c.decode(stream) for f in planar.resample(frame)]
+        parts += [f.to_ndarray() for f in planar.resample(None)]
+        keep = round(float(stream.duration * stream.time_base) * stream.rate)  # AAC padding cut
+        return torch.from_numpy(np.concatenate(parts, axis=1)[:, :keep]), stream.rate
+
+
+@pytest.mark.parametrize("sample_rate", [SAMPLE_RATE, 44_100])
+def test_stream_audio_of_a_video_track(tmp_path, real, sample_rate):
+    """A written mp4's AAC track (32 kHz mono) and a real one (16 kHz stereo), streamed in
+    small blocks, equal the whole decoded track mixed and resampled."""
+    written = tmp_path / "tone.mp4"
+    write_video(written, torch.zeros(30, 16, 16, 3, dtype=torch.uint8), _tone(1.2, SAMPLE_RATE))
+    for path in (written, real / "video" / "WDA_KatieHill_000.mp4"):
+        track, sr = _pyav_track(path)
+        whole = resample_to(track.mean(dim=0), sr, sample_rate)
+        torch.testing.assert_close(_blocks(path, 5000, sample_rate), whole, atol=1e-6, rtol=0)
+    assert whole.shape == (8 * sample_rate,)
+
+
+def test_stream_audio_raises_at_the_block_holding_a_nan(tmp_path):
+    data = np.asarray(_tone(7.0, SAMPLE_RATE))
+    data[5 * SAMPLE_RATE] = data[int(6.5 * SAMPLE_RATE)] = np.nan  # in two different reads
+    path = _write_float_wav(tmp_path / "nan-inside.wav", data)
+    blocks = stream_audio(path, block_samples=SAMPLE_RATE)
+    assert next(blocks).shape == (SAMPLE_RATE,)  # the first seconds are clean and come out
+    with pytest.raises(MediaError, match=r"holds 2 NaN or infinite samples \(the first at 5\.000 s\)") as err:
+        list(blocks)
+    assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize("read", [load_audio, lambda p: list(stream_audio(p))], ids=["load", "stream"])
 @pytest.mark.parametrize(
     ("make", "match"),
     [
@@ -104,10 +176,10 @@ def _write_float_wav(path, data):
     ],
     ids=["missing", "corrupt-wav", "corrupt-mp4", "empty", "nan", "inf"],
 )
-def test_bad_audio_files_raise_one_line_naming_the_file(tmp_path, make, match):
+def test_bad_audio_files_raise_one_line_naming_the_file(tmp_path, read, make, match):
     path = make(tmp_path)
     with pytest.raises(MediaError, match=match) as err:
-        load_audio(path)
+        read(path)
     message = str(err.value)
     assert str(path) in message and "\n" not in message
 

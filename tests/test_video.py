@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.audio import SAMPLE_RATE, load_audio
+from facetorch.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
 from facetorch.errors import InputError, MediaError
 from facetorch.video import decode_video, frame_rate_plan, read_video, write_video
 
@@ -89,6 +89,47 @@ def test_write_then_read_back(tmp_path, preset, threads):
     assert [p.name for p in tmp_path.iterdir()] == ["out.mp4"]
 
 
+def test_audio_blocks_equal_the_whole_waveform(tmp_path):
+    """Sound given as blocks of any sizes (a generator, or stream_audio of a WAV) makes the
+    same soundtrack as the whole tensor (the AAC encoder sees the same samples)."""
+    frames = _smooth_frames(40, 16, 16)
+    g = torch.Generator().manual_seed(0)
+    tone = (0.5 * torch.sin(2 * math.pi * 440 * torch.arange(SAMPLE_RATE * 41 // 25) / SAMPLE_RATE)).float()
+    tone += 0.01 * torch.randn(tone.shape, generator=g)  # a little longer than the video: all of it is kept
+    save_wav(tmp_path / "tone.wav", tone, SAMPLE_RATE)
+    write_video(tmp_path / "whole.mp4", frames, tone)
+    cuts = [0, 5, 5, 1005, 21_005, 21_012, *range(31_011, tone.shape[0], 9999), tone.shape[0]]  # one empty
+    write_video(tmp_path / "split.mp4", frames, (tone[a:b] for a, b in zip(cuts, cuts[1:])))
+    write_video(tmp_path / "streamed.mp4", frames, stream_audio(tmp_path / "tone.wav", block_samples=3333))
+    whole = load_audio(tmp_path / "whole.mp4")[0]
+    assert abs(whole.shape[0] - tone.shape[0]) < 1024  # AAC frames
+    for name in ("split.mp4", "streamed.mp4"):
+        back = load_audio(tmp_path / name)[0]
+        assert back.shape == whole.shape
+        torch.testing.assert_close(back, whole, atol=1e-6, rtol=0)
+
+
+def test_audio_blocks_are_drawn_as_the_video_advances(tmp_path):
+    """When chunk k of frames is asked for, the sound drawn reaches at most the end of the
+    k chunks already given (plus the block in hand), not beyond; and all of it at the end."""
+    per_chunk, block = 5 * SAMPLE_RATE // 25, 640  # 5 frames of sound; 20 ms blocks
+    drawn, seen = [0], []
+
+    def frames():
+        for _ in range(8):
+            seen.append(drawn[0])
+            yield torch.zeros(5, 16, 16, 3, dtype=torch.uint8)
+
+    def sound():
+        for _ in range(8 * per_chunk // block):
+            drawn[0] += block
+            yield torch.zeros(block)
+
+    write_video(tmp_path / "out.mp4", frames(), sound())
+    assert all(d <= k * per_chunk + block for k, d in enumerate(seen))
+    assert drawn[0] == 8 * per_chunk
+
+
 def test_chunked_input_equals_tensor_input(tmp_path):
     frames = _smooth_frames(23, 32, 32)
     write_video(tmp_path / "whole.mp4", frames, lossless=True)
@@ -120,6 +161,21 @@ def test_write_errors_leave_nothing_behind(tmp_path):
         write_video(tmp_path / "out.mp4", chunks())
     with pytest.raises(InputError, match="NaN"):
         write_video(tmp_path / "out.mp4", good, torch.tensor([0.0, float("inf")]))
+
+    def sound(bad):
+        yield torch.zeros(1000)
+        if isinstance(bad, Exception):
+            raise bad  # the source fails midway
+        yield bad  # discovered once the video reaches it
+
+    with pytest.raises(MediaError, match="stream broke"):
+        write_video(tmp_path / "out.mp4", good, sound(MediaError("stream broke")))
+    with pytest.raises(InputError, match="NaN"):
+        write_video(tmp_path / "out.mp4", good, sound(torch.tensor([0.0, float("nan")])))
+    with pytest.raises(InputError, match=r"\(N,\) float"):
+        write_video(tmp_path / "out.mp4", good, sound(torch.zeros(2, 10)))
+    with pytest.raises(InputError, match="empty"):
+        write_video(tmp_path / "out.mp4", good, iter([torch.zeros(0)]))
     with pytest.raises(InputError, match="no frames"):
         write_video(tmp_path / "out.mp4", iter([]))
     with pytest.raises(InputError, match="threads"):
