@@ -36,7 +36,7 @@ from __future__ import annotations
 import functools
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -44,7 +44,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .audio import SAMPLE_RATE, atomic_file, load_audio
+from .audio import atomic_file, stream_audio
 from .model import MouthAnimation, TalkingHead
 from .parent import ParentFit, fit_parent
 from .render import render_chunks
@@ -106,7 +106,7 @@ class Animation:
 
 def animate(
     head: TalkingHead,
-    wave: torch.Tensor,
+    wave: torch.Tensor | Iterable[torch.Tensor],
     trellis: Literal["paper", "dp"] = "dp",
     parent: Literal["approximation", "simplex", "gradient"] = "approximation",
     **parent_options: Any,
@@ -115,7 +115,8 @@ def animate(
 
     Args:
         head: a trained talking head.
-        wave: (N,) mono waveform at 32 kHz (:func:`facetorch.audio.load_audio`).
+        wave: (N,) mono waveform at 32 kHz (:func:`facetorch.audio.load_audio`), or its
+            consecutive pieces (:func:`facetorch.audio.stream_audio`), read once.
         trellis: ``"dp"`` or ``"paper"`` (:meth:`TalkingHead.animate`).
         parent: how the face is driven by the mouth (:func:`facetorch.parent.fit_parent`).
         parent_options: passed to that method (e.g. ``max_iter``, ``prior``).
@@ -182,6 +183,8 @@ def animate_file(
 ) -> dict[str, Any]:
     """One file's job: animate an audio file with a model file, write the video (and parameters).
 
+    The audio is streamed from the file twice — for the speech analysis, then into the
+    video — so an hour of it is never held whole (:func:`facetorch.audio.stream_audio`).
     The video (H.264 + AAC, the model's fps, streamed a chunk at a time) and the ``.npz``
     (:data:`NPZ_KEYS`, float32) are each written to a temporary file and renamed when
     complete, so an output that exists is whole; the ``.npz`` is written first, the video
@@ -196,17 +199,17 @@ def animate_file(
         progress: tqdm bars for the rendering.
 
     Returns:
-        a JSON-able summary: paths, ``frames``, ``audio_seconds``, ``seconds`` (wall time)
-        and ``realtime_factor`` (audio seconds per wall second).
+        a JSON-able summary: paths, ``frames``, ``audio_seconds`` (the video's length: the
+        audio's to the nearest frame), ``seconds`` (wall time) and ``realtime_factor``
+        (audio seconds per wall second).
 
     Raises:
         ModelFileError, MediaError, InputError: one-line messages naming the file.
     """
     start = time.perf_counter()
     head = _load_model(model_path)
-    wave, _ = load_audio(audio_path)
     with torch.no_grad():  # gradient fitting re-enables autograd for its own search
-        anim = animate(head, wave, trellis=trellis, parent=parent)
+        anim = animate(head, stream_audio(audio_path), trellis=trellis, parent=parent)
     if out_npz is not None:
         arrays = {"face_landmarks": anim.face_landmarks, "mouth_landmarks": anim.mouth_landmarks,
                   "mouth_c": anim.mouth_c, "face_c": anim.face_c}
@@ -215,9 +218,9 @@ def animate_file(
     # as many rendering threads as torch threads, while x264 (on one thread, the least CPU a
     # frame) encodes on the encoder's thread
     chunks = render(head, anim, progress=progress, workers=torch.get_num_threads())
-    frames = write_video(out_mp4, chunks, wave, fps=anim.fps, preset="ultrafast", threads=1)
+    frames = write_video(out_mp4, chunks, stream_audio(audio_path), fps=anim.fps, preset="ultrafast", threads=1)
     seconds = time.perf_counter() - start
-    audio_seconds = wave.numel() / SAMPLE_RATE
+    audio_seconds = anim.n_frames / anim.fps
     return {
         "audio": str(audio_path), "video": str(out_mp4), "params": None if out_npz is None else str(out_npz),
         "frames": frames, "fps": anim.fps, "audio_seconds": audio_seconds, "seconds": seconds,
