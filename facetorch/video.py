@@ -15,11 +15,12 @@ made on the decoded frames (landmarks) can follow the frames.
 Writing. ``write_video`` streams chunks of frames into H.264 (yuv420p, which needs even
 sizes: odd heights / widths are padded by repeating the last row / column) with an AAC
 mono track, interleaving the audio with the video as it goes: after each chunk of frames,
-the sound up to its end. The sound may come as blocks too (``stream_audio``'s), drawn only
-as the video reaches them, so memory stays bounded by a few chunks however long the video is. A chunk is encoded on a thread of its own while
-the next one is made (PyAV lets go of the GIL in swscale and x264), so an iterable must
-not overwrite a chunk it has yielded: two are held at most. ``lossless=True`` writes RGB
-H.264 at qp = 0 (``libx264rgb``; any size) which decodes bit-exactly: corpora use it.
+the sound up to its end. The sound may come in blocks too (``stream_audio``'s), drawn as
+the video reaches them, so memory stays bounded by a few chunks and blocks however long
+the video is. A chunk is encoded on a thread of its own while the next one is made (PyAV
+lets go of the GIL in swscale and x264), so an iterable must not overwrite a chunk it has
+yielded: two are held at most. ``lossless=True`` writes RGB H.264 at qp = 0
+(``libx264rgb``; any size) which decodes bit-exactly: corpora use it.
 Output goes to a temporary file beside the target and is renamed only when complete.
 
 Example:
@@ -293,11 +294,12 @@ class _Encoder:
         if self.track is None:
             return
         while self.sent < stop:
-            while not self.held.size:  # (skipping empty blocks)
+            if not self.held.size:
                 block = next(self.sound, None)
                 if block is None:
                     return
                 self.held = block
+                continue  # (it may be empty)
             samples = self.held[: min(stop - self.sent, self.held.size)]
             frame = av.AudioFrame.from_ndarray(samples[None], format="flt", layout="mono")
             frame.sample_rate, frame.pts = int(self.sample_rate), self.sent
@@ -311,13 +313,14 @@ def _soundtrack(audio: torch.Tensor | Iterable[torch.Tensor] | None, path: Path)
     if audio is None:
         return None
     if isinstance(audio, (torch.Tensor, np.ndarray)):
-        return iter(list(_sound_blocks([audio], path)))
+        return iter(list(_sound_blocks([audio], path)))  # checked before the file is made
     if not isinstance(audio, Iterable):
         raise InputError(f"audio for {path} must be a (N,) float tensor or blocks of one, got {type(audio).__name__}")
     return _sound_blocks(audio, path)
 
 
 def _sound_blocks(blocks: Iterable[torch.Tensor], path: Path) -> Iterator[np.ndarray]:
+    """Each block checked as it is drawn, and the whole found non-empty at the end."""
     total = 0
     for block in blocks:
         block = torch.as_tensor(block)
