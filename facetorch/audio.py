@@ -12,11 +12,11 @@ function that can be used alone:
    polyphase filter at the ratio target/sr reduced by their gcd), skipped when the rate
    already matches, so a 32 kHz mono float file loads bit-exactly.
 
-Long files are read a block at a time: ``stream_audio`` yields the same signal in blocks of
-a fixed length (30 s by default) while holding about one block of the file, however long
-it is; the resampling is carried across the blocks exactly (a block's filter sees the
-samples of its neighbours, see ``_resample_stream``). ``load_audio`` is the concatenation
-of these blocks.
+Long files are read a piece at a time: ``stream_audio`` yields the same signal in blocks
+of a fixed length (30 s by default) while holding about one block of it, however long the
+file; the resampling is carried across the pieces exactly (the filter at a piece's edge
+sees the samples of its neighbours, see ``_resample_stream``). ``load_audio`` is the
+concatenation of these blocks.
 
 Example:
     >>> import torch
@@ -58,7 +58,7 @@ SAMPLE_RATE = 32_000
 _SOUNDFILE_SUFFIXES = frozenset({".wav", ".flac", ".aif", ".aiff"})
 
 _READ_FRAMES = 1 << 16
-"""Frames per piece read from a file (about 1.4 s at 48 kHz), the unit of its checks."""
+"""Frames per piece read from a file (about 1.4 s at 48 kHz): the unit of checks and resampling."""
 
 
 def to_mono(wave: torch.Tensor) -> torch.Tensor:
@@ -123,9 +123,10 @@ def stream_audio(
     """Read an audio file (or a video's audio track) as consecutive mono float32 blocks.
 
     The same signal as ``load_audio(path, sample_rate)[0]`` (to float32 rounding), cut
-    into blocks of exactly ``block_samples`` samples but the last, while holding about one
-    block of the file at a time however long it is. The default, 30 s at 32 kHz, is a
-    whole number of 20 ms speech frames (1500 × 640 samples).
+    into blocks of exactly ``block_samples`` samples but the last. The file is read,
+    mixed and resampled ``_READ_FRAMES`` (65 536) frames at a time, so what is held is
+    the block being filled and a read, however long the file. The default block, 30 s
+    at 32 kHz, is a whole number of 20 ms speech frames (1500 × 640 samples).
 
     Args:
         path: as ``load_audio``.
@@ -147,8 +148,7 @@ def stream_audio(
             raise InputError(f"{name} must be a positive integer, got {value}")
     pieces = _decode(Path(path))
     sr, _ = next(pieces)
-    per_block = math.ceil(block_samples * sr / sample_rate)  # input samples making about one block
-    mono = (to_mono(piece) for piece in _regroup(pieces, per_block))
+    mono = (to_mono(piece) for piece in pieces)
     yield from _regroup(_resample_stream(mono, sr, int(sample_rate)), int(block_samples))
 
 

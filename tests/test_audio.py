@@ -12,6 +12,7 @@ import soundfile as sf
 import torch
 import torchaudio.functional as AF
 
+import facetorch.audio
 from facetorch.audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, stream_audio, to_mono
 from facetorch.errors import InputError, MediaError
 from facetorch.video import write_video
@@ -105,17 +106,18 @@ def _blocks(path, block_samples, sample_rate=SAMPLE_RATE):
 
 @pytest.mark.parametrize("channels", [1, 2])
 @pytest.mark.parametrize("sr", [44_100, 48_000, 16_000, 22_050])
-def test_stream_audio_blocks_are_the_whole_file_resampled(tmp_path, sr, channels):
-    """Blocks of 3 samples (less than the filter's reach), 100 and the default all equal
-    torchaudio's resampling of the whole file's channel mean, and so does load_audio."""
+def test_stream_audio_blocks_are_the_whole_file_resampled(tmp_path, monkeypatch, sr, channels):
+    """Read 3 frames at a time (less than the filter's reach) into blocks of 5, or 100 into
+    64, or as shipped: all equal torchaudio's resampling of the whole file's channel mean."""
     data = np.random.default_rng(sr + channels).uniform(-1, 1, (sr // 20 + 7, channels)).astype(np.float32)
     path = tmp_path / "noise.wav"
     sf.write(path, data, sr, subtype="FLOAT")
     whole = AF.resample(torch.from_numpy(data).mean(dim=1), sr, SAMPLE_RATE)
     assert whole.shape == (math.ceil(data.shape[0] * SAMPLE_RATE / sr),)
-    for block_samples in (3, 100):
-        torch.testing.assert_close(_blocks(path, block_samples), whole, atol=1e-6, rtol=0)
     torch.testing.assert_close(load_audio(path)[0], whole, atol=1e-6, rtol=0)
+    for reads, block_samples in ((3, 5), (100, 64)):
+        monkeypatch.setattr(facetorch.audio, "_READ_FRAMES", reads)
+        torch.testing.assert_close(_blocks(path, block_samples), whole, atol=1e-6, rtol=0)
 
 
 def test_stream_audio_of_the_24bit_48k_stereo_file(real):
@@ -140,9 +142,10 @@ def _pyav_track(path) -> tuple[torch.Tensor, int]:
 
 
 @pytest.mark.parametrize("sample_rate", [SAMPLE_RATE, 44_100])
-def test_stream_audio_of_a_video_track(tmp_path, real, sample_rate):
-    """A written mp4's AAC track (32 kHz mono) and a real one (16 kHz stereo), streamed in
-    small blocks, equal the whole decoded track mixed and resampled."""
+def test_stream_audio_of_a_video_track(tmp_path, monkeypatch, real, sample_rate):
+    """A written mp4's AAC track (32 kHz mono) and a real one (16 kHz stereo), read in
+    pieces across the 1024-sample AAC frames, equal the whole decoded track mixed and resampled."""
+    monkeypatch.setattr(facetorch.audio, "_READ_FRAMES", 5000)
     written = tmp_path / "tone.mp4"
     write_video(written, torch.zeros(30, 16, 16, 3, dtype=torch.uint8), _tone(1.2, SAMPLE_RATE))
     for path in (written, real / "video" / "WDA_KatieHill_000.mp4"):
