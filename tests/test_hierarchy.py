@@ -2,14 +2,16 @@ import io
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
+from scipy import ndimage
 from skimage.draw import polygon
 
 from facetorch.color import rgb_to_yiq
 from facetorch.corpus import Corpus
-from facetorch.errors import FitError, LandmarkError
-from facetorch.hierarchy import Hierarchy
+from facetorch.errors import FitError, InputError, LandmarkError
+from facetorch.hierarchy import TEXTURE_SIGMA, Hierarchy, Node
 from facetorch.layout import mouth_opening
 from facetorch.shape import rotation_matrix
 from facetorch.warp import to_reference
@@ -106,6 +108,21 @@ def test_decoded_mouth_opening_tracks_ground_truth(data, request):
     assert r > 0.95
 
 
+def test_mouth_components_are_articulation(speaker):
+    # every component of the synthetic mouth model is (up to R² 0.9) a quadratic function of the
+    # true mouth controls; sampling the sharp frames directly, some follow the sub-pixel head pose instead
+    model, corpus, _ = speaker
+    u = torch.tensor([corpus.meta["synthetic"]["controls"][n] for n in ("opening", "width", "rounding", "jaw")], dtype=torch.float64).T
+    x = torch.cat([torch.ones(len(u), 1, dtype=u.dtype), u, (u[:, :, None] * u[:, None]).flatten(1)], 1)
+
+    def r2(mouth):
+        c = mouth.encode(corpus.frames, corpus.landmarks)[0].double()
+        return 1 - (c - x @ torch.linalg.lstsq(x, c).solution).var(0) / c.var(0)
+
+    assert float(r2(model["mouth"]).min()) > 0.9
+    assert float(r2(Hierarchy.fit(corpus, texture_sigma=0.0)["mouth"]).min()) < 0.6
+
+
 def test_extract_and_synthesize_reproduce_training_frames(fitted):
     model, corpus, _ = fitted
     for node in model.nodes():
@@ -117,8 +134,10 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
         # the pose maps the landmarks onto the aligned shape, and back
         points = corpus.landmarks[:4, node.indices]
         assert torch.allclose(node.place(data["shape"], data["rotation"], data["translation"]), points, atol=1e-3)
-        # the textures are those of the whole frames warped to the reference frame (cropping is exact)
-        images = corpus.frames[:4].permute(0, 3, 1, 2).float() / 255
+        # the textures are those of the whole frames, low-passed (scipy's Gaussian filter, edges
+        # replicated), warped to the reference frame: cropping is exact
+        assert node.texture_sigma == TEXTURE_SIGMA > 0
+        images = lowpass(corpus.frames[:4].permute(0, 3, 1, 2).float() / 255, node.texture_sigma)
         yiq = node.frame.vectorize(rgb_to_yiq(to_reference(images, points, node.frame)))
         assert torch.allclose(data["lum"], yiq[:, 0], atol=2e-5)
         assert torch.allclose(data["sat"], torch.hypot(yiq[:, 1], yiq[:, 2]), atol=2e-5)
@@ -134,13 +153,56 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
     assert torch.allclose(placed.mean(0), corpus.landmarks[:, :68].mean((0, 1)), atol=1e-3)
 
 
+def lowpass(images: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, C, H, W) Gaussian-filtered over H, W by scipy (truncated at 3 sigma, borders replicated)."""
+    return torch.from_numpy(ndimage.gaussian_filter(images.double().numpy(), (0, 0, sigma, sigma), mode="nearest", truncate=3.0)).to(images.dtype)
+
+
+def _band_frames(offsets: torch.Tensor, widths: torch.Tensor, size: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """A dark horizontal band (a closed-to-open mouth) of each of ``widths`` px, moved down by each of
+    ``offsets`` px, on grey, each pixel its box's exact coverage; and 20 landmarks on a 12 x 6 px
+    ellipse around it that move with it. Frames (O·W, 3, H, W) and landmarks (O·W, 20, 2), offsets major."""
+    o, w = offsets[:, None, None], widths[None, :, None]
+    rows = torch.arange(size, dtype=torch.float64)
+    top, bottom = 15.7 + o - w / 2, 15.7 + o + w / 2
+    cover = ((rows + 0.5).minimum(bottom) - (rows - 0.5).maximum(top)).clamp(min=0)  # (O, W, H)
+    cols = torch.arange(size)
+    frames = 0.7 - 0.6 * cover[..., None] * ((cols >= 8) & (cols <= 23)).double()
+    angle = torch.linspace(0, 2 * math.pi, 21)[:-1]
+    ring = torch.stack([15.5 + 6 * torch.cos(angle), 15.7 + 3 * torch.sin(angle)], -1)
+    shift = torch.stack([torch.zeros_like(o), o], -1).expand(-1, widths.numel(), -1, -1)  # (O, W, 1, 2)
+    return frames.flatten(0, 1)[:, None].expand(-1, 3, -1, -1).float(), (ring + shift).flatten(0, 1).float()
+
+
+def test_lowpass_makes_textures_insensitive_to_sub_pixel_shifts():
+    # moving the band by fractions of a pixel (with its landmarks) should not change its texture,
+    # widening it should: sharp, the shifts change the texture by a third as much as the widths
+    # do (where the edges fall between pixel rows); low-passed by sigma = 1 px, by under a tenth,
+    # while the widths' differences stay
+    offsets = torch.linspace(0, 1, 9, dtype=torch.float64)[:-1]
+    widths = torch.tensor([0.6, 1.2, 1.8, 2.4], dtype=torch.float64)
+    frames, marks = _band_frames(offsets, widths)
+    spread = {}
+    for sigma in (0.0, TEXTURE_SIGMA):
+        node = Node.fit("band", range(20), frames, marks, variance=1.0, texture_sigma=sigma)
+        lum = node.extract(frames, marks)["lum"].double().unflatten(0, (offsets.numel(), widths.numel()))
+        by_shift = (lum - lum.mean(0)).square().sum(-1).mean().sqrt()
+        by_width = (lum.mean(0) - lum.mean((0, 1))).square().sum(-1).mean().sqrt()
+        spread[sigma] = (float(by_shift), float(by_width))
+    (shift0, width0), (shift1, width1) = spread[0.0], spread[TEXTURE_SIGMA]
+    assert shift0 > 0.25 * width0 and shift1 < 0.1 * width1 and width1 > 0.7 * width0, spread
+    with pytest.raises(InputError, match="texture_sigma"):
+        Node.fit("band", range(20), frames, marks, texture_sigma=-1.0)
+
+
 def test_state_dict_round_trip(fitted):
     model, corpus, _ = fitted
     buf = io.BytesIO()
     torch.save(model.state_dict(), buf)
     buf.seek(0)
-    loaded = Hierarchy.from_state(torch.load(buf, weights_only=True), json.loads(json.dumps(model.config)))
-    assert loaded.config == model.config
+    state = torch.load(buf, weights_only=True)
+    loaded = Hierarchy.from_state(state, json.loads(json.dumps(model.config)))
+    assert loaded.config == model.config and loaded["mouth"].texture_sigma == model["mouth"].texture_sigma
     for name, value in model.state_dict().items():
         assert torch.equal(loaded.state_dict()[name], value), name
     got = loaded.encode(corpus.frames[:3], corpus.landmarks[:3])
@@ -150,6 +212,15 @@ def test_state_dict_round_trip(fitted):
             assert torch.equal(a, b)
     c = want["mouth"]
     assert torch.equal(loaded["mouth"].synthesize(*c)[0], model["mouth"].synthesize(*c)[0])
+    # a config from before the low-pass (no texture_sigma) samples the frames as they are
+    old = json.loads(json.dumps(model.config))
+    for node in (old["tree"], *old["tree"]["children"]):
+        del node["texture_sigma"]
+    unfiltered = Hierarchy.from_state(state, old)["mouth"]
+    images = corpus.frames[:3].permute(0, 3, 1, 2).float() / 255
+    points = corpus.landmarks[:3, unfiltered.indices]
+    lum = unfiltered.frame.vectorize(rgb_to_yiq(to_reference(images, points, unfiltered.frame)))[:, 0]
+    assert unfiltered.texture_sigma == 0 and torch.allclose(unfiltered.extract(corpus.frames[:3], corpus.landmarks[:3])["lum"], lum, atol=2e-5)
 
 
 def test_synthesis_is_differentiable(fitted):
