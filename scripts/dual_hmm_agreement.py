@@ -14,6 +14,13 @@ default and, in a table, for other numbers of states and for λS observing the d
   by the trained mouth model. The training figure of a λS that observes many dimensions can
   be high because each state's Gaussian fits its own ~200 training frames; this one cannot.
 
+Beside the table, the ``articulation bound``: the training figure of a dual HMM whose λA is
+fitted, instead of on c, on the part of c that the synthetic speaker's true articulatory
+controls explain (c regressed on a cubic polynomial of opening, width, rounding and jaw,
+interpolated to 50 Hz like c): what the speech could reach if the mouth parameters held
+nothing but articulation. Mouth components that follow something else (the sub-pixel head
+pose, say) lower the real figure below it.
+
 The LAST printed line is one JSON object.
 
     .venv/bin/python scripts/dual_hmm_agreement.py [--seconds 60] [--test-seconds 20] [--size 64] [--states 16]
@@ -31,6 +38,7 @@ from facetorch.corpus import Corpus
 from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.model import TalkingHead
 from facetorch.speech import FRAME_RATE, resample_frames
+from facetorch.synthetic import CONTROLS
 
 ALTERNATIVES = ((4, 0), (8, 0), (8, 2), (16, 1), (16, 2), (32, 0), (32, 2))
 """(states, speech_deltas) fitted beside the default."""
@@ -61,6 +69,24 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
     }
 
 
+def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
+    """The articulation bound of the module docstring, and the R² of c from the controls (pooled)."""
+    if head.run_lengths.numel() != 1 or head.hierarchy.training_frames.numel() != train.n_frames:
+        raise SystemExit("the articulation bound needs every training frame usable (one run)")
+    controls = torch.tensor([train.meta["synthetic"]["controls"][name] for name in CONTROLS], dtype=torch.float64).T
+    n = head.dual.alloc.numel()  # the paired mouths are 50 Hz frames 0 … n − 1 (speech at + lag)
+    u = resample_frames(controls, train.fps, FRAME_RATE, n_out=n)
+    terms = [torch.ones(n, 1, dtype=u.dtype), u]
+    terms += [(u[:, :, None] * u[:, None]).flatten(1), (u[:, :, None, None] * u[:, None, :, None] * u[:, None, None]).flatten(1)]
+    x = torch.cat(terms, 1)
+    c = head.dual.train_app.double()
+    explained = x @ torch.linalg.lstsq(x, c).solution
+    r2 = 1 - float((c - explained).square().sum() / (c - c.mean(0)).square().sum())
+    dual = DualHMM.fit([explained.to(head.dual.train_app.dtype)], [head.dual.train_speech], n_states=head.n_states, seed=0,
+                       speech_deltas=head.dual.speech_deltas)
+    return float((dual.decode(dual.train_speech[None]).states[0] == dual.alloc).double().mean()), r2
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0)
@@ -69,7 +95,8 @@ def main() -> None:
     p.add_argument("--states", type=int, default=None, help="dual-HMM states (default: TalkingHead.fit's)")
     args = p.parse_args()
     options = {} if args.states is None else {"states": args.states}
-    head = TalkingHead.fit(synthetic_corpus(args.seconds, args.size, 0, 1), seed=0, **options)
+    train = synthetic_corpus(args.seconds, args.size, 0, 1)
+    head = TalkingHead.fit(train, seed=0, **options)
     test = synthetic_corpus(args.test_seconds, args.size, 0, 2)
     default_deltas = head.dual.speech_deltas
     rows = {(head.n_states, default_deltas): agreement(head, head.dual, test)}
@@ -83,11 +110,13 @@ def main() -> None:
             rows[(states, deltas)] = agreement(head, other.dual, test)
     n = head.dual.alloc.numel()
     default = rows[(head.n_states, default_deltas)]
+    bound, r2 = articulation_bound(head, train)
     print(f"{n} training frames at 50 Hz ({args.seconds:g} s, seed 1), held out {args.test_seconds:g} s (seed 2), "
           f"{args.size} px, audio-visual lag {head.lag} frames")
     print(f"default ({head.n_states} states, speech_deltas={default_deltas}): lambda_S Viterbi of the training speech "
           f"= allocated state on {default['train']:.3f} of frames (lambda_A on the mouth: {default['mouth']:.3f}); "
           f"held-out speech {default['held_out']:.3f}")
+    print(f"articulation bound (lambda_A on the part of c the true controls explain, R2 {r2:.3f} of c): {bound:.3f}")
     print(f"\n{'states':>6} {'deltas':>6} {'train':>7} {'±2':>7} {'mouth':>7} {'held-out':>9}")
     for (states, deltas), r in sorted(rows.items()):
         mark = "  <- default" if (states, deltas) == (head.n_states, default_deltas) else ""
@@ -96,6 +125,7 @@ def main() -> None:
         "table": "dual_hmm_agreement", "frames": n, "states": head.n_states, "speech_deltas": default_deltas,
         "speech_agreement": round(default["train"], 4), "mouth_agreement": round(default["mouth"], 4),
         "held_out_agreement": round(default["held_out"], 4),
+        "articulation_bound": round(bound, 4), "articulation_r2": round(r2, 4),
         "rows": [{"states": s, "speech_deltas": d, **{k: round(v, 4) for k, v in r.items()}} for (s, d), r in sorted(rows.items())],
     }))
 
