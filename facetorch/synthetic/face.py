@@ -33,11 +33,13 @@ coverage of a sample cell only by a single straight edge: where two edges are le
 than a cell apart (a lip, the gap of a nearly closed mouth, a lash line) the ``max``
 over-covers the cell, by an amount that depends on where the thin shape falls within
 the cell, so a sub-pixel head motion would change how dark the feature looks. The
-small features (eyes and brows, nose, mouth) are therefore drawn on
-``SUPERSAMPLE × SUPERSAMPLE`` sub-pixel samples (``h = 1 / SUPERSAMPLE`` px) over
-what is already painted, and each pixel is the mean of its samples, i.e. the pixel
-box's coverage to within a few per cent of a pixel even for shapes thinner than a
-pixel. (The large head and hair layers, whose outlines are straight at the scale of
+small features (eyes and brows, nose, mouth) are therefore drawn on n × n sub-pixel
+samples (``h = 1/n`` px) over what is already painted, and each pixel is the mean of
+its samples: the pixel box's coverage, exact for shapes at least ``h`` thick. Every
+length of the face scales with the image, so n is chosen to sample the face as finely
+as one drawn at ``SUPERSAMPLE_SIZE`` px does pixel by pixel, ``n = ⌈SUPERSAMPLE_SIZE /
+size⌉`` (4 at 64 px, 2 at 128, 1 from 256 up, where the thinnest permanent stroke, the
+nose's base line, is 1.5 px thick). (The large head and hair layers, whose outlines are straight at the scale of
 a pixel, use one sample per pixel and an analytic gradient, see ``_draw_head``.)
 Layers are composited back to front (background, hair, neck, shaded skin, brows,
 eyes, nose, lips, mouth cavity, teeth) on (B, H, W) grids of a chunk of frames; the
@@ -55,10 +57,10 @@ from tqdm.auto import tqdm
 from .motion import MAX_SHIFT
 from .speaker import Speaker
 
-__all__ = ["FaceMotion", "mouth_params", "landmarks", "render", "SUPERSAMPLE"]
+__all__ = ["FaceMotion", "mouth_params", "landmarks", "render", "SUPERSAMPLE_SIZE", "samples_per_pixel"]
 
-SUPERSAMPLE = 4
-"""Sub-pixel samples per pixel side of the small features (eyes, brows, nose, mouth)."""
+SUPERSAMPLE_SIZE = 256
+"""Image size whose pixel spacing the small features' samples match at every size (see the notes)."""
 _SAMPLES = 2**21
 """Sample points evaluated at once (frames of a chunk are drawn in groups of about this many)."""
 
@@ -400,9 +402,22 @@ def _draw_mouth(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, m: dict[str
     _paint(img, torch.minimum(aperture, g.cover(g.sd(m["gl"] * (0.8 + 0.1 * arc) - v))), teeth * 0.85)
 
 
+def samples_per_pixel(size: int) -> int:
+    """Sub-pixel samples n per pixel side of the small features at ``size`` px: ⌈SUPERSAMPLE_SIZE / size⌉.
+
+    Example:
+        >>> [samples_per_pixel(s) for s in (64, 96, 128, 256, 512)]
+        [4, 3, 2, 1, 1]
+    """
+    return max(1, -(-SUPERSAMPLE_SIZE // size))
+
+
 def _supersampled(img: torch.Tensor, g: _Grid, draw) -> None:
     """Draw onto the n × n samples of every pixel of ``img`` (B, 3, h, w) and store their means, in place."""
     n = round(1 / g.step)
+    if n == 1:
+        draw(img, g)
+        return
     samples = img.repeat_interleave(n, -2).repeat_interleave(n, -1)
     draw(samples, g)
     img.copy_(torch.nn.functional.avg_pool2d(samples, n))
@@ -439,6 +454,7 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = 
         (list(range(27, 36)), 2 + 0.01 * size, lambda im, g, a, b: _draw_nose(im, g, sp, size)),
         (list(range(48, 68)), 3, lambda im, g, a, b: _draw_mouth(im, g, sp, size, {k: x[a:b] for k, x in mouth.items()})),
     ]
+    n = samples_per_pixel(size)
     frames = torch.empty(T, size, size, 3, dtype=torch.uint8)
     for a in tqdm(range(0, T, chunk), disable=not progress, desc="render", unit="chunk"):
         b = min(a + chunk, T)
@@ -451,10 +467,10 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = 
         _draw_cheek(img[..., y0:y1, x0:x1], _Grid(pose, centre, box), sp, size)
         for idx, margin, draw in regions:
             x0, y0, x1, y1 = box = _box(pts[a:b, idx], margin, size)
-            group = max(1, _SAMPLES // ((x1 - x0) * (y1 - y0) * SUPERSAMPLE**2))
+            group = max(1, _SAMPLES // ((x1 - x0) * (y1 - y0) * n * n))
             for c in range(a, b, group):
                 d = min(c + group, b)
-                _supersampled(img[c - a : d - a, :, y0:y1, x0:x1], _Grid(pose[c - a : d - a], centre, box, SUPERSAMPLE),
+                _supersampled(img[c - a : d - a, :, y0:y1, x0:x1], _Grid(pose[c - a : d - a], centre, box, n),
                               lambda im, g: draw(im, g, c, d))
         frames[a:b] = img.mul_(255).round_().clamp_(0, 255).permute(0, 2, 3, 1).to(torch.uint8)
     return frames
