@@ -159,8 +159,20 @@ class AppearanceModel(BufferModule):
         check_shape(c, ["B", str(self.n_components)], "c")
         weights = self.combined.instance(c)
         b_x, b_g = weights.split([self.shape.n_components, self.texture.n_components], -1)
-        shape = self.shape.instance(b_x / self.shape_weight).unflatten(-1, (self.n_points, 2))
-        return shape, self.texture.instance(b_g)
+        return self._shape(b_x), self.texture.instance(b_g)
+
+    def decode_shape(self, c: torch.Tensor) -> torch.Tensor:
+        """The shapes alone of appearance parameters (eq. 1): (B, k) → (B, N, 2), no texture made.
+
+        Equal to ``decode(c)[0]`` at the cost of the shape rows of Q (long animations need the
+        landmarks of every frame, not a texture each).
+        """
+        check_shape(c, ["B", str(self.n_components)], "c")
+        q_s = self.combined.components[..., : self.shape.n_components]
+        return self._shape(self.combined.mean[: self.shape.n_components] + c @ q_s)
+
+    def _shape(self, b_x: torch.Tensor) -> torch.Tensor:
+        return self.shape.instance(b_x / self.shape_weight).unflatten(-1, (self.n_points, 2))
 
     def forward(self, shape: torch.Tensor, texture: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`encode`."""

@@ -480,7 +480,7 @@ class TalkingHead(BufferModule):
         at_video = resample_frames(smoothed, FRAME_RATE, self.fps, n_out=n_frames)
         k, k_hue = self.train_c.shape[1], self.train_hue.shape[1]
         c, hue, sat = at_video[:, :k], at_video[:, k : k + k_hue], at_video[:, k + k_hue :]
-        shape, _ = self.mouth.appearance.decode(c)
+        shape = self.mouth.appearance.decode_shape(c)
         return MouthAnimation(decoded, result, smoothed[:, :k], c, hue, sat, shape, self.mouth.place(shape), self.fps)
 
     # ------------------------------------------------------------------ state

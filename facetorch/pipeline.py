@@ -135,7 +135,7 @@ def animate(
     else:  # the searches share their steps over all frames
         face = fit_parent(parent, head.hierarchy, *leaf, **parent_options)
     root = head.hierarchy.root
-    shape = torch.cat([root.appearance.decode(c)[0] for c in face.c.detach().split(_BLOCK)])  # (the textures dropped)
+    shape = root.appearance.decode_shape(face.c.detach())
     face_landmarks = root.place(shape)
     mouth_points = root.positions(head.mouth.indices)
     return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)

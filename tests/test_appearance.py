@@ -72,6 +72,8 @@ def test_decode_is_differentiable_and_batched():
     assert torch.autograd.gradcheck(lambda v: model.decode(v), (c,))
     singles = torch.cat([model.decode(c[i : i + 1])[1] for i in range(3)])
     assert torch.allclose(model.decode(c)[1], singles)
+    torch.testing.assert_close(model.decode_shape(c), model.decode(c)[0], rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(model.decode_shape, (c,))
 
 
 def test_appearance_state_dict_round_trip_and_float32():
