@@ -19,7 +19,10 @@ fitted, instead of on c, on the part of c that the synthetic speaker's true arti
 controls explain (c regressed on a cubic polynomial of opening, width, rounding and jaw,
 interpolated to 50 Hz like c): what the speech could reach if the mouth parameters held
 nothing but articulation. Mouth components that follow something else (the sub-pixel head
-pose, say) lower the real figure below it.
+pose, say) lower the real figure below it. And the ``phone bound``: λS's Gaussians replaced
+by the exact phone (of the synthetic speaker's 14) of each paired speech frame, P(phone |
+state) γ-weighted as λS's moments are: what speech that named every frame's phone would
+reach. Both are training-frame figures of the default number of states.
 
 The LAST printed line is one JSON object.
 
@@ -36,9 +39,10 @@ import torch
 from _corpora import synthetic_corpus
 from facetorch.corpus import Corpus
 from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.hmm import forward_backward, viterbi
 from facetorch.model import TalkingHead
 from facetorch.speech import FRAME_RATE, resample_frames
-from facetorch.synthetic import CONTROLS
+from facetorch.synthetic import CONTROLS, PHONE_NAMES
 
 ALTERNATIVES = ((4, 0), (8, 0), (8, 2), (16, 1), (16, 2), (32, 0), (32, 2))
 """(states, speech_deltas) fitted beside the default."""
@@ -69,10 +73,14 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
     }
 
 
+def _one_run(head: TalkingHead, train: Corpus) -> None:
+    if head.run_lengths.numel() != 1 or head.hierarchy.training_frames.numel() != train.n_frames:
+        raise SystemExit("the bounds need every training frame usable (one run of 50 Hz frames 0 … n − 1)")
+
+
 def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
     """The articulation bound of the module docstring, and the R² of c from the controls (pooled)."""
-    if head.run_lengths.numel() != 1 or head.hierarchy.training_frames.numel() != train.n_frames:
-        raise SystemExit("the articulation bound needs every training frame usable (one run)")
+    _one_run(head, train)
     controls = torch.tensor([train.meta["synthetic"]["controls"][name] for name in CONTROLS], dtype=torch.float64).T
     n = head.dual.alloc.numel()  # the paired mouths are 50 Hz frames 0 … n − 1 (speech at + lag)
     u = resample_frames(controls, train.fps, FRAME_RATE, n_out=n)
@@ -85,6 +93,22 @@ def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
     dual = DualHMM.fit([explained.to(head.dual.train_app.dtype)], [head.dual.train_speech], n_states=head.n_states, seed=0,
                        speech_deltas=head.dual.speech_deltas)
     return float((dual.decode(dual.train_speech[None]).states[0] == dual.alloc).double().mean()), r2
+
+
+def phone_bound(head: TalkingHead, train: Corpus) -> float:
+    """The phone bound of the module docstring."""
+    _one_run(head, train)
+    lam, n = head.dual.appearance, head.dual.alloc.numel()
+    segments = train.meta["synthetic"]["phones"]  # [[start_s, end_s, name], ...] in order
+    ends = torch.tensor([end for _, end, _ in segments], dtype=torch.float64)
+    names = torch.tensor([PHONE_NAMES.index(name) for _, _, name in segments])
+    speech_time = (torch.arange(n) + head.lag).double() / FRAME_RATE  # mouth t is paired with speech t + lag
+    phone = names[torch.searchsorted(ends, speech_time, right=True).clamp(max=len(names) - 1)]
+    gamma = forward_backward(lam.log_pi, lam.log_T, lam.log_emission(head.dual.train_app)[None]).log_gamma[0].exp()
+    counts = torch.zeros(len(PHONE_NAMES), lam.n_states, dtype=gamma.dtype).index_add_(0, phone, gamma) + 1e-3
+    log_b = (counts / counts.sum(0)).log()[phone]  # (n, K) log P(phone_t | state)
+    path, _ = viterbi(lam.log_pi, lam.log_T, log_b[None].to(lam.log_T.dtype))
+    return float((path[0] == head.dual.alloc).double().mean())
 
 
 def main() -> None:
@@ -111,12 +135,14 @@ def main() -> None:
     n = head.dual.alloc.numel()
     default = rows[(head.n_states, default_deltas)]
     bound, r2 = articulation_bound(head, train)
+    phones = phone_bound(head, train)
     print(f"{n} training frames at 50 Hz ({args.seconds:g} s, seed 1), held out {args.test_seconds:g} s (seed 2), "
           f"{args.size} px, audio-visual lag {head.lag} frames")
     print(f"default ({head.n_states} states, speech_deltas={default_deltas}): lambda_S Viterbi of the training speech "
           f"= allocated state on {default['train']:.3f} of frames (lambda_A on the mouth: {default['mouth']:.3f}); "
           f"held-out speech {default['held_out']:.3f}")
-    print(f"articulation bound (lambda_A on the part of c the true controls explain, R2 {r2:.3f} of c): {bound:.3f}")
+    print(f"articulation bound (lambda_A on the part of c the true controls explain, R2 {r2:.3f} of c): {bound:.3f}; "
+          f"phone bound (lambda_S observing each frame's exact phone): {phones:.3f}")
     print(f"\n{'states':>6} {'deltas':>6} {'train':>7} {'±2':>7} {'mouth':>7} {'held-out':>9}")
     for (states, deltas), r in sorted(rows.items()):
         mark = "  <- default" if (states, deltas) == (head.n_states, default_deltas) else ""
@@ -125,7 +151,7 @@ def main() -> None:
         "table": "dual_hmm_agreement", "frames": n, "states": head.n_states, "speech_deltas": default_deltas,
         "speech_agreement": round(default["train"], 4), "mouth_agreement": round(default["mouth"], 4),
         "held_out_agreement": round(default["held_out"], 4),
-        "articulation_bound": round(bound, 4), "articulation_r2": round(r2, 4),
+        "articulation_bound": round(bound, 4), "articulation_r2": round(r2, 4), "phone_bound": round(phones, 4),
         "rows": [{"states": s, "speech_deltas": d, **{k: round(v, 4) for k, v in r.items()}} for (s, d), r in sorted(rows.items())],
     }))
 
