@@ -34,7 +34,7 @@ from . import (
     video,
     warp,
 )
-from .audio import load_audio
+from .audio import load_audio, stream_audio
 from .corpus import Corpus, load_corpus, save_corpus
 from .errors import FacetorchError
 from .hierarchy import Hierarchy
@@ -52,6 +52,7 @@ __all__ = [
     "load_corpus",
     "read_video",
     "save_corpus",
+    "stream_audio",
     "write_video",
     "annotate",
     "appearance",
