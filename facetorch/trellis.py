@@ -40,10 +40,11 @@ total, and the confidences compare each chosen mouth with the alternatives in it
 
 **Memory.** Nothing of size M × P (speech frames × the largest column) is held at once: the
 steps are taken in blocks of at most ``_BLOCK_CELLS`` cells, each block's costs made, used
-and dropped. The dynamic programme's forward pass keeps the values D of the block it is in
-and of each block's last step (a checkpoint); the way back recomputes a block's values from
-the checkpoint before it — the forward pass is run once more on every block but the last,
-and an hour of speech takes the memory of a block. The per-cell tables are returned only if
+and dropped. Beyond ``_KEEP_CELLS`` (minutes of speech) the dynamic programme's forward pass
+keeps only the values D of the block it is in and of each block's last step (a checkpoint);
+the way back recomputes a block's values from the checkpoint before it — the forward pass
+is run once more on every block but the last, and an hour of speech takes the memory of a
+block. The per-cell tables are returned only if
 asked for (``return_costs=True``, to look at a trellis).
 
 **Confidence** (section 4, :func:`column_confidence`): per column the costs are normalised to
@@ -135,8 +136,12 @@ def columns(alloc: torch.Tensor, n_states: int) -> Columns:
     return Columns(members, counts)
 
 
-_BLOCK_CELLS = 1 << 22
-"""Cells (utterances × steps × largest column) whose costs are held at once: 4 Mi, 16 MB a table in float32."""
+_BLOCK_CELLS = 1 << 20
+"""Cells (utterances × steps × largest column) whose costs are held at once: 1 Mi, 4 MB a table in float32."""
+
+_KEEP_CELLS = 1 << 24
+"""Largest dynamic programme whose values D are all kept for the way back (16 Mi cells, 64 MB
+in float32); beyond it they are recomputed a block at a time from checkpoints."""
 
 
 class _Trellis(NamedTuple):
@@ -298,12 +303,15 @@ def trellis_dp(
             reach[:, t - t0] = total - total.amin(-1, keepdim=True)
         return reach
 
-    # forward, keeping D of each block's last step (the checkpoint the next block starts from)
+    # forward, keeping D of each block's last step (the checkpoint the next block starts from),
+    # and all of D if it is small enough
     blocks = tr.blocks()
     starts: list[torch.Tensor | None] = [None]
+    kept: list[torch.Tensor | None] = []
     for t0, t1 in blocks:
         reach = forward(starts[-1], t0, t1)
         starts.append(reach[:, -1])
+        kept.append(reach if b * m * p <= _KEEP_CELLS else None)
 
     # backward, block by block from the last (whose D is still there): each utterance's best last
     # cell, then each predecessor by its back-pointer, found on the path
@@ -313,7 +321,7 @@ def trellis_dp(
     for block in range(len(blocks) - 1, -1, -1):
         t0, t1 = blocks[block]
         if block < len(blocks) - 1:
-            reach = forward(starts[block], t0, t1)
+            reach = kept[block] if kept[block] is not None else forward(starts[block], t0, t1)
         for t in range(t1 - 1, t0 - 1, -1):
             if t in ends:
                 j = torch.where(tr.lengths - 1 == t, reach[:, t - t0].argmin(-1), j)
@@ -321,7 +329,7 @@ def trellis_dp(
             if t > 0:
                 jump = (z_prev[pair_of[:, t]] - z_cur[tr.states[:, t], j][:, None]).pow(2).sum(-1)
                 j = ((reach[:, t - 1 - t0] if t > t0 else starts[block]) + weight * jump).argmin(-1)
-    del reach
+    del reach, kept
 
     # each cell's cost given the chosen predecessor: d_S(t, j) + w d_A(t; j*_{t−1}, j)
     chosen = tr.train_app[tr.cols.members[tr.states, index].clamp_min(0)]  # (B, M, dc)

@@ -140,15 +140,18 @@ def test_batch_of_mixed_lengths_equals_one_by_one(method):
         assert bool((batch.index[b, n:] == -1).all()) and bool((batch.confidence[b, n:] == 0).all())
 
 
-@pytest.mark.parametrize("method", ["paper", "dp"])
+@pytest.mark.parametrize("method, keep", [("paper", True), ("dp", True), ("dp", False)])
 @pytest.mark.parametrize("steps", [1, 2, 3, 5])
-def test_blocks_of_steps_equal_one_block(method, steps, monkeypatch):
-    """Long input is taken a block of steps at a time (the dp recomputing its values from
-    checkpoints on the way back): any block size gives the one-block result."""
+def test_blocks_of_steps_equal_one_block(method, keep, steps, monkeypatch):
+    """Long input is taken a block of steps at a time (the dp keeping its values, or, beyond
+    _KEEP_CELLS, recomputing them from checkpoints on the way back): any block size gives the
+    one-block result."""
     p = _problem(12, b=3, m=11, k=4, n=40, ds=3, dc=2)
     whole = trellis(**p, method=method, weight=0.7, return_costs=True)
     p_width = int(torch.bincount(p["alloc"]).max())
     monkeypatch.setattr(facetorch.trellis, "_BLOCK_CELLS", steps * 3 * p_width)
+    if not keep:
+        monkeypatch.setattr(facetorch.trellis, "_KEEP_CELLS", 0)
     blocked = trellis(**p, method=method, weight=0.7, return_costs=True)
     assert blocked.index.tolist() == whole.index.tolist()
     for a, b in zip(blocked, whole):
