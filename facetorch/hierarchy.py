@@ -16,14 +16,17 @@ Bilinear sampling reads an image faithfully at such positions only if the image 
 detail at or above the Nyquist frequency (½ cycle per pixel); a sharp frame does
 (a lip edge, the thin dark line of a closed mouth), and that detail aliases: the same
 mouth shifted by half a pixel gives another texture, and at small sizes this takes
-whole components of the appearance model. So every node low-passes the frames with a
-Gaussian of ``texture_sigma`` pixels (default 1, the unit-variance screen-space low-pass
-of EWA resampling, which leaves under 1 % of the amplitude at the Nyquist frequency)
-before sampling them, in fitting and encoding alike (the model then describes, and
-synthesises, the correspondingly smooth texture; 0 samples the frames as they are). On
-the synthetic speaker at 64 px (mouth 5 px tall) this leaves the mouth model 3
-components instead of 5, each a function of the articulation (R² ≥ 0.98 from the mouth
-controls, against 0.06–0.16 for the two it drops, which followed the sub-pixel phase).
+whole components of the appearance model. So a node can low-pass the frames with a
+Gaussian of ``texture_sigma`` pixels before sampling them, in fitting and encoding alike
+(the model then describes, and synthesises, the correspondingly smooth texture).
+:data:`LOWPASS_SIGMA` = 1 px is the unit-variance screen-space low-pass of EWA resampling,
+which leaves under 1 % of the amplitude at the Nyquist frequency. On the synthetic
+speaker at 64 px (mouth 5 px tall) it leaves the mouth model 3 components instead of 5,
+each a function of the articulation (R² ≥ 0.98 from the mouth controls, against
+0.06–0.16 for the two it drops, which followed the sub-pixel phase). The default is 0
+(the frames sampled as they are): the models that are rendered keep the frames'
+sharpness, and the talking head fits a low-passed mouth of its own for the dual HMM to
+observe (:attr:`facetorch.model.TalkingHead.observed`).
 
 A :class:`Hierarchy` is a tree of nodes. The default for the iBUG-68 layout is
 the paper's: the face (root, all 68 points) with the mouth (points 48–67) as
@@ -72,7 +75,7 @@ from .pca import BufferModule
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
-__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "TEXTURE_SIGMA"]
+__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config"]
 
 _BATCH = 256
 """Frames warped at once while fitting or encoding many frames."""
@@ -80,8 +83,8 @@ _BATCH = 256
 MAX_COMPONENTS = 100
 """Default cap on the components of every PCA of a fitted hierarchy (see :meth:`Hierarchy.fit`)."""
 
-TEXTURE_SIGMA = 1.0
-"""Default σ (pixels) of the Gaussian low-pass applied to frames before their textures are sampled."""
+LOWPASS_SIGMA = 1.0
+"""σ (pixels) of the Gaussian low-pass that band-limits frames before their textures are sampled."""
 
 
 def _images(frames: torch.Tensor) -> torch.Tensor:
@@ -194,7 +197,7 @@ class Node(BufferModule):
         variance: float = 0.98,
         max_components: int | None = None,
         progress: bool = False,
-        texture_sigma: float = TEXTURE_SIGMA,
+        texture_sigma: float = 0.0,
     ) -> Node:
         """Fit one node from training frames (all assumed usable; see :meth:`Hierarchy.fit`).
 
@@ -238,6 +241,13 @@ class Node(BufferModule):
         mean_rotation = rotation_matrix(angle)
         mean_translation = -(mean_rotation @ points.mean((0, 1)))
         return cls(name, index, frame, appearance, colour, mean_rotation, mean_translation, texture_sigma=texture_sigma)
+
+    @classmethod
+    def from_state(cls, state_dict: dict[str, torch.Tensor], config: dict[str, Any]) -> Node:
+        """Rebuild a node (and its children) from its ``state_dict()`` and :func:`node_config`."""
+        node = _skeleton(state_dict, config, "")
+        node.load_state_dict(state_dict)
+        return node
 
     # ------------------------------------------------------------------ analysis
 
@@ -328,8 +338,9 @@ def _textures(frames: torch.Tensor, points: torch.Tensor, frame: ReferenceFrame,
     return torch.stack([y, hue, sat], 1)
 
 
-def _tree(node: Node) -> dict[str, Any]:
-    children = [_tree(child) for child in node.subnodes.values()]
+def node_config(node: Node) -> dict[str, Any]:
+    """JSON-able structure of a node and its children (names, low-pass) for :meth:`Node.from_state`."""
+    children = [node_config(child) for child in node.subnodes.values()]
     return {"name": node.name, "texture_sigma": node.texture_sigma, "children": children}
 
 
@@ -373,7 +384,7 @@ class Hierarchy(BufferModule):
         max_components: int | None = MAX_COMPONENTS,
         progress: bool = False,
         root: str = "face",
-        texture_sigma: float = TEXTURE_SIGMA,
+        texture_sigma: float = 0.0,
     ) -> Hierarchy:
         """Fit the root and its leaves from a corpus.
 
@@ -415,7 +426,7 @@ class Hierarchy(BufferModule):
     @property
     def config(self) -> dict[str, Any]:
         """JSON-able structure (layout, node tree) that with the state dict rebuilds the model."""
-        return {"layout": self.layout, "tree": _tree(self.root)}
+        return {"layout": self.layout, "tree": node_config(self.root)}
 
     @classmethod
     def from_state(cls, state_dict: dict[str, torch.Tensor], config: dict[str, Any]) -> Hierarchy:

@@ -11,7 +11,7 @@ from skimage.draw import polygon
 from facetorch.color import rgb_to_yiq
 from facetorch.corpus import Corpus
 from facetorch.errors import FitError, InputError, LandmarkError
-from facetorch.hierarchy import TEXTURE_SIGMA, Hierarchy, Node
+from facetorch.hierarchy import LOWPASS_SIGMA, Hierarchy, Node
 from facetorch.layout import mouth_opening
 from facetorch.shape import rotation_matrix
 from facetorch.warp import to_reference
@@ -72,7 +72,7 @@ def _corpus(t: int = 48, size: int = 96, seed: int = 0) -> tuple[Corpus, torch.T
 @pytest.fixture(scope="module")
 def fitted():
     corpus, opening = _corpus()
-    return Hierarchy.fit(corpus), corpus, opening
+    return Hierarchy.fit(corpus, texture_sigma=LOWPASS_SIGMA), corpus, opening
 
 
 def test_structure_and_access(fitted):
@@ -92,7 +92,7 @@ def speaker():
     from facetorch.synthetic import make_corpus
 
     corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
-    return Hierarchy.fit(corpus), corpus, torch.tensor(corpus.meta["synthetic"]["controls"]["opening"])
+    return Hierarchy.fit(corpus, texture_sigma=LOWPASS_SIGMA), corpus, torch.tensor(corpus.meta["synthetic"]["controls"]["opening"])
 
 
 @pytest.mark.parametrize("data", ["handmade", "synthetic"])
@@ -136,7 +136,7 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
         assert torch.allclose(node.place(data["shape"], data["rotation"], data["translation"]), points, atol=1e-3)
         # the textures are those of the whole frames, low-passed (scipy's Gaussian filter, edges
         # replicated), warped to the reference frame: cropping is exact
-        assert node.texture_sigma == TEXTURE_SIGMA > 0
+        assert node.texture_sigma == LOWPASS_SIGMA > 0
         images = lowpass(corpus.frames[:4].permute(0, 3, 1, 2).float() / 255, node.texture_sigma)
         yiq = node.frame.vectorize(rgb_to_yiq(to_reference(images, points, node.frame)))
         assert torch.allclose(data["lum"], yiq[:, 0], atol=2e-5)
@@ -183,13 +183,13 @@ def test_lowpass_makes_textures_insensitive_to_sub_pixel_shifts():
     widths = torch.tensor([0.6, 1.2, 1.8, 2.4], dtype=torch.float64)
     frames, marks = _band_frames(offsets, widths)
     spread = {}
-    for sigma in (0.0, TEXTURE_SIGMA):
+    for sigma in (0.0, LOWPASS_SIGMA):
         node = Node.fit("band", range(20), frames, marks, variance=1.0, texture_sigma=sigma)
         lum = node.extract(frames, marks)["lum"].double().unflatten(0, (offsets.numel(), widths.numel()))
         by_shift = (lum - lum.mean(0)).square().sum(-1).mean().sqrt()
         by_width = (lum.mean(0) - lum.mean((0, 1))).square().sum(-1).mean().sqrt()
         spread[sigma] = (float(by_shift), float(by_width))
-    (shift0, width0), (shift1, width1) = spread[0.0], spread[TEXTURE_SIGMA]
+    (shift0, width0), (shift1, width1) = spread[0.0], spread[LOWPASS_SIGMA]
     assert shift0 > 0.25 * width0 and shift1 < 0.1 * width1 and width1 > 0.7 * width0, spread
     with pytest.raises(InputError, match="texture_sigma"):
         Node.fit("band", range(20), frames, marks, texture_sigma=-1.0)
