@@ -21,8 +21,8 @@ fed the same speech parameters as the model, aligned by its audio-visual lag
 
 * ``mean`` — the mean mouth (c = 0) throughout;
 * ``state_means`` — the mean mouth of each λS Viterbi state (Brand-style voice puppetry without
-  the trellis): λA's means, extended to every component of c with λA's posteriors γ of the
-  training frames when λA models only the leading components (:func:`state_means`);
+  the trellis): the training frames' c weighted by λA's posteriors γ, which are λA's means
+  when λA observes this c (:func:`state_means`);
 * ``nearest`` — for each speech frame, the training frame whose speech parameters are nearest
   (Euclidean in b_S), no temporal model;
 * ``ridge`` — ridge regression from a ±3-frame context of b_S to c, its penalty chosen by
@@ -184,7 +184,7 @@ def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) 
 
 
 def state_means(head: TalkingHead) -> Tensor:
-    """(K, k) the γ-weighted mean of the training c in every λA state (λA's means when it models all of c)."""
+    """(K, k) the γ-weighted mean of the training c in every λA state (λA's means when it observes all of this c, ``hmm_sigma=0``)."""
     runs = head.dual.train_app.split(head.run_lengths.tolist())
     gamma = torch.cat([head.dual.appearance.posteriors(r[None])[0] for r in runs])  # (N, K)
     return (gamma.T @ head.train_c) / gamma.sum(0).clamp_min(torch.finfo(gamma.dtype).tiny)[:, None]

@@ -70,21 +70,23 @@ from .corpus import SAMPLE_RATE, Corpus
 from .dual_hmm import Decoded, DualHMM
 from .audio import atomic_file
 from .errors import FitError, InputError, ModelFileError
-from .hierarchy import Hierarchy
+from .hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config
 from .pca import PCA, BufferModule
 from .speech import FRAME_RATE, SpeechModel, n_speech_frames, resample_frames
 from .trellis import TrellisResult, smooth, trellis
 
 __all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 """Version of the model-file layout written by :meth:`TalkingHead.save`.
 
-Version 2: λS may observe b_S with its deltas (``speech_deltas``,
-:class:`~facetorch.dual_hmm.DualHMM`), which older readers would not apply. Version 1 files
-(λS of b_S alone) load and behave as before: the number of deltas is read from λS's dimension."""
+Version 3: the dual HMM observes a mouth model of its own (:attr:`TalkingHead.observed`, the
+mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
+deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load
+and behave as before: their λA observed the hierarchy's mouth itself, and the number of
+deltas is read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 """Model-file versions :meth:`TalkingHead.load` reads."""
 
 LEAF = "mouth"
@@ -204,14 +206,17 @@ def _digest(config: str, state: dict[str, Tensor]) -> str:
     return h.hexdigest()
 
 
-def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel) -> tuple[list[Tensor], list[Tensor]]:
-    """Per run of consecutive usable frames: mouth ``[c, b_hue, b_sat]`` interpolated onto the
-    run's 50 Hz speech frames, and those frames' b_S (runs shorter than 2 speech frames dropped)."""
+def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, observed: Node) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
+    """Per run of consecutive usable frames: mouth ``[c, b_hue, b_sat]`` and the observed mouth's
+    c interpolated onto the run's 50 Hz speech frames, and those frames' b_S (runs shorter than
+    2 speech frames dropped)."""
     used = hierarchy.training_frames
-    c, b_hue, b_sat = hierarchy[LEAF].encode(corpus.frames[used], corpus.landmarks[used].float())
-    params = torch.cat([c, b_hue, b_sat], 1)  # (T_used, k + K_hue + K_sat), in `used` order
+    frames, landmarks = corpus.frames[used], corpus.landmarks[used].float()
+    c, b_hue, b_sat = hierarchy[LEAF].encode(frames, landmarks)
+    seen = observed.encode(frames, landmarks)[0]
+    params = torch.cat([c, b_hue, b_sat, seen], 1)  # (T_used, k + K_hue + K_sat + k_seen), in `used` order
     b_s = speech(corpus.audio)[0]  # (M, ds)
-    app_runs, speech_runs = [], []
+    runs, speech_runs = [], []
     offset = 0
     for a, b in _runs(used):
         run = params[offset : offset + (b - a)]
@@ -219,9 +224,10 @@ def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel) -> t
         j = _speech_frames_in_run(a, b, corpus.fps, b_s.shape[0])
         if j.numel() < 2:
             continue
-        app_runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
+        runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
         speech_runs.append(b_s[j])
-    return app_runs, speech_runs
+    width = params.shape[1] - seen.shape[1]
+    return [r[:, :width] for r in runs], [r[:, width:] for r in runs], speech_runs
 
 
 class TalkingHead(BufferModule):
@@ -229,12 +235,16 @@ class TalkingHead(BufferModule):
 
     Buffers:
         train_c: (N, k) mouth appearance parameters of every 50 Hz training frame (paired with
-            ``dual.train_speech``; ``dual.train_app`` is its leading components).
+            ``dual.train_speech``), what the animation outputs.
         train_hue: (N, K_hue) mouth hue weights of the same frames.
         train_sat: (N, K_sat) the same for saturation.
         background: (H, W, 3) uint8, the frame faces are rendered onto.
         run_lengths: (R,) long, lengths of the training runs (consecutive usable frames, at
             50 Hz) whose concatenation is ``dual.train_app`` / ``dual.train_speech``.
+
+    Submodules: :attr:`hierarchy`, :attr:`speech`, :attr:`dual`, and :attr:`observed`: the
+    mouth model the dual HMM observes (``dual.train_app`` holds its c of the same frames,
+    the leading ``app_components``), or None when λA observes the hierarchy's mouth itself.
 
     Attributes:
         fps: the training video's frame rate (animations come out at this rate).
@@ -263,11 +273,13 @@ class TalkingHead(BufferModule):
         fps: float = 25.0,
         seed: int = 0,
         lag: int = 0,
+        observed: Node | None = None,
     ) -> None:
         super().__init__()
         self.hierarchy = hierarchy
         self.speech = speech
         self.dual = dual
+        self.observed = observed
         self.register_buffer("train_c", train_c)
         self.register_buffer("train_hue", train_hue)
         self.register_buffer("train_sat", train_sat)
@@ -283,9 +295,14 @@ class TalkingHead(BufferModule):
         return self.dual.n_states
 
     @property
-    def mouth(self):  # -> Node
+    def mouth(self) -> Node:
         """The mouth leaf node of the hierarchy."""
         return self.hierarchy[LEAF]
+
+    @property
+    def observed_mouth(self) -> Node:
+        """The mouth model whose c the dual HMM observes (:attr:`observed`, else :attr:`mouth`)."""
+        return self.mouth if self.observed is None else self.observed
 
     # ------------------------------------------------------------------ training
 
@@ -302,6 +319,7 @@ class TalkingHead(BufferModule):
         lag: int | None = None,
         n_iter: int = 50,
         covar_floor: float = 1e-3,
+        hmm_sigma: float = LOWPASS_SIGMA,
         progress: bool = False,
     ) -> TalkingHead:
         """Train every part of the model from one corpus.
@@ -322,6 +340,9 @@ class TalkingHead(BufferModule):
                 estimates it from the training pairs in [0, MAX_LAG] (:func:`estimate_lag`).
             n_iter: Baum–Welch iteration cap.
             covar_floor: relative covariance floor of λA and λS.
+            hmm_sigma: σ in pixels of the low-pass of the mouth the dual HMM observes
+                (:attr:`observed`; see the module notes); 0 lets λA observe the hierarchy's
+                mouth itself, as the paper.
             progress: tqdm bars on the long steps.
 
         Raises:
@@ -330,15 +351,20 @@ class TalkingHead(BufferModule):
         if app_components is not None and app_components < 1:
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
+        used = hierarchy.training_frames
+        observed = None if hmm_sigma == hierarchy[LEAF].texture_sigma else Node.fit(
+            LEAF, corpus.regions[LEAF], corpus.frames if used.numel() == corpus.n_frames else corpus.frames[used],
+            corpus.landmarks[used].float(), variance, MAX_COMPONENTS, progress, texture_sigma=hmm_sigma)
         speech = SpeechModel.fit(corpus.audio, variance=speech_variance)
-        app_runs, speech_runs = _paired_runs(corpus, hierarchy, speech)
+        app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more")
         if lag is None:
-            lag = estimate_lag(app_runs, speech_runs, hierarchy[LEAF].appearance.n_components)
-        return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[hierarchy.training_frames[0]].clone(), corpus.fps,
+            lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
+        return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[used[0]].clone(), corpus.fps,
                               states=states, seed=seed, app_components=app_components, lag=lag, n_iter=n_iter,
-                              covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress)
+                              covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress,
+                              observed=observed, observed_runs=None if observed is None else seen_runs)
 
     @classmethod
     def from_pairs(
@@ -357,6 +383,8 @@ class TalkingHead(BufferModule):
         covar_floor: float = 1e-3,
         speech_deltas: int = 0,
         progress: bool = False,
+        observed: Node | None = None,
+        observed_runs: list[Tensor] | None = None,
     ) -> TalkingHead:
         """The dual-HMM step of :meth:`fit`, from fitted models and paired training runs.
 
@@ -366,27 +394,34 @@ class TalkingHead(BufferModule):
                 mouth at t is paired with its speech at t + ``lag`` (runs left with fewer
                 than 2 pairs are dropped).
             background: (H, W, 3) uint8 frame to render onto.
+            observed: the mouth model λA observes, or None for the hierarchy's mouth.
+            observed_runs: its c of the same frames (T_i, k_obs), given with ``observed``.
             Others: as in :meth:`fit`.
         """
         mouth = hierarchy[LEAF]
         k = mouth.appearance.n_components
         k_hue = mouth.colour.hue.n_components
-        m = k if app_components is None else app_components
-        if not 1 <= m <= k:
-            raise InputError(f"app_components must lie in [1, {k}] (the mouth model's components), got {app_components}")
+        if (observed is None) != (observed_runs is None):
+            raise InputError("observed and observed_runs go together")
+        seen_runs = [r[:, :k] for r in app_runs] if observed_runs is None else observed_runs
+        k_seen = seen_runs[0].shape[1]
+        m = k_seen if app_components is None else app_components
+        if not 1 <= m <= k_seen:
+            raise InputError(f"app_components must lie in [1, {k_seen}] (the observed mouth model's components), got {app_components}")
         if lag < 0:
             raise InputError(f"lag must be ≥ 0 frames, got {lag}")
         keep = [i for i, r in enumerate(app_runs) if r.shape[0] - lag >= 2]
         if not keep:
             raise FitError(f"no training run is longer than the audio-visual lag of {lag} frames + 1")
         app_runs = [app_runs[i][: app_runs[i].shape[0] - lag] for i in keep]
+        seen_runs = [seen_runs[i][: seen_runs[i].shape[0] - lag] for i in keep]
         speech_runs = [speech_runs[i][lag:] for i in keep]
-        dual = DualHMM.fit([r[:, :m] for r in app_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
+        dual = DualHMM.fit([r[:, :m] for r in seen_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
                            covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress)
         paired = torch.cat(app_runs)
         run_lengths = torch.tensor([r.shape[0] for r in app_runs])
         c, hue, sat = paired[:, :k], paired[:, k : k + k_hue], paired[:, k + k_hue :]
-        return cls(hierarchy, speech, dual, c, hue, sat, background, run_lengths, fps, seed, lag)
+        return cls(hierarchy, speech, dual, c, hue, sat, background, run_lengths, fps, seed, lag, observed)
 
     # ------------------------------------------------------------------ animation
 
@@ -495,6 +530,7 @@ class TalkingHead(BufferModule):
             "lag": self.lag,
             "n_states": self.n_states,
             "hierarchy": self.hierarchy.config,
+            "observed": None if self.observed is None else node_config(self.observed),
             "speech": {"sample_rate": self.speech.sample_rate, "n_coeffs": self.speech.mfcc.n_coeffs},
         }
 
@@ -507,7 +543,9 @@ class TalkingHead(BufferModule):
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
         empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
-        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"], config["lag"])
+        tree = config.get("observed")  # (none before version 3)
+        observed = None if tree is None else Node.from_state({k[9:]: v for k, v in state_dict.items() if k.startswith("observed.")}, tree)
+        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"], config["lag"], observed)
         model.load_state_dict(state_dict)
         return model
 

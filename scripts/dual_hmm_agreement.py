@@ -59,7 +59,7 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
         for shift in range(-2, 3):
             near[run] |= speech[run] == alloc[run[(torch.arange(run.numel()) + shift).clamp(0, run.numel() - 1)]]
     # held out: the test mouth encoded by the trained model, at 50 Hz, beside its speech at t + lag
-    c = head.mouth.encode(test.frames, test.landmarks.float())[0][:, : dual.train_app.shape[1]]
+    c = head.observed_mouth.encode(test.frames, test.landmarks.float())[0][:, : dual.train_app.shape[1]]
     b = head.aligned(head.speech_parameters(test.audio))[0]
     n = min(resample_frames(c, test.fps, FRAME_RATE).shape[0], b.shape[0] - head.lag)
     c50 = resample_frames(c, test.fps, FRAME_RATE, n_out=n).to(dual.train_app.dtype)

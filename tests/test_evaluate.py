@@ -11,6 +11,7 @@ import torch
 from _trained import corpora, trained
 from facetorch.errors import InputError
 from facetorch.evaluate import BASELINES, Evaluation, RidgeRegression, context_stack, evaluate, pearson, state_means
+from facetorch.model import TalkingHead
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +53,11 @@ def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> Non
 
 def test_state_means_are_the_appearance_hmm_means() -> None:
     head = trained()
-    # λA models all of c here, so the γ-weighted means of c are λA's (converged) M-step means
-    torch.testing.assert_close(state_means(head), head.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std()))
+    # a λA of the rendered mouth's c (no low-passed mouth of its own): the γ-weighted means of c
+    # are λA's (converged) M-step means
+    paper = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+                                   [head.dual.train_speech], head.background, head.fps, states=6, seed=0, n_iter=10)
+    torch.testing.assert_close(state_means(paper), paper.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std()))
 
 
 def test_pearson_matches_numpy() -> None:

@@ -12,6 +12,7 @@ import torch
 from _trained import corpora, trained
 from facetorch.corpus import SAMPLE_RATE
 from facetorch.errors import InputError, ModelFileError
+from facetorch.hierarchy import LOWPASS_SIGMA
 from facetorch.model import FORMAT_VERSION, TalkingHead, _digest, interpolate_at
 
 
@@ -33,7 +34,11 @@ def test_training_pairs_every_50hz_frame(head: TalkingHead) -> None:
     # speech frames j with j / 50 ≤ (T − 1) / 25, less the last `lag` mouths (their speech is past the end)
     assert n == round(train.duration * 50) - 1 - head.lag
     assert head.train_c.shape == (n, head.mouth.appearance.n_components)
-    assert torch.equal(head.dual.train_app, head.train_c)  # λA models all of c by default
+    # λA observes all of the c of a low-passed mouth model of its own, of the same frames
+    assert head.observed.texture_sigma == LOWPASS_SIGMA and head.mouth.texture_sigma == 0
+    seen25 = head.observed.encode(train.frames, train.landmarks.float())[0]
+    assert head.dual.train_app.shape == (n, head.observed.appearance.n_components)
+    torch.testing.assert_close(head.dual.train_app[::2], seen25[: head.train_c[::2].shape[0]], rtol=1e-4, atol=1e-4)
     assert head.train_hue.shape == (n, head.mouth.colour.hue.n_components)
     # the 50 Hz c are the 25 fps c interpolated: even frames are the video frames themselves
     c25 = head.mouth.encode(train.frames, train.landmarks.float())[0]
@@ -155,7 +160,8 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     # λS that observes its b_S and Δb_S, cut back to the b_S block and written as version 1
     payload = _payload(saved)
     with_delta = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-                                        [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3, speech_deltas=1)
+                                        [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3, speech_deltas=1,
+                                        observed=head.observed, observed_runs=[head.dual.train_app])
     assert with_delta.dual.speech_deltas == 1
     state = {k: v for k, v in payload["state"].items()}
     ds = head.dual.train_speech.shape[1]
@@ -175,6 +181,24 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     path, _ = loaded.dual.speech.decode(b)
     assert torch.equal(loaded.dual.decode(b).viterbi, path)  # Viterbi of b_S alone
     assert loaded.animate(corpora()[1].audio[:SAMPLE_RATE]).mouth_c.shape[0] == 25
+
+
+def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingHead, saved, tmp_path) -> None:
+    # a version-2 file: no observed mouth of its own, λA of the hierarchy's mouth c (hmm_sigma=0)
+    paper = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+                                   [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3)
+    assert paper.observed is None and paper.observed_mouth is paper.mouth
+    assert torch.equal(paper.dual.train_app, head.train_c)
+    config = json.loads(json.dumps(paper.config))
+    del config["observed"]
+    config["format_version"] = 2
+    state, text = paper.state_dict(), json.dumps(config)
+    old = tmp_path / "version-2.pt"
+    torch.save({"format": "facetorch.TalkingHead", "format_version": 2, "config": text, "state": state, "sha256": _digest(text, state)}, old)
+    loaded = TalkingHead.load(old)
+    assert loaded.observed is None
+    wave = corpora()[1].audio[:SAMPLE_RATE]
+    assert torch.equal(loaded.animate(wave).trellis.index, paper.animate(wave).trellis.index)
 
 
 def test_refused_model_files(saved, tmp_path) -> None:
