@@ -13,14 +13,14 @@ from pathlib import Path
 import torch
 
 from facetorch.corpus import Corpus
-from facetorch.synthetic import make_corpus
+from facetorch.synthetic import VERSION, make_corpus
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
 
 
 def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int = 0) -> Corpus:
     """``make_corpus(seconds, size, speaker, seed)``, from the cache when it is there."""
-    path = CACHE / f"synthetic-{seconds:g}s-{size}px-speaker{speaker}-seed{seed}.pt"
+    path = CACHE / f"synthetic-v{VERSION}-{seconds:g}s-{size}px-speaker{speaker}-seed{seed}.pt"
     try:
         d = torch.load(path, weights_only=True)
         return Corpus(d["frames"], d["fps"], d["audio"], d["landmarks"], d["valid"], d["layout"],

@@ -24,7 +24,8 @@ import torch
 from _corpora import CACHE, synthetic_corpus
 from facetorch.errors import ModelFileError
 from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack
-from facetorch.model import TalkingHead
+from facetorch.model import FORMAT_VERSION, TalkingHead
+from facetorch.synthetic import VERSION
 
 
 def best(fn, repeat: int) -> float:
@@ -43,7 +44,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(2)
     corpus = synthetic_corpus(args.seconds, 64, speaker=0, seed=3)
-    path = CACHE / f"bench-animate-{args.seconds:g}s.pt"
+    path = CACHE / f"bench-animate-{args.seconds:g}s-v{VERSION}-model{FORMAT_VERSION}.pt"
     try:
         head = TalkingHead.load(path)
     except ModelFileError:

@@ -49,10 +49,10 @@ SAMPLE = 256
 
 def _model(train_seconds: float) -> Path:
     from facetorch.errors import ModelFileError
-    from facetorch.model import TalkingHead
-    from facetorch.synthetic import make_corpus
+    from facetorch.model import FORMAT_VERSION, TalkingHead
+    from facetorch.synthetic import VERSION, make_corpus
 
-    path = CACHE / f"bench-pipeline-{train_seconds:g}s-{SIZE}px.pt"
+    path = CACHE / f"bench-pipeline-{train_seconds:g}s-{SIZE}px-v{VERSION}-model{FORMAT_VERSION}.pt"
     try:
         TalkingHead.load(path)
     except ModelFileError:

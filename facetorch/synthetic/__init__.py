@@ -39,7 +39,10 @@ from .phones import CONTROLS, PHONE_NAMES, PHONES, coarticulate, sample_script
 from .speaker import Speaker, make_speaker
 from .voice import synthesize
 
-__all__ = ["make_corpus", "make_speaker", "Speaker", "PHONES", "PHONE_NAMES", "CONTROLS", "MIN_SIZE"]
+__all__ = ["make_corpus", "make_speaker", "Speaker", "PHONES", "PHONE_NAMES", "CONTROLS", "MIN_SIZE", "VERSION"]
+
+VERSION = 2
+"""Bumped whenever the same arguments make a different corpus (2: small features box-filtered), so caches can key on it."""
 
 MIN_SIZE = 32
 """Smallest image size the face can be drawn at."""
