@@ -127,10 +127,12 @@ def main() -> None:
     # the alternatives share the default's hierarchy, speech model and (already lag-paired) runs
     app_runs = list(torch.cat([head.train_c, head.train_hue, head.train_sat], 1).split(head.run_lengths.tolist()))
     speech_runs = list(head.dual.train_speech.split(head.run_lengths.tolist()))
+    seen_runs = list(head.dual.train_app.split(head.run_lengths.tolist()))
     for states, deltas in ALTERNATIVES:
         if (states, deltas) not in rows:
             other = TalkingHead.from_pairs(head.hierarchy, head.speech, app_runs, speech_runs, head.background, head.fps,
-                                           states=states, seed=0, lag=0, speech_deltas=deltas)
+                                           states=states, seed=0, lag=0, speech_deltas=deltas,
+                                           observed=head.observed, observed_runs=seen_runs)
             rows[(states, deltas)] = agreement(head, other.dual, test)
     n = head.dual.alloc.numel()
     default = rows[(head.n_states, default_deltas)]

@@ -14,6 +14,7 @@ from facetorch.corpus import SAMPLE_RATE
 from facetorch.errors import InputError, ModelFileError
 from facetorch.hierarchy import LOWPASS_SIGMA
 from facetorch.model import FORMAT_VERSION, TalkingHead, _digest, interpolate_at
+from facetorch.synthetic import make_corpus
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +110,24 @@ def test_audio_read_in_pieces_animates_as_the_whole(head: TalkingHead) -> None:
     torch.testing.assert_close(head.speech_parameters(wave.split(777)), head.speech_parameters(wave))
     with pytest.raises(InputError, match="shorter than one video frame"):
         head.animate(iter([wave[:700], wave[:500]]))
+
+
+def test_speech_decodes_the_allocated_states_of_most_training_frames(record_property) -> None:
+    """Issue 4's figure, at ``scripts/dual_hmm_agreement.py``'s setting (60 s at 64 px, 16 states):
+    λS's Viterbi states of the training speech are the λA allocation of most frames (0.510 here),
+    more than with the paper's λA of the sharp mouth (0.425), whose aliased components
+    speech cannot know."""
+    train = make_corpus(seconds=60.0, size=64, speaker=0, seed=1)
+
+    def agreement(head: TalkingHead) -> float:
+        runs = head.dual.train_speech.split(head.run_lengths.tolist())
+        decoded = torch.cat([head.dual.decode(r[None]).states[0] for r in runs])
+        return float((decoded == head.dual.alloc).double().mean())
+
+    low_passed, sharp = (agreement(TalkingHead.fit(train, seed=0, hmm_sigma=sigma)) for sigma in (LOWPASS_SIGMA, 0.0))
+    record_property("agreement", low_passed)
+    record_property("agreement_sharp_mouth", sharp)
+    assert low_passed > 0.5 and low_passed > sharp + 0.05, (low_passed, sharp)
 
 
 def test_silence_and_tiny_audio(head: TalkingHead) -> None:
