@@ -39,6 +39,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
@@ -160,6 +161,8 @@ def _child(model: str, audio: str, out: str, threads: int, trellis: str) -> None
     summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis)
     summary["cpu_s"] = time.process_time() - cpu
     summary["peak_rss_mb"] = _peak_rss_mb()
+    with np.load(Path(out).with_suffix(".npz")) as arrays:
+        summary["kept_kb_per_frame"] = sum(arrays[k].nbytes for k in arrays.files) / 1024 / summary["frames"]
     print(json.dumps(summary))
 
 
@@ -233,9 +236,11 @@ def main() -> None:
     print(f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s ({args.seconds / encoder['seconds']:.1f}x real time); "
           f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}")
     if long_run is not None:
+        growth_kb = (long_run["peak_rss_mb"] - ours["peak_rss_mb"]) * 1024 / (long_run["frames"] - frames)
         print(f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = {long_run['realtime_factor']:5.1f}x real time, "
               f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
-              f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio)")
+              f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: {growth_kb:.1f} KB more per extra "
+              f"video frame; the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)")
     figures: dict[str, Any] = {
         "bench": "pipeline", "size": SIZE, "threads": args.threads, "trellis": args.trellis, "audio_s": args.seconds, "frames": frames,
         "seconds": round(ours["seconds"], 2), "cpu_s": round(ours["cpu_s"], 2), "realtime_factor": round(ours["realtime_factor"], 2),
@@ -248,7 +253,8 @@ def main() -> None:
         figures["stages_cpu_s"] = {k: round(v["cpu_s"], 3) for k, v in breakdown["stages"].items()}
     if long_run is not None:
         figures.update({"long_audio_s": args.long_seconds, "long_seconds": round(long_run["seconds"], 1),
-                        "long_realtime_factor": round(long_run["realtime_factor"], 2), "long_peak_rss_mb": round(long_run["peak_rss_mb"])})
+                        "long_realtime_factor": round(long_run["realtime_factor"], 2), "long_peak_rss_mb": round(long_run["peak_rss_mb"]),
+                        "long_growth_kb_per_frame": round(growth_kb, 2), "kept_kb_per_frame": round(long_run["kept_kb_per_frame"], 2)})
     print(json.dumps(figures))
 
 
