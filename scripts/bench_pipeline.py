@@ -7,7 +7,7 @@ faster than real time on 2 cores (≤ 9 s); peak memory printed; a longer audio
 
 The model is trained once on a synthetic corpus at 256 px (cached under /tmp, not timed).
 The driving audio is held-out speech of the same speaker, tiled to the length wanted.
-Every measurement runs in a fresh process, so its peak resident memory (``ru_maxrss``) is
+Every measurement runs in a fresh process, so its peak resident memory (``VmHWM``) is
 its own:
 
 * the **breakdown**: each stage of the job timed on its own (wall and CPU seconds, the
@@ -74,7 +74,17 @@ def _audio(seconds: float, folder: Path) -> Path:
 
 
 def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    """This process's peak resident memory since it started its program, MB.
+
+    Linux's ``ru_maxrss`` survives ``exec``: a child started by a large parent (this script,
+    after writing an hour of audio) would report the parent's peak. ``VmHWM`` is the peak of
+    the child's own address space.
+    """
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]) -> Any:
