@@ -98,7 +98,8 @@ class MouthAnimation:
 
     Attributes:
         decoded: the dual HMM's states of the speech (50 Hz, batch of one).
-        trellis: the trellis result (chosen training frames, costs, confidences; 50 Hz).
+        trellis: the trellis result (chosen training frames, their costs and confidences; 50 Hz;
+            the per-cell tables only with ``return_costs=True``).
         mouth_c50: (M, k) smoothed mouth appearance parameters at 50 Hz.
         mouth_c: (T, k) the same at the video rate.
         mouth_hue, mouth_sat: (T, K_hue), (T, K_sat) the chosen training frames' colour weights.
