@@ -139,6 +139,9 @@ def columns(alloc: torch.Tensor, n_states: int) -> Columns:
 _BLOCK_CELLS = 1 << 20
 """Cells (utterances × steps × largest column) whose costs are held at once: 1 Mi, 4 MB a table in float32."""
 
+_SMOOTH_STEPS = 1 << 13
+"""Steps smoothed at once (8192, 164 s at 50 Hz)."""
+
 _KEEP_CELLS = 1 << 24
 """Largest dynamic programme whose values D are all kept for the way back (16 Mi cells, 64 MB
 in float32); beyond it they are recomputed a block at a time from checkpoints."""
@@ -426,11 +429,24 @@ def smooth(
     check_shape(confidence, [str(c.shape[0]), str(c.shape[1])], "confidence")
     if window < 1 or window % 2 == 0:
         raise InputError(f"smoothing window must be a positive odd number of frames, got {window}")
-    valid = torch.ones_like(confidence, dtype=torch.bool) if lengths is None else _time_mask(lengths, c.shape[1])
+    m, half = c.shape[1], window // 2
+    valid = torch.ones_like(confidence, dtype=torch.bool) if lengths is None else _time_mask(lengths, m)
     v = valid.to(c.dtype)
     w = confidence.to(c.dtype) * v
+    # in blocks of steps with the window's reach on each side (exact: a window about a step of
+    # the block lies within it), so long utterances need a block's temporaries
+    out = torch.empty_like(c)
+    for t0 in range(0, m, _SMOOTH_STEPS):
+        t1 = min(t0 + _SMOOTH_STEPS, m)
+        a, b = max(t0 - half, 0), min(t1 + half, m)
+        out[:, t0:t1] = _weighted_mean(c[:, a:b], w[:, a:b], v[:, a:b], window)[:, t0 - a : t1 - a]
+    return out
 
-    def window_sum(x: torch.Tensor) -> torch.Tensor:  # (B, M, E) → (B, M, E)
+
+def _weighted_mean(c: torch.Tensor, w: torch.Tensor, v: torch.Tensor, window: int) -> torch.Tensor:
+    """:func:`smooth` of (B, S, D) steps with weights ``w`` and validity ``v`` (B, S), zero padded at both ends."""
+
+    def window_sum(x: torch.Tensor) -> torch.Tensor:  # (B, S, E) → (B, S, E)
         return torch.nn.functional.avg_pool1d(
             x.transpose(1, 2), window, stride=1, padding=window // 2, count_include_pad=True
         ).transpose(1, 2)

@@ -243,6 +243,19 @@ def test_weighted_smoothing_respects_lengths():
         smooth(x, w, window=4)
 
 
+@pytest.mark.parametrize("window", [1, 3, 7])
+@pytest.mark.parametrize("steps", [1, 2, 5])
+def test_smoothing_in_blocks_of_steps_equals_one_block(window, steps, monkeypatch):
+    gen = torch.Generator().manual_seed(window * 10 + steps)
+    c = torch.randn(3, 17, 4, generator=gen, dtype=torch.float64)
+    confidence = torch.rand(3, 17, generator=gen, dtype=torch.float64)
+    confidence[1, 4:9] = 0.0  # windows with no weight fall back to the plain mean
+    lengths = torch.tensor([17, 12, 3])
+    whole = smooth(c, confidence, window, lengths)
+    monkeypatch.setattr(facetorch.trellis, "_SMOOTH_STEPS", steps)
+    torch.testing.assert_close(smooth(c, confidence, window, lengths), whole, rtol=1e-12, atol=1e-12)
+
+
 def test_smoothing_keeps_constant_and_linear_trajectories():
     t = torch.arange(30, dtype=torch.float64)
     x = torch.stack([torch.full_like(t, 2.0), 3 * t - 1], -1)[None]
