@@ -10,6 +10,9 @@ ridge regression (context stack + one matrix product).
 
     .venv/bin/python scripts/bench_animate.py [--seconds 180] [--repeat 3]
 
+The whole ``facetorch animate`` job (face, rendering, H.264 + AAC at 256 × 256, and the hour's
+memory) is measured by ``scripts/bench_pipeline.py``.
+
 The LAST printed line is one JSON object with the figures.
 """
 
