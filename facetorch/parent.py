@@ -111,6 +111,9 @@ __all__ = [
     "fit_parent",
 ]
 
+_BLOCK = 1024
+"""Frames the approximation pastes and projects at once (its per-pixel temporaries are a block's)."""
+
 _INSIDE = -1e-6
 """Barycentric slack: a point whose smallest barycentric coordinate is above this is inside."""
 
@@ -466,7 +469,9 @@ class ParentApproximation:
         leaves: names of its children to paste, in order (a later leaf wins where two overlap).
 
     Calling it with ``{leaf name: (c, b_hue, b_sat)}`` (one entry per leaf; colour weights
-    may be None for the leaf's mean colour) gives the parent's :class:`ParentFit`.
+    may be None for the leaf's mean colour) gives the parent's :class:`ParentFit`. Frames are
+    independent; they are taken ``_BLOCK`` at a time, so any number of them needs the memory
+    of a block.
     """
 
     def __init__(self, parent: Node, leaves: Sequence[str] = ("mouth",)) -> None:
@@ -503,16 +508,25 @@ class ParentApproximation:
     def __call__(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
         if set(leaves) != set(self.regions):
             raise InputError(f"expected parameters for leaves {sorted(self.regions)}, got {sorted(leaves)}")
+        checked, batch = {}, None
+        for name, region in self.regions.items():
+            checked[name] = _check_params(region.leaf, *leaves[name], who=f"leaf {name!r}")
+            if batch is not None and checked[name][0].shape[0] != batch:
+                raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
+            batch = checked[name][0].shape[0]
+        fits = [self._block({name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()})
+                for a in range(0, max(batch, 1), _BLOCK)]
+        return ParentFit(*(torch.cat(part) for part in zip(*fits)))
+
+    def _block(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
+        """The approximation of a block of frames of checked leaf parameters."""
         parent = self.parent
         app, colour = parent.appearance, parent.colour
         b_x, b_hue, b_sat = self.base
         b_g = 0.0
-        batch = None
+        batch = next(iter(leaves.values()))[0].shape[0]
         for name, region in self.regions.items():
-            c, hue_w, sat_w = _check_params(region.leaf, *leaves[name], who=f"leaf {name!r}")
-            if batch is not None and c.shape[0] != batch:
-                raise InputError(f"leaf {name!r} has {c.shape[0]} frames, another leaf has {batch}")
-            batch, rows = c.shape[0], self.rows[name]
+            (c, hue_w, sat_w), rows = leaves[name], self.rows[name]
             leaf_shape, leaf_lum = region.leaf.appearance.decode(c)
             leaf_hue, leaf_sat = region.leaf.colour.decode(hue_w, sat_w)
             chroma = torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)
@@ -568,11 +582,11 @@ class _Problem:
         c, b_hue, b_sat = _check_params(leaf, c, b_hue, b_sat, who=f"leaf {leaf.name!r}")
         self.region = LeafRegion(parent, leaf)
         self.target_c = c
-        self.target_lum = leaf.appearance.decode(c)[1]
+        leaf_shape, self.target_lum = leaf.appearance.decode(c)
         hue, self.target_sat = leaf.colour.decode(b_hue, b_sat)
         self.target_dir = torch.stack([torch.cos(hue), torch.sin(hue)], 1)  # (B, 2, P_l)
         self.hue_defined = (self.target_sat >= leaf.colour.min_saturation).to(c.dtype)
-        self.target_shape = self.region.place_shape(leaf.appearance.decode(c)[0])
+        self.target_shape = self.region.place_shape(leaf_shape)
         self.noise = self.region.noise
         colour = parent.colour
         sub = self.region.sub_pixels

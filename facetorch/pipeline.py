@@ -55,10 +55,6 @@ __all__ = ["Animation", "animate", "render", "animate_file", "NPZ_KEYS"]
 NPZ_KEYS = ("face_landmarks", "mouth_landmarks", "mouth_c", "face_c")
 """Arrays of the ``.npz`` that :func:`animate_file` writes, one row per video frame."""
 
-_BLOCK = 1024
-"""Frames per block of the frame-by-frame steps over a whole animation (the face's textures
-of an hour at 256 px would take gigabytes at once)."""
-
 
 @dataclass
 class Animation:
@@ -128,12 +124,7 @@ def animate(
         InputError: audio shorter than a frame or not finite, an unknown method or option.
     """
     mouth = head.animate(wave, trellis=trellis)
-    leaf = (mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat)
-    if parent == "approximation":  # frame by frame, so in blocks: per-pixel temporaries of a block, not of an hour
-        fits = [fit_parent(parent, head.hierarchy, *block, **parent_options) for block in zip(*(x.split(_BLOCK) for x in leaf))]
-        face = ParentFit(*(torch.cat(part) for part in zip(*fits)))
-    else:  # the searches share their steps over all frames
-        face = fit_parent(parent, head.hierarchy, *leaf, **parent_options)
+    face = fit_parent(parent, head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat, **parent_options)
     root = head.hierarchy.root
     shape = root.appearance.decode_shape(face.c.detach())
     face_landmarks = root.place(shape)

@@ -79,6 +79,16 @@ def test_approximation_batch_equals_singles_and_float64(fitted):
     torch.testing.assert_close(batch.c.double(), double.c, atol=1e-3, rtol=1e-3)
 
 
+@pytest.mark.parametrize("block", [1, 3])
+def test_approximation_in_blocks_of_frames_equals_one_block(fitted, block, monkeypatch):
+    model, codes = fitted
+    mouth = [x[:7] for x in codes["mouth"]]
+    whole = parent.approximation(model, *mouth)
+    monkeypatch.setattr(parent, "_BLOCK", block)
+    for a, b in zip(parent.approximation(model, *mouth), whole):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
 def test_joint_approximation_of_two_leaves_uses_both(fitted):
     model, codes = fitted
     joint = parent.ParentApproximation(model.root, ("mouth", "eyes"))({n: codes[n] for n in ("mouth", "eyes")})

@@ -12,7 +12,6 @@ import pytest
 import soundfile as sf
 import torch
 
-from facetorch import pipeline
 from facetorch.audio import SAMPLE_RATE, load_audio
 from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
@@ -52,15 +51,14 @@ def imagine(real, tmp_path_factory) -> Path:
     return cut(real / "audio" / "imagine_48k_24bit_stereo.wav", tmp_path_factory.mktemp("audio") / "imagine.wav", 2.0)
 
 
-def test_animate_lengths_and_landmarks(head, synth, monkeypatch):
-    monkeypatch.setattr(pipeline, "_BLOCK", 16)  # the frame-by-frame steps run in blocks: 16 + 16 + 10 frames
+def test_animate_lengths_and_landmarks(head, synth):
     wave = synth(4.0, 64, 0, 0).audio[: int(1.7 * SAMPLE_RATE)]
     anim = animate(head, wave)
     t = round(1.7 * head.fps)
     assert anim.n_frames == t and anim.fps == head.fps == 25.0
     assert anim.face_c.shape[0] == anim.face_hue.shape[0] == anim.face_sat.shape[0] == anim.mouth_c.shape[0] == t
     assert anim.face_landmarks.shape == (t, 68, 2) and bool(torch.isfinite(anim.face_landmarks).all())
-    # the face is the approximation of the mouth trajectory (all frames at once), its landmarks its shape at the mean pose
+    # the face is the approximation of the mouth trajectory, its landmarks its shape at the mean pose
     expected = approximation(head.hierarchy, anim.mouth_c, anim.mouth.mouth_hue, anim.mouth.mouth_sat)
     for got, want in zip(anim.face, expected):
         torch.testing.assert_close(got, want)
