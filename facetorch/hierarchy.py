@@ -98,6 +98,13 @@ def _images(frames: torch.Tensor) -> torch.Tensor:
     return frames
 
 
+def _check_sigma(sigma: float) -> float:
+    """A texture low-pass σ in pixels, checked: finite and ≥ 0."""
+    if not (math.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"texture_sigma must be a finite number >= 0 pixels, got {sigma!r}")
+    return float(sigma)
+
+
 def _radius(sigma: float) -> int:
     """Half-width in pixels of the Gaussian low-pass kernel of ``sigma`` (truncated at 3σ, as scipy.ndimage)."""
     return int(3 * sigma + 0.5)
@@ -151,10 +158,8 @@ class Node(BufferModule):
         texture_sigma: float = 0.0,
     ) -> None:
         super().__init__()
-        if not (math.isfinite(texture_sigma) and texture_sigma >= 0):
-            raise InputError(f"texture_sigma must be a finite number >= 0 pixels, got {texture_sigma!r}")
         self.name = name
-        self.texture_sigma = float(texture_sigma)
+        self.texture_sigma = _check_sigma(texture_sigma)
         self.register_buffer("indices", indices.long())
         self.frame = frame
         self.appearance = appearance
@@ -211,8 +216,7 @@ class Node(BufferModule):
             progress: show a tqdm bar over the texture extraction.
             texture_sigma: σ (pixels) of the Gaussian low-pass before texture sampling (0: none).
         """
-        if not (math.isfinite(texture_sigma) and texture_sigma >= 0):
-            raise InputError(f"texture_sigma must be a finite number >= 0 pixels, got {texture_sigma!r}")
+        _check_sigma(texture_sigma)  # before the work
         index = torch.as_tensor(list(indices), dtype=torch.long)
         points = landmarks[:, index]
         try:
