@@ -33,6 +33,7 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 from collections import deque
@@ -245,7 +246,7 @@ def write_video(
             # on the encoder's: PyAV lets go of the GIL in swscale and x264
             with ThreadPoolExecutor(1, thread_name_prefix="encode") as pool:
                 pending: deque[Future[None]] = deque()
-                for chunk in _prepend(first, chunks):
+                for chunk in itertools.chain([first], chunks):
                     if chunk.shape[1:3] != (height, width):
                         raise InputError(f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}")
                     images = chunk.numpy() if lossless else _pad_even(chunk).numpy()
@@ -345,11 +346,6 @@ def _chunks(frames: torch.Tensor | Iterable[torch.Tensor], path: Path) -> Iterat
             )
         if chunk.shape[0]:
             yield chunk.cpu().contiguous()
-
-
-def _prepend(first: torch.Tensor, rest: Iterator[torch.Tensor]) -> Iterator[torch.Tensor]:
-    yield first
-    yield from rest
 
 
 def _pad_even(chunk: torch.Tensor) -> torch.Tensor:
