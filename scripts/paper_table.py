@@ -18,6 +18,10 @@ c (whitened by the mouth's eigenvalues; held out the same way), a nonlinear boun
 On the synthetic speaker the mean d is also split into frames with a blink under way
 (ground-truth blink > 0.05) and the rest.
 
+Frame by frame, the mean difference of d between the approximation and the simplex (and
+between the gradient fit and the approximation) is printed with its standard error, so a
+tie can be told from an ordering.
+
 Usage:
     python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real | --no-synthetic]
 
@@ -40,6 +44,8 @@ from facetorch.synthetic import make_corpus
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 PAPER = {"simplex": (32.81, 168.01), "approximation": (31.15, 118.87)}
+PAIRS = (("approximation", "simplex"), ("gradient", "approximation"))
+"""Methods compared frame by frame: the mean difference of d and its standard error."""
 
 
 def _timed(fn, repeat: int = 1):
@@ -77,9 +83,9 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
     blink = corpus.meta.get("synthetic", {}).get("blink")
     blinking = None if blink is None else torch.tensor(blink)[model.training_frames][pick] > 0.05
 
-    table = {}
+    table, distances = {}, {}
     for method, (c, seconds) in rows.items():
-        d = metric.mahalanobis(c - truth)
+        d = distances[method] = metric.mahalanobis(c - truth)
         table[method] = {
             "d_mean": float(d.mean()), "d_var": float(d.var()),
             "d2_mean": float(d.pow(2).mean()), "d2_var": float(d.pow(2).var()),
@@ -92,7 +98,14 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
         "k_face": metric.n_components, "k_mouth": model["mouth"].appearance.n_components,
         "face_pixels": model.root.frame.n_pixels, "mouth_pixels": model["mouth"].frame.n_pixels,
         "blink_frames": None if blinking is None else int(blinking.sum()), "methods": table,
+        "paired": {f"{a} - {b}": _paired(distances[a], distances[b]) for a, b in PAIRS},
     }
+
+
+def _paired(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
+    """Mean of the per-frame difference ``a − b`` (F,) and its standard error (the frames are the same)."""
+    diff = (a - b).double()
+    return {"mean": float(diff.mean()), "se": float(diff.std() / diff.numel() ** 0.5)}
 
 
 def _oracles(face_c: torch.Tensor, mouth_c: torch.Tensor, mouth_eig: torch.Tensor, pick: torch.Tensor, knn: int = 20) -> dict[str, torch.Tensor]:
@@ -136,6 +149,8 @@ def show(result: dict) -> None:
     print(f"mean d lower than the approximation's: gradient {lower('gradient'):+.1f} %; in-sample linear oracle "
           f"{lower('oracle linear (in-sample)'):+.1f} %, held-out linear {lower('oracle linear (held out)'):+.1f} %, "
           f"held-out k-NN {lower('oracle 20-NN (held out)'):+.1f} %")
+    print("frame by frame, mean difference of d ± its standard error: " + "; ".join(
+        f"{pair} {p['mean']:+.3f} ± {p['se']:.3f}" for pair, p in result["paired"].items()))
     best = max(lower(k) for k in m if k.startswith("oracle"))
     if best < 20:
         print(f"-> 20 % below the approximation is out of reach here: the best oracle from the mouth c is only {best:.1f} % below it")
