@@ -20,10 +20,12 @@ On the synthetic speaker the mean d is also split into frames with a blink under
 
 Frame by frame, the mean difference of d between the approximation and the simplex (and
 between the gradient fit and the approximation) is printed with its standard error, so a
-tie can be told from an ordering.
+tie can be told from an ordering. ``--modes`` prints, per face mode, its eigenvalue, how much
+of it the mouth c (and on the synthetic speaker the blink) explains, and each method's share
+of d² in it: where the distance comes from.
 
 Usage:
-    python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real | --no-synthetic]
+    python scripts/paper_table.py [--seconds 60] [--size 128] [--frames 100] [--no-real | --no-synthetic] [--modes]
 
 The last printed line is one JSON object with every figure.
 """
@@ -90,6 +92,7 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
             "d_mean": float(d.mean()), "d_var": float(d.var()),
             "d2_mean": float(d.pow(2).mean()), "d2_var": float(d.pow(2).var()),
             "s_per_frame": seconds / n_frames, "frames_per_s": n_frames / seconds if seconds == seconds else None,
+            "d2_per_mode": ((c - truth).pow(2) / metric.eigenvalues).mean(0).tolist(),
         }
         if blinking is not None:
             table[method] |= {"d_mean_blink": float(d[blinking].mean()), "d_mean_rest": float(d[~blinking].mean())}
@@ -99,7 +102,17 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
         "face_pixels": model.root.frame.n_pixels, "mouth_pixels": model["mouth"].frame.n_pixels,
         "blink_frames": None if blinking is None else int(blinking.sum()), "methods": table,
         "paired": {f"{a} - {b}": _paired(distances[a], distances[b]) for a, b in PAIRS},
+        "eigenvalues": metric.eigenvalues.tolist(),
+        "r2_from_mouth": _r2(mouth[0], face[0]).tolist(),
+        "r2_from_blink": None if blink is None else _r2(torch.tensor(blink)[model.training_frames, None], face[0]).tolist(),
     }
+
+
+def _r2(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per column of ``y (T, k)``: the fraction of its variance a least-squares affine map from ``x (T, m)`` explains."""
+    design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=x.dtype)], 1).double()
+    residual = y.double() - design @ torch.linalg.lstsq(design, y.double()).solution
+    return 1 - residual.var(0) / y.double().var(0)
 
 
 def _paired(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
@@ -129,6 +142,17 @@ def _oracles(face_c: torch.Tensor, mouth_c: torch.Tensor, mouth_eig: torch.Tenso
         "oracle linear (held out)": torch.einsum("fi,fik->fk", design[pick], held).to(face_c.dtype),
         f"oracle {knn}-NN (held out)": face_c[near].mean(1),
     }
+
+
+def show_modes(result: dict) -> None:
+    """Each face mode's eigenvalue, R² from the mouth c (and the blink), and each method's mean d² in it."""
+    methods = ["approximation", "simplex", "gradient", "oracle linear (in-sample)"]
+    blink = result["r2_from_blink"]
+    print("\nper face mode: mean (ĉ − c)²/λ over the frames (these add up to the mean d²)")
+    print(f"{'mode':>4s} {'λ':>8s} {'R² mouth':>9s}" + (f" {'R² blink':>9s}" if blink else "") + "".join(f" {m[:13]:>13s}" for m in methods))
+    for k, eig in enumerate(result["eigenvalues"]):
+        row = f"{k:4d} {eig:8.3g} {result['r2_from_mouth'][k]:9.3f}" + (f" {blink[k]:9.3f}" if blink else "")
+        print(row + "".join(f" {result['methods'][m]['d2_per_mode'][k]:13.3f}" for m in methods))
 
 
 def show(result: dict) -> None:
@@ -165,6 +189,7 @@ def main() -> None:
     parser.add_argument("--gradient-iter", type=int, default=100)
     parser.add_argument("--no-real", action="store_true", help="skip the real clip")
     parser.add_argument("--no-synthetic", action="store_true", help="skip the synthetic speaker")
+    parser.add_argument("--modes", action="store_true", help="also print each face mode's share of d² per method")
     args = parser.parse_args()
     torch.manual_seed(0)
 
@@ -173,10 +198,14 @@ def main() -> None:
         synthetic = make_corpus(seconds=args.seconds, size=args.size, speaker=0, seed=0)
         results.append(evaluate(f"synthetic speaker 0, {args.seconds:g} s", synthetic, args.frames, args.simplex_iter, args.gradient_iter))
         show(results[-1])
+        if args.modes:
+            show_modes(results[-1])
     if not args.no_real:
         real = Corpus.from_video(REAL / "video" / "WDA_KatieHill_000.mp4", REAL / "landmarks" / "WDA_KatieHill_000.dlib68.npy")
         results.append(evaluate("WDA_KatieHill_000", real, args.frames, args.simplex_iter, args.gradient_iter))
         show(results[-1])
+        if args.modes:
+            show_modes(results[-1])
     print("\npaper (own data, 3 min):", ", ".join(f"{k} mean {m} var {v}" for k, (m, v) in PAPER.items()),
           "(the paper does not say whether it reports d or d²)")
     print(json.dumps({"bench": "paper_table", "distance": "Mahalanobis d under the face's combined eigenvalues", "results": results}))
