@@ -88,11 +88,10 @@ def resample_to(wave: torch.Tensor, sr: int, target: int = SAMPLE_RATE) -> torch
     Returns:
         (..., ceil(N · target / sr)) float waveform; ``wave`` itself if ``sr == target``.
     """
-    if int(sr) != sr or sr <= 0 or int(target) != target or target <= 0:
-        raise InputError(f"sample rates must be positive integers, got {sr} → {target}")
+    sr, target = _positive_int(sr, "sample rate"), _positive_int(target, "target sample rate")
     if sr == target:
         return wave
-    return AF.resample(wave, int(sr), int(target))
+    return AF.resample(wave, sr, target)
 
 
 def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE) -> tuple[torch.Tensor, int]:
@@ -143,13 +142,12 @@ def stream_audio(
             unreadable or has no audio stream; NaN / infinite samples when the block
             holding them is reached; a file without samples at the end.
     """
-    for name, value in (("sample_rate", sample_rate), ("block_samples", block_samples)):
-        if int(value) != value or value <= 0:
-            raise InputError(f"{name} must be a positive integer, got {value}")
+    sample_rate = _positive_int(sample_rate, f"sample_rate for {path}")
+    block_samples = _positive_int(block_samples, f"block_samples for {path}")
     pieces = _decode(Path(path))
     sr, _ = next(pieces)
     mono = (to_mono(piece) for piece in pieces)
-    yield from _regroup(_resample_stream(mono, sr, int(sample_rate)), int(block_samples))
+    yield from _regroup(_resample_stream(mono, sr, sample_rate), block_samples)
 
 
 def read_audio_channels(path: str | os.PathLike) -> tuple[np.ndarray, int, float]:
@@ -288,12 +286,14 @@ def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
     Args:
         path: output file.
         wave: (N,) mono or (C, N) channels-first float waveform, finite.
-        sr: its sample rate.
+        sr: its sample rate, a positive integer (a WAV header holds no fraction).
 
     Raises:
-        InputError: wave of the wrong shape, empty, or not finite.
+        InputError: wave of the wrong shape, empty, or not finite; a rate that is not a
+            positive integer (nothing is written).
         MediaError: if the file cannot be written (nothing is left behind).
     """
+    sr = _positive_int(sr, f"sample rate for {path}")
     if wave.ndim not in (1, 2) or wave.shape[-1] == 0:
         raise InputError(f"wave must be a non-empty (N,) or (C, N) tensor, got {tuple(wave.shape)}")
     if not bool(torch.isfinite(wave).all()):
@@ -301,7 +301,7 @@ def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
     data = wave.detach().to("cpu", torch.float32).numpy()
     data = data if data.ndim == 1 else data.T
     with atomic_file(path) as tmp:
-        sf.write(tmp, data, int(sr), subtype="FLOAT", format="WAV")
+        sf.write(tmp, data, sr, subtype="FLOAT", format="WAV")
 
 
 @contextlib.contextmanager
@@ -332,6 +332,26 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _positive_int(value: float, name: str) -> int:
+    """``value`` as an ``int`` if it is a whole number > 0 (``32000.0`` is, ``32000.7`` is not).
+
+    Raises:
+        InputError: ``"{name} must be a positive integer, got {value}"`` otherwise
+            (zero, negative, fractional, infinite, NaN or not a number).
+
+    Example:
+        >>> _positive_int(32000.0, "sample rate")
+        32000
+    """
+    try:
+        whole = math.isfinite(value) and value > 0 and int(value) == value
+    except (TypeError, ValueError):
+        whole = False
+    if not whole:
+        raise InputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
 
 
 def _one_line(e: BaseException) -> str:

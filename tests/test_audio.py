@@ -86,6 +86,32 @@ def test_save_wav_refuses_bad_input_and_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("sr", [0, -8000, 32000.7, math.inf, math.nan, "32000"])
+def test_save_wav_refuses_a_rate_that_is_not_a_positive_integer(tmp_path, sr):
+    target = tmp_path / "a.wav"
+    with pytest.raises(InputError, match=r"^sample rate for .*a\.wav must be a positive integer, got [^\n]*$"):
+        save_wav(target, torch.zeros(10), sr)
+    assert list(tmp_path.iterdir()) == []
+    save_wav(target, torch.ones(10), SAMPLE_RATE)  # an existing file is left as it was
+    with pytest.raises(InputError, match="positive integer"):
+        save_wav(target, torch.zeros(10), sr)
+    assert [p.name for p in tmp_path.iterdir()] == ["a.wav"] and torch.equal(load_audio(target)[0], torch.ones(10))
+
+
+def test_save_wav_takes_a_whole_float_rate_as_that_rate(tmp_path):
+    save_wav(tmp_path / "a.wav", torch.zeros(10), 32000.0)
+    assert sf.info(tmp_path / "a.wav").samplerate == SAMPLE_RATE
+
+
+@pytest.mark.parametrize("bad", [0, 2.5, math.inf, math.nan])
+def test_stream_audio_and_resample_refuse_rates_that_are_not_positive_integers(tmp_path, bad):
+    path = _write_float_wav(tmp_path / "a.wav", np.zeros(100))
+    for call in (lambda: next(stream_audio(path, bad)), lambda: next(stream_audio(path, SAMPLE_RATE, bad)),
+                 lambda: resample_to(torch.zeros(10), bad), lambda: resample_to(torch.zeros(10), SAMPLE_RATE, bad)):
+        with pytest.raises(InputError, match="must be a positive integer"):
+            call()
+
+
 def _garbage(path):
     path.write_bytes(b"RIFF\x00garbage" * 50)
     return path
