@@ -47,13 +47,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .audio import SAMPLE_RATE, _one_line, atomic_file, load_audio
+from .audio import SAMPLE_RATE, _one_line, atomic_file
 from .errors import InputError, MediaError
 
-__all__ = ["read_video", "decode_video", "frame_rate_plan", "read_audio_track", "write_video"]
-
-read_audio_track = load_audio
-"""``read_audio_track(path) -> (wave, sr)``: a video's audio track as (N,) float32 mono at 32 kHz."""
+__all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
 
 _CFR_TOLERANCE = 0.25
 """Largest deviation of a frame interval from 1 / fps, in frames, still counted as constant rate."""
