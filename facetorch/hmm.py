@@ -45,7 +45,9 @@ variance of the training frames (a constant feature takes the largest variance, 
 data unit variance): clipping the eigenvalues of the data-scaled covariance is the exact
 maximiser under that constraint, so EM stays monotone while no covariance can become
 singular. States that receive less than one frame of posterior mass are re-seeded at the
-frames the model explains worst (the one kind of iteration that may lower the likelihood).
+frames the model explains worst (the one kind of iteration that may lower the likelihood, so
+the gain across it is not taken for convergence, and the last M-step never re-seeds: the
+model returned is always a plain EM update of the last one measured).
 
 The per-step tensors of the recursions are small; on a busy machine ``torch.set_num_threads(1)``
 spares each op a wait for a second thread (Viterbi segments stay below ATen's parallel grain
@@ -526,9 +528,12 @@ class FitMonitor:
     """Total log-likelihood of the training data before each M-step (the E-step's)."""
     n_frames: int = 0
     converged: bool = False
-    """The per-frame gain fell below ``tol`` before ``n_iter`` iterations."""
+    """The per-frame gain fell below ``tol`` before ``n_iter`` iterations, measured only across
+    an M-step that re-seeded nothing. A negative gain counts as below ``tol``, as in hmmlearn's
+    ``ConvergenceMonitor``: such an EM step cannot lower the likelihood beyond rounding. Unlike
+    hmmlearn, running out of iterations does not count as converging."""
     reseeded: list[list[int]] = field(default_factory=list)
-    """Per iteration, the states re-seeded after its M-step."""
+    """Per iteration, the states re-seeded after its M-step (never after the last one)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -684,10 +689,15 @@ class GaussianHMM(nn.Module):
             lengths: (B,) frames per sequence, None for all T.
             n_states: K.
             n_iter: maximum number of EM iterations.
-            tol: stop when the mean log-likelihood per frame improves by less than this.
+            tol: stop when the mean log-likelihood per frame improves by less than this (or
+                falls) across an M-step that re-seeded no state (see :class:`FitMonitor`).
             seed: seeds the k-means++ initialisation.
             covar_floor: relative covariance floor, > 0.
             progress: show a tqdm bar over iterations.
+
+        Returns:
+            The model after the last M-step, which never re-seeds (so it explains the data at
+            least as well as the last likelihood in ``monitor``); ``monitor`` says how it went.
 
         Raises:
             InputError: malformed frames or lengths, NaN, or bad arguments.
@@ -711,10 +721,14 @@ class GaussianHMM(nn.Module):
             from tqdm.auto import tqdm
 
             steps = tqdm(steps, desc="Baum-Welch", unit="iter")
-        for _ in steps:
+        for step in steps:
             log_b = model.log_emission(x)
             fb = forward_backward(model.log_pi, model.log_T, log_b, lengths)
-            monitor.log_likelihood.append(float(fb.log_likelihood.double().sum()))
+            history = monitor.log_likelihood
+            history.append(float(fb.log_likelihood.double().sum()))
+            # a re-seed may lower the likelihood: the gain after one says nothing about convergence
+            monitor.converged = len(history) > 1 and not monitor.reseeded[-1] and history[-1] - history[-2] < tol * monitor.n_frames
+            last = monitor.converged or step == n_iter - 1
             gamma = fb.log_gamma.exp()
             model.log_pi.copy_((gamma[:, 0].sum(0) / gamma.shape[0]).log())
             counts = fb.xi_sum.sum(0)
@@ -722,7 +736,7 @@ class GaussianHMM(nn.Module):
             model.log_T.copy_(torch.where(rows > 0, counts / rows, 1 / n_states).log())
             weights = gamma[valid]
             means, covars = gaussian_mstep(frames, weights, covar_floor)
-            dead = (weights.sum(0) < 1).nonzero()[:, 0]
+            dead = ((weights.sum(0) < 1) & (not last)).nonzero()[:, 0]  # the last M-step is plain EM
             if len(dead):
                 worst = log_b[valid].amax(-1).argsort()[: len(dead)]
                 means[dead] = frames[worst]
@@ -731,9 +745,7 @@ class GaussianHMM(nn.Module):
             monitor.reseeded.append(dead.tolist())
             model.means.copy_(means)
             model.covars.copy_(covars)
-            history = monitor.log_likelihood
-            if len(history) > 1 and history[-1] - history[-2] < tol * monitor.n_frames:
-                monitor.converged = True
+            if monitor.converged:
                 break
         model.monitor = monitor
         return model

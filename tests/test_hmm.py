@@ -276,6 +276,33 @@ def test_fit_recovers_a_known_model_and_em_never_decreases(known: dict) -> None:
     assert float((order[known["q"][0]] == path[0]).double().mean()) > 0.97
 
 
+def test_reseeding_is_neither_convergence_nor_returned() -> None:
+    """Two clusters, eight states: a state dies and is re-seeded, which lowers the likelihood.
+    That drop must not count as convergence, and the model returned must be a plain EM update
+    of the last one measured (it explains the data at least as well)."""
+    g = torch.Generator().manual_seed(101)
+    x = torch.tensor([[0.0, 0.0], [6.0, 0.0]])[torch.arange(60) // 10 % 2] + 0.3 * torch.randn(60, 2, generator=g)
+    on = GaussianHMM.fit(x, n_states=8, seed=101, n_iter=50, tol=-math.inf)  # EM run to the end
+    for n_iter in (13, 14, 50):  # the first M-step to re-seed here is the 13th
+        model = GaussianHMM.fit(x, n_states=8, seed=101, n_iter=n_iter)
+        monitor = model.monitor
+        assert not any(monitor.reseeded[:12]) and monitor.reseeded[-1] == []
+        assert float(model.log_likelihood(x)) >= monitor.log_likelihood[-1] - 1e-4 * abs(monitor.log_likelihood[-1])
+        if monitor.converged:
+            assert monitor.reseeded[-2] == []
+            assert monitor.log_likelihood[-1] >= float(on.log_likelihood(x)) - 1e-3 * len(x)
+    assert any(on.monitor.reseeded) and on.monitor.reseeded[-1] == [] and not on.monitor.converged
+
+
+def test_negative_gain_counts_as_converged(known: dict) -> None:
+    """As in hmmlearn's ConvergenceMonitor, a gain below tol includes a fall: with tol = 0 EM
+    stops at the first step that does not raise the likelihood (rounding, at the optimum)."""
+    model = GaussianHMM.fit(known["x"], n_states=3, n_iter=500, tol=0.0, seed=0)
+    history = model.monitor.log_likelihood
+    assert model.monitor.converged and len(history) < 500
+    assert history[-1] < history[-2] and all(b >= a for a, b in zip(history[:-1], history[1:-1]))
+
+
 def test_model_agrees_with_hmmlearn(known: dict) -> None:
     g = torch.Generator().manual_seed(7)
     log_pi, log_T = random_chain(5, g, sharp=1.0)
