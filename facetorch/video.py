@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 import os
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -47,7 +48,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .audio import SAMPLE_RATE, _one_line, atomic_file
+from .audio import SAMPLE_RATE, _one_line, _positive_int, atomic_file
 from .errors import InputError, MediaError
 
 __all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
@@ -188,8 +189,9 @@ def write_video(
         audio: (N,) float waveform at ``sample_rate`` in [-1, 1], or an iterable of (n,)
             float blocks of it (any sizes, drawn as the video advances, on the encoding
             thread), or ``None`` for no sound.
-        fps: frame rate.
-        sample_rate: audio rate.
+        fps: frame rate, finite and positive; the stream stores it as a fraction of
+            denominator ≤ 100 000, so it must lie in [1e-5, 2^31).
+        sample_rate: audio rate, a positive integer.
         lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
         crf: x264 constant rate factor of the lossy path (lower is better, 18 ≈ transparent).
         preset: x264 speed preset. At 256 × 256 (rendered faces, crf 18, swscale's RGB →
@@ -206,12 +208,12 @@ def write_video(
 
     Raises:
         InputError: frames or audio of the wrong shape, dtype or values (a tensor's at once,
-            blocks' as they are drawn), or no audio samples at all.
+            blocks' as they are drawn), no audio samples at all, or a bad fps or sample rate.
         MediaError: if the file cannot be written; no partial file is left behind.
     """
     path = Path(path)
-    if not fps > 0:
-        raise InputError(f"fps must be positive, got {fps}")
+    rate = _frame_rate(fps, path)
+    sample_rate = _positive_int(sample_rate, f"sample_rate for {path}")
     if threads < 0:
         raise InputError(f"threads must be 0 (x264 chooses) or a positive number, got {threads}")
     sound = _soundtrack(audio, path)
@@ -221,7 +223,6 @@ def write_video(
     except StopIteration:
         raise InputError(f"no frames to write to {path}") from None
     _, height, width, _ = first.shape
-    rate = Fraction(fps).limit_denominator(100_000)
     try:
         with atomic_file(path) as tmp, av.open(str(tmp), "w") as out:
             video = out.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
@@ -231,7 +232,7 @@ def write_video(
             video.options = {**quality, "preset": preset, "threads": str(threads)}
             track = None
             if sound is not None:
-                track = out.add_stream("aac", rate=int(sample_rate))
+                track = out.add_stream("aac", rate=sample_rate)
                 track.layout = "mono"
                 track.options = {"aac_coder": "fast"}  # 2.5x less CPU than the default "twoloop" search
             encoder = _Encoder(out, video, track, sound, fps, sample_rate)
@@ -258,6 +259,15 @@ def write_video(
     except av.error.FFmpegError as e:
         raise MediaError(f"cannot encode {path}: {_one_line(e)}") from None
     return encoder.written
+
+
+def _frame_rate(fps: float, path: Path) -> Fraction:
+    """``fps`` as the stream's rate: a fraction of denominator ≤ 100 000 and a 32-bit numerator, > 0."""
+    finite = isinstance(fps, numbers.Real) and math.isfinite(fps)
+    rate = Fraction(fps).limit_denominator(100_000) if finite else Fraction(0)
+    if not 0 < rate < 2**31:
+        raise InputError(f"fps for {path} must be a finite frame rate in [1e-5, 2^31), got {fps!r}")
+    return rate
 
 
 class _Encoder:
@@ -300,7 +310,7 @@ class _Encoder:
                 continue  # (it may be empty)
             samples = self.held[: min(stop - self.sent, self.held.size)]
             frame = av.AudioFrame.from_ndarray(samples[None], format="flt", layout="mono")
-            frame.sample_rate, frame.pts = int(self.sample_rate), self.sent
+            frame.sample_rate, frame.pts = self.sample_rate, self.sent
             self.out.mux(self.track.encode(frame))
             self.sent += samples.size
             self.held = self.held[samples.size :]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import av
 import numpy as np
@@ -181,6 +182,29 @@ def test_write_errors_leave_nothing_behind(tmp_path):
     with pytest.raises(InputError, match="threads"):
         write_video(tmp_path / "out.mp4", good, threads=-1)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("fps", [0, -25.0, math.inf, -math.inf, math.nan, 1e-9, 2.0**31, 1e20, "25"])
+def test_write_video_refuses_a_bad_frame_rate_and_leaves_nothing(tmp_path, fps):
+    good = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
+    with pytest.raises(InputError, match=r"^fps for .*out\.mp4 must be a finite frame rate"):
+        write_video(tmp_path / "out.mp4", good, torch.zeros(1000), fps=fps)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("sample_rate", [0, 44_100.5, math.inf])
+def test_write_video_refuses_a_bad_sample_rate_and_leaves_nothing(tmp_path, sample_rate):
+    good = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
+    with pytest.raises(InputError, match=r"^sample_rate for .*out\.mp4 must be a positive integer"):
+        write_video(tmp_path / "out.mp4", good, torch.zeros(1000), sample_rate=sample_rate)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_video_keeps_a_fractional_frame_rate(tmp_path):
+    frames = _smooth_frames(4, 16, 16)
+    write_video(tmp_path / "out.mp4", frames, fps=30_000 / 1001, lossless=True)
+    with av.open(str(tmp_path / "out.mp4")) as container:
+        assert container.streams.video[0].average_rate == Fraction(30_000, 1001)
 
 
 @pytest.mark.parametrize("kind", ["missing", "corrupt", "audio-only"])
