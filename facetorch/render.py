@@ -42,6 +42,7 @@ Example:
 from __future__ import annotations
 
 import math
+import sys
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -122,6 +123,8 @@ def _paint(
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
+    if not points.shape[0]:  # no frames: nothing to paint (and no bounding box)
+        return
     x0, y0 = (max(int(v), 0) for v in points.amin((0, 1)).floor().tolist())
     x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height)))
     if x1 <= x0 or y1 <= y0:
@@ -226,6 +229,7 @@ def render_chunks(
 
     Yields:
         (t, H, W, 3) uint8 frames, t ≤ chunk, in order; the same for any ``workers``.
+        No frames (T = 0) yield one (0, H, W, 3) chunk, its inputs checked like any.
 
     Raises:
         InputError: on parameters of the wrong size or with NaN, a bad background or pose.
@@ -242,7 +246,7 @@ def render_chunks(
     if background.dim() == 4 and background.shape[0] != n_frames:
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
     renderer = _Renderer(model, leaves, feather)
-    parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)]
+    parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)] or [slice(0, 0)]
     chunks = _ordered_map(lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation), parts, workers)
     yield from tqdm(chunks, total=len(parts), desc="render", disable=not progress)
 
@@ -283,6 +287,6 @@ def render(
     feather: float = 3.0,
     leaves: Mapping[str, LeafParameters] | None = None,
 ) -> torch.Tensor:
-    """Render all frames at once: (B, H, W, 3) uint8 (see :func:`render_chunks` for the arguments)."""
-    chunks = list(render_chunks(model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=max(int(c.shape[0]), 1)))
-    return torch.cat(chunks, 0)
+    """Render all frames at once: (T, H, W, 3) uint8, (0, H, W, 3) for T = 0 (see :func:`render_chunks` for the arguments)."""
+    (frames,) = render_chunks(model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=sys.maxsize)  # one chunk: every frame
+    return frames

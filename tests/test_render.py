@@ -67,6 +67,24 @@ def test_batch_equals_singles_and_chunks(fitted):
     assert torch.get_num_threads() == threads
 
 
+def test_an_empty_trajectory_renders_no_frames_of_the_background_size(fitted):
+    corpus, model, codes, pose = fitted
+    empty = {name: tuple(x[:0] for x in params) for name, params in codes.items()}
+    height, width = corpus.frames.shape[1:3]
+    for background in (corpus.frames[0], corpus.frames[:0]):
+        out = render(model, *empty["face"], background, *(x[:0] for x in pose), leaves={"mouth": empty["mouth"]})
+        assert out.shape == (0, height, width, 3) and out.dtype == torch.uint8
+    chunks = list(render_chunks(model, *empty["face"], corpus.frames[0], chunk=8, workers=2))
+    assert [c.shape for c in chunks] == [(0, height, width, 3)]
+    # and an empty trajectory is checked like any other
+    with pytest.raises(InputError, match="weights"):
+        render(model, empty["face"][0][:, :-1], None, None, corpus.frames[0])
+    with pytest.raises(InputError, match="uint8"):
+        render(model, *empty["face"], corpus.frames[0].float())
+    with pytest.raises(InputError, match="frames"):
+        render(model, *empty["face"], corpus.frames[:1])
+
+
 def test_feather_mask_against_scipy_erosion():
     mask = torch.zeros(1, 1, 40, 50, dtype=torch.bool)
     mask[0, 0, 5:35, 8:45] = True
@@ -107,6 +125,8 @@ def test_render_chunks_stream_into_write_video(fitted, tmp_path):
 def test_bad_input(fitted):
     corpus, model, codes, pose = fitted
     c, b_hue, b_sat = codes["face"]
+    with pytest.raises(InputError, match="tensor"):
+        render(model, c.tolist(), b_hue, b_sat, corpus.frames[0])
     with pytest.raises(InputError, match="uint8"):
         render(model, c, b_hue, b_sat, corpus.frames[0].float())
     with pytest.raises(InputError, match="both"):
