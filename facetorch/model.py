@@ -540,7 +540,8 @@ class TalkingHead(BufferModule):
         """Rebuild a model from ``state_dict()`` and :attr:`config`."""
         prefix = "hierarchy."
         hierarchy = Hierarchy.from_state({k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"])
-        speech = SpeechModel(PCA.empty(), **config["speech"])
+        dtype = state_dict["speech.pca.mean"].dtype  # loading copies into the receiving buffers' dtype
+        speech = SpeechModel(PCA.empty(dtype=dtype), **config["speech"]).to(dtype)
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
         empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)

@@ -280,3 +280,14 @@ def test_interpolate_at_matches_numpy() -> None:
     pos = torch.tensor([0.0, 0.5, 2.25, 5.9, 6.0], dtype=torch.float64)
     ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[:, d].numpy()) for d in range(3)], 1)
     torch.testing.assert_close(interpolate_at(x, pos), torch.from_numpy(ref))
+
+
+def test_float64_model_saves_loads_and_animates_as_in_memory(head: TalkingHead, tmp_path) -> None:
+    double = TalkingHead.from_state(head.state_dict(), head.config).double()
+    again = TalkingHead.load(double.save(tmp_path / "double.pt"))
+    a, b = double.state_dict(), again.state_dict()
+    assert all(a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]) for key in a)
+    wave = corpora()[1].audio[:SAMPLE_RATE].double()
+    x, y = double.animate(wave), again.animate(wave)
+    assert x.mouth_c.dtype == torch.float64
+    assert torch.equal(x.trellis.index, y.trellis.index) and torch.equal(x.mouth_landmarks, y.mouth_landmarks)
