@@ -229,7 +229,7 @@ class Node(BufferModule):
             frame = ReferenceFrame.from_shape(mean)
         except InputError as err:
             raise FitError(f"node {name!r}: the mean shape cannot be triangulated: {err}") from None
-        textures = torch.empty(3, points.shape[0], frame.n_pixels)
+        textures = torch.empty(3, points.shape[0], frame.n_pixels, dtype=points.dtype)
         starts = range(0, points.shape[0], _BATCH)
         for start in tqdm(starts, desc=f"{name} textures", disable=not progress):
             chunk = slice(start, start + _BATCH)
@@ -288,7 +288,7 @@ class Node(BufferModule):
             raise LandmarkError(f"landmarks have {landmarks.shape[1]} points, node {self.name!r} needs point {int(self.indices.max())}")
         if landmarks.shape[0] != frames.shape[0]:
             raise LandmarkError(f"landmarks are for {landmarks.shape[0]} frames, got {frames.shape[0]} frames")
-        points = landmarks[:, self.indices]
+        points = landmarks[:, self.indices].to(self.mean_shape.dtype)  # e.g. float64 from numpy, on a float32 model
         size = tuple(frames.shape[1:3]) if frames.dtype == torch.uint8 else tuple(frames.shape[-2:])
         bad = ~inside_image(points, size)
         if bool(bad.any()):

@@ -265,3 +265,27 @@ def test_too_few_frames_and_degenerate_shapes():
     flat.landmarks[:, 48:68, 0] = torch.linspace(20, 44, 20)
     with pytest.raises(FitError, match="node 'mouth'"):
         Hierarchy.fit(flat)
+
+
+def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted):
+    model, corpus, _ = fitted
+    lm64 = corpus.landmarks.double()  # as np.load of a float64 .npy gives them
+    # a float32 model takes float64 landmarks and encodes as with float32 ones
+    got, want = model.encode(corpus.frames, lm64), model.encode(corpus.frames, corpus.landmarks)
+    for name in want:
+        for a, b in zip(got[name], want[name]):
+            assert a.dtype == torch.float32 and torch.equal(a, b), name
+    # a node fitted on float64 landmarks is float64 throughout, encodes and decodes its own
+    # training frames, and is the float32 fit to float32 precision
+    fits = {dtype: Node.fit("mouth", range(48, 68), corpus.frames, corpus.landmarks.to(dtype), texture_sigma=LOWPASS_SIGMA)
+            for dtype in (torch.float32, torch.float64)}
+    assert {t.dtype for t in fits[torch.float64].state_dict().values() if t.is_floating_point()} == {torch.float64}
+    decoded = {}
+    for dtype, node in fits.items():
+        c, hue, sat = node.encode(corpus.frames, corpus.landmarks.to(dtype))
+        texture, shape = node.synthesize(c, hue, sat)
+        assert texture.dtype == shape.dtype == dtype
+        decoded[dtype] = texture, shape
+    assert fits[torch.float32].appearance.n_components == fits[torch.float64].appearance.n_components
+    for a, b in zip(decoded[torch.float32], decoded[torch.float64]):
+        torch.testing.assert_close(a.double(), b, rtol=0, atol=1e-4)
