@@ -280,8 +280,9 @@ def _check_chain(
     valid = torch.arange(t, device=log_b.device) < lengths[:, None]
     if not bool(valid.all()):
         log_b = torch.where(valid[..., None], log_b, 0)
-    if bool(torch.stack([log_b.amax(), log_T.amax(), log_pi.amax()]).isnan().any()):  # max propagates NaN
-        raise InputError("log_b, log_T or log_pi hold NaN values")
+    top = torch.stack([log_b.amax(), log_T.amax(), log_pi.amax()])  # max propagates NaN
+    if bool(top.isnan().any() | (top == math.inf).any()):
+        raise InputError("log_b, log_T or log_pi hold NaN or +inf values")
     return lengths, valid, log_b
 
 
@@ -317,10 +318,20 @@ def _backward(trans: Tensor, lb: Tensor) -> Tensor:
 
 
 def _sequence_log_likelihood(alpha: Tensor, shift: Tensor, lengths: Tensor, valid_tm: Tensor) -> Tensor:
-    """log P(x | λ) (B,) from the normalised forward pass (time-major)."""
+    """log P(x | λ) (B,) from the normalised forward pass (time-major); −inf for a sequence of
+    probability 0 (whose α̂ is NaN from its first impossible step on)."""
     last = alpha.gather(0, (lengths - 1)[None, :, None].expand(1, -1, alpha.shape[2]))[0]
     total = torch.where(valid_tm, shift[..., 0], 0).to(torch.float64).sum(0)
-    return (total + torch.logsumexp(last, -1).to(torch.float64)).to(alpha.dtype)
+    total = torch.where(total == -math.inf, total, total + torch.logsumexp(last, -1).to(torch.float64))
+    return total.to(alpha.dtype)
+
+
+def _check_possible(shift: Tensor, valid_tm: Tensor) -> None:
+    """Raise on a sequence of probability 0: a step (within its length) where every α is 0."""
+    zero = (shift[..., 0] == -math.inf) & valid_tm  # (T, B)
+    if bool(zero.any()):
+        b, t = zero.T.nonzero()[0].tolist()
+        raise InputError(f"sequence {b} has probability 0 under the model: no state path can emit its frames up to time step {t}")
 
 
 def _forward_log_likelihood(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor) -> Tensor:
@@ -344,7 +355,9 @@ def forward_backward(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tens
         :class:`ForwardBackward` (log_gamma (B, T, K), xi_sum (B, K, K), log_likelihood (B,)).
 
     Raises:
-        InputError: on shape mismatches, lengths outside [1, T], or NaN.
+        InputError: on shape mismatches, lengths outside [1, T], NaN or +inf, or a sequence of
+            probability 0 (no path of nonzero probability; the message names the sequence and
+            its first unreachable time step), whose posteriors do not exist.
     """
     lengths, valid, log_b = _check_chain(log_pi, log_T, log_b, lengths)
     n_t = log_b.shape[1]
@@ -352,6 +365,7 @@ def forward_backward(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tens
     lb = log_b.transpose(0, 1)  # (T, B, K)
     trans = log_T.exp()
     alpha, shift = _forward(log_pi, trans, lb)
+    _check_possible(shift, valid_tm)
     pad = n_t - lengths
     beta = _shift(_backward(trans, _shift(lb, pad)), -pad)
     log_likelihood = _sequence_log_likelihood(alpha, shift, lengths, valid_tm)
@@ -458,10 +472,11 @@ def viterbi(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
 
     Returns:
         path (B, T) long, −1 beyond each length; log_prob (B,) log P(x, path | λ) of that path
-        (summed in float64).
+        (summed in float64). A sequence of probability 0 gets log_prob −inf and a path of
+        valid states that means nothing.
 
     Raises:
-        InputError: on shape mismatches, lengths outside [1, T], or NaN.
+        InputError: on shape mismatches, lengths outside [1, T], NaN or +inf.
     """
     lengths, valid, lb_bt = _check_chain(log_pi, log_T, log_b, lengths)
     b, n_t, k = log_b.shape

@@ -373,6 +373,31 @@ def test_bad_sequences_are_refused(known: dict) -> None:
         forward_backward(known["log_pi"], known["log_T"], torch.full((1, 4, 3), float("nan"), dtype=F64))
 
 
+def test_impossible_sequences_are_refused_not_nan() -> None:
+    """A sequence of probability 0 has no posteriors: forward_backward names it and its first
+    unreachable step; the forward likelihood is −inf, Viterbi's path probability too; +inf is refused."""
+    inf = math.inf
+    log_pi, log_T = torch.tensor([0.0, -inf]), torch.eye(2).log()  # stays in state 0
+    fine = torch.zeros(1, 3, 2)
+    impossible = torch.tensor([[[0.0, 0.0], [0.0, 0.0], [-inf, 0.0]]])  # state 0 cannot emit frame 2
+    with pytest.raises(InputError, match="sequence 0 has probability 0.*time step 2"):
+        forward_backward(log_pi, log_T, impossible)
+    batch = torch.cat([fine, impossible, impossible])
+    with pytest.raises(InputError, match="sequence 1 has probability 0.*time step 2"):
+        forward_backward(log_pi, log_T, batch)
+    # beyond its length the impossible frame is padding: the short sequence is fine
+    fb = forward_backward(log_pi, log_T, batch, torch.tensor([3, 2, 2]))
+    assert fb.log_likelihood.tolist() == [0.0, 0.0, 0.0]
+    assert hmm._forward_log_likelihood(log_pi, log_T, batch, torch.tensor([3, 3, 2])).tolist() == [0.0, -inf, 0.0]
+    path, log_prob = viterbi(log_pi, log_T, batch)
+    assert log_prob.tolist() == [0.0, -inf, -inf] and bool(((path >= 0) & (path < 2)).all())
+    for args in ((log_pi, log_T, fine.index_fill(1, torch.tensor([1]), inf)),
+                 (log_pi, log_T.index_fill(0, torch.tensor([0]), inf), fine)):
+        for f in (forward_backward, viterbi):
+            with pytest.raises(InputError, match=r"\+inf"):
+                f(*args)
+
+
 def test_singular_and_constant_data_are_regularised(known: dict) -> None:
     """Features on a line (singular covariances) and silence-like constant frames: the floor keeps
     every covariance positive definite and every output finite."""
