@@ -470,32 +470,45 @@ def select_keyframes(landmarks: torch.Tensor, k: int) -> torch.Tensor:
     """``k`` varied frames of an annotation, to build a model from (e.g. of :mod:`facetorch.annotate`'s output).
 
     Farthest-point sampling of the rigidly aligned shapes, from the frame nearest the
-    mean shape: each pick is the frame farthest from those picked. Frames with NaN are skipped.
+    mean shape: each pick is the frame farthest from those picked, never one picked before.
+    Frames with NaN are skipped. Sampling stops early when every frame left has the shape of
+    one picked (to within 10⁻⁹ of the mean shape's size): near-static footage gives fewer
+    keyframes than asked, all of different shapes, rather than repeats.
 
     Args:
         landmarks: (T, N, 2).
         k: keyframes wanted (at most the number of finite frames).
 
     Returns:
-        (k,) long frame indices, sorted.
+        (k',) long frame indices, sorted, k' ≤ k the number of distinct shapes found (≥ 2 when k ≥ 2).
+
+    Raises:
+        LandmarkError: k outside [1, finite frames], or k ≥ 2 and every finite frame has the same shape.
 
     Example:
         >>> shapes = torch.randn(1, 5, 2).repeat(10, 1, 1) * 10
         >>> shapes[3, 0] += 5.0
-        >>> 3 in select_keyframes(shapes, 2).tolist()
-        True
+        >>> 3 in select_keyframes(shapes, 2).tolist(), len(select_keyframes(shapes, 4))    # two shapes only
+        (True, 2)
     """
     check_shape(landmarks, ["T", "N", "2"], "landmarks")
     usable = torch.isfinite(landmarks).flatten(1).all(1).nonzero().squeeze(1)
     if k > usable.numel() or k < 1:
         raise LandmarkError(f"cannot select {k} keyframes from {usable.numel()} annotated frames")
     aligned, mean, _, _ = generalized_procrustes(landmarks[usable].double())
-    flat = aligned.flatten(1)
-    picked = [int((flat - mean.flatten()).norm(dim=1).argmin())]
+    flat, centre = aligned.flatten(1), mean.flatten()
+    same = 1e-9 * float(centre.norm())  # farther apart than the alignment's rounding
+    picked = [int((flat - centre).norm(dim=1).argmin())]
     distance = (flat - flat[picked[0]]).norm(dim=1)
+    distance[picked[0]] = -math.inf  # picked frames stay at −inf through the minimum
     for _ in range(k - 1):
-        picked.append(int(distance.argmax()))
-        distance = torch.minimum(distance, (flat - flat[picked[-1]]).norm(dim=1))
+        far = int(distance.argmax())
+        if float(distance[far]) <= same:
+            break
+        picked.append(far)
+        distance = torch.minimum(distance, (flat - flat[far]).norm(dim=1))
+    if k >= 2 and len(picked) < 2:
+        raise LandmarkError(f"the {usable.numel()} annotated frames all have the same shape: no varied keyframes to select")
     return usable[torch.tensor(sorted(picked))]
 
 

@@ -106,6 +106,25 @@ def test_select_keyframes_picks_the_extremes_and_skips_missing_frames():
         select_keyframes(shapes, 40)
 
 
+def test_select_keyframes_never_repeats_a_frame_on_near_static_footage():
+    """10 frames of 2 shapes, 3 keyframes asked: one frame of each shape, not a repeat (which
+    ``track`` refuses); a single shape cannot give varied keyframes."""
+    g = torch.Generator().manual_seed(0)
+    shapes = (torch.randn(1, 68, 2, generator=g) * 8 + 48).repeat(10, 1, 1)
+    shapes[5:] += torch.randn(68, 2, generator=g)
+    for k in (3, 10):
+        picked = select_keyframes(shapes, k)
+        assert len(picked) == 2 and int(picked[0]) < 5 <= int(picked[1])
+    frames = torch.randint(0, 256, (1, 96, 96, 3), generator=g, dtype=torch.uint8).repeat(10, 1, 1, 1)
+    keys = select_keyframes(shapes, 3)
+    assert track(frames, keys, shapes[keys], refine=shapes).landmarks.shape == (10, 68, 2)
+    every = torch.randn(6, 68, 2, generator=g, dtype=torch.float64)
+    assert select_keyframes(every, 6).tolist() == list(range(6))  # all shapes distinct: every frame
+    assert select_keyframes(shapes[:5], 1).numel() == 1
+    with pytest.raises(LandmarkError, match="the 5 annotated frames all have the same shape"):
+        select_keyframes(shapes[:5], 2)
+
+
 def _keyframes(path, frames, landmarks) -> None:
     np.savez(path, frames=np.asarray(frames), landmarks=np.asarray(landmarks, dtype=np.float32))
 
