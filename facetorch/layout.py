@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from .errors import InputError
+
 __all__ = ["Layout", "IBUG68", "get_layout", "mouth_opening"]
 
 
@@ -79,13 +81,19 @@ def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
     The inner-lip gap is the mean distance of the three vertical inner-lip pairs
     (61, 67), (62, 66), (63, 65); the width is the distance between the mouth
     corners (48, 54). Scale-free, so it compares across speakers and image sizes.
+    A mouth whose corners coincide has no width, so no opening ratio: it is refused
+    rather than returned as inf or NaN.
 
     Args:
         landmarks: (..., 68, 2) pixel x, y of the whole layout, or (..., 20, 2) the mouth
             region alone (points 48–67 renumbered 0–19, as a mouth model's shapes are).
 
     Returns:
-        (...) opening ratio (0 for closed lips).
+        (...) opening ratio (0 for closed lips); NaN where the landmarks are NaN (a
+        corpus's frames without a face).
+
+    Raises:
+        InputError: landmarks of another shape, or a mouth of zero width.
 
     Example:
         >>> import torch
@@ -95,15 +103,24 @@ def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
         ...     pts[top], pts[bottom] = torch.tensor([5.0, -1.0]), torch.tensor([5.0, 1.0])
         >>> round(float(mouth_opening(pts)), 6), round(float(mouth_opening(pts[48:])), 6)
         (0.2, 0.2)
+        >>> mouth_opening(torch.stack([pts, torch.zeros(68, 2)]))
+        Traceback (most recent call last):
+        ...
+        facetorch.errors.InputError: mouth_opening: 1 of 2 shapes have their mouth corners (48, 54) at one point (zero width)
     """
     import torch
 
-    n = landmarks.shape[-2]
-    if n not in (68, 20):
-        raise ValueError(f"mouth_opening needs (..., 68, 2) or (..., 20, 2) landmarks, got {tuple(landmarks.shape)}")
+    n = landmarks.shape[-2] if landmarks.ndim >= 2 else 0
+    if n not in (68, 20) or landmarks.shape[-1] != 2:
+        raise InputError(f"mouth_opening needs (..., 68, 2) or (..., 20, 2) landmarks, got {tuple(landmarks.shape)}")
     o = 48 if n == 68 else 0
     upper = landmarks[..., [o + 13, o + 14, o + 15], :]
     lower = landmarks[..., [o + 19, o + 18, o + 17], :]
     gap = torch.linalg.vector_norm(upper - lower, dim=-1).mean(-1)
     width = torch.linalg.vector_norm(landmarks[..., o + 6, :] - landmarks[..., o, :], dim=-1)
+    closed = width == 0
+    if bool(closed.any()):
+        raise InputError(
+            f"mouth_opening: {int(closed.sum())} of {closed.numel()} shapes have their mouth corners (48, 54) at one point (zero width)"
+        )
     return gap / width
