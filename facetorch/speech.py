@@ -422,7 +422,9 @@ class SpeechModel(nn.Module):
             n_components: number of components to keep, or None.
 
         Raises:
-            InputError: bad audio (see :class:`MFCC`). FitError: too few frames for a PCA.
+            InputError: a waveform that is not (N,) (a (B, N) batch or (C, N) channels would
+                be analysed as one long utterance), bad audio (see :class:`MFCC`).
+            FitError: too few frames for a PCA.
 
         Example:
             >>> wave = torch.randn(32000, dtype=torch.float64)
@@ -434,8 +436,11 @@ class SpeechModel(nn.Module):
             waves = [waves]
         if len(waves) == 0:
             raise FitError("no training speech given")
+        bad = [tuple(getattr(w, "shape", ())) for w in waves if not isinstance(w, torch.Tensor) or w.ndim != 1]
+        if bad:
+            raise InputError(f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}")
         analysis = MFCC(sample_rate, n_coeffs).to(_float_dtype(waves[0]))
-        frames = torch.cat([cepstral_mean_norm(analysis(w.reshape(1, -1)))[0] for w in waves])
+        frames = torch.cat([cepstral_mean_norm(analysis(w[None]))[0] for w in waves])
         pca = PCA.fit(frames, variance=variance, n_components=n_components)
         return cls(pca, sample_rate, n_coeffs).to(frames.dtype)
 

@@ -282,3 +282,16 @@ def test_with_deltas_orders_and_bad_input():
         with_deltas(x[0], 1)
     with pytest.raises(InputError, match="radius"):
         deltas(x, radius=0)
+
+
+def test_speech_model_fit_takes_utterances_not_batches():
+    g = torch.Generator().manual_seed(0)
+    two = 0.1 * torch.randn(2, SR, generator=g, dtype=torch.float64)
+    # a list of utterances: each its own CMN, the frames pooled
+    model = SpeechModel.fit(list(two), n_components=4)
+    pooled = torch.cat([cepstral_mean_norm(mfcc(w))[0] for w in two])
+    torch.testing.assert_close(model.pca.eigenvalues, PCA.fit(pooled, n_components=4).eigenvalues)
+    # a (B, N) or (C, N) tensor is not one utterance joined end to end
+    for wrong in (two, [two[0], two[1:]], [two[0], two[0, 0]]):
+        with pytest.raises(InputError, match=r"\(N,\) waveforms"):
+            SpeechModel.fit(wrong, n_components=4)
