@@ -67,24 +67,30 @@ def procrustes(
 
     Args:
         source: (B, N, 2) shapes to align.
-        target: (N, 2) one target for all, or (B, N, 2) one per shape.
-        weights: optional (N,) or (B, N) non-negative point weights (not all 0).
+        target: (N, 2) or (1, N, 2) one target for all, or (B, N, 2) one per shape.
+        weights: optional (N,) or (1, N) for all, or (B, N) per shape: non-negative point
+            weights, not all 0 for any shape.
 
     Returns:
         ``(aligned, rotation, translation)``: (B, N, 2) ``source @ Rᵀ + t``,
         (B, 2, 2) R and (B, 2) t minimising the weighted squared distance to ``target``.
 
     Raises:
-        InputError: on wrong shapes or non-finite points.
+        InputError: on wrong shapes, non-finite points, or weights that are negative,
+            non-finite or all 0 for a shape.
     """
     check_shape(source, ["B", "N", "2"], "source")
     check_shape(target, ["*", "N", "2"], "target")
     check_finite(source, "source")
     check_finite(target, "target")
-    if target.shape[-2] != source.shape[-2] or target.dim() > 3:
-        raise InputError(f"target must have shape (N, 2) or (B, N, 2) with N = {source.shape[-2]}, got {tuple(target.shape)}")
-    if weights is not None and weights.shape[-1] != source.shape[-2]:
-        raise InputError(f"weights must have shape (N,) or (B, N) with N = {source.shape[-2]}, got {tuple(weights.shape)}")
+    batch, n = source.shape[0], source.shape[1]
+    if target.shape[-2] != n or target.dim() > 3 or (target.dim() == 3 and target.shape[0] not in (1, batch)):
+        raise InputError(f"target must have shape (N, 2) or (B, N, 2), B 1 or that of source {tuple(source.shape)}, got {tuple(target.shape)}")
+    if weights is not None:
+        if weights.dim() not in (1, 2) or weights.shape[-1] != n or (weights.dim() == 2 and weights.shape[0] not in (1, batch)):
+            raise InputError(f"weights must have shape (N,) or (B, N), B 1 or that of source {tuple(source.shape)}, got {tuple(weights.shape)}")
+        if not bool(((weights >= 0) & weights.isfinite()).all() and (weights.sum(-1) > 0).all()):
+            raise InputError("weights must be finite and ≥ 0, and not all 0 for any shape")
     src_c = _centroid(source, weights)
     tgt_c = _centroid(target, weights)
     s = source - src_c[..., None, :]

@@ -115,3 +115,29 @@ def test_bad_input():
         procrustes(bad, torch.zeros(5, 2))
     with pytest.raises(InputError, match="one place"):
         generalized_procrustes(torch.ones(3, 5, 2))
+
+
+def test_procrustes_batch_sizes_and_bad_weights():
+    target = _shape()
+    sources = torch.stack([_shape(), _shape(), _shape()])
+    # a batch of 1 in target or weights is shared by all shapes, as (N, 2) and (N,) are
+    w = torch.rand(12, dtype=torch.float64) + 0.1
+    shared = procrustes(sources, target, w)
+    for got, want in zip(procrustes(sources, target[None], w[None]), shared):
+        torch.testing.assert_close(got, want)
+    with pytest.raises(InputError, match="target must have shape"):
+        procrustes(sources, target.expand(2, -1, -1))
+    for bad in (w.expand(3, -1)[None], w.expand(2, -1)):
+        with pytest.raises(InputError, match="weights must have shape"):
+            procrustes(sources, target, bad)
+    with pytest.raises(InputError, match="weights must have shape"):
+        procrustes(sources[:1], target, w.expand(3, -1))  # would have given three shapes for one
+    zero_row = w.expand(3, -1).clone()
+    zero_row[1] = 0
+    negative = w.clone()
+    negative[4] = -0.5
+    nan = w.clone()
+    nan[0] = float("nan")
+    for bad in (torch.zeros(12, dtype=torch.float64), zero_row, negative, -w, nan):
+        with pytest.raises(InputError, match="weights must be finite and ≥ 0"):
+            procrustes(sources, target, bad)
