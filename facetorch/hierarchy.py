@@ -75,7 +75,7 @@ from .pca import BufferModule
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
-__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config"]
+__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config", "select_frames"]
 
 _BATCH = 256
 """Frames warped at once while fitting or encoding many frames."""
@@ -96,6 +96,18 @@ def _images(frames: torch.Tensor) -> torch.Tensor:
         raise InputError(f"frames must be uint8 (B, H, W, 3) or float (B, 3, H, W), got {frames.dtype}")
     check_shape(frames, ["B", "3", "H", "W"], "frames")
     return frames
+
+
+def select_frames(frames: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+    """``frames[used]`` for sorted distinct frame indices (e.g. :attr:`Hierarchy.training_frames`),
+    without copying the video when they are every frame of it.
+
+    Example:
+        >>> video = torch.zeros(3, 2, 2, 3, dtype=torch.uint8)
+        >>> select_frames(video, torch.arange(3)) is video, select_frames(video, torch.tensor([0, 2])).shape[0]
+        (True, 2)
+    """
+    return frames if used.numel() == frames.shape[0] else frames[used]
 
 
 def _check_sigma(sigma: float) -> float:
@@ -418,8 +430,7 @@ class Hierarchy(BufferModule):
         used = usable.nonzero().squeeze(1)
         if used.numel() < 2:
             raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")
-        whole = used.numel() == corpus.n_frames  # then avoid copying the video
-        frames = corpus.frames if whole else corpus.frames[used]
+        frames = select_frames(corpus.frames, used)
         landmarks = corpus.landmarks[used].float()
         fit = lambda name: Node.fit(name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma)  # noqa: E731
         top = fit(root)

@@ -70,9 +70,9 @@ from .corpus import SAMPLE_RATE, Corpus
 from .dual_hmm import Decoded, DualHMM
 from .audio import atomic_file
 from .errors import FitError, InputError, ModelFileError
-from .hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config
+from .hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
 from .pca import PCA, BufferModule
-from .speech import FRAME_RATE, SpeechModel, n_speech_frames, resample_frames
+from .speech import FRAME_RATE, SpeechModel, interpolate_at, resample_frames
 from .trellis import TrellisResult, smooth, trellis
 
 __all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
@@ -134,26 +134,6 @@ def _runs(used: Tensor) -> list[tuple[int, int]]:
     return [(int(used[s]), int(used[e - 1]) + 1) for s, e in zip(starts, ends)]
 
 
-def interpolate_at(x: Tensor, pos: Tensor) -> Tensor:
-    """Linear interpolation of frames at fractional positions.
-
-    Args:
-        x: (T, D) frames at integer positions 0 … T − 1.
-        pos: (n,) positions in [0, T − 1].
-
-    Returns:
-        (n, D).
-
-    Example:
-        >>> interpolate_at(torch.tensor([[0.0], [2.0]]), torch.tensor([0.0, 0.25, 1.0]))[:, 0]
-        tensor([0.0000, 0.5000, 2.0000])
-    """
-    left = pos.floor().long().clamp(0, max(x.shape[0] - 2, 0))
-    right = (left + 1).clamp(max=x.shape[0] - 1)
-    w = (pos - left).to(x.dtype)[:, None]
-    return x[left] * (1 - w) + x[right] * w
-
-
 def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
     """Speech frames j with a/fps ≤ j/50 ≤ (b−1)/fps (and j < n_speech)."""
     j0 = math.ceil(a * FRAME_RATE / fps - 1e-9)
@@ -212,7 +192,7 @@ def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, obse
     c interpolated onto the run's 50 Hz speech frames, and those frames' b_S (runs shorter than
     2 speech frames dropped)."""
     used = hierarchy.training_frames
-    frames, landmarks = corpus.frames[used], corpus.landmarks[used].float()
+    frames, landmarks = select_frames(corpus.frames, used), corpus.landmarks[used].float()
     c, b_hue, b_sat = hierarchy[LEAF].encode(frames, landmarks)
     seen = observed.encode(frames, landmarks)[0]
     params = torch.cat([c, b_hue, b_sat, seen], 1)  # (T_used, k + K_hue + K_sat + k_seen), in `used` order
@@ -354,7 +334,7 @@ class TalkingHead(BufferModule):
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
         used = hierarchy.training_frames
         observed = None if hmm_sigma == hierarchy[LEAF].texture_sigma else Node.fit(
-            LEAF, corpus.regions[LEAF], corpus.frames if used.numel() == corpus.n_frames else corpus.frames[used],
+            LEAF, corpus.regions[LEAF], select_frames(corpus.frames, used),
             corpus.landmarks[used].float(), variance, MAX_COMPONENTS, progress, texture_sigma=hmm_sigma)
         speech = SpeechModel.fit(corpus.audio, variance=speech_variance)
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])

@@ -68,6 +68,7 @@ __all__ = [
     "deltas",
     "with_deltas",
     "resample_frames",
+    "interpolate_at",
     "n_speech_frames",
     "SpeechModel",
 ]
@@ -375,8 +376,29 @@ def resample_frames(
     if n_out is None:
         n_out = math.ceil(t_in * dst_rate / src_rate - 1e-9)
     pos = (torch.arange(n_out, dtype=torch.float64, device=x.device) * (src_rate / dst_rate)).clamp(max=t_in - 1)
-    left = pos.floor().long().clamp(max=max(t_in - 2, 0))
-    right = (left + 1).clamp(max=t_in - 1)
+    return interpolate_at(x, pos)
+
+
+def interpolate_at(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of frames at fractional positions along time.
+
+    Position ``p`` mixes frames ``⌊p⌋`` and ``⌊p⌋ + 1`` with weights ``1 − (p − ⌊p⌋)`` and
+    ``p − ⌊p⌋`` (the weights in the dtype of ``x``); :func:`resample_frames` is this at the
+    times of another frame rate.
+
+    Args:
+        x: (..., T, D) frames at integer positions 0 … T − 1.
+        pos: (n,) positions in [0, T − 1].
+
+    Returns:
+        (..., n, D), the dtype of ``x``.
+
+    Example:
+        >>> interpolate_at(torch.tensor([[0.0], [2.0]]), torch.tensor([0.0, 0.25, 1.0]))[:, 0]
+        tensor([0.0000, 0.5000, 2.0000])
+    """
+    left = pos.floor().long().clamp(0, max(x.shape[-2] - 2, 0))
+    right = (left + 1).clamp(max=x.shape[-2] - 1)
     w = (pos - left).to(x.dtype)[:, None]
     return x.index_select(-2, left) * (1 - w) + x.index_select(-2, right) * w
 

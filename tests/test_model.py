@@ -13,7 +13,7 @@ from _trained import corpora, trained
 from facetorch.corpus import SAMPLE_RATE
 from facetorch.errors import InputError, ModelFileError
 from facetorch.hierarchy import LOWPASS_SIGMA
-from facetorch.model import FORMAT_VERSION, TalkingHead, _digest, interpolate_at
+from facetorch.model import FORMAT_VERSION, TalkingHead, _digest
 from facetorch.synthetic import make_corpus
 
 
@@ -271,15 +271,6 @@ def test_fit_options_are_checked() -> None:
     train, _ = corpora()
     with pytest.raises(InputError, match="app_components"):
         TalkingHead.fit(train, states=2, app_components=0)  # refused before any fitting
-
-
-def test_interpolate_at_matches_numpy() -> None:
-    import numpy as np
-
-    x = torch.randn(7, 3, dtype=torch.float64)
-    pos = torch.tensor([0.0, 0.5, 2.25, 5.9, 6.0], dtype=torch.float64)
-    ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[:, d].numpy()) for d in range(3)], 1)
-    torch.testing.assert_close(interpolate_at(x, pos), torch.from_numpy(ref))
 
 
 def test_float64_model_saves_loads_and_animates_as_in_memory(head: TalkingHead, tmp_path) -> None:

@@ -18,6 +18,7 @@ from facetorch.speech import (
     SpeechModel,
     cepstral_mean_norm,
     deltas,
+    interpolate_at,
     mfcc,
     n_speech_frames,
     resample_frames,
@@ -209,6 +210,18 @@ def test_resample_round_trip_and_pairing():
     torch.testing.assert_close(resample_frames(up, 50, 25, n_out=17), x)
     torch.testing.assert_close(resample_frames(x[0], 25, 50), resample_frames(x, 25, 50)[0])
     assert resample_frames(x, 25, 50).shape == (2, 34, 5)
+
+
+def test_interpolate_at_matches_numpy_and_batches():
+    x = torch.randn(2, 7, 3, dtype=torch.float64)
+    pos = torch.tensor([0.0, 0.5, 2.25, 5.9, 6.0, 3.0], dtype=torch.float64)
+    ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[0, :, d].numpy()) for d in range(3)], 1)
+    torch.testing.assert_close(interpolate_at(x[0], pos), torch.from_numpy(ref), atol=1e-12, rtol=0)
+    assert torch.equal(interpolate_at(x, pos), torch.stack([interpolate_at(x[0], pos), interpolate_at(x[1], pos)]))
+    assert torch.equal(interpolate_at(x[0, :1], torch.zeros(2, dtype=torch.float64)), x[0, :1].expand(2, -1))  # one frame
+    # resample_frames is the interpolation at the other rate's times, held past the end
+    times = (torch.arange(15, dtype=torch.float64) * 0.5).clamp(max=6)
+    assert torch.equal(resample_frames(x, 25, 50, 15), interpolate_at(x, times))
 
 
 def test_n_speech_frames_matches_mfcc_and_tensors():

@@ -40,6 +40,7 @@ import math
 import numpy as np
 import torch
 
+from ..speech import interpolate_at
 from .phones import PHONES, Script, coarticulate
 from .speaker import Speaker
 
@@ -107,10 +108,7 @@ def _tracks(script: Script, speaker: Speaker, seconds: float, seed: int) -> dict
 
 def _to_samples(x: torch.Tensor, n: int, sample_rate: int) -> torch.Tensor:
     """Linear interpolation of a 1 ms-grid track (M,) to ``n`` samples."""
-    pos = torch.arange(n, dtype=torch.float64) * (_GRID / sample_rate)
-    i = pos.floor().long().clamp(max=x.shape[0] - 2)
-    w = pos - i
-    return x[i] * (1 - w) + x[i + 1] * w
+    return interpolate_at(x[:, None], torch.arange(n, dtype=torch.float64) * (_GRID / sample_rate))[:, 0]
 
 
 def _formant_envelope(formants: torch.Tensor, omega: torch.Tensor, sample_rate: int) -> torch.Tensor:
