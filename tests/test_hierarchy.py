@@ -161,7 +161,8 @@ def lowpass(images: torch.Tensor, sigma: float) -> torch.Tensor:
 def _band_frames(offsets: torch.Tensor, widths: torch.Tensor, size: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
     """A dark horizontal band (a closed-to-open mouth) of each of ``widths`` px, moved down by each of
     ``offsets`` px, on grey, each pixel its box's exact coverage; and 20 landmarks on a 12 x 6 px
-    ellipse around it that move with it. Frames (O·W, 3, H, W) and landmarks (O·W, 20, 2), offsets major."""
+    ellipse around it that move with it, 0.1 px taller for each px of width (so that the shapes vary).
+    Frames (O·W, 3, H, W) and landmarks (O·W, 20, 2), offsets major."""
     o, w = offsets[:, None, None], widths[None, :, None]
     rows = torch.arange(size, dtype=torch.float64)
     top, bottom = 15.7 + o - w / 2, 15.7 + o + w / 2
@@ -169,9 +170,9 @@ def _band_frames(offsets: torch.Tensor, widths: torch.Tensor, size: int = 32) ->
     cols = torch.arange(size)
     frames = 0.7 - 0.6 * cover[..., None] * ((cols >= 8) & (cols <= 23)).double()
     angle = torch.linspace(0, 2 * math.pi, 21)[:-1]
-    ring = torch.stack([15.5 + 6 * torch.cos(angle), 15.7 + 3 * torch.sin(angle)], -1)
-    shift = torch.stack([torch.zeros_like(o), o], -1).expand(-1, widths.numel(), -1, -1)  # (O, W, 1, 2)
-    return frames.flatten(0, 1)[:, None].expand(-1, 3, -1, -1).float(), (ring + shift).flatten(0, 1).float()
+    x, y = 15.5 + 6 * torch.cos(angle), 15.7 + o + (3 + 0.1 * w) * torch.sin(angle)  # (20,), (O, W, 20)
+    ring = torch.stack([x.expand_as(y), y], -1)
+    return frames.flatten(0, 1)[:, None].expand(-1, 3, -1, -1).float(), ring.flatten(0, 1).float()
 
 
 def test_lowpass_makes_textures_insensitive_to_sub_pixel_shifts():
