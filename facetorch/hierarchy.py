@@ -118,7 +118,8 @@ def _check_sigma(sigma: float) -> float:
 
 
 def _radius(sigma: float) -> int:
-    """Half-width in pixels of the Gaussian low-pass kernel of ``sigma`` (truncated at 3σ, as scipy.ndimage)."""
+    """Half-width in pixels of the Gaussian low-pass kernel of ``sigma``: truncated at 3σ, as
+    ``scipy.ndimage.gaussian_filter(..., truncate=3)`` (scipy's default is 4σ)."""
     return int(3 * sigma + 0.5)
 
 

@@ -102,7 +102,8 @@ class MouthAnimation:
             the per-cell tables only with ``return_costs=True``).
         mouth_c50: (M, k) smoothed mouth appearance parameters at 50 Hz.
         mouth_c: (T, k) the same at the video rate.
-        mouth_hue, mouth_sat: (T, K_hue), (T, K_sat) the chosen training frames' colour weights.
+        mouth_hue, mouth_sat: (T, K_hue), (T, K_sat) the chosen training frames' colour weights,
+            smoothed with their confidences and resampled to the video rate as ``mouth_c`` is.
         mouth_shape: (T, 20, 2) decoded mouth shapes in the mouth's aligned frame.
         mouth_landmarks: (T, 20, 2) the shapes placed in image coordinates (mean mouth pose).
         fps: video rate of the ``T`` frames.
