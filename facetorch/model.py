@@ -56,6 +56,7 @@ import json
 import math
 import os
 import pickle
+import re
 import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -557,13 +558,18 @@ class TalkingHead(BufferModule):
                 version, or one holding pickled objects (refused by ``weights_only=True``).
         """
         path = Path(path)
+        if path.is_dir():
+            raise ModelFileError(f"{path}: is a folder, not a model file")
         if not path.is_file():
             raise ModelFileError(f"{path}: no such model file")
+        if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is not ours
+            raise ModelFileError(f"{path}: not a readable model file (no torch.save archive: another kind of file, or truncated)")
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as err:
-            first = str(err).strip().splitlines()[0] if str(err).strip() else "unsafe content"
-            raise ModelFileError(f"{path}: refused, the file holds pickled objects, not plain tensors ({first})") from None
+            found = re.search(r"GLOBAL ([\w.]+)", str(err))
+            what = f"it needs {found.group(1)}" if found else "unsafe content"
+            raise ModelFileError(f"{path}: refused, the file holds pickled objects, not plain tensors ({what})") from None
         except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
             raise ModelFileError(f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})") from None
         if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":

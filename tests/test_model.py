@@ -250,21 +250,31 @@ def test_refused_model_files(saved, tmp_path) -> None:
     torch.save(payload, edited)
     raw_pickle = tmp_path / "raw.pt"
     raw_pickle.write_bytes(pickle.dumps({"format": "facetorch.TalkingHead"}))
+    text = tmp_path / "text.pt"
+    text.write_text("hello\n")
+    noise = tmp_path / "noise.pt"
+    noise.write_bytes(bytes(range(256)) * 20)
+    folder = tmp_path / "folder.pt"
+    folder.mkdir()
     cases = {
-        truncated: "truncated or corrupt",
+        truncated: "truncated",
         tampered: "corrupt",
         edited: "checksum does not match",
         other: f"version {FORMAT_VERSION + 1}",
         pickled: "pickled objects",
         foreign: "not a facetorch model file",
         inconsistent: "inconsistent",
-        raw_pickle: "pickled objects|truncated or corrupt",
+        raw_pickle: "no torch.save archive",
+        text: "no torch.save archive",
+        noise: "no torch.save archive",
+        folder: "is a folder",
         tmp_path / "missing.pt": "no such model file",
     }
     for path, message in cases.items():
         with pytest.raises(ModelFileError, match=message) as err:
             TalkingHead.load(path)
-        assert str(path) in str(err.value) and "\n" not in str(err.value)
+        assert str(path) in str(err.value) and "\n" not in str(err.value) and "\x1b" not in str(err.value)
+        assert "weights_only" not in str(err.value)  # never advise an unsafe load
 
 
 def test_fit_options_are_checked() -> None:
