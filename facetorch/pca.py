@@ -165,8 +165,11 @@ class PCA(BufferModule):
         Args:
             data: (N, D) floating point, one sample per row, N ≥ 2.
             variance: fraction in (0, 1] of the total variance to keep (ignored
-                when ``n_components`` is given). Directions of zero variance are
-                never kept, so data without variance gives K = 0.
+                when ``n_components`` is given). Directions of (numerically) zero
+                variance are never kept: none whose eigenvalue is below eps · max(N, D)
+                relative to λ₁, or within what rounding noise of 16 eps (1 + max |x̄|) per
+                entry could produce. So data without variance, even with float rounding
+                noise on it, gives K = 0.
             n_components: keep exactly this many components, 1 ≤ K ≤ min(N − 1, D).
             method: ``"svd"`` exact, ``"randomized"`` range finder, ``"auto"``
                 exact when min(N, D) ≤ 256, else randomised.
@@ -228,14 +231,20 @@ class PCA(BufferModule):
             s, vh = _exact_svd(x)
 
         eigenvalues = s.pow(2) / (n - 1)
-        # numerically zero: singular values below eps · max(N, D) · s₁ (so eigenvalues below its square)
-        tiny = (torch.finfo(data.dtype).eps * max(n, d)) ** 2 * float(eigenvalues[0]) if len(eigenvalues) else 0.0
+        # numerically zero: singular values below eps · max(N, D) · s₁ (so eigenvalues below its square),
+        # or no larger than those of rounding noise of σ = 16 eps (1 + max |x̄|) per entry (as after
+        # interpolating, or computing from unit-scale values, in the data's dtype), whose eigenvalues
+        # stay below σ² (√N + √D)² / (N − 1) (the Marchenko–Pastur edge)
+        eps = torch.finfo(data.dtype).eps
+        tiny = (eps * max(n, d)) ** 2 * float(eigenvalues[0]) if len(eigenvalues) else 0.0
+        rounding = (16 * eps * (1 + float(mean.abs().max()))) ** 2 * (n**0.5 + d**0.5) ** 2 / (n - 1)
         if n_components is not None:
             k = n_components
         elif total == 0.0:
             k = 0
         else:
-            k = min(_n_for_variance(eigenvalues, total, variance) or len(eigenvalues), int((eigenvalues > tiny).sum()))
+            real = int((eigenvalues > max(tiny, rounding)).sum())
+            k = min(_n_for_variance(eigenvalues, total, variance) or len(eigenvalues), real)
             k = min(k, max_components or k)
         components = _fix_signs(vh[:k]) if k else vh[:0]
         return cls(mean, components.contiguous(), eigenvalues[:k].clone(), torch.tensor(total, dtype=data.dtype))
@@ -285,10 +294,11 @@ class PCA(BufferModule):
         """Same as :meth:`project`."""
         return self.project(x)
 
-    @staticmethod
-    def _check(x: torch.Tensor, size: int, name: str) -> None:
+    def _check(self, x: torch.Tensor, size: int, name: str) -> None:
         if x.dim() == 0 or x.shape[-1] != size:
             raise InputError(f"{name} must have shape (..., {size}), got {tuple(x.shape)}")
+        if x.is_floating_point() and x.dtype != self.mean.dtype:
+            raise InputError(f"{name} is {x.dtype} but the PCA model is {self.mean.dtype} (cast one with .to)")
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, n_components={self.n_components}"

@@ -165,3 +165,26 @@ def test_degenerate_and_bad_input():
     low = PCA.fit(torch.randn(20, 2, dtype=torch.float64) @ torch.randn(2, 6, dtype=torch.float64), variance=1.0)
     assert low.n_components == 2
     assert bool(torch.isfinite(low.mahalanobis(torch.ones(2, dtype=torch.float64))))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rounding_noise_is_no_variance(dtype):
+    """Constant data with a few ulps of rounding noise (as an interpolated flat image gives): no
+    component, while a real direction of 1e-4 of the data's size on the same data is kept."""
+    g = torch.Generator().manual_seed(0)
+    flat = torch.full((20, 100), 128 / 255, dtype=dtype)
+    ulps = torch.randint(-8, 9, (20, 100), generator=g).to(dtype) * torch.finfo(dtype).eps / 2
+    noisy = flat + ulps
+    assert noisy.unique().numel() > 10 and PCA.fit(noisy).n_components == 0
+    assert PCA.fit(noisy, variance=1.0).n_components == 0
+    real = noisy + 1e-4 * torch.randn(20, 1, generator=g, dtype=dtype) * torch.randn(1, 100, generator=g, dtype=dtype)
+    assert PCA.fit(real).n_components == 1
+
+
+def test_dtype_mismatch_is_an_input_error():
+    pca = PCA.fit(torch.randn(10, 4))
+    with pytest.raises(InputError, match="x is torch.float64 but the PCA model is torch.float32"):
+        pca.project(torch.randn(3, 4, dtype=torch.float64))
+    with pytest.raises(InputError, match="b is torch.float64 but the PCA model is torch.float32"):
+        pca.instance(torch.zeros(3, pca.n_components, dtype=torch.float64))
+    assert pca.double().project(torch.randn(3, 4, dtype=torch.float64)).dtype == torch.float64
