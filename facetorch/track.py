@@ -173,8 +173,12 @@ class TrackerModel(BufferModule):
         model = cls(mean, modes, frame, torch.zeros(frame.n_pixels, dtype=torch.float64),
                     torch.zeros(frame.n_pixels, 0, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64))
         crops = [model.crop(f, p) for f, p in zip(frames, landmarks)]
-        textures = torch.cat([model.texture(grey, points[None]) for grey, points in crops]).double()
+        textures = torch.cat([model.texture(grey, points[None]) for grey, points in crops])
+        # fitted in the textures' own float32, so that their rounding is no variance
         texture = PCA.fit(textures, variance=variance if texture_variance is None else texture_variance)
+        if texture.n_components == 0:
+            raise FitError("the keyframe textures do not vary: a tracker model needs varied keyframes")
+        texture = texture.double()
         ones = torch.ones(frame.n_pixels, 1, dtype=texture.components.dtype)
         basis, _ = torch.linalg.qr(torch.cat([texture.components.T, ones], 1))
         model.texture_mean, model.texture_basis = texture.mean, basis

@@ -8,7 +8,7 @@ import torch
 
 from facetorch.cli import main
 from facetorch.corpus import Corpus
-from facetorch.errors import InputError, LandmarkError
+from facetorch.errors import FitError, InputError, LandmarkError
 from facetorch.track import TrackerModel, load_keyframes, select_keyframes, track
 from facetorch.video import read_video, write_video
 
@@ -159,6 +159,19 @@ def test_unknown_method_and_too_few_keyframes(synth):
         track(corpus.frames, torch.tensor([0, 5]), corpus.landmarks[[0, 5]], method="newton")
     with pytest.raises(LandmarkError, match="at least 2 keyframes"):
         track(corpus.frames, torch.tensor([3]), corpus.landmarks[[3]])
+
+
+def test_flat_keyframes_are_a_fit_error(synth):
+    """Flat grey keyframes: their textures differ only by the warp's float32 rounding, which is
+    no texture variation (no noise basis for the tracker); any real texture gives a model."""
+    g = torch.Generator().manual_seed(0)
+    landmarks = torch.rand(68, 2, generator=g) * 30 + 17 + torch.randn(4, 68, 2, generator=g)
+    flat = torch.full((4, 64, 64, 3), 128, dtype=torch.uint8)
+    with pytest.raises(FitError, match="keyframe textures do not vary"):
+        TrackerModel.fit(flat, landmarks)
+    corpus = synth(seconds=0.4, size=64)
+    keys = select_keyframes(corpus.landmarks, 4)
+    assert TrackerModel.fit(corpus.frames[keys], corpus.landmarks[keys]).texture_basis.shape[1] >= 2
 
 
 def test_cli_track_writes_landmarks_that_import_accepts(tmp_path, synth, capsys):
