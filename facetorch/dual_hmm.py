@@ -87,13 +87,23 @@ def mahalanobis_to_states(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
     Returns:
         (N, K) ``(x_n − μ_k)ᵀ Σ_k⁻¹ (x_n − μ_k)``.
 
+    Raises:
+        InputError: on shapes that do not agree, dtypes that differ, or a covariance that is
+            not positive definite.
+
     Example:
         >>> mahalanobis_to_states(torch.tensor([[2.0, 0.0]]), torch.zeros(1, 2), 4 * torch.eye(2)[None])
         tensor([[1.]])
     """
     check_shape(x, ["N", "D"], "x")
-    check_shape(means, ["K", "D"], "means")
-    chol = torch.linalg.cholesky(covars)  # (K, D, D)
+    d = str(x.shape[1])
+    check_shape(means, ["K", d], "means")
+    check_shape(covars, [str(means.shape[0]), d, d], "covars")
+    if not x.dtype == means.dtype == covars.dtype:
+        raise InputError(f"x, means and covars must share a dtype, got {x.dtype}, {means.dtype}, {covars.dtype}")
+    chol, info = torch.linalg.cholesky_ex(covars)  # (K, D, D)
+    if bool((info > 0).any()):
+        raise InputError(f"covars[{int(info.nonzero()[0])}] is not positive definite")
     diff = x[None] - means[:, None]  # (K, N, D)
     z = torch.linalg.solve_triangular(chol, diff.transpose(1, 2), upper=False)  # (K, D, N)
     return z.square().sum(1).T
@@ -208,14 +218,22 @@ class DualHMM(BufferModule):
             speech_deltas: orders of deltas of the speech λS observes besides it: 0 (default)
                 none, the paper's λS; 1 Δ; 2 Δ and ΔΔ (see the module docstring).
 
+        Returns:
+            the model in the appearance's dtype: speech of another dtype is cast to it, as
+            :meth:`decode` casts new speech to the model's.
+
         Raises:
-            InputError: if the sequences do not pair up or hold NaN.
+            InputError: if the sequences do not pair up, hold NaN, or the appearance
+                sequences differ in dtype.
             FitError: if there are fewer frames than states.
         """
         if speech_deltas not in (0, 1, 2):
             raise InputError(f"speech_deltas must be 0, 1 or 2, got {speech_deltas}")
         app = _as_sequences(appearance, "appearance")
-        sp = _as_sequences(speech, "speech")
+        dtypes = {a.dtype for a in app}
+        if len(dtypes) > 1:
+            raise InputError(f"appearance sequences must share one dtype, got {sorted(map(str, dtypes))}")
+        sp = [s.to(app[0].dtype) for s in _as_sequences(speech, "speech")]
         if len(app) != len(sp) or any(a.shape[0] != s.shape[0] for a, s in zip(app, sp)):
             raise InputError(
                 f"appearance and speech sequences must pair up one to one, got lengths "

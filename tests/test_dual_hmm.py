@@ -168,3 +168,27 @@ def test_bad_input() -> None:
     dual = DualHMM.fit(app, speech, n_states=2, seed=0)
     with pytest.raises(InputError):
         dual.decode(speech[None, :, :2])  # wrong speech dimension
+
+
+def test_speech_of_another_dtype_is_cast_to_the_appearance_dtype(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    mixed = DualHMM.fit(apps, [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2)
+    assert mixed.train_speech.dtype == mixed.speech.means.dtype == torch.float64
+    torch.testing.assert_close(mixed.speech.means, dual.speech.means, rtol=1e-5, atol=1e-5)
+    assert torch.equal(mixed.alloc, dual.alloc)
+    single = DualHMM.fit([a.float() for a in apps], speeches, n_states=3, seed=0, covar_floor=1e-6)
+    assert single.train_speech.dtype == single.speech.means.dtype == torch.float32
+    with pytest.raises(InputError, match="appearance sequences must share one dtype"):
+        DualHMM.fit([apps[0], apps[1].float()], speeches, n_states=3)
+
+
+def test_mahalanobis_to_states_checks_its_arguments() -> None:
+    eye = torch.eye(2).expand(2, 2, 2)
+    with pytest.raises(InputError, match=r"means must have shape \(K, 3\)"):
+        mahalanobis_to_states(torch.zeros(4, 3), torch.zeros(2, 2), eye)
+    with pytest.raises(InputError, match=r"covars must have shape \(2, 2, 2\)"):
+        mahalanobis_to_states(torch.zeros(4, 2), torch.zeros(2, 2), torch.eye(2)[None])
+    with pytest.raises(InputError, match=r"covars\[1\] is not positive definite"):
+        mahalanobis_to_states(torch.zeros(4, 2), torch.zeros(2, 2), torch.stack([torch.eye(2), torch.zeros(2, 2)]))
+    with pytest.raises(InputError, match="share a dtype"):
+        mahalanobis_to_states(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(2, 2), eye)
