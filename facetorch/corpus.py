@@ -342,16 +342,34 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
     return corpus.validate(directory)
 
 
+def _read_npy(path: str | os.PathLike, name: str) -> np.ndarray:
+    """A numeric .npy array, or a one-line :class:`LandmarkError` saying what the file is instead."""
+    try:
+        with open(path, "rb") as file:
+            try:
+                version = np.lib.format.read_magic(file)
+                header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                dtype = header(file)[2]
+            except ValueError:
+                raise LandmarkError(f"{name}: not a .npy array file (another kind of file, or truncated)") from None
+        if dtype.hasobject:
+            raise LandmarkError(f"{name}: the array holds Python objects, not numbers")
+        return np.load(path, allow_pickle=False)
+    except LandmarkError:
+        raise
+    except FileNotFoundError:
+        raise LandmarkError(f"{name}: no such landmarks file") from None
+    except IsADirectoryError:
+        raise LandmarkError(f"{name}: is a folder, not a landmarks file") from None
+    except (OSError, ValueError) as e:
+        raise LandmarkError(f"{name}: unreadable landmarks file, truncated or corrupt ({' '.join(str(e).split())})") from None
+
+
 def _load_landmarks(landmarks: str | os.PathLike | np.ndarray | torch.Tensor) -> tuple[torch.Tensor, str]:
     """(T, L, 2) float32 landmarks from a tensor, an array or a .npy file, and a name for messages."""
     if isinstance(landmarks, (str, os.PathLike)):
         name = str(landmarks)
-        try:
-            array = np.load(landmarks, allow_pickle=False)
-        except FileNotFoundError:
-            raise LandmarkError(f"{name}: no such landmarks file") from None
-        except (OSError, ValueError) as e:
-            raise LandmarkError(f"{name}: unreadable landmarks file ({' '.join(str(e).split())})") from None
+        array = _read_npy(landmarks, name)
         points = torch.from_numpy(np.asarray(array))
     else:
         name = "landmarks"

@@ -244,3 +244,27 @@ def test_from_video_missing_files(real, tmp_path, what):
     with pytest.raises(MediaError if what == "video" else LandmarkError, match="no such") as err:
         Corpus.from_video(video, landmarks)
     assert "none." in str(err.value)
+
+
+def _unreadable_landmarks(path):
+    """Files a user might pass as landmarks by mistake, and what the error must say of each."""
+    np.save(path / "ok.npy", np.zeros((50, 68, 2), np.float32))
+    whole = (path / "ok.npy").read_bytes()
+    (path / "truncated.npy").write_bytes(whole[: len(whole) // 2])
+    (path / "header.npy").write_bytes(whole[:20])
+    (path / "text.npy").write_text("hello\n")
+    np.save(path / "objects.npy", np.array([{"frame": 0}], dtype=object), allow_pickle=True)
+    (path / "folder.npy").mkdir()
+    return {"truncated": "truncated or corrupt", "header": "not a .npy array file", "text": "not a .npy array file",
+            "objects": "holds Python objects", "folder": "is a folder"}
+
+
+def test_from_video_says_what_an_unreadable_landmarks_file_is(tmp_path):
+    clip = _clip(tmp_path, 2.0)
+    for stem, message in _unreadable_landmarks(tmp_path).items():
+        path = tmp_path / f"{stem}.npy"
+        with pytest.raises(LandmarkError, match=message) as err:
+            Corpus.from_video(clip, path)
+        text = str(err.value)
+        assert str(path) in text and "\n" not in text and "unsafe" not in text and "allow_pickle" not in text
+    assert Corpus.from_video(clip, tmp_path / "ok.npy").n_frames == 50
