@@ -71,8 +71,10 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import scipy.optimize
@@ -432,6 +434,10 @@ def load_keyframes(path: str | os.PathLike, n_frames: int, size: tuple[int, int]
             out of range or repeated, landmarks not finite or outside the frame.
     """
     name = str(path)
+    if Path(path).is_dir():
+        raise LandmarkError(f"{name}: is a folder, not a keyframes file")
+    if Path(path).is_file() and not zipfile.is_zipfile(path):
+        raise LandmarkError(f"{name}: not a .npz keyframes file (another kind of file, or truncated)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in ("frames", "landmarks") if k in data}

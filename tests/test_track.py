@@ -153,6 +153,22 @@ def test_keyframes_file_missing_or_incomplete(tmp_path):
         load_keyframes(tmp_path / "half.npz", 25, (64, 64))
 
 
+def test_keyframes_file_of_another_kind_says_so(tmp_path):
+    _keyframes(tmp_path / "keys.npz", [0, 5], np.full((2, 68, 2), 10.0))
+    whole = (tmp_path / "keys.npz").read_bytes()
+    (tmp_path / "truncated.npz").write_bytes(whole[: len(whole) // 2])
+    (tmp_path / "text.npz").write_text("hello\n")
+    (tmp_path / "folder.npz").mkdir()
+    np.save(tmp_path / "array.npy", np.zeros((2, 68, 2)))
+    cases = {"truncated.npz": "not a .npz keyframes file", "text.npz": "not a .npz keyframes file",
+             "folder.npz": "is a folder", "array.npy": "not a .npz keyframes file"}
+    for name, message in cases.items():
+        with pytest.raises(LandmarkError, match=message) as info:
+            load_keyframes(tmp_path / name, 25, (64, 64))
+        assert str(tmp_path / name) in str(info.value) and "pickle" not in str(info.value)
+    assert load_keyframes(tmp_path / "keys.npz", 25, (64, 64))[0].tolist() == [0, 5]
+
+
 def test_unknown_method_and_too_few_keyframes(synth):
     corpus = synth(seconds=1.0, size=64)
     with pytest.raises(InputError, match="method must be one of"):
