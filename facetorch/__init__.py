@@ -10,36 +10,39 @@ The pieces stand alone (``facetorch.warp``, ``facetorch.hmm``, ``facetorch.trell
 the common entry points are re-exported here.
 """
 
-from . import (
-    annotate,
-    appearance,
-    audio,
-    color,
-    corpus,
-    dual_hmm,
-    errors,
-    evaluate,
-    hierarchy,
-    hmm,
-    layout,
-    parent,
-    pca,
-    pipeline,
-    render,
-    shape,
-    speech,
-    synthetic,
-    track,
-    trellis,
-    video,
-    warp,
-)
-from .audio import load_audio, stream_audio
-from .corpus import Corpus, load_corpus, save_corpus
-from .errors import FacetorchError
-from .hierarchy import Hierarchy
-from .model import TalkingHead
-from .video import read_video, write_video
+import importlib
+
+_SUBMODULES = frozenset({
+    "annotate", "appearance", "audio", "color", "corpus", "dual_hmm", "errors", "evaluate", "hierarchy", "hmm",
+    "layout", "model", "parent", "pca", "pipeline", "render", "shape", "speech", "synthetic", "track", "trellis",
+    "video", "warp",
+})
+_EXPORTS = {
+    "load_audio": "audio", "stream_audio": "audio",
+    "Corpus": "corpus", "load_corpus": "corpus", "save_corpus": "corpus",
+    "FacetorchError": "errors",
+    "Hierarchy": "hierarchy",
+    "TalkingHead": "model",
+    "read_video": "video", "write_video": "video",
+}
+"""Where each re-exported name lives. Submodules and names are imported on first use (PEP 562),
+so that ``import facetorch.cli`` (and ``facetorch --help``) does not load torch."""
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    elif name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | _SUBMODULES | set(_EXPORTS))
+
 
 __version__ = "0.1.0"
 
