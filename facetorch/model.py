@@ -259,6 +259,10 @@ class TalkingHead(BufferModule):
         observed: Node | None = None,
     ) -> None:
         super().__init__()
+        if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+            raise InputError(f"fps must be a positive finite frame rate, got {fps!r}")
+        if not (isinstance(lag, int) and not isinstance(lag, bool) and lag >= 0):
+            raise InputError(f"lag must be a non-negative number of speech frames, got {lag!r}")
         self.hierarchy = hierarchy
         self.speech = speech
         self.dual = dual

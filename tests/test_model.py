@@ -248,6 +248,11 @@ def test_refused_model_files(saved, tmp_path) -> None:
     payload = _payload(saved)
     payload["state"]["train_c"][0, 0] += 1.0
     torch.save(payload, edited)
+    forged = tmp_path / "forged.pt"  # a consistent checksum over a config no model has
+    payload = _payload(saved)
+    payload["config"] = json.dumps({**json.loads(payload["config"]), "fps": 0})
+    payload["sha256"] = _digest(payload["config"], payload["state"])
+    torch.save(payload, forged)
     raw_pickle = tmp_path / "raw.pt"
     raw_pickle.write_bytes(pickle.dumps({"format": "facetorch.TalkingHead"}))
     text = tmp_path / "text.pt"
@@ -264,6 +269,7 @@ def test_refused_model_files(saved, tmp_path) -> None:
         pickled: "pickled objects",
         foreign: "not a facetorch model file",
         inconsistent: "inconsistent",
+        forged: "inconsistent model file .*fps must be a positive",
         raw_pickle: "no torch.save archive",
         text: "no torch.save archive",
         noise: "no torch.save archive",
