@@ -5,24 +5,40 @@ and one ``_<name>(args) -> str`` function that does the work through the library
 returns a one-line summary. ``main`` prints that line and returns 0; any
 ``FacetorchError`` (or an ``OSError`` on a user's path) becomes the single line
 ``facetorch: error: <message>`` on stderr and exit status 2, without a traceback.
-Long work shows tqdm progress bars on stderr. Commands import the library when they
-run, so that ``facetorch --help`` answers at once.
+What can be checked is checked before the work: every output's folder takes new files,
+no output is a folder or the same file as another argument, a video's name picks a
+container of H.264 + AAC, an input of the wrong kind (a folder for a file) is called so.
+A library error whose message names no file gets the file it came from in front. Long
+work shows tqdm progress bars on stderr. Commands import the library when they run, so
+that ``facetorch --help`` answers at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import sys
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
-from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-from .errors import FacetorchError, InputError
+from .errors import FacetorchError, InputError, LandmarkError
+from .layout import IBUG68
 
 if TYPE_CHECKING:
     from .corpus import Corpus
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "VIDEO_SUFFIXES", "MAX_UPSAMPLE"]
+
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv")
+"""Endings of the names 'animate' writes: the containers that hold its H.264 + AAC streams
+(:func:`facetorch.video.write_video` picks the container by the suffix)."""
+
+MAX_UPSAMPLE = 3
+"""Largest ``annotate --upsample``: each step doubles the image dlib searches (3: 8x wider)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -94,7 +110,7 @@ def _synth(args: argparse.Namespace) -> str:
     from .corpus import save_corpus
     from .synthetic import make_corpus
 
-    _check_parent(args.out_dir)
+    _output_folder(args.out_dir)
     corpus = make_corpus(seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True)
     save_corpus(corpus, args.out_dir, progress=True)
     return f"wrote {args.out_dir}: {_describe(corpus)} (speaker {args.speaker}, seed {args.seed})"
@@ -114,15 +130,21 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("video", metavar="VIDEO", help="video file with an audio track")
     p.add_argument("--landmarks", required=True, metavar="L.npy", help="(T, 68, 2) landmarks, one row per frame")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="corpus folder to write")
-    p.add_argument("--layout", default="ibug68", help="landmark layout (default ibug68)")
+    p.add_argument("-o", "--out", required=True, metavar="DIR", help="corpus folder to write (replaced if it is a corpus)")
+    p.add_argument("--layout", choices=(IBUG68.name,), default=IBUG68.name,
+                   help=f"landmark layout: {IBUG68.name} (iBUG 68 points, the default)")
 
 
 def _import(args: argparse.Namespace) -> str:
     from .corpus import Corpus, save_corpus
 
-    _check_parent(args.out)
+    _input_file(args.video, "a video file")
+    _input_file(args.landmarks, "a landmarks file")
+    _output_folder(args.out)
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
+    if not bool(corpus.valid.any()):
+        raise LandmarkError(f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
+                            "a corpus needs valid frames to train on")
     save_corpus(corpus, args.out, progress=True)
     return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
 
@@ -139,7 +161,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
         "OUT_DIR/lipsync.json; prints the held-out lip-sync table. No data needed.",
         "facetorch demo demo/ --train-seconds 40 --size 128",
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", nargs="?", default="demo", help="output folder (default ./demo)")
+    p.add_argument("out_dir", metavar="OUT_DIR", nargs="?", default="demo",
+                   help="output folder (default ./demo; created, its four files replaced)")
     p.add_argument("--train-seconds", type=_positive(float), default=40.0, help="training recording length (default 40)")
     p.add_argument("--test-seconds", type=_positive(float), default=10.0, help="test recording length (default 10)")
     p.add_argument("--size", type=_positive(int), default=128, help="frame size in pixels (default 128)")
@@ -150,7 +173,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 def _demo(args: argparse.Namespace) -> str:
     from .demo import run_demo
 
-    _check_parent(args.out_dir)
+    _output_folder(args.out_dir, inside=True)
     result = run_demo(args.out_dir, args.train_seconds, args.test_seconds, args.size, args.states, args.speaker, progress=True)
     print(result.evaluation.table())
     return f"wrote {result.video}, {result.comparison}, {result.model} and {result.scores}"
@@ -172,15 +195,18 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states V (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the HMM initialisation (default 0)")
     p.add_argument("--range", type=_time_range, default=None, metavar="START:END",
-                   help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty)")
+                   help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty; "
+                        "default: the whole corpus)")
 
 
 def _train(args: argparse.Namespace) -> str:
     from .model import TalkingHead
 
-    _check_parent(args.out)
+    _input_folder(args.corpus, "a corpus folder")
+    _output_file(args.out)
     corpus = _load_range(args)
-    head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
+    with _naming(args.corpus):
+        head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
     head.save(args.out)
     return f"wrote {args.out}: {head.n_states} states, {head.dual.train_app.shape[0]} training frames at 50 Hz, from {_describe(corpus)}"
 
@@ -201,7 +227,8 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("audio", metavar="AUDIO", help="speech: WAV/FLAC, or a video/audio file with a sound track")
-    p.add_argument("-o", "--out", required=True, metavar="OUT.mp4", help="video to write")
+    p.add_argument("-o", "--out", required=True, metavar="OUT.mp4",
+                   help=f"video to write; its name ends in {', '.join(VIDEO_SUFFIXES)} (the container)")
     p.add_argument("--trellis", choices=("paper", "dp"), default="dp", help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
     p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",
                    help="how the mouth drives the face (default approximation, the fastest)")
@@ -211,10 +238,14 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
 def _animate(args: argparse.Namespace) -> str:
     from .pipeline import animate_file
 
-    for out in (args.out, args.params):
-        if out is not None:
-            _check_parent(out)
-    s = animate_file(args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True)
+    _input_file(args.model, "a model file")
+    _input_file(args.audio, "an audio file")
+    _output_video(args.out)
+    if args.params is not None:
+        _output_file(args.params)
+    _distinct(("MODEL.pt", args.model), ("AUDIO", args.audio), ("-o", args.out), ("--params", args.params))
+    with _naming(args.audio, args.model, args.out, args.params):
+        s = animate_file(args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True)
     also = f" and {args.params}" if args.params else ""
     return (f"wrote {args.out}{also}: {s['frames']} frames at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
             f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)")
@@ -235,7 +266,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("corpus", metavar="CORPUS_DIR", help="held-out corpus folder with landmarks")
-    p.add_argument("--range", type=_time_range, default=None, metavar="START:END", help="evaluate on this part only, in seconds")
+    p.add_argument("--range", type=_time_range, default=None, metavar="START:END",
+                   help="evaluate on this part only, in seconds (e.g. 150:; either side may be empty; "
+                        "default: the whole corpus)")
     p.add_argument("--json", metavar="OUT.json", default=None, help="write the figures here (default: beside the model, MODEL.eval.json)")
 
 
@@ -244,10 +277,19 @@ def _evaluate(args: argparse.Namespace) -> str:
     from .evaluate import evaluate
     from .model import TalkingHead
 
+    _input_file(args.model, "a model file")
+    _input_folder(args.corpus, "a corpus folder")
+    out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
+    _output_file(str(out))
+    _distinct(("MODEL.pt", args.model), ("--json", str(out)))
     head = TalkingHead.load(args.model)
     corpus = _load_range(args)
-    result = evaluate(head, corpus)
-    out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
+    model_size, corpus_size = tuple(head.background.shape[:2]), corpus.size
+    if model_size != corpus_size:
+        raise InputError(f"{args.corpus}: frames are {corpus_size[1]}x{corpus_size[0]}, "
+                         f"the model {args.model} was trained on {model_size[1]}x{model_size[0]}")
+    with _naming(args.corpus, args.model):
+        result = evaluate(head, corpus)
     with atomic_file(out) as tmp:
         tmp.write_text(result.to_json())
     print(result.table())
@@ -267,7 +309,9 @@ def _add_annotate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("video", metavar="VIDEO", help="video file")
     p.add_argument("-o", "--out", required=True, metavar="L.npy", help="(T, 68, 2) landmarks to write")
-    p.add_argument("--upsample", type=int, default=1, help="detector upsampling: 0 for close-ups (faster), 1 (default) finds smaller faces")
+    p.add_argument("--upsample", type=_bounded_int(0, MAX_UPSAMPLE), default=1, metavar=f"0..{MAX_UPSAMPLE}",
+                   help="detector upsampling, each step doubling the image searched: 0 for close-ups (faster), "
+                        "1 (default) finds smaller faces")
 
 
 def _annotate(args: argparse.Namespace) -> str:
@@ -276,7 +320,9 @@ def _annotate(args: argparse.Namespace) -> str:
     from .annotate import annotate_video
     from .audio import atomic_file
 
-    _check_parent(args.out)
+    _input_file(args.video, "a video file")
+    _output_file(args.out)
+    _distinct(("VIDEO", args.video), ("-o", args.out))
     landmarks, report = annotate_video(args.video, upsample=args.upsample, progress=True)
     with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
         np.save(f, landmarks.numpy())
@@ -314,7 +360,12 @@ def _track(args: argparse.Namespace) -> str:
 
     if args.keyframes is None and args.refine is None:
         raise InputError("track needs --keyframes K.npz (or --refine L.npy to take them from)")
-    _check_parent(args.out)
+    _input_file(args.video, "a video file")
+    for given in (args.keyframes, args.refine):
+        if given is not None:
+            _input_file(given, "a landmarks file")
+    _output_file(args.out)
+    _distinct(("VIDEO", args.video), ("--keyframes", args.keyframes), ("--refine", args.refine), ("-o", args.out))
     frames, _, _ = read_video(args.video, progress=True)
     n_frames, size = frames.shape[0], tuple(frames.shape[1:3])
     guide = None
@@ -325,9 +376,11 @@ def _track(args: argparse.Namespace) -> str:
     if args.keyframes is not None:
         keys, marks = load_keyframes(args.keyframes, n_frames, size)
     else:
-        keys = select_keyframes(guide, min(100, max(2, n_frames // 2)))
+        with _naming(args.refine):
+            keys = select_keyframes(guide, min(100, max(2, n_frames // 2)))
         marks = guide[keys]
-    result = track(frames, keys, marks, method=args.method, refine=guide, progress=True)
+    with _naming(args.video, args.keyframes, args.refine):
+        result = track(frames, keys, marks, method=args.method, refine=guide, progress=True)
     landmarks = result.landmarks.clone()
     landmarks[result.failed] = float("nan")
     with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
@@ -348,18 +401,103 @@ def _load_range(args: argparse.Namespace) -> Corpus:
     """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) if given."""
     from .corpus import load_corpus
 
-    corpus = load_corpus(args.corpus, progress=True)
-    if args.range is None:
-        return corpus
-    start, end = args.range
-    return corpus.slice(start, corpus.duration if end is None else end)
+    with _naming(args.corpus):
+        corpus = load_corpus(args.corpus, progress=True)
+        if args.range is None:
+            return corpus
+        start, end = args.range
+        return corpus.slice(start, corpus.duration if end is None else end)
 
 
-def _check_parent(path: str) -> None:
-    """Fail before the long work, not after it, when an output's folder does not exist."""
-    parent = Path(path).resolve().parent
-    if not parent.is_dir():
-        raise InputError(f"cannot write {path}: folder {parent} does not exist")
+@contextmanager
+def _naming(*paths: str | None) -> Iterator[None]:
+    """Put the first path in front of a library error whose message names none of ``paths``.
+
+    Library code deep in a computation (``corpus has 0 usable frames of 122``) does not
+    know which file its data came from; the command does.
+    """
+    try:
+        yield
+    except FacetorchError as err:
+        message = str(err)
+        if any(_names(message, p) for p in paths if p is not None):
+            raise
+        raise type(err)(f"{paths[0]}: {message}") from None
+
+
+def _names(message: str, path: str) -> bool:
+    """Whether ``message`` names ``path`` (as given, or resolved) as a word of its own."""
+    spellings = {path, str(Path(path)), str(Path(path).resolve())}
+    return any(re.search(rf"(^|[\s'\"(]){re.escape(s)}($|[\s:;,'\")])", message) for s in spellings)
+
+
+def _input_file(path: str, kind: str) -> None:
+    """Refuse a folder where a file is read (the library would say 'no such file')."""
+    if Path(path).is_dir():
+        raise InputError(f"{path}: is a folder, not {kind}")
+
+
+def _input_folder(path: str, kind: str) -> None:
+    """Refuse a file where a folder is read (the library would say 'no such folder')."""
+    if Path(path).exists() and not Path(path).is_dir():
+        raise InputError(f"{path}: is a file, not {kind}")
+
+
+def _output_file(path: str) -> None:
+    """Fail before the long work, not after it, when ``path`` cannot be written as a file."""
+    if path.endswith(("/", os.sep)) or Path(path).is_dir():
+        raise InputError(f"cannot write {path}: it is a folder, give a file name")
+    _writable_folder(Path(path).parent, path)
+
+
+def _output_video(path: str) -> None:
+    """:func:`_output_file` for a video, whose name must pick a container of H.264 + AAC."""
+    _output_file(path)
+    if Path(path).suffix.lower() not in VIDEO_SUFFIXES:
+        raise InputError(f"cannot write {path}: H.264 + AAC video goes in a file whose name ends in "
+                         f"{', '.join(VIDEO_SUFFIXES[:-1])} or {VIDEO_SUFFIXES[-1]}")
+
+
+def _output_folder(path: str, inside: bool = False) -> None:
+    """Fail before the long work when the folder ``path`` cannot be written.
+
+    A corpus folder is written beside itself and renamed (its parent must take it); with
+    ``inside``, files are written in the folder, made if need be.
+    """
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"cannot write {path}: it is a file, not a folder")
+    _writable_folder(folder if inside and folder.is_dir() else folder.parent, path)
+
+
+def _writable_folder(folder: Path, path: str) -> None:
+    """``folder`` exists, is a folder, and a file can be made in it (as the outputs are)."""
+    folder = folder.resolve()
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not existing.is_dir():
+        raise InputError(f"cannot write {path}: {existing} is a file, not a folder")
+    if existing != folder:
+        raise InputError(f"cannot write {path}: folder {folder} does not exist")
+    try:  # os.access alone says yes to root on /proc and on read-only mounts
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise PermissionError(13, "Permission denied")
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".facetorch-probe.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError:
+        raise InputError(f"cannot write {path}: folder {folder} is not writable") from None
+
+
+def _distinct(*named: tuple[str, str | None]) -> None:
+    """Refuse one path given twice (an output over an input, or two outputs on one file)."""
+    seen: dict[Path, str] = {}
+    for option, path in named:
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise InputError(f"{path} is given as both {seen[key]} and {option}; they need different files")
+        seen[key] = option
 
 
 def _positive(kind: type) -> Callable[[str], float | int]:
@@ -373,6 +511,20 @@ def _positive(kind: type) -> Callable[[str], float | int]:
         return value
 
     parse.__name__ = kind.__name__
+    return parse
+
+
+def _bounded_int(low: int, high: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be from {low} to {high}, got {text}")
+        return value
+
+    parse.__name__ = "int"
     return parse
 
 

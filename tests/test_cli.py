@@ -88,3 +88,241 @@ def test_synth_with_the_real_generator(tmp_path):
     assert main(["synth", str(tmp_path / "s"), "--seconds", "1", "--size", "64"]) == 0
     corpus = load_corpus(tmp_path / "s")
     assert corpus.n_frames == 25 and corpus.size == (64, 64)
+
+
+# --- outputs are checked before the work ---------------------------------------------------------
+
+from pathlib import Path  # noqa: E402
+
+import av  # noqa: E402
+import numpy as np  # noqa: E402
+
+from facetorch.audio import SAMPLE_RATE, save_wav  # noqa: E402
+from facetorch.cli import MAX_UPSAMPLE, VIDEO_SUFFIXES  # noqa: E402
+from facetorch.corpus import save_corpus  # noqa: E402
+from facetorch.video import write_video  # noqa: E402
+from test_pipeline import tiny_head  # noqa: E402
+
+
+def _never(*args, **kwargs):
+    raise AssertionError("the work started although the arguments were bad")
+
+
+def _one_error_line(capsys, *names: str) -> str:
+    """The one error line (after any progress bars), holding each of ``names``."""
+    out, err = capsys.readouterr()
+    line = err.splitlines()[-1] if err else ""
+    assert out == "" and err.endswith("\n") and err.count("facetorch: error: ") == 1, err
+    assert line.startswith("facetorch: error: ") and "Traceback" not in err and all(n in line for n in names), err
+    return line
+
+
+@pytest.fixture(scope="module")
+def model_path(synth, tmp_path_factory) -> Path:
+    """The 64 px, 4-state model of test_pipeline."""
+    return tiny_head(synth).save(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+@pytest.fixture
+def speech(synth, tmp_path) -> Path:
+    """One second of the synthetic speaker's voice."""
+    path = tmp_path / "speech.wav"
+    save_wav(path, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE], SAMPLE_RATE)
+    return path
+
+
+@pytest.mark.parametrize("suffix", VIDEO_SUFFIXES)
+def test_every_accepted_video_suffix_holds_h264_and_aac(tmp_path, suffix):
+    """The list 'animate' accepts against PyAV itself: each container takes write_video's streams."""
+    path = tmp_path / f"v{suffix}"
+    write_video(path, torch.zeros(3, 16, 16, 3, dtype=torch.uint8), torch.zeros(SAMPLE_RATE // 10), fps=25.0)
+    with av.open(str(path)) as f:
+        assert sorted(s.codec_context.name for s in f.streams) == ["aac", "h264"]
+
+
+@pytest.mark.parametrize("suffix", [".webm", ".wav"])
+def test_a_refused_suffix_is_one_pyav_cannot_write(tmp_path, suffix):
+    assert suffix not in VIDEO_SUFFIXES
+    with pytest.raises(ValueError, match="libx264"):
+        write_video(tmp_path / f"v{suffix}", torch.zeros(3, 16, 16, 3, dtype=torch.uint8), fps=25.0)
+
+
+def _bad_outputs(tmp: Path) -> list[tuple[str, str]]:
+    """(output name, words the error must hold) for names that cannot be written as a video."""
+    (tmp / "afile").write_text("a file")
+    (tmp / "somefolder").mkdir()
+    bad = [
+        ("out", "ends in .mp4"), ("out.xyz", "ends in .mp4"), ("o.wav", "ends in .mp4"), ("out.webm", "ends in .mp4"),
+        (f"{tmp}/somefolder/", "is a folder"), (f"{tmp}/somefolder", "is a folder"),
+        (f"{tmp}/afile/x.mp4", "afile is a file, not a folder"), (f"{tmp}/nodir/x.mp4", "does not exist"),
+    ]
+    if Path("/proc").is_dir():  # refuses new files even to root, whom os.access says yes to
+        bad.append(("/proc/x.mp4", "not writable"))
+    return bad
+
+
+def test_animate_refuses_an_unwritable_video_before_the_work(model_path, speech, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.pipeline.animate_file", _never)
+    for out, words in _bad_outputs(tmp_path):
+        assert main(["animate", str(model_path), str(speech), "-o", out]) == 2, out
+        _one_error_line(capsys, out, words)
+    assert main(["animate", str(model_path), str(speech), "-o", str(tmp_path / "x.mp4"), "--params", "/proc/x.npz"]) == 2
+    _one_error_line(capsys, "/proc/x.npz", "not writable")
+
+
+def test_train_and_demo_refuse_unwritable_outputs_before_the_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    monkeypatch.setattr("facetorch.demo.run_demo", _never)
+    (tmp_path / "corpus").mkdir()
+    for out, words in _bad_outputs(tmp_path)[4:]:  # the folder and writability cases
+        assert main(["train", str(tmp_path / "corpus"), "-o", out]) == 2, out
+        _one_error_line(capsys, out, words)
+    assert main(["demo", str(tmp_path / "afile")]) == 2
+    _one_error_line(capsys, "afile", "is a file, not a folder")
+    assert main(["synth", str(tmp_path / "afile" / "c")]) == 2
+    _one_error_line(capsys, "afile is a file, not a folder")
+
+
+def test_one_path_cannot_be_two_outputs_or_an_input(model_path, speech, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.pipeline.animate_file", _never)
+    out = tmp_path / "out.mp4"
+    assert main(["animate", str(model_path), str(speech), "-o", str(out), "--params", f"{tmp_path}/./out.mp4"]) == 2
+    _one_error_line(capsys, "out.mp4", "both -o and --params")
+    copy = tmp_path / "speech.mp4"
+    write_video(copy, torch.zeros(3, 16, 16, 3, dtype=torch.uint8), torch.zeros(SAMPLE_RATE // 10), fps=25.0)
+    assert main(["animate", str(model_path), str(copy), "-o", str(copy)]) == 2
+    _one_error_line(capsys, "both AUDIO and -o")
+    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    assert main(["evaluate", str(model_path), str(tmp_path), "--json", str(model_path)]) == 2
+    _one_error_line(capsys, "both MODEL.pt and --json")
+
+
+# --- the demo writes all of its files or none ----------------------------------------------------
+
+
+def test_demo_too_short_a_test_fails_before_anything(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.demo.make_corpus", _never)
+    out = tmp_path / "d"
+    assert main(["demo", str(out), "--test-seconds", "0.1", "--size", "64", "--states", "4"]) == 2
+    _one_error_line(capsys, "0.1 s test recording has 2 frames", "at least 3")
+    assert not out.exists()
+
+
+def test_demo_that_fails_while_writing_leaves_the_folder_as_it_was(tmp_path, monkeypatch):
+    import facetorch.demo as demo
+    from facetorch.errors import MediaError
+
+    real_write = demo.write_video
+    calls = []
+
+    def write_once(path, *args, **kwargs):  # the second video cannot be written
+        calls.append(path)
+        if len(calls) == 2:
+            raise MediaError(f"cannot encode {path}: disk full")
+        return real_write(path, *args, **kwargs)
+
+    monkeypatch.setattr(demo, "write_video", write_once)
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "demo.mp4").write_bytes(b"an earlier run's video")
+    with pytest.raises(MediaError, match="disk full"):
+        demo.run_demo(out, train_seconds=3.0, test_seconds=1.0, size=64, states=2)
+    assert len(calls) == 2 and sorted(p.name for p in out.iterdir()) == ["demo.mp4"]
+    assert (out / "demo.mp4").read_bytes() == b"an earlier run's video"
+
+
+# --- argument ranges and help --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", ["-1", str(MAX_UPSAMPLE + 1), "50", "one"])
+def test_annotate_upsample_out_of_range_is_a_usage_error(tmp_path, value, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.annotate.annotate_video", _never)
+    assert main(["annotate", "talk.mp4", "-o", str(tmp_path / "l.npy"), "--upsample", value]) == 2
+    assert "--upsample" in capsys.readouterr().err
+
+
+def test_help_states_defaults_and_choices(capsys):
+    for name in ("train", "evaluate"):
+        main([name, "--help"])
+        assert "default: the whole corpus" in " ".join(capsys.readouterr().out.split())
+    main(["evaluate", "--help"])
+    assert "either side may be empty" in " ".join(capsys.readouterr().out.split())
+    main(["import", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "{ibug68}" in text and "replaced if it is a corpus" in text
+    main(["annotate", "--help"])
+    assert f"0..{MAX_UPSAMPLE}" in capsys.readouterr().out
+    assert main(["import", "v.mp4", "--landmarks", "l.npy", "-o", "c", "--layout", "dlib5"]) == 2
+    assert "invalid choice: 'dlib5'" in capsys.readouterr().err
+
+
+def test_interrupt_is_status_130_and_one_line(monkeypatch, capsys):
+    def interrupted(**kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(make_corpus=interrupted))
+    assert main(["synth", "never-written", "--seconds", "1"]) == 130
+    assert capsys.readouterr().err == "facetorch: error: interrupted\n"
+
+
+# --- errors name the file ------------------------------------------------------------------------
+
+
+def test_a_folder_given_as_a_file_is_called_a_folder(model_path, speech, tmp_path, capsys):
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    assert main(["animate", str(folder), str(speech), "-o", str(tmp_path / "o.mp4")]) == 2
+    _one_error_line(capsys, f"{folder}: is a folder, not a model file")
+    assert main(["animate", str(model_path), str(folder), "-o", str(tmp_path / "o.mp4")]) == 2
+    _one_error_line(capsys, f"{folder}: is a folder, not an audio file")
+    assert main(["evaluate", str(model_path), str(speech)]) == 2
+    _one_error_line(capsys, f"{speech}: is a file, not a corpus folder")
+
+
+def test_too_short_audio_is_named(model_path, tmp_path, capsys):
+    short = tmp_path / "short.wav"
+    save_wav(short, torch.zeros(200), SAMPLE_RATE)
+    assert main(["animate", str(model_path), str(short), "-o", str(tmp_path / "o.mp4")]) == 2
+    err = _one_error_line(capsys, f"{short}: ", "200 samples")
+    assert not (tmp_path / "o.mp4").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["short.wav"], err
+
+
+def test_a_corpus_without_usable_frames_is_named(tmp_path, capsys):
+    corpus = _tiny_corpus(1.0, 32, 25.0)
+    corpus.valid[:] = False
+    corpus.landmarks[:] = float("nan")
+    save_corpus(corpus, tmp_path / "c")
+    assert main(["train", str(tmp_path / "c"), "-o", str(tmp_path / "m.pt")]) == 2
+    _one_error_line(capsys, f"{tmp_path / 'c'}: ", "0 usable frames")
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_evaluate_refuses_a_corpus_of_another_frame_size(model_path, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.evaluate.evaluate", _never)
+    save_corpus(_tiny_corpus(1.0, 48, 25.0), tmp_path / "c48")
+    assert main(["evaluate", str(model_path), str(tmp_path / "c48")]) == 2
+    _one_error_line(capsys, str(tmp_path / "c48"), "48x48", "64x64", str(model_path))
+    assert not model_path.with_suffix(".eval.json").exists()
+
+
+@pytest.fixture
+def small_video(tmp_path) -> Path:
+    path = tmp_path / "talk.mp4"
+    write_video(path, torch.zeros(10, 32, 32, 3, dtype=torch.uint8), torch.zeros(SAMPLE_RATE * 10 // 25), fps=25.0)
+    return path
+
+
+def test_import_refuses_landmarks_without_a_valid_frame(small_video, tmp_path, capsys):
+    marks = tmp_path / "nan.npy"
+    np.save(marks, np.full((10, 68, 2), np.nan, np.float32))
+    assert main(["import", str(small_video), "--landmarks", str(marks), "-o", str(tmp_path / "c")]) == 2
+    _one_error_line(capsys, f"{marks}: no frame has finite landmarks")
+    assert not (tmp_path / "c").exists()
+
+
+def test_track_names_the_annotation_it_cannot_take_keyframes_from(small_video, tmp_path, capsys):
+    marks = tmp_path / "nan.npy"
+    np.save(marks, np.full((10, 68, 2), np.nan, np.float32))
+    assert main(["track", str(small_video), "--refine", str(marks), "-o", str(tmp_path / "t.npy")]) == 2
+    _one_error_line(capsys, f"{marks}: ", "keyframes")
+    assert not (tmp_path / "t.npy").exists()
