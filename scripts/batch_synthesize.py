@@ -1,22 +1,28 @@
-"""Batch synthesis: every audio file of a folder → a talking-head video and its parameters.
+"""Batch synthesis: every audio file of a folder -> a talking-head video and its parameters.
 
     .venv/bin/python scripts/batch_synthesize.py MODEL.pt IN_DIR OUT_DIR [--workers N]
         [--executor process|dask] [--scheduler ADDRESS] [--trellis dp|paper] [--parent ...]
 
-Each audio or media file ``IN_DIR/<stem>.<ext>`` (wav, flac, mp3, m4a, mp4, …) becomes
-``OUT_DIR/<stem>.mp4`` (H.264 + AAC) and ``OUT_DIR/<stem>.npz`` by
-:func:`facetorch.pipeline.animate_file`, a plain function of paths. Both outputs are
-written to temporary files and renamed when complete, so a file whose two outputs exist
-is done: a second run skips it (resuming after an interruption never counts a
-half-written file). A file that fails is reported on one line (file: reason) and the
-batch goes on; the exit status is 1 if any file failed, else 0.
+Each audio or media file IN_DIR/<stem>.<ext> (wav, flac, mp3, m4a, mp4, ...) becomes
+OUT_DIR/<stem>.mp4 (H.264 + AAC) and OUT_DIR/<stem>.npz, made by
+facetorch.pipeline.animate_file, a plain function of paths. Both outputs are written to
+temporary files and renamed when complete, so a file whose two outputs exist is done: a
+second run skips it (resuming after an interruption never counts a half-written file). A
+file that fails is reported on one line (file: reason) and the batch goes on.
 
-Executors: ``process`` (default) — a ``concurrent.futures`` pool of spawned processes, each
-with ``torch.set_num_threads(max(1, cores // workers))`` (one worker, or one file to do, runs
-in the calling process instead); ``dask`` — the same function
-mapped over a ``dask.distributed`` cluster at ``--scheduler ADDRESS`` (or, without one, a
-``LocalCluster(n_workers=N, threads_per_worker=1)``); dask is part of the ``dev`` and ``dask``
-extras.
+Exit status: 0 when every file is done (synthesised now or before), 1 if any file failed,
+2 for bad arguments (a missing or refused model, an input folder that is missing or holds
+no media files, an OUT_DIR that cannot be made, a dask scheduler that cannot be reached),
+found before any work starts and before OUT_DIR is created.
+
+Executors: process (default): a concurrent.futures pool of spawned processes, each with
+torch.set_num_threads(max(1, cores // workers)) (one worker, or one file to do, runs in
+the calling process instead); dask: the same function mapped over a dask.distributed
+cluster at --scheduler ADDRESS (or, without one, a LocalCluster(n_workers=N,
+threads_per_worker=1)); dask is part of the dev and dask extras.
+
+example:
+  .venv/bin/python scripts/batch_synthesize.py speaker.pt speech/ videos/ --workers 2
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,8 +95,11 @@ def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
     """The media files of ``in_dir`` (not hidden, sorted by name) with their outputs in ``out_dir``.
 
     Raises:
-        InputError: ``in_dir`` is not a folder, or two inputs share a stem (their outputs would collide).
+        InputError: ``in_dir`` is not a folder or holds no media file, or two inputs share a
+            stem (their outputs would collide).
     """
+    if in_dir.exists() and not in_dir.is_dir():
+        raise InputError(f"{in_dir}: is a file, not an input folder")
     if not in_dir.is_dir():
         raise InputError(f"{in_dir}: no such input folder")
     files = sorted(p for p in in_dir.iterdir() if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MEDIA_SUFFIXES)
@@ -98,6 +108,8 @@ def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
         if p.stem in stems:
             raise InputError(f"{stems[p.stem].name} and {p.name} in {in_dir} would both write {p.stem}.mp4; rename one")
         stems[p.stem] = p
+    if not files:
+        raise InputError(f"{in_dir}: no audio or media files in it ({', '.join(sorted(MEDIA_SUFFIXES))}); nothing to do")
     return [Job(p, out_dir / f"{p.stem}.mp4", out_dir / f"{p.stem}.npz") for p in files]
 
 
@@ -125,20 +137,32 @@ def _process_futures(jobs: list[Job], model: Path, workers: int, options: dict[s
             yield futures[future], future
 
 
-def _dask_futures(jobs: list[Job], model: Path, workers: int, scheduler: str | None, options: dict[str, str]) -> Iterator[tuple[Job, Any]]:
-    from dask.distributed import Client, LocalCluster, as_completed as dask_completed
+@contextmanager
+def _dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
+    """A client of the scheduler at ``scheduler`` (or of a local cluster), its workers' threads set."""
+    from dask.distributed import Client, LocalCluster
 
     cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None)
     try:
-        with Client(scheduler or cluster) as client:
+        try:
+            client = Client(scheduler or cluster)
+        except (OSError, TimeoutError, ValueError) as e:
+            raise InputError(f"cannot reach the dask scheduler at {scheduler}: {_reason(e)}") from None
+        with client:
             n_workers = max(1, len(client.scheduler_info()["workers"]))
             client.run(torch.set_num_threads, max(1, (os.cpu_count() or 1) // n_workers))
-            futures = {client.submit(animate_file, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
-            for future in dask_completed(list(futures)):
-                yield futures[future], future
+            yield client
     finally:
         if cluster is not None:
             cluster.close()
+
+
+def _dask_futures(client: Any, jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Any]]:
+    from dask.distributed import as_completed as dask_completed
+
+    futures = {client.submit(animate_file, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
+    for future in dask_completed(list(futures)):
+        yield futures[future], future
 
 
 def run_batch(
@@ -157,7 +181,7 @@ def run_batch(
 
     Args:
         model: model file (:meth:`facetorch.model.TalkingHead.save`).
-        in_dir, out_dir: input and output folders (``out_dir`` is created).
+        in_dir, out_dir: input and output folders (``out_dir`` is created when there is work).
         workers: processes (or dask workers of a local cluster); with one (or one file to
             do) the work runs in this process, with its torch threads.
         executor: ``"process"`` or ``"dask"``.
@@ -170,7 +194,9 @@ def run_batch(
         :class:`BatchSummary`.
 
     Raises:
-        InputError: a bad folder, worker count or executor (before any work starts).
+        InputError: a bad folder (or one without media files), worker count, executor or
+            scheduler, or an ``out_dir`` that cannot be made; before any work starts and
+            before ``out_dir`` is created.
         ModelFileError: the model file is missing or refused.
     """
     if workers < 1:
@@ -179,51 +205,81 @@ def run_batch(
         raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
     model, in_dir, out_dir = Path(model).resolve(), Path(in_dir), Path(out_dir)
     TalkingHead.load(model)  # a bad model file fails the batch at once, not once per file
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"{out_dir}: is a file, not an output folder")
     jobs = find_jobs(in_dir, out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     summary = BatchSummary(skipped=[j.audio for j in jobs if j.complete])
     todo = [j for j in jobs if not j.complete]
     start = time.perf_counter()
     options = {"trellis": trellis, "parent": parent}
     if todo:
-        if executor == "dask":
-            results = _dask_futures(todo, model, workers, scheduler, options)
-        elif min(workers, len(todo)) == 1:
-            results = _serial_futures(todo, model, options)
-        else:
-            results = _process_futures(todo, model, min(workers, len(todo)), options)
-        with tqdm(total=len(todo), desc="batch", unit="file", disable=not progress) as bar:
-            for job, future in results:
-                try:
-                    summary.done.append(future.result())
-                except (FacetorchError, OSError) as e:
-                    reason = _reason(e)
-                    summary.failed.append((job.audio, reason))
-                    if report is not None:
-                        report(f"failed: {reason}" if str(job.audio) in reason else f"failed: {job.audio}: {reason}")
-                bar.update()
+        with ExitStack() as stack:
+            if executor == "dask":  # connected (or refused) before OUT_DIR is made
+                results = _dask_futures(stack.enter_context(_dask_client(workers, scheduler)), todo, model, options)
+            elif min(workers, len(todo)) == 1:
+                results = _serial_futures(todo, model, options)
+            else:
+                results = _process_futures(todo, model, min(workers, len(todo)), options)
+            try:
+                out_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise InputError(f"cannot make the output folder {out_dir}: {e.strerror or e}") from None
+            with tqdm(total=len(todo), desc="batch", unit="file", disable=not progress) as bar:
+                for job, future in results:
+                    try:
+                        summary.done.append(future.result())
+                    except (FacetorchError, OSError) as e:
+                        reason = _reason(e)
+                        summary.failed.append((job.audio, reason))
+                        if report is not None:
+                            report(f"failed: {reason}" if str(job.audio) in reason else f"failed: {job.audio}: {reason}")
+                    bar.update()
     summary.seconds = time.perf_counter() - start
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
+def _at_least_one(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line's arguments, with the module docstring as description and epilog."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 2)[2])
-    p.add_argument("model", metavar="MODEL.pt")
+    p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("in_dir", metavar="IN_DIR", help="folder of audio (or media) files")
-    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1) // 2), help="worker processes (default cores / 2)")
-    p.add_argument("--executor", choices=("process", "dask"), default="process")
-    p.add_argument("--scheduler", metavar="ADDRESS", default=None, help="dask scheduler address (default: a local cluster)")
-    p.add_argument("--trellis", choices=("paper", "dp"), default="dp")
-    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation")
-    args = p.parse_args(argv)
+    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz (created when there is work)")
+    p.add_argument("--workers", type=_at_least_one, default=max(1, (os.cpu_count() or 1) // 2),
+                   help="worker processes, or dask workers of a local cluster (default cores / 2)")
+    p.add_argument("--executor", choices=("process", "dask"), default="process",
+                   help="a pool of local processes, or a dask cluster (default process)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="dask scheduler address, e.g. tcp://host:8786 (default: a local cluster)")
+    p.add_argument("--trellis", choices=("paper", "dp"), default="dp",
+                   help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
+    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",
+                   help="how the mouth drives the face (default approximation, the fastest)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
+        return int(e.code or 0)
     report = lambda line: tqdm.write(f"batch_synthesize: {line}", file=sys.stderr)  # noqa: E731 (above the bar)
     try:
         summary = run_batch(args.model, args.in_dir, args.out_dir, args.workers, args.executor, args.scheduler,
                             args.trellis, args.parent, progress=True, report=report)
     except (FacetorchError, OSError) as e:
-        print(f"batch_synthesize: error: {_reason(e)}", file=sys.stderr)
+        reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else _reason(e)
+        print(f"batch_synthesize: error: {reason}", file=sys.stderr)
         return 2
     print(summary.line())
     return summary.exit_status

@@ -107,3 +107,48 @@ def test_batch_bad_arguments(model_path, tmp_path):
     with pytest.raises(ModelFileError, match="no such model file"):
         batch.run_batch(tmp_path / "none.pt", tmp_path, tmp_path / "out")
     assert batch.main([str(tmp_path / "none.pt"), str(tmp_path), str(tmp_path / "out")]) == 2
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("batch_synthesize: error: ") and "Traceback" not in err, err
+    return err
+
+
+def test_batch_refusals_name_the_path_and_make_no_output_folder(model_path, in_dir, tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("a file")
+    assert batch.main([str(model_path), str(in_dir), str(afile)]) == 2
+    assert f"{afile}: is a file, not an output folder" in _error_line(capsys)
+    assert batch.main([str(model_path), str(afile), str(tmp_path / "out")]) == 2
+    assert f"{afile}: is a file, not an input folder" in _error_line(capsys)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("not audio")
+    assert batch.main([str(model_path), str(empty), str(tmp_path / "out")]) == 2
+    assert f"{empty}: no audio or media files" in _error_line(capsys)
+    assert batch.main([str(model_path), str(in_dir), str(tmp_path / "out"), "--workers", "0"]) == 2
+    assert "--workers: must be at least 1" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "empty"]
+
+
+def test_batch_unreachable_scheduler_is_refused_before_the_output_folder(model_path, in_dir, tmp_path):
+    dask = pytest.importorskip("dask")
+    pytest.importorskip("dask.distributed")
+    with dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}), \
+            pytest.raises(InputError, match="cannot reach the dask scheduler at tcp://127.0.0.1:1"):
+        batch.run_batch(model_path, in_dir, tmp_path / "out", executor="dask", scheduler="tcp://127.0.0.1:1")
+    assert not (tmp_path / "out").exists()
+
+
+def test_batch_help_describes_every_argument_in_plain_text(capsys):
+    actions = [a for a in batch.build_parser()._actions if a.dest != "help"]
+    assert {a.dest for a in actions} >= {"model", "in_dir", "out_dir", "workers", "executor", "scheduler", "trellis", "parent"}
+    for action in actions:
+        assert action.help, action.dest
+        if action.default is not None and action.dest != "workers":  # workers: "cores / 2", not a number
+            assert f"default {action.default}" in action.help, action.dest
+    assert batch.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and ":func:" not in text and ":mod:" not in text
+    assert "example:\n  .venv/bin/python scripts/batch_synthesize.py " in text
