@@ -406,6 +406,8 @@ def _load_range(args: argparse.Namespace) -> Corpus:
         if args.range is None:
             return corpus
         start, end = args.range
+        if start >= corpus.duration:
+            raise InputError(f"{args.corpus}: --range starts at {start:g} s, at or after the end of its {corpus.duration:.2f} s")
         return corpus.slice(start, corpus.duration if end is None else end)
 
 

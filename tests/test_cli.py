@@ -297,6 +297,12 @@ def test_a_corpus_without_usable_frames_is_named(tmp_path, capsys):
     assert not (tmp_path / "m.pt").exists()
 
 
+def test_a_range_past_the_end_is_named(tmp_path, capsys):
+    save_corpus(_tiny_corpus(1.0, 32, 25.0), tmp_path / "c")
+    assert main(["train", str(tmp_path / "c"), "-o", str(tmp_path / "m.pt"), "--range", "100:"]) == 2
+    _one_error_line(capsys, f"{tmp_path / 'c'}: --range starts at 100 s", "1.00 s")
+
+
 def test_evaluate_refuses_a_corpus_of_another_frame_size(model_path, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr("facetorch.evaluate.evaluate", _never)
     save_corpus(_tiny_corpus(1.0, 48, 25.0), tmp_path / "c48")
