@@ -1,16 +1,23 @@
-"""The command line: one-line errors with status 2, import and synth write loadable corpora, --help."""
+"""The command line: one-line errors naming the file with status 2, checked before the work and leaving
+nothing behind; import and synth write loadable corpora; --help states defaults, choices, an example."""
 
 from __future__ import annotations
 
 import importlib.util
 import sys
 import types
+from pathlib import Path
 
+import av
+import numpy as np
 import pytest
 import torch
 
-from facetorch.cli import build_parser, main
-from facetorch.corpus import Corpus, load_corpus
+from facetorch.audio import SAMPLE_RATE, save_wav
+from facetorch.cli import MAX_UPSAMPLE, VIDEO_SUFFIXES, build_parser, main
+from facetorch.corpus import Corpus, load_corpus, save_corpus
+from facetorch.video import write_video
+from test_pipeline import tiny_head
 
 
 def _subcommands() -> list[str]:
@@ -91,17 +98,6 @@ def test_synth_with_the_real_generator(tmp_path):
 
 
 # --- outputs are checked before the work ---------------------------------------------------------
-
-from pathlib import Path  # noqa: E402
-
-import av  # noqa: E402
-import numpy as np  # noqa: E402
-
-from facetorch.audio import SAMPLE_RATE, save_wav  # noqa: E402
-from facetorch.cli import MAX_UPSAMPLE, VIDEO_SUFFIXES  # noqa: E402
-from facetorch.corpus import save_corpus  # noqa: E402
-from facetorch.video import write_video  # noqa: E402
-from test_pipeline import tiny_head  # noqa: E402
 
 
 def _never(*args, **kwargs):
