@@ -12,8 +12,8 @@ file that fails is reported on one line (file: reason) and the batch goes on.
 
 Exit status: 0 when every file is done (synthesised now or before), 1 if any file failed,
 2 for bad arguments (a missing or refused model, an input folder that is missing or holds
-no media files, an OUT_DIR that cannot be made, a dask scheduler that cannot be reached),
-found before any work starts and before OUT_DIR is created.
+no media files, an OUT_DIR that cannot be made or is IN_DIR, a dask scheduler that cannot
+be reached), found before any work starts and before OUT_DIR is created.
 
 Executors: process (default): a concurrent.futures pool of spawned processes, each with
 torch.set_num_threads(max(1, cores // workers)) (one worker, or one file to do, runs in
@@ -207,6 +207,8 @@ def run_batch(
     TalkingHead.load(model)  # a bad model file fails the batch at once, not once per file
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"{out_dir}: is a file, not an output folder")
+    if out_dir.resolve() == in_dir.resolve():
+        raise InputError(f"{out_dir} is both IN_DIR and OUT_DIR: its .mp4 outputs would be taken for inputs; give another")
     jobs = find_jobs(in_dir, out_dir)
     summary = BatchSummary(skipped=[j.audio for j in jobs if j.complete])
     todo = [j for j in jobs if not j.complete]

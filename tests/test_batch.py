@@ -127,6 +127,8 @@ def test_batch_refusals_name_the_path_and_make_no_output_folder(model_path, in_d
     (empty / "notes.txt").write_text("not audio")
     assert batch.main([str(model_path), str(empty), str(tmp_path / "out")]) == 2
     assert f"{empty}: no audio or media files" in _error_line(capsys)
+    assert batch.main([str(model_path), str(in_dir), f"{in_dir}/."]) == 2
+    assert "is both IN_DIR and OUT_DIR" in _error_line(capsys)
     assert batch.main([str(model_path), str(in_dir), str(tmp_path / "out"), "--workers", "0"]) == 2
     assert "--workers: must be at least 1" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "empty"]
