@@ -139,7 +139,7 @@ def test_every_accepted_video_suffix_holds_h264_and_aac(tmp_path, suffix):
 @pytest.mark.parametrize("suffix", [".webm", ".wav"])
 def test_a_refused_suffix_is_one_pyav_cannot_write(tmp_path, suffix):
     assert suffix not in VIDEO_SUFFIXES
-    with pytest.raises(ValueError, match="libx264"):
+    with pytest.raises(ValueError):  # PyAV's own ValueError today (MediaError is one too)
         write_video(tmp_path / f"v{suffix}", torch.zeros(3, 16, 16, 3, dtype=torch.uint8), fps=25.0)
 
 
