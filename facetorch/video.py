@@ -224,15 +224,15 @@ def write_video(
         raise InputError(f"no frames to write to {path}") from None
     _, height, width, _ = first.shape
     try:
-        with atomic_file(path) as tmp, av.open(str(tmp), "w") as out:
-            video = out.add_stream("libx264rgb" if lossless else "libx264", rate=rate)
+        with atomic_file(path) as tmp, _open_output(tmp, path) as out:
+            video = _add_stream(out, "libx264rgb" if lossless else "libx264", rate, path)
             video.width, video.height = (width, height) if lossless else (width + width % 2, height + height % 2)
             video.pix_fmt = "rgb24" if lossless else "yuv420p"
             quality = {"qp": "0"} if lossless else {"crf": str(crf)}
             video.options = {**quality, "preset": preset, "threads": str(threads)}
             track = None
             if sound is not None:
-                track = out.add_stream("aac", rate=sample_rate)
+                track = _add_stream(out, "aac", sample_rate, path)
                 track.layout = "mono"
                 track.options = {"aac_coder": "fast"}  # 2.5x less CPU than the default "twoloop" search
             encoder = _Encoder(out, video, track, sound, fps, sample_rate)
@@ -259,6 +259,25 @@ def write_video(
     except av.error.FFmpegError as e:
         raise MediaError(f"cannot encode {path}: {_one_line(e)}") from None
     return encoder.written
+
+
+_CONTAINERS = "H.264 + AAC go in .mp4, .m4v, .mov or .mkv"
+"""What to say when PyAV has no container for a suffix, or the container cannot hold H.264 or AAC."""
+
+
+def _open_output(tmp: Path, path: Path) -> av.container.OutputContainer:
+    """Open ``tmp`` for writing in the container ``path``'s suffix names."""
+    try:
+        return av.open(str(tmp), "w")
+    except ValueError as e:  # PyAV: no container for this suffix
+        raise MediaError(f"cannot write {path}: {_one_line(e)} ({_CONTAINERS})") from None
+
+
+def _add_stream(out: av.container.OutputContainer, codec: str, rate: Fraction | int, path: Path) -> av.stream.Stream:
+    try:
+        return out.add_stream(codec, rate=rate)
+    except ValueError as e:  # PyAV: the container cannot hold this codec
+        raise MediaError(f"cannot write {path}: {_one_line(e)} ({_CONTAINERS})") from None
 
 
 def _frame_rate(fps: float, path: Path) -> Fraction:
