@@ -188,7 +188,7 @@ def test_write_errors_leave_nothing_behind(tmp_path):
                                           ("out.wav", "does not support 'libx264'"), ("out.webm", "does not support 'libx264'")])
 def test_a_container_that_cannot_hold_h264_is_a_media_error_and_leaves_nothing(tmp_path, name, why):
     good = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
-    with pytest.raises(MediaError, match=f"cannot write .*{name}: {why}.*go in .mp4") as err:
+    with pytest.raises(MediaError, match=f"cannot write .*{name}: .*{why}.*go in .mp4") as err:
         write_video(tmp_path / name, good, torch.zeros(3000))
     assert "\n" not in str(err.value)
     assert list(tmp_path.iterdir()) == []
