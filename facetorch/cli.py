@@ -284,10 +284,9 @@ def _evaluate(args: argparse.Namespace) -> str:
     _distinct(("MODEL.pt", args.model), ("--json", str(out)))
     head = TalkingHead.load(args.model)
     corpus = _load_range(args)
-    model_size, corpus_size = tuple(head.background.shape[:2]), corpus.size
-    if model_size != corpus_size:
-        raise InputError(f"{args.corpus}: frames are {corpus_size[1]}x{corpus_size[0]}, "
-                         f"the model {args.model} was trained on {model_size[1]}x{model_size[0]}")
+    if tuple(corpus.size) != head.size:  # evaluate checks it too; here the message can name both files
+        raise InputError(f"{args.corpus}: frames are {corpus.size[1]}x{corpus.size[0]}, "
+                         f"the model {args.model} was trained on {head.size[1]}x{head.size[0]}")
     with _naming(args.corpus, args.model):
         result = evaluate(head, corpus)
     with atomic_file(out) as tmp:

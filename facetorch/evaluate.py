@@ -209,10 +209,12 @@ def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int
         :class:`Evaluation` (``paper`` and ``dp`` rows first).
 
     Raises:
-        InputError: if the corpus has fewer than 3 usable frames or another frame rate.
+        InputError: if the corpus has fewer than 3 usable frames, another frame rate or frame size.
     """
     if abs(corpus.fps - head.fps) > 1e-6:
         raise InputError(f"held-out corpus is at {corpus.fps} fps, the model at {head.fps} fps")
+    if tuple(corpus.size) != head.size:
+        raise InputError(f"held-out corpus frames are {corpus.size[1]}x{corpus.size[0]}, the model's {head.size[1]}x{head.size[0]}")
     mouth = head.mouth
     points = corpus.landmarks[:, mouth.indices].float()
     usable = corpus.valid.bool() & inside_image(points, corpus.size)

@@ -277,6 +277,11 @@ class TalkingHead(BufferModule):
         self.lag = int(lag)
 
     @property
+    def size(self) -> tuple[int, int]:
+        """(H, W) of the frames the model was trained on and renders."""
+        return tuple(self.background.shape[:2])
+
+    @property
     def n_states(self) -> int:
         """Number of dual-HMM states."""
         return self.dual.n_states

@@ -93,6 +93,8 @@ def test_bad_held_out_corpus() -> None:
     head, test = trained(), corpora()[1]
     with pytest.raises(InputError, match="fps"):
         evaluate(head, type(test)(test.frames, 30.0, test.audio, test.landmarks, test.valid))
+    with pytest.raises(InputError, match=r"frames are 32x32, the model's 64x64"):
+        evaluate(head, type(test)(test.frames[:, :32, :32], test.fps, test.audio, test.landmarks, test.valid))
     few = test.slice(0, 0.08)
     with pytest.raises(InputError, match="usable frames"):
         evaluate(head, few)
