@@ -56,16 +56,25 @@ def pearson(a: Tensor, b: Tensor) -> Tensor:
         a, b: (T, ...) paired samples.
 
     Returns:
-        (...) correlation; 0 where either side is constant.
+        (...) correlation; 0 where either side is constant (varies by no more than the
+        float rounding of its values, which the centring itself leaves behind).
 
     Example:
         >>> pearson(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([2.0, 4.0, 7.0])).round(decimals=4)
         tensor(0.9934)
+        >>> pearson(torch.full((7,), 0.1), torch.arange(7.0))
+        tensor(0.)
     """
-    a = a - a.mean(0)
-    b = b - b.mean(0)
+    (a, a_varies), (b, b_varies) = _centred(a), _centred(b)
     den = (a.square().sum(0) * b.square().sum(0)).sqrt()
-    return torch.where(den > 0, (a * b).sum(0) / den.clamp(min=torch.finfo(a.dtype).tiny), torch.zeros_like(den))
+    return torch.where(a_varies & b_varies, (a * b).sum(0) / den.clamp(min=torch.finfo(a.dtype).tiny), torch.zeros_like(den))
+
+
+def _centred(x: Tensor) -> tuple[Tensor, Tensor]:
+    """``x − mean`` along the first dimension, and where it varies beyond rounding: (T, ...), (...) bool."""
+    centred = x - x.mean(0)
+    rounding = 4 * torch.finfo(x.dtype).eps * x.abs().amax(0) * x.shape[0] ** 0.5
+    return centred, centred.square().sum(0).sqrt() > rounding
 
 
 def context_stack(x: Tensor, radius: int = CONTEXT) -> Tensor:

@@ -66,6 +66,12 @@ def test_pearson_matches_numpy() -> None:
     ref = [np.corrcoef(a[:, i].numpy(), b[:, i].numpy())[0, 1] for i in range(3)]
     torch.testing.assert_close(pearson(a, b), torch.tensor(ref, dtype=torch.float64))
     assert float(pearson(torch.ones(5), torch.arange(5.0))) == 0.0
+    # a constant whose mean is not exact in float32 (the mean mouth's case): still 0, not rounding noise
+    constant = torch.full((500, 3), 0.1234567)
+    assert bool((constant - constant.mean(0) != 0).any())
+    assert bool((pearson(constant, torch.randn(500, 3)) == 0).all())
+    tiny = torch.randn(500, dtype=torch.float64) * 1e-9  # small but real variation is kept
+    assert float(pearson(tiny, 2 * tiny + 1)) == pytest.approx(1.0)
 
 
 def test_context_stack_is_a_clamped_window() -> None:
