@@ -2,12 +2,16 @@
 
 Each subcommand is one ``_add_<name>(subparsers)`` block that declares its arguments
 and one ``_<name>(args) -> str`` function that does the work through the library and
-returns a one-line summary. ``main`` prints that line and returns 0; any
-``FacetorchError`` (or an ``OSError`` on a user's path) becomes the single line
-``facetorch: error: <message>`` on stderr and exit status 2, without a traceback.
-What can be checked is checked before the work: every output's folder takes new files,
-no output is a folder or the same file as another argument, a video's name picks a
-container of H.264 + AAC, an input of the wrong kind (a folder for a file) is called so.
+returns what to print: a one-line summary (after the table, for demo and evaluate).
+``main`` prints it and returns 0; any ``FacetorchError`` (or an ``OSError`` on a user's
+path) becomes the single line ``facetorch: error: <message>`` on stderr and exit status
+2, without a traceback. A reader that goes away (``| head -1``) ends the command quietly
+with status 141, as SIGPIPE would; a standard output that cannot be written (a full
+disk) is an error line, status 2. What can be checked is checked before the work: every
+output's folder takes new files, no output is a folder, the same file as another
+argument or inside a corpus folder the command reads (nor an input inside the corpus
+folder it replaces), a video's name picks a container of H.264 + AAC, an input of the
+wrong kind (a folder for a file) is called so.
 A library error whose message names no file gets the file it came from in front. Long
 work shows tqdm progress bars on stderr. Commands import the library when they run, so
 that ``facetorch --help`` answers at once.
@@ -16,6 +20,7 @@ that ``facetorch --help`` answers at once.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import sys
@@ -41,24 +46,53 @@ MAX_UPSAMPLE = 3
 """Largest ``annotate --upsample``: each step doubles the image dlib searches (3: 8x wider)."""
 
 
+EXIT_BROKEN_PIPE = 128 + 13
+"""Status when the reader of standard output has gone: a shell's for a death by SIGPIPE."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; return the exit status (0 success, 2 error)."""
+    """Run the command line; return the exit status (0 success, 2 error, 130 interrupted, 141 closed output)."""
+    try:
+        status, text = _run(argv)
+        if text is not None:
+            print(text)
+        sys.stdout.flush()  # a full disk or a closed pipe shows here, not at interpreter exit
+    except BrokenPipeError:  # `facetorch ... | head -1`: the reader has all it wanted
+        _stdout_to_devnull()
+        return EXIT_BROKEN_PIPE
+    except OSError as e:
+        _stdout_to_devnull()
+        return _fail(f"cannot write to standard output: {e.strerror or e}")
+    return status
+
+
+def _run(argv: Sequence[str] | None) -> tuple[int, str | None]:
+    """The exit status and the text to print of one command (errors already on stderr)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
-        return int(e.code or 0)
+        return int(e.code or 0), None
     try:
-        summary = args.run(args)
+        return 0, args.run(args)
     except FacetorchError as e:
-        return _fail(str(e))
+        return _fail(str(e)), None
     except OSError as e:
-        return _fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e))
+        return _fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)), None
     except KeyboardInterrupt:  # outputs are written atomically: nothing half-done is left
         _fail("interrupted")
-        return 130
-    print(summary)
-    return 0
+        return 130, None
+
+
+def _stdout_to_devnull() -> None:
+    """Point standard output at /dev/null, so that the flush at exit does not fail again
+    (the Python documentation's "Note on SIGPIPE")."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (AttributeError, OSError, ValueError):  # not a file (a test's stand-in): nothing to flush at exit
+        pass
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -141,12 +175,14 @@ def _import(args: argparse.Namespace) -> str:
     _input_file(args.video, "a video file")
     _input_file(args.landmarks, "a landmarks file")
     _output_folder(args.out)
+    _outside(("VIDEO", args.video), ("-o", args.out))
+    _outside(("--landmarks", args.landmarks), ("-o", args.out))
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
     if not bool(corpus.valid.any()):
         raise LandmarkError(f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
                             "a corpus needs valid frames to train on")
     save_corpus(corpus, args.out, progress=True)
-    return f"wrote {args.out}: {_describe(corpus)}, {corpus.meta['invalid_frames']} invalid frames"
+    return f"wrote {args.out}: {_describe(corpus)}, {_count(corpus.meta['invalid_frames'], 'invalid frame')}"
 
 
 # --- facetorch demo -------------------------------------------------------------------------
@@ -175,8 +211,7 @@ def _demo(args: argparse.Namespace) -> str:
 
     _output_folder(args.out_dir, inside=True)
     result = run_demo(args.out_dir, args.train_seconds, args.test_seconds, args.size, args.states, args.speaker, progress=True)
-    print(result.evaluation.table())
-    return f"wrote {result.video}, {result.comparison}, {result.model} and {result.scores}"
+    return f"{result.evaluation.table()}\nwrote {result.video}, {result.comparison}, {result.model} and {result.scores}"
 
 
 # --- facetorch train ------------------------------------------------------------------------
@@ -204,6 +239,7 @@ def _train(args: argparse.Namespace) -> str:
 
     _input_folder(args.corpus, "a corpus folder")
     _output_file(args.out)
+    _outside(("-o", args.out), ("CORPUS_DIR", args.corpus))
     corpus = _load_range(args)
     with _naming(args.corpus):
         head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
@@ -282,6 +318,7 @@ def _evaluate(args: argparse.Namespace) -> str:
     out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
     _output_file(str(out))
     _distinct(("MODEL.pt", args.model), ("--json", str(out)))
+    _outside(("--json", str(out)), ("CORPUS_DIR", args.corpus))
     head = TalkingHead.load(args.model)
     corpus = _load_range(args)
     if tuple(corpus.size) != head.size:  # evaluate checks it too; here the message can name both files
@@ -291,8 +328,7 @@ def _evaluate(args: argparse.Namespace) -> str:
         result = evaluate(head, corpus)
     with atomic_file(out) as tmp:
         tmp.write_text(result.to_json())
-    print(result.table())
-    return f"wrote {out}: {result.n_frames} frames scored"
+    return f"{result.table()}\nwrote {out}: {result.n_frames} frames scored"
 
 
 # --- facetorch annotate ---------------------------------------------------------------------
@@ -385,7 +421,7 @@ def _track(args: argparse.Namespace) -> str:
     with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
         np.save(f, landmarks.numpy())
     return (f"wrote {args.out}: {n_frames} frames from {keys.numel()} keyframes ({args.method}), "
-            f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {int(result.failed.sum())} failed frames")
+            f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {_count(int(result.failed.sum()), 'failed frame')}")
 
 
 # --- helpers --------------------------------------------------------------------------------
@@ -407,12 +443,16 @@ def _load_range(args: argparse.Namespace) -> Corpus:
         start, end = args.range
         if start >= corpus.duration:
             raise InputError(f"{args.corpus}: --range starts at {start:g} s, at or after the end of its {corpus.duration:.2f} s")
+        if end is not None and math.floor(end * corpus.fps + 0.5) > corpus.n_frames:  # past the last frame
+            raise InputError(f"{args.corpus}: --range ends at {end:g} s, after the end of its {corpus.duration:.2f} s "
+                             "(leave END empty for the end)")
         return corpus.slice(start, corpus.duration if end is None else end)
 
 
 @contextmanager
 def _naming(*paths: str | None) -> Iterator[None]:
-    """Put the first path in front of a library error whose message names none of ``paths``.
+    """Put the first path in front of a library error whose message names none of ``paths``
+    (nor a file inside one of them: ``c/meta.json`` names the corpus folder ``c``).
 
     Library code deep in a computation (``corpus has 0 usable frames of 122``) does not
     know which file its data came from; the command does.
@@ -427,9 +467,11 @@ def _naming(*paths: str | None) -> Iterator[None]:
 
 
 def _names(message: str, path: str) -> bool:
-    """Whether ``message`` names ``path`` (as given, or resolved) as a word of its own."""
+    """Whether ``message`` names ``path`` (as given, or resolved), or a path inside it, as a word of its own."""
     spellings = {path, str(Path(path)), str(Path(path).resolve())}
-    return any(re.search(rf"(^|[\s'\"(]){re.escape(s)}($|[\s:;,'\")])", message) for s in spellings)
+    inside = rf"(?:{re.escape(os.sep)}[^\s:;,'\")]*)?"
+    return any(re.search(rf"(^|[\s'\"(]){re.escape(s.rstrip(os.sep) or os.sep)}{inside}($|[\s:;,'\")])", message)
+               for s in spellings)
 
 
 def _input_file(path: str, kind: str) -> None:
@@ -499,6 +541,23 @@ def _distinct(*named: tuple[str, str | None]) -> None:
         if key in seen:
             raise InputError(f"{path} is given as both {seen[key]} and {option}; they need different files")
         seen[key] = option
+
+
+def _outside(named: tuple[str, str | None], folder: tuple[str, str]) -> None:
+    """Refuse a path inside a corpus folder: an output written into the corpus a command
+    reads (``train c -o c/audio.wav``), or an input inside the corpus folder it replaces."""
+    (option, path), (folder_option, folder_path) = named, folder
+    if path is None:
+        return
+    inner, outer = Path(path).resolve(), Path(folder_path).resolve()
+    if inner == outer or outer in inner.parents:
+        raise InputError(f"{path} ({option}) is inside the corpus folder {folder_path} ({folder_option}), "
+                         f"and a corpus's folder holds no other files; give {option} a path outside it")
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 failed frame``, ``2 failed frames``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def _positive(kind: type) -> Callable[[str], float | int]:

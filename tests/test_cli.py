@@ -328,3 +328,114 @@ def test_track_names_the_annotation_it_cannot_take_keyframes_from(small_video, t
     assert main(["track", str(small_video), "--refine", str(marks), "-o", str(tmp_path / "t.npy")]) == 2
     _one_error_line(capsys, f"{marks}: ", "keyframes")
     assert not (tmp_path / "t.npy").exists()
+
+
+# --- outputs never land in a corpus folder being read, inputs never in one being replaced --------
+
+
+def test_train_and_evaluate_refuse_an_output_inside_the_corpus(model_path, tmp_path, monkeypatch, capsys):
+    corpus = tmp_path / "c"
+    save_corpus(_tiny_corpus(1.0, 64, 25.0), corpus)
+    before = {p.name: p.read_bytes() for p in corpus.iterdir()}
+    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    assert main(["train", str(corpus), "-o", str(corpus / "audio.wav")]) == 2
+    _one_error_line(capsys, f"{corpus / 'audio.wav'} (-o) is inside the corpus folder {corpus}")
+    assert main(["train", str(corpus), "-o", f"{tmp_path}/./c/new.pt"]) == 2  # a new file in it is refused too
+    _one_error_line(capsys, "inside the corpus folder")
+    for name in ("meta.json", "landmarks.npy"):
+        assert main(["evaluate", str(model_path), str(corpus), "--json", str(corpus / name)]) == 2
+        _one_error_line(capsys, f"{corpus / name} (--json) is inside the corpus folder")
+    assert {p.name: p.read_bytes() for p in corpus.iterdir()} == before
+
+
+def test_import_refuses_an_input_inside_the_corpus_it_replaces(small_video, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.corpus.Corpus.from_video", _never)
+    corpus = tmp_path / "c"
+    save_corpus(_tiny_corpus(0.4, 32, 25.0), corpus)
+    marks = corpus / "landmarks.npy"
+    assert main(["import", str(small_video), "--landmarks", str(marks), "-o", str(corpus)]) == 2
+    _one_error_line(capsys, f"{marks} (--landmarks) is inside the corpus folder {corpus} (-o)")
+    assert main(["import", str(corpus / "video.mp4"), "--landmarks", str(marks), "-o", f"{corpus}/"]) == 2
+    _one_error_line(capsys, "(VIDEO) is inside the corpus folder")
+    assert load_corpus(corpus).n_frames == 10
+
+
+def test_an_error_naming_a_file_of_the_corpus_is_not_prefixed_again(tmp_path, capsys):
+    corpus = tmp_path / "c"
+    save_corpus(_tiny_corpus(0.4, 32, 25.0), corpus)
+    (corpus / "meta.json").write_text("{}")
+    assert main(["train", str(corpus), "-o", str(tmp_path / "m.pt")]) == 2
+    line = _one_error_line(capsys, f"facetorch: error: {corpus / 'meta.json'} ")
+    assert line.count(str(corpus)) == 1, line
+
+
+def test_a_range_ending_past_the_end_is_refused(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.model.TalkingHead.fit", _never)
+    save_corpus(_tiny_corpus(1.0, 32, 25.0), tmp_path / "c")
+    assert main(["train", str(tmp_path / "c"), "-o", str(tmp_path / "m.pt"), "--range", "0:150"]) == 2
+    _one_error_line(capsys, f"{tmp_path / 'c'}: --range ends at 150 s", "its 1.00 s")
+
+
+def test_one_invalid_frame_is_singular(small_video, tmp_path, capsys):
+    marks = tmp_path / "marks.npy"
+    points = np.random.default_rng(0).uniform(8, 24, (10, 68, 2)).astype(np.float32)
+    points[3] = np.nan
+    np.save(marks, points)
+    assert main(["import", str(small_video), "--landmarks", str(marks), "-o", str(tmp_path / "c")]) == 0
+    assert capsys.readouterr().out.rstrip().endswith(", 1 invalid frame")
+
+
+# --- standard output closed or full ---------------------------------------------------------------
+
+
+class _Unwritable:
+    def __init__(self, error: OSError):
+        self.error = error
+
+    def write(self, text: str) -> int:
+        raise self.error
+
+    def flush(self) -> None:
+        pass
+
+
+def _stub_synth(monkeypatch):
+    monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(
+        make_corpus=lambda *, seconds, size, fps, **_: _tiny_corpus(seconds, size, fps)))
+
+
+def test_a_full_stdout_is_one_error_line_and_a_closed_one_is_quiet(tmp_path, monkeypatch, capsys):
+    import errno
+
+    _stub_synth(monkeypatch)
+    args = ["synth", str(tmp_path / "s"), "--seconds", "0.4", "--size", "32"]
+    with monkeypatch.context() as m:
+        m.setattr(sys, "stdout", _Unwritable(OSError(errno.ENOSPC, "No space left on device")))
+        assert main(args) == 2
+    err = capsys.readouterr().err  # progress bars, then the one line
+    assert err.endswith("\nfacetorch: error: cannot write to standard output: No space left on device\n"), err
+    assert err.count("facetorch: error") == 1 and "Traceback" not in err
+    with monkeypatch.context() as m:
+        m.setattr(sys, "stdout", _Unwritable(BrokenPipeError(errno.EPIPE, "Broken pipe")))
+        assert main(args) == 141
+    assert "error" not in capsys.readouterr().err
+    assert load_corpus(tmp_path / "s").n_frames == 10  # the work was done before the summary
+
+
+def test_a_reader_that_has_gone_ends_the_process_quietly(tmp_path):
+    """In a real process, where the flush at interpreter exit would fail a second time."""
+    import os
+    import subprocess
+
+    code = ("import sys, types, torch; from facetorch.corpus import Corpus; from facetorch.cli import main\n"
+            "sys.modules['facetorch.synthetic'] = types.SimpleNamespace(make_corpus=lambda **k: Corpus("
+            "frames=torch.zeros(2, 16, 16, 3, dtype=torch.uint8), fps=25.0, audio=torch.zeros(2560), "
+            "landmarks=torch.zeros(2, 68, 2), valid=torch.ones(2, dtype=torch.bool)))\n"
+            f"sys.exit(main(['synth', {str(tmp_path / 's')!r}]))")
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        done = subprocess.run([sys.executable, "-c", code], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert done.returncode == 141 and "Error" not in done.stderr and "error" not in done.stderr, done.stderr
