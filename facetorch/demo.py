@@ -10,21 +10,23 @@ approximation), renders it in colour and writes:
 * ``speaker.pt`` — the trained model;
 * ``lipsync.json`` — the held-out lip-sync table of :func:`facetorch.evaluate.evaluate`.
 
-The four are written together when all the work has succeeded, each under a temporary
-name renamed into place at the end: a run that fails leaves the folder as it found it.
+The four names are checked before the work (none may be a folder, the folder must take
+new files: their temporary files are made then). They are written when all the work has
+succeeded, each under its temporary name, and renamed into place together at the end; if a
+rename fails, those already made are undone (the earlier files put back), so a run that
+fails leaves the folder as it found it.
 """
 
 from __future__ import annotations
 
 import os
-from contextlib import ExitStack
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from .audio import atomic_file
-from .errors import InputError
+from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
 from .model import TalkingHead
 from .pipeline import animate, render
@@ -38,6 +40,9 @@ FPS = 25.0
 
 MIN_TEST_FRAMES = 3
 """Frames the held-out evaluation scores at the least (:func:`facetorch.evaluate.evaluate`)."""
+
+NAMES = ("demo.mp4", "comparison.mp4", "speaker.pt", "lipsync.json")
+"""The files :func:`run_demo` writes in its folder."""
 
 
 @dataclass
@@ -72,34 +77,85 @@ def run_demo(
         progress: tqdm bars.
 
     Raises:
-        InputError: a test recording too short to evaluate (before any work).
+        InputError: a test recording too short to evaluate, or one of the four names taken
+            by a folder (before any work).
+        MediaError: the folder cannot be made or take new files (before any work), or a
+            file cannot be written (nothing is left then).
         FacetorchError: from the training or the animation; nothing is written then.
     """
     test_frames = round(test_seconds * FPS)
     if test_frames < MIN_TEST_FRAMES:
         raise InputError(f"a {test_seconds:g} s test recording has {test_frames} frames at {FPS:g} fps; "
                          f"the held-out evaluation needs at least {MIN_TEST_FRAMES} ({MIN_TEST_FRAMES / FPS:g} s)")
-    train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=FPS, progress=progress)
-    test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=FPS, progress=progress)
-    head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
-    anim = animate(head, test.audio, trellis="dp", parent="approximation")
-    frames = torch.cat(list(render(head, anim, progress=progress)))
-    evaluation = evaluate(head, test)
-
     out = Path(out_dir)
+    targets = [out / name for name in NAMES]
+    for target in targets:
+        if target.is_dir():
+            raise InputError(f"cannot write {target}: it is a folder; move it away or give another OUT_DIR")
     made = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-    paths = DemoResult(out / "demo.mp4", out / "comparison.mp4", out / "speaker.pt", out / "lipsync.json", evaluation)
     try:
-        with ExitStack() as stack:  # every file under a temporary name; all renamed as the block ends
-            video, comparison, model, scores = (stack.enter_context(atomic_file(p))
-                                                for p in (paths.video, paths.comparison, paths.model, paths.scores))
-            head.save(model)
-            write_video(video, frames, test.audio, fps=head.fps)
-            write_video(comparison, torch.cat([test.frames[: frames.shape[0]], frames], 2), test.audio, fps=head.fps)
-            scores.write_text(evaluation.to_json())
-    except BaseException:
-        if made and not any(out.iterdir()):
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise MediaError(f"cannot write {out}: {e.strerror or e}") from None
+    temporary: list[Path] = []
+    try:
+        temporary.extend(_temporary(target, f".part{target.suffix}") for target in targets)
+        video, comparison, model, scores = temporary
+        train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=FPS, progress=progress)
+        test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=FPS, progress=progress)
+        head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
+        anim = animate(head, test.audio, trellis="dp", parent="approximation")
+        frames = torch.cat(list(render(head, anim, progress=progress)))
+        evaluation = evaluate(head, test)
+        head.save(model)
+        write_video(video, frames, test.audio, fps=head.fps)
+        write_video(comparison, torch.cat([test.frames[: frames.shape[0]], frames], 2), test.audio, fps=head.fps)
+        scores.write_text(evaluation.to_json())
+        _replace_together(temporary, targets)
+    except OSError as e:
+        raise MediaError(f"cannot write the demo files in {out}: {e.strerror or e}") from None
+    finally:
+        for tmp in temporary:
+            tmp.unlink(missing_ok=True)
+        if made and out.is_dir() and not any(out.iterdir()):
             out.rmdir()
+    return DemoResult(*targets, evaluation)
+
+
+def _temporary(target: Path, suffix: str) -> Path:
+    """A new empty file beside ``target`` ending in ``suffix`` (the video writer picks the container by it)."""
+    fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=suffix)
+    os.close(fd)
+    os.chmod(name, 0o644)  # mkstemp's 0600 would otherwise survive the rename
+    return Path(name)
+
+
+def _replace_together(sources: list[Path], targets: list[Path]) -> None:
+    """Rename each source onto its target: all of them, or (when one fails) none.
+
+    An existing target is first moved aside; if a later rename fails, the new files are
+    taken away and the earlier ones put back.
+    """
+    done: list[tuple[Path, Path | None]] = []  # (target, where its earlier file was put)
+    try:
+        for source, target in zip(sources, targets, strict=True):
+            aside = None
+            if target.exists():
+                aside = _temporary(target, ".old")
+                try:
+                    os.replace(target, aside)
+                except BaseException:
+                    aside.unlink()
+                    raise
+            done.append((target, aside))
+            os.replace(source, target)
+    except BaseException:
+        for target, aside in reversed(done):
+            if aside is None:
+                target.unlink(missing_ok=True)
+            else:
+                os.replace(aside, target)
         raise
-    return paths
+    for _, aside in done:
+        if aside is not None:
+            aside.unlink()

@@ -227,6 +227,37 @@ def test_demo_that_fails_while_writing_leaves_the_folder_as_it_was(tmp_path, mon
     assert (out / "demo.mp4").read_bytes() == b"an earlier run's video"
 
 
+def test_demo_refuses_a_folder_in_the_place_of_an_output_before_the_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("facetorch.demo.make_corpus", _never)
+    out = tmp_path / "d"
+    (out / "comparison.mp4").mkdir(parents=True)
+    assert main(["demo", str(out), "--train-seconds", "6", "--test-seconds", "1", "--size", "64", "--states", "4"]) == 2
+    _one_error_line(capsys, f"cannot write {out / 'comparison.mp4'}: it is a folder")
+    assert [p.name for p in out.iterdir()] == ["comparison.mp4"]
+
+
+def test_demo_replaces_its_files_together_or_not_at_all(tmp_path):
+    """A rename that fails late (a folder appeared at the third name) puts the earlier files back."""
+    from facetorch.demo import _replace_together
+
+    targets = [tmp_path / n for n in ("a.mp4", "b.pt", "c.json", "d.json")]
+    targets[0].write_text("old a")
+    targets[2].mkdir()
+    sources = [tmp_path / f".new{i}" for i in range(4)]
+    for i, source in enumerate(sources):
+        source.write_text(f"new {i}")
+    with pytest.raises(OSError):
+        _replace_together(sources, targets)
+    assert targets[0].read_text() == "old a" and not targets[1].exists() and targets[2].is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".new2", ".new3", "a.mp4", "c.json"]  # nothing set aside left
+    targets[2].rmdir()
+    for i, source in enumerate(sources):
+        source.write_text(f"new {i}")
+    _replace_together(sources, targets)
+    assert [t.read_text() for t in targets] == ["new 0", "new 1", "new 2", "new 3"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(t.name for t in targets)
+
+
 # --- argument ranges and help --------------------------------------------------------------------
 
 
