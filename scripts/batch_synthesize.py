@@ -13,13 +13,17 @@ file that fails is reported on one line (file: reason) and the batch goes on.
 Exit status: 0 when every file is done (synthesised now or before), 1 if any file failed,
 2 for bad arguments (a missing or refused model, an input folder that is missing or holds
 no media files, an OUT_DIR that cannot be made or is IN_DIR, a dask scheduler that cannot
-be reached), found before any work starts and before OUT_DIR is created.
+be reached, the dask executor without dask installed), found before any work starts and
+before OUT_DIR is created.
 
-Executors: process (default): a concurrent.futures pool of spawned processes, each with
-torch.set_num_threads(max(1, cores // workers)) (one worker, or one file to do, runs in
-the calling process instead); dask: the same function mapped over a dask.distributed
+Executors: process (the default without --scheduler): a concurrent.futures pool of
+spawned processes, each with torch.set_num_threads(max(1, cores // workers)) (one
+worker, or one file to do, runs in the calling process instead); dask (the default with
+--scheduler, which only it uses): the same function mapped over a dask.distributed
 cluster at --scheduler ADDRESS (or, without one, a LocalCluster(n_workers=N,
-threads_per_worker=1)); dask is part of the dev and dask extras.
+threads_per_worker=1)); a failing file comes back from its task as its reason, so it
+is the same one line as with processes. dask is part of the dev and dask extras
+(pip install 'facetorch[dask]').
 
 example:
   .venv/bin/python scripts/batch_synthesize.py speaker.pt speech/ videos/ --workers 2
@@ -117,6 +121,15 @@ def _reason(error: BaseException) -> str:
     return " ".join(str(error).split()) or type(error).__name__
 
 
+def _animate_or_reason(model: Path, audio: Path, video: Path, params: Path, **options: str) -> dict[str, Any] | str:
+    """:func:`animate_file`'s summary, or the one-line reason it failed, returned rather than
+    raised: a dask worker logs each task that raises over many lines, traceback and all."""
+    try:
+        return animate_file(model, audio, video, params, **options)
+    except (FacetorchError, OSError) as e:
+        return _reason(e)
+
+
 def _serial_futures(jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Future]]:
     """One worker: the jobs in this process, one after another (no pool to spawn)."""
     for job in jobs:
@@ -140,7 +153,10 @@ def _process_futures(jobs: list[Job], model: Path, workers: int, options: dict[s
 @contextmanager
 def _dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
     """A client of the scheduler at ``scheduler`` (or of a local cluster), its workers' threads set."""
-    from dask.distributed import Client, LocalCluster
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("--executor dask needs dask: pip install 'facetorch[dask]'") from None
 
     cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None)
     try:
@@ -160,7 +176,7 @@ def _dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
 def _dask_futures(client: Any, jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Any]]:
     from dask.distributed import as_completed as dask_completed
 
-    futures = {client.submit(animate_file, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
+    futures = {client.submit(_animate_or_reason, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
     for future in dask_completed(list(futures)):
         yield futures[future], future
 
@@ -170,7 +186,7 @@ def run_batch(
     in_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
     workers: int = 1,
-    executor: str = "process",
+    executor: str | None = None,
     scheduler: str | None = None,
     trellis: str = "dp",
     parent: str = "approximation",
@@ -184,8 +200,10 @@ def run_batch(
         in_dir, out_dir: input and output folders (``out_dir`` is created when there is work).
         workers: processes (or dask workers of a local cluster); with one (or one file to
             do) the work runs in this process, with its torch threads.
-        executor: ``"process"`` or ``"dask"``.
+        executor: ``"process"`` or ``"dask"``; None (the default): dask if a ``scheduler``
+            is given, else process.
         scheduler: a dask scheduler address (``tcp://host:8786``); None: a local cluster.
+            Only the dask executor has one.
         trellis, parent: as :func:`facetorch.pipeline.animate_file`.
         progress: one overall tqdm bar.
         report: called with each failure's one-line message (file: reason) as it happens.
@@ -195,14 +213,20 @@ def run_batch(
 
     Raises:
         InputError: a bad folder (or one without media files), worker count, executor or
-            scheduler, or an ``out_dir`` that cannot be made; before any work starts and
+            scheduler (or one given to the process executor), dask missing for the dask
+            executor, or an ``out_dir`` that cannot be made; before any work starts and
             before ``out_dir`` is created.
         ModelFileError: the model file is missing or refused.
     """
     if workers < 1:
         raise InputError(f"workers must be at least 1, got {workers}")
+    if executor is None:
+        executor = "process" if scheduler is None else "dask"
     if executor not in ("process", "dask"):
         raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
+    if executor == "process" and scheduler is not None:
+        raise InputError(f"--scheduler {scheduler} is a dask scheduler; the process executor has none "
+                         "(use --executor dask, or leave out --executor)")
     model, in_dir, out_dir = Path(model).resolve(), Path(in_dir), Path(out_dir)
     TalkingHead.load(model)  # a bad model file fails the batch at once, not once per file
     if out_dir.exists() and not out_dir.is_dir():
@@ -229,12 +253,15 @@ def run_batch(
             with tqdm(total=len(todo), desc="batch", unit="file", disable=not progress) as bar:
                 for job, future in results:
                     try:
-                        summary.done.append(future.result())
+                        result = future.result()
                     except (FacetorchError, OSError) as e:
-                        reason = _reason(e)
-                        summary.failed.append((job.audio, reason))
+                        result = _reason(e)
+                    if isinstance(result, str):  # the reason it failed
+                        summary.failed.append((job.audio, result))
                         if report is not None:
-                            report(f"failed: {reason}" if str(job.audio) in reason else f"failed: {job.audio}: {reason}")
+                            report(f"failed: {result}" if str(job.audio) in result else f"failed: {job.audio}: {result}")
+                    else:
+                        summary.done.append(result)
                     bar.update()
     summary.seconds = time.perf_counter() - start
     return summary
@@ -259,10 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz (created when there is work)")
     p.add_argument("--workers", type=_at_least_one, default=max(1, (os.cpu_count() or 1) // 2),
                    help="worker processes, or dask workers of a local cluster (default cores / 2)")
-    p.add_argument("--executor", choices=("process", "dask"), default="process",
-                   help="a pool of local processes, or a dask cluster (default process)")
+    p.add_argument("--executor", choices=("process", "dask"), default=None,
+                   help="a pool of local processes, or a dask cluster (default process; dask when --scheduler is given)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="dask scheduler address, e.g. tcp://host:8786 (default: a local cluster)")
+                   help="dask scheduler address, e.g. tcp://host:8786; implies --executor dask "
+                        "(default: none; --executor dask then starts a local cluster)")
     p.add_argument("--trellis", choices=("paper", "dp"), default="dp",
                    help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
     p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",

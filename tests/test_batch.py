@@ -4,6 +4,8 @@ resumable (complete outputs skipped, a missing half redone), the dask path on a 
 from __future__ import annotations
 
 import importlib.util
+import logging
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -93,6 +95,49 @@ def test_batch_on_a_dask_local_cluster_matches(model_path, in_dir, tmp_path):
         a, b = np.load(dask_out / f"{stem}.npz"), np.load(process_out / f"{stem}.npz")
         for key in a.files:
             np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-4)  # thread counts differ
+
+
+def _lines(err: str) -> list[str]:
+    """What stderr says, without the progress bar's redrawings."""
+    return [part for part in re.split(r"[\r\n]+", err) if part.strip() and not re.match(r"\s*batch: +\d+%\|", part)]
+
+
+def test_a_failing_file_on_dask_is_one_line(model_path, in_dir, tmp_path, capfd):
+    """The task returns the failure, so no worker logs it (with its traceback) before our line;
+    --scheduler alone picks the dask executor."""
+    distributed = pytest.importorskip("dask.distributed")
+    bad = tmp_path / "in"
+    bad.mkdir()
+    shutil.copy(in_dir / "corrupt.wav", bad / "corrupt.wav")
+    threads = torch.get_num_threads()
+    logged: list[logging.LogRecord] = []  # the workers are threads here: their log is this process's
+    catch = logging.Handler(logging.WARNING)
+    catch.emit = logged.append
+    worker_log = logging.getLogger("distributed.worker")
+    worker_log.addHandler(catch)
+    try:
+        with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+            capfd.readouterr()
+            status = batch.main([str(model_path), str(bad), str(tmp_path / "out"), "--scheduler", cluster.scheduler_address])
+            err = capfd.readouterr().err
+    finally:
+        worker_log.removeHandler(catch)
+        torch.set_num_threads(threads)
+    assert status == 1 and [r.getMessage() for r in logged] == []
+    lines = _lines(err)
+    assert len(lines) == 1 and lines[0].startswith(f"batch_synthesize: failed: {bad / 'corrupt.wav'}: unreadable"), err
+    assert "Traceback" not in err and "distributed" not in err, err
+
+
+def test_batch_dask_refusals(model_path, in_dir, tmp_path, monkeypatch, capsys):
+    assert batch.main([str(model_path), str(in_dir), str(tmp_path / "out"), "--executor", "process",
+                       "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "--scheduler tcp://127.0.0.1:1 is a dask scheduler; the process executor has none" in _error_line(capsys)
+    monkeypatch.setitem(sys.modules, "dask", None)  # as if not installed: importing it raises ImportError
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    assert batch.main([str(model_path), str(in_dir), str(tmp_path / "out"), "--executor", "dask"]) == 2
+    assert _error_line(capsys) == "batch_synthesize: error: --executor dask needs dask: pip install 'facetorch[dask]'\n"
+    assert not (tmp_path / "out").exists()
 
 
 def test_batch_bad_arguments(model_path, tmp_path):
