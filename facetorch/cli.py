@@ -175,8 +175,8 @@ def _import(args: argparse.Namespace) -> str:
     _input_file(args.video, "a video file")
     _input_file(args.landmarks, "a landmarks file")
     _output_folder(args.out)
-    _outside(("VIDEO", args.video), ("-o", args.out))
-    _outside(("--landmarks", args.landmarks), ("-o", args.out))
+    _outside(("VIDEO", args.video), ("-o", args.out), replaced=True)
+    _outside(("--landmarks", args.landmarks), ("-o", args.out), replaced=True)
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
     if not bool(corpus.valid.any()):
         raise LandmarkError(f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
@@ -244,7 +244,8 @@ def _train(args: argparse.Namespace) -> str:
     with _naming(args.corpus):
         head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
     head.save(args.out)
-    return f"wrote {args.out}: {head.n_states} states, {head.dual.train_app.shape[0]} training frames at 50 Hz, from {_describe(corpus)}"
+    return (f"wrote {args.out}: {_count(head.n_states, 'state')}, {_count(head.dual.train_app.shape[0], 'training frame')} "
+            f"at 50 Hz, from {_describe(corpus)}")
 
 
 # --- facetorch animate ----------------------------------------------------------------------
@@ -283,7 +284,7 @@ def _animate(args: argparse.Namespace) -> str:
     with _naming(args.audio, args.model, args.out, args.params):
         s = animate_file(args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True)
     also = f" and {args.params}" if args.params else ""
-    return (f"wrote {args.out}{also}: {s['frames']} frames at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
+    return (f"wrote {args.out}{also}: {_count(s['frames'], 'frame')} at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
             f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)")
 
 
@@ -318,7 +319,7 @@ def _evaluate(args: argparse.Namespace) -> str:
     out = Path(args.json) if args.json else Path(args.model).with_suffix(".eval.json")
     _output_file(str(out))
     _distinct(("MODEL.pt", args.model), ("--json", str(out)))
-    _outside(("--json", str(out)), ("CORPUS_DIR", args.corpus))
+    _outside(("--json" if args.json else "--json, by default beside MODEL.pt", str(out)), ("CORPUS_DIR", args.corpus))
     head = TalkingHead.load(args.model)
     corpus = _load_range(args)
     if tuple(corpus.size) != head.size:  # evaluate checks it too; here the message can name both files
@@ -328,7 +329,7 @@ def _evaluate(args: argparse.Namespace) -> str:
         result = evaluate(head, corpus)
     with atomic_file(out) as tmp:
         tmp.write_text(result.to_json())
-    return f"{result.table()}\nwrote {out}: {result.n_frames} frames scored"
+    return f"{result.table()}\nwrote {out}: {_count(result.n_frames, 'frame')} scored"
 
 
 # --- facetorch annotate ---------------------------------------------------------------------
@@ -420,7 +421,7 @@ def _track(args: argparse.Namespace) -> str:
     landmarks[result.failed] = float("nan")
     with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
         np.save(f, landmarks.numpy())
-    return (f"wrote {args.out}: {n_frames} frames from {keys.numel()} keyframes ({args.method}), "
+    return (f"wrote {args.out}: {_count(n_frames, 'frame')} from {_count(keys.numel(), 'keyframe')} ({args.method}), "
             f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {_count(int(result.failed.sum()), 'failed frame')}")
 
 
@@ -429,7 +430,7 @@ def _track(args: argparse.Namespace) -> str:
 
 def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
-    return f"{corpus.n_frames} frames {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
+    return f"{_count(corpus.n_frames, 'frame')} {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
 
 
 def _load_range(args: argparse.Namespace) -> Corpus:
@@ -543,16 +544,18 @@ def _distinct(*named: tuple[str, str | None]) -> None:
         seen[key] = option
 
 
-def _outside(named: tuple[str, str | None], folder: tuple[str, str]) -> None:
+def _outside(named: tuple[str, str | None], folder: tuple[str, str], replaced: bool = False) -> None:
     """Refuse a path inside a corpus folder: an output written into the corpus a command
-    reads (``train c -o c/audio.wav``), or an input inside the corpus folder it replaces."""
+    reads (``train c -o c/audio.wav``), or (``replaced``) an input inside the corpus folder
+    it replaces."""
     (option, path), (folder_option, folder_path) = named, folder
     if path is None:
         return
     inner, outer = Path(path).resolve(), Path(folder_path).resolve()
     if inner == outer or outer in inner.parents:
-        raise InputError(f"{path} ({option}) is inside the corpus folder {folder_path} ({folder_option}), "
-                         f"and a corpus's folder holds no other files; give {option} a path outside it")
+        why = (f"which is replaced; move it out or give {folder_option} another folder" if replaced else
+               "which the command reads; write it outside")
+        raise InputError(f"{path} ({option}) is inside the corpus folder {folder_path} ({folder_option}), {why}")
 
 
 def _count(n: int, noun: str) -> str:

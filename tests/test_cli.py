@@ -377,6 +377,9 @@ def test_train_and_evaluate_refuse_an_output_inside_the_corpus(model_path, tmp_p
         assert main(["evaluate", str(model_path), str(corpus), "--json", str(corpus / name)]) == 2
         _one_error_line(capsys, f"{corpus / name} (--json) is inside the corpus folder")
     assert {p.name: p.read_bytes() for p in corpus.iterdir()} == before
+    (corpus / "m.pt").write_bytes(model_path.read_bytes())  # the default --json, beside the model, is in it too
+    assert main(["evaluate", str(corpus / "m.pt"), str(corpus)]) == 2
+    _one_error_line(capsys, f"{corpus / 'm.eval.json'} (--json, by default beside MODEL.pt) is inside the corpus folder")
 
 
 def test_import_refuses_an_input_inside_the_corpus_it_replaces(small_video, tmp_path, monkeypatch, capsys):
