@@ -23,7 +23,9 @@ import argparse
 import math
 import os
 import re
+import signal
 import sys
+import threading
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -46,12 +48,26 @@ MAX_UPSAMPLE = 3
 """Largest ``annotate --upsample``: each step doubles the image dlib searches (3: 8x wider)."""
 
 
-EXIT_BROKEN_PIPE = 128 + 13
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE
 """Status when the reader of standard output has gone: a shell's for a death by SIGPIPE."""
+EXIT_TERMINATED = 128 + signal.SIGTERM
+"""Status after a SIGTERM (``kill``, ``timeout``): a shell's for a death by it."""
+
+
+class _Terminated(BaseException):
+    """Raised in the main thread by SIGTERM, so that the work unwinds (temporary files removed)
+    like after Ctrl-C, instead of the process dying mid-write."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise _Terminated
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; return the exit status (0 success, 2 error, 130 interrupted, 141 closed output)."""
+    """Run the command line; return the exit status (0 success, 2 error, 130 interrupted, 141 closed
+    output, 143 terminated)."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         status, text = _run(argv)
         if text is not None:
@@ -63,6 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         _stdout_to_devnull()
         return _fail(f"cannot write to standard output: {e.strerror or e}")
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return status
 
 
@@ -82,6 +101,9 @@ def _run(argv: Sequence[str] | None) -> tuple[int, str | None]:
     except KeyboardInterrupt:  # outputs are written atomically: nothing half-done is left
         _fail("interrupted")
         return 130, None
+    except _Terminated:
+        _fail("terminated")
+        return EXIT_TERMINATED, None
 
 
 def _stdout_to_devnull() -> None:

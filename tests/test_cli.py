@@ -4,6 +4,8 @@ nothing behind; import and synth write loadable corpora; --help states defaults,
 from __future__ import annotations
 
 import importlib.util
+import signal
+import subprocess
 import sys
 import types
 from pathlib import Path
@@ -290,6 +292,35 @@ def test_interrupt_is_status_130_and_one_line(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(make_corpus=interrupted))
     assert main(["synth", "never-written", "--seconds", "1"]) == 130
     assert capsys.readouterr().err == "facetorch: error: interrupted\n"
+
+
+_TERMINATED_MIDWAY = """
+import sys, time
+from pathlib import Path
+import facetorch.corpus
+from facetorch.audio import atomic_file
+from facetorch.cli import main
+
+def saving_slowly(corpus, out, progress=False):
+    with atomic_file(Path(out).parent / "half.bin") as tmp:
+        tmp.write_bytes(b"half")
+        print("writing", flush=True)
+        time.sleep(60)
+
+facetorch.corpus.save_corpus = saving_slowly
+sys.exit(main(["synth", sys.argv[1], "--seconds", "0.2", "--size", "32"]))
+"""
+
+
+def test_sigterm_midway_is_status_143_and_leaves_no_temporary(tmp_path):
+    run = subprocess.Popen([sys.executable, "-c", _TERMINATED_MIDWAY, str(tmp_path / "corpus")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert run.stdout.readline() == "writing\n"
+    assert [p.name for p in tmp_path.iterdir()][0].startswith(".half.bin.")  # the temporary exists
+    run.send_signal(signal.SIGTERM)
+    _, err = run.communicate(timeout=30)
+    assert run.returncode == 143 and err.endswith("facetorch: error: terminated\n")
+    assert list(tmp_path.iterdir()) == []
 
 
 # --- errors name the file ------------------------------------------------------------------------
