@@ -49,7 +49,7 @@ from .errors import InputError, MediaError
 
 __all__ = [
     "SAMPLE_RATE", "load_audio", "stream_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to",
-    "atomic_file",
+    "atomic_file", "temporary_beside",
 ]
 
 SAMPLE_RATE = 32_000
@@ -304,6 +304,18 @@ def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
         sf.write(tmp, data, sr, subtype="FLOAT", format="WAV")
 
 
+def temporary_beside(path: Path, suffix: str) -> Path:
+    """A new empty file ``.{name}.xxxx{suffix}`` in ``path``'s folder, readable as a finished file would be.
+
+    Raises:
+        OSError: if the folder cannot take a new file.
+    """
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    os.chmod(name, 0o644)  # mkstemp's 0600 would otherwise survive the rename
+    return Path(name)
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it to ``path`` if the block succeeds.
@@ -317,12 +329,9 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     try:
-        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".part{path.suffix}")
+        tmp = temporary_beside(path, f".part{path.suffix}")
     except OSError as e:
         raise MediaError(f"cannot write {path}: {e.strerror or e}") from None
-    os.close(fd)
-    tmp = Path(name)
-    os.chmod(tmp, 0o644)  # mkstemp's 0600 would otherwise survive the rename
     try:
         yield tmp
         os.replace(tmp, path)

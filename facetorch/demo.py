@@ -20,12 +20,12 @@ fails leaves the folder as it found it.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from .audio import temporary_beside
 from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
 from .model import TalkingHead
@@ -99,7 +99,7 @@ def run_demo(
         raise MediaError(f"cannot write {out}: {e.strerror or e}") from None
     temporary: list[Path] = []
     try:
-        temporary.extend(_temporary(target, f".part{target.suffix}") for target in targets)
+        temporary.extend(temporary_beside(target, f".part{target.suffix}") for target in targets)
         video, comparison, model, scores = temporary
         train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=FPS, progress=progress)
         test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=FPS, progress=progress)
@@ -122,14 +122,6 @@ def run_demo(
     return DemoResult(*targets, evaluation)
 
 
-def _temporary(target: Path, suffix: str) -> Path:
-    """A new empty file beside ``target`` ending in ``suffix`` (the video writer picks the container by it)."""
-    fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=suffix)
-    os.close(fd)
-    os.chmod(name, 0o644)  # mkstemp's 0600 would otherwise survive the rename
-    return Path(name)
-
-
 def _replace_together(sources: list[Path], targets: list[Path]) -> None:
     """Rename each source onto its target: all of them, or (when one fails) none.
 
@@ -141,7 +133,7 @@ def _replace_together(sources: list[Path], targets: list[Path]) -> None:
         for source, target in zip(sources, targets, strict=True):
             aside = None
             if target.exists():
-                aside = _temporary(target, ".old")
+                aside = temporary_beside(target, ".old")
                 try:
                     os.replace(target, aside)
                 except BaseException:
