@@ -38,7 +38,7 @@ from .layout import IBUG68
 if TYPE_CHECKING:
     from .corpus import Corpus
 
-__all__ = ["main", "build_parser", "VIDEO_SUFFIXES", "MAX_UPSAMPLE"]
+__all__ = ["main", "build_parser", "print_result", "VIDEO_SUFFIXES", "MAX_UPSAMPLE", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED"]
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv")
 """Endings of the names 'animate' writes: the containers that hold its H.264 + AAC streams
@@ -70,19 +70,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         status, text = _run(argv)
+        unwritten = print_result(text)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    return status if unwritten is None else unwritten
+
+
+def print_result(text: str | None, prog: str = "facetorch") -> int | None:
+    """Print a command's result (if any) and flush standard output.
+
+    Returns:
+        None once it is written; :data:`EXIT_BROKEN_PIPE` if the reader has gone
+        (``… | head -1``: quietly), or 2 if it cannot be written (a full disk: one line
+        ``{prog}: error: …`` on stderr). Standard output then points at /dev/null, so
+        the interpreter's own flush at exit does not fail again.
+    """
+    try:
         if text is not None:
             print(text)
         sys.stdout.flush()  # a full disk or a closed pipe shows here, not at interpreter exit
-    except BrokenPipeError:  # `facetorch ... | head -1`: the reader has all it wanted
+    except BrokenPipeError:
         _stdout_to_devnull()
         return EXIT_BROKEN_PIPE
     except OSError as e:
         _stdout_to_devnull()
-        return _fail(f"cannot write to standard output: {e.strerror or e}")
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
-    return status
+        print(f"{prog}: error: cannot write to standard output: {e.strerror or e}", file=sys.stderr)
+        return 2
+    return None
 
 
 def _run(argv: Sequence[str] | None) -> tuple[int, str | None]:

@@ -46,6 +46,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from facetorch.cli import print_result
 from facetorch.errors import FacetorchError, InputError
 from facetorch.model import TalkingHead
 from facetorch.pipeline import animate_file
@@ -311,8 +312,8 @@ def main(argv: list[str] | None = None) -> int:
         reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else _reason(e)
         print(f"batch_synthesize: error: {reason}", file=sys.stderr)
         return 2
-    print(summary.line())
-    return summary.exit_status
+    unwritten = print_result(summary.line(), prog="batch_synthesize")
+    return summary.exit_status if unwritten is None else unwritten
 
 
 if __name__ == "__main__":

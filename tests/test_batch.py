@@ -16,6 +16,7 @@ import torch
 
 from facetorch.audio import SAMPLE_RATE, save_wav
 from facetorch.errors import InputError, ModelFileError
+from test_cli import Unwritable
 from test_pipeline import cut, tiny_head
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "batch_synthesize.py"
@@ -199,3 +200,23 @@ def test_batch_help_describes_every_argument_in_plain_text(capsys):
     text = capsys.readouterr().out
     assert "``" not in text and ":func:" not in text and ":mod:" not in text
     assert "example:\n  .venv/bin/python scripts/batch_synthesize.py " in text
+
+
+
+def test_a_full_stdout_is_one_error_line_and_a_closed_one_is_quiet(model_path, tmp_path, monkeypatch, capsys):
+    import errno
+
+    in_dir = tmp_path / "in"
+    in_dir.mkdir()
+    (in_dir / "corrupt.wav").write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk" * 10)  # quick: nothing to synthesise
+    args = [str(model_path), str(in_dir), str(tmp_path / "out"), "--workers", "1"]
+    with monkeypatch.context() as m:
+        m.setattr(sys, "stdout", Unwritable(OSError(errno.ENOSPC, "No space left on device")))
+        assert batch.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.endswith("batch_synthesize: error: cannot write to standard output: No space left on device\n"), err
+    assert "Traceback" not in err
+    with monkeypatch.context() as m:
+        m.setattr(sys, "stdout", Unwritable(BrokenPipeError(errno.EPIPE, "Broken pipe")))
+        assert batch.main(args) == 141
+    assert "error" not in capsys.readouterr().err

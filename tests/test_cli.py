@@ -453,7 +453,7 @@ def test_one_invalid_frame_is_singular(small_video, tmp_path, capsys):
 # --- standard output closed or full ---------------------------------------------------------------
 
 
-class _Unwritable:
+class Unwritable:
     def __init__(self, error: OSError):
         self.error = error
 
@@ -475,13 +475,13 @@ def test_a_full_stdout_is_one_error_line_and_a_closed_one_is_quiet(tmp_path, mon
     _stub_synth(monkeypatch)
     args = ["synth", str(tmp_path / "s"), "--seconds", "0.4", "--size", "32"]
     with monkeypatch.context() as m:
-        m.setattr(sys, "stdout", _Unwritable(OSError(errno.ENOSPC, "No space left on device")))
+        m.setattr(sys, "stdout", Unwritable(OSError(errno.ENOSPC, "No space left on device")))
         assert main(args) == 2
     err = capsys.readouterr().err  # progress bars, then the one line
     assert err.endswith("\nfacetorch: error: cannot write to standard output: No space left on device\n"), err
     assert err.count("facetorch: error") == 1 and "Traceback" not in err
     with monkeypatch.context() as m:
-        m.setattr(sys, "stdout", _Unwritable(BrokenPipeError(errno.EPIPE, "Broken pipe")))
+        m.setattr(sys, "stdout", Unwritable(BrokenPipeError(errno.EPIPE, "Broken pipe")))
         assert main(args) == 141
     assert "error" not in capsys.readouterr().err
     assert load_corpus(tmp_path / "s").n_frames == 10  # the work was done before the summary
