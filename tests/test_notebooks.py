@@ -21,7 +21,7 @@ SMALL = {
 }
 
 
-FIGURES = {"01_walkthrough.ipynb": 8, "02_gradient_parent_fitting.ipynb": 3}
+FIGURES = {"01_walkthrough.ipynb": 8, "02_gradient_parent_fitting.ipynb": 4}
 """Figures each notebook draws (at least)."""
 
 
