@@ -509,8 +509,7 @@ def select_keyframes(landmarks: torch.Tensor, k: int) -> torch.Tensor:
     flat, centre = aligned.flatten(1), mean.flatten()
     same = 1e-9 * float(centre.norm())  # farther apart than the alignment's rounding
     picked = [int((flat - centre).norm(dim=1).argmin())]
-    distance = (flat - flat[picked[0]]).norm(dim=1)
-    distance[picked[0]] = -math.inf  # picked frames stay at −inf through the minimum
+    distance = (flat - flat[picked[0]]).norm(dim=1)  # a picked frame's is 0, so it is never picked again
     for _ in range(k - 1):
         far = int(distance.argmax())
         if float(distance[far]) <= same:
