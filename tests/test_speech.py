@@ -108,7 +108,9 @@ def test_silence_is_finite_and_constant_with_no_cepstrum():
     # a constant log-mel spectrum (the floor) has all its energy in c0, which is dropped;
     # what remains is the float32 rounding of torchaudio's DCT matrix times log(1e-6)
     assert float(coeffs.abs().max()) < 1e-4
-    assert float((coeffs - coeffs[:, :1]).abs().max()) == 0.0
+    # every frame is the same input, so the frames agree to float64 rounding of that ~1e-5
+    # residue (the matmul kernel may round row blocks differently: not bitwise)
+    torch.testing.assert_close(coeffs, coeffs[:, :1].expand_as(coeffs), atol=1e-12, rtol=0)
 
 
 def test_bad_audio_raises():
