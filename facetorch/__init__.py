@@ -12,18 +12,25 @@ the common entry points are re-exported here.
 
 import importlib
 
-_SUBMODULES = frozenset({
-    "annotate", "appearance", "audio", "color", "corpus", "dual_hmm", "errors", "evaluate", "hierarchy", "hmm",
-    "layout", "model", "parent", "pca", "pipeline", "render", "shape", "speech", "synthetic", "track", "trellis",
-    "video", "warp",
-})
+_SUBMODULES = {
+    "annotate": "annotate", "animation": "animation", "appearance": "appearance", "core": "core",
+    "demo": "demo", "errors": "errors", "evaluate": "evaluate", "io": "io", "model": "model",
+    "pipeline": "pipeline", "speech": "speech", "synthetic": "synthetic", "track": "track",
+    # the stages by their short names (ft.warp, ft.hmm, ...), wherever their layer keeps them
+    "audio": "io.audio", "corpus": "io.corpus", "layout": "io.layout", "video": "io.video",
+    "color": "appearance.color", "shape": "appearance.shape", "warp": "appearance.warp",
+    "hierarchy": "appearance.hierarchy", "pca": "core.pca",
+    "hmm": "speech.hmm", "dual_hmm": "speech.dual_hmm",
+    "trellis": "animation.trellis", "parent": "animation.parent", "render": "animation.render",
+}
+"""Each submodule name of the package and the module (under ``facetorch``) it stands for."""
 _EXPORTS = {
-    "load_audio": "audio", "stream_audio": "audio",
-    "Corpus": "corpus", "load_corpus": "corpus", "save_corpus": "corpus",
+    "load_audio": "io.audio", "stream_audio": "io.audio",
+    "Corpus": "io.corpus", "load_corpus": "io.corpus", "save_corpus": "io.corpus",
     "FacetorchError": "errors",
-    "Hierarchy": "hierarchy",
+    "Hierarchy": "appearance.hierarchy",
     "TalkingHead": "model",
-    "read_video": "video", "write_video": "video",
+    "read_video": "io.video", "write_video": "io.video",
 }
 """Where each re-exported name lives. Submodules and names are imported on first use (PEP 562),
 so that ``import facetorch.cli`` (and ``facetorch --help``) does not load torch."""
@@ -31,7 +38,7 @@ so that ``import facetorch.cli`` (and ``facetorch --help``) does not load torch.
 
 def __getattr__(name: str):
     if name in _SUBMODULES:
-        value = importlib.import_module(f".{name}", __name__)
+        value = importlib.import_module(f".{_SUBMODULES[name]}", __name__)
     elif name in _EXPORTS:
         value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
     else:
@@ -41,7 +48,7 @@ def __getattr__(name: str):
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | _SUBMODULES | set(_EXPORTS))
+    return sorted(set(globals()) | set(_SUBMODULES) | set(_EXPORTS))
 
 
 __version__ = "0.1.0"
@@ -57,16 +64,19 @@ __all__ = [
     "save_corpus",
     "stream_audio",
     "write_video",
+    "animation",
     "annotate",
     "appearance",
     "audio",
     "color",
+    "core",
     "corpus",
     "dual_hmm",
     "errors",
     "evaluate",
     "hierarchy",
     "hmm",
+    "io",
     "layout",
     "parent",
     "pca",

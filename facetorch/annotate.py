@@ -79,7 +79,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .errors import FacetorchError, InputError, LandmarkError
-from .video import read_video
+from .io.video import read_video
 
 __all__ = [
     "MissingExtraError", "AnnotationReport", "MIRROR", "annotate_image", "annotate_frames", "annotate_video",

@@ -33,10 +33,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import FacetorchError, InputError, LandmarkError
-from .layout import IBUG68
+from .io.layout import IBUG68
 
 if TYPE_CHECKING:
-    from .corpus import Corpus
+    from .io.corpus import Corpus
 
 __all__ = ["main", "build_parser", "print_result", "VIDEO_SUFFIXES", "MAX_UPSAMPLE", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED"]
 
@@ -178,7 +178,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 
 
 def _synth(args: argparse.Namespace) -> str:
-    from .corpus import save_corpus
+    from .io.corpus import save_corpus
     from .synthetic import make_corpus
 
     _output_folder(args.out_dir)
@@ -207,7 +207,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 
 
 def _import(args: argparse.Namespace) -> str:
-    from .corpus import Corpus, save_corpus
+    from .io.corpus import Corpus, save_corpus
 
     _input_file(args.video, "a video file")
     _input_file(args.landmarks, "a landmarks file")
@@ -347,7 +347,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> str:
-    from .audio import atomic_file
+    from .io.audio import atomic_file
     from .evaluate import evaluate
     from .model import TalkingHead
 
@@ -391,7 +391,7 @@ def _annotate(args: argparse.Namespace) -> str:
     import numpy as np
 
     from .annotate import annotate_video
-    from .audio import atomic_file
+    from .io.audio import atomic_file
 
     _input_file(args.video, "a video file")
     _output_file(args.out)
@@ -425,11 +425,11 @@ def _add_track(sub: argparse._SubParsersAction) -> None:
 def _track(args: argparse.Namespace) -> str:
     import numpy as np
 
-    from .audio import atomic_file
-    from .corpus import _load_landmarks
+    from .io.audio import atomic_file
+    from .io.corpus import _load_landmarks
     from .errors import LandmarkError
     from .track import load_keyframes, select_keyframes, track
-    from .video import read_video
+    from .io.video import read_video
 
     if args.keyframes is None and args.refine is None:
         raise InputError("track needs --keyframes K.npz (or --refine L.npy to take them from)")
@@ -472,7 +472,7 @@ def _describe(corpus: Corpus) -> str:
 
 def _load_range(args: argparse.Namespace) -> Corpus:
     """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) if given."""
-    from .corpus import load_corpus
+    from .io.corpus import load_corpus
 
     with _naming(args.corpus):
         corpus = load_corpus(args.corpus, progress=True)

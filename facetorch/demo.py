@@ -25,13 +25,13 @@ from pathlib import Path
 
 import torch
 
-from .audio import temporary_beside
+from .io.audio import temporary_beside
 from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
 from .model import TalkingHead
 from .pipeline import animate, render
 from .synthetic import make_corpus
-from .video import write_video
+from .io.video import write_video
 
 __all__ = ["DemoResult", "run_demo"]
 

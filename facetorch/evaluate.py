@@ -36,12 +36,12 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor
 
-from .corpus import Corpus
+from .io.corpus import Corpus
 from .errors import InputError
-from .layout import mouth_opening
+from .io.layout import mouth_opening
 from .model import TalkingHead
-from .shape import inside_image, procrustes
-from .speech import FRAME_RATE, resample_frames
+from .appearance.shape import inside_image, procrustes
+from .speech.features import FRAME_RATE, resample_frames
 
 __all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "state_means", "RidgeRegression", "BASELINES"]
 

@@ -66,15 +66,15 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
-from .checks import check_finite, check_shape
-from .corpus import SAMPLE_RATE, Corpus
-from .dual_hmm import Decoded, DualHMM
-from .audio import atomic_file
+from .core.checks import check_finite, check_shape
+from .io.corpus import SAMPLE_RATE, Corpus
+from .speech.dual_hmm import Decoded, DualHMM
+from .io.audio import atomic_file
 from .errors import FitError, InputError, ModelFileError
-from .hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
-from .pca import PCA, BufferModule
-from .speech import FRAME_RATE, SpeechModel, interpolate_at, resample_frames
-from .trellis import TrellisResult, smooth, trellis
+from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
+from .core.pca import PCA, BufferModule
+from .speech.features import FRAME_RATE, SpeechModel, interpolate_at, resample_frames
+from .animation.trellis import TrellisResult, smooth, trellis
 
 __all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
 

@@ -44,11 +44,11 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .audio import atomic_file, stream_audio
+from .io.audio import atomic_file, stream_audio
 from .model import MouthAnimation, TalkingHead
-from .parent import ParentFit, fit_parent
-from .render import render_chunks
-from .video import write_video
+from .animation.parent import ParentFit, fit_parent
+from .animation.render import render_chunks
+from .io.video import write_video
 
 __all__ = ["Animation", "animate", "render", "animate_file", "NPZ_KEYS"]
 

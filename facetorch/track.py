@@ -83,12 +83,12 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from .checks import check_shape
-from .color import rgb_to_yiq
+from .core.checks import check_shape
+from .appearance.color import rgb_to_yiq
 from .errors import FitError, InputError, LandmarkError
-from .pca import PCA, BufferModule
-from .shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
-from .warp import ReferenceFrame, to_reference
+from .core.pca import PCA, BufferModule
+from .appearance.shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
+from .appearance.warp import ReferenceFrame, to_reference
 
 __all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from facetorch.corpus import Corpus
+from facetorch.io.corpus import Corpus
 from facetorch.synthetic import VERSION, make_corpus
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))

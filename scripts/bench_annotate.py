@@ -27,7 +27,7 @@ from PIL import Image
 
 from facetorch.annotate import annotate_frames, annotate_image
 from facetorch.track import select_keyframes, track
-from facetorch.video import read_video
+from facetorch.io.video import read_video
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 STILLS = ("breakingbad.jpg", "einstein.jpg", "takeo.ppm")

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import torch
 
-from facetorch.corpus import Corpus
-from facetorch.hierarchy import Hierarchy
-from facetorch.pca import PCA
+from facetorch.io.corpus import Corpus
+from facetorch.appearance.hierarchy import Hierarchy
+from facetorch.core.pca import PCA
 
 
 def _generate(seconds: float, size: int, path: str) -> None:

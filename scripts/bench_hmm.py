@@ -1,4 +1,4 @@
-"""Benchmark facetorch.hmm against hmmlearn's GaussianHMM (full covariances, K = 32, D = 10).
+"""Benchmark facetorch.speech.hmm against hmmlearn's GaussianHMM (full covariances, K = 32, D = 10).
 
 Three jobs, on data sampled from a random sticky 32-state model:
   * decode one 100 000-frame sequence (Viterbi, emissions included);
@@ -33,7 +33,7 @@ from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
 from threadpoolctl import threadpool_limits
 
 from facetorch import hmm
-from facetorch.hmm import GaussianHMM
+from facetorch.speech.hmm import GaussianHMM
 
 K, D = 32, 10
 

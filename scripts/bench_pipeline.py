@@ -63,7 +63,7 @@ def _model(train_seconds: float) -> Path:
 
 
 def _audio(seconds: float, folder: Path) -> Path:
-    from facetorch.audio import SAMPLE_RATE, save_wav
+    from facetorch.io.audio import SAMPLE_RATE, save_wav
     from facetorch.synthetic import make_corpus
 
     voice = make_corpus(seconds=20.0, size=32, speaker=0, seed=2).audio  # held-out speech (the voice does not depend on size)
@@ -100,9 +100,9 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
     import av
     import numpy as np
 
-    from facetorch.audio import SAMPLE_RATE, load_audio
+    from facetorch.io.audio import SAMPLE_RATE, load_audio
     from facetorch.model import TalkingHead
-    from facetorch.parent import fit_parent
+    from facetorch.animation.parent import fit_parent
     from facetorch.pipeline import animate, render
 
     stages: dict[str, dict[str, float]] = {}
@@ -178,8 +178,8 @@ def _child(model: str, audio: str, out: str, threads: int, trellis: str) -> None
 
 def _encoder_child(audio: str, out: str, frames: int, threads: int) -> None:
     torch.set_num_threads(threads)
-    from facetorch.audio import load_audio
-    from facetorch.video import write_video
+    from facetorch.io.audio import load_audio
+    from facetorch.io.video import write_video
 
     wave, _ = load_audio(audio)
     g = torch.Generator().manual_seed(0)

@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from facetorch.corpus import SAMPLE_RATE
+from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.synthetic import make_corpus, make_speaker
 from facetorch.synthetic.phones import sample_script
 from facetorch.synthetic.voice import synthesize

@@ -19,7 +19,7 @@ import time
 
 import torch
 
-from facetorch.trellis import columns, smooth, trellis_dp, trellis_paper
+from facetorch.animation.trellis import columns, smooth, trellis_dp, trellis_paper
 
 K, N, M, DC, DS = 16, 9000, 9000, 10, 10
 PEER_STEPS = 100

@@ -1,4 +1,4 @@
-"""Benchmark facetorch.warp against scikit-image and OpenCV piecewise-affine warps.
+"""Benchmark facetorch.appearance.warp against scikit-image and OpenCV piecewise-affine warps.
 
 Material: the three real photos with hand-made iBUG-68 landmarks in
 ``../shared/data/real/images`` (Einstein, Breaking Bad, Takeo), each placed in a
@@ -45,7 +45,7 @@ from scipy.ndimage import binary_erosion
 from scipy.spatial import Delaunay
 from skimage.transform import PiecewiseAffineTransform, warp
 
-from facetorch.warp import ReferenceFrame, from_reference, rasterize, to_reference
+from facetorch.appearance.warp import ReferenceFrame, from_reference, rasterize, to_reference
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "images"
 SIZE = 256

@@ -37,11 +37,11 @@ import json
 import torch
 
 from _corpora import synthetic_corpus
-from facetorch.corpus import Corpus
-from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
-from facetorch.hmm import forward_backward, viterbi
+from facetorch.io.corpus import Corpus
+from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.speech.hmm import forward_backward, viterbi
 from facetorch.model import TalkingHead
-from facetorch.speech import FRAME_RATE, resample_frames
+from facetorch.speech.features import FRAME_RATE, resample_frames
 from facetorch.synthetic import CONTROLS, PHONE_NAMES
 
 ALTERNATIVES = ((4, 0), (8, 0), (8, 2), (16, 1), (16, 2), (32, 0), (32, 2))

@@ -22,10 +22,10 @@ from pathlib import Path
 import torch
 
 from _corpora import synthetic_corpus
-from facetorch.audio import load_audio
-from facetorch.corpus import Corpus
+from facetorch.io.audio import load_audio
+from facetorch.io.corpus import Corpus
 from facetorch.evaluate import evaluate
-from facetorch.layout import mouth_opening
+from facetorch.io.layout import mouth_opening
 from facetorch.model import TalkingHead
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"

@@ -18,10 +18,10 @@ import torch
 from PIL import Image
 
 from facetorch import parent
-from facetorch.hierarchy import Hierarchy
-from facetorch.render import render
+from facetorch.appearance.hierarchy import Hierarchy
+from facetorch.animation.render import render
 from facetorch.synthetic import make_corpus
-from facetorch.warp import from_reference
+from facetorch.appearance.warp import from_reference
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--seconds", type=float, default=20.0)

@@ -40,8 +40,8 @@ from pathlib import Path
 import torch
 
 from facetorch import parent
-from facetorch.corpus import Corpus
-from facetorch.hierarchy import Hierarchy
+from facetorch.io.corpus import Corpus
+from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.synthetic import make_corpus
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"

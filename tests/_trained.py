@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from facetorch.corpus import Corpus
+from facetorch.io.corpus import Corpus
 from facetorch.model import TalkingHead
 from facetorch.synthetic import make_corpus
 

@@ -16,7 +16,7 @@ from facetorch.annotate import (
 )
 from facetorch.cli import main
 from facetorch.errors import FacetorchError, InputError, LandmarkError
-from facetorch.video import read_video, write_video
+from facetorch.io.video import read_video, write_video
 
 
 def _need_extra() -> None:

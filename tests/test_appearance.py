@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from facetorch.appearance import AppearanceModel, ColourModel
-from facetorch.color import wrap_angle
+from facetorch.appearance.models import AppearanceModel, ColourModel
+from facetorch.appearance.color import wrap_angle
 from facetorch.errors import FitError, InputError
 
 

@@ -12,10 +12,10 @@ import soundfile as sf
 import torch
 import torchaudio.functional as AF
 
-import facetorch.audio
-from facetorch.audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, stream_audio, to_mono
+import facetorch.io.audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, stream_audio, to_mono
 from facetorch.errors import InputError, MediaError
-from facetorch.video import write_video
+from facetorch.io.video import write_video
 
 
 def _tone(seconds: float, sr: int, hz: float = 440.0) -> torch.Tensor:
@@ -142,7 +142,7 @@ def test_stream_audio_blocks_are_the_whole_file_resampled(tmp_path, monkeypatch,
     assert whole.shape == (math.ceil(data.shape[0] * SAMPLE_RATE / sr),)
     torch.testing.assert_close(load_audio(path)[0], whole, atol=1e-6, rtol=0)
     for reads, block_samples in ((3, 5), (100, 64)):
-        monkeypatch.setattr(facetorch.audio, "_READ_FRAMES", reads)
+        monkeypatch.setattr(facetorch.io.audio, "_READ_FRAMES", reads)
         torch.testing.assert_close(_blocks(path, block_samples), whole, atol=1e-6, rtol=0)
 
 
@@ -171,7 +171,7 @@ def _pyav_track(path) -> tuple[torch.Tensor, int]:
 def test_stream_audio_of_a_video_track(tmp_path, monkeypatch, real, sample_rate):
     """A written mp4's AAC track (32 kHz mono) and a real one (16 kHz stereo), read in
     pieces across the 1024-sample AAC frames, equal the whole decoded track mixed and resampled."""
-    monkeypatch.setattr(facetorch.audio, "_READ_FRAMES", 5000)
+    monkeypatch.setattr(facetorch.io.audio, "_READ_FRAMES", 5000)
     written = tmp_path / "tone.mp4"
     write_video(written, torch.zeros(30, 16, 16, 3, dtype=torch.uint8), _tone(1.2, SAMPLE_RATE))
     for path in (written, real / "video" / "WDA_KatieHill_000.mp4"):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.audio import SAMPLE_RATE, save_wav
+from facetorch.io.audio import SAMPLE_RATE, save_wav
 from facetorch.errors import InputError, ModelFileError
 from test_cli import Unwritable
 from test_pipeline import cut, tiny_head

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.audio import SAMPLE_RATE, save_wav
+from facetorch.io.audio import SAMPLE_RATE, save_wav
 from facetorch.cli import MAX_UPSAMPLE, VIDEO_SUFFIXES, build_parser, main
-from facetorch.corpus import Corpus, load_corpus, save_corpus
-from facetorch.video import write_video
+from facetorch.io.corpus import Corpus, load_corpus, save_corpus
+from facetorch.io.video import write_video
 from test_pipeline import tiny_head
 
 
@@ -297,8 +297,8 @@ def test_interrupt_is_status_130_and_one_line(monkeypatch, capsys):
 _TERMINATED_MIDWAY = """
 import sys, time
 from pathlib import Path
-import facetorch.corpus
-from facetorch.audio import atomic_file
+import facetorch.io.corpus
+from facetorch.io.audio import atomic_file
 from facetorch.cli import main
 
 def saving_slowly(corpus, out, progress=False):
@@ -492,7 +492,7 @@ def test_a_reader_that_has_gone_ends_the_process_quietly(tmp_path):
     import os
     import subprocess
 
-    code = ("import sys, types, torch; from facetorch.corpus import Corpus; from facetorch.cli import main\n"
+    code = ("import sys, types, torch; from facetorch.io.corpus import Corpus; from facetorch.cli import main\n"
             "sys.modules['facetorch.synthetic'] = types.SimpleNamespace(make_corpus=lambda **k: Corpus("
             "frames=torch.zeros(2, 16, 16, 3, dtype=torch.uint8), fps=25.0, audio=torch.zeros(2560), "
             "landmarks=torch.zeros(2, 68, 2), valid=torch.ones(2, dtype=torch.bool)))\n"

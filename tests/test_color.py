@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from facetorch.color import (
+from facetorch.appearance.color import (
     RgbToYiq,
     YiqToRgb,
     circular_mean,

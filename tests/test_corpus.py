@@ -11,10 +11,10 @@ import pytest
 import soundfile as sf
 import torch
 
-from facetorch.audio import SAMPLE_RATE
-from facetorch.corpus import Corpus, load_corpus, save_corpus
+from facetorch.io.audio import SAMPLE_RATE
+from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.errors import CorpusError, InputError, LandmarkError, MediaError
-from facetorch.video import write_video
+from facetorch.io.video import write_video
 
 
 def _tone(seconds: float, hz: float = 220.0) -> torch.Tensor:

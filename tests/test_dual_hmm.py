@@ -8,9 +8,9 @@ import pytest
 import torch
 import torchaudio.functional as AF
 
-from facetorch.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.errors import FitError, InputError
-from facetorch.hmm import GaussianHMM
+from facetorch.speech.hmm import GaussianHMM
 
 
 def _problem(n: int = 400, seed: int = 0, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -43,7 +43,7 @@ def test_table_and_json(result: Evaluation) -> None:
 
 def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> None:
     head, test = trained(), corpora()[1]
-    from facetorch.shape import procrustes
+    from facetorch.appearance.shape import procrustes
 
     truth = procrustes(test.landmarks[:, head.mouth.indices].float(), head.mouth.mean_shape)[0]
     mean_shape = head.mouth.appearance.decode(torch.zeros(1, head.train_c.shape[1]))[0]

@@ -8,13 +8,13 @@ import torch
 from scipy import ndimage
 from skimage.draw import polygon
 
-from facetorch.color import rgb_to_yiq
-from facetorch.corpus import Corpus
+from facetorch.appearance.color import rgb_to_yiq
+from facetorch.io.corpus import Corpus
 from facetorch.errors import FitError, InputError, LandmarkError
-from facetorch.hierarchy import LOWPASS_SIGMA, Hierarchy, Node
-from facetorch.layout import mouth_opening
-from facetorch.shape import rotation_matrix
-from facetorch.warp import to_reference
+from facetorch.appearance.hierarchy import LOWPASS_SIGMA, Hierarchy, Node
+from facetorch.io.layout import mouth_opening
+from facetorch.appearance.shape import rotation_matrix
+from facetorch.appearance.warp import to_reference
 
 
 def _landmarks(opening: torch.Tensor, size: int) -> torch.Tensor:

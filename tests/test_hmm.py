@@ -1,4 +1,4 @@
-"""Tests of facetorch.hmm against brute force over all paths, closed forms, and hmmlearn."""
+"""Tests of facetorch.speech.hmm against brute force over all paths, closed forms, and hmmlearn."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
 
 from facetorch import hmm
 from facetorch.errors import FitError, InputError
-from facetorch.hmm import GaussianHMM, forward_backward, gaussian_log_prob, gaussian_mstep, viterbi
+from facetorch.speech.hmm import GaussianHMM, forward_backward, gaussian_log_prob, gaussian_mstep, viterbi
 
 F64 = torch.float64
 

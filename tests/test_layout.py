@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from facetorch.errors import InputError
-from facetorch.layout import IBUG68, mouth_opening
+from facetorch.io.layout import IBUG68, mouth_opening
 
 
 def _brute_force(points: torch.Tensor) -> float:

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from _trained import corpora, trained
-from facetorch.corpus import SAMPLE_RATE
+from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.errors import InputError, ModelFileError
-from facetorch.hierarchy import LOWPASS_SIGMA
+from facetorch.appearance.hierarchy import LOWPASS_SIGMA
 from facetorch.model import FORMAT_VERSION, TalkingHead, _digest
 from facetorch.synthetic import make_corpus
 

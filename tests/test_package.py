@@ -15,7 +15,7 @@ def test_every_exported_name_is_the_object_of_its_module():
     for name in facetorch.__all__:
         value = getattr(facetorch, name)
         if name in facetorch._SUBMODULES:
-            assert value is importlib.import_module(f"facetorch.{name}")
+            assert value is importlib.import_module(f"facetorch.{facetorch._SUBMODULES[name]}")
         else:
             assert value is getattr(importlib.import_module(f"facetorch.{facetorch._EXPORTS[name]}"), name)
     assert set(facetorch.__all__) <= set(dir(facetorch))

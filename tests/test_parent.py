@@ -8,11 +8,11 @@ import scipy.optimize
 import torch
 
 from facetorch import parent
-from facetorch.color import iq_from_hue_saturation
+from facetorch.appearance.color import iq_from_hue_saturation
 from facetorch.errors import InputError
-from facetorch.hierarchy import Hierarchy
+from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.synthetic import make_corpus
-from facetorch.warp import from_reference
+from facetorch.appearance.warp import from_reference
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from facetorch.errors import FitError, InputError
-from facetorch.pca import PCA
+from facetorch.core.pca import PCA
 
 
 def _data(n=40, d=12, dtype=torch.float64):

@@ -12,13 +12,13 @@ import pytest
 import soundfile as sf
 import torch
 
-from facetorch.audio import SAMPLE_RATE, load_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
 from facetorch.model import TalkingHead
-from facetorch.parent import approximation
+from facetorch.animation.parent import approximation
 from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render
-from facetorch.render import render_chunks
+from facetorch.animation.render import render_chunks
 
 
 @functools.lru_cache(maxsize=None)

@@ -10,11 +10,11 @@ import torch
 
 from facetorch import parent
 from facetorch.errors import InputError
-from facetorch.hierarchy import Hierarchy
-from facetorch.render import feather_mask, render, render_chunks
+from facetorch.appearance.hierarchy import Hierarchy
+from facetorch.animation.render import feather_mask, render, render_chunks
 from facetorch.synthetic import make_corpus
-from facetorch.video import read_video, write_video
-from facetorch.warp import from_reference
+from facetorch.io.video import read_video, write_video
+from facetorch.appearance.warp import from_reference
 
 PSNR_FLOOR_DB = 27.0
 """Measured 33.4 dB mean, 30.2 dB worst frame, on this fixture (96 px, 40 frames, 98 % of the variance kept)."""

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from facetorch.errors import InputError
-from facetorch.shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
+from facetorch.appearance.shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
 
 
 def _shape(n=12, dtype=torch.float64):

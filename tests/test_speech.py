@@ -11,8 +11,8 @@ import torch
 import torchaudio.functional as AF
 
 from facetorch.errors import InputError
-from facetorch.pca import PCA
-from facetorch.speech import (
+from facetorch.core.pca import PCA
+from facetorch.speech.features import (
     MFCC,
     N_MELS,
     SpeechModel,

@@ -12,7 +12,7 @@ import torch
 from matplotlib.path import Path as PolyPath
 
 from facetorch.errors import InputError
-from facetorch.layout import IBUG68, mouth_opening
+from facetorch.io.layout import IBUG68, mouth_opening
 from facetorch.synthetic import PHONE_NAMES, make_corpus, make_speaker
 from facetorch.synthetic.face import FaceMotion, landmarks, render
 from facetorch.synthetic.motion import MAX_ANGLE, MAX_SHIFT

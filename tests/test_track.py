@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from facetorch.cli import main
-from facetorch.corpus import Corpus
+from facetorch.io.corpus import Corpus
 from facetorch.errors import FitError, InputError, LandmarkError
 from facetorch.track import TrackerModel, load_keyframes, select_keyframes, track
-from facetorch.video import read_video, write_video
+from facetorch.io.video import read_video, write_video
 
 
 def _errors(result, truth: torch.Tensor) -> torch.Tensor:

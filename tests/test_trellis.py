@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-import facetorch.trellis
+import facetorch.animation.trellis
 from facetorch.errors import InputError
-from facetorch.trellis import column_confidence, columns, smooth, trellis, trellis_dp, trellis_paper
+from facetorch.animation.trellis import column_confidence, columns, smooth, trellis, trellis_dp, trellis_paper
 
 
 def _spd(k: int, d: int, gen: torch.Generator) -> torch.Tensor:
@@ -149,9 +149,9 @@ def test_blocks_of_steps_equal_one_block(method, keep, steps, monkeypatch):
     p = _problem(12, b=3, m=11, k=4, n=40, ds=3, dc=2)
     whole = trellis(**p, method=method, weight=0.7, return_costs=True)
     p_width = int(torch.bincount(p["alloc"]).max())
-    monkeypatch.setattr(facetorch.trellis, "_BLOCK_CELLS", steps * 3 * p_width)
+    monkeypatch.setattr(facetorch.animation.trellis, "_BLOCK_CELLS", steps * 3 * p_width)
     if not keep:
-        monkeypatch.setattr(facetorch.trellis, "_KEEP_CELLS", 0)
+        monkeypatch.setattr(facetorch.animation.trellis, "_KEEP_CELLS", 0)
     blocked = trellis(**p, method=method, weight=0.7, return_costs=True)
     assert blocked.index.tolist() == whole.index.tolist()
     for a, b in zip(blocked, whole):
@@ -252,7 +252,7 @@ def test_smoothing_in_blocks_of_steps_equals_one_block(window, steps, monkeypatc
     confidence[1, 4:9] = 0.0  # windows with no weight fall back to the plain mean
     lengths = torch.tensor([17, 12, 3])
     whole = smooth(c, confidence, window, lengths)
-    monkeypatch.setattr(facetorch.trellis, "_SMOOTH_STEPS", steps)
+    monkeypatch.setattr(facetorch.animation.trellis, "_SMOOTH_STEPS", steps)
     torch.testing.assert_close(smooth(c, confidence, window, lengths), whole, rtol=1e-12, atol=1e-12)
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
 from facetorch.errors import InputError, MediaError
-from facetorch.video import decode_video, frame_rate_plan, read_video, write_video
+from facetorch.io.video import decode_video, frame_rate_plan, read_video, write_video
 
 
 def _smooth_frames(t: int, h: int, w: int) -> torch.Tensor:

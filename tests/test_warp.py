@@ -1,4 +1,4 @@
-"""Tests of facetorch.warp against brute force, analytic warps, kornia and scikit-image."""
+"""Tests of facetorch.appearance.warp against brute force, analytic warps, kornia and scikit-image."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from scipy.spatial import Delaunay
 from skimage.transform import PiecewiseAffineTransform, warp
 
 from facetorch.errors import InputError, ModelFileError
-from facetorch.warp import (
+from facetorch.appearance.warp import (
     FromReference,
     PiecewiseAffineWarp,
     ReferenceFrame,

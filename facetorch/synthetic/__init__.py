@@ -30,9 +30,9 @@ import math
 
 import torch
 
-from ..corpus import SAMPLE_RATE, Corpus
+from ..io.corpus import SAMPLE_RATE, Corpus
 from ..errors import InputError
-from ..layout import IBUG68
+from ..io.layout import IBUG68
 from .face import FaceMotion, landmarks, render
 from .motion import blinks, head_pose
 from .phones import CONTROLS, PHONE_NAMES, PHONES, coarticulate, sample_script

@@ -40,7 +40,7 @@ import math
 import numpy as np
 import torch
 
-from ..speech import interpolate_at
+from ..speech.features import interpolate_at
 from .phones import PHONES, Script, coarticulate
 from .speaker import Speaker
 

@@ -54,9 +54,9 @@ import torch
 import torchaudio
 from torch import nn
 
-from .checks import check_finite
-from .errors import FitError, InputError
-from .pca import PCA
+from ..core.checks import check_finite
+from ..errors import FitError, InputError
+from ..core.pca import PCA
 
 __all__ = [
     "FRAME_RATE",

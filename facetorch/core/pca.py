@@ -46,7 +46,7 @@ import torch
 from torch import nn
 
 from .checks import check_finite, check_shape
-from .errors import FitError, InputError
+from ..errors import FitError, InputError
 
 __all__ = ["BufferModule", "PCA"]
 

@@ -2,7 +2,7 @@
 
 Example:
     >>> import torch
-    >>> from facetorch.checks import check_shape
+    >>> from facetorch.core.checks import check_shape
     >>> check_shape(torch.zeros(4, 68, 2), ["B", "N", "2"], "landmarks")
     >>> check_shape(torch.zeros(4, 68), ["B", "N", "2"], "landmarks")
     Traceback (most recent call last):
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["check_shape", "check_finite"]
 

@@ -41,9 +41,9 @@ Everything learned is in buffers: ``hierarchy.state_dict()`` with
 
 Example:
     >>> import torch
-    >>> from facetorch.hierarchy import Hierarchy
+    >>> from facetorch.appearance.hierarchy import Hierarchy
     >>> def tiny_corpus():  # a 68-point "face" on noise, the mouth opening and closing
-    ...     from facetorch.corpus import Corpus
+    ...     from facetorch.io.corpus import Corpus
     ...     g = torch.Generator().manual_seed(0)
     ...     base = torch.rand(68, 2, generator=g) * 30 + 17
     ...     t = 12
@@ -66,12 +66,12 @@ from kornia.filters import gaussian_blur2d
 from torch import nn
 from tqdm.auto import tqdm
 
-from .appearance import AppearanceModel, ColourModel
-from .checks import check_shape
+from .models import AppearanceModel, ColourModel
+from ..core.checks import check_shape
 from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to_yiq, yiq_to_rgb
-from .corpus import Corpus
-from .errors import FitError, InputError, LandmarkError
-from .pca import BufferModule
+from ..io.corpus import Corpus
+from ..errors import FitError, InputError, LandmarkError
+from ..core.pca import BufferModule
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 

@@ -72,7 +72,7 @@ it cannot recover what the mouth does not determine (blinks, say). Colour: the p
 
 Example:
     >>> import torch
-    >>> from facetorch.hierarchy import Hierarchy
+    >>> from facetorch.appearance.hierarchy import Hierarchy
     >>> from facetorch.synthetic import make_corpus
     >>> corpus = make_corpus(seconds=1.0, size=64, seed=1)
     >>> model = Hierarchy.fit(corpus, variance=0.95)
@@ -90,13 +90,13 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from .checks import check_finite, check_shape
-from .appearance import ColourModel
-from .color import hue_saturation, iq_from_hue_saturation, wrap_angle
-from .errors import InputError
-from .hierarchy import Hierarchy, Node
-from .pca import PCA
-from .shape import procrustes
+from ..core.checks import check_finite, check_shape
+from ..appearance.models import ColourModel
+from ..appearance.color import hue_saturation, iq_from_hue_saturation, wrap_angle
+from ..errors import InputError
+from ..appearance.hierarchy import Hierarchy, Node
+from ..core.pca import PCA
+from ..appearance.shape import procrustes
 
 __all__ = [
     "ParentFit",

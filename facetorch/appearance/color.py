@@ -43,7 +43,7 @@ import math
 import torch
 from torch import nn
 
-from .checks import check_shape
+from ..core.checks import check_shape
 
 __all__ = [
     "RGB_TO_YIQ",

@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import torch
 
-from .checks import check_finite, check_shape
-from .errors import InputError
+from ..core.checks import check_finite, check_shape
+from ..errors import InputError
 
 __all__ = ["rotation_matrix", "rotation_angle", "procrustes", "generalized_procrustes", "place", "inside_image"]
 

@@ -45,7 +45,7 @@ import torch
 import torchaudio
 import torchaudio.functional as AF
 
-from .errors import InputError, MediaError
+from ..errors import InputError, MediaError
 
 __all__ = [
     "SAMPLE_RATE", "load_audio", "stream_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to",

@@ -75,8 +75,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from .checks import check_shape
-from .errors import FitError, InputError
+from ..core.checks import check_shape
+from ..errors import FitError, InputError
 
 __all__ = [
     "ForwardBackward",

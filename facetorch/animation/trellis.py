@@ -58,8 +58,8 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from .checks import check_finite, check_shape
-from .errors import InputError
+from ..core.checks import check_finite, check_shape
+from ..errors import InputError
 
 __all__ = [
     "Columns",

@@ -51,11 +51,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .checks import check_finite, check_shape
-from .errors import FitError, InputError
+from ..core.checks import check_finite, check_shape
+from ..errors import FitError, InputError
 from .hmm import GaussianHMM, gaussian_mstep
-from .pca import BufferModule
-from .speech import with_deltas
+from ..core.pca import BufferModule
+from .features import with_deltas
 
 __all__ = ["DualHMM", "Decoded", "mahalanobis_to_states"]
 

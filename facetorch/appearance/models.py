@@ -39,10 +39,10 @@ from __future__ import annotations
 
 import torch
 
-from .checks import check_finite, check_shape
+from ..core.checks import check_finite, check_shape
 from .color import circular_mean, wrap_angle
-from .errors import FitError, InputError
-from .pca import PCA, BufferModule
+from ..errors import FitError, InputError
+from ..core.pca import PCA, BufferModule
 
 __all__ = ["AppearanceModel", "ColourModel"]
 

@@ -30,7 +30,7 @@ Long animations stream: :func:`render_chunks` yields uint8 chunks that
 
 Example:
     >>> import torch
-    >>> from facetorch.hierarchy import Hierarchy
+    >>> from facetorch.appearance.hierarchy import Hierarchy
     >>> from facetorch.synthetic import make_corpus
     >>> corpus = make_corpus(seconds=0.4, size=64, seed=2)
     >>> model = Hierarchy.fit(corpus, variance=0.9)
@@ -53,11 +53,11 @@ import torch.nn.functional as F
 from kornia.filters import gaussian_blur2d
 from tqdm.auto import tqdm
 
-from .checks import check_shape
-from .errors import InputError
-from .hierarchy import Hierarchy, Node
+from ..core.checks import check_shape
+from ..errors import InputError
+from ..appearance.hierarchy import Hierarchy, Node
 from .parent import LeafParameters, LeafRegion, _check_params
-from .warp import from_reference
+from ..appearance.warp import from_reference
 
 __all__ = ["feather_mask", "render", "render_chunks"]
 

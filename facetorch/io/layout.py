@@ -5,7 +5,7 @@ Regions are what the hierarchy's nodes are built from (face = all points,
 mouth = points 48–67, ...). Indices are 0-based.
 
 Example:
-    >>> from facetorch.layout import IBUG68
+    >>> from facetorch.io.layout import IBUG68
     >>> IBUG68.n_points, IBUG68.regions["mouth"][:3]
     (68, (48, 49, 50))
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["Layout", "IBUG68", "get_layout", "mouth_opening"]
 

@@ -43,7 +43,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, to_mono
-from .errors import CorpusError, InputError, LandmarkError, MediaError
+from ..errors import CorpusError, InputError, LandmarkError, MediaError
 from .layout import IBUG68, get_layout
 from .video import decode_video, frame_rate_plan, read_video, write_video
 

@@ -49,7 +49,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .audio import SAMPLE_RATE, _one_line, _positive_int, atomic_file
-from .errors import InputError, MediaError
+from ..errors import InputError, MediaError
 
 __all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
 

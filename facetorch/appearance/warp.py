@@ -80,8 +80,8 @@ import torch
 from scipy.spatial import Delaunay, QhullError
 from torch import nn
 
-from .checks import check_finite, check_shape
-from .errors import InputError, ModelFileError
+from ..core.checks import check_finite, check_shape
+from ..errors import InputError, ModelFileError
 
 __all__ = [
     "triangulate",

@@ -1,0 +1,1 @@
+"""Animation: the trellis over training mouths, the parent (face) fits, rendering of face parameters."""

@@ -1,0 +1,4 @@
+"""The floor every layer stands on: argument checks, buffer-holding modules, PCA.
+
+Nothing here imports another layer of facetorch.
+"""
