@@ -82,8 +82,14 @@ from .errors import FacetorchError, InputError, LandmarkError
 from .io.video import read_video
 
 __all__ = [
-    "MissingExtraError", "AnnotationReport", "MIRROR", "annotate_image", "annotate_frames", "annotate_video",
-    "box_from_landmarks", "predictor_path",
+    "MissingExtraError",
+    "AnnotationReport",
+    "MIRROR",
+    "annotate_image",
+    "annotate_frames",
+    "annotate_video",
+    "box_from_landmarks",
+    "predictor_path",
 ]
 
 _PREDICTOR = "shape_predictor_68_face_landmarks.dat"
@@ -103,9 +109,22 @@ MIRROR = (
     *range(26, 16, -1),  # brows
     *range(27, 31),  # nose bridge
     *range(35, 30, -1),  # nostrils
-    45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40,  # eyes: corner to corner
-    *range(54, 47, -1), *range(59, 54, -1),  # outer lip
-    *range(64, 59, -1), *range(67, 64, -1),  # inner lip
+    45,
+    44,
+    43,
+    42,
+    47,
+    46,
+    39,
+    38,
+    37,
+    36,
+    41,
+    40,  # eyes: corner to corner
+    *range(54, 47, -1),
+    *range(59, 54, -1),  # outer lip
+    *range(64, 59, -1),
+    *range(67, 64, -1),  # inner lip
 )
 """iBUG 68 left/right permutation: point ``i`` of a mirrored face is point ``MIRROR[i]`` of the face."""
 
@@ -189,7 +208,7 @@ def _ensemble(predictor: Any, image: np.ndarray, centre: np.ndarray, width: floa
     crop = np.zeros((side, side, 3), dtype=np.uint8)
     y0, y1, x0, x1 = max(top, 0), min(top + side, h), max(left, 0), min(left + side, w)
     if y0 < y1 and x0 < x1:
-        crop[y0 - top:y1 - top, x0 - left:x1 - left] = image[y0:y1, x0:x1]
+        crop[y0 - top : y1 - top, x0 - left : x1 - left] = image[y0:y1, x0:x1]
     cx, cy = centre - (left, top)
     points = []
     for mirrored in (False, True):
@@ -249,7 +268,11 @@ def annotate_image(
 
 
 def annotate_frames(
-    frames: torch.Tensor, upsample: int = 1, threshold: float = _THRESHOLD, progress: bool = False, ensemble: bool = True
+    frames: torch.Tensor,
+    upsample: int = 1,
+    threshold: float = _THRESHOLD,
+    progress: bool = False,
+    ensemble: bool = True,
 ) -> torch.Tensor:
     """:func:`annotate_image` of every frame: (T, H, W, 3) uint8 → (T, 68, 2) float32, NaN where no face."""
     out = torch.full((frames.shape[0], 68, 2), float("nan"))
@@ -261,7 +284,11 @@ def annotate_frames(
 
 
 def annotate_video(
-    path: str | os.PathLike, upsample: int = 1, threshold: float = _THRESHOLD, progress: bool = False, ensemble: bool = True
+    path: str | os.PathLike,
+    upsample: int = 1,
+    threshold: float = _THRESHOLD,
+    progress: bool = False,
+    ensemble: bool = True,
 ) -> tuple[torch.Tensor, AnnotationReport]:
     """Landmarks of every frame of a video, read at a constant rate (as :func:`~facetorch.video.read_video`).
 

@@ -25,8 +25,8 @@ import os
 import re
 import signal
 import sys
-import threading
 import tempfile
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -38,7 +38,15 @@ from .io.layout import IBUG68
 if TYPE_CHECKING:
     from .io.corpus import Corpus
 
-__all__ = ["main", "build_parser", "print_result", "VIDEO_SUFFIXES", "MAX_UPSAMPLE", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED"]
+__all__ = [
+    "main",
+    "build_parser",
+    "print_result",
+    "VIDEO_SUFFIXES",
+    "MAX_UPSAMPLE",
+    "EXIT_BROKEN_PIPE",
+    "EXIT_TERMINATED",
+]
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv")
 """Endings of the names 'animate' writes: the containers that hold its H.264 + AAC streams
@@ -146,12 +154,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _command(
-    sub: argparse._SubParsersAction, name: str, run: Callable[[argparse.Namespace], str],
-    summary: str, description: str, example: str,
+    sub: argparse._SubParsersAction,
+    name: str,
+    run: Callable[[argparse.Namespace], str],
+    summary: str,
+    description: str,
+    example: str,
 ) -> argparse.ArgumentParser:
     """Declare a subcommand with its help text and an example in the epilog."""
     parser = sub.add_parser(
-        name, help=summary, description=description, epilog=f"example:\n  {example}",
+        name,
+        help=summary,
+        description=description,
+        epilog=f"example:\n  {example}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.set_defaults(run=run)
@@ -163,7 +178,10 @@ def _command(
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "synth", _synth, "generate a synthetic talking-head corpus",
+        sub,
+        "synth",
+        _synth,
+        "generate a synthetic talking-head corpus",
         "Generate a synthetic speaker saying random speech: 25 fps colour video, 32 kHz audio,\n"
         "68 iBUG landmarks that are exactly the drawn face, and the ground truth (phone\n"
         "segments, mouth controls) in meta.json. --speaker fixes the identity (face, colours,\n"
@@ -182,7 +200,9 @@ def _synth(args: argparse.Namespace) -> str:
     from .synthetic import make_corpus
 
     _output_folder(args.out_dir)
-    corpus = make_corpus(seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True)
+    corpus = make_corpus(
+        seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True
+    )
     save_corpus(corpus, args.out_dir, progress=True)
     return f"wrote {args.out_dir}: {_describe(corpus)} (speaker {args.speaker}, seed {args.seed})"
 
@@ -192,7 +212,10 @@ def _synth(args: argparse.Namespace) -> str:
 
 def _add_import(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "import", _import, "make a corpus from a video and its landmarks",
+        sub,
+        "import",
+        _import,
+        "make a corpus from a video and its landmarks",
         "Make a corpus folder from a video of a speaker (with sound) and per-frame landmarks\n"
         "(a .npy of shape frames x 68 x 2, pixel x, y; NaN where no face was found, such frames\n"
         "are marked invalid). The audio track is mixed to mono and resampled to 32 kHz; a\n"
@@ -201,9 +224,15 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("video", metavar="VIDEO", help="video file with an audio track")
     p.add_argument("--landmarks", required=True, metavar="L.npy", help="(T, 68, 2) landmarks, one row per frame")
-    p.add_argument("-o", "--out", required=True, metavar="DIR", help="corpus folder to write (replaced if it is a corpus)")
-    p.add_argument("--layout", choices=(IBUG68.name,), default=IBUG68.name,
-                   help=f"landmark layout: {IBUG68.name} (iBUG 68 points, the default)")
+    p.add_argument(
+        "-o", "--out", required=True, metavar="DIR", help="corpus folder to write (replaced if it is a corpus)"
+    )
+    p.add_argument(
+        "--layout",
+        choices=(IBUG68.name,),
+        default=IBUG68.name,
+        help=f"landmark layout: {IBUG68.name} (iBUG 68 points, the default)",
+    )
 
 
 def _import(args: argparse.Namespace) -> str:
@@ -216,8 +245,10 @@ def _import(args: argparse.Namespace) -> str:
     _outside(("--landmarks", args.landmarks), ("-o", args.out), replaced=True)
     corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
     if not bool(corpus.valid.any()):
-        raise LandmarkError(f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
-                            "a corpus needs valid frames to train on")
+        raise LandmarkError(
+            f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
+            "a corpus needs valid frames to train on"
+        )
     save_corpus(corpus, args.out, progress=True)
     return f"wrote {args.out}: {_describe(corpus)}, {_count(corpus.meta['invalid_frames'], 'invalid frame')}"
 
@@ -227,16 +258,26 @@ def _import(args: argparse.Namespace) -> str:
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "demo", _demo, "the whole pipeline on a synthetic speaker",
+        sub,
+        "demo",
+        _demo,
+        "the whole pipeline on a synthetic speaker",
         "Make a synthetic speaker, train on one recording of it, animate another recording's\n"
         "audio alone, and write OUT_DIR/demo.mp4 (the animation, with sound),\n"
         "OUT_DIR/comparison.mp4 (recording left, animation right), OUT_DIR/speaker.pt and\n"
         "OUT_DIR/lipsync.json; prints the held-out lip-sync table. No data needed.",
         "facetorch demo demo/ --train-seconds 40 --size 128",
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", nargs="?", default="demo",
-                   help="output folder (default ./demo; created, its four files replaced)")
-    p.add_argument("--train-seconds", type=_positive(float), default=40.0, help="training recording length (default 40)")
+    p.add_argument(
+        "out_dir",
+        metavar="OUT_DIR",
+        nargs="?",
+        default="demo",
+        help="output folder (default ./demo; created, its four files replaced)",
+    )
+    p.add_argument(
+        "--train-seconds", type=_positive(float), default=40.0, help="training recording length (default 40)"
+    )
     p.add_argument("--test-seconds", type=_positive(float), default=10.0, help="test recording length (default 10)")
     p.add_argument("--size", type=_positive(int), default=128, help="frame size in pixels (default 128)")
     p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states (default 16)")
@@ -247,7 +288,9 @@ def _demo(args: argparse.Namespace) -> str:
     from .demo import run_demo
 
     _output_folder(args.out_dir, inside=True)
-    result = run_demo(args.out_dir, args.train_seconds, args.test_seconds, args.size, args.states, args.speaker, progress=True)
+    result = run_demo(
+        args.out_dir, args.train_seconds, args.test_seconds, args.size, args.states, args.speaker, progress=True
+    )
     return f"{result.evaluation.table()}\nwrote {result.video}, {result.comparison}, {result.model} and {result.scores}"
 
 
@@ -256,7 +299,10 @@ def _demo(args: argparse.Namespace) -> str:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "train", _train, "train a talking head on a corpus",
+        sub,
+        "train",
+        _train,
+        "train a talking head on a corpus",
         "Train a speaker's model on a corpus folder (from 'facetorch synth' or 'facetorch import'):\n"
         "the face -> mouth hierarchy of appearance and colour models, the speech model (MFCC,\n"
         "CMN, PCA) and the dual HMM of mouth states. Writes one .pt file of plain tensors.",
@@ -266,9 +312,14 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", required=True, metavar="MODEL.pt", help="model file to write")
     p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states V (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the HMM initialisation (default 0)")
-    p.add_argument("--range", type=_time_range, default=None, metavar="START:END",
-                   help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty; "
-                        "default: the whole corpus)")
+    p.add_argument(
+        "--range",
+        type=_time_range,
+        default=None,
+        metavar="START:END",
+        help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty; "
+        "default: the whole corpus)",
+    )
 
 
 def _train(args: argparse.Namespace) -> str:
@@ -281,8 +332,10 @@ def _train(args: argparse.Namespace) -> str:
     with _naming(args.corpus):
         head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
     head.save(args.out)
-    return (f"wrote {args.out}: {_count(head.n_states, 'state')}, {_count(head.dual.train_app.shape[0], 'training frame')} "
-            f"at 50 Hz, from {_describe(corpus)}")
+    return (
+        f"wrote {args.out}: {_count(head.n_states, 'state')}, {_count(head.dual.train_app.shape[0], 'training frame')} "
+        f"at 50 Hz, from {_describe(corpus)}"
+    )
 
 
 # --- facetorch animate ----------------------------------------------------------------------
@@ -290,7 +343,10 @@ def _train(args: argparse.Namespace) -> str:
 
 def _add_animate(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "animate", _animate, "animate a trained talking head from speech",
+        sub,
+        "animate",
+        _animate,
+        "animate a trained talking head from speech",
         "Drive a trained model with new speech: the dual HMM and the trellis pick the mouth,\n"
         "the mouth drives the whole face (parent approximation, downhill simplex or gradient\n"
         "fitting), and the face is rendered over the model's background into an H.264 + AAC\n"
@@ -301,12 +357,28 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("audio", metavar="AUDIO", help="speech: WAV/FLAC, or a video/audio file with a sound track")
-    p.add_argument("-o", "--out", required=True, metavar="OUT.mp4",
-                   help=f"video to write; its name ends in {', '.join(VIDEO_SUFFIXES)} (the container)")
-    p.add_argument("--trellis", choices=("paper", "dp"), default="dp", help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
-    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",
-                   help="how the mouth drives the face (default approximation, the fastest)")
-    p.add_argument("--params", metavar="OUT.npz", default=None, help="also write the per-frame landmarks and parameters here")
+    p.add_argument(
+        "-o",
+        "--out",
+        required=True,
+        metavar="OUT.mp4",
+        help=f"video to write; its name ends in {', '.join(VIDEO_SUFFIXES)} (the container)",
+    )
+    p.add_argument(
+        "--trellis",
+        choices=("paper", "dp"),
+        default="dp",
+        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
+    )
+    p.add_argument(
+        "--parent",
+        choices=("approximation", "simplex", "gradient"),
+        default="approximation",
+        help="how the mouth drives the face (default approximation, the fastest)",
+    )
+    p.add_argument(
+        "--params", metavar="OUT.npz", default=None, help="also write the per-frame landmarks and parameters here"
+    )
 
 
 def _animate(args: argparse.Namespace) -> str:
@@ -319,10 +391,14 @@ def _animate(args: argparse.Namespace) -> str:
         _output_file(args.params)
     _distinct(("MODEL.pt", args.model), ("AUDIO", args.audio), ("-o", args.out), ("--params", args.params))
     with _naming(args.audio, args.model, args.out, args.params):
-        s = animate_file(args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True)
+        s = animate_file(
+            args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True
+        )
     also = f" and {args.params}" if args.params else ""
-    return (f"wrote {args.out}{also}: {_count(s['frames'], 'frame')} at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
-            f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)")
+    return (
+        f"wrote {args.out}{also}: {_count(s['frames'], 'frame')} at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
+        f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)"
+    )
 
 
 # --- facetorch evaluate ---------------------------------------------------------------------
@@ -330,7 +406,10 @@ def _animate(args: argparse.Namespace) -> str:
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "evaluate", _evaluate, "score lip-sync on a held-out corpus",
+        sub,
+        "evaluate",
+        _evaluate,
+        "score lip-sync on a held-out corpus",
         "Drive a trained model with a held-out corpus's audio and compare its mouth with the\n"
         "recording's: mouth-opening correlation, mouth-landmark distance, per-component\n"
         "correlation of the appearance parameters; for both trellises and four baselines\n"
@@ -340,15 +419,24 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("corpus", metavar="CORPUS_DIR", help="held-out corpus folder with landmarks")
-    p.add_argument("--range", type=_time_range, default=None, metavar="START:END",
-                   help="evaluate on this part only, in seconds (e.g. 150:; either side may be empty; "
-                        "default: the whole corpus)")
-    p.add_argument("--json", metavar="OUT.json", default=None, help="write the figures here (default: beside the model, MODEL.eval.json)")
+    p.add_argument(
+        "--range",
+        type=_time_range,
+        default=None,
+        metavar="START:END",
+        help="evaluate on this part only, in seconds (e.g. 150:; either side may be empty; default: the whole corpus)",
+    )
+    p.add_argument(
+        "--json",
+        metavar="OUT.json",
+        default=None,
+        help="write the figures here (default: beside the model, MODEL.eval.json)",
+    )
 
 
 def _evaluate(args: argparse.Namespace) -> str:
-    from .io.audio import atomic_file
     from .evaluate import evaluate
+    from .io.audio import atomic_file
     from .model import TalkingHead
 
     _input_file(args.model, "a model file")
@@ -360,8 +448,10 @@ def _evaluate(args: argparse.Namespace) -> str:
     head = TalkingHead.load(args.model)
     corpus = _load_range(args)
     if tuple(corpus.size) != head.size:  # evaluate checks it too; here the message can name both files
-        raise InputError(f"{args.corpus}: frames are {corpus.size[1]}x{corpus.size[0]}, "
-                         f"the model {args.model} was trained on {head.size[1]}x{head.size[0]}")
+        raise InputError(
+            f"{args.corpus}: frames are {corpus.size[1]}x{corpus.size[0]}, "
+            f"the model {args.model} was trained on {head.size[1]}x{head.size[0]}"
+        )
     with _naming(args.corpus, args.model):
         result = evaluate(head, corpus)
     with atomic_file(out) as tmp:
@@ -374,7 +464,10 @@ def _evaluate(args: argparse.Namespace) -> str:
 
 def _add_annotate(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "annotate", _annotate, "68 landmarks on every frame with dlib",
+        sub,
+        "annotate",
+        _annotate,
+        "68 landmarks on every frame with dlib",
         "Find the face in every frame of a video with dlib's detector and put the 68 iBUG\n"
         "points on it with dlib's shape predictor. Frames without a face get NaN (and count\n"
         "as invalid in 'facetorch import'). Needs the extra: pip install 'facetorch[landmarks]'.",
@@ -382,9 +475,14 @@ def _add_annotate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("video", metavar="VIDEO", help="video file")
     p.add_argument("-o", "--out", required=True, metavar="L.npy", help="(T, 68, 2) landmarks to write")
-    p.add_argument("--upsample", type=_bounded_int(0, MAX_UPSAMPLE), default=1, metavar=f"0..{MAX_UPSAMPLE}",
-                   help="detector upsampling, each step doubling the image searched: 0 for close-ups (faster), "
-                        "1 (default) finds smaller faces")
+    p.add_argument(
+        "--upsample",
+        type=_bounded_int(0, MAX_UPSAMPLE),
+        default=1,
+        metavar=f"0..{MAX_UPSAMPLE}",
+        help="detector upsampling, each step doubling the image searched: 0 for close-ups (faster), "
+        "1 (default) finds smaller faces",
+    )
 
 
 def _annotate(args: argparse.Namespace) -> str:
@@ -407,7 +505,10 @@ def _annotate(args: argparse.Namespace) -> str:
 
 def _add_track(sub: argparse._SubParsersAction) -> None:
     p = _command(
-        sub, "track", _track, "track 68 landmarks from a few keyframes (appearance model)",
+        sub,
+        "track",
+        _track,
+        "track 68 landmarks from a few keyframes (appearance model)",
         "Build an appearance model of the face from a few annotated keyframes (K.npz with\n"
         "'frames' (K,) and 'landmarks' (K, 68, 2)) and fit it to every frame, each from the\n"
         "previous one. With --refine, fit every frame near another annotation (e.g. the output\n"
@@ -425,11 +526,11 @@ def _add_track(sub: argparse._SubParsersAction) -> None:
 def _track(args: argparse.Namespace) -> str:
     import numpy as np
 
+    from .errors import LandmarkError
     from .io.audio import atomic_file
     from .io.corpus import _load_landmarks
-    from .errors import LandmarkError
-    from .track import load_keyframes, select_keyframes, track
     from .io.video import read_video
+    from .track import load_keyframes, select_keyframes, track
 
     if args.keyframes is None and args.refine is None:
         raise InputError("track needs --keyframes K.npz (or --refine L.npy to take them from)")
@@ -458,8 +559,10 @@ def _track(args: argparse.Namespace) -> str:
     landmarks[result.failed] = float("nan")
     with atomic_file(args.out) as tmp, open(tmp, "wb") as f:
         np.save(f, landmarks.numpy())
-    return (f"wrote {args.out}: {_count(n_frames, 'frame')} from {_count(keys.numel(), 'keyframe')} ({args.method}), "
-            f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {_count(int(result.failed.sum()), 'failed frame')}")
+    return (
+        f"wrote {args.out}: {_count(n_frames, 'frame')} from {_count(keys.numel(), 'keyframe')} ({args.method}), "
+        f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {_count(int(result.failed.sum()), 'failed frame')}"
+    )
 
 
 # --- helpers --------------------------------------------------------------------------------
@@ -480,10 +583,14 @@ def _load_range(args: argparse.Namespace) -> Corpus:
             return corpus
         start, end = args.range
         if start >= corpus.duration:
-            raise InputError(f"{args.corpus}: --range starts at {start:g} s, at or after the end of its {corpus.duration:.2f} s")
+            raise InputError(
+                f"{args.corpus}: --range starts at {start:g} s, at or after the end of its {corpus.duration:.2f} s"
+            )
         if end is not None and math.floor(end * corpus.fps + 0.5) > corpus.n_frames:  # past the last frame
-            raise InputError(f"{args.corpus}: --range ends at {end:g} s, after the end of its {corpus.duration:.2f} s "
-                             "(leave END empty for the end)")
+            raise InputError(
+                f"{args.corpus}: --range ends at {end:g} s, after the end of its {corpus.duration:.2f} s "
+                "(leave END empty for the end)"
+            )
         return corpus.slice(start, corpus.duration if end is None else end)
 
 
@@ -508,8 +615,10 @@ def _names(message: str, path: str) -> bool:
     """Whether ``message`` names ``path`` (as given, or resolved), or a path inside it, as a word of its own."""
     spellings = {path, str(Path(path)), str(Path(path).resolve())}
     inside = rf"(?:{re.escape(os.sep)}[^\s:;,'\")]*)?"
-    return any(re.search(rf"(^|[\s'\"(]){re.escape(s.rstrip(os.sep) or os.sep)}{inside}($|[\s:;,'\")])", message)
-               for s in spellings)
+    return any(
+        re.search(rf"(^|[\s'\"(]){re.escape(s.rstrip(os.sep) or os.sep)}{inside}($|[\s:;,'\")])", message)
+        for s in spellings
+    )
 
 
 def _input_file(path: str, kind: str) -> None:
@@ -535,8 +644,10 @@ def _output_video(path: str) -> None:
     """:func:`_output_file` for a video, whose name must pick a container of H.264 + AAC."""
     _output_file(path)
     if Path(path).suffix.lower() not in VIDEO_SUFFIXES:
-        raise InputError(f"cannot write {path}: H.264 + AAC video goes in a file whose name ends in "
-                         f"{', '.join(VIDEO_SUFFIXES[:-1])} or {VIDEO_SUFFIXES[-1]}")
+        raise InputError(
+            f"cannot write {path}: H.264 + AAC video goes in a file whose name ends in "
+            f"{', '.join(VIDEO_SUFFIXES[:-1])} or {VIDEO_SUFFIXES[-1]}"
+        )
 
 
 def _output_folder(path: str, inside: bool = False) -> None:
@@ -590,8 +701,11 @@ def _outside(named: tuple[str, str | None], folder: tuple[str, str], replaced: b
         return
     inner, outer = Path(path).resolve(), Path(folder_path).resolve()
     if inner == outer or outer in inner.parents:
-        why = (f"which is replaced; move it out or give {folder_option} another folder" if replaced else
-               "which the command reads; write it outside")
+        why = (
+            f"which is replaced; move it out or give {folder_option} another folder"
+            if replaced
+            else "which the command reads; write it outside"
+        )
         raise InputError(f"{path} ({option}) is inside the corpus folder {folder_path} ({folder_option}), {why}")
 
 

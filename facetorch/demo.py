@@ -25,13 +25,13 @@ from pathlib import Path
 
 import torch
 
-from .io.audio import temporary_beside
 from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
+from .io.audio import temporary_beside
+from .io.video import write_video
 from .model import TalkingHead
 from .pipeline import animate, render
 from .synthetic import make_corpus
-from .io.video import write_video
 
 __all__ = ["DemoResult", "run_demo"]
 
@@ -85,8 +85,10 @@ def run_demo(
     """
     test_frames = round(test_seconds * FPS)
     if test_frames < MIN_TEST_FRAMES:
-        raise InputError(f"a {test_seconds:g} s test recording has {test_frames} frames at {FPS:g} fps; "
-                         f"the held-out evaluation needs at least {MIN_TEST_FRAMES} ({MIN_TEST_FRAMES / FPS:g} s)")
+        raise InputError(
+            f"a {test_seconds:g} s test recording has {test_frames} frames at {FPS:g} fps; "
+            f"the held-out evaluation needs at least {MIN_TEST_FRAMES} ({MIN_TEST_FRAMES / FPS:g} s)"
+        )
     out = Path(out_dir)
     targets = [out / name for name in NAMES]
     for target in targets:

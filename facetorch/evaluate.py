@@ -33,17 +33,27 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+
 import torch
 from torch import Tensor
 
-from .io.corpus import Corpus
+from .appearance.shape import inside_image, procrustes
 from .errors import InputError
+from .io.corpus import Corpus
 from .io.layout import mouth_opening
 from .model import TalkingHead
-from .appearance.shape import inside_image, procrustes
 from .speech.features import FRAME_RATE, resample_frames
 
-__all__ = ["MethodScores", "Evaluation", "evaluate", "pearson", "context_stack", "state_means", "RidgeRegression", "BASELINES"]
+__all__ = [
+    "MethodScores",
+    "Evaluation",
+    "evaluate",
+    "pearson",
+    "context_stack",
+    "state_means",
+    "RidgeRegression",
+    "BASELINES",
+]
 
 BASELINES = ("mean", "state_means", "nearest", "ridge")
 CONTEXT = 3
@@ -67,7 +77,9 @@ def pearson(a: Tensor, b: Tensor) -> Tensor:
     """
     (a, a_varies), (b, b_varies) = _centred(a), _centred(b)
     den = (a.square().sum(0) * b.square().sum(0)).sqrt()
-    return torch.where(a_varies & b_varies, (a * b).sum(0) / den.clamp(min=torch.finfo(a.dtype).tiny), torch.zeros_like(den))
+    return torch.where(
+        a_varies & b_varies, (a * b).sum(0) / den.clamp(min=torch.finfo(a.dtype).tiny), torch.zeros_like(den)
+    )
 
 
 def _centred(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -111,7 +123,9 @@ class RidgeRegression:
     alpha: float
 
     @classmethod
-    def fit(cls, x: Tensor, y: Tensor, alphas: tuple[float, ...] = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0), folds: int = 5) -> RidgeRegression:
+    def fit(
+        cls, x: Tensor, y: Tensor, alphas: tuple[float, ...] = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0), folds: int = 5
+    ) -> RidgeRegression:
         """Fit, choosing ``alpha`` by contiguous k-fold cross-validation (mean squared error).
 
         Args:
@@ -124,7 +138,9 @@ class RidgeRegression:
         def solve(xs: Tensor, ys: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
             mx, my = xs.mean(0), ys.mean(0)
             xc = xs - mx
-            w = torch.linalg.solve(xc.T @ xc + alpha * xs.shape[0] * torch.eye(xs.shape[1], dtype=xs.dtype), xc.T @ (ys - my))
+            w = torch.linalg.solve(
+                xc.T @ xc + alpha * xs.shape[0] * torch.eye(xs.shape[1], dtype=xs.dtype), xc.T @ (ys - my)
+            )
             return w, my - mx @ w
 
         def cv_error(alpha: float) -> float:
@@ -170,7 +186,9 @@ class Evaluation:
         head = f"{'method':<13} {'opening r':>9} {'mouth px':>9} {'/ width':>8} {'c r':>6}"
         rows = [head, "-" * len(head)]
         for name, s in self.scores.items():
-            rows.append(f"{name:<13} {s.opening_r:>9.3f} {s.landmark_px:>9.2f} {s.landmark_rel:>8.3f} {s.c_r_mean:>6.3f}")
+            rows.append(
+                f"{name:<13} {s.opening_r:>9.3f} {s.landmark_px:>9.2f} {s.landmark_rel:>8.3f} {s.c_r_mean:>6.3f}"
+            )
         return "\n".join(rows)
 
     def to_json(self) -> str:
@@ -205,7 +223,9 @@ def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
     return torch.cat([context_stack(r) for r in runs]), head.train_c
 
 
-def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int = 5, baselines: bool = True) -> Evaluation:
+def evaluate(
+    head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int = 5, baselines: bool = True
+) -> Evaluation:
     """Drive the model with a held-out corpus's audio and score its mouth against the recording.
 
     Args:
@@ -223,7 +243,9 @@ def evaluate(head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int
     if abs(corpus.fps - head.fps) > 1e-6:
         raise InputError(f"held-out corpus is at {corpus.fps} fps, the model at {head.fps} fps")
     if tuple(corpus.size) != head.size:
-        raise InputError(f"held-out corpus frames are {corpus.size[1]}x{corpus.size[0]}, the model's {head.size[1]}x{head.size[0]}")
+        raise InputError(
+            f"held-out corpus frames are {corpus.size[1]}x{corpus.size[0]}, the model's {head.size[1]}x{head.size[0]}"
+        )
     mouth = head.mouth
     points = corpus.landmarks[:, mouth.indices].float()
     usable = corpus.valid.bool() & inside_image(points, corpus.size)

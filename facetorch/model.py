@@ -64,17 +64,17 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
+from .animation.trellis import TrellisResult, smooth, trellis
+from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
 from .core.checks import check_finite, check_shape
+from .core.pca import PCA, BufferModule
+from .errors import FitError, InputError, ModelFileError
+from .io.audio import atomic_file
 from .io.corpus import SAMPLE_RATE, Corpus
 from .speech.dual_hmm import Decoded, DualHMM
-from .io.audio import atomic_file
-from .errors import FitError, InputError, ModelFileError
-from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
-from .core.pca import PCA, BufferModule
 from .speech.features import FRAME_RATE, SpeechModel, interpolate_at, resample_frames
-from .animation.trellis import TrellisResult, smooth, trellis
 
 __all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
 
@@ -167,8 +167,11 @@ def estimate_lag(app_runs: list[Tensor], speech_runs: list[Tensor], n_app: int, 
         >>> estimate_lag([c], [s], 1)
         2
     """
+
     def unexplained(lag: int) -> float:
-        pairs = [(a[: a.shape[0] - lag, :n_app], b[lag:]) for a, b in zip(app_runs, speech_runs) if a.shape[0] - lag >= 2]
+        pairs = [
+            (a[: a.shape[0] - lag, :n_app], b[lag:]) for a, b in zip(app_runs, speech_runs) if a.shape[0] - lag >= 2
+        ]
         y = torch.cat([a for a, _ in pairs]).double()
         x = torch.cat([b for _, b in pairs]).double()
         x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
@@ -189,7 +192,9 @@ def _digest(config: str, state: dict[str, Tensor]) -> str:
     return h.hexdigest()
 
 
-def _paired_runs(corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, observed: Node) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
+def _paired_runs(
+    corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, observed: Node
+) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
     """Per run of consecutive usable frames: mouth ``[c, b_hue, b_sat]`` and the observed mouth's
     c interpolated onto the run's 50 Hz speech frames, and those frames' b_S (runs shorter than
     2 speech frames dropped)."""
@@ -344,19 +349,46 @@ class TalkingHead(BufferModule):
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
         used = hierarchy.training_frames
-        observed = None if hmm_sigma == hierarchy[LEAF].texture_sigma else Node.fit(
-            LEAF, corpus.regions[LEAF], select_frames(corpus.frames, used),
-            corpus.landmarks[used].float(), variance, MAX_COMPONENTS, progress, texture_sigma=hmm_sigma)
+        observed = (
+            None
+            if hmm_sigma == hierarchy[LEAF].texture_sigma
+            else Node.fit(
+                LEAF,
+                corpus.regions[LEAF],
+                select_frames(corpus.frames, used),
+                corpus.landmarks[used].float(),
+                variance,
+                MAX_COMPONENTS,
+                progress,
+                texture_sigma=hmm_sigma,
+            )
+        )
         speech = SpeechModel.fit(corpus.audio, variance=speech_variance)
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
-            raise FitError(f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more")
+            raise FitError(
+                f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more"
+            )
         if lag is None:
             lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
-        return cls.from_pairs(hierarchy, speech, app_runs, speech_runs, corpus.frames[used[0]].clone(), corpus.fps,
-                              states=states, seed=seed, app_components=app_components, lag=lag, n_iter=n_iter,
-                              covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress,
-                              observed=observed, observed_runs=None if observed is None else seen_runs)
+        return cls.from_pairs(
+            hierarchy,
+            speech,
+            app_runs,
+            speech_runs,
+            corpus.frames[used[0]].clone(),
+            corpus.fps,
+            states=states,
+            seed=seed,
+            app_components=app_components,
+            lag=lag,
+            n_iter=n_iter,
+            covar_floor=covar_floor,
+            speech_deltas=speech_deltas,
+            progress=progress,
+            observed=observed,
+            observed_runs=None if observed is None else seen_runs,
+        )
 
     @classmethod
     def from_pairs(
@@ -399,7 +431,9 @@ class TalkingHead(BufferModule):
         k_seen = seen_runs[0].shape[1]
         m = k_seen if app_components is None else app_components
         if not 1 <= m <= k_seen:
-            raise InputError(f"app_components must lie in [1, {k_seen}] (the observed mouth model's components), got {app_components}")
+            raise InputError(
+                f"app_components must lie in [1, {k_seen}] (the observed mouth model's components), got {app_components}"
+            )
         if lag < 0:
             raise InputError(f"lag must be ≥ 0 frames, got {lag}")
         keep = [i for i, r in enumerate(app_runs) if r.shape[0] - lag >= 2]
@@ -408,8 +442,16 @@ class TalkingHead(BufferModule):
         app_runs = [app_runs[i][: app_runs[i].shape[0] - lag] for i in keep]
         seen_runs = [seen_runs[i][: seen_runs[i].shape[0] - lag] for i in keep]
         speech_runs = [speech_runs[i][lag:] for i in keep]
-        dual = DualHMM.fit([r[:, :m] for r in seen_runs], speech_runs, n_states=states, n_iter=n_iter, seed=seed,
-                           covar_floor=covar_floor, speech_deltas=speech_deltas, progress=progress)
+        dual = DualHMM.fit(
+            [r[:, :m] for r in seen_runs],
+            speech_runs,
+            n_states=states,
+            n_iter=n_iter,
+            seed=seed,
+            covar_floor=covar_floor,
+            speech_deltas=speech_deltas,
+            progress=progress,
+        )
         paired = torch.cat(app_runs)
         run_lengths = torch.tensor([r.shape[0] for r in app_runs])
         c, hue, sat = paired[:, :k], paired[:, k : k + k_hue], paired[:, k + k_hue :]
@@ -435,7 +477,9 @@ class TalkingHead(BufferModule):
         else:
             b_s, n = self.speech.stream(piece.to(dtype) if isinstance(piece, Tensor) else piece for piece in wave)
         if n < SAMPLE_RATE / self.fps:
-            raise InputError(f"audio of {n} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)")
+            raise InputError(
+                f"audio of {n} samples is shorter than one video frame ({SAMPLE_RATE / self.fps:.0f} samples)"
+            )
         return (self.speech(wave.to(dtype)) if b_s is None else b_s), n
 
     def aligned(self, b_s: Tensor) -> Tensor:
@@ -497,9 +541,17 @@ class TalkingHead(BufferModule):
         lengths = torch.tensor([b_s.shape[1]])
         speech_spread, app_spread = self.dual.spread.tolist()
         result = trellis(
-            decoded.states, lengths, b_s, self.dual.train_speech, self.dual.train_app, self.dual.alloc,
-            torch.linalg.inv(self.dual.speech_covars), torch.linalg.inv(self.dual.appearance.covars), method=trellis_method,
-            weight=weight * speech_spread / app_spread, return_costs=return_costs,
+            decoded.states,
+            lengths,
+            b_s,
+            self.dual.train_speech,
+            self.dual.train_app,
+            self.dual.alloc,
+            torch.linalg.inv(self.dual.speech_covars),
+            torch.linalg.inv(self.dual.appearance.covars),
+            method=trellis_method,
+            weight=weight * speech_spread / app_spread,
+            return_costs=return_costs,
         )
         index = result.index[0]
         chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)
@@ -530,15 +582,34 @@ class TalkingHead(BufferModule):
     def from_state(cls, state_dict: dict[str, Tensor], config: dict[str, Any]) -> TalkingHead:
         """Rebuild a model from ``state_dict()`` and :attr:`config`."""
         prefix = "hierarchy."
-        hierarchy = Hierarchy.from_state({k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"])
+        hierarchy = Hierarchy.from_state(
+            {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"]
+        )
         dtype = state_dict["speech.pca.mean"].dtype  # loading copies into the receiving buffers' dtype
         speech = SpeechModel(PCA.empty(dtype=dtype), **config["speech"]).to(dtype)
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
         empty_frame, no_runs = torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
         tree = config.get("observed")  # (none before version 3)
-        observed = None if tree is None else Node.from_state({k[9:]: v for k, v in state_dict.items() if k.startswith("observed.")}, tree)
-        model = cls(hierarchy, speech, dual, z, z, z, empty_frame, no_runs, config["fps"], config["seed"], config["lag"], observed)
+        observed = (
+            None
+            if tree is None
+            else Node.from_state({k[9:]: v for k, v in state_dict.items() if k.startswith("observed.")}, tree)
+        )
+        model = cls(
+            hierarchy,
+            speech,
+            dual,
+            z,
+            z,
+            z,
+            empty_frame,
+            no_runs,
+            config["fps"],
+            config["seed"],
+            config["lag"],
+            observed,
+        )
         model.load_state_dict(state_dict)
         return model
 
@@ -552,8 +623,13 @@ class TalkingHead(BufferModule):
         """
         path = Path(path)
         config, state = json.dumps(self.config), self.state_dict()
-        payload = {"format": "facetorch.TalkingHead", "format_version": FORMAT_VERSION, "config": config, "state": state,
-                   "sha256": _digest(config, state)}
+        payload = {
+            "format": "facetorch.TalkingHead",
+            "format_version": FORMAT_VERSION,
+            "config": config,
+            "state": state,
+            "sha256": _digest(config, state),
+        }
         with atomic_file(path) as tmp:
             torch.save(payload, tmp)
         return path
@@ -572,26 +648,38 @@ class TalkingHead(BufferModule):
         if not path.is_file():
             raise ModelFileError(f"{path}: no such model file")
         if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is not ours
-            raise ModelFileError(f"{path}: not a readable model file (no torch.save archive: another kind of file, or truncated)")
+            raise ModelFileError(
+                f"{path}: not a readable model file (no torch.save archive: another kind of file, or truncated)"
+            )
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as err:
             found = re.search(r"GLOBAL ([\w.]+)", str(err))
             what = f"it needs {found.group(1)}" if found else "unsafe content"
-            raise ModelFileError(f"{path}: refused, the file holds pickled objects, not plain tensors ({what})") from None
+            raise ModelFileError(
+                f"{path}: refused, the file holds pickled objects, not plain tensors ({what})"
+            ) from None
         except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
-            raise ModelFileError(f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})") from None
+            raise ModelFileError(
+                f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})"
+            ) from None
         if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":
             raise ModelFileError(f"{path}: not a facetorch model file")
         version = payload.get("format_version")
         if version not in READABLE_VERSIONS:
-            raise ModelFileError(f"{path}: model file format version {version}, this facetorch reads versions "
-                                 f"{', '.join(map(str, READABLE_VERSIONS))}")
+            raise ModelFileError(
+                f"{path}: model file format version {version}, this facetorch reads versions "
+                f"{', '.join(map(str, READABLE_VERSIONS))}"
+            )
         state, config = payload.get("state"), payload.get("config")
-        if not (isinstance(state, dict) and isinstance(config, str) and all(isinstance(v, Tensor) for v in state.values())):
+        if not (
+            isinstance(state, dict) and isinstance(config, str) and all(isinstance(v, Tensor) for v in state.values())
+        ):
             raise ModelFileError(f"{path}: inconsistent model file (no state dict of tensors and config text)")
         if payload.get("sha256") != _digest(config, state):
-            raise ModelFileError(f"{path}: refused, the model's checksum does not match its contents (tampered or corrupt)")
+            raise ModelFileError(
+                f"{path}: refused, the model's checksum does not match its contents (tampered or corrupt)"
+            )
         try:
             return cls.from_state(state, json.loads(config))
         except (KeyError, RuntimeError, ValueError, TypeError) as err:

@@ -44,11 +44,11 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .io.audio import atomic_file, stream_audio
-from .model import MouthAnimation, TalkingHead
 from .animation.parent import ParentFit, fit_parent
 from .animation.render import render_chunks
+from .io.audio import atomic_file, stream_audio
 from .io.video import write_video
+from .model import MouthAnimation, TalkingHead
 
 __all__ = ["Animation", "animate", "render", "animate_file", "NPZ_KEYS"]
 
@@ -132,7 +132,9 @@ def animate(
     return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
 
 
-def render(head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool = False, workers: int = 1) -> Iterator[torch.Tensor]:
+def render(
+    head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool = False, workers: int = 1
+) -> Iterator[torch.Tensor]:
     """Frames of an animation over the model's background, a chunk at a time.
 
     Args:
@@ -144,8 +146,16 @@ def render(head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool =
     Yields:
         (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.video.write_video`.
     """
-    return render_chunks(head.hierarchy, anim.face.c, anim.face.b_hue, anim.face.b_sat, head.background,
-                         chunk=chunk, progress=progress, workers=workers)
+    return render_chunks(
+        head.hierarchy,
+        anim.face.c,
+        anim.face.b_hue,
+        anim.face.b_sat,
+        head.background,
+        chunk=chunk,
+        progress=progress,
+        workers=workers,
+    )
 
 
 @functools.lru_cache(maxsize=2)
@@ -202,8 +212,12 @@ def animate_file(
     with torch.no_grad():  # gradient fitting re-enables autograd for its own search
         anim = animate(head, stream_audio(audio_path), trellis=trellis, parent=parent)
     if out_npz is not None:
-        arrays = {"face_landmarks": anim.face_landmarks, "mouth_landmarks": anim.mouth_landmarks,
-                  "mouth_c": anim.mouth_c, "face_c": anim.face_c}
+        arrays = {
+            "face_landmarks": anim.face_landmarks,
+            "mouth_landmarks": anim.mouth_landmarks,
+            "mouth_c": anim.mouth_c,
+            "face_c": anim.face_c,
+        }
         with atomic_file(out_npz) as tmp, open(tmp, "wb") as f:
             np.savez(f, **{k: v.detach().to(torch.float32).numpy() for k, v in arrays.items()})
     # as many rendering threads as torch threads, while x264 (on one thread, the least CPU a
@@ -213,7 +227,12 @@ def animate_file(
     seconds = time.perf_counter() - start
     audio_seconds = anim.n_frames / anim.fps
     return {
-        "audio": str(audio_path), "video": str(out_mp4), "params": None if out_npz is None else str(out_npz),
-        "frames": frames, "fps": anim.fps, "audio_seconds": audio_seconds, "seconds": seconds,
+        "audio": str(audio_path),
+        "video": str(out_mp4),
+        "params": None if out_npz is None else str(out_npz),
+        "frames": frames,
+        "fps": anim.fps,
+        "audio_seconds": audio_seconds,
+        "seconds": seconds,
         "realtime_factor": audio_seconds / seconds,
     }

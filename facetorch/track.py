@@ -78,17 +78,17 @@ from pathlib import Path
 
 import numpy as np
 import scipy.optimize
-from scipy.spatial import ConvexHull
 import torch
 import torch.nn.functional as F
+from scipy.spatial import ConvexHull
 from tqdm.auto import tqdm
 
-from .core.checks import check_shape
 from .appearance.color import rgb_to_yiq
-from .errors import FitError, InputError, LandmarkError
-from .core.pca import PCA, BufferModule
 from .appearance.shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
 from .appearance.warp import ReferenceFrame, to_reference
+from .core.checks import check_shape
+from .core.pca import PCA, BufferModule
+from .errors import FitError, InputError, LandmarkError
 
 __all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
 
@@ -135,17 +135,35 @@ class TrackerModel(BufferModule):
     texture_basis: torch.Tensor
     scale: torch.Tensor
 
-    def __init__(self, mean: torch.Tensor, modes: torch.Tensor, frame: ReferenceFrame,
-                 texture_mean: torch.Tensor, texture_basis: torch.Tensor, scale: torch.Tensor) -> None:
+    def __init__(
+        self,
+        mean: torch.Tensor,
+        modes: torch.Tensor,
+        frame: ReferenceFrame,
+        texture_mean: torch.Tensor,
+        texture_basis: torch.Tensor,
+        scale: torch.Tensor,
+    ) -> None:
         super().__init__()
         self.frame = frame
-        for name, value in (("mean", mean), ("modes", modes), ("texture_mean", texture_mean),
-                            ("texture_basis", texture_basis), ("scale", scale)):
+        for name, value in (
+            ("mean", mean),
+            ("modes", modes),
+            ("texture_mean", texture_mean),
+            ("texture_basis", texture_basis),
+            ("scale", scale),
+        ):
             self.register_buffer(name, value)
 
     @classmethod
-    def fit(cls, frames: torch.Tensor, landmarks: torch.Tensor, variance: float = 1.0, pixels: int = 3000,
-            texture_variance: float | None = None) -> TrackerModel:
+    def fit(
+        cls,
+        frames: torch.Tensor,
+        landmarks: torch.Tensor,
+        variance: float = 1.0,
+        pixels: int = 3000,
+        texture_variance: float | None = None,
+    ) -> TrackerModel:
         """Build the model from keyframes.
 
         Args:
@@ -172,8 +190,14 @@ class TrackerModel(BufferModule):
         mean = shapes.mean.view(-1, 2)
         modes = (shapes.components * shapes.eigenvalues.sqrt()[:, None]).view(-1, *mean.shape)
         frame = ReferenceFrame.from_shape(mean)
-        model = cls(mean, modes, frame, torch.zeros(frame.n_pixels, dtype=torch.float64),
-                    torch.zeros(frame.n_pixels, 0, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64))
+        model = cls(
+            mean,
+            modes,
+            frame,
+            torch.zeros(frame.n_pixels, dtype=torch.float64),
+            torch.zeros(frame.n_pixels, 0, dtype=torch.float64),
+            torch.tensor(scale, dtype=torch.float64),
+        )
         crops = [model.crop(f, p) for f, p in zip(frames, landmarks)]
         textures = torch.cat([model.texture(grey, points[None]) for grey, points in crops])
         # fitted in the textures' own float32, so that their rounding is no variance
@@ -255,10 +279,19 @@ class TrackerModel(BufferModule):
         d = self.texture(grey, self.landmarks(params)) - self.texture_mean
         return d - (d @ self.texture_basis) @ self.texture_basis.T
 
-    def objective(self, grey: torch.Tensor, params: torch.Tensor, prior: float,
-                  guide: torch.Tensor | None = None, trust: float = 0.0, radius: float = 0.0) -> torch.Tensor:
+    def objective(
+        self,
+        grey: torch.Tensor,
+        params: torch.Tensor,
+        prior: float,
+        guide: torch.Tensor | None = None,
+        trust: float = 0.0,
+        radius: float = 0.0,
+    ) -> torch.Tensor:
         """(B,) E(p) of the module docs; ``guide (N, 2)`` working-pixel points of the trust region."""
-        energy = self.residual(grey, params).pow(2).mean(-1) + prior * params[:, 3:].pow(2).sum(-1) / self.frame.n_pixels
+        energy = (
+            self.residual(grey, params).pow(2).mean(-1) + prior * params[:, 3:].pow(2).sum(-1) / self.frame.n_pixels
+        )
         if guide is not None:
             excess = ((self.landmarks(params) - guide).pow(2).sum(-1) + 1e-12).sqrt() - radius
             energy = energy + trust * excess.clamp_min(0).pow(2).mean(-1)
@@ -270,8 +303,9 @@ class TrackerModel(BufferModule):
 
 def _fit_gradient(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
     x = x0.clone().requires_grad_(True)
-    optimiser = torch.optim.LBFGS([x], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
-                                  tolerance_grad=1e-7, tolerance_change=1e-10)
+    optimiser = torch.optim.LBFGS(
+        [x], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe", tolerance_grad=1e-7, tolerance_change=1e-10
+    )
 
     def closure() -> torch.Tensor:
         optimiser.zero_grad()
@@ -292,8 +326,12 @@ def _fit_simplex(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
         with torch.no_grad():
             return float(energy(torch.from_numpy(v).to(x0.dtype)[None])[0])
 
-    result = scipy.optimize.minimize(f, start, method="Nelder-Mead", options={
-        "initial_simplex": simplex, "maxfev": iterations * dim, "xatol": 1e-2, "fatol": 1e-9})
+    result = scipy.optimize.minimize(
+        f,
+        start,
+        method="Nelder-Mead",
+        options={"initial_simplex": simplex, "maxfev": iterations * dim, "xatol": 1e-2, "fatol": 1e-9},
+    )
     return torch.from_numpy(result.x).to(x0.dtype)
 
 
@@ -372,16 +410,48 @@ def track(
     order = [*range(first, n_frames), *range(first - 1, -1, -1)]
     good = keyframe_landmarks[int(keyframes.argmin())].float()
     with _one_thread():
-        _run(model, frames, order, out, error, pinned, refine, good, first, fitter, budget, prior, trust, radius, progress, method)
+        _run(
+            model,
+            frames,
+            order,
+            out,
+            error,
+            pinned,
+            refine,
+            good,
+            first,
+            fitter,
+            budget,
+            prior,
+            trust,
+            radius,
+            progress,
+            method,
+        )
     fitted = ~pinned & torch.isfinite(error)
     median = error[fitted].median() if bool(fitted.any()) else torch.tensor(math.inf)
     failed = ~pinned & ((error > fail_factor * median) | ~torch.isfinite(error) | ~inside_image(out, frames.shape[1:3]))
     return Track(out, error, failed, keyframes, method)
 
 
-def _run(model: TrackerModel, frames: torch.Tensor, order: list[int], out: torch.Tensor, error: torch.Tensor,
-         pinned: torch.Tensor, refine: torch.Tensor | None, good: torch.Tensor, first: int, fitter, budget: int,
-         prior: float, trust: float, radius: float, progress: bool, method: str) -> None:
+def _run(
+    model: TrackerModel,
+    frames: torch.Tensor,
+    order: list[int],
+    out: torch.Tensor,
+    error: torch.Tensor,
+    pinned: torch.Tensor,
+    refine: torch.Tensor | None,
+    good: torch.Tensor,
+    first: int,
+    fitter,
+    budget: int,
+    prior: float,
+    trust: float,
+    radius: float,
+    progress: bool,
+    method: str,
+) -> None:
     """Fit the frames in ``order``, writing ``out`` and ``error`` in place."""
     for t in tqdm(order, desc=f"track ({method})", disable=not progress):
         if t == first - 1:  # the backward pass starts again from the first keyframe
@@ -417,7 +487,9 @@ def _one_thread() -> Iterator[None]:
 # --------------------------------------------------------------------------- keyframes
 
 
-def load_keyframes(path: str | os.PathLike, n_frames: int, size: tuple[int, int], n_points: int = 68) -> tuple[torch.Tensor, torch.Tensor]:
+def load_keyframes(
+    path: str | os.PathLike, n_frames: int, size: tuple[int, int], n_points: int = 68
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Read a keyframes file: ``.npz`` with ``frames`` (K,) int and ``landmarks`` (K, N, 2) float.
 
     Args:
@@ -452,12 +524,20 @@ def load_keyframes(path: str | os.PathLike, n_frames: int, size: tuple[int, int]
     if frames.ndim != 1 or not np.issubdtype(frames.dtype, np.integer):
         raise LandmarkError(f"{name}: 'frames' must be a (K,) integer array, got {frames.shape} {frames.dtype}")
     if landmarks.ndim != 3 or landmarks.shape[1:] != (n_points, 2) or not np.issubdtype(landmarks.dtype, np.number):
-        raise LandmarkError(f"{name}: 'landmarks' must be (K, {n_points}, 2) numbers, got {landmarks.shape} {landmarks.dtype}")
-    return _check_keyframes(torch.from_numpy(frames.astype(np.int64)), torch.from_numpy(landmarks.astype(np.float32)),
-                            (n_frames, *size), name)
+        raise LandmarkError(
+            f"{name}: 'landmarks' must be (K, {n_points}, 2) numbers, got {landmarks.shape} {landmarks.dtype}"
+        )
+    return _check_keyframes(
+        torch.from_numpy(frames.astype(np.int64)),
+        torch.from_numpy(landmarks.astype(np.float32)),
+        (n_frames, *size),
+        name,
+    )
 
 
-def _check_keyframes(frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...], name: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _check_keyframes(
+    frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...], name: str
+) -> tuple[torch.Tensor, torch.Tensor]:
     n_frames, height, width = (int(v) for v in video)
     frames = torch.as_tensor(frames).long().reshape(-1)
     if landmarks.ndim != 3 or landmarks.shape[0] != frames.numel() or landmarks.shape[-1] != 2:
@@ -472,7 +552,9 @@ def _check_keyframes(frames: torch.Tensor, landmarks: torch.Tensor, video: tuple
     inside = inside_image(landmarks, (height, width))
     if not bool(inside.all()):
         k = int((~inside).nonzero()[0])
-        raise LandmarkError(f"{name}: landmarks of keyframe {int(frames[k])} are not finite or outside the {width}x{height} frame")
+        raise LandmarkError(
+            f"{name}: landmarks of keyframe {int(frames[k])} are not finite or outside the {width}x{height} frame"
+        )
     return frames, landmarks.float()
 
 
@@ -517,7 +599,9 @@ def select_keyframes(landmarks: torch.Tensor, k: int) -> torch.Tensor:
         picked.append(far)
         distance = torch.minimum(distance, (flat - flat[far]).norm(dim=1))
     if k >= 2 and len(picked) < 2:
-        raise LandmarkError(f"the {usable.numel()} annotated frames all have the same shape: no varied keyframes to select")
+        raise LandmarkError(
+            f"the {usable.numel()} annotated frames all have the same shape: no varied keyframes to select"
+        )
     return usable[torch.tensor(sorted(picked))]
 
 

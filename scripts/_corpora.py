@@ -23,15 +23,33 @@ def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int
     path = CACHE / f"synthetic-v{VERSION}-{seconds:g}s-{size}px-speaker{speaker}-seed{seed}.pt"
     try:
         d = torch.load(path, weights_only=True)
-        return Corpus(d["frames"], d["fps"], d["audio"], d["landmarks"], d["valid"], d["layout"],
-                      json.loads(d["regions"]), json.loads(d["meta"]))
+        return Corpus(
+            d["frames"],
+            d["fps"],
+            d["audio"],
+            d["landmarks"],
+            d["valid"],
+            d["layout"],
+            json.loads(d["regions"]),
+            json.loads(d["meta"]),
+        )
     except (OSError, RuntimeError, KeyError, EOFError):
         pass
     corpus = make_corpus(seconds=seconds, size=size, speaker=speaker, seed=seed)
     CACHE.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    torch.save({"frames": corpus.frames, "fps": corpus.fps, "audio": corpus.audio, "landmarks": corpus.landmarks,
-                "valid": corpus.valid, "layout": corpus.layout, "regions": json.dumps(corpus.regions),
-                "meta": json.dumps(corpus.meta)}, tmp)
+    torch.save(
+        {
+            "frames": corpus.frames,
+            "fps": corpus.fps,
+            "audio": corpus.audio,
+            "landmarks": corpus.landmarks,
+            "valid": corpus.valid,
+            "layout": corpus.layout,
+            "regions": json.dumps(corpus.regions),
+            "meta": json.dumps(corpus.meta),
+        },
+        tmp,
+    )
     tmp.replace(path)
     return corpus

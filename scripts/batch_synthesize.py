@@ -37,8 +37,8 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,10 +51,27 @@ from facetorch.errors import FacetorchError, InputError
 from facetorch.model import TalkingHead
 from facetorch.pipeline import animate_file
 
-MEDIA_SUFFIXES = frozenset({
-    ".wav", ".flac", ".aif", ".aiff", ".mp3", ".m4a", ".aac", ".ogg", ".oga", ".opus", ".wma",
-    ".mp4", ".m4v", ".mov", ".mkv", ".webm", ".avi",
-})
+MEDIA_SUFFIXES = frozenset(
+    {
+        ".wav",
+        ".flac",
+        ".aif",
+        ".aiff",
+        ".mp3",
+        ".m4a",
+        ".aac",
+        ".ogg",
+        ".oga",
+        ".opus",
+        ".wma",
+        ".mp4",
+        ".m4v",
+        ".mov",
+        ".mkv",
+        ".webm",
+        ".avi",
+    }
+)
 """File name endings taken as audio (or media with an audio track)."""
 
 
@@ -91,9 +108,11 @@ class BatchSummary:
 
     def line(self) -> str:
         audio = sum(d["audio_seconds"] for d in self.done)
-        return (f"{len(self.done)} synthesised, {len(self.skipped)} skipped (already complete), {len(self.failed)} failed "
-                f"in {self.seconds:.1f} s: {self.files_per_second:.3f} files/s, "
-                f"{audio / self.seconds if self.seconds > 0 else 0.0:.2f}x real time over {audio:.1f} s of audio")
+        return (
+            f"{len(self.done)} synthesised, {len(self.skipped)} skipped (already complete), {len(self.failed)} failed "
+            f"in {self.seconds:.1f} s: {self.files_per_second:.3f} files/s, "
+            f"{audio / self.seconds if self.seconds > 0 else 0.0:.2f}x real time over {audio:.1f} s of audio"
+        )
 
 
 def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
@@ -107,14 +126,18 @@ def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
         raise InputError(f"{in_dir}: is a file, not an input folder")
     if not in_dir.is_dir():
         raise InputError(f"{in_dir}: no such input folder")
-    files = sorted(p for p in in_dir.iterdir() if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MEDIA_SUFFIXES)
+    files = sorted(
+        p for p in in_dir.iterdir() if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MEDIA_SUFFIXES
+    )
     stems: dict[str, Path] = {}
     for p in files:
         if p.stem in stems:
             raise InputError(f"{stems[p.stem].name} and {p.name} in {in_dir} would both write {p.stem}.mp4; rename one")
         stems[p.stem] = p
     if not files:
-        raise InputError(f"{in_dir}: no audio or media files in it ({', '.join(sorted(MEDIA_SUFFIXES))}); nothing to do")
+        raise InputError(
+            f"{in_dir}: no audio or media files in it ({', '.join(sorted(MEDIA_SUFFIXES))}); nothing to do"
+        )
     return [Job(p, out_dir / f"{p.stem}.mp4", out_dir / f"{p.stem}.npz") for p in files]
 
 
@@ -142,10 +165,14 @@ def _serial_futures(jobs: list[Job], model: Path, options: dict[str, str]) -> It
         yield job, future
 
 
-def _process_futures(jobs: list[Job], model: Path, workers: int, options: dict[str, str]) -> Iterator[tuple[Job, Future]]:
+def _process_futures(
+    jobs: list[Job], model: Path, workers: int, options: dict[str, str]
+) -> Iterator[tuple[Job, Future]]:
     threads = max(1, (os.cpu_count() or 1) // workers)
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=torch.set_num_threads, initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=context, initializer=torch.set_num_threads, initargs=(threads,)
+    ) as pool:
         futures = {pool.submit(animate_file, model, j.audio, j.video, j.params, **options): j for j in jobs}
         for future in as_completed(futures):
             yield futures[future], future
@@ -177,7 +204,9 @@ def _dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
 def _dask_futures(client: Any, jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Any]]:
     from dask.distributed import as_completed as dask_completed
 
-    futures = {client.submit(_animate_or_reason, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs}
+    futures = {
+        client.submit(_animate_or_reason, model, j.audio, j.video, j.params, pure=False, **options): j for j in jobs
+    }
     for future in dask_completed(list(futures)):
         yield futures[future], future
 
@@ -226,14 +255,18 @@ def run_batch(
     if executor not in ("process", "dask"):
         raise InputError(f"executor must be 'process' or 'dask', got {executor!r}")
     if executor == "process" and scheduler is not None:
-        raise InputError(f"--scheduler {scheduler} is a dask scheduler; the process executor has none "
-                         "(use --executor dask, or leave out --executor)")
+        raise InputError(
+            f"--scheduler {scheduler} is a dask scheduler; the process executor has none "
+            "(use --executor dask, or leave out --executor)"
+        )
     model, in_dir, out_dir = Path(model).resolve(), Path(in_dir), Path(out_dir)
     TalkingHead.load(model)  # a bad model file fails the batch at once, not once per file
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"{out_dir}: is a file, not an output folder")
     if out_dir.resolve() == in_dir.resolve():
-        raise InputError(f"{out_dir} is both IN_DIR and OUT_DIR: its .mp4 outputs would be taken for inputs; give another")
+        raise InputError(
+            f"{out_dir} is both IN_DIR and OUT_DIR: its .mp4 outputs would be taken for inputs; give another"
+        )
     jobs = find_jobs(in_dir, out_dir)
     summary = BatchSummary(skipped=[j.audio for j in jobs if j.complete])
     todo = [j for j in jobs if not j.complete]
@@ -260,7 +293,9 @@ def run_batch(
                     if isinstance(result, str):  # the reason it failed
                         summary.failed.append((job.audio, result))
                         if report is not None:
-                            report(f"failed: {result}" if str(job.audio) in result else f"failed: {job.audio}: {result}")
+                            report(
+                                f"failed: {result}" if str(job.audio) in result else f"failed: {job.audio}: {result}"
+                            )
                     else:
                         summary.done.append(result)
                     bar.update()
@@ -280,22 +315,47 @@ def _at_least_one(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line's arguments, with the module docstring as description and epilog."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 2)[2])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 2)[2],
+    )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("in_dir", metavar="IN_DIR", help="folder of audio (or media) files")
-    p.add_argument("out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz (created when there is work)")
-    p.add_argument("--workers", type=_at_least_one, default=max(1, (os.cpu_count() or 1) // 2),
-                   help="worker processes, or dask workers of a local cluster (default cores / 2)")
-    p.add_argument("--executor", choices=("process", "dask"), default=None,
-                   help="a pool of local processes, or a dask cluster (default process; dask when --scheduler is given)")
-    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                   help="dask scheduler address, e.g. tcp://host:8786; implies --executor dask "
-                        "(default: none; --executor dask then starts a local cluster)")
-    p.add_argument("--trellis", choices=("paper", "dp"), default="dp",
-                   help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)")
-    p.add_argument("--parent", choices=("approximation", "simplex", "gradient"), default="approximation",
-                   help="how the mouth drives the face (default approximation, the fastest)")
+    p.add_argument(
+        "out_dir", metavar="OUT_DIR", help="folder for <stem>.mp4 and <stem>.npz (created when there is work)"
+    )
+    p.add_argument(
+        "--workers",
+        type=_at_least_one,
+        default=max(1, (os.cpu_count() or 1) // 2),
+        help="worker processes, or dask workers of a local cluster (default cores / 2)",
+    )
+    p.add_argument(
+        "--executor",
+        choices=("process", "dask"),
+        default=None,
+        help="a pool of local processes, or a dask cluster (default process; dask when --scheduler is given)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="dask scheduler address, e.g. tcp://host:8786; implies --executor dask "
+        "(default: none; --executor dask then starts a local cluster)",
+    )
+    p.add_argument(
+        "--trellis",
+        choices=("paper", "dp"),
+        default="dp",
+        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
+    )
+    p.add_argument(
+        "--parent",
+        choices=("approximation", "simplex", "gradient"),
+        default="approximation",
+        help="how the mouth drives the face (default approximation, the fastest)",
+    )
     return p
 
 
@@ -306,8 +366,18 @@ def main(argv: list[str] | None = None) -> int:
         return int(e.code or 0)
     report = lambda line: tqdm.write(f"batch_synthesize: {line}", file=sys.stderr)  # noqa: E731 (above the bar)
     try:
-        summary = run_batch(args.model, args.in_dir, args.out_dir, args.workers, args.executor, args.scheduler,
-                            args.trellis, args.parent, progress=True, report=report)
+        summary = run_batch(
+            args.model,
+            args.in_dir,
+            args.out_dir,
+            args.workers,
+            args.executor,
+            args.scheduler,
+            args.trellis,
+            args.parent,
+            progress=True,
+            report=report,
+        )
     except (FacetorchError, OSError) as e:
         reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else _reason(e)
         print(f"batch_synthesize: error: {reason}", file=sys.stderr)

@@ -23,8 +23,8 @@ import json
 import time
 
 import torch
-
 from _corpora import CACHE, synthetic_corpus
+
 from facetorch.errors import ModelFileError
 from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack
 from facetorch.model import FORMAT_VERSION, TalkingHead
@@ -61,23 +61,40 @@ def main() -> None:
         t_decode = best(lambda: head.dual.decode(b_s), args.repeat)
         t_dp = best(lambda: head.animate(wave, trellis="dp"), args.repeat)
         t_paper = best(lambda: head.animate(wave, trellis="paper"), args.repeat)
-        t_state = best(lambda: head.dual.appearance.means[head.dual.decode(head.speech_parameters(wave)).states[0]], args.repeat)
+        t_state = best(
+            lambda: head.dual.appearance.means[head.dual.decode(head.speech_parameters(wave)).states[0]], args.repeat
+        )
         t_ridge = best(lambda: ridge(context_stack(head.speech_parameters(wave)[0])), args.repeat)
     n = head.dual.train_app.shape[0]
-    print(f"model: {head.n_states} states, {n} training frames at 50 Hz (largest column {int(head.dual.counts.max())}); "
-          f"audio {wave.numel() / 32000:.0f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}")
+    print(
+        f"model: {head.n_states} states, {n} training frames at 50 Hz (largest column {int(head.dual.counts.max())}); "
+        f"audio {wave.numel() / 32000:.0f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}"
+    )
     print(f"speech parameters     {t_speech:7.3f} s")
     print(f"lambda_S Viterbi      {t_decode:7.3f} s")
     print(f"animate, trellis dp   {t_dp:7.3f} s   (target < 5 s: {'met' if t_dp < 5 else 'NOT met'})")
     print(f"animate, trellis paper{t_paper:7.3f} s   (target < 5 s: {'met' if t_paper < 5 else 'NOT met'})")
     print(f"peer state_means      {t_state:7.3f} s   dp / state_means = {t_dp / t_state:.1f}x")
     print(f"peer ridge            {t_ridge:7.3f} s   dp / ridge = {t_dp / t_ridge:.1f}x")
-    print(json.dumps({
-        "bench": "animate", "audio_s": round(wave.numel() / 32000, 1), "train_frames_50hz": n, "states": head.n_states,
-        "speech_s": round(t_speech, 3), "decode_s": round(t_decode, 3), "dp_s": round(t_dp, 3), "paper_s": round(t_paper, 3),
-        "state_means_s": round(t_state, 3), "ridge_s": round(t_ridge, 3),
-        "dp_vs_state_means": round(t_dp / t_state, 2), "dp_vs_ridge": round(t_dp / t_ridge, 2), "target_s": 5.0,
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "animate",
+                "audio_s": round(wave.numel() / 32000, 1),
+                "train_frames_50hz": n,
+                "states": head.n_states,
+                "speech_s": round(t_speech, 3),
+                "decode_s": round(t_decode, 3),
+                "dp_s": round(t_dp, 3),
+                "paper_s": round(t_paper, 3),
+                "state_means_s": round(t_state, 3),
+                "ridge_s": round(t_ridge, 3),
+                "dp_vs_state_means": round(t_dp / t_state, 2),
+                "dp_vs_ridge": round(t_dp / t_ridge, 2),
+                "target_s": 5.0,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

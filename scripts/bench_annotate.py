@@ -26,8 +26,8 @@ import torch
 from PIL import Image
 
 from facetorch.annotate import annotate_frames, annotate_image
-from facetorch.track import select_keyframes, track
 from facetorch.io.video import read_video
+from facetorch.track import select_keyframes, track
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 STILLS = ("breakingbad.jpg", "einstein.jpg", "takeo.ppm")
@@ -71,8 +71,12 @@ def main() -> None:
         label = "ensemble" if ensemble else "single"
         fig[f"stills_{label}"] = errors
         fig[f"stills_{label}_mean"] = float(np.mean(list(errors.values())))
-        print(f"stills, {label:8s}: " + ", ".join(f"{k} {100 * v:.2f} %" for k, v in errors.items())
-              + f"; mean {100 * fig[f'stills_{label}_mean']:.2f} % of the inter-ocular distance", flush=True)
+        print(
+            f"stills, {label:8s}: "
+            + ", ".join(f"{k} {100 * v:.2f} %" for k, v in errors.items())
+            + f"; mean {100 * fig[f'stills_{label}_mean']:.2f} % of the inter-ocular distance",
+            flush=True,
+        )
 
     frames, _, _ = read_video(REAL / "video" / "WDA_KatieHill_000.mp4")
     sample = [np.ascontiguousarray(frames[t].numpy()) for t in (0, 50, 100, 150)]
@@ -83,11 +87,17 @@ def main() -> None:
     for label, points in (("stored dlib", stored), ("ensemble", annotate_frames(frames))):
         keys = select_keyframes(points, 100)
         refined = track(frames, keys, points[keys], refine=points).landmarks
-        row = {"jitter": jitter(points), "refined_jitter": jitter(refined),
-               "refined_distance": float((refined - points).norm(dim=-1).mean())}
+        row = {
+            "jitter": jitter(points),
+            "refined_jitter": jitter(refined),
+            "refined_distance": float((refined - points).norm(dim=-1).mean()),
+        }
         fig[f"jitter_{label.replace(' ', '_')}"] = row
-        print(f"mouth jitter, {label:11s}: {row['jitter']:.2f} px; refined {row['refined_jitter']:.2f} px "
-              f"at {row['refined_distance']:.2f} px from it", flush=True)
+        print(
+            f"mouth jitter, {label:11s}: {row['jitter']:.2f} px; refined {row['refined_jitter']:.2f} px "
+            f"at {row['refined_distance']:.2f} px from it",
+            flush=True,
+        )
     print(json.dumps(fig))
 
 

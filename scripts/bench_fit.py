@@ -31,9 +31,9 @@ from pathlib import Path
 
 import torch
 
-from facetorch.io.corpus import Corpus
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.core.pca import PCA
+from facetorch.io.corpus import Corpus
 
 
 def _generate(seconds: float, size: int, path: str) -> None:
@@ -54,7 +54,9 @@ def _corpus(seconds: float, size: int, cache: Path) -> Corpus:
     frames = data["frames"]
     expected = (round(seconds * 25), size, size, 3)
     if tuple(frames.shape) != expected:
-        raise SystemExit(f"{cache} holds frames {tuple(frames.shape)}, expected {expected}; delete it or pass another --cache")
+        raise SystemExit(
+            f"{cache} holds frames {tuple(frames.shape)}, expected {expected}; delete it or pass another --cache"
+        )
     return Corpus(frames, data["fps"], torch.zeros(1), data["landmarks"], data["valid"])
 
 
@@ -77,14 +79,24 @@ def main() -> None:
 
     corpus = _corpus(args.seconds, args.size, args.cache)
     loaded_mb = _peak_mb()
-    print(f"corpus: {corpus.n_frames} frames of {corpus.size[1]}x{corpus.size[0]}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}")
+    print(
+        f"corpus: {corpus.n_frames} frames of {corpus.size[1]}x{corpus.size[0]}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}"
+    )
 
     start, cpu = time.perf_counter(), time.process_time()
     model = Hierarchy.fit(corpus)
     fit_s, fit_cpu_s = time.perf_counter() - start, time.process_time() - cpu
     fit_mb = _peak_mb()
-    print(f"Hierarchy.fit: {fit_s:.1f} s wall, {fit_cpu_s:.1f} s CPU, load average {os.getloadavg()[0]:.1f}, peak RSS {fit_mb:.0f} MB (after loading the corpus: {loaded_mb:.0f} MB)")
-    figures: dict[str, object] = {"bench": "fit", "frames": corpus.n_frames, "size": args.size, "fit_s": round(fit_s, 2), "fit_cpu_s": round(fit_cpu_s, 2)}
+    print(
+        f"Hierarchy.fit: {fit_s:.1f} s wall, {fit_cpu_s:.1f} s CPU, load average {os.getloadavg()[0]:.1f}, peak RSS {fit_mb:.0f} MB (after loading the corpus: {loaded_mb:.0f} MB)"
+    )
+    figures: dict[str, object] = {
+        "bench": "fit",
+        "frames": corpus.n_frames,
+        "size": args.size,
+        "fit_s": round(fit_s, 2),
+        "fit_cpu_s": round(fit_cpu_s, 2),
+    }
     for node in model.nodes():
         sizes = {
             "pixels": node.frame.n_pixels,
@@ -106,7 +118,12 @@ def main() -> None:
 
     if not args.no_peers:
         face = model.root
-        lum = torch.cat([face.extract(corpus.frames[i : i + 500], corpus.landmarks[i : i + 500])["lum"] for i in range(0, corpus.n_frames, 500)])
+        lum = torch.cat(
+            [
+                face.extract(corpus.frames[i : i + 500], corpus.landmarks[i : i + 500])["lum"]
+                for i in range(0, corpus.n_frames, 500)
+            ]
+        )
         k = face.appearance.texture.n_components
         start = time.perf_counter()
         ours = PCA.fit(lum, variance=0.98)

@@ -84,7 +84,9 @@ def best(fn, repeat: int) -> tuple[float, float, object]:
     return min(wall), min(cpu), out
 
 
-def decode_figures(job: str, reference, m32: GaussianHMM, m64: GaussianHMM, x32: torch.Tensor, x64: torch.Tensor, repeat: int) -> dict:
+def decode_figures(
+    job: str, reference, m32: GaussianHMM, m64: GaussianHMM, x32: torch.Tensor, x64: torch.Tensor, repeat: int
+) -> dict:
     """hmmlearn's Viterbi (``reference()`` → (log-prob, path)) against ours in float32 and float64 on
     the same frames: times, speed-ups, and whether the paths are hmmlearn's."""
     t_ref, c_ref, (lp_ref, path_ref) = best(reference, repeat)
@@ -103,14 +105,19 @@ def decode_figures(job: str, reference, m32: GaussianHMM, m64: GaussianHMM, x32:
 
 
 def report(fig: dict[str, object], job: str) -> None:
-    print(f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
-          f"speed-up {fig[job + '_speedup']:.2f}x wall, {fig[job + '_cpu_speedup']:.2f}x CPU time", flush=True)
+    print(
+        f"{job:>6}: hmmlearn {fig[job + '_hmmlearn_s']:.3f} s, ours {fig[job + '_ours_s']:.3f} s, "
+        f"speed-up {fig[job + '_speedup']:.2f}x wall, {fig[job + '_cpu_speedup']:.2f}x CPU time",
+        flush=True,
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="threads for torch and numpy's BLAS; 0 keeps the defaults")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="threads for torch and numpy's BLAS; 0 keeps the defaults"
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     if args.threads:
@@ -125,7 +132,13 @@ def run(repeat: int) -> None:
     long_x = sample(truth, 100_000, rng)
     batch_x = sample(truth, 64_000, rng)
     lengths = np.full(64, 1000)
-    fig: dict[str, object] = {"bench": "hmm", "K": K, "D": D, "torch_threads": torch.get_num_threads(), "loadavg_start": os.getloadavg()}
+    fig: dict[str, object] = {
+        "bench": "hmm",
+        "K": K,
+        "D": D,
+        "torch_threads": torch.get_num_threads(),
+        "loadavg_start": os.getloadavg(),
+    }
     print(f"K = {K}, D = {D}, torch threads {torch.get_num_threads()}, load average {os.getloadavg()}", flush=True)
 
     ref = hmmlearn_model(truth)
@@ -136,7 +149,9 @@ def run(repeat: int) -> None:
 
     fig |= decode_figures("single", lambda: ref.decode(long_x, algorithm="viterbi"), m32, m64, long32, long64, repeat)
     report(fig, "single")
-    fig |= decode_figures("batch", lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), m32, m64, batch32, batch64, repeat)
+    fig |= decode_figures(
+        "batch", lambda: ref.decode(batch_x, lengths, algorithm="viterbi"), m32, m64, batch32, batch64, repeat
+    )
     report(fig, "batch")
 
     # where the batch decode's time goes (float32): emissions, the forward max-plus loop, the backtrack
@@ -152,9 +167,12 @@ def run(repeat: int) -> None:
         "batch_ours_forward_s": best(lambda: hmm._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb), repeat)[0],
         "batch_ours_backtrack_s": best(lambda: hmm._backtrack(delta, log_T_t, last), repeat)[0],
     }
-    print("        where it goes: hmmlearn emissions {batch_hmmlearn_emissions_s:.3f} s; ours emissions "
-          "{batch_ours_emissions_s:.3f} s, viterbi {batch_ours_viterbi_s:.3f} s (forward loop {batch_ours_forward_s:.3f} s, "
-          "backtrack {batch_ours_backtrack_s:.3f} s)".format(**fig), flush=True)
+    print(
+        "        where it goes: hmmlearn emissions {batch_hmmlearn_emissions_s:.3f} s; ours emissions "
+        "{batch_ours_emissions_s:.3f} s, viterbi {batch_ours_viterbi_s:.3f} s (forward loop {batch_ours_forward_s:.3f} s, "
+        "backtrack {batch_ours_backtrack_s:.3f} s)".format(**fig),
+        flush=True,
+    )
 
     init = GaussianHMM.fit(batch32, n_states=K, n_iter=0, seed=0, covar_floor=1e-6)
     start = {
@@ -165,7 +183,9 @@ def run(repeat: int) -> None:
     }
     fit_ref = hmmlearn_model(start, n_iter=20, tol=0.0, covars_prior=0.0)
     t_ref, c_ref, _ = best(lambda: fit_ref.fit(batch_x, lengths), 1)
-    t_ours, c_ours, fitted = best(lambda: GaussianHMM.fit(batch32, n_states=K, n_iter=20, tol=0.0, covar_floor=1e-6), repeat)
+    t_ours, c_ours, fitted = best(
+        lambda: GaussianHMM.fit(batch32, n_states=K, n_iter=20, tol=0.0, covar_floor=1e-6), repeat
+    )
     history = fitted.monitor.log_likelihood
     fig |= {
         "fit_hmmlearn_s": t_ref,

@@ -66,7 +66,9 @@ def _audio(seconds: float, folder: Path) -> Path:
     from facetorch.io.audio import SAMPLE_RATE, save_wav
     from facetorch.synthetic import make_corpus
 
-    voice = make_corpus(seconds=20.0, size=32, speaker=0, seed=2).audio  # held-out speech (the voice does not depend on size)
+    voice = make_corpus(
+        seconds=20.0, size=32, speaker=0, seed=2
+    ).audio  # held-out speech (the voice does not depend on size)
     n = int(seconds * SAMPLE_RATE)
     path = folder / f"speech-{seconds:g}s.wav"
     save_wav(path, voice.repeat(n // voice.numel() + 1)[:n], SAMPLE_RATE)
@@ -90,7 +92,11 @@ def _peak_rss_mb() -> float:
 def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]) -> Any:
     wall, cpu = time.perf_counter(), time.process_time()
     result = fn()
-    stages[name] = {"wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu, "peak_rss_mb": _peak_rss_mb()}
+    stages[name] = {
+        "wall_s": time.perf_counter() - wall,
+        "cpu_s": time.process_time() - cpu,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
     return result
 
 
@@ -100,9 +106,9 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
     import av
     import numpy as np
 
+    from facetorch.animation.parent import fit_parent
     from facetorch.io.audio import SAMPLE_RATE, load_audio
     from facetorch.model import TalkingHead
-    from facetorch.animation.parent import fit_parent
     from facetorch.pipeline import animate, render
 
     stages: dict[str, dict[str, float]] = {}
@@ -114,7 +120,11 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
         _timed(stages, "state decoding", lambda: head.dual.decode(head.aligned(b_s)))
         mouth = _timed(stages, "decoding + trellis dp + smoothing", lambda: head.animate_speech(b_s, n_frames, "dp"))
         _timed(stages, "decoding + trellis paper + smoothing", lambda: head.animate_speech(b_s, n_frames, "paper"))
-        _timed(stages, "parent approximation", lambda: fit_parent("approximation", head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat))
+        _timed(
+            stages,
+            "parent approximation",
+            lambda: fit_parent("approximation", head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat),
+        )
         anim = animate(head, wave)
         sample: list[torch.Tensor] = []
 
@@ -129,7 +139,11 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
         _timed(stages, f"render, {threads} worker threads", lambda: render_all(threads))
     frames = torch.cat(sample)[:SAMPLE].numpy()
     cycle = [frames[i % len(frames)] for i in range(n_frames)]
-    _timed(stages, "RGB -> yuv420p (swscale)", lambda: [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in cycle[:SAMPLE]])
+    _timed(
+        stages,
+        "RGB -> yuv420p (swscale)",
+        lambda: [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in cycle[:SAMPLE]],
+    )
     for key in ("wall_s", "cpu_s"):
         stages["RGB -> yuv420p (swscale)"][key] *= n_frames / SAMPLE
     yuv = [av.VideoFrame.from_ndarray(f, format="rgb24").reformat(format="yuv420p") for f in frames]
@@ -153,7 +167,9 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
             track.options = {"aac_coder": "fast"}
             step = SAMPLE_RATE // 25 * 32
             for start in range(0, sound.shape[1], step):
-                frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(sound[:, start : start + step]), format="flt", layout="mono")
+                frame = av.AudioFrame.from_ndarray(
+                    np.ascontiguousarray(sound[:, start : start + step]), format="flt", layout="mono"
+                )
                 frame.sample_rate, frame.pts = SAMPLE_RATE, start
                 out.mux(track.encode(frame))
             out.mux(track.encode(None))
@@ -188,8 +204,16 @@ def _encoder_child(audio: str, out: str, frames: int, threads: int) -> None:
     shifts = lambda: (torch.roll(chunk, s, 2)[: min(64, frames - s * 64)] for s in range(0, (frames + 63) // 64))  # noqa: E731
     start, cpu = time.perf_counter(), time.process_time()
     write_video(out, shifts(), wave, fps=25.0)
-    print(json.dumps({"seconds": time.perf_counter() - start, "cpu_s": time.process_time() - cpu, "frames": frames,
-                      "peak_rss_mb": _peak_rss_mb()}))
+    print(
+        json.dumps(
+            {
+                "seconds": time.perf_counter() - start,
+                "cpu_s": time.process_time() - cpu,
+                "frames": frames,
+                "peak_rss_mb": _peak_rss_mb(),
+            }
+        )
+    )
 
 
 def _run(*args: str) -> dict:
@@ -200,7 +224,9 @@ def _run(*args: str) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=180.0, help="audio of the main measurement")
-    p.add_argument("--long-seconds", type=float, default=0.0, help="audio of the memory check (3600: the hour); 0 skips it")
+    p.add_argument(
+        "--long-seconds", type=float, default=0.0, help="audio of the memory check (3600: the hour); 0 skips it"
+    )
     p.add_argument("--train-seconds", type=float, default=30.0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--trellis", choices=["dp", "paper"], default="dp", help="trellis of the end-to-end runs")
@@ -223,48 +249,83 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         audio = _audio(args.seconds, folder)
-        breakdown = None if args.no_breakdown else _run("--breakdown-child", str(model), str(audio), str(folder), *threads)
+        breakdown = (
+            None if args.no_breakdown else _run("--breakdown-child", str(model), str(audio), str(folder), *threads)
+        )
         ours = _run("--child", str(model), str(audio), str(folder / "out.mp4"), *threads)
         encoder = _run("--encoder-child", str(audio), str(folder / "enc.mp4"), str(ours["frames"]), *threads)
         long_run = None
         if args.long_seconds > 0:
-            long_run = _run("--child", str(model), str(_audio(args.long_seconds, folder)), str(folder / "long.mp4"), *threads)
+            long_run = _run(
+                "--child", str(model), str(_audio(args.long_seconds, folder)), str(folder / "long.mp4"), *threads
+            )
     load_after = os.getloadavg()[0]
 
     frames = ours["frames"]
-    print(f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; {args.threads} torch threads, "
-          f"{os.cpu_count()} cores; load average {load_before:.1f} before, {load_after:.1f} after")
+    print(
+        f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; {args.threads} torch threads, "
+        f"{os.cpu_count()} cores; load average {load_before:.1f} before, {load_after:.1f} after"
+    )
     if breakdown is not None:
         print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
         for name, t in breakdown["stages"].items():
-            per_frame = f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame" if name.startswith(("render", "RGB", "H.264")) else ""
-            print(f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}")
+            per_frame = (
+                f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame"
+                if name.startswith(("render", "RGB", "H.264"))
+                else ""
+            )
+            print(
+                f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}"
+            )
     target = args.seconds / 20
-    print(f"{args.seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
-          f"{ours['realtime_factor']:5.1f}x real time (target >= 20x, <= {target:.1f} s: "
-          f"{'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB")
-    print(f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s ({args.seconds / encoder['seconds']:.1f}x real time); "
-          f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}")
+    print(
+        f"{args.seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
+        f"{ours['realtime_factor']:5.1f}x real time (target >= 20x, <= {target:.1f} s: "
+        f"{'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB"
+    )
+    print(
+        f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s ({args.seconds / encoder['seconds']:.1f}x real time); "
+        f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
+    )
     if long_run is not None:
         growth_kb = (long_run["peak_rss_mb"] - ours["peak_rss_mb"]) * 1024 / (long_run["frames"] - frames)
-        print(f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = {long_run['realtime_factor']:5.1f}x real time, "
-              f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
-              f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: {growth_kb:.1f} KB more per extra "
-              f"video frame; the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)")
+        print(
+            f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = {long_run['realtime_factor']:5.1f}x real time, "
+            f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
+            f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: {growth_kb:.1f} KB more per extra "
+            f"video frame; the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)"
+        )
     figures: dict[str, Any] = {
-        "bench": "pipeline", "size": SIZE, "threads": args.threads, "trellis": args.trellis, "audio_s": args.seconds, "frames": frames,
-        "seconds": round(ours["seconds"], 2), "cpu_s": round(ours["cpu_s"], 2), "realtime_factor": round(ours["realtime_factor"], 2),
-        "peak_rss_mb": round(ours["peak_rss_mb"]), "encoder_s": round(encoder["seconds"], 2),
-        "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2), "target_realtime": 20.0,
-        "load_average_before": round(load_before, 1), "load_average_after": round(load_after, 1),
+        "bench": "pipeline",
+        "size": SIZE,
+        "threads": args.threads,
+        "trellis": args.trellis,
+        "audio_s": args.seconds,
+        "frames": frames,
+        "seconds": round(ours["seconds"], 2),
+        "cpu_s": round(ours["cpu_s"], 2),
+        "realtime_factor": round(ours["realtime_factor"], 2),
+        "peak_rss_mb": round(ours["peak_rss_mb"]),
+        "encoder_s": round(encoder["seconds"], 2),
+        "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2),
+        "target_realtime": 20.0,
+        "load_average_before": round(load_before, 1),
+        "load_average_after": round(load_after, 1),
     }
     if breakdown is not None:
         figures["stages_wall_s"] = {k: round(v["wall_s"], 3) for k, v in breakdown["stages"].items()}
         figures["stages_cpu_s"] = {k: round(v["cpu_s"], 3) for k, v in breakdown["stages"].items()}
     if long_run is not None:
-        figures.update({"long_audio_s": args.long_seconds, "long_seconds": round(long_run["seconds"], 1),
-                        "long_realtime_factor": round(long_run["realtime_factor"], 2), "long_peak_rss_mb": round(long_run["peak_rss_mb"]),
-                        "long_growth_kb_per_frame": round(growth_kb, 2), "kept_kb_per_frame": round(long_run["kept_kb_per_frame"], 2)})
+        figures.update(
+            {
+                "long_audio_s": args.long_seconds,
+                "long_seconds": round(long_run["seconds"], 1),
+                "long_realtime_factor": round(long_run["realtime_factor"], 2),
+                "long_peak_rss_mb": round(long_run["peak_rss_mb"]),
+                "long_growth_kb_per_frame": round(growth_kb, 2),
+                "kept_kb_per_frame": round(long_run["kept_kb_per_frame"], 2),
+            }
+        )
     print(json.dumps(figures))
 
 

@@ -53,15 +53,28 @@ def main() -> None:
     scale = 60.0 / args.seconds  # report as if 60 s
 
     make_corpus(seconds=1.0, size=64)  # warm-up
-    voice_s, _ = best_of(args.repeats, lambda: synthesize(sample_script(args.seconds, 0), make_speaker(0), 0, round(args.seconds * SAMPLE_RATE), SAMPLE_RATE))
-    out = {"bench": "synth", "seconds": args.seconds, "threads": torch.get_num_threads(), "load_avg_1min": os.getloadavg()[0], "voice_s": round(voice_s, 3)}
+    voice_s, _ = best_of(
+        args.repeats,
+        lambda: synthesize(
+            sample_script(args.seconds, 0), make_speaker(0), 0, round(args.seconds * SAMPLE_RATE), SAMPLE_RATE
+        ),
+    )
+    out = {
+        "bench": "synth",
+        "seconds": args.seconds,
+        "threads": torch.get_num_threads(),
+        "load_avg_1min": os.getloadavg()[0],
+        "voice_s": round(voice_s, 3),
+    }
     for size in (256, 128):
         t, cpu = best_of(args.repeats, lambda: make_corpus(seconds=args.seconds, size=size, speaker=0, seed=0))
         out[f"ours_s_{size}"] = round(t, 3)
         out[f"cpu_s_{size}"] = round(cpu, 3)
         out[f"frames_per_s_{size}"] = round(frames / t, 1)
         out[f"target_ratio_{size}"] = round(TARGET_S / (t * scale), 2)
-        print(f"{args.seconds:g} s at {size} px: {t:.2f} s, {frames / t:.0f} frames/s, target/time {TARGET_S / (t * scale):.2f}")
+        print(
+            f"{args.seconds:g} s at {size} px: {t:.2f} s, {frames / t:.0f} frames/s, target/time {TARGET_S / (t * scale):.2f}"
+        )
     print(json.dumps(out))
 
 

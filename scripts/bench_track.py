@@ -38,8 +38,13 @@ def main() -> None:
     tracked = torch.ones(corpus.n_frames, dtype=torch.bool)
     tracked[keys] = False
     n = int(tracked.sum())
-    figures: dict[str, float | int | str] = {"bench": "track", "size": SIZE, "frames": n, "keyframes": KEYFRAMES,
-                                             "load_average": round(os.getloadavg()[0], 2)}
+    figures: dict[str, float | int | str] = {
+        "bench": "track",
+        "size": SIZE,
+        "frames": n,
+        "keyframes": KEYFRAMES,
+        "load_average": round(os.getloadavg()[0], 2),
+    }
     print(f"{n} frames of {SIZE} px tracked from {KEYFRAMES} keyframes; load average {figures['load_average']}")
     for method in ("gradient", "simplex"):
         times = []
@@ -53,8 +58,10 @@ def main() -> None:
         figures[f"{method}_error_px"] = round(float(error.mean()), 4)
         figures[f"{method}_max_error_px"] = round(float(error.max()), 4)
         figures[f"{method}_failed"] = int(result.failed.sum())
-        print(f"{method:>8}: {fps:6.2f} frames/s, mean error {float(error.mean()):.3f} px (max {float(error.max()):.3f}), "
-              f"{int(result.failed.sum())} failed")
+        print(
+            f"{method:>8}: {fps:6.2f} frames/s, mean error {float(error.mean()):.3f} px (max {float(error.max()):.3f}), "
+            f"{int(result.failed.sum())} failed"
+        )
     figures["gradient_speedup_vs_simplex"] = round(float(figures["gradient_fps"]) / float(figures["simplex_fps"]), 2)
     print(json.dumps(figures))
 

@@ -40,9 +40,14 @@ def problem(seed: int = 0) -> dict:
     for t in range(1, M):
         states[t] = states[t - 1] if stay[t] else jumps[t]
     return dict(
-        states=states[None], lengths=torch.tensor([M]), speech=torch.randn(1, M, DS, generator=gen),
-        train_speech=torch.randn(N, DS, generator=gen), train_app=torch.randn(N, DC, generator=gen),
-        alloc=alloc, speech_icov=spd(K, DS, gen), app_icov=spd(K, DC, gen),
+        states=states[None],
+        lengths=torch.tensor([M]),
+        speech=torch.randn(1, M, DS, generator=gen),
+        train_speech=torch.randn(N, DS, generator=gen),
+        train_app=torch.randn(N, DC, generator=gen),
+        alloc=alloc,
+        speech_icov=spd(K, DS, gen),
+        app_icov=spd(K, DC, gen),
     )
 
 
@@ -82,8 +87,13 @@ def timed(fn, repeat: int = 3, warm_up: bool = True):
 def main() -> None:
     p = problem()
     cols = columns(p["alloc"], K)
-    figures = {"bench": "trellis", "frames": M, "states": K, "train_frames": N,
-               "max_column": int(cols.members.shape[1])}
+    figures = {
+        "bench": "trellis",
+        "frames": M,
+        "states": K,
+        "train_frames": N,
+        "max_column": int(cols.members.shape[1]),
+    }
     print(f"M={M} K={K} N={N} P_max={cols.members.shape[1]} dc={DC} ds={DS}")
     for threads in (1, 2):
         torch.set_num_threads(threads)
@@ -92,15 +102,22 @@ def main() -> None:
         c = p["train_app"][result.index[0]][None]
         smooth_s, _, _ = timed(lambda: smooth(c, result.confidence))
         naive_s = naive_dp_steps(p, PEER_STEPS) * (M / PEER_STEPS)
-        print(f"{threads} thread(s): paper {paper_s:.3f} s (cpu {paper_cpu:.3f})   dp {dp_s:.3f} s (cpu {dp_cpu:.3f})"
-              f"   smooth {smooth_s * 1e3:.1f} ms   naive dp (scaled) {naive_s:.2f} s"
-              f"   dp speedup vs naive {naive_s / dp_s:.1f}x   load {os.getloadavg()[0]:.1f}")
-        figures.update({
-            f"paper_s_{threads}t": round(paper_s, 4), f"paper_cpu_s_{threads}t": round(paper_cpu, 4),
-            f"dp_s_{threads}t": round(dp_s, 4), f"dp_cpu_s_{threads}t": round(dp_cpu, 4),
-            f"smooth_ms_{threads}t": round(smooth_s * 1e3, 2), f"naive_dp_s_{threads}t": round(naive_s, 3),
-            f"speedup_dp_vs_naive_{threads}t": round(naive_s / dp_s, 2),
-        })
+        print(
+            f"{threads} thread(s): paper {paper_s:.3f} s (cpu {paper_cpu:.3f})   dp {dp_s:.3f} s (cpu {dp_cpu:.3f})"
+            f"   smooth {smooth_s * 1e3:.1f} ms   naive dp (scaled) {naive_s:.2f} s"
+            f"   dp speedup vs naive {naive_s / dp_s:.1f}x   load {os.getloadavg()[0]:.1f}"
+        )
+        figures.update(
+            {
+                f"paper_s_{threads}t": round(paper_s, 4),
+                f"paper_cpu_s_{threads}t": round(paper_cpu, 4),
+                f"dp_s_{threads}t": round(dp_s, 4),
+                f"dp_cpu_s_{threads}t": round(dp_cpu, 4),
+                f"smooth_ms_{threads}t": round(smooth_s * 1e3, 2),
+                f"naive_dp_s_{threads}t": round(naive_s, 3),
+                f"speedup_dp_vs_naive_{threads}t": round(naive_s / dp_s, 2),
+            }
+        )
     figures["load_average"] = round(os.getloadavg()[0], 1)
     figures["omp_wait_policy"] = os.environ.get("OMP_WAIT_POLICY", "default")
     print(json.dumps(figures))

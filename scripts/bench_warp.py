@@ -67,7 +67,9 @@ def faces() -> tuple[np.ndarray, np.ndarray]:
         scale = FACE / (pts.max(0) - pts.min(0)).max()
         centre = (pts.max(0) + pts.min(0)) / 2
         affine = np.array([[scale, 0, SIZE / 2 - scale * centre[0]], [0, scale, SIZE / 2 - scale * centre[1]]])
-        images.append(cv2.warpAffine(image, affine, (SIZE, SIZE), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR))
+        images.append(
+            cv2.warpAffine(image, affine, (SIZE, SIZE), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        )
         shapes.append(pts * scale + affine[:, 2])
     return np.stack(images).astype(np.float32) / 255.0, np.stack(shapes)
 
@@ -86,7 +88,9 @@ def skimage_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, shape: tup
     return warp(image, tform, output_shape=shape, order=1, mode="constant", cval=0.0, preserve_range=True)
 
 
-def opencv_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def opencv_warp(
+    image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
     out = np.zeros((*shape, image.shape[2]), dtype=np.float32)
     for tri in triangles:
         s, d = src[tri].astype(np.float32), dst[tri].astype(np.float32)
@@ -100,7 +104,9 @@ def opencv_warp(image: np.ndarray, src: np.ndarray, dst: np.ndarray, triangles: 
         if crop.size == 0:
             continue
         affine = cv2.getAffineTransform(s - np.float32([max(sx, 0), max(sy, 0)]), d - np.float32([x0, y0]))
-        patch = cv2.warpAffine(crop, affine, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        patch = cv2.warpAffine(
+            crop, affine, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101
+        )
         mask = np.zeros((y1 - y0, x1 - x0, 3), dtype=np.float32)
         cv2.fillConvexPoly(mask, np.int32(np.round(d - np.float32([x0, y0]))), (1.0, 1.0, 1.0), cv2.LINE_AA, 0)
         region = out[y0:y1, x0:x1]
@@ -149,12 +155,19 @@ def main(threads: int = 1) -> dict:
     ref_pts = frame.points.double().numpy()
     triangles = frame.triangles.numpy()
     h, w = frame.size
-    results: dict = {"bench": "warp", "frame": [h, w], "pixels": frame.n_pixels, "triangles": len(triangles),
-                     "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads(), "torch_default": DEFAULT_THREADS},
-                     "load_average": list(os.getloadavg())}
-    print(f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
-          f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
-          f"load average {os.getloadavg()[0]:.1f}")
+    results: dict = {
+        "bench": "warp",
+        "frame": [h, w],
+        "pixels": frame.n_pixels,
+        "triangles": len(triangles),
+        "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads(), "torch_default": DEFAULT_THREADS},
+        "load_average": list(os.getloadavg()),
+    }
+    print(
+        f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
+        f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
     for batch in (1, 64):
         pick = np.arange(batch) % 3
         images_np = photos[pick]
@@ -170,25 +183,44 @@ def main(threads: int = 1) -> dict:
         row: dict = {}
 
         # image → texture
-        best = interleaved({"ours": lambda: to_reference(images, lm, frame),
-                            "opencv": lambda: [opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)]}, rounds)
+        best = interleaved(
+            {
+                "ours": lambda: to_reference(images, lm, frame),
+                "opencv": lambda: [
+                    opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)
+                ],
+            },
+            rounds,
+        )
         ours_to, cv_to = best["ours"] / batch, best["opencv"] / batch
         sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
         sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
         cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
         ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
         row["to_reference"] = {
-            "ours_ms": ours_to, "skimage_ms": sk_to, "opencv_ms": cv_to,
-            "speedup_vs_skimage": sk_to / ours_to, "speedup_vs_opencv": cv_to / ours_to,
+            "ours_ms": ours_to,
+            "skimage_ms": sk_to,
+            "opencv_ms": cv_to,
+            "speedup_vs_skimage": sk_to / ours_to,
+            "speedup_vs_opencv": cv_to / ours_to,
             "vs_skimage_max_mean": agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk]),
             "vs_opencv_max_mean": agreement(tex_np, cv_out, ref_mask),
         }
 
         # texture → image
-        best = interleaved({"ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
-                            "opencv": lambda: [opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)]}, rounds)
+        best = interleaved(
+            {
+                "ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
+                "opencv": lambda: [
+                    opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)
+                ],
+            },
+            rounds,
+        )
         ours_from, cv_from = best["ours"] / batch, best["opencv"] / batch
-        sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2)
+        sk_from = per_frame_ms(
+            lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2
+        )
         out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
         out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
         # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
@@ -204,34 +236,53 @@ def main(threads: int = 1) -> dict:
         sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)])
         cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
         row["from_reference"] = {
-            "ours_ms": ours_from, "skimage_ms": sk_from, "opencv_ms": cv_from,
-            "speedup_vs_skimage": sk_from / ours_from, "speedup_vs_opencv": cv_from / ours_from,
+            "ours_ms": ours_from,
+            "skimage_ms": sk_from,
+            "opencv_ms": cv_from,
+            "speedup_vs_skimage": sk_from / ours_from,
+            "speedup_vs_opencv": cv_from / ours_from,
             "vs_skimage_max_mean": agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same),
             "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
-            "share_of_pixels_compared_with_skimage": float((mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)),
+            "share_of_pixels_compared_with_skimage": float(
+                (mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)
+            ),
         }
         if DEFAULT_THREADS != threads:  # what a user gets without choosing a thread count
             torch.set_num_threads(DEFAULT_THREADS)
             row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
-            row["from_reference"]["ours_ms_default_threads"] = best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+            row["from_reference"]["ours_ms_default_threads"] = (
+                best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+            )
             torch.set_num_threads(threads)
         results[f"batch{batch}"] = row
         for name, r in row.items():
             sk_cmp = r["vs_skimage_max_mean"]
-            print(f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | skimage {r['skimage_ms']:7.2f} "
-                  f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
-                  f"|diff| skimage max/mean {sk_cmp[0] if sk_cmp else float('nan'):.2e}/{sk_cmp[1] if sk_cmp else float('nan'):.2e}, "
-                  f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}")
+            print(
+                f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | skimage {r['skimage_ms']:7.2f} "
+                f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
+                f"|diff| skimage max/mean {sk_cmp[0] if sk_cmp else float('nan'):.2e}/{sk_cmp[1] if sk_cmp else float('nan'):.2e}, "
+                f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}"
+            )
             if "ours_ms_default_threads" in r:
-                print(f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame with torch's default {DEFAULT_THREADS} threads")
-    worst = min(results[f"batch{b}"][d][k] for b in (1, 64) for d in ("to_reference", "from_reference")
-                for k in ("speedup_vs_skimage",))
-    worst_cv = min(results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference"))
+                print(
+                    f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame with torch's default {DEFAULT_THREADS} threads"
+                )
+    worst = min(
+        results[f"batch{b}"][d][k]
+        for b in (1, 64)
+        for d in ("to_reference", "from_reference")
+        for k in ("speedup_vs_skimage",)
+    )
+    worst_cv = min(
+        results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference")
+    )
     results["min_speedup_vs_skimage"], results["min_speedup_vs_opencv"] = worst, worst_cv
     results["load_average_after"] = list(os.getloadavg())
     results["targets_met"] = bool(worst >= 50 and worst_cv >= 2)
-    print(f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x); "
-          f"load average now {os.getloadavg()[0]:.1f}")
+    print(
+        f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x); "
+        f"load average now {os.getloadavg()[0]:.1f}"
+    )
     print(json.dumps(results))
     return results
 

@@ -35,13 +35,13 @@ import argparse
 import json
 
 import torch
-
 from _corpora import synthetic_corpus
+
 from facetorch.io.corpus import Corpus
-from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
-from facetorch.speech.hmm import forward_backward, viterbi
 from facetorch.model import TalkingHead
+from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.speech.features import FRAME_RATE, resample_frames
+from facetorch.speech.hmm import forward_backward, viterbi
 from facetorch.synthetic import CONTROLS, PHONE_NAMES
 
 ALTERNATIVES = ((4, 0), (8, 0), (8, 2), (16, 1), (16, 2), (32, 0), (32, 2))
@@ -85,13 +85,21 @@ def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
     n = head.dual.alloc.numel()  # the paired mouths are 50 Hz frames 0 … n − 1 (speech at + lag)
     u = resample_frames(controls, train.fps, FRAME_RATE, n_out=n)
     terms = [torch.ones(n, 1, dtype=u.dtype), u]
-    terms += [(u[:, :, None] * u[:, None]).flatten(1), (u[:, :, None, None] * u[:, None, :, None] * u[:, None, None]).flatten(1)]
+    terms += [
+        (u[:, :, None] * u[:, None]).flatten(1),
+        (u[:, :, None, None] * u[:, None, :, None] * u[:, None, None]).flatten(1),
+    ]
     x = torch.cat(terms, 1)
     c = head.dual.train_app.double()
     explained = x @ torch.linalg.lstsq(x, c).solution
     r2 = 1 - float((c - explained).square().sum() / (c - c.mean(0)).square().sum())
-    dual = DualHMM.fit([explained.to(head.dual.train_app.dtype)], [head.dual.train_speech], n_states=head.n_states, seed=0,
-                       speech_deltas=head.dual.speech_deltas)
+    dual = DualHMM.fit(
+        [explained.to(head.dual.train_app.dtype)],
+        [head.dual.train_speech],
+        n_states=head.n_states,
+        seed=0,
+        speech_deltas=head.dual.speech_deltas,
+    )
     return float((dual.decode(dual.train_speech[None]).states[0] == dual.alloc).double().mean()), r2
 
 
@@ -130,32 +138,64 @@ def main() -> None:
     seen_runs = list(head.dual.train_app.split(head.run_lengths.tolist()))
     for states, deltas in ALTERNATIVES:
         if (states, deltas) not in rows:
-            other = TalkingHead.from_pairs(head.hierarchy, head.speech, app_runs, speech_runs, head.background, head.fps,
-                                           states=states, seed=0, lag=0, speech_deltas=deltas,
-                                           observed=head.observed, observed_runs=seen_runs)
+            other = TalkingHead.from_pairs(
+                head.hierarchy,
+                head.speech,
+                app_runs,
+                speech_runs,
+                head.background,
+                head.fps,
+                states=states,
+                seed=0,
+                lag=0,
+                speech_deltas=deltas,
+                observed=head.observed,
+                observed_runs=seen_runs,
+            )
             rows[(states, deltas)] = agreement(head, other.dual, test)
     n = head.dual.alloc.numel()
     default = rows[(head.n_states, default_deltas)]
     bound, r2 = articulation_bound(head, train)
     phones = phone_bound(head, train)
-    print(f"{n} training frames at 50 Hz ({args.seconds:g} s, seed 1), held out {args.test_seconds:g} s (seed 2), "
-          f"{args.size} px, audio-visual lag {head.lag} frames")
-    print(f"default ({head.n_states} states, speech_deltas={default_deltas}): lambda_S Viterbi of the training speech "
-          f"= allocated state on {default['train']:.3f} of frames (lambda_A on the mouth: {default['mouth']:.3f}); "
-          f"held-out speech {default['held_out']:.3f}")
-    print(f"articulation bound (lambda_A on the part of c the true controls explain, R2 {r2:.3f} of c): {bound:.3f}; "
-          f"phone bound (lambda_S observing each frame's exact phone): {phones:.3f}")
+    print(
+        f"{n} training frames at 50 Hz ({args.seconds:g} s, seed 1), held out {args.test_seconds:g} s (seed 2), "
+        f"{args.size} px, audio-visual lag {head.lag} frames"
+    )
+    print(
+        f"default ({head.n_states} states, speech_deltas={default_deltas}): lambda_S Viterbi of the training speech "
+        f"= allocated state on {default['train']:.3f} of frames (lambda_A on the mouth: {default['mouth']:.3f}); "
+        f"held-out speech {default['held_out']:.3f}"
+    )
+    print(
+        f"articulation bound (lambda_A on the part of c the true controls explain, R2 {r2:.3f} of c): {bound:.3f}; "
+        f"phone bound (lambda_S observing each frame's exact phone): {phones:.3f}"
+    )
     print(f"\n{'states':>6} {'deltas':>6} {'train':>7} {'±2':>7} {'mouth':>7} {'held-out':>9}")
     for (states, deltas), r in sorted(rows.items()):
         mark = "  <- default" if (states, deltas) == (head.n_states, default_deltas) else ""
-        print(f"{states:>6} {deltas:>6} {r['train']:>7.3f} {r['within_2']:>7.3f} {r['mouth']:>7.3f} {r['held_out']:>9.3f}{mark}")
-    print(json.dumps({
-        "table": "dual_hmm_agreement", "frames": n, "states": head.n_states, "speech_deltas": default_deltas,
-        "speech_agreement": round(default["train"], 4), "mouth_agreement": round(default["mouth"], 4),
-        "held_out_agreement": round(default["held_out"], 4),
-        "articulation_bound": round(bound, 4), "articulation_r2": round(r2, 4), "phone_bound": round(phones, 4),
-        "rows": [{"states": s, "speech_deltas": d, **{k: round(v, 4) for k, v in r.items()}} for (s, d), r in sorted(rows.items())],
-    }))
+        print(
+            f"{states:>6} {deltas:>6} {r['train']:>7.3f} {r['within_2']:>7.3f} {r['mouth']:>7.3f} {r['held_out']:>9.3f}{mark}"
+        )
+    print(
+        json.dumps(
+            {
+                "table": "dual_hmm_agreement",
+                "frames": n,
+                "states": head.n_states,
+                "speech_deltas": default_deltas,
+                "speech_agreement": round(default["train"], 4),
+                "mouth_agreement": round(default["mouth"], 4),
+                "held_out_agreement": round(default["held_out"], 4),
+                "articulation_bound": round(bound, 4),
+                "articulation_r2": round(r2, 4),
+                "phone_bound": round(phones, 4),
+                "rows": [
+                    {"states": s, "speech_deltas": d, **{k: round(v, 4) for k, v in r.items()}}
+                    for (s, d), r in sorted(rows.items())
+                ],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -19,12 +19,11 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from _corpora import synthetic_corpus
+
+from facetorch.evaluate import evaluate
 from facetorch.io.audio import load_audio
 from facetorch.io.corpus import Corpus
-from facetorch.evaluate import evaluate
 from facetorch.io.layout import mouth_opening
 from facetorch.model import TalkingHead
 
@@ -59,18 +58,26 @@ def main() -> None:
     result = evaluate(head, test, weight=args.weight, window=args.window)
     t3 = time.perf_counter()
     print(name)
-    print(f"{head.n_states} states, mouth c {head.train_c.shape[1]} dims (lambda_A models {head.dual.train_app.shape[1]}), "
-          f"speech b_S {head.dual.train_speech.shape[1]} dims, {head.dual.train_app.shape[0]} training frames at 50 Hz, "
-          f"{int((head.dual.counts == 0).sum())} empty states, audio-visual lag {head.lag} frames ({head.lag * 20} ms); "
-          f"{result.n_frames} test frames scored")
+    print(
+        f"{head.n_states} states, mouth c {head.train_c.shape[1]} dims (lambda_A models {head.dual.train_app.shape[1]}), "
+        f"speech b_S {head.dual.train_speech.shape[1]} dims, {head.dual.train_app.shape[0]} training frames at 50 Hz, "
+        f"{int((head.dual.counts == 0).sum())} empty states, audio-visual lag {head.lag} frames ({head.lag * 20} ms); "
+        f"{result.n_frames} test frames scored"
+    )
     print(result.table())
     figures = {
-        "table": "lipsync", "data": "real" if args.real else "synthetic", "size": None if args.real else args.size,
-        "states": head.n_states, "lag_frames": head.lag, "weight": args.weight, "window": args.window,
+        "table": "lipsync",
+        "data": "real" if args.real else "synthetic",
+        "size": None if args.real else args.size,
+        "states": head.n_states,
+        "lag_frames": head.lag,
+        "weight": args.weight,
+        "window": args.window,
         "opening_r": {k: round(v.opening_r, 4) for k, v in result.scores.items()},
         "landmark_px": {k: round(v.landmark_px, 3) for k, v in result.scores.items()},
         "c_r_mean": {k: round(v.c_r_mean, 4) for k, v in result.scores.items()},
-        "n_fallback": result.n_fallback, "ridge_alpha": result.ridge_alpha,
+        "n_fallback": result.n_fallback,
+        "ridge_alpha": result.ridge_alpha,
         "seconds": {"data": round(t1 - t0, 1), "fit": round(t2 - t1, 1), "evaluate": round(t3 - t2, 1)},
     }
     if args.real:
@@ -80,11 +87,18 @@ def main() -> None:
             wave, _ = load_audio(wav)
             anim = head.animate(wave)
             opening = mouth_opening(anim.mouth_shape)
-            row = {"file": wav.name, "seconds": round(wave.numel() / 32000, 2), "frames": anim.mouth_c.shape[0],
-                   "n_fallback": anim.n_fallback, "opening_std": round(float(opening.std()), 4)}
+            row = {
+                "file": wav.name,
+                "seconds": round(wave.numel() / 32000, 2),
+                "frames": anim.mouth_c.shape[0],
+                "n_fallback": anim.n_fallback,
+                "opening_std": round(float(opening.std()), 4),
+            }
             drives.append(row)
-            print(f"  {row['file']:<36} {row['seconds']:>6.2f} s  {row['frames']:>5} frames  "
-                  f"fallback {row['n_fallback']:>4}  opening sd {row['opening_std']:.4f}")
+            print(
+                f"  {row['file']:<36} {row['seconds']:>6.2f} s  {row['frames']:>5} frames  "
+                f"fallback {row['n_fallback']:>4}  opening sd {row['opening_std']:.4f}"
+            )
         figures["drives"] = drives
     print(json.dumps(figures))
 

@@ -18,10 +18,10 @@ import torch
 from PIL import Image
 
 from facetorch import parent
-from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.animation.render import render
-from facetorch.synthetic import make_corpus
+from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
+from facetorch.synthetic import make_corpus
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--seconds", type=float, default=20.0)
@@ -40,7 +40,10 @@ blink = torch.tensor(corpus.meta["synthetic"]["blink"])
 
 def opening(points):  # (B, 12, 2) eye points 36..47 → (B,) mean lid gap / eye width over both eyes
     def one(p, a, b, c, d, l, r):
-        return ((p[:, a] - p[:, b]).norm(dim=-1) + (p[:, c] - p[:, d]).norm(dim=-1)) / 2 / (p[:, l] - p[:, r]).norm(dim=-1)
+        return (
+            ((p[:, a] - p[:, b]).norm(dim=-1) + (p[:, c] - p[:, d]).norm(dim=-1)) / 2 / (p[:, l] - p[:, r]).norm(dim=-1)
+        )
+
     return (one(points, 1, 5, 2, 4, 0, 3) + one(points, 7, 11, 8, 10, 6, 9)) / 2
 
 
@@ -54,7 +57,12 @@ face_hull = hull(face.frame, corpus.landmarks)
 lo = corpus.landmarks[:, 36:48].amin(1) - 4
 hi = corpus.landmarks[:, 36:48].amax(1) + 4
 ys, xs = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-eye_hull = (xs >= lo[:, None, None, 0]) & (xs <= hi[:, None, None, 0]) & (ys >= lo[:, None, None, 1]) & (ys <= hi[:, None, None, 1])
+eye_hull = (
+    (xs >= lo[:, None, None, 0])
+    & (xs <= hi[:, None, None, 0])
+    & (ys >= lo[:, None, None, 1])
+    & (ys <= hi[:, None, None, 1])
+)
 
 
 def psnr(out, mask, frames=None):
@@ -88,7 +96,9 @@ for name, (params, leaves) in variants.items():
     results[name] = {
         "psnr_face_db": psnr(out, face_hull),
         "psnr_eyes_db": psnr(out, eye_hull),
-        "psnr_eyes_blinking_db": psnr(out[closed], eye_hull[closed], corpus.frames[closed]) if bool(closed.any()) else None,
+        "psnr_eyes_blinking_db": psnr(out[closed], eye_hull[closed], corpus.frames[closed])
+        if bool(closed.any())
+        else None,
         "eye_opening_abs_err": err.mean().item(),
         "eye_opening_abs_err_blinking": err[closed].mean().item() if bool(closed.any()) else None,
     }
@@ -96,9 +106,11 @@ print("eye-opening error: of each variant's geometry (for (b) the pasted leaf's 
 print("closed eye's feathered hull may hide: see the eye-area PSNR)")
 print(f"{corpus.n_frames} frames at {size} px, {int(closed.sum())} with blink > 0.5")
 for name, r in results.items():
-    print(f"{name:45s} PSNR face {r['psnr_face_db']:.2f} dB, eyes {r['psnr_eyes_db']:.2f} dB "
-          f"(blinking {r['psnr_eyes_blinking_db']:.2f}), eye-opening error {r['eye_opening_abs_err']:.4f} "
-          f"(blinking {r['eye_opening_abs_err_blinking']:.4f})")
+    print(
+        f"{name:45s} PSNR face {r['psnr_face_db']:.2f} dB, eyes {r['psnr_eyes_db']:.2f} dB "
+        f"(blinking {r['psnr_eyes_blinking_db']:.2f}), eye-opening error {r['eye_opening_abs_err']:.4f} "
+        f"(blinking {r['eye_opening_abs_err_blinking']:.4f})"
+    )
 frame = int(blink.argmax())
 row = [corpus.frames[frame]] + [images[n][frame] for n in list(variants)[1:]]
 tile = np.concatenate([r.numpy() for r in row], 1)

@@ -40,8 +40,8 @@ from pathlib import Path
 import torch
 
 from facetorch import parent
-from facetorch.io.corpus import Corpus
 from facetorch.appearance.hierarchy import Hierarchy
+from facetorch.io.corpus import Corpus
 from facetorch.synthetic import make_corpus
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
@@ -89,22 +89,33 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
     for method, (c, seconds) in rows.items():
         d = distances[method] = metric.mahalanobis(c - truth)
         table[method] = {
-            "d_mean": float(d.mean()), "d_var": float(d.var()),
-            "d2_mean": float(d.pow(2).mean()), "d2_var": float(d.pow(2).var()),
-            "s_per_frame": seconds / n_frames, "frames_per_s": n_frames / seconds if seconds == seconds else None,
+            "d_mean": float(d.mean()),
+            "d_var": float(d.var()),
+            "d2_mean": float(d.pow(2).mean()),
+            "d2_var": float(d.pow(2).var()),
+            "s_per_frame": seconds / n_frames,
+            "frames_per_s": n_frames / seconds if seconds == seconds else None,
             "d2_per_mode": ((c - truth).pow(2) / metric.eigenvalues).mean(0).tolist(),
         }
         if blinking is not None:
             table[method] |= {"d_mean_blink": float(d[blinking].mean()), "d_mean_rest": float(d[~blinking].mean())}
     return {
-        "name": name, "frames": corpus.n_frames, "size": list(corpus.size), "fit_s": fit_s,
-        "k_face": metric.n_components, "k_mouth": model["mouth"].appearance.n_components,
-        "face_pixels": model.root.frame.n_pixels, "mouth_pixels": model["mouth"].frame.n_pixels,
-        "blink_frames": None if blinking is None else int(blinking.sum()), "methods": table,
+        "name": name,
+        "frames": corpus.n_frames,
+        "size": list(corpus.size),
+        "fit_s": fit_s,
+        "k_face": metric.n_components,
+        "k_mouth": model["mouth"].appearance.n_components,
+        "face_pixels": model.root.frame.n_pixels,
+        "mouth_pixels": model["mouth"].frame.n_pixels,
+        "blink_frames": None if blinking is None else int(blinking.sum()),
+        "methods": table,
         "paired": {f"{a} - {b}": _paired(distances[a], distances[b]) for a, b in PAIRS},
         "eigenvalues": metric.eigenvalues.tolist(),
         "r2_from_mouth": _r2(mouth[0], face[0]).tolist(),
-        "r2_from_blink": None if blink is None else _r2(torch.tensor(blink)[model.training_frames, None], face[0]).tolist(),
+        "r2_from_blink": None
+        if blink is None
+        else _r2(torch.tensor(blink)[model.training_frames, None], face[0]).tolist(),
     }
 
 
@@ -121,7 +132,9 @@ def _paired(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     return {"mean": float(diff.mean()), "se": float(diff.std() / diff.numel() ** 0.5)}
 
 
-def _oracles(face_c: torch.Tensor, mouth_c: torch.Tensor, mouth_eig: torch.Tensor, pick: torch.Tensor, knn: int = 20) -> dict[str, torch.Tensor]:
+def _oracles(
+    face_c: torch.Tensor, mouth_c: torch.Tensor, mouth_eig: torch.Tensor, pick: torch.Tensor, knn: int = 20
+) -> dict[str, torch.Tensor]:
     """Reference predictions of the face c at ``pick`` from the mouth c of all T training frames.
 
     ``face_c (T, k)``, ``mouth_c (T, k_l)`` → name → (len(pick), k). Held-out fits leave out
@@ -149,35 +162,51 @@ def show_modes(result: dict) -> None:
     methods = ["approximation", "simplex", "gradient", "oracle linear (in-sample)"]
     blink = result["r2_from_blink"]
     print("\nper face mode: mean (ĉ − c)²/λ over the frames (these add up to the mean d²)")
-    print(f"{'mode':>4s} {'λ':>8s} {'R² mouth':>9s}" + (f" {'R² blink':>9s}" if blink else "") + "".join(f" {m[:13]:>13s}" for m in methods))
+    print(
+        f"{'mode':>4s} {'λ':>8s} {'R² mouth':>9s}"
+        + (f" {'R² blink':>9s}" if blink else "")
+        + "".join(f" {m[:13]:>13s}" for m in methods)
+    )
     for k, eig in enumerate(result["eigenvalues"]):
         row = f"{k:4d} {eig:8.3g} {result['r2_from_mouth'][k]:9.3f}" + (f" {blink[k]:9.3f}" if blink else "")
         print(row + "".join(f" {result['methods'][m]['d2_per_mode'][k]:13.3f}" for m in methods))
 
 
 def show(result: dict) -> None:
-    print(f"\n{result['name']}: {result['frames']} frames {result['size'][1]}x{result['size'][0]}, "
-          f"face k={result['k_face']} ({result['face_pixels']} px), mouth k={result['k_mouth']} ({result['mouth_pixels']} px)")
+    print(
+        f"\n{result['name']}: {result['frames']} frames {result['size'][1]}x{result['size'][0]}, "
+        f"face k={result['k_face']} ({result['face_pixels']} px), mouth k={result['k_mouth']} ({result['mouth_pixels']} px)"
+    )
     split = result["blink_frames"] is not None
     extra = f" {'d blink':>8s} {'d rest':>8s}" if split else ""
     print(f"{'method':31s} {'mean d':>8s} {'var d':>8s} {'mean d²':>9s} {'var d²':>9s} {'s/frame':>10s}{extra}")
     for method, row in result["methods"].items():
         extra = f" {row['d_mean_blink']:8.3f} {row['d_mean_rest']:8.3f}" if split else ""
-        print(f"{method:31s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} {row['s_per_frame']:10.2e}{extra}")
+        print(
+            f"{method:31s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} {row['s_per_frame']:10.2e}{extra}"
+        )
     if split:
         print(f"({result['blink_frames']} of the frames have a blink under way)")
     m = result["methods"]
     lower = lambda method: 100 * (1 - m[method]["d_mean"] / m["approximation"]["d_mean"])  # noqa: E731
-    print(f"approximation {m['approximation']['frames_per_s']:.0f} frames/s "
-          f"({m['approximation (warps prebuilt)']['frames_per_s']:.0f} with the warps built once)")
-    print(f"mean d lower than the approximation's: gradient {lower('gradient'):+.1f} %; in-sample linear oracle "
-          f"{lower('oracle linear (in-sample)'):+.1f} %, held-out linear {lower('oracle linear (held out)'):+.1f} %, "
-          f"held-out k-NN {lower('oracle 20-NN (held out)'):+.1f} %")
-    print("frame by frame, mean difference of d ± its standard error: " + "; ".join(
-        f"{pair} {p['mean']:+.3f} ± {p['se']:.3f}" for pair, p in result["paired"].items()))
+    print(
+        f"approximation {m['approximation']['frames_per_s']:.0f} frames/s "
+        f"({m['approximation (warps prebuilt)']['frames_per_s']:.0f} with the warps built once)"
+    )
+    print(
+        f"mean d lower than the approximation's: gradient {lower('gradient'):+.1f} %; in-sample linear oracle "
+        f"{lower('oracle linear (in-sample)'):+.1f} %, held-out linear {lower('oracle linear (held out)'):+.1f} %, "
+        f"held-out k-NN {lower('oracle 20-NN (held out)'):+.1f} %"
+    )
+    print(
+        "frame by frame, mean difference of d ± its standard error: "
+        + "; ".join(f"{pair} {p['mean']:+.3f} ± {p['se']:.3f}" for pair, p in result["paired"].items())
+    )
     best = max(lower(k) for k in m if k.startswith("oracle"))
     if best < 20:
-        print(f"-> 20 % below the approximation is out of reach here: the best oracle from the mouth c is only {best:.1f} % below it")
+        print(
+            f"-> 20 % below the approximation is out of reach here: the best oracle from the mouth c is only {best:.1f} % below it"
+        )
 
 
 def main() -> None:
@@ -196,19 +225,40 @@ def main() -> None:
     results = []
     if not args.no_synthetic:
         synthetic = make_corpus(seconds=args.seconds, size=args.size, speaker=0, seed=0)
-        results.append(evaluate(f"synthetic speaker 0, {args.seconds:g} s", synthetic, args.frames, args.simplex_iter, args.gradient_iter))
+        results.append(
+            evaluate(
+                f"synthetic speaker 0, {args.seconds:g} s",
+                synthetic,
+                args.frames,
+                args.simplex_iter,
+                args.gradient_iter,
+            )
+        )
         show(results[-1])
         if args.modes:
             show_modes(results[-1])
     if not args.no_real:
-        real = Corpus.from_video(REAL / "video" / "WDA_KatieHill_000.mp4", REAL / "landmarks" / "WDA_KatieHill_000.dlib68.npy")
+        real = Corpus.from_video(
+            REAL / "video" / "WDA_KatieHill_000.mp4", REAL / "landmarks" / "WDA_KatieHill_000.dlib68.npy"
+        )
         results.append(evaluate("WDA_KatieHill_000", real, args.frames, args.simplex_iter, args.gradient_iter))
         show(results[-1])
         if args.modes:
             show_modes(results[-1])
-    print("\npaper (own data, 3 min):", ", ".join(f"{k} mean {m} var {v}" for k, (m, v) in PAPER.items()),
-          "(the paper does not say whether it reports d or d²)")
-    print(json.dumps({"bench": "paper_table", "distance": "Mahalanobis d under the face's combined eigenvalues", "results": results}))
+    print(
+        "\npaper (own data, 3 min):",
+        ", ".join(f"{k} mean {m} var {v}" for k, (m, v) in PAPER.items()),
+        "(the paper does not say whether it reports d or d²)",
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "paper_table",
+                "distance": "Mahalanobis d under the face's combined eigenvalues",
+                "results": results,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 from facetorch.io.corpus import Corpus
 from facetorch.model import TalkingHead
 from facetorch.synthetic import make_corpus
 
 
-@lru_cache(maxsize=None)
+@cache
 def corpora() -> tuple[Corpus, Corpus]:
     """5 s of the synthetic speaker to train on, 2 s of other speech by the same speaker to test on."""
     return make_corpus(seconds=5.0, size=64, speaker=0, seed=1), make_corpus(seconds=2.0, size=64, speaker=0, seed=2)
 
 
-@lru_cache(maxsize=None)
+@cache
 def trained() -> TalkingHead:
     """A 6-state model of the training corpus."""
     return TalkingHead.fit(corpora()[0], states=6, seed=0, n_iter=10)

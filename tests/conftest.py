@@ -25,7 +25,7 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _synthetic(seconds: float, size: int, speaker: int, seed: int):
     from facetorch.synthetic import make_corpus
 

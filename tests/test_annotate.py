@@ -12,7 +12,12 @@ import torch
 
 from facetorch import annotate
 from facetorch.annotate import (
-    MissingExtraError, annotate_frames, annotate_image, annotate_video, box_from_landmarks, predictor_path,
+    MissingExtraError,
+    annotate_frames,
+    annotate_image,
+    annotate_video,
+    box_from_landmarks,
+    predictor_path,
 )
 from facetorch.cli import main
 from facetorch.errors import FacetorchError, InputError, LandmarkError
@@ -86,7 +91,10 @@ def test_box_from_landmarks_is_where_the_detector_puts_a_frontal_face(real):
         detected = np.array([(box.left() + box.right()) / 2, (box.top() + box.bottom()) / 2])
         offsets.append((centre - detected) / box.width())
         ratios.append(width / box.width())
-    assert np.abs(np.mean(offsets, 0)).max() < 0.05 and abs(np.mean(ratios) - 1) < 0.05, (np.mean(offsets, 0), np.mean(ratios))
+    assert np.abs(np.mean(offsets, 0)).max() < 0.05 and abs(np.mean(ratios) - 1) < 0.05, (
+        np.mean(offsets, 0),
+        np.mean(ratios),
+    )
 
 
 def test_video_frames_match_the_stored_dlib_annotation(real):

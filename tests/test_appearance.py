@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from facetorch.appearance.models import AppearanceModel, ColourModel
 from facetorch.appearance.color import wrap_angle
+from facetorch.appearance.models import AppearanceModel, ColourModel
 from facetorch.errors import FitError, InputError
 
 
@@ -135,8 +135,10 @@ def test_colour_model_ignores_hue_of_grey_pixels():
 def test_colour_decode_differentiable_and_state_round_trip():
     hue, sat = _colour_set(t=20, p=30)
     model = ColourModel.fit(hue, sat)
-    b = (torch.randn(2, model.hue.n_components, dtype=torch.float64, requires_grad=True),
-         torch.randn(2, model.sat.n_components, dtype=torch.float64, requires_grad=True))
+    b = (
+        torch.randn(2, model.hue.n_components, dtype=torch.float64, requires_grad=True),
+        torch.randn(2, model.sat.n_components, dtype=torch.float64, requires_grad=True),
+    )
     assert torch.autograd.gradcheck(lambda u, v: model.decode(u * 0.01, v * 0.01), b)
     loaded = ColourModel.empty(dtype=torch.float64)
     loaded.load_state_dict(model.state_dict())

@@ -13,8 +13,16 @@ import torch
 import torchaudio.functional as AF
 
 import facetorch.io.audio
-from facetorch.io.audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, stream_audio, to_mono
 from facetorch.errors import InputError, MediaError
+from facetorch.io.audio import (
+    SAMPLE_RATE,
+    load_audio,
+    read_audio_channels,
+    resample_to,
+    save_wav,
+    stream_audio,
+    to_mono,
+)
 from facetorch.io.video import write_video
 
 
@@ -106,8 +114,12 @@ def test_save_wav_takes_a_whole_float_rate_as_that_rate(tmp_path):
 @pytest.mark.parametrize("bad", [0, 2.5, math.inf, math.nan])
 def test_stream_audio_and_resample_refuse_rates_that_are_not_positive_integers(tmp_path, bad):
     path = _write_float_wav(tmp_path / "a.wav", np.zeros(100))
-    for call in (lambda: next(stream_audio(path, bad)), lambda: next(stream_audio(path, SAMPLE_RATE, bad)),
-                 lambda: resample_to(torch.zeros(10), bad), lambda: resample_to(torch.zeros(10), SAMPLE_RATE, bad)):
+    for call in (
+        lambda: next(stream_audio(path, bad)),
+        lambda: next(stream_audio(path, SAMPLE_RATE, bad)),
+        lambda: resample_to(torch.zeros(10), bad),
+        lambda: resample_to(torch.zeros(10), SAMPLE_RATE, bad),
+    ):
         with pytest.raises(InputError, match="must be a positive integer"):
             call()
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from facetorch.io.audio import SAMPLE_RATE, save_wav
-from facetorch.errors import InputError, ModelFileError
 from test_cli import Unwritable
 from test_pipeline import cut, tiny_head
+
+from facetorch.errors import InputError, ModelFileError
+from facetorch.io.audio import SAMPLE_RATE, save_wav
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "batch_synthesize.py"
 
@@ -42,9 +42,11 @@ def model_path(synth, tmp_path_factory) -> Path:
 def in_dir(real, synth, tmp_path_factory) -> Path:
     """Three short speech files of three kinds, one corrupt file, and things that are not inputs."""
     d = tmp_path_factory.mktemp("in")
-    cut(real / "audio" / "imagine_48k_24bit_stereo.wav", d / "imagine_48k_24bit_stereo.wav", 1.2)  # 24-bit stereo 48 kHz
+    cut(
+        real / "audio" / "imagine_48k_24bit_stereo.wav", d / "imagine_48k_24bit_stereo.wav", 1.2
+    )  # 24-bit stereo 48 kHz
     cut(real / "audio" / "RD_Radio31_000.wav", d / "radio.flac", 1.0)  # 16 kHz stereo, as FLAC
-    save_wav(d / "synthetic.wav", synth(4.0, 64, 0, 0).audio[: SAMPLE_RATE], SAMPLE_RATE)  # 32 kHz float
+    save_wav(d / "synthetic.wav", synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE], SAMPLE_RATE)  # 32 kHz float
     (d / "corrupt.wav").write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunk" * 10)
     (d / "notes.txt").write_text("not audio")
     (d / ".hidden.wav").write_bytes(b"a half-copied file")
@@ -85,8 +87,12 @@ def test_batch_on_a_dask_local_cluster_matches(model_path, in_dir, tmp_path):
     dask_out, process_out = tmp_path / "dask", tmp_path / "process"
     threads = torch.get_num_threads()  # the workers set it, and they share this process
     try:
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
-            summary = batch.run_batch(model_path, good, dask_out, workers=2, executor="dask", scheduler=cluster.scheduler_address)
+        with distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster:
+            summary = batch.run_batch(
+                model_path, good, dask_out, workers=2, executor="dask", scheduler=cluster.scheduler_address
+            )
             assert len(cluster.scheduler_info["workers"]) == 2
     finally:
         torch.set_num_threads(threads)
@@ -117,9 +123,13 @@ def test_a_failing_file_on_dask_is_one_line(model_path, in_dir, tmp_path, capfd)
     worker_log = logging.getLogger("distributed.worker")
     worker_log.addHandler(catch)
     try:
-        with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        with distributed.LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster:
             capfd.readouterr()
-            status = batch.main([str(model_path), str(bad), str(tmp_path / "out"), "--scheduler", cluster.scheduler_address])
+            status = batch.main(
+                [str(model_path), str(bad), str(tmp_path / "out"), "--scheduler", cluster.scheduler_address]
+            )
             err = capfd.readouterr().err
     finally:
         worker_log.removeHandler(catch)
@@ -131,8 +141,20 @@ def test_a_failing_file_on_dask_is_one_line(model_path, in_dir, tmp_path, capfd)
 
 
 def test_batch_dask_refusals(model_path, in_dir, tmp_path, monkeypatch, capsys):
-    assert batch.main([str(model_path), str(in_dir), str(tmp_path / "out"), "--executor", "process",
-                       "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert (
+        batch.main(
+            [
+                str(model_path),
+                str(in_dir),
+                str(tmp_path / "out"),
+                "--executor",
+                "process",
+                "--scheduler",
+                "tcp://127.0.0.1:1",
+            ]
+        )
+        == 2
+    )
     assert "--scheduler tcp://127.0.0.1:1 is a dask scheduler; the process executor has none" in _error_line(capsys)
     monkeypatch.setitem(sys.modules, "dask", None)  # as if not installed: importing it raises ImportError
     monkeypatch.setitem(sys.modules, "dask.distributed", None)
@@ -183,15 +205,26 @@ def test_batch_refusals_name_the_path_and_make_no_output_folder(model_path, in_d
 def test_batch_unreachable_scheduler_is_refused_before_the_output_folder(model_path, in_dir, tmp_path):
     dask = pytest.importorskip("dask")
     pytest.importorskip("dask.distributed")
-    with dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}), \
-            pytest.raises(InputError, match="cannot reach the dask scheduler at tcp://127.0.0.1:1"):
+    with (
+        dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}),
+        pytest.raises(InputError, match="cannot reach the dask scheduler at tcp://127.0.0.1:1"),
+    ):
         batch.run_batch(model_path, in_dir, tmp_path / "out", executor="dask", scheduler="tcp://127.0.0.1:1")
     assert not (tmp_path / "out").exists()
 
 
 def test_batch_help_describes_every_argument_in_plain_text(capsys):
     actions = [a for a in batch.build_parser()._actions if a.dest != "help"]
-    assert {a.dest for a in actions} >= {"model", "in_dir", "out_dir", "workers", "executor", "scheduler", "trellis", "parent"}
+    assert {a.dest for a in actions} >= {
+        "model",
+        "in_dir",
+        "out_dir",
+        "workers",
+        "executor",
+        "scheduler",
+        "trellis",
+        "parent",
+    }
     for action in actions:
         assert action.help, action.dest
         if action.default is not None and action.dest != "workers":  # workers: "cores / 2", not a number
@@ -200,7 +233,6 @@ def test_batch_help_describes_every_argument_in_plain_text(capsys):
     text = capsys.readouterr().out
     assert "``" not in text and ":func:" not in text and ":mod:" not in text
     assert "example:\n  .venv/bin/python scripts/batch_synthesize.py " in text
-
 
 
 def test_a_full_stdout_is_one_error_line_and_a_closed_one_is_quiet(model_path, tmp_path, monkeypatch, capsys):

@@ -14,12 +14,12 @@ import av
 import numpy as np
 import pytest
 import torch
+from test_pipeline import tiny_head
 
-from facetorch.io.audio import SAMPLE_RATE, save_wav
 from facetorch.cli import MAX_UPSAMPLE, VIDEO_SUFFIXES, build_parser, main
+from facetorch.io.audio import SAMPLE_RATE, save_wav
 from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.io.video import write_video
-from test_pipeline import tiny_head
 
 
 def _subcommands() -> list[str]:
@@ -38,8 +38,16 @@ def test_every_subcommand_explains_itself(capsys):
 
 def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys):
     missing = tmp_path / "nothing.mp4"
-    status = main(["import", str(missing), "--landmarks", str(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"),
-                   "-o", str(tmp_path / "c")])
+    status = main(
+        [
+            "import",
+            str(missing),
+            "--landmarks",
+            str(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"),
+            "-o",
+            str(tmp_path / "c"),
+        ]
+    )
     out, err = capsys.readouterr()
     assert status == 2 and out == ""
     assert err.count("\n") == 1 and err.startswith("facetorch: error: ") and str(missing) in err
@@ -59,8 +67,16 @@ def test_bad_arguments_are_status_2(capsys):
 
 def test_import_writes_a_corpus_that_loads(tmp_path, real, capsys):
     out_dir = tmp_path / "katie"
-    status = main(["import", str(real / "video" / "WDA_KatieHill_000.mp4"),
-                   "--landmarks", str(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"), "-o", str(out_dir)])
+    status = main(
+        [
+            "import",
+            str(real / "video" / "WDA_KatieHill_000.mp4"),
+            "--landmarks",
+            str(real / "landmarks" / "WDA_KatieHill_000.dlib68.npy"),
+            "-o",
+            str(out_dir),
+        ]
+    )
     out = capsys.readouterr().out
     assert status == 0 and out.count("\n") == 1 and out.startswith(f"wrote {out_dir}: 200 frames 512x512 at 25 fps")
     corpus = load_corpus(out_dir)
@@ -70,8 +86,10 @@ def test_import_writes_a_corpus_that_loads(tmp_path, real, capsys):
 def _tiny_corpus(seconds: float, size: int, fps: float) -> Corpus:
     t = round(seconds * fps)
     return Corpus(
-        frames=torch.zeros(t, size, size, 3, dtype=torch.uint8), fps=fps,
-        audio=torch.zeros(round(seconds * 32_000)), landmarks=torch.zeros(t, 68, 2),
+        frames=torch.zeros(t, size, size, 3, dtype=torch.uint8),
+        fps=fps,
+        audio=torch.zeros(round(seconds * 32_000)),
+        landmarks=torch.zeros(t, 68, 2),
         valid=torch.ones(t, dtype=torch.bool),
     )
 
@@ -92,7 +110,9 @@ def test_synth_calls_make_corpus_and_saves_it(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().out.startswith(f"wrote {tmp_path / 's'}: 10 frames 32x32 at 25 fps")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("facetorch.synthetic") is None, reason="facetorch.synthetic not written yet")
+@pytest.mark.skipif(
+    importlib.util.find_spec("facetorch.synthetic") is None, reason="facetorch.synthetic not written yet"
+)
 def test_synth_with_the_real_generator(tmp_path):
     assert main(["synth", str(tmp_path / "s"), "--seconds", "1", "--size", "64"]) == 0
     corpus = load_corpus(tmp_path / "s")
@@ -150,9 +170,14 @@ def _bad_outputs(tmp: Path) -> list[tuple[str, str]]:
     (tmp / "afile").write_text("a file")
     (tmp / "somefolder").mkdir()
     bad = [
-        ("out", "ends in .mp4"), ("out.xyz", "ends in .mp4"), ("o.wav", "ends in .mp4"), ("out.webm", "ends in .mp4"),
-        (f"{tmp}/somefolder/", "is a folder"), (f"{tmp}/somefolder", "is a folder"),
-        (f"{tmp}/afile/x.mp4", "afile is a file, not a folder"), (f"{tmp}/nodir/x.mp4", "does not exist"),
+        ("out", "ends in .mp4"),
+        ("out.xyz", "ends in .mp4"),
+        ("o.wav", "ends in .mp4"),
+        ("out.webm", "ends in .mp4"),
+        (f"{tmp}/somefolder/", "is a folder"),
+        (f"{tmp}/somefolder", "is a folder"),
+        (f"{tmp}/afile/x.mp4", "afile is a file, not a folder"),
+        (f"{tmp}/nodir/x.mp4", "does not exist"),
     ]
     if Path("/proc").is_dir():  # refuses new files even to root, whom os.access says yes to
         bad.append(("/proc/x.mp4", "not writable"))
@@ -164,7 +189,9 @@ def test_animate_refuses_an_unwritable_video_before_the_work(model_path, speech,
     for out, words in _bad_outputs(tmp_path):
         assert main(["animate", str(model_path), str(speech), "-o", out]) == 2, out
         _one_error_line(capsys, out, words)
-    assert main(["animate", str(model_path), str(speech), "-o", str(tmp_path / "x.mp4"), "--params", "/proc/x.npz"]) == 2
+    assert (
+        main(["animate", str(model_path), str(speech), "-o", str(tmp_path / "x.mp4"), "--params", "/proc/x.npz"]) == 2
+    )
     _one_error_line(capsys, "/proc/x.npz", "not writable")
 
 
@@ -313,8 +340,12 @@ sys.exit(main(["synth", sys.argv[1], "--seconds", "0.2", "--size", "32"]))
 
 
 def test_sigterm_midway_is_status_143_and_leaves_no_temporary(tmp_path):
-    run = subprocess.Popen([sys.executable, "-c", _TERMINATED_MIDWAY, str(tmp_path / "corpus")],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = subprocess.Popen(
+        [sys.executable, "-c", _TERMINATED_MIDWAY, str(tmp_path / "corpus")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert run.stdout.readline() == "writing\n"
     assert [p.name for p in tmp_path.iterdir()][0].startswith(".half.bin.")  # the temporary exists
     run.send_signal(signal.SIGTERM)
@@ -410,7 +441,9 @@ def test_train_and_evaluate_refuse_an_output_inside_the_corpus(model_path, tmp_p
     assert {p.name: p.read_bytes() for p in corpus.iterdir()} == before
     (corpus / "m.pt").write_bytes(model_path.read_bytes())  # the default --json, beside the model, is in it too
     assert main(["evaluate", str(corpus / "m.pt"), str(corpus)]) == 2
-    _one_error_line(capsys, f"{corpus / 'm.eval.json'} (--json, by default beside MODEL.pt) is inside the corpus folder")
+    _one_error_line(
+        capsys, f"{corpus / 'm.eval.json'} (--json, by default beside MODEL.pt) is inside the corpus folder"
+    )
 
 
 def test_import_refuses_an_input_inside_the_corpus_it_replaces(small_video, tmp_path, monkeypatch, capsys):
@@ -465,8 +498,11 @@ class Unwritable:
 
 
 def _stub_synth(monkeypatch):
-    monkeypatch.setitem(sys.modules, "facetorch.synthetic", types.SimpleNamespace(
-        make_corpus=lambda *, seconds, size, fps, **_: _tiny_corpus(seconds, size, fps)))
+    monkeypatch.setitem(
+        sys.modules,
+        "facetorch.synthetic",
+        types.SimpleNamespace(make_corpus=lambda *, seconds, size, fps, **_: _tiny_corpus(seconds, size, fps)),
+    )
 
 
 def test_a_full_stdout_is_one_error_line_and_a_closed_one_is_quiet(tmp_path, monkeypatch, capsys):
@@ -492,15 +528,19 @@ def test_a_reader_that_has_gone_ends_the_process_quietly(tmp_path):
     import os
     import subprocess
 
-    code = ("import sys, types, torch; from facetorch.io.corpus import Corpus; from facetorch.cli import main\n"
-            "sys.modules['facetorch.synthetic'] = types.SimpleNamespace(make_corpus=lambda **k: Corpus("
-            "frames=torch.zeros(2, 16, 16, 3, dtype=torch.uint8), fps=25.0, audio=torch.zeros(2560), "
-            "landmarks=torch.zeros(2, 68, 2), valid=torch.ones(2, dtype=torch.bool)))\n"
-            f"sys.exit(main(['synth', {str(tmp_path / 's')!r}]))")
+    code = (
+        "import sys, types, torch; from facetorch.io.corpus import Corpus; from facetorch.cli import main\n"
+        "sys.modules['facetorch.synthetic'] = types.SimpleNamespace(make_corpus=lambda **k: Corpus("
+        "frames=torch.zeros(2, 16, 16, 3, dtype=torch.uint8), fps=25.0, audio=torch.zeros(2560), "
+        "landmarks=torch.zeros(2, 68, 2), valid=torch.ones(2, dtype=torch.bool)))\n"
+        f"sys.exit(main(['synth', {str(tmp_path / 's')!r}]))"
+    )
     read, write = os.pipe()
     os.close(read)
     try:
-        done = subprocess.run([sys.executable, "-c", code], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120)
+        done = subprocess.run(
+            [sys.executable, "-c", code], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120
+        )
     finally:
         os.close(write)
     assert done.returncode == 141 and "Error" not in done.stderr and "error" not in done.stderr, done.stderr

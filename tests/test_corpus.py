@@ -11,9 +11,9 @@ import pytest
 import soundfile as sf
 import torch
 
+from facetorch.errors import CorpusError, InputError, LandmarkError, MediaError
 from facetorch.io.audio import SAMPLE_RATE
 from facetorch.io.corpus import Corpus, load_corpus, save_corpus
-from facetorch.errors import CorpusError, InputError, LandmarkError, MediaError
 from facetorch.io.video import write_video
 
 
@@ -37,8 +37,12 @@ def _small_corpus(t: int = 10, size: int = 64) -> Corpus:
         "ticks": [[i / 25, (i + 1) / 25, "tick"] for i in range(t)],  # segments, one per frame
     }
     return Corpus(
-        frames=torch.randint(0, 256, (t, size, size, 3), dtype=torch.uint8), fps=25.0,
-        audio=_tone(t / 25), landmarks=landmarks, valid=valid, meta=meta,
+        frames=torch.randint(0, 256, (t, size, size, 3), dtype=torch.uint8),
+        fps=25.0,
+        audio=_tone(t / 25),
+        landmarks=landmarks,
+        valid=valid,
+        meta=meta,
     ).validate()
 
 
@@ -54,7 +58,12 @@ def _assert_same(a: Corpus, b: Corpus) -> None:
 def test_save_load_round_trip_is_exact(tmp_path):
     corpus = _small_corpus()
     save_corpus(corpus, tmp_path / "c")
-    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["audio.wav", "landmarks.npy", "meta.json", "video.mp4"]
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == [
+        "audio.wav",
+        "landmarks.npy",
+        "meta.json",
+        "video.mp4",
+    ]
     meta = json.loads((tmp_path / "c" / "meta.json").read_text())
     assert (meta["fps"], meta["layout"], meta["n_frames"], meta["sample_rate"]) == (25.0, "ibug68", 10, SAMPLE_RATE)
     assert meta["invalid_indices"] == [3, 5] and meta["regions"]["mouth"] == list(range(48, 68))
@@ -207,8 +216,11 @@ def test_from_video_carries_landmarks_of_a_vfr_clip_through_the_resampling(real)
 
 @pytest.mark.parametrize(
     ("shape", "match"),
-    [((200, 68, 3), r"shape \(T, L, 2\)"), ((200, 67, 2), "67 points per frame, layout ibug68 has 68"),
-     ((190, 68, 2), "has 190 frames, video .* has 200")],
+    [
+        ((200, 68, 3), r"shape \(T, L, 2\)"),
+        ((200, 67, 2), "67 points per frame, layout ibug68 has 68"),
+        ((190, 68, 2), "has 190 frames, video .* has 200"),
+    ],
 )
 def test_from_video_refuses_landmarks_of_the_wrong_shape(real, tmp_path, shape, match):
     path = tmp_path / "L.npy"
@@ -255,8 +267,13 @@ def _unreadable_landmarks(path):
     (path / "text.npy").write_text("hello\n")
     np.save(path / "objects.npy", np.array([{"frame": 0}], dtype=object), allow_pickle=True)
     (path / "folder.npy").mkdir()
-    return {"truncated": "truncated or corrupt", "header": "not a .npy array file", "text": "not a .npy array file",
-            "objects": "holds Python objects", "folder": "is a folder"}
+    return {
+        "truncated": "truncated or corrupt",
+        "header": "not a .npy array file",
+        "text": "not a .npy array file",
+        "objects": "holds Python objects",
+        "folder": "is a folder",
+    }
 
 
 def test_from_video_says_what_an_unreadable_landmarks_file_is(tmp_path):

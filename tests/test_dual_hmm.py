@@ -8,12 +8,14 @@ import pytest
 import torch
 import torchaudio.functional as AF
 
-from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.errors import FitError, InputError
+from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
 from facetorch.speech.hmm import GaussianHMM
 
 
-def _problem(n: int = 400, seed: int = 0, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _problem(
+    n: int = 400, seed: int = 0, dtype: torch.dtype = torch.float64
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Three "visemes" in runs of 15-40 frames: appearance (2-D) and speech (3-D) both reveal them."""
     g = torch.Generator().manual_seed(seed)
     labels, state = [], 0
@@ -83,7 +85,11 @@ def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> No
     dual, apps, _, labels = fitted
     c = torch.cat(apps)
     direct = torch.stack(
-        [((c - mu) @ torch.linalg.inv(cov) * (c - mu)).sum(1) for mu, cov in zip(dual.appearance.means, dual.appearance.covars)], 1
+        [
+            ((c - mu) @ torch.linalg.inv(cov) * (c - mu)).sum(1)
+            for mu, cov in zip(dual.appearance.means, dual.appearance.covars)
+        ],
+        1,
     )
     torch.testing.assert_close(mahalanobis_to_states(c, dual.appearance.means, dual.appearance.covars), direct)
     assert torch.equal(dual.alloc, direct.argmin(1))
@@ -124,7 +130,9 @@ def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() 
     eye2, eye3 = torch.eye(2, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
     # four states; state 3 sits far from every frame, nearer to state 1 than to 0 or 2
     app_means = torch.tensor([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0], [30.0, 2.0]], dtype=torch.float64)
-    speech_means = torch.tensor([[0.0, 0.0, 0.0], [-3.0, 1.0, 0.0], [1.0, -3.0, 2.0], [10.0, 10.0, 10.0]], dtype=torch.float64)
+    speech_means = torch.tensor(
+        [[0.0, 0.0, 0.0], [-3.0, 1.0, 0.0], [1.0, -3.0, 2.0], [10.0, 10.0, 10.0]], dtype=torch.float64
+    )
     log_pi = torch.full((4,), -math.log(4), dtype=torch.float64)
     log_T = torch.full((4, 4), -math.log(4), dtype=torch.float64)
     lam_a = GaussianHMM(log_pi, log_T, app_means, 0.25 * eye2.expand(4, 2, 2).clone())
@@ -143,7 +151,9 @@ def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() 
 
 def test_float32_matches_float64(fitted) -> None:
     dual, apps, speeches, _ = fitted
-    single = DualHMM.fit([a.float() for a in apps], [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2)
+    single = DualHMM.fit(
+        [a.float() for a in apps], [s.float() for s in speeches], n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2
+    )
     assert single.train_app.dtype == torch.float32
     assert float((single.alloc == dual.alloc).double().mean()) > 0.99
     torch.testing.assert_close(single.speech.means.double(), dual.speech.means, rtol=1e-3, atol=1e-3)

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from _trained import corpora, trained
+
 from facetorch.errors import InputError
 from facetorch.evaluate import BASELINES, Evaluation, RidgeRegression, context_stack, evaluate, pearson, state_means
 from facetorch.model import TalkingHead
@@ -55,9 +55,20 @@ def test_state_means_are_the_appearance_hmm_means() -> None:
     head = trained()
     # a λA of the rendered mouth's c (no low-passed mouth of its own): the γ-weighted means of c
     # are λA's (converged) M-step means
-    paper = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-                                   [head.dual.train_speech], head.background, head.fps, states=6, seed=0, n_iter=10)
-    torch.testing.assert_close(state_means(paper), paper.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std()))
+    paper = TalkingHead.from_pairs(
+        head.hierarchy,
+        head.speech,
+        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+        [head.dual.train_speech],
+        head.background,
+        head.fps,
+        states=6,
+        seed=0,
+        n_iter=10,
+    )
+    torch.testing.assert_close(
+        state_means(paper), paper.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std())
+    )
 
 
 def test_pearson_matches_numpy() -> None:

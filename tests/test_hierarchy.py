@@ -2,19 +2,18 @@ import io
 import json
 import math
 
-import numpy as np
 import pytest
 import torch
 from scipy import ndimage
 from skimage.draw import polygon
 
 from facetorch.appearance.color import rgb_to_yiq
-from facetorch.io.corpus import Corpus
-from facetorch.errors import FitError, InputError, LandmarkError
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA, Hierarchy, Node
-from facetorch.io.layout import mouth_opening
 from facetorch.appearance.shape import rotation_matrix
 from facetorch.appearance.warp import to_reference
+from facetorch.errors import FitError, InputError, LandmarkError
+from facetorch.io.corpus import Corpus
+from facetorch.io.layout import mouth_opening
 
 
 def _landmarks(opening: torch.Tensor, size: int) -> torch.Tensor:
@@ -60,7 +59,11 @@ def _corpus(t: int = 48, size: int = 96, seed: int = 0) -> tuple[Corpus, torch.T
     for i in range(t):
         p = pts[i].numpy()
         face = list(range(17)) + [26, 25, 24, 23, 22, 21, 20, 19, 18, 17]
-        for idx, colour in ((face, (0.85, 0.62, 0.5)), (list(range(48, 60)), (0.75, 0.3, 0.32)), (list(range(60, 68)), (0.2, 0.05, 0.08))):
+        for idx, colour in (
+            (face, (0.85, 0.62, 0.5)),
+            (list(range(48, 60)), (0.75, 0.3, 0.32)),
+            (list(range(60, 68)), (0.2, 0.05, 0.08)),
+        ):
             rr, cc = polygon(p[idx, 1], p[idx, 0], (size, size))
             frames[i, rr, cc] = torch.tensor(colour)
     frames = (frames + 0.01 * torch.randn(frames.shape, generator=g)).clamp(0, 1)
@@ -92,7 +95,11 @@ def speaker():
     from facetorch.synthetic import make_corpus
 
     corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
-    return Hierarchy.fit(corpus, texture_sigma=LOWPASS_SIGMA), corpus, torch.tensor(corpus.meta["synthetic"]["controls"]["opening"])
+    return (
+        Hierarchy.fit(corpus, texture_sigma=LOWPASS_SIGMA),
+        corpus,
+        torch.tensor(corpus.meta["synthetic"]["controls"]["opening"]),
+    )
 
 
 @pytest.mark.parametrize("data", ["handmade", "synthetic"])
@@ -112,7 +119,9 @@ def test_mouth_components_are_articulation(speaker):
     # every component of the synthetic mouth model is (up to R² 0.9) a quadratic function of the
     # true mouth controls; sampling the sharp frames directly, some follow the sub-pixel head pose instead
     model, corpus, _ = speaker
-    u = torch.tensor([corpus.meta["synthetic"]["controls"][n] for n in ("opening", "width", "rounding", "jaw")], dtype=torch.float64).T
+    u = torch.tensor(
+        [corpus.meta["synthetic"]["controls"][n] for n in ("opening", "width", "rounding", "jaw")], dtype=torch.float64
+    ).T
     x = torch.cat([torch.ones(len(u), 1, dtype=u.dtype), u, (u[:, :, None] * u[:, None]).flatten(1)], 1)
 
     def r2(mouth):
@@ -155,7 +164,9 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
 
 def lowpass(images: torch.Tensor, sigma: float) -> torch.Tensor:
     """(B, C, H, W) Gaussian-filtered over H, W by scipy (truncated at 3 sigma, borders replicated)."""
-    return torch.from_numpy(ndimage.gaussian_filter(images.double().numpy(), (0, 0, sigma, sigma), mode="nearest", truncate=3.0)).to(images.dtype)
+    return torch.from_numpy(
+        ndimage.gaussian_filter(images.double().numpy(), (0, 0, sigma, sigma), mode="nearest", truncate=3.0)
+    ).to(images.dtype)
 
 
 def _band_frames(offsets: torch.Tensor, widths: torch.Tensor, size: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
@@ -221,14 +232,19 @@ def test_state_dict_round_trip(fitted):
     images = corpus.frames[:3].permute(0, 3, 1, 2).float() / 255
     points = corpus.landmarks[:3, unfiltered.indices]
     lum = unfiltered.frame.vectorize(rgb_to_yiq(to_reference(images, points, unfiltered.frame)))[:, 0]
-    assert unfiltered.texture_sigma == 0 and torch.allclose(unfiltered.extract(corpus.frames[:3], corpus.landmarks[:3])["lum"], lum, atol=2e-5)
+    assert unfiltered.texture_sigma == 0 and torch.allclose(
+        unfiltered.extract(corpus.frames[:3], corpus.landmarks[:3])["lum"], lum, atol=2e-5
+    )
 
 
 def test_synthesis_is_differentiable(fitted):
     model, _, _ = fitted
     mouth = model["mouth"].to(torch.float64)
     try:
-        params = [torch.zeros(1, m.n_components, dtype=torch.float64, requires_grad=True) for m in (mouth.appearance.combined, mouth.colour.hue, mouth.colour.sat)]
+        params = [
+            torch.zeros(1, m.n_components, dtype=torch.float64, requires_grad=True)
+            for m in (mouth.appearance.combined, mouth.colour.hue, mouth.colour.sat)
+        ]
         # only the first pixels, to keep the numerical Jacobian small
         fn = lambda c, h, s: mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[0][..., mouth.frame.mask][..., :40]  # noqa: E731
         assert torch.autograd.gradcheck(fn, params)
@@ -278,8 +294,10 @@ def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted
             assert a.dtype == torch.float32 and torch.equal(a, b), name
     # a node fitted on float64 landmarks is float64 throughout, encodes and decodes its own
     # training frames, and is the float32 fit to float32 precision
-    fits = {dtype: Node.fit("mouth", range(48, 68), corpus.frames, corpus.landmarks.to(dtype), texture_sigma=LOWPASS_SIGMA)
-            for dtype in (torch.float32, torch.float64)}
+    fits = {
+        dtype: Node.fit("mouth", range(48, 68), corpus.frames, corpus.landmarks.to(dtype), texture_sigma=LOWPASS_SIGMA)
+        for dtype in (torch.float32, torch.float64)
+    }
     assert {t.dtype for t in fits[torch.float64].state_dict().values() if t.is_floating_point()} == {torch.float64}
     decoded = {}
     for dtype, node in fits.items():

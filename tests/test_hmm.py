@@ -77,7 +77,9 @@ def test_viterbi_and_forward_equal_brute_force(k: int, n_t: int) -> None:
             total = torch.logsumexp(score, 0)
             assert float(fb.log_likelihood[i]) == pytest.approx(float(total), abs=1e-12)
             post = (score - total).exp()
-            gamma = torch.zeros(n_t, k, dtype=F64).index_put_((torch.arange(n_t).expand_as(paths), paths), post.expand(n_t, -1).T, accumulate=True)
+            gamma = torch.zeros(n_t, k, dtype=F64).index_put_(
+                (torch.arange(n_t).expand_as(paths), paths), post.expand(n_t, -1).T, accumulate=True
+            )
             torch.testing.assert_close(fb.log_gamma[i].exp(), gamma, atol=1e-12, rtol=0)
             xi = torch.zeros(k, k, dtype=F64)
             for t in range(1, n_t):
@@ -109,7 +111,9 @@ def test_wikipedia_reference_values() -> None:
     log_pi = torch.tensor([0.5, 0.5], dtype=F64).log()
     log_T = torch.tensor([[0.7, 0.3], [0.3, 0.7]], dtype=F64).log()
     lb = torch.tensor([[0.9, 0.2], [0.9, 0.2], [0.1, 0.8], [0.9, 0.2], [0.9, 0.2]], dtype=F64).log()[None]
-    fwd = torch.tensor([[0.4500, 0.1000], [0.3105, 0.0410], [0.0230, 0.0975], [0.0408, 0.0150], [0.0298, 0.0046]], dtype=F64)
+    fwd = torch.tensor(
+        [[0.4500, 0.1000], [0.3105, 0.0410], [0.0230, 0.0975], [0.0408, 0.0150], [0.0298, 0.0046]], dtype=F64
+    )
     bwd = torch.tensor([[0.0661, 0.0455], [0.0906, 0.1503], [0.4593, 0.2437], [0.6900, 0.4100], [1.0, 1.0]], dtype=F64)
     fb = forward_backward(log_pi, log_T, lb)
     assert round(float(fb.log_likelihood), 4) == -3.3725
@@ -190,11 +194,17 @@ def test_gaussian_log_prob_matches_torch_distributions(monkeypatch: pytest.Monke
     ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[..., None, :])
     monkeypatch.setattr(hmm, "_BLOCK", 7 * 9)  # several blocks of 7 frames (9 monomials each)
     torch.testing.assert_close(gaussian_log_prob(x, means, covars), ref)
-    torch.testing.assert_close(gaussian_log_prob(x.float(), means.float(), covars.float()), ref.float(), atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(
+        gaussian_log_prob(x.float(), means.float(), covars.float()), ref.float(), atol=1e-3, rtol=1e-4
+    )
     with pytest.raises(InputError, match=r"covars\[2\] is not positive definite"):
         gaussian_log_prob(x, means, covars.index_fill(0, torch.tensor([2]), 0.0))
     # differentiable (through its own unblocked branch, which must give the same values)
-    inputs = (x[0, :4].clone().requires_grad_(), means[:2].clone().requires_grad_(), covars[:2].clone().requires_grad_())
+    inputs = (
+        x[0, :4].clone().requires_grad_(),
+        means[:2].clone().requires_grad_(),
+        covars[:2].clone().requires_grad_(),
+    )
     torch.testing.assert_close(gaussian_log_prob(*inputs), ref[0, :4, :2], rtol=1e-12, atol=0)
     sym = lambda x, m, c: gaussian_log_prob(x, m, (c + c.mT) / 2)  # noqa: E731
     assert torch.autograd.gradcheck(sym, inputs)
@@ -210,7 +220,9 @@ def test_gaussian_log_prob_float32_on_ill_conditioned_states() -> None:
     covars = (q * torch.logspace(0, -3, d, dtype=F64)) @ q.mT
     means = 50 + 3 * torch.randn(k, d, generator=g, dtype=F64)
     pick = torch.randint(k, (800,), generator=g)
-    x = means[pick] + torch.tensor([0.3, 0.03], dtype=F64).repeat(400)[:, None] * torch.randn(800, d, generator=g, dtype=F64)
+    x = means[pick] + torch.tensor([0.3, 0.03], dtype=F64).repeat(400)[:, None] * torch.randn(
+        800, d, generator=g, dtype=F64
+    )
     ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[:, None])
     peer = torch.distributions.MultivariateNormal(means.float(), covars.float()).log_prob(x.float()[:, None])
     ours = gaussian_log_prob(x.float(), means.float(), covars.float())
@@ -254,7 +266,14 @@ def known() -> dict:
     means = torch.tensor([[0.0, 0.0], [4.0, 1.0], [-2.0, 5.0]], dtype=F64)
     covars = torch.stack([torch.eye(2), torch.tensor([[1.0, 0.6], [0.6, 0.8]]), 0.5 * torch.eye(2)]).double()
     seqs = [sample(log_pi, log_T, means, covars, n, g) for n in (400, 250, 350, 1)]
-    return {"log_pi": log_pi, "log_T": log_T, "means": means, "covars": covars, "x": [s[0] for s in seqs], "q": [s[1] for s in seqs]}
+    return {
+        "log_pi": log_pi,
+        "log_T": log_T,
+        "means": means,
+        "covars": covars,
+        "x": [s[0] for s in seqs],
+        "q": [s[1] for s in seqs],
+    }
 
 
 def test_fit_recovers_a_known_model_and_em_never_decreases(known: dict) -> None:
@@ -391,8 +410,10 @@ def test_impossible_sequences_are_refused_not_nan() -> None:
     assert hmm._forward_log_likelihood(log_pi, log_T, batch, torch.tensor([3, 3, 2])).tolist() == [0.0, -inf, 0.0]
     path, log_prob = viterbi(log_pi, log_T, batch)
     assert log_prob.tolist() == [0.0, -inf, -inf] and bool(((path >= 0) & (path < 2)).all())
-    for args in ((log_pi, log_T, fine.index_fill(1, torch.tensor([1]), inf)),
-                 (log_pi, log_T.index_fill(0, torch.tensor([0]), inf), fine)):
+    for args in (
+        (log_pi, log_T, fine.index_fill(1, torch.tensor([1]), inf)),
+        (log_pi, log_T.index_fill(0, torch.tensor([0]), inf), fine),
+    ):
         for f in (forward_backward, viterbi):
             with pytest.raises(InputError, match=r"\+inf"):
                 f(*args)

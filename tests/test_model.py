@@ -8,11 +8,11 @@ import pickle
 
 import pytest
 import torch
-
 from _trained import corpora, trained
-from facetorch.io.corpus import SAMPLE_RATE
-from facetorch.errors import InputError, ModelFileError
+
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA
+from facetorch.errors import InputError, ModelFileError
+from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.model import FORMAT_VERSION, TalkingHead, _digest
 from facetorch.synthetic import make_corpus
 
@@ -44,7 +44,9 @@ def test_training_pairs_every_50hz_frame(head: TalkingHead) -> None:
     # the 50 Hz c are the 25 fps c interpolated: even frames are the video frames themselves
     c25 = head.mouth.encode(train.frames, train.landmarks.float())[0]
     torch.testing.assert_close(head.train_c[::2], c25[: head.train_c[::2].shape[0]], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(head.train_c[1::2], (c25[:-1] + c25[1:])[: head.train_c[1::2].shape[0]] / 2, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(
+        head.train_c[1::2], (c25[:-1] + c25[1:])[: head.train_c[1::2].shape[0]] / 2, rtol=1e-4, atol=1e-4
+    )
 
 
 @pytest.mark.parametrize("seconds", [1.0, 0.05, 0.061, 1.3])
@@ -72,7 +74,7 @@ def test_chosen_mouths_are_training_mouths_and_smoothing_is_optional(head: Talki
 
 
 def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> None:
-    wave = corpora()[1].audio[: SAMPLE_RATE]
+    wave = corpora()[1].audio[:SAMPLE_RATE]
     anim = head.animate(wave, trellis="dp", weight=0.0, window=1)
     speech = head.aligned(head.speech_parameters(wave))[0]
     states = anim.decoded.states[0]
@@ -96,8 +98,17 @@ def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead) -> None:
     expected = torch.tensor([min(t + head.lag, 4) for t in range(5)], dtype=torch.float32)
     assert torch.equal(head.aligned(x)[0, :, 0], expected)
     # a lag chosen by hand is used as given
-    fixed = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-                                   [head.dual.train_speech], train.frames[0], 25.0, states=3, lag=0, n_iter=3)
+    fixed = TalkingHead.from_pairs(
+        head.hierarchy,
+        head.speech,
+        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+        [head.dual.train_speech],
+        train.frames[0],
+        25.0,
+        states=3,
+        lag=0,
+        n_iter=3,
+    )
     assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
 
 
@@ -178,9 +189,19 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     # a version-1 file: its λS observes b_S alone (no deltas); here the current model with a
     # λS that observes its b_S and Δb_S, cut back to the b_S block and written as version 1
     payload = _payload(saved)
-    with_delta = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-                                        [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3, speech_deltas=1,
-                                        observed=head.observed, observed_runs=[head.dual.train_app])
+    with_delta = TalkingHead.from_pairs(
+        head.hierarchy,
+        head.speech,
+        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+        [head.dual.train_speech],
+        head.background,
+        head.fps,
+        states=3,
+        n_iter=3,
+        speech_deltas=1,
+        observed=head.observed,
+        observed_runs=[head.dual.train_app],
+    )
     assert with_delta.dual.speech_deltas == 1
     state = {k: v for k, v in payload["state"].items()}
     ds = head.dual.train_speech.shape[1]
@@ -204,8 +225,16 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
 
 def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingHead, saved, tmp_path) -> None:
     # a version-2 file: no observed mouth of its own, λA of the hierarchy's mouth c (hmm_sigma=0)
-    paper = TalkingHead.from_pairs(head.hierarchy, head.speech, [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-                                   [head.dual.train_speech], head.background, head.fps, states=3, n_iter=3)
+    paper = TalkingHead.from_pairs(
+        head.hierarchy,
+        head.speech,
+        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+        [head.dual.train_speech],
+        head.background,
+        head.fps,
+        states=3,
+        n_iter=3,
+    )
     assert paper.observed is None and paper.observed_mouth is paper.mouth
     assert torch.equal(paper.dual.train_app, head.train_c)
     config = json.loads(json.dumps(paper.config))
@@ -213,7 +242,16 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
     config["format_version"] = 2
     state, text = paper.state_dict(), json.dumps(config)
     old = tmp_path / "version-2.pt"
-    torch.save({"format": "facetorch.TalkingHead", "format_version": 2, "config": text, "state": state, "sha256": _digest(text, state)}, old)
+    torch.save(
+        {
+            "format": "facetorch.TalkingHead",
+            "format_version": 2,
+            "config": text,
+            "state": state,
+            "sha256": _digest(text, state),
+        },
+        old,
+    )
     loaded = TalkingHead.load(old)
     assert loaded.observed is None
     wave = corpora()[1].audio[:SAMPLE_RATE]

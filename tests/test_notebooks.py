@@ -9,15 +9,21 @@ from pathlib import Path
 
 import nbformat
 import pytest
+from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
-from jupyter_client.manager import KernelManager
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 SMALL = {
     "01_walkthrough.ipynb": {"SECONDS": 6.0, "TEST_SECONDS": 2.0, "SIZE": 64, "STATES": 4},
-    "02_gradient_parent_fitting.ipynb": {"SECONDS": 4.0, "SIZE": 64, "N_FRAMES": 6, "SIMPLEX_ITER": 60, "GRADIENT_ITER": 15},
+    "02_gradient_parent_fitting.ipynb": {
+        "SECONDS": 4.0,
+        "SIZE": 64,
+        "N_FRAMES": 6,
+        "SIMPLEX_ITER": 60,
+        "GRADIENT_ITER": 15,
+    },
 }
 
 
@@ -40,13 +46,23 @@ def test_notebook_runs_top_to_bottom(name, tmp_path):
     path = NOTEBOOKS / name
     book = nbformat.read(path, as_version=4)
     nbformat.validate(book)
-    assert all(not cell.get("outputs") and cell.get("execution_count") is None for cell in book.cells if cell.cell_type == "code")
+    assert all(
+        not cell.get("outputs") and cell.get("execution_count") is None
+        for cell in book.cells
+        if cell.cell_type == "code"
+    )
     book = _with_parameters(book, SMALL[name])
     # matplotlib-inline: figures drawn by the Agg canvas and kept as PNG outputs (no display needed,
     # and the test can see that they were drawn); plain "Agg" would draw nothing on plt.show()
     env = dict(os.environ, MPLBACKEND="module://matplotlib_inline.backend_inline")
     manager = KernelManager(kernel_name="python3")
-    manager.kernel_spec.argv = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]  # this venv's python
+    manager.kernel_spec.argv = [
+        sys.executable,
+        "-m",
+        "ipykernel_launcher",
+        "-f",
+        "{connection_file}",
+    ]  # this venv's python
     client = NotebookClient(book, km=manager, timeout=600, resources={"metadata": {"path": str(tmp_path)}})
     try:
         client.execute(env=env)

@@ -9,10 +9,10 @@ import torch
 
 from facetorch import parent
 from facetorch.appearance.color import iq_from_hue_saturation
-from facetorch.errors import InputError
 from facetorch.appearance.hierarchy import Hierarchy
-from facetorch.synthetic import make_corpus
 from facetorch.appearance.warp import from_reference
+from facetorch.errors import InputError
+from facetorch.synthetic import make_corpus
 
 
 @pytest.fixture(scope="module")
@@ -132,8 +132,12 @@ def test_nelder_mead_takes_scipys_steps_on_a_known_function():
     for i in range(3):
         fun = lambda x: float(f(torch.from_numpy(x)[None], torch.tensor([i])))  # noqa: E731
         simplex = np.vstack([np.zeros(3), 0.5 * np.eye(3)])
-        ref = scipy.optimize.minimize(fun, np.zeros(3), method="Nelder-Mead",
-                                      options={"initial_simplex": simplex, "maxiter": 201, "maxfev": 10**9, "xatol": 1e-8, "fatol": 1e-10})
+        ref = scipy.optimize.minimize(
+            fun,
+            np.zeros(3),
+            method="Nelder-Mead",
+            options={"initial_simplex": simplex, "maxiter": 201, "maxfev": 10**9, "xatol": 1e-8, "fatol": 1e-10},
+        )
         np.testing.assert_allclose(ours[i].numpy(), ref.x, atol=1e-10)
         assert float(fours[i]) == pytest.approx(ref.fun, abs=1e-12)
 
@@ -146,17 +150,25 @@ def test_simplex_agrees_with_scipy_on_the_face(fitted):
         face = model.root
         scale = face.appearance.combined.eigenvalues.sqrt()
         trace: list[torch.Tensor] = []
-        fit = parent.simplex(model, mouth_c, leaf="mouth", max_iter=40, threshold=0.0, xatol=1e-6, fatol=1e-6, trace=trace)
+        fit = parent.simplex(
+            model, mouth_c, leaf="mouth", max_iter=40, threshold=0.0, xatol=1e-6, fatol=1e-6, trace=trace
+        )
         torch.testing.assert_close(parent.objective(model, fit.c, mouth_c), trace[-1])
         problem = parent._Problem(face, model["mouth"], mouth_c, None, None)  # the objective, built once
         k = scale.numel()
         for i in range(3):
+
             def fun(z, i=i):
                 c = torch.from_numpy(z)[None] * scale
                 return float(problem.appearance(c, torch.tensor([i]), 0.0))
+
             simplex = np.vstack([np.zeros(k), np.eye(k)])
-            ref = scipy.optimize.minimize(fun, np.zeros(k), method="Nelder-Mead",
-                                          options={"initial_simplex": simplex, "maxiter": 41, "maxfev": 10**9, "xatol": 1e-6, "fatol": 1e-6})
+            ref = scipy.optimize.minimize(
+                fun,
+                np.zeros(k),
+                method="Nelder-Mead",
+                options={"initial_simplex": simplex, "maxiter": 41, "maxfev": 10**9, "xatol": 1e-6, "fatol": 1e-6},
+            )
             np.testing.assert_allclose((fit.c[i] / scale).numpy(), ref.x, atol=1e-6)
         assert all(bool((b <= a).all()) for a, b in zip(trace, trace[1:]))  # the best vertex never worsens
     finally:
@@ -187,10 +199,14 @@ def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
         jac = torch.autograd.functional.jacobian(m, torch.zeros_like(lam))  # (k_l, k)
         eig = mouth.appearance.combined_eigenvalues
         explained = (jac.pow(2) * lam).sum(1)  # diag(J Λ Jᵀ): exact for a linear reading
-        torch.testing.assert_close(region.noise["leaf"], (eig - explained).clamp_min(0.01 * eig), rtol=0.05, atol=1e-3 * float(eig.max()))
+        torch.testing.assert_close(
+            region.noise["leaf"], (eig - explained).clamp_min(0.01 * eig), rtol=0.05, atol=1e-3 * float(eig.max())
+        )
         torch.testing.assert_close(region.leaf_offset, m(torch.zeros_like(lam)))
         # calibrated: the frames' own face c fits their mouths' luminance at about one unit per pixel
-        per_pixel = parent.objective(model, codes["face"][0].double(), codes["mouth"][0].double()).mean() / mouth.frame.n_pixels
+        per_pixel = (
+            parent.objective(model, codes["face"][0].double(), codes["mouth"][0].double()).mean() / mouth.frame.n_pixels
+        )
         assert 0.3 < float(per_pixel) < 3.0
     finally:
         model.float()
@@ -249,7 +265,9 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         fit = parent.gradient(model, mouth_c, colour=False)
         whitened = (fit.c - closed) / lam.sqrt()
         assert float(whitened.abs().max()) < 0.1
-        assert bool((parent.leaf_objective(model, fit.c, mouth_c) <= parent.leaf_objective(model, closed, mouth_c) + 1e-6).all())
+        assert bool(
+            (parent.leaf_objective(model, fit.c, mouth_c) <= parent.leaf_objective(model, closed, mouth_c) + 1e-6).all()
+        )
     finally:
         model.float()
 

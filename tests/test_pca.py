@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.errors import FitError, InputError
 from facetorch.core.pca import PCA
+from facetorch.errors import FitError, InputError
 
 
 def _data(n=40, d=12, dtype=torch.float64):
@@ -23,7 +23,9 @@ def test_all_components_reconstruct_exactly(shape):
     pca = PCA.fit(data, variance=1.0)
     assert pca.n_components == min(shape[0] - 1, shape[1])
     assert torch.allclose(pca.reconstruct(data), data, atol=1e-10)
-    assert torch.allclose(pca.components @ pca.components.T, torch.eye(pca.n_components, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(
+        pca.components @ pca.components.T, torch.eye(pca.n_components, dtype=torch.float64), atol=1e-12
+    )
 
 
 def test_matches_numpy_and_torch_svd():
@@ -49,7 +51,9 @@ def test_randomized_agrees_with_exact():
     assert torch.allclose(fast.eigenvalues, exact.eigenvalues, rtol=1e-6)
     assert _subspace_distance(fast.components, exact.components) < 1e-4
     # a count works too, and signs are fixed the same way
-    assert torch.allclose(PCA.fit(data, n_components=3, method="randomized").components, exact.components[:3], atol=1e-5)
+    assert torch.allclose(
+        PCA.fit(data, n_components=3, method="randomized").components, exact.components[:3], atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("variance", [0.5, 0.9, 0.99])
@@ -95,7 +99,12 @@ def test_mahalanobis_known_values():
     data = _data()
     pca = PCA.fit(data, n_components=3)
     lam = pca.eigenvalues
-    b = torch.stack([lam.sqrt() * torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 0, 2], dtype=torch.float64) * lam.sqrt()])
+    b = torch.stack(
+        [
+            lam.sqrt() * torch.tensor([1.0, 0, 0], dtype=torch.float64),
+            torch.tensor([0.0, 0, 2], dtype=torch.float64) * lam.sqrt(),
+        ]
+    )
     assert torch.allclose(pca.mahalanobis(b), torch.tensor([1.0, 2.0], dtype=torch.float64))
     assert torch.allclose(pca.mahalanobis(b, squared=True), torch.tensor([1.0, 4.0], dtype=torch.float64))
     # and the distance of the data to its mean matches the covariance-inverse form

@@ -12,16 +12,16 @@ import pytest
 import soundfile as sf
 import torch
 
-from facetorch.io.audio import SAMPLE_RATE, load_audio
+from facetorch.animation.parent import approximation
+from facetorch.animation.render import render_chunks
 from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.model import TalkingHead
-from facetorch.animation.parent import approximation
 from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render
-from facetorch.animation.render import render_chunks
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def tiny_head(synth) -> TalkingHead:
     """4 s of the synthetic speaker at 64 px, 4 states (shared with test_batch.py)."""
     return TalkingHead.fit(synth(4.0, 64, 0, 0), states=4, seed=0, n_iter=10)
@@ -93,7 +93,9 @@ def test_render_streams_the_frames(head, synth):
     assert [c.shape[0] for c in chunks] == [10, 10, 5]
     whole = torch.cat(chunks)
     assert whole.shape == (25, 64, 64, 3) and whole.dtype == torch.uint8
-    reference = torch.cat(list(render_chunks(head.hierarchy, anim.face_c, anim.face_hue, anim.face_sat, head.background, chunk=25)))
+    reference = torch.cat(
+        list(render_chunks(head.hierarchy, anim.face_c, anim.face_hue, anim.face_sat, head.background, chunk=25))
+    )
     assert torch.equal(whole, reference)
     assert not torch.equal(whole[0], head.background)  # a face was drawn
 

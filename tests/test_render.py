@@ -9,12 +9,12 @@ import scipy.ndimage
 import torch
 
 from facetorch import parent
-from facetorch.errors import InputError
-from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.animation.render import feather_mask, render, render_chunks
-from facetorch.synthetic import make_corpus
-from facetorch.io.video import read_video, write_video
+from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
+from facetorch.errors import InputError
+from facetorch.io.video import read_video, write_video
+from facetorch.synthetic import make_corpus
 
 PSNR_FLOOR_DB = 27.0
 """Measured 33.4 dB mean, 30.2 dB worst frame, on this fixture (96 px, 40 frames, 98 % of the variance kept)."""
@@ -106,7 +106,9 @@ def test_pasting_a_leaf_changes_only_its_region_and_restores_the_mouth(fitted):
     pasted = render(model, *face, corpus.frames, *pose, leaves={"mouth": mouth_c})
     # the mouth pixels: the frame's mouth hull, dilated by the feather's reach
     mframe = model["mouth"].frame
-    hull = from_reference(torch.ones(corpus.n_frames, 1, *mframe.size), corpus.landmarks[:, 48:], mframe, corpus.size)[1]
+    hull = from_reference(torch.ones(corpus.n_frames, 1, *mframe.size), corpus.landmarks[:, 48:], mframe, corpus.size)[
+        1
+    ]
     near = torch.nn.functional.max_pool2d(hull.float(), 13, stride=1, padding=6)[:, 0].bool()
     assert torch.equal(pasted[~near], base[~near])
     err = lambda x: (x.float() - corpus.frames.float())[hull[:, 0]].pow(2).mean()  # noqa: E731

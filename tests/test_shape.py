@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from facetorch.errors import InputError
 from facetorch.appearance.shape import generalized_procrustes, place, procrustes, rotation_angle, rotation_matrix
+from facetorch.errors import InputError
 
 
 def _shape(n=12, dtype=torch.float64):
@@ -31,7 +31,9 @@ def test_procrustes_recovers_rotation_and_translation():
 
 def test_procrustes_never_scales():
     target = _shape()
-    source = _moved(target * 1.7, torch.tensor([0.9], dtype=torch.float64), torch.tensor([[3.0, 4.0]], dtype=torch.float64))
+    source = _moved(
+        target * 1.7, torch.tensor([0.9], dtype=torch.float64), torch.tensor([[3.0, 4.0]], dtype=torch.float64)
+    )
     aligned, _, _ = procrustes(source, target)
     spread = lambda p: (p - p.mean(-2, keepdim=True)).norm()  # noqa: E731
     assert torch.allclose(spread(aligned[0]), spread(source[0]))
@@ -91,7 +93,11 @@ def test_generalized_procrustes_of_copies_is_identical():
 
 def test_generalized_procrustes_mean_is_mean_of_aligned():
     base = _shape(10)
-    shapes = _moved(base + 0.5 * torch.randn(30, 10, 2, dtype=torch.float64), torch.randn(30, dtype=torch.float64), torch.randn(30, 2, dtype=torch.float64))
+    shapes = _moved(
+        base + 0.5 * torch.randn(30, 10, 2, dtype=torch.float64),
+        torch.randn(30, dtype=torch.float64),
+        torch.randn(30, 2, dtype=torch.float64),
+    )
     aligned, mean, _, _ = generalized_procrustes(shapes, tol=1e-12, max_iter=500)
     # at convergence each aligned shape is the best rigid fit to the mean and the mean
     # is (a rotation of) the average of the aligned shapes

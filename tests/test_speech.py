@@ -10,8 +10,8 @@ import soundfile as sf
 import torch
 import torchaudio.functional as AF
 
-from facetorch.errors import InputError
 from facetorch.core.pca import PCA
+from facetorch.errors import InputError
 from facetorch.speech.features import (
     MFCC,
     N_MELS,
@@ -57,11 +57,11 @@ def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
     n_frames = 1 + wave.size // HOP
     window = np.zeros(N_FFT)
     start = (N_FFT - HOP) // 2
-    window[start:start + HOP] = np.hamming(HOP)
-    frames = np.stack([padded[j * HOP:j * HOP + N_FFT] * window for j in range(n_frames)])
+    window[start : start + HOP] = np.hamming(HOP)
+    frames = np.stack([padded[j * HOP : j * HOP + N_FFT] * window for j in range(n_frames)])
     power = np.abs(np.fft.rfft(frames, axis=1)) ** 2
     log_mel = np.log(power @ _mel_filterbank() + 1e-6)
-    return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=1)[:, 1:n_coeffs + 1]
+    return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=1)[:, 1 : n_coeffs + 1]
 
 
 def _tone(freq: float, seconds: float = 1.0, amp: float = 0.3) -> torch.Tensor:
@@ -71,7 +71,7 @@ def _tone(freq: float, seconds: float = 1.0, amp: float = 0.3) -> torch.Tensor:
 
 def test_mfcc_matches_float64_reference():
     rng = np.random.default_rng(1)
-    wave = 0.1 * rng.standard_normal(SR + 123)              # not a whole number of frames
+    wave = 0.1 * rng.standard_normal(SR + 123)  # not a whole number of frames
     wave[4000:9000] += 0.5 * np.sin(2 * np.pi * 700 * np.arange(5000) / SR)
     ours = mfcc(torch.from_numpy(wave))[0].numpy()
     ref = _reference_mfcc(wave)
@@ -83,7 +83,7 @@ def test_mfcc_matches_float64_reference():
 
 def test_filterbank_matches_torchaudio():
     ta = AF.melscale_fbanks(N_FFT // 2 + 1, 0.0, SR / 2, N_MELS, SR, norm=None, mel_scale="htk")
-    np.testing.assert_allclose(ta.double().numpy(), _mel_filterbank(), atol=1e-5)   # torchaudio builds it in float32
+    np.testing.assert_allclose(ta.double().numpy(), _mel_filterbank(), atol=1e-5)  # torchaudio builds it in float32
 
 
 @pytest.mark.parametrize("freq", [300.0, 1000.0, 4000.0])
@@ -130,7 +130,7 @@ def test_padded_batch_equals_one_by_one():
     a = 0.1 * torch.randn(SR // 2, dtype=torch.float64)
     b = 0.1 * torch.randn(SR // 3 + 77, dtype=torch.float64)
     batch = torch.zeros(2, a.numel(), dtype=torch.float64)
-    batch[0], batch[1, :b.numel()] = a, b
+    batch[0], batch[1, : b.numel()] = a, b
     out = MFCC().double()(batch, torch.tensor([a.numel(), b.numel()]))
     na, nb = n_speech_frames(a.numel()), n_speech_frames(b.numel())
     torch.testing.assert_close(out[0, :na], mfcc(a)[0], atol=1e-10, rtol=0)
@@ -195,19 +195,19 @@ def test_cmn_is_zero_mean_per_utterance_respecting_lengths():
 @pytest.mark.parametrize("src, dst", [(25, 50), (50, 25), (30, 50), (29.97, 50)])
 def test_resample_is_exact_on_linear_signals(src, dst):
     t_in = torch.arange(40, dtype=torch.float64) / src
-    signal = torch.stack([3.0 - 2.0 * t_in, 0.5 * t_in], -1)         # (T, 2), linear in time
+    signal = torch.stack([3.0 - 2.0 * t_in, 0.5 * t_in], -1)  # (T, 2), linear in time
     out = resample_frames(signal, src, dst)
     t_out = torch.arange(out.shape[0], dtype=torch.float64) / dst
     inside = t_out <= t_in[-1] + 1e-12
     expected = torch.stack([3.0 - 2.0 * t_out, 0.5 * t_out], -1)
     torch.testing.assert_close(out[inside], expected[inside], atol=1e-12, rtol=0)
-    torch.testing.assert_close(out[~inside], signal[-1].expand_as(out[~inside]))   # held at the end
+    torch.testing.assert_close(out[~inside], signal[-1].expand_as(out[~inside]))  # held at the end
 
 
 def test_resample_round_trip_and_pairing():
     x = torch.randn(2, 17, 5, dtype=torch.float64)
     up = resample_frames(x, 25, 50, n_out=2 * 17 + 1)
-    torch.testing.assert_close(up[:, 0:34:2], x)                    # video frame i is speech frame 2i
+    torch.testing.assert_close(up[:, 0:34:2], x)  # video frame i is speech frame 2i
     torch.testing.assert_close(up[:, 1:33:2], (x[:, :-1] + x[:, 1:]) / 2)
     torch.testing.assert_close(resample_frames(up, 50, 25, n_out=17), x)
     torch.testing.assert_close(resample_frames(x[0], 25, 50), resample_frames(x, 25, 50)[0])
@@ -220,7 +220,9 @@ def test_interpolate_at_matches_numpy_and_batches():
     ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[0, :, d].numpy()) for d in range(3)], 1)
     torch.testing.assert_close(interpolate_at(x[0], pos), torch.from_numpy(ref), atol=1e-12, rtol=0)
     assert torch.equal(interpolate_at(x, pos), torch.stack([interpolate_at(x[0], pos), interpolate_at(x[1], pos)]))
-    assert torch.equal(interpolate_at(x[0, :1], torch.zeros(2, dtype=torch.float64)), x[0, :1].expand(2, -1))  # one frame
+    assert torch.equal(
+        interpolate_at(x[0, :1], torch.zeros(2, dtype=torch.float64)), x[0, :1].expand(2, -1)
+    )  # one frame
     # resample_frames is the interpolation at the other rate's times, held past the end
     times = (torch.arange(15, dtype=torch.float64) * 0.5).clamp(max=6)
     assert torch.equal(resample_frames(x, 25, 50, 15), interpolate_at(x, times))
@@ -241,13 +243,13 @@ def test_other_sample_rate():
 def test_speech_model_fit_forward_and_state(real):
     data, sr = sf.read(real / "audio" / "RD_Radio31_000.wav", dtype="float64", always_2d=True)
     wave = AF.resample(torch.from_numpy(data.mean(1)[: 3 * sr]), sr, SR)
-    model = SpeechModel.fit([wave[: 2 * SR], wave[2 * SR:]], variance=0.98)
+    model = SpeechModel.fit([wave[: 2 * SR], wave[2 * SR :]], variance=0.98)
     assert 1 <= model.pca.n_components <= 12
     feats = model.features(wave)
     assert torch.isfinite(feats).all()
     torch.testing.assert_close(model(wave), model.pca.project(cepstral_mean_norm(mfcc(wave))))
     # a zero-padded batch of two clips equals the clips one by one
-    a, b = wave[:SR], wave[SR:SR + SR // 2]
+    a, b = wave[:SR], wave[SR : SR + SR // 2]
     batch = torch.stack([a, torch.nn.functional.pad(b, (0, SR - b.numel()))])
     out = model(batch, torch.tensor([SR, b.numel()]))
     torch.testing.assert_close(out[0], model(a)[0])
@@ -277,7 +279,9 @@ def test_deltas_match_torchaudio_and_batch_by_length(radius):
         assert bool((out[i, n:] == 0).all())
     # a linear ramp has Δ = its slope wherever the window stays inside
     ramp = (3.0 * torch.arange(12, dtype=torch.float64) - 1.0).reshape(1, 12, 1)
-    torch.testing.assert_close(deltas(ramp, radius=radius)[0, radius:-radius, 0], torch.full((12 - 2 * radius,), 3.0, dtype=torch.float64))
+    torch.testing.assert_close(
+        deltas(ramp, radius=radius)[0, radius:-radius, 0], torch.full((12 - 2 * radius,), 3.0, dtype=torch.float64)
+    )
 
 
 def test_with_deltas_orders_and_bad_input():

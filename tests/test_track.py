@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from facetorch.cli import main
-from facetorch.io.corpus import Corpus
 from facetorch.errors import FitError, InputError, LandmarkError
-from facetorch.track import TrackerModel, load_keyframes, select_keyframes, track
+from facetorch.io.corpus import Corpus
 from facetorch.io.video import read_video, write_video
+from facetorch.track import TrackerModel, load_keyframes, select_keyframes, track
 
 
 def _errors(result, truth: torch.Tensor) -> torch.Tensor:
@@ -34,7 +34,7 @@ def test_tracks_the_synthetic_speaker_from_5_keyframes_within_a_pixel(synth):
     assert float(error[tracked].mean()) < 1.0
     assert torch.equal(result.landmarks[keys], truth[keys])  # keyframes are kept as given
     assert bool(result.failed[broken]) and int(result.failed.sum()) <= 2
-    assert float(error[broken + 2:].mean()) < 1.0  # recovered
+    assert float(error[broken + 2 :].mean()) < 1.0  # recovered
 
 
 def test_simplex_tracks_too(synth):
@@ -67,10 +67,12 @@ def test_objective_gradient_through_the_warp_matches_finite_differences(synth):
     energy = lambda p: model.objective(grey, p, 1e-3, guide, 1e-2, 0.5)  # noqa: E731
     energy(x).sum().backward()
     step = 1e-5
-    numeric = torch.stack([
-        (energy(x.detach() + step * e) - energy(x.detach() - step * e)).squeeze() / (2 * step)
-        for e in torch.eye(x.shape[1], dtype=torch.float64)[:, None]
-    ])
+    numeric = torch.stack(
+        [
+            (energy(x.detach() + step * e) - energy(x.detach() - step * e)).squeeze() / (2 * step)
+            for e in torch.eye(x.shape[1], dtype=torch.float64)[:, None]
+        ]
+    )
     assert torch.allclose(x.grad[0], numeric, rtol=1e-4, atol=1e-9)
 
 
@@ -129,14 +131,17 @@ def _keyframes(path, frames, landmarks) -> None:
     np.savez(path, frames=np.asarray(frames), landmarks=np.asarray(landmarks, dtype=np.float32))
 
 
-@pytest.mark.parametrize("frames, landmarks, message", [
-    ([0, 5], np.full((2, 5, 2), 10.0), r"'landmarks' must be \(K, 68, 2\)"),  # another layout
-    ([0, 30], np.full((2, 68, 2), 10.0), "keyframe 30 is outside the video's 25 frames"),
-    ([0, 0], np.full((2, 68, 2), 10.0), "repeated"),
-    ([0, 5, 9], np.full((2, 68, 2), 10.0), "3 keyframes but landmarks of shape"),
-    ([0, 5], np.full((2, 68, 2), 90.0), "outside the 64x64 frame"),
-    ([0.0, 5.0], np.full((2, 68, 2), 10.0), "'frames' must be a \\(K,\\) integer array"),
-])
+@pytest.mark.parametrize(
+    "frames, landmarks, message",
+    [
+        ([0, 5], np.full((2, 5, 2), 10.0), r"'landmarks' must be \(K, 68, 2\)"),  # another layout
+        ([0, 30], np.full((2, 68, 2), 10.0), "keyframe 30 is outside the video's 25 frames"),
+        ([0, 0], np.full((2, 68, 2), 10.0), "repeated"),
+        ([0, 5, 9], np.full((2, 68, 2), 10.0), "3 keyframes but landmarks of shape"),
+        ([0, 5], np.full((2, 68, 2), 90.0), "outside the 64x64 frame"),
+        ([0.0, 5.0], np.full((2, 68, 2), 10.0), "'frames' must be a \\(K,\\) integer array"),
+    ],
+)
 def test_bad_keyframes_are_one_line_errors_naming_the_file(tmp_path, frames, landmarks, message):
     path = tmp_path / "keys.npz"
     _keyframes(path, frames, landmarks)
@@ -160,8 +165,12 @@ def test_keyframes_file_of_another_kind_says_so(tmp_path):
     (tmp_path / "text.npz").write_text("hello\n")
     (tmp_path / "folder.npz").mkdir()
     np.save(tmp_path / "array.npy", np.zeros((2, 68, 2)))
-    cases = {"truncated.npz": "not a .npz keyframes file", "text.npz": "not a .npz keyframes file",
-             "folder.npz": "is a folder", "array.npy": "not a .npz keyframes file"}
+    cases = {
+        "truncated.npz": "not a .npz keyframes file",
+        "text.npz": "not a .npz keyframes file",
+        "folder.npz": "is a folder",
+        "array.npy": "not a .npz keyframes file",
+    }
     for name, message in cases.items():
         with pytest.raises(LandmarkError, match=message) as info:
             load_keyframes(tmp_path / name, 25, (64, 64))
@@ -215,7 +224,12 @@ def test_cli_track_refuses_keyframes_of_another_video(tmp_path, synth, capsys):
     status = main(["track", str(video), "--keyframes", str(tmp_path / "keys.npz"), "-o", str(tmp_path / "o.npy")])
     err = capsys.readouterr().err
     last = err.strip().split("\r")[-1].splitlines()[-1]  # after the decoding progress bar
-    assert status == 2 and last.startswith("facetorch: error: ") and "keys.npz" in last and "outside the video's 25 frames" in last
+    assert (
+        status == 2
+        and last.startswith("facetorch: error: ")
+        and "keys.npz" in last
+        and "outside the video's 25 frames" in last
+    )
     assert not (tmp_path / "o.npy").exists()
     assert main(["track", str(video), "-o", str(tmp_path / "o.npy")]) == 2
     assert "needs --keyframes" in capsys.readouterr().err

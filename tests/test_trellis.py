@@ -10,8 +10,8 @@ import pytest
 import torch
 
 import facetorch.animation.trellis
-from facetorch.errors import InputError
 from facetorch.animation.trellis import column_confidence, columns, smooth, trellis, trellis_dp, trellis_paper
+from facetorch.errors import InputError
 
 
 def _spd(k: int, d: int, gen: torch.Generator) -> torch.Tensor:
@@ -81,11 +81,11 @@ def test_paper_costs_equal_loop_of_eq_4_and_5(seed):
                     prev = _column(p, int(p["states"][b, t - 1]))
                     e *= sum(_app_distance(p, q, i, j) for i in prev)
                 expected.append(e)
-            np.testing.assert_allclose(result.costs[b, t, :len(col)].numpy(), expected, rtol=1e-10)
-            assert bool(torch.isinf(result.costs[b, t, len(col):]).all())
+            np.testing.assert_allclose(result.costs[b, t, : len(col)].numpy(), expected, rtol=1e-10)
+            assert bool(torch.isinf(result.costs[b, t, len(col) :]).all())
             assert int(result.index[b, t]) == col[int(np.argmin(expected))]
             assert float(result.cost[b, t]) == pytest.approx(min(expected), rel=1e-10)
-        assert bool((result.index[b, int(p["lengths"][b]):] == -1).all())
+        assert bool((result.index[b, int(p["lengths"][b]) :] == -1).all())
 
 
 def _brute_force(p: dict, b: int, weight: float):
@@ -129,8 +129,9 @@ def test_batch_of_mixed_lengths_equals_one_by_one(method):
     batch = trellis(**p, method=method, weight=0.7, return_costs=True)
     for b in range(4):
         n = int(p["lengths"][b])
-        single = dict(p, states=p["states"][b:b + 1, :n], lengths=p["lengths"][b:b + 1],
-                      speech=p["speech"][b:b + 1, :n])
+        single = dict(
+            p, states=p["states"][b : b + 1, :n], lengths=p["lengths"][b : b + 1], speech=p["speech"][b : b + 1, :n]
+        )
         one = trellis(**single, method=method, weight=0.7, return_costs=True)
         assert batch.index[b, :n].tolist() == one.index[0].tolist()
         torch.testing.assert_close(batch.cost[b, :n], one.cost[0])
@@ -179,8 +180,9 @@ def test_dp_total_is_no_worse_than_paper_path():
     def path_cost(index, b):
         n = int(p["lengths"][b])
         total = sum(_speech_distance(p, b, t, int(index[b, t])) for t in range(n))
-        return total + sum(_app_distance(p, int(p["states"][b, t]), int(index[b, t - 1]), int(index[b, t]))
-                           for t in range(1, n))
+        return total + sum(
+            _app_distance(p, int(p["states"][b, t]), int(index[b, t - 1]), int(index[b, t])) for t in range(1, n)
+        )
 
     for b in range(2):
         assert path_cost(dp.index, b) == pytest.approx(float(dp.cost[b].sum()), rel=1e-10)
@@ -193,15 +195,15 @@ def test_confidence_in_unit_interval_and_sums_to_one():
     counts = torch.randint(0, 6, (3, 6), generator=gen)
     counts[0, 0], counts[0, 1] = 1, 5
     mask = torch.arange(5) < counts[..., None]
-    costs[0, 2] = 0.0                                         # an all-zero column
+    costs[0, 2] = 0.0  # an all-zero column
     conf = column_confidence(costs.masked_fill(~mask, float("inf")), mask)
     assert bool(((conf >= 0) & (conf <= 1)).all())
     sums = conf.sum(-1)
     torch.testing.assert_close(sums[counts > 0], torch.ones_like(sums[counts > 0]))
     assert bool((sums[counts == 0] == 0).all()) and bool((conf[~mask] == 0).all())
-    assert float(conf[0, 0, 0]) == 1.0                        # a one-cell column is certain
+    assert float(conf[0, 0, 0]) == 1.0  # a one-cell column is certain
     for b, t in zip(*torch.nonzero(counts >= 2, as_tuple=True)):
-        e = costs[b, t, :counts[b, t]].numpy()
+        e = costs[b, t, : counts[b, t]].numpy()
         n = e.size
         share = e / e.sum() if e.sum() > 0 else np.full(n, 1 / n)
         expected = (1 - share) / (1 - share).sum()
@@ -218,15 +220,15 @@ def test_smoothing_with_equal_confidences_is_a_moving_mean(window):
     for b in range(2):
         for d in range(3):
             ref = np.convolve(x[b, :, d].numpy(), np.ones(window) / window, mode="valid")
-            np.testing.assert_allclose(out[b, h:40 - h, d].numpy(), ref, rtol=1e-12)
+            np.testing.assert_allclose(out[b, h : 40 - h, d].numpy(), ref, rtol=1e-12)
         # the window shrinks at the edges
-        torch.testing.assert_close(out[b, 0], x[b, :h + 1].mean(0))
+        torch.testing.assert_close(out[b, 0], x[b, : h + 1].mean(0))
 
 
 def test_weighted_smoothing_respects_lengths():
     x = torch.randn(3, 12, 2, dtype=torch.float64)
     w = torch.rand(3, 12, dtype=torch.float64)
-    w[1, 4:7] = 0.0                                           # a window with no confidence at all
+    w[1, 4:7] = 0.0  # a window with no confidence at all
     lengths = torch.tensor([12, 8, 3])
     out = smooth(x, w, window=5, lengths=lengths)
     for b in range(3):
@@ -237,7 +239,7 @@ def test_weighted_smoothing_respects_lengths():
             ref = (ws[:, None] * x[b, s]).sum(0) / ws.sum() if ws.sum() > 0 else x[b, s].mean(0)
             torch.testing.assert_close(out[b, t], ref)
         assert bool((out[b, n:] == 0).all())
-        single = smooth(x[b:b + 1, :n], w[b:b + 1, :n], window=5)
+        single = smooth(x[b : b + 1, :n], w[b : b + 1, :n], window=5)
         torch.testing.assert_close(out[b, :n], single[0])
     with pytest.raises(InputError, match="odd"):
         smooth(x, w, window=4)

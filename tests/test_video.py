@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch.io.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
 from facetorch.errors import InputError, MediaError
+from facetorch.io.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
 from facetorch.io.video import decode_video, frame_rate_plan, read_video, write_video
 
 
@@ -184,8 +184,15 @@ def test_write_errors_leave_nothing_behind(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize(("name", "why"), [("out", "Could not determine output format"), ("out.xyz", "Could not determine"),
-                                          ("out.wav", "does not support 'libx264'"), ("out.webm", "does not support 'libx264'")])
+@pytest.mark.parametrize(
+    ("name", "why"),
+    [
+        ("out", "Could not determine output format"),
+        ("out.xyz", "Could not determine"),
+        ("out.wav", "does not support 'libx264'"),
+        ("out.webm", "does not support 'libx264'"),
+    ],
+)
 def test_a_container_that_cannot_hold_h264_is_a_media_error_and_leaves_nothing(tmp_path, name, why):
     good = torch.zeros(3, 16, 16, 3, dtype=torch.uint8)
     with pytest.raises(MediaError, match=f"cannot write .*{name}: .*{why}.*go in .mp4") as err:

@@ -12,7 +12,6 @@ from scipy.ndimage import binary_erosion
 from scipy.spatial import Delaunay
 from skimage.transform import PiecewiseAffineTransform, warp
 
-from facetorch.errors import InputError, ModelFileError
 from facetorch.appearance.warp import (
     FromReference,
     PiecewiseAffineWarp,
@@ -24,6 +23,7 @@ from facetorch.appearance.warp import (
     to_reference,
     triangulate,
 )
+from facetorch.errors import InputError, ModelFileError
 
 # a small face-like outline: a ring of 10 points around 3 inner ones (well-conditioned Delaunay)
 _ANGLES = torch.arange(10, dtype=torch.float64) * (2 * math.pi / 10)
@@ -72,9 +72,13 @@ def frame() -> ReferenceFrame:
 def test_triangulate_is_delaunay_with_positive_orientation() -> None:
     points = torch.rand(30, 2, dtype=torch.float64) * 50
     tri = triangulate(points)
-    assert {tuple(sorted(t)) for t in tri.tolist()} == {tuple(sorted(t)) for t in Delaunay(points.numpy()).simplices.tolist()}
+    assert {tuple(sorted(t)) for t in tri.tolist()} == {
+        tuple(sorted(t)) for t in Delaunay(points.numpy()).simplices.tolist()
+    }
     v = points[tri]
-    area2 = (v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (v[:, 2, 0] - v[:, 0, 0])
+    area2 = (v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (
+        v[:, 2, 0] - v[:, 0, 0]
+    )
     assert bool((area2 > 0).all())
 
 
@@ -179,7 +183,9 @@ def test_a_global_affine_map_is_reproduced(frame: ReferenceFrame) -> None:
 
 def test_texture_image_texture_round_trip(frame: ReferenceFrame) -> None:
     tex = smooth_images(2, 3, *frame.size) * frame.mask
-    lm = torch.stack([similarity(frame.points, 0.2, 1.6, (10.0, 8.0)), similarity(frame.points, -0.1, 1.4, (14.0, 12.0))])
+    lm = torch.stack(
+        [similarity(frame.points, 0.2, 1.6, (10.0, 8.0)), similarity(frame.points, -0.1, 1.4, (14.0, 12.0))]
+    )
     images, mask = from_reference(tex, lm, frame, (80, 80))
     assert bool(mask.any()) and float(images[~mask.expand_as(images)].abs().max()) == 0.0
     back = to_reference(images, lm, frame)
@@ -209,7 +215,9 @@ def test_agrees_with_scikit_image_inside_the_hull(frame: ReferenceFrame, directi
     else:
         image = torch.rand(1, 3, *frame.size, dtype=torch.float64) * frame.mask
         # scikit-image re-triangulates the destination: make sure it is the same triangulation
-        assert {tuple(sorted(t)) for t in triangulate(lm).tolist()} == {tuple(sorted(t)) for t in frame.triangles.tolist()}
+        assert {tuple(sorted(t)) for t in triangulate(lm).tolist()} == {
+            tuple(sorted(t)) for t in frame.triangles.tolist()
+        }
         out, m = piecewise_affine_warp(image, frame.points[None], lm[None], frame.triangles, (70, 72))
         ours, mask = out[0], m[0, 0].numpy()
         tform = PiecewiseAffineTransform.from_estimate(lm.numpy(), ref)  # image → frame
@@ -246,7 +254,9 @@ def test_folded_warp_samples_each_pixel_through_its_own_triangle(frame: Referenc
     dst[10] = dst[2] + 0.6 * (dst[2] - dst[10])  # an inner point pulled out across the ring: triangles flip
     src = similarity(frame.points, -0.1, 1.1, (6.0, 5.0))
     v = dst[frame.triangles]
-    flipped = ((v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (v[:, 2, 0] - v[:, 0, 0])) < 0
+    flipped = (
+        (v[:, 1, 0] - v[:, 0, 0]) * (v[:, 2, 1] - v[:, 0, 1]) - (v[:, 1, 1] - v[:, 0, 1]) * (v[:, 2, 0] - v[:, 0, 0])
+    ) < 0
     assert bool(flipped.any())
     image = smooth_images(1, 2, 50, 50)
     out, mask = piecewise_affine_warp(image, src[None], dst[None], frame.triangles, (56, 56))
@@ -269,7 +279,9 @@ def test_folded_warp_samples_each_pixel_through_its_own_triangle(frame: Referenc
 def test_gradcheck_to_reference() -> None:
     small = ReferenceFrame.from_shape(SHAPE[:6] * 0.3, margin=1).double()
     image = torch.rand(2, 2, 14, 14, dtype=torch.float64, requires_grad=True)
-    lm = (similarity(small.points, 0.2, 1.1, (1.3, 0.7)).expand(2, -1, -1) + 0.2 * torch.randn(2, 6, 2, dtype=torch.float64))
+    lm = similarity(small.points, 0.2, 1.1, (1.3, 0.7)).expand(2, -1, -1) + 0.2 * torch.randn(
+        2, 6, 2, dtype=torch.float64
+    )
     lm.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda i, p: to_reference(i, p, small), (image, lm), fast_mode=True)
 
@@ -278,7 +290,9 @@ def test_gradcheck_from_reference_and_the_general_warp() -> None:
     small = ReferenceFrame.from_shape(SHAPE[:6] * 0.3, margin=1).double()
     batch = 10  # more than one block of frames
     tex = torch.rand(batch, 2, *small.size, dtype=torch.float64, requires_grad=True)
-    lm = similarity(small.points, 0.3, 1.2, (1.1, 1.4)).expand(batch, -1, -1) + 0.2 * torch.randn(batch, 6, 2, dtype=torch.float64)
+    lm = similarity(small.points, 0.3, 1.2, (1.1, 1.4)).expand(batch, -1, -1) + 0.2 * torch.randn(
+        batch, 6, 2, dtype=torch.float64
+    )
     lm.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda t, p: from_reference(t, p, small, (14, 14))[0], (tex, lm), fast_mode=True)
     src = (small.points[None] + 0.3 * torch.randn(batch, 6, 2, dtype=torch.float64)).requires_grad_(True)
@@ -392,6 +406,8 @@ def test_bad_inputs_raise_input_errors(frame: ReferenceFrame) -> None:
     with pytest.raises(InputError, match="triangles index"):
         piecewise_affine_warp(image, lm, lm, frame.triangles + 20, (40, 40))
     with pytest.raises(InputError, match="zero area"):
-        ReferenceFrame(torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 3.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]), (5, 5))
+        ReferenceFrame(
+            torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 3.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]), (5, 5)
+        )
     with pytest.raises(InputError, match="texture vector"):
         frame.unvectorize(torch.zeros(1, 3, frame.n_pixels + 1))

@@ -90,13 +90,13 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from ..core.checks import check_finite, check_shape
-from ..appearance.models import ColourModel
 from ..appearance.color import hue_saturation, iq_from_hue_saturation, wrap_angle
-from ..errors import InputError
 from ..appearance.hierarchy import Hierarchy, Node
-from ..core.pca import PCA
+from ..appearance.models import ColourModel
 from ..appearance.shape import procrustes
+from ..core.checks import check_finite, check_shape
+from ..core.pca import PCA
+from ..errors import InputError
 
 __all__ = [
     "ParentFit",
@@ -224,7 +224,11 @@ def _unexplained(read: Callable[[torch.Tensor], torch.Tensor], scale: torch.Tens
 def _scale(pca: PCA) -> torch.Tensor:
     """(K,) standard deviations of a PCA's weights (floored), the whitening of searches and priors."""
     eig = pca.eigenvalues
-    floor = (torch.finfo(eig.dtype).eps * eig.max()).clamp_min(torch.finfo(eig.dtype).tiny) if eig.numel() else eig.new_ones(())
+    floor = (
+        (torch.finfo(eig.dtype).eps * eig.max()).clamp_min(torch.finfo(eig.dtype).tiny)
+        if eig.numel()
+        else eig.new_ones(())
+    )
     return eig.clamp_min(floor).sqrt()
 
 
@@ -254,7 +258,9 @@ class LeafRegion:
         pframe, lframe = parent.frame, leaf.frame
         self.parent, self.leaf = parent, leaf
         self.positions = parent.positions(leaf.indices)
-        _, rotation, translation = procrustes(leaf.mean_shape[None].double(), parent.mean_shape[self.positions].double())
+        _, rotation, translation = procrustes(
+            leaf.mean_shape[None].double(), parent.mean_shape[self.positions].double()
+        )
         self.rotation, self.translation = rotation[0].to(dtype), translation[0].to(dtype)
 
         # the fixed paste warp: parent-frame pixels inside the leaf's triangles at the parent's leaf points
@@ -280,7 +286,9 @@ class LeafRegion:
         every = _centres(pframe.pixels, pframe.size[1], torch.float64)
         self.sub_pixels = ((every >= box_lo) & (every <= box_hi)).all(-1).nonzero().squeeze(1)
         flat = pframe.pixels[self.sub_pixels]
-        self.sub_mask = torch.zeros(pframe.size[0] * pframe.size[1], dtype=torch.bool).index_fill_(0, flat, True).view(pframe.size)
+        self.sub_mask = (
+            torch.zeros(pframe.size[0] * pframe.size[1], dtype=torch.bool).index_fill_(0, flat, True).view(pframe.size)
+        )
         self.sub_lookup = _lookup(flat, pframe.size)
 
     # ---------------------------------------------------------------- leaf → parent (paste)
@@ -309,7 +317,9 @@ class LeafRegion:
             one outside all of them (a folded shape) reads by the least-outside one's map.
         """
         triangles = self.parent.frame.triangles
-        q = torch.einsum("pn,bnd->bpd", self.leaf.frame.interpolation.to(parent_shape.dtype), parent_shape[:, self.positions])
+        q = torch.einsum(
+            "pn,bnd->bpd", self.leaf.frame.interpolation.to(parent_shape.dtype), parent_shape[:, self.positions]
+        )
         tri = self.start_triangle.expand(parent_shape.shape[0], -1)
         batch = torch.arange(parent_shape.shape[0])[:, None, None]
         lam = _barycentric(q, parent_shape[batch, triangles[tri]])
@@ -390,7 +400,12 @@ class LeafRegion:
         scale, hue_scale, sat_scale = (_scale(pca).to(dtype) for pca in (app.combined, colour.hue, colour.sat))
         hue_zero, sat_zero = hue_scale.new_zeros(1, hue_scale.numel()), sat_scale.new_zeros(1, sat_scale.numel())
         k_l = leaf_app.n_components
-        modes = PCA(scale.new_zeros(k_l), torch.eye(k_l, dtype=dtype), leaf_app.combined_eigenvalues, leaf_app.combined_eigenvalues.sum())
+        modes = PCA(
+            scale.new_zeros(k_l),
+            torch.eye(k_l, dtype=dtype),
+            leaf_app.combined_eigenvalues,
+            leaf_app.combined_eigenvalues.sum(),
+        )
 
         def per_entry(total: torch.Tensor, pca: PCA) -> torch.Tensor:
             return (total / pca.dim).clamp_min(0.01 * pca.total_variance / pca.dim).clamp_min(torch.finfo(dtype).tiny)
@@ -398,8 +413,12 @@ class LeafRegion:
         with torch.no_grad():
             leaf = _unexplained(self.leaf_parameters, scale, modes)
             q_x, q_g = leaf_app.Q
-            hue = _unexplained(lambda b: self.colour_reading(b, sat_zero.expand(b.shape[0], -1))[0], hue_scale, leaf_colour.hue)
-            sat = _unexplained(lambda b: self.colour_reading(hue_zero.expand(b.shape[0], -1), b)[1], sat_scale, leaf_colour.sat)
+            hue = _unexplained(
+                lambda b: self.colour_reading(b, sat_zero.expand(b.shape[0], -1))[0], hue_scale, leaf_colour.hue
+            )
+            sat = _unexplained(
+                lambda b: self.colour_reading(hue_zero.expand(b.shape[0], -1), b)[1], sat_scale, leaf_colour.sat
+            )
             return {
                 "leaf": leaf,
                 "lum": per_entry((leaf * q_g.pow(2).sum(0)).sum(), leaf_app.texture),
@@ -441,15 +460,23 @@ def _resolve(model: Hierarchy | Node, leaf: str) -> tuple[Node, Node]:
     return model, model.subnodes[leaf]
 
 
-def _check_params(node: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None, who: str) -> LeafParameters:
+def _check_params(
+    node: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None, who: str
+) -> LeafParameters:
     """Check one node's parameters against its model; missing colour weights become the mean (zeros)."""
-    sizes = {"c": node.appearance.n_components, "b_hue": node.colour.hue.n_components, "b_sat": node.colour.sat.n_components}
+    sizes = {
+        "c": node.appearance.n_components,
+        "b_hue": node.colour.hue.n_components,
+        "b_sat": node.colour.sat.n_components,
+    }
     out = []
     for name, value in (("c", c), ("b_hue", b_hue), ("b_sat", b_sat)):
         if value is None and name != "c":
             value = c.new_zeros(c.shape[0], sizes[name])
         if not isinstance(value, torch.Tensor) or not value.is_floating_point():
-            raise InputError(f"{who} {name} must be a floating-point tensor, got {getattr(value, 'dtype', type(value).__name__)}")
+            raise InputError(
+                f"{who} {name} must be a floating-point tensor, got {getattr(value, 'dtype', type(value).__name__)}"
+            )
         check_shape(value, ["B", str(sizes[name])], f"{who} {name} (node {node.name!r}: {sizes[name]} weights)")
         if value.shape[0] != c.shape[0]:
             raise InputError(f"{who} {name} has {value.shape[0]} frames, c has {c.shape[0]}")
@@ -497,12 +524,19 @@ class ParentApproximation:
             pixels, points = region.paste_pixels[keep_pixels], region.positions[keep_points]
             coords = torch.stack([2 * points, 2 * points + 1], 1).flatten()
             self.rows[name] = {
-                "keep_pixels": keep_pixels, "keep_points": keep_points,
-                "shape_mean": parent.mean_shape[points], "shape_basis": app.shape.components[:, coords].T,
-                "lum_mean": app.texture.mean[pixels], "lum_basis": app.texture.components[:, pixels].T,
-                "hue_offset": colour.hue_offset[pixels], "hue_basis": colour.hue.components[:, pixels].T,
-                "hue_mean": _hue_difference(colour, mean_hue[0, pixels], mean_sat[0, pixels], colour.hue_offset[pixels]),
-                "sat_mean": mean_sat[0, pixels], "sat_basis": colour.sat.components[:, pixels].T,
+                "keep_pixels": keep_pixels,
+                "keep_points": keep_points,
+                "shape_mean": parent.mean_shape[points],
+                "shape_basis": app.shape.components[:, coords].T,
+                "lum_mean": app.texture.mean[pixels],
+                "lum_basis": app.texture.components[:, pixels].T,
+                "hue_offset": colour.hue_offset[pixels],
+                "hue_basis": colour.hue.components[:, pixels].T,
+                "hue_mean": _hue_difference(
+                    colour, mean_hue[0, pixels], mean_sat[0, pixels], colour.hue_offset[pixels]
+                ),
+                "sat_mean": mean_sat[0, pixels],
+                "sat_basis": colour.sat.components[:, pixels].T,
             }
 
     def __call__(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
@@ -514,8 +548,10 @@ class ParentApproximation:
             if batch is not None and checked[name][0].shape[0] != batch:
                 raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
             batch = checked[name][0].shape[0]
-        fits = [self._block({name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()})
-                for a in range(0, max(batch, 1), _BLOCK)]
+        fits = [
+            self._block({name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()})
+            for a in range(0, max(batch, 1), _BLOCK)
+        ]
         return ParentFit(*(torch.cat(part) for part in zip(*fits)))
 
     def _block(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
@@ -535,7 +571,9 @@ class ParentApproximation:
             b_x = b_x + (placed - rows["shape_mean"]).flatten(1) @ rows["shape_basis"]
             b_g = b_g + (lum - rows["lum_mean"]) @ rows["lum_basis"]
             hue, sat = hue_saturation(i, q)
-            b_hue = b_hue + (_hue_difference(colour, hue, sat, rows["hue_offset"]) - rows["hue_mean"]) @ rows["hue_basis"]
+            b_hue = (
+                b_hue + (_hue_difference(colour, hue, sat, rows["hue_offset"]) - rows["hue_mean"]) @ rows["hue_basis"]
+            )
             b_sat = b_sat + (sat - rows["sat_mean"]) @ rows["sat_basis"]
         c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g], -1))
         return ParentFit(c, b_hue.expand(batch, -1), b_sat.expand(batch, -1))
@@ -578,7 +616,9 @@ def approximation(
 class _Problem:
     """The leaf's targets and the data terms of one (parent, leaf) pair, per frame."""
 
-    def __init__(self, parent: Node, leaf: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None) -> None:
+    def __init__(
+        self, parent: Node, leaf: Node, c: torch.Tensor, b_hue: torch.Tensor | None, b_sat: torch.Tensor | None
+    ) -> None:
         c, b_hue, b_sat = _check_params(leaf, c, b_hue, b_sat, who=f"leaf {leaf.name!r}")
         self.region = LeafRegion(parent, leaf)
         self.target_c = c
@@ -624,7 +664,9 @@ class _Problem:
         return (self.target_sat[rows] - got).pow(2).sum(-1) / self.noise["sat"]
 
 
-def _frame_problem(model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str) -> tuple[Node, _Problem, torch.Tensor]:
+def _frame_problem(
+    model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str
+) -> tuple[Node, _Problem, torch.Tensor]:
     """The parent node, the fitting problem of ``leaf_c`` (B, k_l) and the checked parent ``c`` (B, k)."""
     parent, node = _resolve(model, leaf)
     problem = _Problem(parent, node, leaf_c, None, None)
@@ -665,7 +707,9 @@ def objective(
     return value + prior * parent.appearance.combined.mahalanobis(c, squared=True) if prior else value
 
 
-def leaf_objective(model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str = "mouth", prior: float = 1.0) -> torch.Tensor:
+def leaf_objective(
+    model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str = "mouth", prior: float = 1.0
+) -> torch.Tensor:
     """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c)`` per frame.
 
     ``m(c)`` is the leaf model's reading of the parent synthesised from c (its leaf shape
@@ -821,7 +865,16 @@ def simplex(
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
         appearance = lambda c, rows: problem.appearance(c, rows, shape_weight)  # noqa: E731
-        return _fit(parent, problem, start, lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0], appearance, trace, 0.0, colour)
+        return _fit(
+            parent,
+            problem,
+            start,
+            lambda f, x0, tr: nelder_mead(f, x0, trace=tr, **options)[0],
+            appearance,
+            trace,
+            0.0,
+            colour,
+        )
 
 
 def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
@@ -834,7 +887,9 @@ def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> Parent
     return ParentFit(c, b_hue, b_sat)
 
 
-Minimiser = Callable[[Callable[[torch.Tensor, torch.Tensor], torch.Tensor], torch.Tensor, "list[torch.Tensor] | None"], torch.Tensor]
+Minimiser = Callable[
+    [Callable[[torch.Tensor, torch.Tensor], torch.Tensor], torch.Tensor, "list[torch.Tensor] | None"], torch.Tensor
+]
 
 
 def _fit(
@@ -852,10 +907,13 @@ def _fit(
     models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
     scales = [_scale(m).to(start.c.dtype) for m in models]
 
-    def whitened(term: Callable[..., torch.Tensor], scale: torch.Tensor, *extra: torch.Tensor) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    def whitened(
+        term: Callable[..., torch.Tensor], scale: torch.Tensor, *extra: torch.Tensor
+    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         def f(z: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             value = term(z * scale, rows, *extra)
             return value + prior * z.pow(2).sum(-1) if prior else value
+
         return f
 
     c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
@@ -872,7 +930,12 @@ def _fit(
 # --------------------------------------------------------------------------- gradient fitting
 
 
-def _lbfgs(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Tensor, max_iter: int, trace: list[torch.Tensor] | None) -> torch.Tensor:
+def _lbfgs(
+    f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    z0: torch.Tensor,
+    max_iter: int,
+    trace: list[torch.Tensor] | None,
+) -> torch.Tensor:
     """L-BFGS (strong Wolfe) on the sum over frames; each frame keeps its best point seen.
 
     ``trace`` (if a list) gets the values (B,) of every evaluation, the start first.
@@ -882,8 +945,15 @@ def _lbfgs(f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z0: torch.Te
     best, best_f = z0.detach().clone(), f(z0.detach(), rows).detach()
     if trace is not None:
         trace.append(best_f.clone())
-    optimiser = torch.optim.LBFGS([z], lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe",
-                                  tolerance_grad=1e-9, tolerance_change=1e-12)
+    optimiser = torch.optim.LBFGS(
+        [z],
+        lr=1.0,
+        max_iter=max_iter,
+        history_size=20,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-9,
+        tolerance_change=1e-12,
+    )
 
     def closure() -> torch.Tensor:
         nonlocal best, best_f
@@ -940,9 +1010,13 @@ def gradient(
     parent, node = _resolve(model, leaf)
     with torch.no_grad():
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
-        start = _start(parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf))
+        start = _start(
+            parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf)
+        )
     with torch.enable_grad():
-        return _fit(parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), problem.leaf, trace, prior, colour)
+        return _fit(
+            parent, problem, start, lambda f, x0, tr: _lbfgs(f, x0, max_iter, tr), problem.leaf, trace, prior, colour
+        )
 
 
 def fit_parent(

@@ -53,11 +53,11 @@ import torch.nn.functional as F
 from kornia.filters import gaussian_blur2d
 from tqdm.auto import tqdm
 
+from ..appearance.hierarchy import Hierarchy, Node
+from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
-from ..appearance.hierarchy import Hierarchy, Node
 from .parent import LeafParameters, LeafRegion, _check_params
-from ..appearance.warp import from_reference
 
 __all__ = ["feather_mask", "render", "render_chunks"]
 
@@ -112,7 +112,12 @@ def _texture_alpha(node: Node, feather: float) -> torch.Tensor:
 
 
 def _paint(
-    canvas: torch.Tensor, under: torch.Tensor, node: Node, texture: torch.Tensor, alpha: torch.Tensor, landmarks: torch.Tensor
+    canvas: torch.Tensor,
+    under: torch.Tensor,
+    node: Node,
+    texture: torch.Tensor,
+    alpha: torch.Tensor,
+    landmarks: torch.Tensor,
 ) -> None:
     """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas``.
 
@@ -173,13 +178,29 @@ class _Renderer:
         canvas = _canvas(background, part, batch)
         with torch.no_grad():
             texture, shape = node.synthesize(c, b_hue, b_sat)
-            _paint(canvas, background[None] if background.dim() == 3 else canvas, node, texture, self.alpha, node.place(shape, *pose))
+            _paint(
+                canvas,
+                background[None] if background.dim() == 3 else canvas,
+                node,
+                texture,
+                self.alpha,
+                node.place(shape, *pose),
+            )
             for name, region in self.regions.items():
-                leaf_params = _check_params(region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}")
+                leaf_params = _check_params(
+                    region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}"
+                )
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
                 leaf_texture, leaf_shape = region.leaf.synthesize(*leaf_params)
-                _paint(canvas, canvas, region.leaf, leaf_texture, self.leaf_alpha[name], node.place(region.place_shape(leaf_shape), *pose))
+                _paint(
+                    canvas,
+                    canvas,
+                    region.leaf,
+                    leaf_texture,
+                    self.leaf_alpha[name],
+                    node.place(region.place_shape(leaf_shape), *pose),
+                )
         return canvas
 
 
@@ -247,7 +268,9 @@ def render_chunks(
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
     renderer = _Renderer(model, leaves, feather)
     parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)] or [slice(0, 0)]
-    chunks = _ordered_map(lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation), parts, workers)
+    chunks = _ordered_map(
+        lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation), parts, workers
+    )
     yield from tqdm(chunks, total=len(parts), desc="render", disable=not progress)
 
 
@@ -288,5 +311,7 @@ def render(
     leaves: Mapping[str, LeafParameters] | None = None,
 ) -> torch.Tensor:
     """Render all frames at once: (T, H, W, 3) uint8, (0, H, W, 3) for T = 0 (see :func:`render_chunks` for the arguments)."""
-    (frames,) = render_chunks(model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=sys.maxsize)  # one chunk: every frame
+    (frames,) = render_chunks(
+        model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=sys.maxsize
+    )  # one chunk: every frame
     return frames

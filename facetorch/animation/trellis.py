@@ -453,7 +453,7 @@ def _weighted_mean(c: torch.Tensor, w: torch.Tensor, v: torch.Tensor, window: in
 
     sums = window_sum(torch.cat([w[..., None] * c, w[..., None], v[..., None] * c, v[..., None]], -1))
     d = c.shape[-1]
-    weighted, weight, plain, count = sums[..., :d], sums[..., d:d + 1], sums[..., d + 1:-1], sums[..., -1:]
+    weighted, weight, plain, count = sums[..., :d], sums[..., d : d + 1], sums[..., d + 1 : -1], sums[..., -1:]
     tiny = torch.finfo(c.dtype).tiny
     out = torch.where(weight > 0, weighted / weight.clamp_min(tiny), plain / count.clamp_min(tiny))
     return out * v[..., None]
@@ -506,8 +506,13 @@ def _prepare(
         raise InputError(f"lengths must lie in [1, {m}], got {lengths.tolist()}")
     valid = _time_mask(lengths, m)
     speech = torch.where(valid[..., None], speech, 0.0)  # whatever pads the input is not used
-    for x, name in ((speech, "speech"), (train_speech, "train_speech"), (train_app, "train_app"),
-                    (speech_icov, "speech_icov"), (app_icov, "app_icov")):
+    for x, name in (
+        (speech, "speech"),
+        (train_speech, "train_speech"),
+        (train_app, "train_app"),
+        (speech_icov, "speech_icov"),
+        (app_icov, "app_icov"),
+    ):
         check_finite(x, name)
     states = states.long()
     used = states[valid]
@@ -526,8 +531,21 @@ def _prepare(
     app_chol = _cholesky(app_icov, "app_icov")
     app_centre, app_keys = _column_keys(train_app, cols.members, app_chol)
     steps = max(1, _BLOCK_CELLS // (b * cols.members.shape[1]))
-    return _Trellis(states, valid, lengths, speech, cols, speech_chol, speech_centre, speech_keys,
-                    train_app, app_chol, app_centre, app_keys, steps)
+    return _Trellis(
+        states,
+        valid,
+        lengths,
+        speech,
+        cols,
+        speech_chol,
+        speech_centre,
+        speech_keys,
+        train_app,
+        app_chol,
+        app_centre,
+        app_keys,
+        steps,
+    )
 
 
 def _pairs(states: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -572,7 +590,9 @@ def _column_distances(
     return out.view(b, m, -1)
 
 
-def _pick(tr: _Trellis, t0: int, t1: int, costs: torch.Tensor, index: torch.Tensor, return_costs: bool) -> TrellisResult:
+def _pick(
+    tr: _Trellis, t0: int, t1: int, costs: torch.Tensor, index: torch.Tensor, return_costs: bool
+) -> TrellisResult:
     """Steps ``[t0, t1)``: the chosen cells' training frames, costs and confidences from the block's costs."""
     cells, mask = tr.cells(t0, t1)
     valid = tr.valid[:, t0:t1]

@@ -66,12 +66,12 @@ from kornia.filters import gaussian_blur2d
 from torch import nn
 from tqdm.auto import tqdm
 
-from .models import AppearanceModel, ColourModel
 from ..core.checks import check_shape
-from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to_yiq, yiq_to_rgb
-from ..io.corpus import Corpus
-from ..errors import FitError, InputError, LandmarkError
 from ..core.pca import BufferModule
+from ..errors import FitError, InputError, LandmarkError
+from ..io.corpus import Corpus
+from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to_yiq, yiq_to_rgb
+from .models import AppearanceModel, ColourModel
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
@@ -123,7 +123,9 @@ def _radius(sigma: float) -> int:
     return int(3 * sigma + 0.5)
 
 
-def _crop(frames: torch.Tensor, points: torch.Tensor, channels_last: bool, margin: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def _crop(
+    frames: torch.Tensor, points: torch.Tensor, channels_last: bool, margin: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Crop a batch of frames to the pixels bilinear sampling inside the points' hull can read,
     and ``margin`` more on every side (within the image).
 
@@ -298,7 +300,9 @@ class Node(BufferModule):
     def _points(self, frames: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
         check_shape(landmarks, ["B", "L", "2"], "landmarks")
         if landmarks.shape[1] <= int(self.indices.max()):
-            raise LandmarkError(f"landmarks have {landmarks.shape[1]} points, node {self.name!r} needs point {int(self.indices.max())}")
+            raise LandmarkError(
+                f"landmarks have {landmarks.shape[1]} points, node {self.name!r} needs point {int(self.indices.max())}"
+            )
         if landmarks.shape[0] != frames.shape[0]:
             raise LandmarkError(f"landmarks are for {landmarks.shape[0]} frames, got {frames.shape[0]} frames")
         points = landmarks[:, self.indices].to(self.mean_shape.dtype)  # e.g. float64 from numpy, on a float32 model
@@ -313,7 +317,9 @@ class Node(BufferModule):
 
     # ------------------------------------------------------------------ synthesis
 
-    def synthesize(self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def synthesize(
+        self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """RGB texture and shape of model parameters (eq. 1–3), differentiable.
 
         Args:
@@ -330,7 +336,9 @@ class Node(BufferModule):
         yiq = self.frame.unvectorize(torch.stack([lum, i, q], 1))
         return yiq_to_rgb(yiq), shape
 
-    def place(self, shape: torch.Tensor, rotation: torch.Tensor | None = None, translation: torch.Tensor | None = None) -> torch.Tensor:
+    def place(
+        self, shape: torch.Tensor, rotation: torch.Tensor | None = None, translation: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(B, N, 2) aligned shapes → image landmarks, at the given pose or the mean pose."""
         rotation = self.mean_rotation if rotation is None else rotation
         translation = self.mean_translation if translation is None else translation
@@ -390,7 +398,9 @@ class Hierarchy(BufferModule):
         super().__init__()
         self.root = root
         self.layout = layout
-        self.register_buffer("training_frames", torch.zeros(0, dtype=torch.long) if training_frames is None else training_frames)
+        self.register_buffer(
+            "training_frames", torch.zeros(0, dtype=torch.long) if training_frames is None else training_frames
+        )
 
     @classmethod
     def fit(
@@ -433,7 +443,9 @@ class Hierarchy(BufferModule):
             raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")
         frames = select_frames(corpus.frames, used)
         landmarks = corpus.landmarks[used].float()
-        fit = lambda name: Node.fit(name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma)  # noqa: E731
+        fit = lambda name: Node.fit(
+            name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma
+        )  # noqa: E731
         top = fit(root)
         for leaf in leaves:
             top.subnodes[leaf] = fit(leaf)

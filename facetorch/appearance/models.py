@@ -40,9 +40,9 @@ from __future__ import annotations
 import torch
 
 from ..core.checks import check_finite, check_shape
-from .color import circular_mean, wrap_angle
-from ..errors import FitError, InputError
 from ..core.pca import PCA, BufferModule
+from ..errors import FitError, InputError
+from .color import circular_mean, wrap_angle
 
 __all__ = ["AppearanceModel", "ColourModel"]
 
@@ -69,14 +69,14 @@ class AppearanceModel(BufferModule):
         self.register_buffer("shape_weight", shape_weight)
 
     @classmethod
-    def empty(cls, dtype: torch.dtype | None = None) -> "AppearanceModel":
+    def empty(cls, dtype: torch.dtype | None = None) -> AppearanceModel:
         """An empty model to ``load_state_dict`` into."""
         return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.ones((), dtype=dtype))
 
     @classmethod
     def fit(
         cls, shapes: torch.Tensor, textures: torch.Tensor, variance: float = 0.98, max_components: int | None = None
-    ) -> "AppearanceModel":
+    ) -> AppearanceModel:
         """Fit to a training set.
 
         Args:
@@ -182,7 +182,9 @@ class AppearanceModel(BufferModule):
         return f"n_points={self.n_points}, n_pixels={self.n_pixels}, n_components={self.n_components}"
 
 
-def _hue_difference(hue: torch.Tensor, sat: torch.Tensor, offset: torch.Tensor, min_saturation: torch.Tensor) -> torch.Tensor:
+def _hue_difference(
+    hue: torch.Tensor, sat: torch.Tensor, offset: torch.Tensor, min_saturation: torch.Tensor
+) -> torch.Tensor:
     difference = wrap_angle(hue - offset)
     return torch.where(sat >= min_saturation, difference, torch.zeros_like(difference))
 
@@ -206,9 +208,11 @@ class ColourModel(BufferModule):
         self.register_buffer("min_saturation", min_saturation)
 
     @classmethod
-    def empty(cls, dtype: torch.dtype | None = None) -> "ColourModel":
+    def empty(cls, dtype: torch.dtype | None = None) -> ColourModel:
         """An empty model to ``load_state_dict`` into."""
-        return cls(PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.zeros(0, dtype=dtype), torch.zeros((), dtype=dtype))
+        return cls(
+            PCA.empty(dtype=dtype), PCA.empty(dtype=dtype), torch.zeros(0, dtype=dtype), torch.zeros((), dtype=dtype)
+        )
 
     @classmethod
     def fit(
@@ -218,7 +222,7 @@ class ColourModel(BufferModule):
         variance: float = 0.98,
         min_saturation: float = 0.01,
         max_components: int | None = None,
-    ) -> "ColourModel":
+    ) -> ColourModel:
         """Fit to a training set.
 
         Args:
@@ -270,4 +274,6 @@ class ColourModel(BufferModule):
         return self.encode(hue, sat)
 
     def extra_repr(self) -> str:
-        return f"n_pixels={self.n_pixels}, hue_components={self.hue.n_components}, sat_components={self.sat.n_components}"
+        return (
+            f"n_pixels={self.n_pixels}, hue_components={self.hue.n_components}, sat_components={self.sat.n_components}"
+        )

@@ -85,10 +85,18 @@ def procrustes(
     check_finite(target, "target")
     batch, n = source.shape[0], source.shape[1]
     if target.shape[-2] != n or target.dim() > 3 or (target.dim() == 3 and target.shape[0] not in (1, batch)):
-        raise InputError(f"target must have shape (N, 2) or (B, N, 2), B 1 or that of source {tuple(source.shape)}, got {tuple(target.shape)}")
+        raise InputError(
+            f"target must have shape (N, 2) or (B, N, 2), B 1 or that of source {tuple(source.shape)}, got {tuple(target.shape)}"
+        )
     if weights is not None:
-        if weights.dim() not in (1, 2) or weights.shape[-1] != n or (weights.dim() == 2 and weights.shape[0] not in (1, batch)):
-            raise InputError(f"weights must have shape (N,) or (B, N), B 1 or that of source {tuple(source.shape)}, got {tuple(weights.shape)}")
+        if (
+            weights.dim() not in (1, 2)
+            or weights.shape[-1] != n
+            or (weights.dim() == 2 and weights.shape[0] not in (1, batch))
+        ):
+            raise InputError(
+                f"weights must have shape (N,) or (B, N), B 1 or that of source {tuple(source.shape)}, got {tuple(weights.shape)}"
+            )
         if not bool(((weights >= 0) & weights.isfinite()).all() and (weights.sum(-1) > 0).all()):
             raise InputError("weights must be finite and ≥ 0, and not all 0 for any shape")
     src_c = _centroid(source, weights)

@@ -215,7 +215,9 @@ class _Raster:
             # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
             # within the image, and the box holding them all
             extent = torch.stack([v.amin(2), v.amax(2)]).clamp_(-1, max(height, width) + 1).ceil_()  # (2, B, M, 2)
-            x0, y0, x1, y1 = (int(t) for t in torch.cat([extent[0].flatten(0, 1).amin(0), extent[1].flatten(0, 1).amax(0)]).tolist())
+            x0, y0, x1, y1 = (
+                int(t) for t in torch.cat([extent[0].flatten(0, 1).amin(0), extent[1].flatten(0, 1).amax(0)]).tolist()
+            )
             x0, y0 = min(max(x0, 0), width - 1), min(max(y0, 0), height - 1)
             x1, y1 = max(min(x1, width), x0 + 1), max(min(y1, height), y0 + 1)
             self.box = (y0, y1, x0, x1)
@@ -227,14 +229,27 @@ class _Raster:
             # and its frame's offset in the (B, box) raster
             self.tri_of_row = torch.repeat_interleave(n_rows)
             origin = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
-            offset = torch.arange(-y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64)
-            per_triangle = [ya, yb, c, slope, origin[..., None].expand(-1, -1, 3), offset[:, None, None].expand(-1, n_tri, 3)]
-            ya, yb, c, slope, origin, offset = torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            offset = torch.arange(
+                -y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64
+            )
+            per_triangle = [
+                ya,
+                yb,
+                c,
+                slope,
+                origin[..., None].expand(-1, -1, 3),
+                offset[:, None, None].expand(-1, n_tri, 3),
+            ]
+            ya, yb, c, slope, origin, offset = (
+                torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
+            )
             self.y = origin[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
             y = self.y[:, None]
             spans = (ya <= y) ^ (yb <= y)  # (R, 3): y between the endpoints, the lower one included
             cross = torch.addcmul(c, slope, y)
-            ends = torch.stack([torch.where(spans, cross, math.inf).amin(1), torch.where(spans, cross, -math.inf).amax(1)])
+            ends = torch.stack(
+                [torch.where(spans, cross, math.inf).amin(1), torch.where(spans, cross, -math.inf).amax(1)]
+            )
             x_left, x_right = ends.clamp_(x0, x1).ceil_()  # (R,) each
             n_pix = (x_right - x_left).clamp_(min=0).long()
             total = int(n_pix.sum())
@@ -313,11 +328,17 @@ def _affine_maps(
     batch, n_tri = dst.shape[0], triangles.shape[0]
     height, width = src_size
     scale = torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=torch.float64, device=dst.device)
-    corners = torch.stack([dst.double(), src.double() * scale - 1]).index_select(2, triangles.flatten()).view(2, batch, n_tri, 3, 2)
+    corners = (
+        torch.stack([dst.double(), src.double() * scale - 1])
+        .index_select(2, triangles.flatten())
+        .view(2, batch, n_tri, 3, 2)
+    )
     d, s = corners  # (B, M, 3, 2) each
     edges, spokes = corners[..., 1:, :] - corners[..., :1, :]  # E, F: (B, M, 2, 2) each
     ok = ok.to(dst.device)[..., None, None]
-    jacobian_t = torch.linalg.solve(torch.where(ok, edges, torch.eye(2, dtype=torch.float64, device=dst.device)), spokes)
+    jacobian_t = torch.linalg.solve(
+        torch.where(ok, edges, torch.eye(2, dtype=torch.float64, device=dst.device)), spokes
+    )
     return jacobian_t, s[..., 0, :] - (d[..., :1, :] @ jacobian_t).squeeze(-2)
 
 
@@ -335,7 +356,9 @@ def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return outs
 
 
-def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int], like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _paint_in_blocks(
+    sample, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int], like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Rasterise ``dst`` and paint ``sample(raster, block)``'s ``(b, C, box)`` samples, ``_BLOCK`` frames at a time.
 
     Every block is painted straight into its box of the ``(B, C, h, w)`` output (dtype and
@@ -359,7 +382,14 @@ def _paint_in_blocks(sample, dst: torch.Tensor, triangles: torch.Tensor, size: t
     return out, mask
 
 
-def _sample(image: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, raster: _Raster, padding_mode: str) -> torch.Tensor:
+def _sample(
+    image: torch.Tensor,
+    src: torch.Tensor,
+    dst: torch.Tensor,
+    triangles: torch.Tensor,
+    raster: _Raster,
+    padding_mode: str,
+) -> torch.Tensor:
     """Bilinear samples of ``image`` over the raster's box → ``(B, C, box_h, box_w)``, zero where no triangle covers.
 
     Along a scan row at height y the source position is affine in x: ``base + x · slope``
@@ -483,7 +513,9 @@ class ReferenceFrame(nn.Module):
         self.register_load_state_dict_post_hook(ReferenceFrame._rebuild_after_load)
 
     @classmethod
-    def from_shape(cls, mean_shape: torch.Tensor, triangles: torch.Tensor | None = None, margin: int = 2) -> ReferenceFrame:
+    def from_shape(
+        cls, mean_shape: torch.Tensor, triangles: torch.Tensor | None = None, margin: int = 2
+    ) -> ReferenceFrame:
         """A frame holding ``mean_shape`` at its own scale, its bounding box starting at ``margin`` px.
 
         Args:
@@ -562,7 +594,9 @@ class ReferenceFrame(nn.Module):
         return f"points={self.points.shape[0]}, triangles={self.triangles.shape[0]}, size={self.size}, pixels={self.n_pixels}"
 
 
-def to_reference(images: torch.Tensor, landmarks: torch.Tensor, frame: ReferenceFrame, padding_mode: str = "zeros") -> torch.Tensor:
+def to_reference(
+    images: torch.Tensor, landmarks: torch.Tensor, frame: ReferenceFrame, padding_mode: str = "zeros"
+) -> torch.Tensor:
     """Shape-free texture: sample ``images`` at their ``landmarks`` into the frame.
 
     Frame pixel p (triangle k, barycentric λ) samples the image at Σ λ_a landmarks_a,
@@ -590,7 +624,9 @@ def to_reference(images: torch.Tensor, landmarks: torch.Tensor, frame: Reference
     grid = (weights @ normalised.transpose(0, 1).reshape(n_points, 2 * batch)).view(-1, batch, 2).transpose(0, 1)
 
     def sample_block(images: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor]:
-        samples = nn.functional.grid_sample(images, grid[:, None], mode="bilinear", padding_mode=padding_mode, align_corners=True)
+        samples = nn.functional.grid_sample(
+            images, grid[:, None], mode="bilinear", padding_mode=padding_mode, align_corners=True
+        )
         return (frame.unvectorize(samples.squeeze(2)),)
 
     return _in_blocks(sample_block, images, grid)[0]

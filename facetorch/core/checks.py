@@ -39,7 +39,7 @@ def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "input") -> N
     if dims and dims[0] == "*":
         dims = dims[1:]
         ok = len(got) >= len(dims)
-        tail = got[len(got) - len(dims):] if ok else ()
+        tail = got[len(got) - len(dims) :] if ok else ()
     else:
         ok = len(got) == len(dims)
         tail = got

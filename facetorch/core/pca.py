@@ -45,8 +45,8 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from .checks import check_finite, check_shape
 from ..errors import FitError, InputError
+from .checks import check_finite, check_shape
 
 __all__ = ["BufferModule", "PCA"]
 
@@ -139,13 +139,13 @@ class PCA(BufferModule):
         self.register_buffer("total_variance", total_variance)
 
     @classmethod
-    def empty(cls, dim: int = 0, n_components: int = 0, dtype: torch.dtype | None = None) -> "PCA":
+    def empty(cls, dim: int = 0, n_components: int = 0, dtype: torch.dtype | None = None) -> PCA:
         """A zero model of the given size, to ``load_state_dict`` into."""
         z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
         return cls(z(dim), z(n_components, dim), z(n_components), z(()))
 
     @classmethod
-    def from_state(cls, state_dict: dict[str, torch.Tensor]) -> "PCA":
+    def from_state(cls, state_dict: dict[str, torch.Tensor]) -> PCA:
         """Rebuild a model from its ``state_dict()``."""
         model = cls.empty(dtype=state_dict["mean"].dtype)
         model.load_state_dict(state_dict)
@@ -159,7 +159,7 @@ class PCA(BufferModule):
         n_components: int | None = None,
         method: Literal["auto", "svd", "randomized"] = "auto",
         max_components: int | None = None,
-    ) -> "PCA":
+    ) -> PCA:
         """Fit to data.
 
         Args:

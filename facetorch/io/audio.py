@@ -48,8 +48,15 @@ import torchaudio.functional as AF
 from ..errors import InputError, MediaError
 
 __all__ = [
-    "SAMPLE_RATE", "load_audio", "stream_audio", "read_audio_channels", "save_wav", "to_mono", "resample_to",
-    "atomic_file", "temporary_beside",
+    "SAMPLE_RATE",
+    "load_audio",
+    "stream_audio",
+    "read_audio_channels",
+    "save_wav",
+    "to_mono",
+    "resample_to",
+    "atomic_file",
+    "temporary_beside",
 ]
 
 SAMPLE_RATE = 32_000

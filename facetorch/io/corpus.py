@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, to_mono
 from ..errors import CorpusError, InputError, LandmarkError, MediaError
+from .audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, to_mono
 from .layout import IBUG68, get_layout
 from .video import decode_video, frame_rate_plan, read_video, write_video
 
@@ -132,7 +132,9 @@ class Corpus:
             fail(f"valid must be a ({t},) bool tensor, got {tuple(v.shape)} {v.dtype}")
         bad = v & ~torch.isfinite(lm).flatten(1).all(1)
         if bool(bad.any()):
-            fail(f"{int(bad.sum())} frames marked valid have NaN or infinite landmarks (first: {int(bad.nonzero()[0])})")
+            fail(
+                f"{int(bad.sum())} frames marked valid have NaN or infinite landmarks (first: {int(bad.nonzero()[0])})"
+            )
         for name, idx in self.regions.items():
             if not idx or min(idx) < 0 or max(idx) >= layout.n_points:
                 fail(f"region {name!r} must hold point indices in [0, {layout.n_points})")
@@ -222,9 +224,7 @@ class Corpus:
         except KeyError as e:
             raise LandmarkError(str(e.args[0])) from None
         if points.shape[1] != lay.n_points:
-            raise LandmarkError(
-                f"{name} has {points.shape[1]} points per frame, layout {lay.name} has {lay.n_points}"
-            )
+            raise LandmarkError(f"{name} has {points.shape[1]} points per frame, layout {lay.name} has {lay.n_points}")
         frames, times, nominal = decode_video(video_path, progress=progress)
         index, times, fps = frame_rate_plan(times, nominal)
         decoded = frames.shape[0]
@@ -234,9 +234,7 @@ class Corpus:
                 points = points[index]
         if points.shape[0] != frames.shape[0]:
             also = f" ({decoded} decoded, resampled to a constant {fps:g} fps)" if index is not None else ""
-            raise LandmarkError(
-                f"{name} has {points.shape[0]} frames, video {video_path} has {frames.shape[0]}{also}"
-            )
+            raise LandmarkError(f"{name} has {points.shape[0]} frames, video {video_path} has {frames.shape[0]}{also}")
         channels, sr, start = read_audio_channels(video_path)
         wave = resample_to(to_mono(torch.from_numpy(channels)), sr, SAMPLE_RATE).to(torch.float32)
         wave = _align_audio(wave, float(times[0]) - start, frames.shape[0], fps, video_path)
@@ -244,8 +242,16 @@ class Corpus:
         meta = {"source": str(video_path), "invalid_frames": int((~valid).sum())}
         if index is not None:
             meta["resampled_from_frames"] = decoded
-        return cls(frames=frames, fps=fps, audio=wave, landmarks=points, valid=valid, layout=lay.name,
-                   regions={k: list(v) for k, v in lay.regions.items()}, meta=meta).validate(video_path)
+        return cls(
+            frames=frames,
+            fps=fps,
+            audio=wave,
+            landmarks=points,
+            valid=valid,
+            layout=lay.name,
+            regions={k: list(v) for k, v in lay.regions.items()},
+            meta=meta,
+        ).validate(video_path)
 
 
 def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool = False) -> Path:
@@ -274,14 +280,18 @@ def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool 
         text = json.dumps(meta, indent=1)
     except (TypeError, ValueError) as e:
         raise CorpusError(f"corpus meta is not JSON-able: {e}") from None
-    if directory.exists() and not (directory.is_dir() and (not any(directory.iterdir()) or (directory / "meta.json").is_file())):
+    if directory.exists() and not (
+        directory.is_dir() and (not any(directory.iterdir()) or (directory / "meta.json").is_file())
+    ):
         raise CorpusError(f"{directory} exists and is not a corpus folder; refusing to replace it")
     try:
         tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}.", suffix=".part"))
     except OSError as e:
         raise MediaError(f"cannot write {directory}: {e.strerror or e}") from None
     try:
-        write_video(tmp / "video.mp4", corpus.frames, fps=corpus.fps, lossless=True, preset="ultrafast", progress=progress)
+        write_video(
+            tmp / "video.mp4", corpus.frames, fps=corpus.fps, lossless=True, preset="ultrafast", progress=progress
+        )
         save_wav(tmp / "audio.wav", corpus.audio, corpus.sample_rate)
         np.save(tmp / "landmarks.npy", corpus.landmarks.numpy())
         (tmp / "meta.json").write_text(text)
@@ -334,10 +344,15 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
     except KeyError as e:
         raise CorpusError(f"{directory}: {e.args[0]}") from None
     corpus = Corpus(
-        frames=frames, fps=fps, audio=wave, landmarks=points,
+        frames=frames,
+        fps=fps,
+        audio=wave,
+        landmarks=points,
         valid=torch.isfinite(points).flatten(1).all(1) & ~invalid,
-        layout=layout, regions=regions,
-        meta={k: v for k, v in meta.items() if k not in _RESERVED}, sample_rate=sr,
+        layout=layout,
+        regions=regions,
+        meta={k: v for k, v in meta.items() if k not in _RESERVED},
+        sample_rate=sr,
     )
     return corpus.validate(directory)
 
@@ -348,7 +363,9 @@ def _read_npy(path: str | os.PathLike, name: str) -> np.ndarray:
         with open(path, "rb") as file:
             try:
                 version = np.lib.format.read_magic(file)
-                header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                header = (
+                    np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                )
                 dtype = header(file)[2]
             except ValueError:
                 raise LandmarkError(f"{name}: not a .npy array file (another kind of file, or truncated)") from None
@@ -362,7 +379,9 @@ def _read_npy(path: str | os.PathLike, name: str) -> np.ndarray:
     except IsADirectoryError:
         raise LandmarkError(f"{name}: is a folder, not a landmarks file") from None
     except (OSError, ValueError) as e:
-        raise LandmarkError(f"{name}: unreadable landmarks file, truncated or corrupt ({' '.join(str(e).split())})") from None
+        raise LandmarkError(
+            f"{name}: unreadable landmarks file, truncated or corrupt ({' '.join(str(e).split())})"
+        ) from None
 
 
 def _load_landmarks(landmarks: str | os.PathLike | np.ndarray | torch.Tensor) -> tuple[torch.Tensor, str]:
@@ -446,6 +465,8 @@ def _slice_meta(value: Any, t: int, k0: int, k1: int, t0: float, t1: float) -> A
 def _is_triple(s: Any) -> bool:
     """A segment written as ``[start, end, label]``."""
     return (
-        isinstance(s, list) and len(s) == 3 and isinstance(s[2], str)
+        isinstance(s, list)
+        and len(s) == 3
+        and isinstance(s[2], str)
         and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in s[:2])
     )

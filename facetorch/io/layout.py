@@ -75,7 +75,7 @@ def get_layout(name: str) -> Layout:
         raise KeyError(f"unknown landmark layout {name!r}; known: {sorted(_LAYOUTS)}") from None
 
 
-def mouth_opening(landmarks: "torch.Tensor") -> "torch.Tensor":
+def mouth_opening(landmarks: torch.Tensor) -> torch.Tensor:
     """Mouth opening of iBUG-68 landmarks: mean inner-lip gap divided by mouth width.
 
     The inner-lip gap is the mean distance of the three vertical inner-lip pairs

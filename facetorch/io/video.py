@@ -48,8 +48,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .audio import SAMPLE_RATE, _one_line, _positive_int, atomic_file
 from ..errors import InputError, MediaError
+from .audio import SAMPLE_RATE, _one_line, _positive_int, atomic_file
 
 __all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
 
@@ -136,9 +136,7 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
         known = [t for t in times if t is not None]
         rate = 1 / float(np.median(np.diff(known))) if len(known) > 1 else 25.0
     rate = float(rate)
-    timestamps = torch.tensor(
-        [t if t is not None else i / rate for i, t in enumerate(times)], dtype=torch.float64
-    )
+    timestamps = torch.tensor([t if t is not None else i / rate for i, t in enumerate(times)], dtype=torch.float64)
     if len(times) > 1 and not bool((torch.diff(timestamps) > 0).all()):
         raise MediaError(f"{path}: video timestamps do not increase")
     return torch.from_numpy(buf[: len(times)]), timestamps, rate
@@ -238,7 +236,9 @@ def write_video(
             encoder = _Encoder(out, video, track, sound, fps, sample_rate)
             bar = tqdm(
                 total=frames.shape[0] if isinstance(frames, torch.Tensor) else None,
-                desc=f"encode {path.name}", unit="frame", disable=not progress,
+                desc=f"encode {path.name}",
+                unit="frame",
+                disable=not progress,
             )
             # the chunks are made (rendered) on this thread while the previous one is encoded
             # on the encoder's: PyAV lets go of the GIL in swscale and x264
@@ -246,7 +246,9 @@ def write_video(
                 pending: deque[Future[None]] = deque()
                 for chunk in itertools.chain([first], chunks):
                     if chunk.shape[1:3] != (height, width):
-                        raise InputError(f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}")
+                        raise InputError(
+                            f"frames for {path}: chunk of size {tuple(chunk.shape[1:3])}, expected {(height, width)}"
+                        )
                     images = chunk.numpy() if lossless else _pad_even(chunk).numpy()
                     pending.append(pool.submit(encoder.frames, images))
                     if len(pending) == 2:
@@ -292,9 +294,15 @@ def _frame_rate(fps: float, path: Path) -> Fraction:
 class _Encoder:
     """The video and audio encoders of an open container, fed chunk by chunk on one thread."""
 
-    def __init__(self, out: av.container.OutputContainer, video: av.video.stream.VideoStream,
-                 track: av.audio.stream.AudioStream | None, sound: Iterator[np.ndarray] | None,
-                 fps: float, sample_rate: int) -> None:
+    def __init__(
+        self,
+        out: av.container.OutputContainer,
+        video: av.video.stream.VideoStream,
+        track: av.audio.stream.AudioStream | None,
+        sound: Iterator[np.ndarray] | None,
+        fps: float,
+        sample_rate: int,
+    ) -> None:
         self.out, self.video, self.track, self.sound = out, video, track, sound
         self.fps, self.sample_rate = fps, sample_rate
         self.written = self.sent = 0
@@ -367,9 +375,7 @@ def _chunks(frames: torch.Tensor | Iterable[torch.Tensor], path: Path) -> Iterat
     for chunk in source:
         chunk = torch.as_tensor(chunk)
         if chunk.ndim != 4 or chunk.shape[-1] != 3 or chunk.dtype != torch.uint8:
-            raise InputError(
-                f"frames for {path} must be (T, H, W, 3) uint8, got {tuple(chunk.shape)} {chunk.dtype}"
-            )
+            raise InputError(f"frames for {path} must be (T, H, W, 3) uint8, got {tuple(chunk.shape)} {chunk.dtype}")
         if chunk.shape[0]:
             yield chunk.cpu().contiguous()
 

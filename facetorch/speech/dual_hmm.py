@@ -52,10 +52,10 @@ import torch
 from torch import Tensor
 
 from ..core.checks import check_finite, check_shape
-from ..errors import FitError, InputError
-from .hmm import GaussianHMM, gaussian_mstep
 from ..core.pca import BufferModule
+from ..errors import FitError, InputError
 from .features import with_deltas
+from .hmm import GaussianHMM, gaussian_mstep
 
 __all__ = ["DualHMM", "Decoded", "mahalanobis_to_states"]
 
@@ -158,7 +158,7 @@ class DualHMM(BufferModule):
     @classmethod
     def from_state(cls, state_dict: dict[str, Tensor]) -> DualHMM:
         """Rebuild a model from its ``state_dict()`` (the allocation is loaded, not recomputed)."""
-        sub = lambda p: {k[len(p):]: v for k, v in state_dict.items() if k.startswith(p)}  # noqa: E731
+        sub = lambda p: {k[len(p) :]: v for k, v in state_dict.items() if k.startswith(p)}  # noqa: E731
         z = state_dict["train_app"].new_zeros(0, 0)
         model = cls(GaussianHMM.from_state(sub("appearance.")), GaussianHMM.from_state(sub("speech.")), z, z)
         model.load_state_dict(state_dict)
@@ -242,7 +242,9 @@ class DualHMM(BufferModule):
         train_app, train_speech = torch.cat(app), torch.cat(sp)
         if train_app.shape[0] < n_states:
             raise FitError(f"{train_app.shape[0]} training frames cannot fit {n_states} HMM states")
-        lam_a = GaussianHMM.fit(app, n_states=n_states, n_iter=n_iter, tol=tol, seed=seed, covar_floor=covar_floor, progress=progress)
+        lam_a = GaussianHMM.fit(
+            app, n_states=n_states, n_iter=n_iter, tol=tol, seed=seed, covar_floor=covar_floor, progress=progress
+        )
         gamma = torch.cat([lam_a.posteriors(a[None])[0] for a in app])  # (N, K)
         observed = torch.cat([with_deltas(s[None], speech_deltas)[0] for s in sp])  # (N, ds · (1 + deltas))
         means, covars = gaussian_mstep(observed, gamma, covar_floor=covar_floor)

@@ -55,8 +55,8 @@ import torchaudio
 from torch import nn
 
 from ..core.checks import check_finite
-from ..errors import FitError, InputError
 from ..core.pca import PCA
+from ..errors import FitError, InputError
 
 __all__ = [
     "FRAME_RATE",
@@ -208,7 +208,9 @@ class MFCC(nn.Module):
         offset, total, start = 0, 0, 0  # start: the next frame to analyse
         for piece in pieces:
             if not isinstance(piece, torch.Tensor) or piece.ndim != 1:
-                raise InputError(f"audio pieces must be (n,) tensors, got {tuple(getattr(piece, 'shape', ())) or type(piece).__name__}")
+                raise InputError(
+                    f"audio pieces must be (n,) tensors, got {tuple(getattr(piece, 'shape', ())) or type(piece).__name__}"
+                )
             if piece.dtype != dtype:
                 raise InputError(f"audio is {piece.dtype} but this MFCC module is {dtype}: convert one with .to()")
             check_finite(piece, "audio")
@@ -222,12 +224,16 @@ class MFCC(nn.Module):
                 out.append(self._block(wave, length, start, start + self.block_frames, offset))
                 start += self.block_frames
             keep = (start - 1) * hop  # the next block starts with one frame to spare
-            held, offset = [wave[0, keep - offset:]], keep
+            held, offset = [wave[0, keep - offset :]], keep
         if total < self.win_length:
-            raise InputError(f"audio is shorter than one speech frame ({self.win_length} samples = 20 ms): {total} samples")
+            raise InputError(
+                f"audio is shorter than one speech frame ({self.win_length} samples = 20 ms): {total} samples"
+            )
         wave, length, n_frames = torch.cat(held)[None], torch.tensor([total]), n_speech_frames(total, self.sample_rate)
-        out += [self._block(wave, length, t, min(t + self.block_frames, n_frames), offset)
-                for t in range(start, n_frames, self.block_frames)]
+        out += [
+            self._block(wave, length, t, min(t + self.block_frames, n_frames), offset)
+            for t in range(start, n_frames, self.block_frames)
+        ]
         return torch.cat(out, 1), total
 
     def _block(self, wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int, offset: int = 0) -> torch.Tensor:
@@ -244,7 +250,7 @@ class MFCC(nn.Module):
         end = lengths[:, None] - 1
         index = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0) - offset
         segment = wave.gather(1, index.expand(wave.shape[0], -1))
-        return self.transform(segment)[:, 1:, start - first:stop - first].transpose(1, 2)
+        return self.transform(segment)[:, 1:, start - first : stop - first].transpose(1, 2)
 
 
 def mfcc(
@@ -460,7 +466,9 @@ class SpeechModel(nn.Module):
             raise FitError("no training speech given")
         bad = [tuple(getattr(w, "shape", ())) for w in waves if not isinstance(w, torch.Tensor) or w.ndim != 1]
         if bad:
-            raise InputError(f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}")
+            raise InputError(
+                f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}"
+            )
         analysis = MFCC(sample_rate, n_coeffs).to(_float_dtype(waves[0]))
         frames = torch.cat([cepstral_mean_norm(analysis(w[None]))[0] for w in waves])
         pca = PCA.fit(frames, variance=variance, n_components=n_components)

@@ -262,9 +262,7 @@ class ForwardBackward(NamedTuple):
     """(B,) log P(x | λ)."""
 
 
-def _check_chain(
-    log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None
-) -> tuple[Tensor, Tensor, Tensor]:
+def _check_chain(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
     """Validate the arguments of the recursions: lengths (B,), valid mask (B, T), and log_b with
     its padding set to 0 (so that nothing beyond a length can produce NaN)."""
     check_shape(log_b, ["B", "T", "K"], "log_b")
@@ -331,7 +329,9 @@ def _check_possible(shift: Tensor, valid_tm: Tensor) -> None:
     zero = (shift[..., 0] == -math.inf) & valid_tm  # (T, B)
     if bool(zero.any()):
         b, t = zero.T.nonzero()[0].tolist()
-        raise InputError(f"sequence {b} has probability 0 under the model: no state path can emit its frames up to time step {t}")
+        raise InputError(
+            f"sequence {b} has probability 0 under the model: no state path can emit its frames up to time step {t}"
+        )
 
 
 def _forward_log_likelihood(log_pi: Tensor, log_T: Tensor, log_b: Tensor, lengths: Tensor) -> Tensor:
@@ -555,7 +555,10 @@ class FitMonitor:
 
 
 def _batch(
-    x: Tensor | Sequence[Tensor], lengths: Tensor | Sequence[int] | None, n_features: int | None, dtype: torch.dtype | None
+    x: Tensor | Sequence[Tensor],
+    lengths: Tensor | Sequence[int] | None,
+    n_features: int | None,
+    dtype: torch.dtype | None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Padded frames (B, T, D), lengths (B,) and valid mask (B, T) from any accepted input."""
     if isinstance(x, Tensor):
@@ -577,7 +580,9 @@ def _batch(
     lengths = torch.as_tensor(lengths, dtype=torch.long, device=x.device)
     check_shape(lengths, [str(x.shape[0])], "lengths")
     if x.shape[1] == 0 or bool((lengths < 1).any()) or bool((lengths > x.shape[1]).any()):
-        raise InputError(f"every sequence needs at least one frame and lengths within [1, {x.shape[1]}], got {lengths.tolist()}")
+        raise InputError(
+            f"every sequence needs at least one frame and lengths within [1, {x.shape[1]}], got {lengths.tolist()}"
+        )
     if not x.is_floating_point():
         x = x.float()
     if dtype is not None:
@@ -662,14 +667,16 @@ class GaussianHMM(nn.Module):
         self.monitor = FitMonitor()
 
     @classmethod
-    def empty(cls, n_states: int, n_features: int, dtype: torch.dtype | None = None) -> "GaussianHMM":
+    def empty(cls, n_states: int, n_features: int, dtype: torch.dtype | None = None) -> GaussianHMM:
         """A model of the given size (uniform chain, unit Gaussians at 0), to ``load_state_dict`` into."""
         flat = torch.full((n_states,), -math.log(n_states), dtype=dtype)
         eye = torch.eye(n_features, dtype=dtype).expand(n_states, n_features, n_features)
-        return cls(flat, flat.expand(n_states, n_states).clone(), torch.zeros(n_states, n_features, dtype=dtype), eye.clone())
+        return cls(
+            flat, flat.expand(n_states, n_states).clone(), torch.zeros(n_states, n_features, dtype=dtype), eye.clone()
+        )
 
     @classmethod
-    def from_state(cls, state_dict: dict[str, Tensor]) -> "GaussianHMM":
+    def from_state(cls, state_dict: dict[str, Tensor]) -> GaussianHMM:
         """Rebuild a model from its ``state_dict()``."""
         k, d = state_dict["means"].shape
         model = cls.empty(k, d, dtype=state_dict["means"].dtype)
@@ -696,7 +703,7 @@ class GaussianHMM(nn.Module):
         seed: int = 0,
         covar_floor: float = 1e-3,
         progress: bool = False,
-    ) -> "GaussianHMM":
+    ) -> GaussianHMM:
         """Baum–Welch on many sequences (see the module docstring for initialisation and floor).
 
         Args:
@@ -719,7 +726,9 @@ class GaussianHMM(nn.Module):
             FitError: fewer valid frames than states.
         """
         if n_states < 1 or n_iter < 0 or covar_floor <= 0:
-            raise InputError(f"need n_states >= 1, n_iter >= 0, covar_floor > 0; got {n_states}, {n_iter}, {covar_floor}")
+            raise InputError(
+                f"need n_states >= 1, n_iter >= 0, covar_floor > 0; got {n_states}, {n_iter}, {covar_floor}"
+            )
         x, lengths, valid = _batch(x, lengths, None, None)
         frames = x[valid]
         if frames.shape[0] < n_states:
@@ -742,7 +751,9 @@ class GaussianHMM(nn.Module):
             history = monitor.log_likelihood
             history.append(float(fb.log_likelihood.double().sum()))
             # a re-seed may lower the likelihood: the gain after one says nothing about convergence
-            monitor.converged = len(history) > 1 and not monitor.reseeded[-1] and history[-1] - history[-2] < tol * monitor.n_frames
+            monitor.converged = (
+                len(history) > 1 and not monitor.reseeded[-1] and history[-1] - history[-2] < tol * monitor.n_frames
+            )
             last = monitor.converged or step == n_iter - 1
             gamma = fb.log_gamma.exp()
             model.log_pi.copy_((gamma[:, 0].sum(0) / gamma.shape[0]).log())
@@ -778,7 +789,9 @@ class GaussianHMM(nn.Module):
         log_b, lengths = self._prepare(x, lengths)
         return _forward_log_likelihood(self.log_pi, self.log_T, log_b, lengths)
 
-    def decode(self, x: Tensor | Sequence[Tensor], lengths: Tensor | Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
+    def decode(
+        self, x: Tensor | Sequence[Tensor], lengths: Tensor | Sequence[int] | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Viterbi paths (B, T) (−1 beyond each length) and their log-probabilities (B,)."""
         log_b, lengths = self._prepare(x, lengths)
         return viterbi(self.log_pi, self.log_T, log_b, lengths)

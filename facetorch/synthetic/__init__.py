@@ -30,8 +30,8 @@ import math
 
 import torch
 
-from ..io.corpus import SAMPLE_RATE, Corpus
 from ..errors import InputError
+from ..io.corpus import SAMPLE_RATE, Corpus
 from ..io.layout import IBUG68
 from .face import FaceMotion, landmarks, render
 from .motion import blinks, head_pose

@@ -89,7 +89,7 @@ class FaceMotion:
     blink: torch.Tensor
     pose: torch.Tensor
 
-    def to(self, dtype: torch.dtype) -> "FaceMotion":
+    def to(self, dtype: torch.dtype) -> FaceMotion:
         """The same motion in another floating dtype."""
         return FaceMotion(self.controls.to(dtype), self.blink.to(dtype), self.pose.to(dtype))
 
@@ -155,7 +155,9 @@ def _nose_base(sp: Speaker, size: int, s: torch.Tensor) -> torch.Tensor:
     return sp.nose_base * size + 0.006 * size * _bump(s, 1.0)
 
 
-def _head_radius(sp: Speaker, size: int, u: torch.Tensor, v: torch.Tensor, chin: torch.Tensor) -> tuple[torch.Tensor, ...]:
+def _head_radius(
+    sp: Speaker, size: int, u: torch.Tensor, v: torch.Tensor, chin: torch.Tensor
+) -> tuple[torch.Tensor, ...]:
     """Head outline function R (R = 1 on the outline, positively homogeneous in (u, v)).
 
     Upper half: the ellipse ``hypot(x, y)``; lower half: blended towards the square
@@ -245,8 +247,6 @@ def _to_image(q: torch.Tensor, pose: torch.Tensor, centre: tuple[float, float]) 
 # ----------------------------------------------------------------------------- rendering
 
 
-
-
 def _paint(img: torch.Tensor, alpha: torch.Tensor, colour: torch.Tensor) -> None:
     """In place ``img ← img + α (colour − img)``: img (B, 3, h, w), α (B, h, w), colour (3,) or (B, 3, h, w)."""
     img.lerp_(colour.view(1, 3, 1, 1) if colour.dim() == 1 else colour, alpha[:, None])
@@ -259,7 +259,9 @@ class _Grid:
     the centres of the n × n equal cells of the pixel, spaced ``step = 1/n`` px.
     """
 
-    def __init__(self, pose: torch.Tensor, centre: tuple[float, float], box: tuple[int, int, int, int], n: int = 1) -> None:
+    def __init__(
+        self, pose: torch.Tensor, centre: tuple[float, float], box: tuple[int, int, int, int], n: int = 1
+    ) -> None:
         x0, y0, x1, y1 = box
         a = torch.deg2rad(pose[:, 2])[:, None, None]
         c, s = torch.cos(a), torch.sin(a)
@@ -323,7 +325,9 @@ def _draw_head(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, chin: torch.
         return slice(int(hit[0]), int(hit[-1]) + 1) if len(hit) else slice(0, 0)
 
     r = rows(-2 * size, 0.05 * size)
-    _paint(img[..., r, :], g.cover(torch.maximum((radius[:, r] - 1.1) * scale[:, r], v[:, r] - 0.05 * size)), 0.8 * hair)
+    _paint(
+        img[..., r, :], g.cover(torch.maximum((radius[:, r] - 1.1) * scale[:, r], v[:, r] - 0.05 * size)), 0.8 * hair
+    )
     r = rows(0.6 * sp.face_bottom * size, 2 * size)  # above, the face hides the neck
     _paint(img[..., r, :], g.cover(torch.maximum(u[:, r].abs() - sp.neck_width * size, -v[:, r])), 0.75 * skin)
     # Lambert shading of an ellipsoid lit from the upper left
@@ -332,7 +336,9 @@ def _draw_head(img: torch.Tensor, g: _Grid, sp: Speaker, size: int, chin: torch.
     _paint(img, g.cover((radius - 1) * scale), light * skin)
     hairline = sp.hairline + 0.13  # lowest point of the hairline, at the temples
     r = rows(-2 * size, hairline * size)
-    front = torch.maximum((radius[:, r] - 1.03) * scale[:, r], v[:, r] - (sp.hairline * size + 0.12 * size * (u[:, r] / a) ** 2))
+    front = torch.maximum(
+        (radius[:, r] - 1.03) * scale[:, r], v[:, r] - (sp.hairline * size + 0.12 * size * (u[:, r] / a) ** 2)
+    )
     _paint(img[..., r, :], g.cover(front), light[..., r, :] * (0.75 * hair))
 
 
@@ -423,7 +429,9 @@ def _supersampled(img: torch.Tensor, g: _Grid, draw) -> None:
     img.copy_(torch.nn.functional.avg_pool2d(samples, n))
 
 
-def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False) -> torch.Tensor:
+def render(
+    speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False
+) -> torch.Tensor:
     """Draw the face for every frame.
 
     Args:
@@ -449,10 +457,22 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = 
     head_box = (max(int(centre[0] - reach), 0), 0, min(int(math.ceil(centre[0] + reach)) + 1, size), size)
     cheeks = torch.tensor([[-0.16, 0.08], [0.16, 0.08]]) * size
     regions = [  # (landmark indices, margin in pixels, draw)
-        (list(range(17, 22)) + list(range(36, 42)), 2 + 0.04 * size, lambda im, g, a, b: _draw_eye(im, g, sp, size, motion.blink[a:b], -1.0)),
-        (list(range(22, 27)) + list(range(42, 48)), 2 + 0.04 * size, lambda im, g, a, b: _draw_eye(im, g, sp, size, motion.blink[a:b], 1.0)),
+        (
+            list(range(17, 22)) + list(range(36, 42)),
+            2 + 0.04 * size,
+            lambda im, g, a, b: _draw_eye(im, g, sp, size, motion.blink[a:b], -1.0),
+        ),
+        (
+            list(range(22, 27)) + list(range(42, 48)),
+            2 + 0.04 * size,
+            lambda im, g, a, b: _draw_eye(im, g, sp, size, motion.blink[a:b], 1.0),
+        ),
         (list(range(27, 36)), 2 + 0.01 * size, lambda im, g, a, b: _draw_nose(im, g, sp, size)),
-        (list(range(48, 68)), 3, lambda im, g, a, b: _draw_mouth(im, g, sp, size, {k: x[a:b] for k, x in mouth.items()})),
+        (
+            list(range(48, 68)),
+            3,
+            lambda im, g, a, b: _draw_mouth(im, g, sp, size, {k: x[a:b] for k, x in mouth.items()}),
+        ),
     ]
     n = samples_per_pixel(size)
     frames = torch.empty(T, size, size, 3, dtype=torch.uint8)
@@ -470,7 +490,10 @@ def render(speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = 
             group = max(1, _SAMPLES // ((x1 - x0) * (y1 - y0) * n * n))
             for c in range(a, b, group):
                 d = min(c + group, b)
-                _supersampled(img[c - a : d - a, :, y0:y1, x0:x1], _Grid(pose[c - a : d - a], centre, box, n),
-                              lambda im, g: draw(im, g, c, d))
+                _supersampled(
+                    img[c - a : d - a, :, y0:y1, x0:x1],
+                    _Grid(pose[c - a : d - a], centre, box, n),
+                    lambda im, g: draw(im, g, c, d),
+                )
         frames[a:b] = img.mul_(255).round_().clamp_(0, 255).permute(0, 2, 3, 1).to(torch.uint8)
     return frames
