@@ -80,7 +80,8 @@ def main() -> None:
     corpus = _corpus(args.seconds, args.size, args.cache)
     loaded_mb = _peak_mb()
     print(
-        f"corpus: {corpus.n_frames} frames of {corpus.size[1]}x{corpus.size[0]}, threads={torch.get_num_threads()}, cpus={os.cpu_count()}"
+        f"corpus: {corpus.n_frames} frames of {corpus.size[1]}x{corpus.size[0]}, "
+        f"threads={torch.get_num_threads()}, cpus={os.cpu_count()}"
     )
 
     start, cpu = time.perf_counter(), time.process_time()
@@ -88,7 +89,8 @@ def main() -> None:
     fit_s, fit_cpu_s = time.perf_counter() - start, time.process_time() - cpu
     fit_mb = _peak_mb()
     print(
-        f"Hierarchy.fit: {fit_s:.1f} s wall, {fit_cpu_s:.1f} s CPU, load average {os.getloadavg()[0]:.1f}, peak RSS {fit_mb:.0f} MB (after loading the corpus: {loaded_mb:.0f} MB)"
+        f"Hierarchy.fit: {fit_s:.1f} s wall, {fit_cpu_s:.1f} s CPU, load average {os.getloadavg()[0]:.1f}, "
+        f"peak RSS {fit_mb:.0f} MB (after loading the corpus: {loaded_mb:.0f} MB)"
     )
     figures: dict[str, object] = {
         "bench": "fit",

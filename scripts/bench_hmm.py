@@ -26,6 +26,7 @@ import json
 import os
 import time
 import warnings
+from itertools import pairwise
 
 import numpy as np
 import torch
@@ -69,7 +70,9 @@ def hmmlearn_model(p: dict[str, np.ndarray], **kw) -> HmmlearnHMM:
 
 
 def ours(p: dict[str, np.ndarray], dtype: torch.dtype) -> GaussianHMM:
-    t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731
+    def t(a):
+        return torch.as_tensor(a, dtype=dtype)
+
     return GaussianHMM(t(p["startprob"]).log(), t(p["transmat"]).log(), t(p["means"]), t(p["covars"]))
 
 
@@ -169,8 +172,8 @@ def run(repeat: int) -> None:
     }
     print(
         "        where it goes: hmmlearn emissions {batch_hmmlearn_emissions_s:.3f} s; ours emissions "
-        "{batch_ours_emissions_s:.3f} s, viterbi {batch_ours_viterbi_s:.3f} s (forward loop {batch_ours_forward_s:.3f} s, "
-        "backtrack {batch_ours_backtrack_s:.3f} s)".format(**fig),
+        "{batch_ours_emissions_s:.3f} s, viterbi {batch_ours_viterbi_s:.3f} s "
+        "(forward loop {batch_ours_forward_s:.3f} s, backtrack {batch_ours_backtrack_s:.3f} s)".format(**fig),
         flush=True,
     )
 
@@ -195,7 +198,7 @@ def run(repeat: int) -> None:
         "fit_iterations_ours": len(history),
         "fit_final_log_likelihood_ours": history[-1],
         "fit_final_log_likelihood_hmmlearn": float(fit_ref.monitor_.history[-1]),
-        "fit_monotone_ours": all(b >= a - 1e-6 * abs(a) for a, b in zip(history, history[1:])),
+        "fit_monotone_ours": all(b >= a - 1e-6 * abs(a) for a, b in pairwise(history)),
     }
 
     report(fig, "fit")

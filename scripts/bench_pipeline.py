@@ -201,7 +201,10 @@ def _encoder_child(audio: str, out: str, frames: int, threads: int) -> None:
     g = torch.Generator().manual_seed(0)
     still = (torch.rand(1, SIZE, SIZE, 3, generator=g) * 255).to(torch.uint8)
     chunk = still.expand(64, -1, -1, -1).clone()
-    shifts = lambda: (torch.roll(chunk, s, 2)[: min(64, frames - s * 64)] for s in range(0, (frames + 63) // 64))  # noqa: E731
+
+    def shifts():
+        return (torch.roll(chunk, s, 2)[: min(64, frames - s * 64)] for s in range(0, (frames + 63) // 64))
+
     start, cpu = time.perf_counter(), time.process_time()
     write_video(out, shifts(), wave, fps=25.0)
     print(
@@ -263,8 +266,9 @@ def main() -> None:
 
     frames = ours["frames"]
     print(
-        f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; {args.threads} torch threads, "
-        f"{os.cpu_count()} cores; load average {load_before:.1f} before, {load_after:.1f} after"
+        f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; "
+        f"{args.threads} torch threads, {os.cpu_count()} cores; "
+        f"load average {load_before:.1f} before, {load_after:.1f} after"
     )
     if breakdown is not None:
         print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
@@ -275,7 +279,8 @@ def main() -> None:
                 else ""
             )
             print(
-                f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}"
+                f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  "
+                f"peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}"
             )
     target = args.seconds / 20
     print(
@@ -284,16 +289,19 @@ def main() -> None:
         f"{'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB"
     )
     print(
-        f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s ({args.seconds / encoder['seconds']:.1f}x real time); "
+        f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s "
+        f"({args.seconds / encoder['seconds']:.1f}x real time); "
         f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
     )
     if long_run is not None:
         growth_kb = (long_run["peak_rss_mb"] - ours["peak_rss_mb"]) * 1024 / (long_run["frames"] - frames)
         print(
-            f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = {long_run['realtime_factor']:5.1f}x real time, "
+            f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = "
+            f"{long_run['realtime_factor']:5.1f}x real time, "
             f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
-            f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: {growth_kb:.1f} KB more per extra "
-            f"video frame; the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)"
+            f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: "
+            f"{growth_kb:.1f} KB more per extra video frame; "
+            f"the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)"
         )
     figures: dict[str, Any] = {
         "bench": "pipeline",

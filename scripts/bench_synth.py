@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import time
+from functools import partial
 
 import torch
 
@@ -67,13 +68,14 @@ def main() -> None:
         "voice_s": round(voice_s, 3),
     }
     for size in (256, 128):
-        t, cpu = best_of(args.repeats, lambda: make_corpus(seconds=args.seconds, size=size, speaker=0, seed=0))
+        t, cpu = best_of(args.repeats, partial(make_corpus, seconds=args.seconds, size=size, speaker=0, seed=0))
         out[f"ours_s_{size}"] = round(t, 3)
         out[f"cpu_s_{size}"] = round(cpu, 3)
         out[f"frames_per_s_{size}"] = round(frames / t, 1)
         out[f"target_ratio_{size}"] = round(TARGET_S / (t * scale), 2)
         print(
-            f"{args.seconds:g} s at {size} px: {t:.2f} s, {frames / t:.0f} frames/s, target/time {TARGET_S / (t * scale):.2f}"
+            f"{args.seconds:g} s at {size} px: {t:.2f} s, {frames / t:.0f} frames/s, "
+            f"target/time {TARGET_S / (t * scale):.2f}"
         )
     print(json.dumps(out))
 

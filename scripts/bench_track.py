@@ -59,7 +59,8 @@ def main() -> None:
         figures[f"{method}_max_error_px"] = round(float(error.max()), 4)
         figures[f"{method}_failed"] = int(result.failed.sum())
         print(
-            f"{method:>8}: {fps:6.2f} frames/s, mean error {float(error.mean()):.3f} px (max {float(error.max()):.3f}), "
+            f"{method:>8}: {fps:6.2f} frames/s, mean error {float(error.mean()):.3f} px "
+            f"(max {float(error.max()):.3f}), "
             f"{int(result.failed.sum())} failed"
         )
     figures["gradient_speedup_vs_simplex"] = round(float(figures["gradient_fps"]) / float(figures["simplex_fps"]), 2)

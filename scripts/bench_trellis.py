@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from functools import partial
 
 import torch
 
@@ -100,7 +101,7 @@ def main() -> None:
         paper_s, paper_cpu, _ = timed(lambda: trellis_paper(**p))  # also warms up the allocator
         dp_s, dp_cpu, result = timed(lambda: trellis_dp(**p), repeat=1, warm_up=False)
         c = p["train_app"][result.index[0]][None]
-        smooth_s, _, _ = timed(lambda: smooth(c, result.confidence))
+        smooth_s, _, _ = timed(partial(smooth, c, result.confidence))
         naive_s = naive_dp_steps(p, PEER_STEPS) * (M / PEER_STEPS)
         print(
             f"{threads} thread(s): paper {paper_s:.3f} s (cpu {paper_cpu:.3f})   dp {dp_s:.3f} s (cpu {dp_cpu:.3f})"

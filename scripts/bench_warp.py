@@ -144,6 +144,96 @@ def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[
     return float(diff.max()), float(diff.mean())
 
 
+def measure_batch(
+    batch: int, photos: np.ndarray, shapes: np.ndarray, frame: ReferenceFrame, rng: np.random.Generator, threads: int
+) -> dict:
+    """Both directions at one batch size: our times, the peers', and the agreement with each."""
+    mean = shapes.mean(0)
+    ref_pts = frame.points.double().numpy()
+    triangles = frame.triangles.numpy()
+    h, w = frame.size
+    pick = np.arange(batch) % 3
+    images_np = photos[pick]
+    lm_np = shapes[pick] + rng.normal(0, 0.3, (batch, 68, 2))
+    dst_np = np.stack([similarity(mean, rng) for _ in range(batch)])
+    images = torch.from_numpy(images_np).permute(0, 3, 1, 2).contiguous()
+    lm = torch.tensor(lm_np, dtype=torch.float32)
+    dst = torch.tensor(dst_np, dtype=torch.float32)
+    tex = to_reference(images, lm, frame)
+    tex_np = tex.permute(0, 2, 3, 1).contiguous().numpy()
+    n_sk = min(batch, 8)
+    rounds = 30 if batch == 1 else 7
+    row: dict = {}
+
+    # image → texture
+    best = interleaved(
+        {
+            "ours": lambda: to_reference(images, lm, frame),
+            "opencv": lambda: [opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)],
+        },
+        rounds,
+    )
+    ours_to, cv_to = best["ours"] / batch, best["opencv"] / batch
+    sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
+    sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
+    cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
+    ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
+    row["to_reference"] = {
+        "ours_ms": ours_to,
+        "skimage_ms": sk_to,
+        "opencv_ms": cv_to,
+        "speedup_vs_skimage": sk_to / ours_to,
+        "speedup_vs_opencv": cv_to / ours_to,
+        "vs_skimage_max_mean": agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk]),
+        "vs_opencv_max_mean": agreement(tex_np, cv_out, ref_mask),
+    }
+
+    # texture → image
+    best = interleaved(
+        {
+            "ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
+            "opencv": lambda: [
+                opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)
+            ],
+        },
+        rounds,
+    )
+    ours_from, cv_from = best["ours"] / batch, best["opencv"] / batch
+    sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2)
+    out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
+    out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
+    # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
+    # pixels that both assign to the same triangle (the same three landmarks)
+    index = rasterize(dst[:n_sk], frame.triangles, (SIZE, SIZE)).numpy()
+    same = np.zeros((n_sk, SIZE, SIZE), dtype=bool)
+    yx = np.stack(np.meshgrid(np.arange(SIZE), np.arange(SIZE), indexing="ij"), -1).reshape(-1, 2)
+    for b in range(n_sk):
+        tess = Delaunay(dst_np[b])
+        theirs = np.sort(tess.simplices[tess.find_simplex(yx[:, ::-1].astype(float))], 1)
+        ours_tri = np.sort(triangles[index[b].reshape(-1)], 1)
+        same[b] = ((theirs == ours_tri).all(1) & (index[b].reshape(-1) >= 0)).reshape(SIZE, SIZE)
+    sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)])
+    cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
+    row["from_reference"] = {
+        "ours_ms": ours_from,
+        "skimage_ms": sk_from,
+        "opencv_ms": cv_from,
+        "speedup_vs_skimage": sk_from / ours_from,
+        "speedup_vs_opencv": cv_from / ours_from,
+        "vs_skimage_max_mean": agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same),
+        "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
+        "share_of_pixels_compared_with_skimage": float((mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)),
+    }
+    if DEFAULT_THREADS != threads:  # what a user gets without choosing a thread count
+        torch.set_num_threads(DEFAULT_THREADS)
+        row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
+        row["from_reference"]["ours_ms_default_threads"] = (
+            best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+        )
+        torch.set_num_threads(threads)
+    return row
+
+
 def main(threads: int = 1) -> dict:
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
@@ -152,7 +242,6 @@ def main(threads: int = 1) -> dict:
     photos, shapes = faces()
     mean = shapes.mean(0)
     frame = ReferenceFrame.from_shape(torch.tensor(mean - mean.mean(0), dtype=torch.float32))
-    ref_pts = frame.points.double().numpy()
     triangles = frame.triangles.numpy()
     h, w = frame.size
     results: dict = {
@@ -169,103 +258,20 @@ def main(threads: int = 1) -> dict:
         f"load average {os.getloadavg()[0]:.1f}"
     )
     for batch in (1, 64):
-        pick = np.arange(batch) % 3
-        images_np = photos[pick]
-        lm_np = shapes[pick] + rng.normal(0, 0.3, (batch, 68, 2))
-        dst_np = np.stack([similarity(mean, rng) for _ in range(batch)])
-        images = torch.from_numpy(images_np).permute(0, 3, 1, 2).contiguous()
-        lm = torch.tensor(lm_np, dtype=torch.float32)
-        dst = torch.tensor(dst_np, dtype=torch.float32)
-        tex = to_reference(images, lm, frame)
-        tex_np = tex.permute(0, 2, 3, 1).contiguous().numpy()
-        n_sk = min(batch, 8)
-        rounds = 30 if batch == 1 else 7
-        row: dict = {}
-
-        # image → texture
-        best = interleaved(
-            {
-                "ours": lambda: to_reference(images, lm, frame),
-                "opencv": lambda: [
-                    opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)
-                ],
-            },
-            rounds,
-        )
-        ours_to, cv_to = best["ours"] / batch, best["opencv"] / batch
-        sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
-        sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
-        cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
-        ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
-        row["to_reference"] = {
-            "ours_ms": ours_to,
-            "skimage_ms": sk_to,
-            "opencv_ms": cv_to,
-            "speedup_vs_skimage": sk_to / ours_to,
-            "speedup_vs_opencv": cv_to / ours_to,
-            "vs_skimage_max_mean": agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk]),
-            "vs_opencv_max_mean": agreement(tex_np, cv_out, ref_mask),
-        }
-
-        # texture → image
-        best = interleaved(
-            {
-                "ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
-                "opencv": lambda: [
-                    opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)
-                ],
-            },
-            rounds,
-        )
-        ours_from, cv_from = best["ours"] / batch, best["opencv"] / batch
-        sk_from = per_frame_ms(
-            lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2
-        )
-        out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
-        out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
-        # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
-        # pixels that both assign to the same triangle (the same three landmarks)
-        index = rasterize(dst[:n_sk], frame.triangles, (SIZE, SIZE)).numpy()
-        same = np.zeros((n_sk, SIZE, SIZE), dtype=bool)
-        yx = np.stack(np.meshgrid(np.arange(SIZE), np.arange(SIZE), indexing="ij"), -1).reshape(-1, 2)
-        for b in range(n_sk):
-            tess = Delaunay(dst_np[b])
-            theirs = np.sort(tess.simplices[tess.find_simplex(yx[:, ::-1].astype(float))], 1)
-            ours_tri = np.sort(triangles[index[b].reshape(-1)], 1)
-            same[b] = ((theirs == ours_tri).all(1) & (index[b].reshape(-1) >= 0)).reshape(SIZE, SIZE)
-        sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)])
-        cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
-        row["from_reference"] = {
-            "ours_ms": ours_from,
-            "skimage_ms": sk_from,
-            "opencv_ms": cv_from,
-            "speedup_vs_skimage": sk_from / ours_from,
-            "speedup_vs_opencv": cv_from / ours_from,
-            "vs_skimage_max_mean": agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same),
-            "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
-            "share_of_pixels_compared_with_skimage": float(
-                (mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)
-            ),
-        }
-        if DEFAULT_THREADS != threads:  # what a user gets without choosing a thread count
-            torch.set_num_threads(DEFAULT_THREADS)
-            row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
-            row["from_reference"]["ours_ms_default_threads"] = (
-                best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
-            )
-            torch.set_num_threads(threads)
+        row = measure_batch(batch, photos, shapes, frame, rng, threads)
         results[f"batch{batch}"] = row
         for name, r in row.items():
-            sk_cmp = r["vs_skimage_max_mean"]
+            sk_max, sk_mean = r["vs_skimage_max_mean"] or (float("nan"), float("nan"))
             print(
                 f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | skimage {r['skimage_ms']:7.2f} "
                 f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
-                f"|diff| skimage max/mean {sk_cmp[0] if sk_cmp else float('nan'):.2e}/{sk_cmp[1] if sk_cmp else float('nan'):.2e}, "
+                f"|diff| skimage max/mean {sk_max:.2e}/{sk_mean:.2e}, "
                 f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}"
             )
             if "ours_ms_default_threads" in r:
                 print(
-                    f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame with torch's default {DEFAULT_THREADS} threads"
+                    f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame"
+                    f" with torch's default {DEFAULT_THREADS} threads"
                 )
     worst = min(
         results[f"batch{b}"][d][k]

@@ -174,7 +174,8 @@ def main() -> None:
     for (states, deltas), r in sorted(rows.items()):
         mark = "  <- default" if (states, deltas) == (head.n_states, default_deltas) else ""
         print(
-            f"{states:>6} {deltas:>6} {r['train']:>7.3f} {r['within_2']:>7.3f} {r['mouth']:>7.3f} {r['held_out']:>9.3f}{mark}"
+            f"{states:>6} {deltas:>6} {r['train']:>7.3f} {r['within_2']:>7.3f} {r['mouth']:>7.3f} "
+            f"{r['held_out']:>9.3f}{mark}"
         )
     print(
         json.dumps(

@@ -51,7 +51,10 @@ def main() -> None:
     else:
         train = synthetic_corpus(args.train_seconds, args.size, speaker=0, seed=1)
         test = synthetic_corpus(args.test_seconds, args.size, speaker=0, seed=2)
-        name = f"synthetic speaker 0, {args.size} px: train {args.train_seconds:g} s (seed 1), test {args.test_seconds:g} s (seed 2)"
+        name = (
+            f"synthetic speaker 0, {args.size} px: train {args.train_seconds:g} s (seed 1), "
+            f"test {args.test_seconds:g} s (seed 2)"
+        )
     t1 = time.perf_counter()
     head = TalkingHead.fit(train, **options)
     t2 = time.perf_counter()
@@ -59,7 +62,8 @@ def main() -> None:
     t3 = time.perf_counter()
     print(name)
     print(
-        f"{head.n_states} states, mouth c {head.train_c.shape[1]} dims (lambda_A models {head.dual.train_app.shape[1]}), "
+        f"{head.n_states} states, mouth c {head.train_c.shape[1]} dims "
+        f"(lambda_A models {head.dual.train_app.shape[1]}), "
         f"speech b_S {head.dual.train_speech.shape[1]} dims, {head.dual.train_app.shape[0]} training frames at 50 Hz, "
         f"{int((head.dual.counts == 0).sum())} empty states, audio-visual lag {head.lag} frames ({head.lag * 20} ms); "
         f"{result.n_frames} test frames scored"

@@ -39,10 +39,9 @@ blink = torch.tensor(corpus.meta["synthetic"]["blink"])
 
 
 def opening(points):  # (B, 12, 2) eye points 36..47 → (B,) mean lid gap / eye width over both eyes
-    def one(p, a, b, c, d, l, r):
-        return (
-            ((p[:, a] - p[:, b]).norm(dim=-1) + (p[:, c] - p[:, d]).norm(dim=-1)) / 2 / (p[:, l] - p[:, r]).norm(dim=-1)
-        )
+    def one(p, a, b, c, d, left, right):
+        gap = ((p[:, a] - p[:, b]).norm(dim=-1) + (p[:, c] - p[:, d]).norm(dim=-1)) / 2
+        return gap / (p[:, left] - p[:, right]).norm(dim=-1)
 
     return (one(points, 1, 5, 2, 4, 0, 3) + one(points, 7, 11, 8, 10, 6, 9)) / 2
 
@@ -115,5 +114,5 @@ frame = int(blink.argmax())
 row = [corpus.frames[frame]] + [images[n][frame] for n in list(variants)[1:]]
 tile = np.concatenate([r.numpy() for r in row], 1)
 Image.fromarray(tile).resize((tile.shape[1] * 2, tile.shape[0] * 2), Image.NEAREST).save(args.png)
-print("side by side (frame %d, blink %.2f): truth | mouth-only | (a) joint | (b) pasted" % (frame, float(blink[frame])))
+print(f"side by side (frame {frame}, blink {float(blink[frame]):.2f}): truth | mouth-only | (a) joint | (b) pasted")
 print(json.dumps({"bench": "merge", "frames": corpus.n_frames, "size": size, "results": results}))

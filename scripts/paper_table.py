@@ -120,7 +120,7 @@ def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradie
 
 
 def _r2(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Per column of ``y (T, k)``: the fraction of its variance a least-squares affine map from ``x (T, m)`` explains."""
+    """Per column of ``y (T, k)``: the variance fraction a least-squares affine map from ``x (T, m)`` explains."""
     design = torch.cat([x, torch.ones(x.shape[0], 1, dtype=x.dtype)], 1).double()
     residual = y.double() - design @ torch.linalg.lstsq(design, y.double()).solution
     return 1 - residual.var(0) / y.double().var(0)
@@ -175,7 +175,8 @@ def show_modes(result: dict) -> None:
 def show(result: dict) -> None:
     print(
         f"\n{result['name']}: {result['frames']} frames {result['size'][1]}x{result['size'][0]}, "
-        f"face k={result['k_face']} ({result['face_pixels']} px), mouth k={result['k_mouth']} ({result['mouth_pixels']} px)"
+        f"face k={result['k_face']} ({result['face_pixels']} px), "
+        f"mouth k={result['k_mouth']} ({result['mouth_pixels']} px)"
     )
     split = result["blink_frames"] is not None
     extra = f" {'d blink':>8s} {'d rest':>8s}" if split else ""
@@ -183,12 +184,16 @@ def show(result: dict) -> None:
     for method, row in result["methods"].items():
         extra = f" {row['d_mean_blink']:8.3f} {row['d_mean_rest']:8.3f}" if split else ""
         print(
-            f"{method:31s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} {row['s_per_frame']:10.2e}{extra}"
+            f"{method:31s} {row['d_mean']:8.3f} {row['d_var']:8.3f} {row['d2_mean']:9.3f} {row['d2_var']:9.3f} "
+            f"{row['s_per_frame']:10.2e}{extra}"
         )
     if split:
         print(f"({result['blink_frames']} of the frames have a blink under way)")
     m = result["methods"]
-    lower = lambda method: 100 * (1 - m[method]["d_mean"] / m["approximation"]["d_mean"])  # noqa: E731
+
+    def lower(method: str) -> float:  # % by which the method's mean d is below the approximation's
+        return 100 * (1 - m[method]["d_mean"] / m["approximation"]["d_mean"])
+
     print(
         f"approximation {m['approximation']['frames_per_s']:.0f} frames/s "
         f"({m['approximation (warps prebuilt)']['frames_per_s']:.0f} with the warps built once)"
@@ -205,7 +210,8 @@ def show(result: dict) -> None:
     best = max(lower(k) for k in m if k.startswith("oracle"))
     if best < 20:
         print(
-            f"-> 20 % below the approximation is out of reach here: the best oracle from the mouth c is only {best:.1f} % below it"
+            "-> 20 % below the approximation is out of reach here: "
+            f"the best oracle from the mouth c is only {best:.1f} % below it"
         )
 
 

@@ -1,4 +1,5 @@
 import math
+from itertools import pairwise
 
 import pytest
 import torch
@@ -30,7 +31,7 @@ def test_reconstruction_psnr_rises_with_variance_kept():
         psnrs.append(_psnr(g, textures))
         ks.append(model.n_components)
     assert ks == sorted(ks) and ks[0] < ks[-1]
-    assert all(a < b for a, b in zip(psnrs, psnrs[1:])), psnrs
+    assert all(a < b for a, b in pairwise(psnrs)), psnrs
     assert psnrs[-1] > 100  # everything kept: exact
 
 

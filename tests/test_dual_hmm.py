@@ -48,8 +48,11 @@ def test_speech_model_is_gamma_weighted_moments_of_the_speech_and_its_deltas(fit
     dual, apps, speeches, _ = fitted
     assert dual.speech_deltas == 2 and dual.speech.n_features == 9
     gamma = torch.cat([dual.appearance.posteriors(a[None])[0] for a in apps])  # (N, K)
+
     # what λS observes: b, Δb, ΔΔb per run (torchaudio's deltas, ends replicated, as reference)
-    delta = lambda x: AF.compute_deltas(x.T, win_length=5, mode="replicate").T  # noqa: E731
+    def delta(x):
+        return AF.compute_deltas(x.T, win_length=5, mode="replicate").T
+
     observed = torch.cat([torch.cat([s, delta(s), delta(delta(s))], 1) for s in speeches])
     b = torch.cat(speeches)
     for k in range(3):
@@ -87,7 +90,7 @@ def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> No
     direct = torch.stack(
         [
             ((c - mu) @ torch.linalg.inv(cov) * (c - mu)).sum(1)
-            for mu, cov in zip(dual.appearance.means, dual.appearance.covars)
+            for mu, cov in zip(dual.appearance.means, dual.appearance.covars, strict=True)
         ],
         1,
     )

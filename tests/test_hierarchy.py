@@ -220,7 +220,7 @@ def test_state_dict_round_trip(fitted):
     got = loaded.encode(corpus.frames[:3], corpus.landmarks[:3])
     want = model.encode(corpus.frames[:3], corpus.landmarks[:3])
     for name in want:
-        for a, b in zip(got[name], want[name]):
+        for a, b in zip(got[name], want[name], strict=True):
             assert torch.equal(a, b)
     c = want["mouth"]
     assert torch.equal(loaded["mouth"].synthesize(*c)[0], model["mouth"].synthesize(*c)[0])
@@ -245,8 +245,11 @@ def test_synthesis_is_differentiable(fitted):
             torch.zeros(1, m.n_components, dtype=torch.float64, requires_grad=True)
             for m in (mouth.appearance.combined, mouth.colour.hue, mouth.colour.sat)
         ]
+
         # only the first pixels, to keep the numerical Jacobian small
-        fn = lambda c, h, s: mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[0][..., mouth.frame.mask][..., :40]  # noqa: E731
+        def fn(c, h, s):
+            return mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[0][..., mouth.frame.mask][..., :40]
+
         assert torch.autograd.gradcheck(fn, params)
     finally:
         model["mouth"].to(torch.float32)
@@ -290,7 +293,7 @@ def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted
     # a float32 model takes float64 landmarks and encodes as with float32 ones
     got, want = model.encode(corpus.frames, lm64), model.encode(corpus.frames, corpus.landmarks)
     for name in want:
-        for a, b in zip(got[name], want[name]):
+        for a, b in zip(got[name], want[name], strict=True):
             assert a.dtype == torch.float32 and torch.equal(a, b), name
     # a node fitted on float64 landmarks is float64 throughout, encodes and decodes its own
     # training frames, and is the float32 fit to float32 precision
@@ -306,5 +309,5 @@ def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted
         assert texture.dtype == shape.dtype == dtype
         decoded[dtype] = texture, shape
     assert fits[torch.float32].appearance.n_components == fits[torch.float64].appearance.n_components
-    for a, b in zip(decoded[torch.float32], decoded[torch.float64]):
+    for a, b in zip(decoded[torch.float32], decoded[torch.float64], strict=True):
         torch.testing.assert_close(a.double(), b, rtol=0, atol=1e-4)

@@ -206,7 +206,10 @@ def test_gaussian_log_prob_matches_torch_distributions(monkeypatch: pytest.Monke
         covars[:2].clone().requires_grad_(),
     )
     torch.testing.assert_close(gaussian_log_prob(*inputs), ref[0, :4, :2], rtol=1e-12, atol=0)
-    sym = lambda x, m, c: gaussian_log_prob(x, m, (c + c.mT) / 2)  # noqa: E731
+
+    def sym(x, m, c):
+        return gaussian_log_prob(x, m, (c + c.mT) / 2)
+
     assert torch.autograd.gradcheck(sym, inputs)
 
 
@@ -288,7 +291,7 @@ def test_fit_recovers_a_known_model_and_em_never_decreases(known: dict) -> None:
     torch.testing.assert_close(model.log_T.exp().double()[order][:, order], seen, atol=0.03, rtol=0)
     history = model.monitor.log_likelihood
     assert model.monitor.converged and len(history) > 3
-    assert all(b >= a - 1e-6 * abs(a) for a, b in zip(history, history[1:]))
+    assert all(b >= a - 1e-6 * abs(a) for a, b in itertools.pairwise(history))
     assert not any(model.monitor.reseeded)
     assert json.loads(json.dumps(model.monitor.to_dict()))["n_frames"] == 1001
     path, _ = model.decode(known["x"][0])
@@ -319,7 +322,7 @@ def test_negative_gain_counts_as_converged(known: dict) -> None:
     model = GaussianHMM.fit(known["x"], n_states=3, n_iter=500, tol=0.0, seed=0)
     history = model.monitor.log_likelihood
     assert model.monitor.converged and len(history) < 500
-    assert history[-1] < history[-2] and all(b >= a for a, b in zip(history[:-1], history[1:-1]))
+    assert history[-1] < history[-2] and all(b >= a for a, b in itertools.pairwise(history[:-1]))
 
 
 def test_model_agrees_with_hmmlearn(known: dict) -> None:

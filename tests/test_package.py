@@ -23,7 +23,7 @@ def test_every_exported_name_is_the_object_of_its_module():
 
 def test_an_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'TalkingHeads'"):
-        facetorch.TalkingHeads  # noqa: B018
+        facetorch.TalkingHeads  # noqa: B018 — the attribute access is what is tested
 
 
 def test_the_command_line_loads_without_torch():

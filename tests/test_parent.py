@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 import scipy.optimize
@@ -85,7 +87,7 @@ def test_approximation_in_blocks_of_frames_equals_one_block(fitted, block, monke
     mouth = [x[:7] for x in codes["mouth"]]
     whole = parent.approximation(model, *mouth)
     monkeypatch.setattr(parent, "_BLOCK", block)
-    for a, b in zip(parent.approximation(model, *mouth), whole):
+    for a, b in zip(parent.approximation(model, *mouth), whole, strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
@@ -108,7 +110,10 @@ def test_objective_is_differentiable(fitted):
         mouth_c = codes["mouth"][0][:2].double()
         problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)  # objective's terms, built once
         rows = torch.arange(2)
-        f = lambda x: problem.appearance(x, rows, 1.0)  # noqa: E731
+
+        def f(x):
+            return problem.appearance(x, rows, 1.0)
+
         assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
         full = parent.objective(model, c, mouth_c, prior=2.0, shape_weight=1.0)
         torch.testing.assert_close(full, f(c) + 2.0 * model.root.appearance.combined.mahalanobis(c, squared=True))
@@ -130,7 +135,10 @@ def test_nelder_mead_takes_scipys_steps_on_a_known_function():
     x0 = torch.zeros(3, 3, dtype=torch.float64)
     ours, fours = parent.nelder_mead(f, x0, step=0.5, max_iter=200, xatol=1e-8, fatol=1e-10)
     for i in range(3):
-        fun = lambda x: float(f(torch.from_numpy(x)[None], torch.tensor([i])))  # noqa: E731
+
+        def fun(x, i=i):
+            return float(f(torch.from_numpy(x)[None], torch.tensor([i])))
+
         simplex = np.vstack([np.zeros(3), 0.5 * np.eye(3)])
         ref = scipy.optimize.minimize(
             fun,
@@ -170,7 +178,7 @@ def test_simplex_agrees_with_scipy_on_the_face(fitted):
                 options={"initial_simplex": simplex, "maxiter": 41, "maxfev": 10**9, "xatol": 1e-6, "fatol": 1e-6},
             )
             np.testing.assert_allclose((fit.c[i] / scale).numpy(), ref.x, atol=1e-6)
-        assert all(bool((b <= a).all()) for a, b in zip(trace, trace[1:]))  # the best vertex never worsens
+        assert all(bool((b <= a).all()) for a, b in pairwise(trace))  # the best vertex never worsens
     finally:
         model.float()
 
@@ -195,7 +203,10 @@ def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
         face, mouth = model.root, model["mouth"]
         region = parent.LeafRegion(face, mouth)
         lam = face.appearance.combined.eigenvalues
-        m = lambda c: region.leaf_parameters(c[None])[0]  # noqa: E731
+
+        def m(c):
+            return region.leaf_parameters(c[None])[0]
+
         jac = torch.autograd.functional.jacobian(m, torch.zeros_like(lam))  # (k_l, k)
         eig = mouth.appearance.combined_eigenvalues
         explained = (jac.pow(2) * lam).sum(1)  # diag(J Λ Jᵀ): exact for a linear reading
@@ -219,7 +230,10 @@ def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):
         c = codes["face"][0][:2].double().clone().requires_grad_(True)
         mouth_c = codes["mouth"][0][:2].double()
         problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)
-        f = lambda x: problem.leaf(x, torch.arange(2))  # noqa: E731
+
+        def f(x):
+            return problem.leaf(x, torch.arange(2))
+
         assert torch.autograd.gradcheck(f, (c,), eps=1e-6, atol=1e-4, rtol=1e-3)
         prior = 0.5 * model.root.appearance.combined.mahalanobis(c, squared=True)
         torch.testing.assert_close(parent.leaf_objective(model, c, mouth_c, prior=0.5), f(c) + prior)
@@ -240,7 +254,10 @@ def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
     start = parent.approximation(model, *mouth)
     trace: list[torch.Tensor] = []
     fit = parent.gradient(model, *mouth, trace=trace, max_iter=40)
-    objective = lambda c: parent.leaf_objective(model, c, mouth[0])  # noqa: E731
+
+    def objective(c):
+        return parent.leaf_objective(model, c, mouth[0])
+
     before, after = objective(start.c), objective(fit.c)
     torch.testing.assert_close(trace[0], before, rtol=1e-4, atol=1e-3)
     assert bool((after <= before + 1e-3).all()) and float(after.sum()) < 0.9 * float(before.sum())
@@ -277,7 +294,7 @@ def test_fit_parent_front_door(fitted):
     mouth = [x[:2] for x in codes["mouth"]]
     direct = parent.approximation(model, *mouth)
     via = parent.fit_parent("approximation", model, *mouth)
-    assert all(torch.equal(a, b) for a, b in zip(direct, via))
+    assert all(torch.equal(a, b) for a, b in zip(direct, via, strict=True))
     out = parent.fit_parent("gradient", model.root, *mouth, max_iter=5)
     assert out.c.shape == direct.c.shape and out.b_hue.shape == direct.b_hue.shape
 

@@ -60,7 +60,7 @@ def test_animate_lengths_and_landmarks(head, synth):
     assert anim.face_landmarks.shape == (t, 68, 2) and bool(torch.isfinite(anim.face_landmarks).all())
     # the face is the approximation of the mouth trajectory, its landmarks its shape at the mean pose
     expected = approximation(head.hierarchy, anim.mouth_c, anim.mouth.mouth_hue, anim.mouth.mouth_sat)
-    for got, want in zip(anim.face, expected):
+    for got, want in zip(anim.face, expected, strict=True):
         torch.testing.assert_close(got, want)
     root = head.hierarchy.root
     torch.testing.assert_close(anim.face_landmarks, root.place(root.appearance.decode(expected.c)[0]))

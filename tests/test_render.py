@@ -111,7 +111,10 @@ def test_pasting_a_leaf_changes_only_its_region_and_restores_the_mouth(fitted):
     ]
     near = torch.nn.functional.max_pool2d(hull.float(), 13, stride=1, padding=6)[:, 0].bool()
     assert torch.equal(pasted[~near], base[~near])
-    err = lambda x: (x.float() - corpus.frames.float())[hull[:, 0]].pow(2).mean()  # noqa: E731
+
+    def err(x):
+        return (x.float() - corpus.frames.float())[hull[:, 0]].pow(2).mean()
+
     assert err(pasted) < err(base)
 
 

@@ -35,7 +35,10 @@ def test_procrustes_never_scales():
         target * 1.7, torch.tensor([0.9], dtype=torch.float64), torch.tensor([[3.0, 4.0]], dtype=torch.float64)
     )
     aligned, _, _ = procrustes(source, target)
-    spread = lambda p: (p - p.mean(-2, keepdim=True)).norm()  # noqa: E731
+
+    def spread(p):
+        return (p - p.mean(-2, keepdim=True)).norm()
+
     assert torch.allclose(spread(aligned[0]), spread(source[0]))
     assert torch.allclose(spread(aligned[0]), 1.7 * spread(target))
     # and the orientation still matches: aligned / 1.7 sits on the centred target
@@ -129,7 +132,7 @@ def test_procrustes_batch_sizes_and_bad_weights():
     # a batch of 1 in target or weights is shared by all shapes, as (N, 2) and (N,) are
     w = torch.rand(12, dtype=torch.float64) + 0.1
     shared = procrustes(sources, target, w)
-    for got, want in zip(procrustes(sources, target[None], w[None]), shared):
+    for got, want in zip(procrustes(sources, target[None], w[None]), shared, strict=True):
         torch.testing.assert_close(got, want)
     with pytest.raises(InputError, match="target must have shape"):
         procrustes(sources, target.expand(2, -1, -1))

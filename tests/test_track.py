@@ -64,7 +64,10 @@ def test_objective_gradient_through_the_warp_matches_finite_differences(synth):
     grey = grey.double()
     guide = points.double() + 0.7
     x = model.params(points.double()[None]).requires_grad_(True)
-    energy = lambda p: model.objective(grey, p, 1e-3, guide, 1e-2, 0.5)  # noqa: E731
+
+    def energy(p):
+        return model.objective(grey, p, 1e-3, guide, 1e-2, 0.5)
+
     energy(x).sum().backward()
     step = 1e-5
     numeric = torch.stack(

@@ -155,7 +155,7 @@ def test_blocks_of_steps_equal_one_block(method, keep, steps, monkeypatch):
         monkeypatch.setattr(facetorch.animation.trellis, "_KEEP_CELLS", 0)
     blocked = trellis(**p, method=method, weight=0.7, return_costs=True)
     assert blocked.index.tolist() == whole.index.tolist()
-    for a, b in zip(blocked, whole):
+    for a, b in zip(blocked, whole, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     assert trellis(**p, method=method, weight=0.7).costs is None  # the tables only when asked for
 
@@ -202,7 +202,7 @@ def test_confidence_in_unit_interval_and_sums_to_one():
     torch.testing.assert_close(sums[counts > 0], torch.ones_like(sums[counts > 0]))
     assert bool((sums[counts == 0] == 0).all()) and bool((conf[~mask] == 0).all())
     assert float(conf[0, 0, 0]) == 1.0  # a one-cell column is certain
-    for b, t in zip(*torch.nonzero(counts >= 2, as_tuple=True)):
+    for b, t in zip(*torch.nonzero(counts >= 2, as_tuple=True), strict=True):
         e = costs[b, t, : counts[b, t]].numpy()
         n = e.size
         share = e / e.sum() if e.sum() > 0 else np.full(n, 1 / n)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
+from itertools import pairwise
 
 import av
 import numpy as np
@@ -100,7 +101,7 @@ def test_audio_blocks_equal_the_whole_waveform(tmp_path):
     save_wav(tmp_path / "tone.wav", tone, SAMPLE_RATE)
     write_video(tmp_path / "whole.mp4", frames, tone)
     cuts = [0, 5, 5, 1005, 21_005, 21_012, *range(31_011, tone.shape[0], 9999), tone.shape[0]]  # one empty
-    write_video(tmp_path / "split.mp4", frames, (tone[a:b] for a, b in zip(cuts, cuts[1:])))
+    write_video(tmp_path / "split.mp4", frames, (tone[a:b] for a, b in pairwise(cuts)))
     write_video(tmp_path / "streamed.mp4", frames, stream_audio(tmp_path / "tone.wav", block_samples=3333))
     whole = load_audio(tmp_path / "whole.mp4")[0]
     assert abs(whole.shape[0] - tone.shape[0]) < 1024  # AAC frames

@@ -297,7 +297,10 @@ def test_gradcheck_from_reference_and_the_general_warp() -> None:
     assert torch.autograd.gradcheck(lambda t, p: from_reference(t, p, small, (14, 14))[0], (tex, lm), fast_mode=True)
     src = (small.points[None] + 0.3 * torch.randn(batch, 6, 2, dtype=torch.float64)).requires_grad_(True)
     image = torch.rand(batch, 1, *small.size, dtype=torch.float64, requires_grad=True)
-    warp_ = lambda i, s, d: piecewise_affine_warp(i, s, d, small.triangles, (14, 14))[0]  # noqa: E731
+
+    def warp_(i, s, d):
+        return piecewise_affine_warp(i, s, d, small.triangles, (14, 14))[0]
+
     assert torch.autograd.gradcheck(warp_, (image, src, lm), fast_mode=True)
 
 

@@ -131,7 +131,7 @@ def _paint(
     if not points.shape[0]:  # no frames: nothing to paint (and no bounding box)
         return
     x0, y0 = (max(int(v), 0) for v in points.amin((0, 1)).floor().tolist())
-    x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height)))
+    x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height), strict=True))
     if x1 <= x0 or y1 <= y0:
         return
     rgba = torch.cat([texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)], 1)
@@ -310,7 +310,10 @@ def render(
     feather: float = 3.0,
     leaves: Mapping[str, LeafParameters] | None = None,
 ) -> torch.Tensor:
-    """Render all frames at once: (T, H, W, 3) uint8, (0, H, W, 3) for T = 0 (see :func:`render_chunks` for the arguments)."""
+    """Render all frames at once: (T, H, W, 3) uint8, (0, H, W, 3) for T = 0.
+
+    The arguments are those of :func:`render_chunks`.
+    """
     (frames,) = render_chunks(
         model, c, b_hue, b_sat, background, rotation, translation, feather, leaves, chunk=sys.maxsize
     )  # one chunk: every frame

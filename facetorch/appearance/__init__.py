@@ -5,5 +5,5 @@
 ``models``, ``hierarchy``).
 """
 
-from .models import *  # noqa: F403
-from .models import __all__
+from .models import *  # noqa: F403 — the package re-exports the module's __all__
+from .models import __all__ as __all__

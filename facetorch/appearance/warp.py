@@ -351,7 +351,7 @@ def _in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
     for lo in range(0, batch, _BLOCK):
         results = fn(*(t[lo : lo + _BLOCK] for t in batched))
         outs = outs or tuple(r.new_empty((batch, *r.shape[1:])) for r in results)
-        for out, r in zip(outs, results):
+        for out, r in zip(outs, results, strict=True):
             out[lo : lo + _BLOCK] = r
     return outs
 
@@ -591,7 +591,8 @@ class ReferenceFrame(nn.Module):
         return out.index_copy(2, self.pixels, vec).view(*vec.shape[:2], *self.size)
 
     def extra_repr(self) -> str:
-        return f"points={self.points.shape[0]}, triangles={self.triangles.shape[0]}, size={self.size}, pixels={self.n_pixels}"
+        n_points, n_triangles = self.points.shape[0], self.triangles.shape[0]
+        return f"points={n_points}, triangles={n_triangles}, size={self.size}, pixels={self.n_pixels}"
 
 
 def to_reference(

@@ -44,7 +44,7 @@ def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "input") -> N
         ok = len(got) == len(dims)
         tail = got
     if ok:
-        ok = all(not d.isdigit() or int(d) == s for d, s in zip(dims, tail))
+        ok = all(not d.isdigit() or int(d) == s for d, s in zip(dims, tail, strict=True))
     if not ok:
         raise InputError(f"{name} must have shape {pattern}, got {got}")
 

@@ -13,8 +13,12 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["Layout", "IBUG68", "get_layout", "mouth_opening"]
 
@@ -106,7 +110,7 @@ def mouth_opening(landmarks: torch.Tensor) -> torch.Tensor:
         >>> mouth_opening(torch.stack([pts, torch.zeros(68, 2)]))
         Traceback (most recent call last):
         ...
-        facetorch.errors.InputError: mouth_opening: 1 of 2 shapes have their mouth corners (48, 54) at one point (zero width)
+        facetorch.errors.InputError: mouth_opening: 1 of 2 shapes have their mouth corners at one point (zero width)
     """
     import torch
 
@@ -121,6 +125,7 @@ def mouth_opening(landmarks: torch.Tensor) -> torch.Tensor:
     closed = width == 0
     if bool(closed.any()):
         raise InputError(
-            f"mouth_opening: {int(closed.sum())} of {closed.numel()} shapes have their mouth corners (48, 54) at one point (zero width)"
+            f"mouth_opening: {int(closed.sum())} of {closed.numel()} shapes have their mouth corners at one point "
+            "(zero width)"
         )
     return gap / width

@@ -4,5 +4,5 @@
 the HMMs are the submodules ``hmm`` and ``dual_hmm``.
 """
 
-from .features import *  # noqa: F403
-from .features import __all__
+from .features import *  # noqa: F403 — the package re-exports the module's __all__
+from .features import __all__ as __all__

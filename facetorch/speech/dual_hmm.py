@@ -158,7 +158,10 @@ class DualHMM(BufferModule):
     @classmethod
     def from_state(cls, state_dict: dict[str, Tensor]) -> DualHMM:
         """Rebuild a model from its ``state_dict()`` (the allocation is loaded, not recomputed)."""
-        sub = lambda p: {k[len(p) :]: v for k, v in state_dict.items() if k.startswith(p)}  # noqa: E731
+
+        def sub(p):
+            return {k[len(p) :]: v for k, v in state_dict.items() if k.startswith(p)}
+
         z = state_dict["train_app"].new_zeros(0, 0)
         model = cls(GaussianHMM.from_state(sub("appearance.")), GaussianHMM.from_state(sub("speech.")), z, z)
         model.load_state_dict(state_dict)
@@ -234,7 +237,7 @@ class DualHMM(BufferModule):
         if len(dtypes) > 1:
             raise InputError(f"appearance sequences must share one dtype, got {sorted(map(str, dtypes))}")
         sp = [s.to(app[0].dtype) for s in _as_sequences(speech, "speech")]
-        if len(app) != len(sp) or any(a.shape[0] != s.shape[0] for a, s in zip(app, sp)):
+        if len(app) != len(sp) or any(a.shape[0] != s.shape[0] for a, s in zip(app, sp, strict=True)):
             raise InputError(
                 f"appearance and speech sequences must pair up one to one, got lengths "
                 f"{[a.shape[0] for a in app]} and {[s.shape[0] for s in sp]}"

@@ -76,13 +76,16 @@ class Speaker:
 
 
 def _mix(a: RGB, b: RGB, w: float) -> RGB:
-    return tuple(float((1 - w) * x + w * y) for x, y in zip(a, b))  # type: ignore[return-value]
+    return tuple(float((1 - w) * x + w * y) for x, y in zip(a, b, strict=True))  # type: ignore[return-value]
 
 
 def make_speaker(k: int) -> Speaker:
     """The identity of speaker ``k`` (any non-negative integer)."""
     rng = np.random.default_rng([int(k), 7])
-    u = lambda lo, hi: float(rng.uniform(lo, hi))  # noqa: E731
+
+    def u(lo, hi):
+        return float(rng.uniform(lo, hi))
+
     skin = _mix((0.93, 0.76, 0.64), (0.45, 0.30, 0.22), u(0.0, 1.0))
     lip = _mix(skin, (0.72, 0.22, 0.26), u(0.45, 0.65))
     low_voice = rng.random() < 0.5
