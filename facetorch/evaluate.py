@@ -1,32 +1,23 @@
-r"""Lip-sync evaluation on a held-out recording, against baselines measured in the same run.
+"""Lip-sync evaluation on a held-out recording, against baselines measured in the same run.
 
-The model is driven by the held-out audio alone; its mouth trajectory is compared with the
-recording's own mouth, frame by frame at the video rate, on the frames whose landmarks are
-usable. Shapes are compared in the mouth model's aligned frame (each ground-truth mouth is
-rigidly aligned to the model's mean mouth, rotation and translation only), so a small head
-motion does not count as a lip-sync error while scale — the opening — does.
+:func:`evaluate` drives a model with the held-out audio alone and compares its mouth with the
+recording's, frame by frame at the video rate on the frames with usable landmarks, in the
+mouth model's aligned frame (rigid alignment: head motion does not count, the opening does).
+Metrics: ``opening_r`` (Pearson r of the mouth opening), ``landmark_px`` / ``landmark_rel``
+(mean distance of the 20 mouth points, in px and over the mean mouth width), ``c_r`` /
+``c_r_mean`` (r of each mouth appearance component). Methods: both trellises and, fed the same
+lag-aligned speech and trained on the same pairs, the baselines ``mean`` (c = 0),
+``state_means`` (each λS Viterbi state's γ-weighted mean c), ``nearest`` (the training frame
+nearest in b_S) and ``ridge`` (ridge regression from ±3 frames of b_S, penalty by 5-fold
+cross-validation).
 
-Metrics (per method):
-
-* ``opening_r`` — Pearson correlation of the mouth opening (inner-lip gap / mouth width,
-  :func:`facetorch.layout.mouth_opening`) with the ground truth;
-* ``landmark_px`` — mean distance of the 20 mouth landmarks, in pixels, and ``landmark_rel``
-  the same divided by the mean ground-truth mouth width;
-* ``c_r`` — Pearson correlation of each appearance component with the ground truth's c
-  (encoded by the same mouth model), and ``c_r_mean`` their mean.
-
-Methods: the model with ``trellis="paper"`` and ``trellis="dp"``, and the baselines — each
-fed the same speech parameters as the model, aligned by its audio-visual lag
-(:meth:`TalkingHead.aligned`), and trained on the same pairs:
-
-* ``mean`` — the mean mouth (c = 0) throughout;
-* ``state_means`` — the mean mouth of each λS Viterbi state (Brand-style voice puppetry without
-  the trellis): the training frames' c weighted by λA's posteriors γ, which are λA's means
-  when λA observes this c (:func:`state_means`);
-* ``nearest`` — for each speech frame, the training frame whose speech parameters are nearest
-  (Euclidean in b_S), no temporal model;
-* ``ridge`` — ridge regression from a ±3-frame context of b_S to c, its penalty chosen by
-  5-fold cross-validation on the training pairs.
+Example:
+    >>> import torch
+    >>> x = torch.randn(20, 2, generator=torch.Generator().manual_seed(0))
+    >>> y = x @ torch.tensor([[1.0], [-2.0]]) + 3.0
+    >>> ridge = RidgeRegression.fit(x, y, alphas=(1e-6,))
+    >>> torch.allclose(ridge(x), y, atol=1e-3), round(float(pearson(y[:, 0], 2 * y[:, 0] + 1)), 4)
+    (True, 1.0)
 """
 
 from __future__ import annotations
@@ -211,7 +202,10 @@ def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) 
 
 
 def state_means(head: TalkingHead) -> Tensor:
-    """(K, k) the γ-weighted mean of the training c in every λA state (λA's means when it observes all of this c, ``hmm_sigma=0``)."""
+    """(K, k) the γ-weighted mean of the training c in every λA state.
+
+    These are λA's means when λA observes all of this c (``hmm_sigma=0``).
+    """
     runs = head.dual.train_app.split(head.run_lengths.tolist())
     gamma = torch.cat([head.dual.appearance.posteriors(r[None])[0] for r in runs])  # (N, K)
     return (gamma.T @ head.train_c) / gamma.sum(0).clamp_min(torch.finfo(gamma.dtype).tiny)[:, None]
@@ -257,7 +251,9 @@ def evaluate(
 
     b_s = head.speech_parameters(corpus.audio)
     n_video = corpus.n_frames
-    at_video = lambda c50: resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[frames]  # noqa: E731
+
+    def at_video(c50):
+        return resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[frames]
 
     results: dict[str, Tensor] = {}
     fallback: dict[str, int] = {}

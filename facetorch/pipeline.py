@@ -1,23 +1,14 @@
-r"""The product chain as plain functions: speech → mouth → face → frames → video.
+"""The product chain as plain functions: speech → mouth → face → frames → video.
 
-:func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a waveform: the
-mouth trajectory (dual HMM, trellis, smoothing; :meth:`TalkingHead.animate`), then the face
-parameters that carry that mouth (:func:`facetorch.parent.fit_parent`: the approximation,
-the downhill simplex or gradient fitting), then the face landmarks: the face shape of each
-frame's c (eq. 1, ``x = x̄ + Q_s c``) placed at the face's mean pose — the pose the frames
-are rendered at, so the landmarks lie on the rendered pixels.
-
-The mouth landmarks of an :class:`Animation` are the **mouth points of the face
-landmarks** (points 48–67), not the mouth model's own placement
-(``anim.mouth.mouth_landmarks``): the video shows the face synthesised from the face c,
-whose mouth is the projection of the generated mouth into the face model, so these are
-the points that match what is drawn. The two differ by what the face model cannot
-represent of the generated mouth (and by the mouth's mean pose against the face's).
-
-:func:`render` streams the frames (uint8 chunks over the model's background) and
-:func:`animate_file` is the whole job on files — model, audio in; H.264 + AAC video and an
-``.npz`` of the trajectories out, each written atomically — as a picklable top-level function
-of paths for process pools and dask clusters.
+:func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a (N,) 32 kHz waveform:
+the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that carry it
+(:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2): the shape of
+each frame's face c placed at the face's mean pose, where the frames are rendered. The
+:class:`Animation`'s ``mouth_landmarks`` (T, 20, 2) are points 48–67 of those face landmarks,
+the points of the mouth that is drawn (``anim.mouth.mouth_landmarks`` are the mouth model's
+own). :func:`render` streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job
+on paths (model and audio in; video and an ``.npz`` of the trajectories out, each atomic), a
+picklable top-level function for process pools and dask.
 
 Example:
     >>> from facetorch.model import TalkingHead

@@ -1,30 +1,12 @@
-r"""Colour: RGB ↔ YIQ, and the polar (hue, saturation) form of the YIQ chroma plane.
+"""Colour: RGB ↔ YIQ, and the polar (hue, saturation) form of the YIQ chroma plane.
 
-The appearance models work on luminance Y; colour is carried separately by the
-chroma plane (I, Q) in polar form::
-
-    sat = hypot(I, Q)          hue = atan2(Q, I)   ∈ (−π, π]
-
-YIQ is the NTSC colour space in the form the FCC defined it (and Python's
-``colorsys`` implements it), written with colour differences::
-
-    Y = 0.30 R + 0.59 G + 0.11 B
-    I = 0.74 (R − Y) − 0.27 (B − Y)
-    Q = 0.48 (R − Y) + 0.41 (B − Y)
-
-with RGB in [0, 1]; the inverse is the exact matrix inverse (no clamping, so
-``yiq_to_rgb(rgb_to_yiq(x)) == x`` up to rounding and out-of-gamut YIQ maps to
-RGB outside [0, 1]).
-
-Hue is an angle, so it cannot be averaged or fed to a PCA as it is: the colour
-model subtracts a per-pixel circular mean hue of the training set and wraps the
-difference to (−π, π] (:func:`wrap_angle`). Where saturation is ~0 the hue is
-meaningless; :func:`circular_mean` takes weights (the saturation) so such pixels
-do not count.
-
-Gradients: every function here is differentiable, except :func:`hue_saturation`
-at exactly ``I = Q = 0`` (the polar form has no derivative at the origin) and
-:func:`wrap_angle` at the wrap points.
+Images are (B, 3, H, W) with RGB in [0, 1]. YIQ is the NTSC space as the FCC defined it (and
+``colorsys`` implements it): ``Y = 0.30 R + 0.59 G + 0.11 B``, ``I = 0.74 (R − Y) − 0.27 (B − Y)``,
+``Q = 0.48 (R − Y) + 0.41 (B − Y)``; the inverse is the exact matrix inverse, without clamping.
+Chroma in polar form is ``sat = hypot(I, Q)``, ``hue = atan2(Q, I)`` ∈ (−π, π]. Hue is an angle:
+:func:`circular_mean` averages it (weighted by saturation, so grey pixels do not count) and
+:func:`wrap_angle` wraps differences to (−π, π]. Everything is differentiable except
+:func:`hue_saturation` at ``I = Q = 0`` and :func:`wrap_angle` at the wrap points.
 
 Example:
     >>> import torch

@@ -1,56 +1,23 @@
-r"""The hierarchical face model: one appearance + colour model per facial area.
+"""The hierarchical face model: one appearance + colour model per facial area.
 
-A :class:`Node` models one area of the face (a set of landmarks of the
-layout): its shapes are rigidly aligned (:mod:`facetorch.shape`), its frames
-are warped to the shape-free reference frame of its mean shape
-(:mod:`facetorch.warp`), converted to YIQ (:mod:`facetorch.color`), and three
-models are fitted: the combined shape + luminance appearance model (eq. 1–2)
-and the hue and saturation models (eq. 3) (:mod:`facetorch.appearance`). A
-node also keeps its mean pose, which places the aligned mean shape back where
-the area sits on average in the training images.
-
-**Band-limited texture sampling.** The reference frame has the image's own pixel
-spacing, but its grid sits at an arbitrary sub-pixel offset and rotation against the
-image grid (head motion, landmark placement) and is stretched where the shape deforms.
-Bilinear sampling reads an image faithfully at such positions only if the image holds no
-detail at or above the Nyquist frequency (½ cycle per pixel); a sharp frame does
-(a lip edge, the thin dark line of a closed mouth), and that detail aliases: the same
-mouth shifted by half a pixel gives another texture, and at small sizes this takes
-whole components of the appearance model. So a node can low-pass the frames with a
-Gaussian of ``texture_sigma`` pixels before sampling them, in fitting and encoding alike
-(the model then describes, and synthesises, the correspondingly smooth texture).
-:data:`LOWPASS_SIGMA` = 1 px is the unit-variance screen-space low-pass of EWA resampling,
-which leaves under 1 % of the amplitude at the Nyquist frequency. On the synthetic
-speaker at 64 px (mouth 5 px tall) it leaves the mouth model 3 components instead of 5,
-each a function of the articulation (R² ≥ 0.98 from the mouth controls, against
-0.06–0.16 for the two it drops, which followed the sub-pixel phase). The default is 0
-(the frames sampled as they are): the models that are rendered keep the frames'
-sharpness, and the talking head fits a low-passed mouth of its own for the dual HMM to
-observe (:attr:`facetorch.model.TalkingHead.observed`).
-
-A :class:`Hierarchy` is a tree of nodes. The default for the iBUG-68 layout is
-the paper's: the face (root, all 68 points) with the mouth (points 48–67) as
-its one leaf. Every node is fitted from the same training frames: those marked
-valid in the corpus whose landmarks (of every node) are finite and inside the
-image — a frame with any needed landmark outside ``[-0.5, W − 0.5] ×
-[-0.5, H − 0.5]`` is skipped, as its texture would be partly undefined.
-
-Everything learned is in buffers: ``hierarchy.state_dict()`` with
-``hierarchy.config`` (the tree's node names, JSON-able) rebuilds it by
-:meth:`Hierarchy.from_state`.
+A :class:`Node` models one area (a set of the layout's landmarks): its shapes are rigidly aligned
+(:mod:`~facetorch.appearance.shape`), its frames warped to the reference frame of its mean shape
+(:mod:`~facetorch.appearance.warp`) and converted to YIQ, and the combined, hue and saturation
+models are fitted (:mod:`~facetorch.appearance.models`); it keeps its mean pose, which places the
+aligned mean shape where the area sits on average. A node may low-pass the frames by a Gaussian
+of ``texture_sigma`` px (:data:`LOWPASS_SIGMA` = 1) before sampling, in fitting and encoding
+alike; the default 0 samples them as they are. A :class:`Hierarchy` is a tree of nodes, by
+default the paper's face (root, 68 points) → mouth (48–67), all fitted from the valid frames
+whose needed landmarks are finite and inside the image. Learned state is in buffers:
+``Hierarchy.from_state(h.state_dict(), h.config)`` rebuilds a model.
 
 Example:
     >>> import torch
-    >>> from facetorch.appearance.hierarchy import Hierarchy
-    >>> def tiny_corpus():  # a 68-point "face" on noise, the mouth opening and closing
-    ...     from facetorch.io.corpus import Corpus
-    ...     g = torch.Generator().manual_seed(0)
-    ...     base = torch.rand(68, 2, generator=g) * 30 + 17
-    ...     t = 12
-    ...     marks = base + torch.randn(t, 68, 2, generator=g) * 0.5
-    ...     frames = (torch.rand(t, 64, 64, 3, generator=g) * 255).to(torch.uint8)
-    ...     return Corpus(frames, 25.0, torch.zeros(t * 1280), marks, torch.ones(t, dtype=torch.bool))
-    >>> model = Hierarchy.fit(tiny_corpus(), variance=0.9)
+    >>> from facetorch.io.corpus import Corpus
+    >>> g = torch.Generator().manual_seed(0)
+    >>> marks = torch.rand(68, 2, generator=g) * 30 + 17 + torch.randn(12, 68, 2, generator=g) * 0.5
+    >>> frames = (torch.rand(12, 64, 64, 3, generator=g) * 255).to(torch.uint8)
+    >>> model = Hierarchy.fit(Corpus(frames, 25.0, torch.zeros(12 * 1280), marks, torch.ones(12, dtype=torch.bool)))
     >>> [node.name for node in model.nodes()], model["mouth"].indices[:3].tolist()
     (['face', 'mouth'], [48, 49, 50])
 """
@@ -146,7 +113,7 @@ class Node(BufferModule):
     """One facial area: landmark indices, reference frame, appearance and colour models, mean pose.
 
     Attribute ``texture_sigma``: σ in pixels of the Gaussian low-pass of the frames before their
-    textures are sampled (see the module notes; part of :attr:`Hierarchy.config`).
+    textures are sampled (part of :attr:`Hierarchy.config`).
     Buffers: ``indices (N,)`` long, the area's points in the layout;
     ``mean_rotation (2, 2)`` and ``mean_translation (2,)``, the mean pose (image →
     aligned, see :mod:`facetorch.shape`). Submodules: ``frame``
@@ -443,9 +410,12 @@ class Hierarchy(BufferModule):
             raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")
         frames = select_frames(corpus.frames, used)
         landmarks = corpus.landmarks[used].float()
-        fit = lambda name: Node.fit(
-            name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma
-        )  # noqa: E731
+
+        def fit(name: str) -> Node:
+            return Node.fit(
+                name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma
+            )
+
         top = fit(root)
         for leaf in leaves:
             top.subnodes[leaf] = fit(leaf)
@@ -502,7 +472,7 @@ class Hierarchy(BufferModule):
             chunk = slice(start, start + _BATCH)
             for node in self.nodes():
                 parts[node.name].append(node.encode(frames[chunk], landmarks[chunk]))
-        return {name: tuple(torch.cat(p, 0) for p in zip(*chunks)) for name, chunks in parts.items()}  # type: ignore[misc]
+        return {name: tuple(torch.cat(p, 0) for p in zip(*chunks, strict=True)) for name, chunks in parts.items()}  # type: ignore[misc]
 
     def extra_repr(self) -> str:
         return f"layout={self.layout!r}, training_frames={self.training_frames.numel()}"

@@ -1,29 +1,14 @@
-r"""Appearance models of one facial area: combined shape + luminance (eq. 1–2), hue and saturation (eq. 3).
+"""Appearance models of one facial area: combined shape + luminance (eq. 1–2), hue and saturation (eq. 3).
 
-**Combined model** (Cootes, Edwards & Taylor). A training set of aligned shapes
-x (2N: x₀, y₀, x₁, y₁, …) and shape-free luminance textures g (P pixels) gets a
-PCA each, ``x ≈ x̄ + P_x b_x`` and ``g ≈ ḡ + P_g b_g``. Shape weights are in
-pixels, texture weights in grey levels, so the shape weights are scaled by
-``W_x = r·I`` with ``r² = Σλ_g / Σλ_x`` (the ratio of the two models' total
-variances) before a third PCA of the concatenation::
-
-    [W_x b_x; b_g] ≈ Q c,   Q = [Q_x; Q_g]
-
-so that one vector c drives both (the paper's eq. 1 and 2)::
-
-    x = x̄ + P_x W_x⁻¹ Q_x c          g = ḡ + P_g Q_g c
-
-The concatenated weights have zero mean over the training set, so the third
-PCA's mean is zero up to rounding; it is kept (and used) for exactness.
-
-**Colour model** (eq. 3): hue and saturation textures get a PCA each,
-``g_i = ḡ_i + P_i b_i``. Hue is an angle: it is modelled as the wrapped
-difference from a per-pixel circular mean hue of the training set (weighted by
-saturation, so near-grey frames do not pull it), and where the saturation is
-below ``min_saturation`` (hue undefined) the difference is taken as 0. Decoded
-hue is wrapped back to (−π, π] and decoded saturation clamped at 0.
-
-Decoding is plain tensor algebra, differentiable in c and b.
+Shapes are (B, N, 2) aligned points (flattened x₀, y₀, x₁, …), textures (B, P) shape-free
+luminance. **Combined model** (Cootes, Edwards & Taylor): a PCA each, ``x ≈ x̄ + P_x b_x`` and
+``g ≈ ḡ + P_g b_g``; the shape weights are scaled by ``W_x = r·I``, ``r² = Σλ_g / Σλ_x``, and a
+third PCA of ``[W_x b_x; b_g] ≈ Q c`` gives the one vector c that drives both:
+``x = x̄ + P_x W_x⁻¹ Q_x c``, ``g = ḡ + P_g Q_g c`` (the third PCA's mean, zero up to rounding,
+is kept). **Colour model**: a PCA each of hue and saturation textures; hue is the wrapped
+difference from the training set's saturation-weighted circular mean hue, taken as 0 where the
+saturation is below ``min_saturation``; decoded hue is wrapped to (−π, π], saturation clamped
+at 0. Encoding and decoding are plain tensor algebra, differentiable.
 
 Example:
     >>> import torch

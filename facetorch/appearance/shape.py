@@ -1,25 +1,12 @@
-r"""Rigid shape alignment: Procrustes with rotation and translation, never scale.
+"""Rigid shape alignment: Procrustes with rotation and translation, never scale.
 
-A shape is a (N, 2) array of landmark points (x, y). Scale is not normalised
-away: for the mouth it *is* the shape information (how wide and open it is), so
-every alignment here is rigid.
-
-Conventions. A pose ``(R, t)`` maps image coordinates to the aligned frame,
-points as row vectors::
-
-    aligned = source @ Rᵀ + t          R = [[cos θ, −sin θ], [sin θ, cos θ]]
-
-and :func:`place` is its inverse, ``source = (aligned − t) @ R``.
-
-Weighted rigid Procrustes in 2-D has a closed form: with centroids s̄, ȳ and
-centred points s̃, ỹ, the rotation that minimises ``Σ wₙ ‖R s̃ₙ − ỹₙ‖²`` is
-``θ = atan2(Σ wₙ (s̃ₙ × ỹₙ), Σ wₙ (s̃ₙ · ỹₙ))`` (no SVD, never a reflection),
-and ``t = ȳ − R s̄``.
-
-Generalised Procrustes analysis aligns a training set to its own mean: start
-from the first shape (centred), align every shape to the mean, re-estimate the
-mean, and rotate it back onto the first shape so the frame cannot drift; the
-mean is centred at the origin and oriented like the first training shape.
+A shape is (N, 2) landmark points x, y; a batch is (B, N, 2). Scale is kept (for the mouth it
+*is* the shape information). A pose ``(R, t)`` maps image coordinates to the aligned frame, points
+as row vectors: ``aligned = source @ Rᵀ + t`` with ``R = [[cos θ, −sin θ], [sin θ, cos θ]]``;
+:func:`place` is its inverse. Weighted 2-D Procrustes is closed-form (centred points s̃, ỹ):
+``θ = atan2(Σ wₙ s̃ₙ × ỹₙ, Σ wₙ s̃ₙ · ỹₙ)``, ``t = ȳ − R s̄`` (no SVD, never a reflection).
+:func:`generalized_procrustes` aligns a set to its own mean, centred at the origin and turned
+back onto the first shape each round so the frame cannot drift.
 
 Example:
     >>> import math, torch
@@ -86,7 +73,8 @@ def procrustes(
     batch, n = source.shape[0], source.shape[1]
     if target.shape[-2] != n or target.dim() > 3 or (target.dim() == 3 and target.shape[0] not in (1, batch)):
         raise InputError(
-            f"target must have shape (N, 2) or (B, N, 2), B 1 or that of source {tuple(source.shape)}, got {tuple(target.shape)}"
+            f"target must have shape (N, 2) or (B, N, 2), B 1 or that of source {tuple(source.shape)}, "
+            f"got {tuple(target.shape)}"
         )
     if weights is not None:
         if (
@@ -95,7 +83,8 @@ def procrustes(
             or (weights.dim() == 2 and weights.shape[0] not in (1, batch))
         ):
             raise InputError(
-                f"weights must have shape (N,) or (B, N), B 1 or that of source {tuple(source.shape)}, got {tuple(weights.shape)}"
+                f"weights must have shape (N,) or (B, N), B 1 or that of source {tuple(source.shape)}, "
+                f"got {tuple(weights.shape)}"
             )
         if not bool(((weights >= 0) & weights.isfinite()).all() and (weights.sum(-1) > 0).all()):
             raise InputError("weights must be finite and ≥ 0, and not all 0 for any shape")

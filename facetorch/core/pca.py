@@ -1,39 +1,21 @@
-r"""Principal components analysis as an ``nn.Module`` (the P, b of eq. 1–3).
+"""Principal components analysis as an ``nn.Module`` (the P, b of eq. 1–3).
 
-A PCA model of D-dimensional data keeps the mean x̄, the K leading principal
-directions as orthonormal rows of ``components`` (P = componentsᵀ, D × K), and
-their variances λ₁ ≥ … ≥ λ_K (``eigenvalues``, unbiased: divided by N − 1)::
+Data are (B, D). A model keeps the mean x̄ (D,), the K leading directions as orthonormal rows
+of ``components`` (K, D) (P = componentsᵀ) and their unbiased variances λ₁ ≥ … ≥ λ_K::
 
-    b = Pᵀ (x − x̄)          project
-    x ≈ x̄ + P b             instance / reconstruct
-    d(b) = sqrt(Σ b_k² / λ_k)   Mahalanobis distance under the model
+    b = Pᵀ (x − x̄)    x ≈ x̄ + P b    d(b) = sqrt(Σ b_k² / λ_k)  (Mahalanobis)
 
-Fitting centres the data and takes its SVD ``X − x̄ = U S Vᵀ``: the components
-are the rows of Vᵀ, ``λ = S² / (N − 1)``. K is either given, or the smallest
-number of components whose eigenvalues sum to at least ``variance`` of the
-total variance (optionally capped at ``max_components``). The exact SVD
-first reduces the long side by a QR decomposition. Face textures have many
-pixels and frames but need comparatively few components, so for large data
-(min(N, D) > 256) an exact SVD is wasteful: ``method="auto"`` switches to a randomised range finder (Halko, Martinsson & Tropp 2011; two
-power iterations, seeded so fits are reproducible) of rank at least 64 and
-twice the number of components kept (it doubles until the variance fraction is
-reached within its first half), and falls back to the exact SVD if the rank
-it needs approaches min(N, D). Component signs are fixed (largest-magnitude
-entry positive) so that fits are comparable.
-
-All learned state is in buffers, so ``state_dict``/``.to(dtype)`` work.
-Buffers take the shapes of a loaded state (:class:`BufferModule`), hence
-``PCA.empty().load_state_dict(state)`` or simply ``PCA.from_state(state)``.
+K is given, or the fewest components holding ``variance`` of the total; fitting is an exact
+SVD or, for large data, a seeded randomised one (:meth:`PCA.fit`); component signs are fixed
+(largest-magnitude entry positive). Learned state is in buffers that take the shapes of a
+loaded state (:class:`BufferModule`): ``PCA.from_state(state)`` rebuilds a model.
 
 Example:
     >>> import torch
-    >>> data = torch.randn(50, 3, dtype=torch.float64) @ torch.diag(torch.tensor([3.0, 1.0, 0.01], dtype=torch.float64))
+    >>> data = torch.randn(50, 3, dtype=torch.float64) * torch.tensor([3.0, 1.0, 0.01], dtype=torch.float64)
     >>> pca = PCA.fit(data, variance=0.98)
-    >>> pca.n_components, pca.dim
-    (2, 3)
-    >>> b = pca.project(data)                      # (50, 2)
-    >>> bool((pca.reconstruct(data) - data).abs().max() < 0.1)
-    True
+    >>> pca.n_components, pca.dim, pca.project(data).shape
+    (2, 3, torch.Size([50, 2]))
     >>> PCA.from_state(pca.state_dict()).n_components
     2
 """
@@ -141,7 +123,10 @@ class PCA(BufferModule):
     @classmethod
     def empty(cls, dim: int = 0, n_components: int = 0, dtype: torch.dtype | None = None) -> PCA:
         """A zero model of the given size, to ``load_state_dict`` into."""
-        z = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+
+        def z(*s):
+            return torch.zeros(*s, dtype=dtype)
+
         return cls(z(dim), z(n_components, dim), z(n_components), z(()))
 
     @classmethod
@@ -171,8 +156,11 @@ class PCA(BufferModule):
                 entry could produce. So data without variance, even with float rounding
                 noise on it, gives K = 0.
             n_components: keep exactly this many components, 1 ≤ K ≤ min(N − 1, D).
-            method: ``"svd"`` exact, ``"randomized"`` range finder, ``"auto"``
-                exact when min(N, D) ≤ 256, else randomised.
+            method: ``"svd"`` exact (after a QR of the long side); ``"randomized"`` a range
+                finder (Halko, Martinsson & Tropp 2011; two power iterations, seeded) of rank
+                at least 64 and twice the components kept, doubled until the variance fraction
+                is reached within its first half, and the exact SVD once that rank nears
+                min(N, D); ``"auto"`` exact when min(N, D) ≤ 256, else randomised.
             max_components: with ``variance``, keep at most this many components
                 (noise-dominated data can need nearly min(N, D) for a high fraction;
                 :attr:`explained_variance_ratio` tells what was reached).

@@ -1,29 +1,20 @@
-"""Audio in and out: any file → mono float32 at 32 kHz, and atomic WAV writing.
+"""Audio in and out: any file → mono float32 at 32 kHz, and WAV writing.
 
-Every waveform inside facetorch is a (N,) float32 tensor at ``SAMPLE_RATE`` = 32 kHz,
-the paper's rate, with full scale at ±1. Reading a file takes three steps, each a plain
-function that can be used alone:
-
-1. decode: WAV / FLAC / AIFF through soundfile (libsndfile; 16- and 24-bit integer PCM is
-   scaled by 2^-(bits-1), float files are read as they are), anything else (mp4, m4a, mkv,
-   ...) through the audio track of PyAV's FFmpeg;
-2. ``to_mono``: the mean of the channels, x[n] = (1/C) Σ_c x_c[n];
-3. ``resample_to``: band-limited sinc resampling (``torchaudio.functional.resample``, a
-   polyphase filter at the ratio target/sr reduced by their gcd), skipped when the rate
-   already matches, so a 32 kHz mono float file loads bit-exactly.
-
-Long files are read a piece at a time: ``stream_audio`` yields the same signal in blocks
-of a fixed length (30 s by default) while holding about one block of it, however long the
-file; the resampling is carried across the pieces exactly (the filter at a piece's edge
-sees the samples of its neighbours, see ``_resample_stream``). ``load_audio`` is the
-concatenation of these blocks.
+Every waveform inside facetorch is a (N,) float32 tensor at ``SAMPLE_RATE`` = 32 kHz, full
+scale ±1. Reading is three steps, each usable alone: decode (WAV / FLAC / AIFF through
+soundfile, integer PCM scaled by 2^-(bits-1); any other container through PyAV's FFmpeg),
+:func:`to_mono` (the mean of the channels) and :func:`resample_to` (torchaudio's band-limited
+sinc, skipped at the target rate, so a 32 kHz mono float file loads bit-exactly).
+:func:`stream_audio` yields the same signal in fixed blocks (30 s by default), holding about
+one block however long the file, with the resampling carried exactly across block edges;
+:func:`load_audio` is the concatenation of its blocks.
 
 Example:
     >>> import torch
-    >>> stereo = torch.stack([torch.ones(480), -torch.ones(480)])      # (C, N) at 48 kHz
+    >>> stereo = torch.stack([torch.ones(480), -torch.ones(480)])  # (C, N) at 48 kHz
     >>> to_mono(stereo).abs().max().item()
     0.0
-    >>> resample_to(torch.zeros(480), 48_000).shape                     # 10 ms at 32 kHz
+    >>> resample_to(torch.zeros(480), 48_000).shape  # 10 ms at 32 kHz
     torch.Size([320])
 """
 

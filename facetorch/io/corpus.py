@@ -1,20 +1,13 @@
 """A training corpus: colour video frames, mono 32 kHz audio and per-frame landmarks.
 
-On disk a corpus is a folder (see DESIGN.md)::
-
-    video.mp4        lossless RGB H.264 (or frames/000000.png …, read only)
-    audio.wav        mono or stereo, any rate: resampled to 32 kHz and mixed down on load
-    landmarks.npy    (T, L, 2) float, pixel x, y (NaN where no face was found)
-    meta.json        fps, layout, regions, sample_rate, n_frames, invalid_indices,
-                     and the corpus' own metadata (for synthetic corpora: the ground truth)
-
-``save_corpus`` writes ``video.mp4`` with ``libx264rgb`` at qp = 0 and ``audio.wav`` as
-float32, so ``load_corpus(save_corpus(c))`` gives back exactly ``c``. It writes into a
-temporary folder beside the target and renames it into place only when complete; an
-existing corpus folder is replaced, any other non-empty folder is refused.
-
-Time is shared by frames and audio: frame k covers [k / fps, (k + 1) / fps) and the
-matching audio samples are round(k / fps · 32000) onwards.
+On disk a corpus is a folder: ``video.mp4`` (lossless RGB H.264, or ``frames/000000.png`` …,
+read only), ``audio.wav`` (any rate and channels: mixed down and resampled on load),
+``landmarks.npy`` ((T, L, 2) pixel x, y; NaN where no face was found) and ``meta.json`` (fps,
+layout, regions, sample rate, frame count, invalid frames, and the corpus's own metadata: a
+synthetic corpus's ground truth). ``load_corpus(save_corpus(c))`` gives back exactly ``c``;
+saving goes through a temporary folder renamed into place, replaces an existing corpus and
+refuses any other non-empty folder. Frame k covers [k / fps, (k + 1) / fps) and its audio
+starts at sample round(k / fps · 32000).
 
 Example:
     >>> import torch

@@ -1,31 +1,19 @@
-"""Video in and out with PyAV: decoded RGB frames at a constant frame rate, H.264 + AAC out.
+"""Video in and out with PyAV: RGB frames at a constant frame rate in, H.264 + AAC out.
 
-Reading. A decoded stream is T frames with presentation times t_0 < t_1 < ... (seconds).
-The rest of facetorch assumes a **constant** frame rate: frame k shows at t_0 + k / fps,
-one-to-one with the audio at that time. A stream is taken as it is when every interval
-t_{i+1} − t_i is within a quarter of a frame of 1 / fps (fps = the stream's nominal rate,
-FFmpeg's ``guessed_rate``). Otherwise — a variable-frame-rate (VFR) file, as phones and
-screen recorders write — it is **resampled to a constant rate by its timestamps**: the
-output grid is τ_k = t_0 + k / fps for k = 0 … round((t_{T−1} − t_0) · fps), and each τ_k
-takes the decoded frame nearest in time, the earlier one on a tie (what a player shows
-then: a frame dropped by the recorder is replaced by its predecessor, repeated). The same happens, for any file, when a
-target ``fps`` is asked for. ``frame_rate_plan`` returns the index map, so per-frame data
-made on the decoded frames (landmarks) can follow the frames.
-
-Writing. ``write_video`` streams chunks of frames into H.264 (yuv420p, which needs even
-sizes: odd heights / widths are padded by repeating the last row / column) with an AAC
-mono track, interleaving the audio with the video as it goes: after each chunk of frames,
-the sound up to its end. The sound may come in blocks too (``stream_audio``'s), drawn as
-the video reaches them, so memory stays bounded by a few chunks and blocks however long
-the video is. A chunk is encoded on a thread of its own while the next one is made (PyAV
-lets go of the GIL in swscale and x264), so an iterable must not overwrite a chunk it has
-yielded: two are held at most. ``lossless=True`` writes RGB H.264 at qp = 0
-(``libx264rgb``; any size) which decodes bit-exactly: corpora use it.
-Output goes to a temporary file beside the target and is renamed only when complete.
+Frames are (T, H, W, 3) uint8 RGB and frame k shows at t_0 + k / fps. A stream whose every
+frame interval is within a quarter frame of 1 / fps (its nominal rate) is read as it is; a
+variable-rate one, or any when a target ``fps`` is asked for, is resampled by its timestamps:
+output frame k takes the decoded frame nearest to t_0 + k / fps, the earlier one on a tie.
+:func:`frame_rate_plan` returns that index map, so per-frame data (landmarks) can follow.
+:func:`write_video` streams chunks of frames and blocks of sound into H.264 (yuv420p, odd sizes
+padded by repeating the last row / column) with an AAC mono track, encoding a chunk on a thread
+while the next is made (an iterable must not overwrite a chunk it has yielded: two are held);
+``lossless=True`` writes RGB H.264 at qp = 0, which decodes bit-exactly. The output is written
+beside the target and renamed into place when complete.
 
 Example:
     >>> import torch
-    >>> times = torch.tensor([0.0, 0.04, 0.12, 0.16], dtype=torch.float64)   # 0.08 s missing
+    >>> times = torch.tensor([0.0, 0.04, 0.12, 0.16], dtype=torch.float64)  # 0.08 s missing
     >>> index, grid, fps = frame_rate_plan(times, 25.0)
     >>> index.tolist(), fps
     ([0, 1, 1, 2, 3], 25.0)
@@ -192,13 +180,9 @@ def write_video(
         sample_rate: audio rate, a positive integer.
         lossless: RGB H.264 at qp = 0 (decodes bit-exactly) instead of yuv420p at ``crf``.
         crf: x264 constant rate factor of the lossy path (lower is better, 18 ≈ transparent).
-        preset: x264 speed preset. At 256 × 256 (rendered faces, crf 18, swscale's RGB →
-            yuv420p included) "veryfast" takes 0.80 ms of CPU a frame, "superfast" 0.72,
-            "ultrafast" 0.48 at the same PSNR (≈ 42 dB) in a 1.4× larger file than
-            "superfast"'s (4.7× "veryfast"'s).
+        preset: x264 speed preset (README's speed section compares them).
         threads: x264 threads; 0 lets x264 choose (frame threads for every core), 1 spends
-            the least CPU per frame (0.41 ms with "ultrafast"), for when other threads keep the
-            cores busy.
+            the least CPU per frame, for when other threads keep the cores busy.
         progress: show a tqdm bar.
 
     Returns:

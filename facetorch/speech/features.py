@@ -1,48 +1,22 @@
 """Speech features: MFCC at 50 Hz, cepstral mean normalisation, frame-rate conversion, speech PCA.
 
-The paper (section 2.1) describes the speech side in three steps, done here as pure tensor
-functions with modules beside them, in the style of ``torchaudio.functional`` / ``transforms``:
+Pure tensor functions with modules beside them (``torchaudio.functional`` / ``transforms``
+style). **MFCC**: 20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024),
+power spectrum, 26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor
+(1e-6), orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12). **CMN** subtracts each
+utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
+of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
+``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
+centred at j / 50 s (the first window on sample 0, reflected before it), video frame i is at
+i / fps; a clip of N samples has ``1 + N // hop`` speech frames, and :func:`resample_frames`
+converts rates by linear interpolation in time, so video frame i lands on speech frame 2i at 25 fps.
 
-1. **Mel-cepstral analysis.** The waveform is cut into 20 ms Hamming windows every 20 ms
-   (50 Hz). Each frame's power spectrum ``|FFT|²`` is pooled by a bank of triangular mel filters,
-   its logarithm taken, and a DCT-II (orthonormal) decorrelates it; c0 (log energy) is dropped
-   and c1..c12 are kept::
-
-       mfcc[t, k] = Σ_m  log(mel[t, m] + 1e-6) · √(2/M) · cos(π k (m + ½) / M),   k = 1..12
-
-   This is ``torchaudio.transforms.MFCC(log_mels=True)``. Its default (``log_mels=False``) scales
-   to dB relative to *the clip's maximum* with an 80 dB floor, so a frame's features would depend
-   on the loudest moment elsewhere in the clip; the natural log with a fixed floor (1e-6) does not,
-   and keeps silence finite.
-
-   Choices (the paper is silent): window 20 ms (640 samples at 32 kHz), symmetric Hamming
-   window (as HTK), FFT size the next power of two (1024 at 32 kHz, the window zero-padded
-   centrally), 26 HTK-scale triangular filters from 0 Hz to Nyquist (HTK's customary count; at
-   32 kHz the narrowest filter still covers several FFT bins), power spectrum.
-
-2. **Cepstral mean normalisation** (CMN): per utterance, the mean feature vector is subtracted,
-   which removes a fixed channel (microphone, room) that is multiplicative in the spectrum and
-   hence additive in the cepstrum.
-
-3. **Speech PCA** (``SpeechModel``): the CMN'd MFCCs of the training speech are modelled by a PCA;
-   its weights are the speech parameters ``b_S`` of equations (4) and (5).
-
-**Dynamic features** (``deltas``, ``with_deltas``; the standard speech-recognition front end, HTK,
-a departure from the paper that :class:`~facetorch.dual_hmm.DualHMM` offers for decoding): regression
-deltas over ±2 frames (±40 ms), each utterance's ends replicated::
-
-    Δx[t] = Σ_{θ=1..2} θ (x[t+θ] − x[t−θ]) / (2 Σ_{θ=1..2} θ²)
-
-and ΔΔ = Δ(Δx), which reaches ±80 ms. They are linear in x and act along time, so the deltas of
-b_S are the (uncentred) PCA projections of the cepstra's deltas: adding them after the PCA
-leaves b_S itself — and so the trellis's speech distances — as the paper defines them.
-
-**Timing convention** (used by every function here and by the rest of the library): speech frame
-``j`` is *centred* at ``t = j / 50`` s (``center=True``: the first window is centred on sample 0,
-the part before it reflected), and video frame ``i`` is at ``t = i / fps``. A clip of ``N`` samples
-has ``1 + N // hop`` speech frames (``n_speech_frames``). ``resample_frames`` converts between
-the two rates by linear interpolation in time under this convention, so 25 fps appearance
-parameters land one-to-one on the 50 Hz speech frames (frame ``i`` of video is speech frame ``2i``).
+Example:
+    >>> import torch
+    >>> wave = torch.randn(32000)  # 1 s at 32 kHz
+    >>> feats = cepstral_mean_norm(mfcc(wave))
+    >>> feats.shape, bool(feats.mean(1).abs().max() < 1e-4)
+    (torch.Size([1, 51, 12]), True)
 """
 
 from __future__ import annotations
@@ -208,9 +182,8 @@ class MFCC(nn.Module):
         offset, total, start = 0, 0, 0  # start: the next frame to analyse
         for piece in pieces:
             if not isinstance(piece, torch.Tensor) or piece.ndim != 1:
-                raise InputError(
-                    f"audio pieces must be (n,) tensors, got {tuple(getattr(piece, 'shape', ())) or type(piece).__name__}"
-                )
+                got = tuple(getattr(piece, "shape", ())) or type(piece).__name__
+                raise InputError(f"audio pieces must be (n,) tensors, got {got}")
             if piece.dtype != dtype:
                 raise InputError(f"audio is {piece.dtype} but this MFCC module is {dtype}: convert one with .to()")
             check_finite(piece, "audio")

@@ -1,20 +1,12 @@
 """A synthetic talking-head speaker: ground-truth corpora for demos, tests and benchmarks.
 
-``make_corpus(seconds, size, speaker, seed)`` returns a :class:`~facetorch.corpus.Corpus`
-whose every part is known exactly:
-
-* **what is said** (``seed``): a random phone script (:mod:`.phones`) of 14 phone classes
-  in word-like groups with pauses, each phone 50–250 ms;
-* **how it sounds** (``speaker`` + script): a source–filter voice at 32 kHz
-  (:mod:`.voice`) with the speaker's pitch and formant scale;
-* **how the mouth moves**: each phone's visual target (opening, width, rounding, jaw)
-  blended by Cohen–Massaro dominance functions (:func:`.phones.coarticulate`), the
-  movement leading the sound by the speaker's ``lead_ms`` (40–80 ms);
-* **what is seen** (:mod:`.face`): a colour face drawn analytically and anti-aliased at
-  25 fps, with random blinks and a small rigid head motion (:mod:`.motion`);
-* **where the landmarks are**: the 68 iBUG points are points of the drawn curves.
-
-The ground truth goes into ``corpus.meta["synthetic"]`` as plain JSON-able lists.
+``make_corpus(seconds, size, speaker, seed)`` returns a :class:`~facetorch.io.corpus.Corpus`
+whose every part is known: what is said (``seed``: a random phone script, :mod:`.phones`), how
+it sounds (a source–filter voice at 32 kHz, :mod:`.voice`), how the mouth moves (phone targets
+blended by Cohen–Massaro dominance, leading the sound by the speaker's ``lead_ms``), what is
+seen (a colour face drawn analytically at 25 fps with blinks and a small head motion,
+:mod:`.face`, :mod:`.motion`) and where its 68 landmarks are (points of the drawn curves). The
+ground truth goes into ``corpus.meta["synthetic"]`` as JSON-able lists.
 
 Example:
     >>> corpus = make_corpus(seconds=1.0, size=64, speaker=0, seed=0)
@@ -42,7 +34,9 @@ from .voice import synthesize
 __all__ = ["make_corpus", "make_speaker", "Speaker", "PHONES", "PHONE_NAMES", "CONTROLS", "MIN_SIZE", "VERSION"]
 
 VERSION = 2
-"""Bumped whenever the same arguments make a different corpus (2: small features box-filtered), so caches can key on it."""
+"""Bumped whenever the same arguments make a different corpus, so caches can key on it.
+
+2: the small features are box-filtered."""
 
 MIN_SIZE = 32
 """Smallest image size the face can be drawn at."""

@@ -1,55 +1,23 @@
 """The synthetic face: analytic feature curves, their 68 iBUG landmarks, and a batched renderer.
 
-**Geometry.** Every feature outline is an analytic curve in the *face frame*
-(pixels, origin at the face centre, x right, y down), written with the bump
-``β_p(s) = max(1 − s², 0)^p`` of a normalised abscissa ``s ∈ [−1, 1]``:
+Every feature outline is an analytic curve of the mouth controls, blink and head pose
+(:func:`landmarks` gives the 68 points on them, exactly the drawn geometry); :func:`render`
+draws the face as signed-distance coverage, the small features supersampled, to
+(T, size, size, 3) uint8 frames.
 
-* lips (mouth half-width ``w``, ``s = x / w``; inner half-width fraction ``ρ``)::
-
-      inner upper  y = −g_u β_.8(s/ρ)        inner lower  y = g_l β_.8(s/ρ)
-      outer upper  y = inner upper − t_u β_.6(s) (1 − bow · e^{−(s/.22)²})
-      outer lower  y = inner lower + t_l β_.55(s)
-
-  with width ``w``, gaps ``g_u + g_l``, thicknesses and ``ρ`` set by the mouth
-  controls (opening, width, rounding, jaw: see :func:`mouth_params`);
-* eyelids: open lids ``−h_u β_.75(s)`` and ``h_l β_.9(s)`` both move towards a closed
-  line ``½ h_l β_.9(s)`` as the blink goes from 0 to 1;
-* brows: a band ``|y − c(s)| < th(s)/2`` about an arched centre line;
-* nose: a bridge line and a base curve; the head: an ellipse on top and, below,
-  an ellipse blended towards a rounded square, lengthening with the jaw.
-
-The landmarks are points *on these curves* (outer lip 48–59, inner lip 60–67,
-the jaw outline 0–16, the brows' upper edges 17–26, bridge and base 27–35,
-lid curves 36–47), moved by the head pose ``p = c + d + R(θ) q``: exactly the drawn
-geometry.
-
-**Rendering.** Each sample point is mapped back into the face frame,
-``q = R(θ)ᵀ (p − c − d)``, and every shape is a level-set function ``f`` of ``q``
-(negative inside). Dividing by its gradient norm on the sample grid gives a
-first-order signed distance ``d = f / |∇f|``, and the coverage
-``α = clamp(½ − d / h, 0, 1)``, a ramp one sample spacing ``h`` wide, anti-aliases
-the edges; regions are intersected by ``max`` of distances. That ramp is the exact
-coverage of a sample cell only by a single straight edge: where two edges are less
-than a cell apart (a lip, the gap of a nearly closed mouth, a lash line) the ``max``
-over-covers the cell, by an amount that depends on where the thin shape falls within
-the cell, so a sub-pixel head motion would change how dark the feature looks. The
-small features (eyes and brows, nose, mouth) are therefore drawn on n × n sub-pixel
-samples (``h = 1/n`` px) over what is already painted, and each pixel is the mean of
-its samples: the pixel box's coverage, exact for shapes at least ``h`` thick. Every
-length of the face scales with the image, so n is chosen to sample the face as finely
-as one drawn at ``SUPERSAMPLE_SIZE`` px does pixel by pixel, ``n = ⌈SUPERSAMPLE_SIZE /
-size⌉`` (4 at 64 px, 2 at 128, 1 from 256 up, where the thinnest permanent stroke, the
-nose's base line, is 1.5 px thick). (The large head and hair layers, whose outlines are straight at the scale of
-a pixel, use one sample per pixel and an analytic gradient, see ``_draw_head``.)
-Layers are composited back to front (background, hair, neck, shaded skin, brows,
-eyes, nose, lips, mouth cavity, teeth) on (B, H, W) grids of a chunk of frames; the
-small features are evaluated only in their bounding boxes.
+Example:
+    >>> import torch
+    >>> from facetorch.synthetic.speaker import make_speaker
+    >>> motion = FaceMotion(torch.full((2, 4), 0.5), torch.zeros(2), torch.zeros(2, 3))
+    >>> render(make_speaker(0), motion, 64).shape, landmarks(make_speaker(0), motion, 64).shape
+    (torch.Size([2, 64, 64, 3]), torch.Size([2, 68, 2]))
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from tqdm.auto import tqdm
@@ -60,7 +28,7 @@ from .speaker import Speaker
 __all__ = ["FaceMotion", "mouth_params", "landmarks", "render", "SUPERSAMPLE_SIZE", "samples_per_pixel"]
 
 SUPERSAMPLE_SIZE = 256
-"""Image size whose pixel spacing the small features' samples match at every size (see the notes)."""
+"""Image size whose pixel spacing the small features' samples match at every size (README: the synthetic speaker)."""
 _SAMPLES = 2**21
 """Sample points evaluated at once (frames of a chunk are drawn in groups of about this many)."""
 
@@ -178,7 +146,16 @@ def _centre(sp: Speaker, size: int) -> tuple[float, float]:
 
 
 def landmarks(speaker: Speaker, motion: FaceMotion, size: int) -> torch.Tensor:
-    """The 68 iBUG landmarks of the drawn face.
+    """The 68 iBUG landmarks of the drawn face: points on its analytic curves.
+
+    Curves are in the face frame (pixels, origin at the face centre, x right, y down), built from
+    the bump ``β_p(s) = max(1 − s², 0)^p`` of a normalised abscissa s ∈ [−1, 1]. Lips (half-width
+    w, s = x / w, inner half-width fraction ρ; all set by :func:`mouth_params`): inner upper
+    ``−g_u β_.8(s/ρ)``, inner lower ``g_l β_.8(s/ρ)``, outer upper ``inner upper − t_u β_.6(s)
+    (1 − bow · e^{−(s/.22)²})``, outer lower ``inner lower + t_l β_.55(s)``. Eyelids ``−h_u β_.75(s)``
+    and ``h_l β_.9(s)`` close towards ``½ h_l β_.9(s)`` as the blink goes 0 → 1. Points: outer lip
+    48–59, inner lip 60–67, jaw 0–16, brows' upper edges 17–26, nose bridge and base 27–35, lids
+    36–47, moved by the head pose ``p = c + d + R(θ) q``.
 
     Args:
         speaker: identity.
@@ -191,7 +168,10 @@ def landmarks(speaker: Speaker, motion: FaceMotion, size: int) -> torch.Tensor:
     sp, dt = speaker, motion.controls.dtype
     T = motion.controls.shape[0]
     m = {k: v[:, None] for k, v in mouth_params(sp, motion.controls, size).items()}
-    const = lambda vals: torch.tensor(vals, dtype=dt).expand(T, -1)  # noqa: E731
+
+    def const(vals):
+        return torch.tensor(vals, dtype=dt).expand(T, -1)
+
     pts = torch.zeros(T, 68, 2, dtype=dt)
 
     # jaw 0..16: rays from the face centre cut the outline at p / R(p)
@@ -432,7 +412,14 @@ def _supersampled(img: torch.Tensor, g: _Grid, draw) -> None:
 def render(
     speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False
 ) -> torch.Tensor:
-    """Draw the face for every frame.
+    """Draw the face for every frame, anti-aliased.
+
+    Each shape is a level-set function f of the face-frame point ``q = R(θ)ᵀ (p − c − d)``
+    (negative inside); its coverage is ``α = clamp(½ − d / h, 0, 1)`` with the first-order signed
+    distance ``d = f / |∇f|`` and the sample spacing h; regions intersect by ``max``. The small
+    features (eyes and brows, nose, mouth) are drawn on n × n sub-pixel samples
+    (:func:`samples_per_pixel`) and averaged; layers are composited back to front (background,
+    hair, neck, skin, brows, eyes, nose, lips, mouth cavity, teeth).
 
     Args:
         speaker: identity.
@@ -493,7 +480,7 @@ def render(
                 _supersampled(
                     img[c - a : d - a, :, y0:y1, x0:x1],
                     _Grid(pose[c - a : d - a], centre, box, n),
-                    lambda im, g: draw(im, g, c, d),
+                    partial(draw, a=c, b=d),
                 )
         frames[a:b] = img.mul_(255).round_().clamp_(0, 255).permute(0, 2, 3, 1).to(torch.uint8)
     return frames

@@ -1,43 +1,11 @@
 """The synthetic speaker's phone inventory, random scripts, and coarticulated mouth controls.
 
-**Inventory.** Fourteen phone classes, each with an acoustic recipe (used by
-:mod:`.voice`) and a visual target (used by :mod:`.face`):
-
-======  ==========  ===============================  =========================================
-phone   class       sound                            mouth target (opening, width, round, jaw)
-======  ==========  ===============================  =========================================
-sil     silence     background noise floor           closed, neutral           (0, .45, 0, 0)
-a       open V      F1 750 F2 1250 Hz, loudest       wide open, jaw down       (1, .60, 0, 1)
-e       mid V       F1 480 F2 1900                   half open, spread         (.6, .80, 0, .55)
-i       spread V    F1 290 F2 2300, quieter          slightly open, spread     (.28, 1, 0, .25)
-o       mid-round V F1 480 F2 850                    half open, rounded        (.55, .30, .7, .6)
-u       round V     F1 310 F2 800, quieter           small round opening       (.22, .10, 1, .3)
-m       nasal       low murmur, F2 1000              lips closed               (0, .50, 0, .1)
-n       nasal       low murmur, F2 1500              lips free (tongue)        (.15, .50, 0, .15)
-p       stop        closure + low diffuse burst      lips closed               (0, .50, 0, .1)
-t       stop        closure + high (4.5 kHz) burst   lips free                 (.15, .55, 0, .15)
-k       stop        closure + mid (2 kHz) burst      lips free                 (.25, .50, 0, .3)
-f       fricative   weak broad noise 1.5–8 kHz       lower lip to teeth        (.08, .50, 0, .15)
-s       fricative   noise around 6.5 kHz             teeth together, spread    (.12, .80, 0, .1)
-sh      fricative   noise around 3 kHz               protruded, rounded        (.2, .25, .7, .15)
-======  ==========  ===============================  =========================================
-
-**Scripts.** Speech is random but structured: phrases of 2–5 word-like groups, words
-of 1–3 syllables, syllables (C)V(C), short pauses between some words and longer
-ones between phrases. Every phone lasts between 50 and 250 ms.
-
-**Coarticulation** (Cohen & Massaro, 1993). Each phone segment ``s`` (centre ``c_s``)
-exerts on each control ``p`` a dominance that decays exponentially away from its
-centre, faster after it (carry-over) than before it (anticipation)::
-
-    D_sp(t) = α_sp · exp(−θ_s^± |t − c_s|)          θ^− before c_s, θ^+ after
-    p(t)    = Σ_s D_sp(t) T_sp / Σ_s D_sp(t)
-
-Bilabials (m, p) dominate opening and jaw strongly and sharply, so the lips really
-close; tongue consonants (n, t, k) dominate weakly, so the lips take the shape of
-the neighbouring vowels; lip shape (width, rounding) spreads further than opening,
-which gives anticipatory rounding (the lips round during the consonants before /u/).
-The mouth at time ``t`` thus depends on the neighbouring phones.
+:data:`PHONES` holds fourteen phone classes (silence, five vowels, two nasals, three stops, three
+fricatives), each with an acoustic recipe and a visual target of the four :data:`CONTROLS`
+(opening, width, rounding, jaw). :func:`sample_script` draws random structured speech: phrases of
+2–5 word-like groups of 1–3 (C)V(C) syllables, with pauses, every phone 50–250 ms.
+:func:`coarticulate` blends the targets by Cohen–Massaro dominance functions into (T, 4)
+controls in [0, 1], so the mouth at time t depends on the neighbouring phones.
 
 Example:
     >>> script = sample_script(3.0, seed=0)
@@ -278,7 +246,27 @@ PHONES: tuple[Phone, ...] = (
         (0.08, 0.18),
     ),
 )
-"""The phone inventory, index = phone id."""
+"""The phone inventory, index = phone id: an acoustic recipe (:mod:`.voice`) and a visual target.
+
+    ======  ==========  ===============================  =========================================
+    phone   class       sound                            mouth target (opening, width, round, jaw)
+    ======  ==========  ===============================  =========================================
+    sil     silence     background noise floor           closed, neutral           (0, .45, 0, 0)
+    a       open V      F1 750 F2 1250 Hz, loudest       wide open, jaw down       (1, .60, 0, 1)
+    e       mid V       F1 480 F2 1900                   half open, spread         (.6, .80, 0, .55)
+    i       spread V    F1 290 F2 2300, quieter          slightly open, spread     (.28, 1, 0, .25)
+    o       mid-round V F1 480 F2 850                    half open, rounded        (.55, .30, .7, .6)
+    u       round V     F1 310 F2 800, quieter           small round opening       (.22, .10, 1, .3)
+    m       nasal       low murmur, F2 1000              lips closed               (0, .50, 0, .1)
+    n       nasal       low murmur, F2 1500              lips free (tongue)        (.15, .50, 0, .15)
+    p       stop        closure + low diffuse burst      lips closed               (0, .50, 0, .1)
+    t       stop        closure + high (4.5 kHz) burst   lips free                 (.15, .55, 0, .15)
+    k       stop        closure + mid (2 kHz) burst      lips free                 (.25, .50, 0, .3)
+    f       fricative   weak broad noise 1.5–8 kHz       lower lip to teeth        (.08, .50, 0, .15)
+    s       fricative   noise around 6.5 kHz             teeth together, spread    (.12, .80, 0, .1)
+    sh      fricative   noise around 3 kHz               protruded, rounded        (.2, .25, .7, .15)
+    ======  ==========  ===============================  =========================================
+"""
 
 PHONE_NAMES = tuple(p.name for p in PHONES)
 _ID = {name: i for i, name in enumerate(PHONE_NAMES)}
@@ -311,7 +299,7 @@ class Script:
 
     def segments(self) -> list[list[float | str]]:
         """``[[start_s, end_s, name], ...]``, JSON-able."""
-        return [[float(a), float(b), n] for a, b, n in zip(self.start, self.end, self.names)]
+        return [[float(a), float(b), n] for a, b, n in zip(self.start, self.end, self.names, strict=True)]
 
 
 def _words(rng: np.random.Generator, seconds: float) -> tuple[list[int], list[float], list[int]]:
@@ -388,7 +376,12 @@ _SHAPE_SPREAD = torch.tensor([1.0, 0.6, 0.6, 1.0])
 
 
 def coarticulate(script: Script, times: torch.Tensor) -> torch.Tensor:
-    """Mouth controls at given times by dominance blending of the phone targets.
+    """Mouth controls at given times by dominance blending of the phone targets (Cohen & Massaro 1993).
+
+    Each segment ``s`` (centre ``c_s``) exerts on each control ``p`` a dominance decaying away from
+    its centre, at rate θ⁻ before it (anticipation) and θ⁺ after it (carry-over)::
+
+        D_sp(t) = α_sp · exp(−θ_s^± |t − c_s|)        p(t) = Σ_s D_sp(t) T_sp / Σ_s D_sp(t)
 
     Only the 16 segments on either side of the one containing ``t`` take part (the
     farther ones change the result by less than 1e-5), so the cost is linear in time.

@@ -1,36 +1,16 @@
 """The synthetic speaker's voice: a source–filter synthesiser run in the STFT domain.
 
-Two sources are mixed, each with its own time-varying spectral envelope:
+A glottal pulse train with a pitch contour through four formant resonators, plus shaped noise
+(fricatives, stop bursts, aspiration), each filtered by its own time-varying envelope that the
+phones and the coarticulated mouth posture set (:func:`synthesize`); the face shows the same
+posture ``lead_ms`` earlier.
 
-* **Voiced.** A glottal pulse train from a pitch contour: the phase
-  ``φ(t) = 2π ∫ f0`` drives a von Mises pulse ``exp(κ (cos φ − 1))`` whose
-  harmonics fall off as a Gaussian of width ``σ_g`` (``κ = (σ_g / f0)²``), plus a
-  little breath noise. Its envelope is a cascade of four digital formant resonators
-  with unit gain at DC, times lip radiation ``|1 − e^{−jω}|``::
-
-      |H_k(ω)| = (1 − 2 r cos θ_k + r²) / (|1 − r e^{j(θ_k − ω)}| · |1 − r e^{−j(θ_k + ω)}|),
-      θ_k = 2π F_k / sr,  r = exp(−π B_k / sr)
-
-  so vowels with a high F1 are louder than close vowels, as in speech.
-* **Noise.** White noise shaped by a Gaussian band in log-frequency (fricatives,
-  stop bursts and aspiration).
-
-The articulators shape the sound: the coarticulated mouth posture at time ``t``
-(:func:`.phones.coarticulate`) moves F1 up with the opening and F2 down with the
-rounding, relative to the phone's canonical posture, and a wider opening is louder
-(``× 0.75 + 0.5 · opening``). The face shows the same posture ``lead_ms`` earlier.
-
-The pitch contour is the speaker's mean ``f0`` moved by two slow sinusoids and a
-declination that restarts with each phrase. Source amplitudes, formants and noise
-bands are step functions of the phone sequence on a 1 ms grid, smoothed by short
-Gaussians (formants by 12 ms, which gives consonant–vowel transitions towards each
-consonant's locus). Stops are a silent closure for the first 65 % of the segment,
-then a burst decaying in 6 ms and weak aspiration.
-
-Filtering is done by multiplying the STFT (512-point Hann, hop 128 = 4 ms) of each
-source by its envelope at the frame's time and overlap-adding (``torch.istft``):
-time-varying filtering without a per-sample recursion. The result is scaled to a
-peak of 0.89 and a −78 dB floor of noise keeps silences finite.
+Example:
+    >>> from facetorch.synthetic.phones import sample_script
+    >>> from facetorch.synthetic.speaker import make_speaker
+    >>> wave = synthesize(sample_script(1.0, seed=0), make_speaker(0), 0, 32000, 32000)
+    >>> wave.shape, wave.dtype, bool(wave.abs().max() <= 0.9)
+    (torch.Size([32000]), torch.float32, True)
 """
 
 from __future__ import annotations
@@ -122,6 +102,24 @@ def _formant_envelope(formants: torch.Tensor, omega: torch.Tensor, sample_rate: 
 
 def synthesize(script: Script, speaker: Speaker, seed: int, n_samples: int, sample_rate: int) -> torch.Tensor:
     """Speak ``script`` in ``speaker``'s voice.
+
+    Voiced source: the phase ``φ = 2π ∫ f0`` drives a von Mises pulse ``exp(κ (cos φ − 1))``,
+    ``κ = (σ_g / f0)²`` (harmonics falling off as a Gaussian of width σ_g), plus breath noise; its
+    envelope is four digital formant resonators of unit DC gain times lip radiation
+    ``|1 − e^{−jω}|``::
+
+        |H_k(ω)| = (1 − 2 r cos θ_k + r²) / (|1 − r e^{j(θ_k − ω)}| · |1 − r e^{−j(θ_k + ω)}|),
+        θ_k = 2π F_k / sr,  r = exp(−π B_k / sr)
+
+    Noise source: white noise in a Gaussian band in log-frequency (fricatives, bursts,
+    aspiration). The coarticulated posture moves F1 up with the opening and F2 down with the
+    rounding, and a wider opening is louder (× 0.75 + 0.5 · opening). f0 is the speaker's mean
+    moved by two slow sinusoids and a declination restarting each phrase; source amplitudes,
+    formants and noise bands are step functions of the phones on a 1 ms grid smoothed by short
+    Gaussians (formants by 12 ms); a stop is a silent closure for 65 % of its segment, then a
+    6 ms burst and aspiration. Filtering multiplies each source's STFT (512-point Hann, hop
+    128) by its envelope and overlap-adds; the result is scaled to a peak of 0.89 over a
+    −78 dB noise floor.
 
     Args:
         script: phone sequence covering ``n_samples / sample_rate`` seconds.
