@@ -1,14 +1,22 @@
-"""Speed of animation from speech (issue 5): 3 minutes of audio → mouth trajectory, target < 5 s on 2 cores.
+"""Speed of animation from speech: speech → mouth trajectory, per stage, as a ratio to real time.
 
-The model is trained on a 3-minute synthetic corpus at 64 px (corpus and model cached under
-/tmp; training is not timed) and driven by 3 minutes of audio (the corpus's own, so every
-state's column is full size: the slow case). Timed per stage (best of ``--repeat``): speech
-parameters (MFCC → CMN → PCA), the λS Viterbi decode, and the whole ``animate`` call with each
-trellis. The named peers measured in the same run are the baselines of the evaluation that
-also map 3 minutes of speech to mouths: ``state_means`` (decode + table look-up) and the
-ridge regression (context stack + one matrix product).
+Default (synthetic): a model trained on a 3-minute synthetic corpus at 64 px (corpus and model
+cached under /tmp; training is not timed) driven by 3 minutes of audio (the corpus's own, so
+every state's column is full size: the slow case). ``--model M.pt --audio A`` times a real
+model instead (e.g. trained on 8 minutes of GRID s1, ``facetorch train``) on real speech.
+
+Timed per stage (best of ``--repeat``): speech parameters (MFCC → CMN → PCA, phones if the
+model has them), the λS Viterbi decode, and the whole ``TalkingHead.animate`` call with each
+trellis: ``paper``, ``dp`` with the default beam (:data:`facetorch.model.DP_BEAM`) and the
+exact ``dp`` (``beam=None``; ``--no-exact`` skips it). Ratios: audio seconds per wall second
+(target ≥ 20× with either trellis), exact dp / beam dp, and against the named peers measured
+in the same run, the evaluation's baselines that also map speech to mouths: ``state_means``
+(decode + table look-up) and the ridge regression (context stack + one matrix product). The
+beam's loss: its total path cost over the exact programme's, and the fraction of frames
+whose chosen training mouth differs.
 
     .venv/bin/python scripts/bench_animate.py [--seconds 180] [--repeat 3]
+    .venv/bin/python scripts/bench_animate.py --model grid8.pt --audio speech30s.wav --repeat 1
 
 The whole ``facetorch animate`` job (face, rendering, H.264 + AAC at 256 × 256, and the hour's
 memory) is measured by ``scripts/bench_pipeline.py``.
@@ -27,7 +35,8 @@ from _corpora import CACHE, synthetic_corpus
 
 from facetorch.errors import ModelFileError
 from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack
-from facetorch.model import FORMAT_VERSION, TalkingHead
+from facetorch.io.audio import load_audio
+from facetorch.model import DP_BEAM, FORMAT_VERSION, TalkingHead
 from facetorch.synthetic import VERSION
 
 
@@ -42,56 +51,81 @@ def best(fn, repeat: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=180.0)
+    p.add_argument("--seconds", type=float, default=180.0, help="synthetic: corpus and audio length")
+    p.add_argument("--model", help="a trained model file instead of the synthetic one")
+    p.add_argument("--audio", help="the speech to animate (with --model; default: the synthetic corpus's)")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--no-exact", action="store_true", help="skip the exact dp (slow with large models)")
     args = p.parse_args()
     torch.set_num_threads(2)
-    corpus = synthetic_corpus(args.seconds, 64, speaker=0, seed=3)
-    path = CACHE / f"bench-animate-{args.seconds:g}s-v{VERSION}-model{FORMAT_VERSION}.pt"
-    try:
-        head = TalkingHead.load(path)
-    except ModelFileError:
-        head = TalkingHead.fit(corpus)
-        head.save(path)
-    wave = corpus.audio
+    if args.model:
+        head = TalkingHead.load(args.model)
+        wave = load_audio(args.audio)[0]
+    else:
+        corpus = synthetic_corpus(args.seconds, 64, speaker=0, seed=3)
+        path = CACHE / f"bench-animate-{args.seconds:g}s-v{VERSION}-model{FORMAT_VERSION}.pt"
+        try:
+            head = TalkingHead.load(path)
+        except ModelFileError:
+            head = TalkingHead.fit(corpus)
+            head.save(path)
+        wave = corpus.audio if args.audio is None else load_audio(args.audio)[0]
+    seconds = wave.numel() / 32000
     b_s = head.speech_parameters(wave)
     ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
     with torch.inference_mode():
         t_speech = best(lambda: head.speech_parameters(wave), args.repeat)
         t_decode = best(lambda: head.dual.decode(b_s), args.repeat)
-        t_dp = best(lambda: head.animate(wave, trellis="dp"), args.repeat)
+        t_beam = best(lambda: head.animate(wave, trellis="dp"), args.repeat)
         t_paper = best(lambda: head.animate(wave, trellis="paper"), args.repeat)
         t_state = best(
             lambda: head.dual.appearance.means[head.dual.decode(head.speech_parameters(wave)).states[0]], args.repeat
         )
         t_ridge = best(lambda: ridge(context_stack(head.speech_parameters(wave)[0])), args.repeat)
+        beam = head.animate(wave, trellis="dp").trellis
+        t_exact, loss, differ = float("nan"), float("nan"), float("nan")
+        if not args.no_exact:
+            t_exact = best(lambda: head.animate(wave, trellis="dp", beam=None), 1)
+            exact = head.animate(wave, trellis="dp", beam=None).trellis
+            loss = float(beam.cost.sum() / exact.cost.sum() - 1)
+            differ = float((beam.index != exact.index).float().mean())
     n = head.dual.train_app.shape[0]
     print(
         f"model: {head.n_states} states, {n} training frames at 50 Hz (largest column {int(head.dual.counts.max())}); "
-        f"audio {wave.numel() / 32000:.0f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}"
+        f"audio {seconds:.1f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}; beam {DP_BEAM}"
     )
-    print(f"speech parameters     {t_speech:7.3f} s")
-    print(f"lambda_S Viterbi      {t_decode:7.3f} s")
-    print(f"animate, trellis dp   {t_dp:7.3f} s   (target < 5 s: {'met' if t_dp < 5 else 'NOT met'})")
-    print(f"animate, trellis paper{t_paper:7.3f} s   (target < 5 s: {'met' if t_paper < 5 else 'NOT met'})")
-    print(f"peer state_means      {t_state:7.3f} s   dp / state_means = {t_dp / t_state:.1f}x")
-    print(f"peer ridge            {t_ridge:7.3f} s   dp / ridge = {t_dp / t_ridge:.1f}x")
+    print(f"speech parameters        {t_speech:7.3f} s")
+    print(f"lambda_S Viterbi         {t_decode:7.3f} s")
+    for name, t in (("dp, beam", t_beam), ("dp, exact", t_exact), ("paper", t_paper)):
+        print(f"animate, {name:<15} {t:7.3f} s   {seconds / t:6.1f}x real time (target >= 20x)")
+    print(
+        f"exact dp / beam dp       {t_exact / t_beam:7.1f}x   beam's loss: total cost +{100 * loss:.2f} %, "
+        f"{100 * differ:.1f} % of frames pick another mouth"
+    )
+    print(f"peer state_means         {t_state:7.3f} s   beam dp / state_means = {t_beam / t_state:.1f}x")
+    print(f"peer ridge               {t_ridge:7.3f} s   beam dp / ridge = {t_beam / t_ridge:.1f}x")
     print(
         json.dumps(
             {
                 "bench": "animate",
-                "audio_s": round(wave.numel() / 32000, 1),
+                "model": args.model or "synthetic",
+                "audio_s": round(seconds, 1),
                 "train_frames_50hz": n,
+                "largest_column": int(head.dual.counts.max()),
                 "states": head.n_states,
+                "beam": DP_BEAM,
                 "speech_s": round(t_speech, 3),
                 "decode_s": round(t_decode, 3),
-                "dp_s": round(t_dp, 3),
+                "dp_beam_s": round(t_beam, 3),
+                "dp_exact_s": round(t_exact, 3),
                 "paper_s": round(t_paper, 3),
+                "realtime_dp_beam": round(seconds / t_beam, 1),
+                "realtime_dp_exact": round(seconds / t_exact, 1),
+                "realtime_paper": round(seconds / t_paper, 1),
+                "beam_cost_loss": round(loss, 5),
+                "beam_frames_differ": round(differ, 4),
                 "state_means_s": round(t_state, 3),
                 "ridge_s": round(t_ridge, 3),
-                "dp_vs_state_means": round(t_dp / t_state, 2),
-                "dp_vs_ridge": round(t_dp / t_ridge, 2),
-                "target_s": 5.0,
             }
         )
     )

@@ -123,6 +123,71 @@ def test_dp_equals_brute_force_over_all_paths(seed, weight):
                 assert float(result.costs[b, t, slot]) == pytest.approx(expected, rel=1e-9, abs=1e-12)
 
 
+def _beam_brute_force(p: dict, b: int, weight: float, beam: int):
+    """The best path of utterance b over each step's ``beam`` cells nearest in speech: (path, total)."""
+    length = int(p["lengths"][b])
+    cells = []
+    for t in range(length):
+        col = _column(p, int(p["states"][b, t]))
+        cells.append(sorted(col, key=lambda j: _speech_distance(p, b, t, j))[:beam])
+    best_total, best_path = float("inf"), None
+    for path in itertools.product(*cells):
+        total = sum(_speech_distance(p, b, t, j) for t, j in enumerate(path))
+        total += weight * sum(_app_distance(p, int(p["states"][b, t]), path[t - 1], path[t]) for t in range(1, length))
+        if total < best_total:
+            best_total, best_path = total, path
+    return best_path, best_total
+
+
+@pytest.mark.parametrize("seed, weight", [(s, w) for s in range(6) for w in (0.0, 0.5, 3.0)])
+@pytest.mark.parametrize("beam", [1, 2, 3])
+def test_beam_dp_is_the_best_path_within_the_beam(seed, weight, beam):
+    """The pruned programme is the exact optimum over the paths through each step's ``beam``
+    cells nearest in speech (brute force), so its total lies between the exact optimum's and
+    the nearest-speech path's."""
+    p = _problem(seed, b=2, m=4, k=2, n=12, ds=2, dc=2)
+    assert int(torch.bincount(p["alloc"]).max()) > beam  # the beam prunes
+    result = trellis_dp(**p, weight=weight, beam=beam)
+    for b in range(2):
+        path, total = _beam_brute_force(p, b, weight, beam)
+        assert result.index[b, : len(path)].tolist() == list(path)
+        assert float(result.cost[b].sum()) == pytest.approx(total, rel=1e-10)
+        exact = _brute_force(p, b, weight)[1]
+        nearest = _beam_brute_force(p, b, 0.0, 1)[0]
+        nearest_total = sum(_speech_distance(p, b, t, j) for t, j in enumerate(nearest)) + weight * sum(
+            _app_distance(p, int(p["states"][b, t]), nearest[t - 1], nearest[t]) for t in range(1, len(nearest))
+        )
+        assert exact - 1e-9 <= total <= nearest_total + 1e-9
+
+
+def test_beam_as_wide_as_the_columns_is_the_exact_dp():
+    p = _problem(4, b=3, m=12, k=4, n=80, ds=3, dc=3)
+    width = int(torch.bincount(p["alloc"]).max())
+    exact = trellis_dp(**p, weight=0.8, return_costs=True)
+    for beam in (width - 1, width):
+        wide = trellis_dp(**p, weight=0.8, return_costs=True, beam=beam)
+        if beam == width:  # the exact programme itself
+            for a, b in zip(wide, exact, strict=True):
+                torch.testing.assert_close(a, b, rtol=0, atol=0)
+        assert float(wide.cost.sum()) >= float(exact.cost.sum()) - 1e-9
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_beam_dp_in_blocks_of_steps_and_batches(steps, monkeypatch):
+    p = _problem(13, b=3, m=11, k=4, n=60, ds=3, dc=2)
+    whole = trellis_dp(**p, weight=0.7, beam=4)
+    for b in range(3):
+        n = int(p["lengths"][b])
+        single = dict(
+            p, states=p["states"][b : b + 1, :n], lengths=p["lengths"][b : b + 1], speech=p["speech"][b : b + 1, :n]
+        )
+        assert trellis_dp(**single, weight=0.7, beam=4).index[0].tolist() == whole.index[b, :n].tolist()
+    width = int(torch.bincount(p["alloc"]).max())
+    monkeypatch.setattr(facetorch.animation.trellis, "_BLOCK_CELLS", steps * 3 * width)
+    blocked = trellis_dp(**p, weight=0.7, beam=4)
+    assert blocked.index.tolist() == whole.index.tolist()
+
+
 @pytest.mark.parametrize("method", ["paper", "dp"])
 def test_batch_of_mixed_lengths_equals_one_by_one(method):
     p = _problem(11, b=4, m=9, k=5, n=60, ds=4, dc=3)
@@ -285,5 +350,8 @@ def test_bad_input():
         trellis(**dict(p, speech=bad))
     with pytest.raises(InputError, match="method"):
         trellis(**p, method="beam")
+    for beam in (0, 2.5):
+        with pytest.raises(InputError, match="beam must be a positive number"):
+            trellis(**p, method="dp", beam=beam)
     with pytest.raises(InputError, match="shape"):
         trellis(**dict(p, speech=p["speech"][..., :2]))

@@ -243,6 +243,7 @@ def trellis_dp(
     app_icov: torch.Tensor,
     weight: float = 1.0,
     return_costs: bool = False,
+    beam: int | None = None,
 ) -> TrellisResult:
     """The min-sum path through the same columns: speech cost + ``weight`` × appearance jump.
 
@@ -256,6 +257,12 @@ def trellis_dp(
             per-column nearest speech).
         return_costs: also return the (B, M, P) tables ``costs`` and ``mask``;
             ``costs[b, t, j]`` is cell j's cost given the chosen predecessor ``index[b, t − 1]``.
+        beam: None (exact) or the number of cells per step the path may use: the ``beam``
+            cells of column t nearest to the input in speech (smallest d_S(t, ·)). The result
+            is then the exact optimum over the paths that stay within these cells (the
+            per-step nearest-speech path is one of them, so the total lies between the exact
+            optimum and that path's), at a cost linear in the column size. A beam at least the
+            largest column is the exact programme.
 
     Returns:
         :class:`TrellisResult`; ``cost.sum(1)`` is each utterance's optimal total.
@@ -271,9 +278,13 @@ def trellis_dp(
     """
     if not weight >= 0:
         raise InputError(f"weight must be ≥ 0, got {weight}")
+    if beam is not None and not (isinstance(beam, int) and beam >= 1):
+        raise InputError(f"beam must be a positive number of cells (or None), got {beam!r}")
     tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
     b, m = tr.states.shape
     p = tr.cols.members.shape[1]
+    if beam is not None and beam < p:
+        return _chosen_costs(tr, _beam_path(tr, weight, beam), weight, return_costs)
     dtype, device = tr.speech.dtype, tr.states.device
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
     k_prev, k_cur = pairs.unbind(-1)
@@ -333,17 +344,63 @@ def trellis_dp(
                 jump = (z_prev[pair_of[:, t]] - z_cur[tr.states[:, t], j][:, None]).pow(2).sum(-1)
                 j = ((reach[:, t - 1 - t0] if t > t0 else starts[block]) + weight * jump).argmin(-1)
     del reach, kept
+    return _chosen_costs(tr, index, weight, return_costs)
 
-    # each cell's cost given the chosen predecessor: d_S(t, j) + w d_A(t; j*_{t−1}, j)
+
+def _chosen_costs(tr: _Trellis, index: torch.Tensor, weight: float, return_costs: bool) -> TrellisResult:
+    """The result of a dp path (B, M) of column positions: each cell's cost given the chosen
+    predecessor, ``d_S(t, j) + w d_A(t; j*_{t−1}, j)``, and the confidences over whole columns."""
     chosen = tr.train_app[tr.cols.members[tr.states, index].clamp_min(0)]  # (B, M, dc)
     before = torch.cat([chosen[:, :1], chosen[:, :-1]], 1)
     parts = []
-    for t0, t1 in blocks:
+    for t0, t1 in tr.blocks():
         jump = _column_distances(before[:, t0:t1], tr.states[:, t0:t1], tr.app_centre, tr.app_keys, tr.app_chol)
         if t0 == 0:
             jump[:, 0] = 0.0
         parts.append(_pick(tr, t0, t1, tr.speech_cost(t0, t1) + weight * jump, index[:, t0:t1], return_costs))
     return _join(parts)
+
+
+def _beam_path(tr: _Trellis, weight: float, beam: int) -> torch.Tensor:
+    """The min-sum path over the ``beam`` cells of each step nearest in speech: (B, M) column positions.
+
+    Per step the candidates are the ``beam`` smallest d_S(t, ·) of column Q_t (padding has
+    +inf and is taken only by a column smaller than the beam, never chosen); the Viterbi
+    recursion runs over candidates, whitened under Σ_A⁻¹(Q_t) as in the exact programme, and
+    keeps the candidates and back-pointers (B, M, beam) for the way back.
+    """
+    b, m = tr.states.shape
+    pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
+    k_prev, k_cur = pairs.unbind(-1)
+    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_chol[k_cur])  # (U, P, dc)
+    rows = torch.arange(b, device=tr.states.device)[:, None]
+    cand = torch.empty(b, m, beam, dtype=torch.long, device=tr.states.device)
+    back = torch.zeros(b, m, beam, dtype=torch.long, device=tr.states.device)
+    ends = {}
+    ends_at = set((tr.lengths - 1).tolist())
+    reach = None
+    for t0, t1 in tr.blocks():
+        own, cand[:, t0:t1] = tr.speech_cost(t0, t1).topk(beam, -1, largest=False)  # (B, S, beam)
+        for t in range(t0, t1):
+            if t == 0:
+                total = own[:, 0]
+            else:
+                z_j = tr.app_keys[tr.states[:, t][:, None], cand[:, t]]  # (B, beam, dc)
+                z_i = z_prev[pair_of[:, t][:, None], cand[:, t - 1]]
+                jump = z_j.pow(2).sum(-1)[:, :, None] + z_i.pow(2).sum(-1)[:, None] - 2 * z_j @ z_i.transpose(1, 2)
+                best, back[:, t] = (reach[:, None] + weight * jump.clamp_min(0)).min(-1)
+                total = own[:, t - t0] + best
+            reach = total - total.amin(-1, keepdim=True)
+            if t in ends_at:
+                ends[t] = reach
+    index = torch.empty(b, m, dtype=torch.long, device=tr.states.device)
+    j = torch.zeros(b, dtype=torch.long, device=tr.states.device)
+    for t in range(m - 1, -1, -1):
+        if t in ends:
+            j = torch.where(tr.lengths - 1 == t, ends[t].argmin(-1), j)
+        index[:, t] = cand[rows[:, 0], t, j]
+        j = back[rows[:, 0], t, j]
+    return index
 
 
 def trellis(
@@ -358,16 +415,17 @@ def trellis(
     method: Literal["paper", "dp"] = "paper",
     weight: float = 1.0,
     return_costs: bool = False,
+    beam: int | None = None,
 ) -> TrellisResult:
     """Front door: :func:`trellis_paper` (``method="paper"``) or :func:`trellis_dp` (``"dp"``).
 
-    ``weight`` only affects ``"dp"``. Arguments and result as in :func:`trellis_paper`.
+    ``weight`` and ``beam`` only affect ``"dp"``. Arguments and result as in :func:`trellis_paper`.
     """
     args = (states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
     if method == "paper":
         return trellis_paper(*args, return_costs=return_costs)
     if method == "dp":
-        return trellis_dp(*args, weight=weight, return_costs=return_costs)
+        return trellis_dp(*args, weight=weight, return_costs=return_costs, beam=beam)
     raise InputError(f"trellis method must be 'paper' or 'dp', got {method!r}")
 
 
