@@ -38,6 +38,7 @@ _SUBMODULES = {
     "pca": "core.pca",
     "hmm": "speech.hmm",
     "dual_hmm": "speech.dual_hmm",
+    "phones": "speech.phones",
     "trellis": "animation.trellis",
     "parent": "animation.parent",
     "render": "animation.render",

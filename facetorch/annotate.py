@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .errors import FacetorchError, InputError, LandmarkError
+from .errors import InputError, LandmarkError, MissingExtraError
 from .io.video import read_video
 
 __all__ = [
@@ -81,10 +81,6 @@ MIRROR = (
     *range(67, 64, -1),  # inner lip
 )
 """iBUG 68 left/right permutation: point ``i`` of a mirrored face is point ``MIRROR[i]`` of the face."""
-
-
-class MissingExtraError(FacetorchError, ImportError):
-    """An optional dependency is not installed; the message says how to install it."""
 
 
 @dataclass(frozen=True)

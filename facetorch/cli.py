@@ -320,17 +320,27 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty; "
         "default: the whole corpus)",
     )
+    p.add_argument(
+        "--speech",
+        choices=("mfcc", "phones", "mfcc+phones"),
+        default="mfcc",
+        help="speech features: MFCCs (the paper), pocketsphinx phone classes, or both "
+        "(phones need the extra: pip install 'facetorch[phones]'; default mfcc)",
+    )
 
 
 def _train(args: argparse.Namespace) -> str:
     from .model import TalkingHead
+    from .speech.phones import require_phones
 
     _input_folder(args.corpus, "a corpus folder")
     _output_file(args.out)
     _outside(("-o", args.out), ("CORPUS_DIR", args.corpus))
+    if "phones" in args.speech:
+        require_phones()
     corpus = _load_range(args)
     with _naming(args.corpus):
-        head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, progress=True)
+        head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, speech_kind=args.speech, progress=True)
     head.save(args.out)
     return (
         f"wrote {args.out}: {_count(head.n_states, 'state')}, {_count(head.dual.train_app.shape[0], 'training frame')} "

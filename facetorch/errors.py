@@ -12,7 +12,8 @@ Hierarchy::
     │   ├── LandmarkError                landmarks of the wrong shape, count or values
     │   └── CorpusError                  a corpus folder that is incomplete or inconsistent
     ├── FitError                         a model cannot be fitted from the data given
-    └── ModelFileError                   a model file of another format, truncated or unsafe
+    ├── ModelFileError                   a model file of another format, truncated or unsafe
+    └── MissingExtraError (also an ImportError)  an optional extra is not installed
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ __all__ = [
     "CorpusError",
     "FitError",
     "ModelFileError",
+    "MissingExtraError",
 ]
 
 
@@ -54,3 +56,7 @@ class FitError(FacetorchError):
 
 class ModelFileError(FacetorchError):
     """A model file is of another format version, truncated, or holds pickled objects."""
+
+
+class MissingExtraError(FacetorchError, ImportError):
+    """An optional dependency is not installed; the message says how to install it."""

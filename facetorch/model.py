@@ -74,20 +74,31 @@ from .errors import FitError, InputError, ModelFileError
 from .io.audio import atomic_file
 from .io.corpus import SAMPLE_RATE, Corpus
 from .speech.dual_hmm import Decoded, DualHMM
-from .speech.features import FRAME_RATE, SpeechModel, interpolate_at, resample_frames
+from .speech.features import FRAME_RATE, SPEECH_KINDS, SpeechModel, interpolate_at, resample_frames
+from .speech.phones import require_phones
 
-__all__ = ["TalkingHead", "MouthAnimation", "FORMAT_VERSION", "READABLE_VERSIONS", "MAX_LAG", "estimate_lag"]
+__all__ = [
+    "TalkingHead",
+    "MouthAnimation",
+    "FORMAT_VERSION",
+    "READABLE_VERSIONS",
+    "MAX_LAG",
+    "DP_BEAM",
+    "estimate_lag",
+]
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 """Version of the model-file layout written by :meth:`TalkingHead.save`.
 
+Version 4: the speech model names its features (``speech.kind``: MFCCs, phone classes or
+both, :data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models.
 Version 3: the dual HMM observes a mouth model of its own (:attr:`TalkingHead.observed`, the
 mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
 deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load
 and behave as before: their λA observed the hierarchy's mouth itself, and the number of
 deltas is read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3)
+READABLE_VERSIONS = (1, 2, 3, 4)
 """Model-file versions :meth:`TalkingHead.load` reads."""
 
 LEAF = "mouth"
@@ -142,6 +153,11 @@ def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
     j1 = min(math.floor((b - 1) * FRAME_RATE / fps + 1e-9), n_speech - 1)
     return torch.arange(j0, j1 + 1)
 
+
+DP_BEAM = 128
+"""Cells per step of the ``"dp"`` trellis in :meth:`TalkingHead.animate`: each step's 128
+training frames nearest in speech (the measured loss against the exact programme is in the
+README); None gives the exact programme."""
 
 MAX_LAG = 6
 """Largest audio-visual lag :func:`estimate_lag` considers: 6 frames at 50 Hz = 120 ms."""
@@ -317,6 +333,7 @@ class TalkingHead(BufferModule):
         n_iter: int = 50,
         covar_floor: float = 1e-3,
         hmm_sigma: float = LOWPASS_SIGMA,
+        speech_kind: str = "mfcc",
         progress: bool = False,
     ) -> TalkingHead:
         """Train every part of the model from one corpus.
@@ -340,11 +357,18 @@ class TalkingHead(BufferModule):
             hmm_sigma: σ in pixels of the low-pass of the mouth the dual HMM observes
                 (:attr:`observed`; see the module notes); 0 lets λA observe the hierarchy's
                 mouth itself, as the paper.
+            speech_kind: the speech features, one of
+                :data:`~facetorch.speech.features.SPEECH_KINDS` (``"phones"`` and
+                ``"mfcc+phones"`` need the ``phones`` extra).
             progress: tqdm bars on the long steps.
 
         Raises:
             FitError: too few usable frames, or too little speech paired with them.
         """
+        if speech_kind not in SPEECH_KINDS:
+            raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {speech_kind!r}")
+        if "phones" in speech_kind:
+            require_phones()  # before the work
         if app_components is not None and app_components < 1:
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
@@ -363,7 +387,7 @@ class TalkingHead(BufferModule):
                 texture_sigma=hmm_sigma,
             )
         )
-        speech = SpeechModel.fit(corpus.audio, variance=speech_variance)
+        speech = SpeechModel.fit(corpus.audio, variance=speech_variance, kind=speech_kind)
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(
@@ -498,6 +522,7 @@ class TalkingHead(BufferModule):
         weight: float = 1.0,
         window: int = 5,
         return_costs: bool = False,
+        beam: int | None = DP_BEAM,
     ) -> MouthAnimation:
         """Mouth animation for new speech.
 
@@ -511,6 +536,10 @@ class TalkingHead(BufferModule):
             window: odd smoothing window at 50 Hz (1 = no smoothing).
             return_costs: keep the trellis's (1, M, P) cost tables in the result, to look at
                 (M speech frames × the largest column: leave off for long audio).
+            beam: the ``"dp"`` trellis's cells per step, those nearest in speech
+                (:func:`~facetorch.animation.trellis.trellis_dp`; default :data:`DP_BEAM`),
+                or None for the exact programme, whose cost grows with the square of the
+                column size.
 
         Returns:
             :class:`MouthAnimation` with T = round(N / 32000 · fps) video frames.
@@ -519,7 +548,7 @@ class TalkingHead(BufferModule):
             InputError: audio shorter than one video frame, NaN/inf samples, bad options.
         """
         b_s, n = self._speech(wave)
-        return self.animate_speech(b_s, round(n / SAMPLE_RATE * self.fps), trellis, weight, window, return_costs)
+        return self.animate_speech(b_s, round(n / SAMPLE_RATE * self.fps), trellis, weight, window, return_costs, beam)
 
     def animate_speech(
         self,
@@ -529,6 +558,7 @@ class TalkingHead(BufferModule):
         weight: float = 1.0,
         window: int = 5,
         return_costs: bool = False,
+        beam: int | None = DP_BEAM,
     ) -> MouthAnimation:
         """:meth:`animate` from speech parameters (1, M, ds) instead of a waveform."""
         check_shape(b_s, ["1", "M", str(self.dual.train_speech.shape[1])], "b_s")
@@ -552,6 +582,7 @@ class TalkingHead(BufferModule):
             method=trellis_method,
             weight=weight * speech_spread / app_spread,
             return_costs=return_costs,
+            beam=beam,
         )
         index = result.index[0]
         chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)
@@ -575,7 +606,11 @@ class TalkingHead(BufferModule):
             "n_states": self.n_states,
             "hierarchy": self.hierarchy.config,
             "observed": None if self.observed is None else node_config(self.observed),
-            "speech": {"sample_rate": self.speech.sample_rate, "n_coeffs": self.speech.mfcc.n_coeffs},
+            "speech": {
+                "sample_rate": self.speech.sample_rate,
+                "n_coeffs": self.speech.mfcc.n_coeffs,
+                "kind": self.speech.kind,
+            },
         }
 
     @classmethod

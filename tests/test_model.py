@@ -258,6 +258,21 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
     assert torch.equal(loaded.animate(wave).trellis.index, paper.animate(wave).trellis.index)
 
 
+def test_version_3_files_load_as_mfcc_models(head: TalkingHead, saved, tmp_path) -> None:
+    # a version-3 file: its speech model names no features (they were always MFCCs)
+    config = json.loads(json.dumps(head.config))
+    del config["speech"]["kind"]
+    config["format_version"] = 3
+    state, text = head.state_dict(), json.dumps(config)
+    old = tmp_path / "version-3.pt"
+    payload = {"format": "facetorch.TalkingHead", "format_version": 3, "config": text, "state": state}
+    torch.save({**payload, "sha256": _digest(text, state)}, old)
+    loaded = TalkingHead.load(old)
+    assert loaded.speech.kind == "mfcc"
+    wave = corpora()[1].audio[:SAMPLE_RATE]
+    assert torch.equal(loaded.animate(wave).trellis.index, head.animate(wave).trellis.index)
+
+
 def test_refused_model_files(saved, tmp_path) -> None:
     data = saved.read_bytes()
     truncated = tmp_path / "truncated.pt"

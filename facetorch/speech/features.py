@@ -44,6 +44,7 @@ __all__ = [
     "resample_frames",
     "interpolate_at",
     "n_speech_frames",
+    "SPEECH_KINDS",
     "SpeechModel",
 ]
 
@@ -382,22 +383,32 @@ def interpolate_at(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     return x.index_select(-2, left) * (1 - w) + x.index_select(-2, right) * w
 
 
+SPEECH_KINDS = ("mfcc", "phones", "mfcc+phones")
+"""What :class:`SpeechModel` analyses: CMN'd MFCCs (the paper), phone-class indicators
+(:func:`facetorch.speech.phones.phone_features`, the ``phones`` extra), or both side by side."""
+
+
 class SpeechModel(nn.Module):
-    """Waveform → speech parameters ``b_S``: MFCC, CMN, then projection into a speech PCA.
+    """Waveform → speech parameters ``b_S``: MFCC, CMN (and/or phone features), then a speech PCA.
 
     Build it with :meth:`fit`; the PCA lives in buffers, so ``state_dict`` / ``.to(dtype)`` work,
     and ``SpeechModel(PCA.empty()).load_state_dict(state)`` restores a saved one.
 
     Args:
-        pca: the speech PCA over ``n_coeffs``-dimensional CMN'd MFCCs.
+        pca: the speech PCA over the features (``n_coeffs`` CMN'd MFCCs, then the phone
+            classes if ``kind`` has them).
         sample_rate: audio rate in Hz.
         n_coeffs: MFCC coefficients per frame (c1..c``n_coeffs``).
+        kind: one of :data:`SPEECH_KINDS`.
     """
 
-    def __init__(self, pca: PCA, sample_rate: int = 32000, n_coeffs: int = 12) -> None:
+    def __init__(self, pca: PCA, sample_rate: int = 32000, n_coeffs: int = 12, kind: str = "mfcc") -> None:
         super().__init__()
+        if kind not in SPEECH_KINDS:
+            raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {kind!r}")
         self.mfcc = MFCC(sample_rate, n_coeffs)
         self.pca = pca
+        self.kind = kind
 
     @property
     def sample_rate(self) -> int:
@@ -412,8 +423,9 @@ class SpeechModel(nn.Module):
         n_components: int | None = None,
         sample_rate: int = 32000,
         n_coeffs: int = 12,
+        kind: str = "mfcc",
     ) -> SpeechModel:
-        """Fit the speech PCA on the CMN'd MFCCs of one waveform or a list of them.
+        """Fit the speech PCA on the features (:meth:`features`) of one waveform or a list of them.
 
         Each waveform is its own utterance for CMN; the frames of all are pooled for the PCA.
 
@@ -421,6 +433,7 @@ class SpeechModel(nn.Module):
             waves: (N,) waveform or a list of (N_i,) waveforms at ``sample_rate``.
             variance: fraction of the variance the PCA keeps (ignored if ``n_components`` given).
             n_components: number of components to keep, or None.
+            kind: the features, one of :data:`SPEECH_KINDS`.
 
         Raises:
             InputError: a waveform that is not (N,) (a (B, N) batch or (C, N) channels would
@@ -442,25 +455,51 @@ class SpeechModel(nn.Module):
             raise InputError(
                 f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}"
             )
-        analysis = MFCC(sample_rate, n_coeffs).to(_float_dtype(waves[0]))
-        frames = torch.cat([cepstral_mean_norm(analysis(w[None]))[0] for w in waves])
+        analysis = cls(PCA.empty(), sample_rate, n_coeffs, kind).to(_float_dtype(waves[0]))
+        frames = torch.cat([analysis.features(w)[0] for w in waves])
         pca = PCA.fit(frames, variance=variance, n_components=n_components)
-        return cls(pca, sample_rate, n_coeffs).to(frames.dtype)
+        return cls(pca, sample_rate, n_coeffs, kind).to(frames.dtype)
 
     def features(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """CMN'd MFCCs: (B, N) or (N,) waveform → (B, T, n_coeffs); zero beyond each length.
+        """The analysis before the PCA: (B, N) or (N,) waveform → (B, T, D); zero beyond each length.
 
-        ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
+        D is ``n_coeffs`` CMN'd MFCCs, the phone classes (``kind="phones"``), or both in
+        that order. ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
+
+        Raises:
+            MissingExtraError: phone features without the ``phones`` extra.
         """
         frames = None if lengths is None else n_speech_frames(torch.as_tensor(lengths), self.sample_rate)
-        return cepstral_mean_norm(self.mfcc(wave, lengths), frames)
+        cepstra = self.mfcc(wave, lengths)  # also checks the audio
+        parts = [cepstral_mean_norm(cepstra, frames)] if "mfcc" in self.kind else []
+        if "phones" in self.kind:
+            from .phones import phone_features  # the optional extra, imported when used
+
+            batch = wave if wave.ndim == 2 else wave[None]
+            n = torch.full((batch.shape[0],), batch.shape[1]) if lengths is None else torch.as_tensor(lengths)
+            rows = [phone_features(w[: int(k)], self.sample_rate) for w, k in zip(batch, n, strict=True)]
+            phones = torch.zeros(*cepstra.shape[:2], rows[0].shape[1], dtype=cepstra.dtype)
+            for i, row in enumerate(rows):
+                phones[i, : row.shape[0]] = row.to(cepstra.dtype)
+            parts.append(phones)
+        return torch.cat(parts, -1)
 
     def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
         """Speech parameters b_S of one clip read as consecutive pieces (:meth:`MFCC.stream`).
 
+        MFCCs are analysed a block at a time as the pieces come; phone features need the
+        whole utterance, so with them the pieces are joined first.
+
         Returns:
             (b_S, N): (1, T, k), as :meth:`forward` of the whole clip, and its N samples.
         """
+        if "phones" in self.kind:
+            held = list(pieces)
+            bad = [p for p in held if not isinstance(p, torch.Tensor) or p.ndim != 1]
+            if bad or not held:
+                raise InputError("audio pieces must be (n,) tensors" + ("" if held else ", got none"))
+            wave = torch.cat(held)
+            return self(wave), wave.numel()
         frames, n = self.mfcc.stream(pieces)
         return self.pca.project(cepstral_mean_norm(frames)), n
 
