@@ -28,6 +28,7 @@ _SUBMODULES = {
     "track": "track",
     # the stages by their short names (ft.warp, ft.hmm, ...), wherever their layer keeps them
     "audio": "io.audio",
+    "clips": "io.clips",
     "corpus": "io.corpus",
     "layout": "io.layout",
     "video": "io.video",

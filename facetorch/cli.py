@@ -27,13 +27,16 @@ import signal
 import sys
 import tempfile
 import threading
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .errors import FacetorchError, InputError, LandmarkError
+from .errors import FacetorchError, FacetorchWarning, InputError, LandmarkError
 from .io.layout import IBUG68
+
+LENGTH_TOLERANCE = 3  # facetorch.io.corpus.LENGTH_TOLERANCE, spelt out so that --help imports no torch
 
 if TYPE_CHECKING:
     from .io.corpus import Corpus
@@ -116,7 +119,10 @@ def _run(argv: Sequence[str] | None) -> tuple[int, str | None]:
     except SystemExit as e:  # --help (0) or a usage error (2), already printed by argparse
         return int(e.code or 0), None
     try:
-        return 0, args.run(args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", FacetorchWarning)
+            warnings.showwarning = _note
+            return 0, args.run(args)
     except FacetorchError as e:
         return _fail(str(e)), None
     except OSError as e:
@@ -127,6 +133,15 @@ def _run(argv: Sequence[str] | None) -> tuple[int, str | None]:
     except _Terminated:
         _fail("terminated")
         return EXIT_TERMINATED, None
+
+
+def _note(message: Warning | str, category: type[Warning], *args: object, **kwargs: object) -> None:
+    """Show a warning as one line ``facetorch: note: …`` on stderr (the library's FacetorchWarning:
+    something it did to the data, such as a video cut to its sound) or, for others, ``warning``."""
+    from tqdm.auto import tqdm
+
+    kind = "note" if issubclass(category, FacetorchWarning) else "warning"
+    tqdm.write(f"facetorch: {kind}: {' '.join(str(message).split())}", file=sys.stderr)  # a line of its own under a bar
 
 
 def _stdout_to_devnull() -> None:
@@ -215,15 +230,25 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
         sub,
         "import",
         _import,
-        "make a corpus from a video and its landmarks",
-        "Make a corpus folder from a video of a speaker (with sound) and per-frame landmarks\n"
-        "(a .npy of shape frames x 68 x 2, pixel x, y; NaN where no face was found, such frames\n"
-        "are marked invalid). The audio track is mixed to mono and resampled to 32 kHz; a\n"
-        "variable-frame-rate video is resampled to a constant rate by its timestamps.",
-        "facetorch import talk.mp4 --landmarks talk.dlib68.npy -o corpus/",
+        "make a corpus from videos and their landmarks",
+        "Make a corpus folder from one or more videos of a speaker (with sound) and per-frame\n"
+        "landmarks (a .npy of shape frames x 68 x 2, pixel x, y; NaN where no face was found, such\n"
+        "frames are marked invalid). Several videos (or a folder of them, taken in name order)\n"
+        "become the clips of one corpus, each a recording of its own (training never pairs the end\n"
+        "of one with the start of the next); --landmarks is then a folder holding <stem>.npy or\n"
+        "<stem>.dlib68.npy for each video (<stem>.npy preferred). The audio is mixed to mono and\n"
+        f"resampled to 32 kHz; a variable-frame-rate video is resampled to a constant rate by its\n"
+        f"timestamps. Sound ending up to {LENGTH_TOLERANCE} frames before or after the picture is taken at the\n"
+        "common length, with a note on stderr; more is refused.",
+        "facetorch import grid_s1/video --landmarks grid_s1/landmarks -o corpus/",
     )
-    p.add_argument("video", metavar="VIDEO", help="video file with an audio track")
-    p.add_argument("--landmarks", required=True, metavar="L.npy", help="(T, 68, 2) landmarks, one row per frame")
+    p.add_argument("video", nargs="+", metavar="VIDEO", help="video files with an audio track, or folders of them")
+    p.add_argument(
+        "--landmarks",
+        required=True,
+        metavar="L",
+        help="(T, 68, 2) landmarks .npy of one video, or a folder of <stem>.npy / <stem>.dlib68.npy",
+    )
     p.add_argument(
         "-o", "--out", required=True, metavar="DIR", help="corpus folder to write (replaced if it is a corpus)"
     )
@@ -238,19 +263,24 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
 def _import(args: argparse.Namespace) -> str:
     from .io.corpus import Corpus, save_corpus
 
-    _input_file(args.video, "a video file")
-    _input_file(args.landmarks, "a landmarks file")
+    several = len(args.video) > 1 or Path(args.video[0]).is_dir()
+    if several and not Path(args.landmarks).is_dir():
+        raise InputError(f"{args.landmarks}: several videos need --landmarks to be a folder of <stem>.npy files")
+    if not several:
+        _input_file(args.video[0], "a video file")
     _output_folder(args.out)
-    _outside(("VIDEO", args.video), ("-o", args.out), replaced=True)
+    for video in args.video:
+        _outside(("VIDEO", video), ("-o", args.out), replaced=True)
     _outside(("--landmarks", args.landmarks), ("-o", args.out), replaced=True)
-    corpus = Corpus.from_video(args.video, args.landmarks, layout=args.layout, progress=True)
+    corpus = Corpus.from_videos(args.video, args.landmarks, layout=args.layout, progress=True)
     if not bool(corpus.valid.any()):
         raise LandmarkError(
             f"{args.landmarks}: no frame has finite landmarks (all {corpus.n_frames} are NaN); "
             "a corpus needs valid frames to train on"
         )
     save_corpus(corpus, args.out, progress=True)
-    return f"wrote {args.out}: {_describe(corpus)}, {_count(corpus.meta['invalid_frames'], 'invalid frame')}"
+    clips = f"{_count(len(corpus.clips), 'clip')}, " if len(corpus.clips) > 1 else ""
+    return f"wrote {args.out}: {clips}{_describe(corpus)}, {_count(corpus.meta['invalid_frames'], 'invalid frame')}"
 
 
 # --- facetorch demo -------------------------------------------------------------------------
@@ -312,14 +342,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--out", required=True, metavar="MODEL.pt", help="model file to write")
     p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states V (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the HMM initialisation (default 0)")
-    p.add_argument(
-        "--range",
-        type=_time_range,
-        default=None,
-        metavar="START:END",
-        help="train on this part of the corpus only, in seconds (e.g. 0:6; either side may be empty; "
-        "default: the whole corpus)",
-    )
+    _add_selection(p, "train on")
     p.add_argument(
         "--speech",
         choices=("mfcc", "phones", "mfcc+phones"),
@@ -338,7 +361,7 @@ def _train(args: argparse.Namespace) -> str:
     _outside(("-o", args.out), ("CORPUS_DIR", args.corpus))
     if "phones" in args.speech:
         require_phones()
-    corpus = _load_range(args)
+    corpus = _load_range(args, held_out=False)
     with _naming(args.corpus):
         head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, speech_kind=args.speech, progress=True)
     head.save(args.out)
@@ -429,13 +452,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", metavar="MODEL.pt", help="model file from 'facetorch train'")
     p.add_argument("corpus", metavar="CORPUS_DIR", help="held-out corpus folder with landmarks")
-    p.add_argument(
-        "--range",
-        type=_time_range,
-        default=None,
-        metavar="START:END",
-        help="evaluate on this part only, in seconds (e.g. 150:; either side may be empty; default: the whole corpus)",
-    )
+    _add_selection(p, "evaluate on")
     p.add_argument(
         "--json",
         metavar="OUT.json",
@@ -456,7 +473,7 @@ def _evaluate(args: argparse.Namespace) -> str:
     _distinct(("MODEL.pt", args.model), ("--json", str(out)))
     _outside(("--json" if args.json else "--json, by default beside MODEL.pt", str(out)), ("CORPUS_DIR", args.corpus))
     head = TalkingHead.load(args.model)
-    corpus = _load_range(args)
+    corpus = _load_range(args, held_out=True)
     if tuple(corpus.size) != head.size:  # evaluate checks it too; here the message can name both files
         raise InputError(
             f"{args.corpus}: frames are {corpus.size[1]}x{corpus.size[0]}, "
@@ -538,7 +555,7 @@ def _track(args: argparse.Namespace) -> str:
 
     from .errors import LandmarkError
     from .io.audio import atomic_file
-    from .io.corpus import _load_landmarks
+    from .io.clips import load_landmarks
     from .io.video import read_video
     from .track import load_keyframes, select_keyframes, track
 
@@ -554,7 +571,7 @@ def _track(args: argparse.Namespace) -> str:
     n_frames, size = frames.shape[0], tuple(frames.shape[1:3])
     guide = None
     if args.refine is not None:
-        guide, name = _load_landmarks(args.refine)
+        guide, name = load_landmarks(args.refine)
         if tuple(guide.shape[:2]) != (n_frames, 68):
             raise LandmarkError(f"{name} has shape {tuple(guide.shape)}, video {args.video} needs ({n_frames}, 68, 2)")
     if args.keyframes is not None:
@@ -583,12 +600,59 @@ def _describe(corpus: Corpus) -> str:
     return f"{_count(corpus.n_frames, 'frame')} {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
 
 
-def _load_range(args: argparse.Namespace) -> Corpus:
-    """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) if given."""
+def _add_selection(p: argparse.ArgumentParser, verb: str) -> None:
+    """--range, or --clips and --holdout-every: the part of the corpus a command uses."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "--range",
+        type=_time_range,
+        default=None,
+        metavar="START:END",
+        help=f"{verb} this part of the corpus only, in seconds (e.g. 0:150 or 150:; either side may be empty; "
+        "default: the whole corpus)",
+    )
+    group.add_argument(
+        "--clips",
+        type=_clip_range,
+        default=None,
+        metavar="START:END",
+        help=f"{verb} clips START to END-1 only (numbered from 0 in the corpus's order, as 'import' took "
+        "them; e.g. 0:160 or 160:; either side may be empty)",
+    )
+    p.add_argument(
+        "--holdout-every",
+        type=_positive(int),
+        default=None,
+        metavar="K",
+        help="hold out every K-th clip (clips K-1, 2K-1, ... of the corpus): 'train' leaves them out, "
+        "'evaluate' scores only them (with --clips: those of the clips chosen)",
+    )
+
+
+def _load_range(args: argparse.Namespace, held_out: bool) -> Corpus:
+    """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) or to the clips of
+    ``args.clips`` and ``args.holdout_every`` (``held_out``: the held-out clips, else the others)."""
     from .io.corpus import load_corpus
 
+    if args.range is not None and args.holdout_every is not None:
+        raise InputError("--holdout-every selects clips; it goes with --clips, not --range")
     with _naming(args.corpus):
         corpus = load_corpus(args.corpus, progress=True)
+        if args.clips is not None or args.holdout_every is not None:
+            n = len(corpus.clips)
+            start, end = args.clips or (0, None)
+            end = n if end is None else end
+            if start >= n or end > n:
+                raise InputError(
+                    f"{args.corpus}: --clips {start}:{end} goes past its {_count(n, 'clip')} (0 to {n - 1})"
+                )
+            k = args.holdout_every
+            chosen = [i for i in range(start, end) if k is None or ((i % k == k - 1) == held_out)]
+            if not chosen:
+                raise InputError(
+                    f"{args.corpus}: no clip is left by --clips / --holdout-every of its {_count(n, 'clip')}"
+                )
+            return corpus.select_clips(chosen)
         if args.range is None:
             return corpus
         start, end = args.range
@@ -764,6 +828,21 @@ def _time_range(text: str) -> tuple[float, float | None]:
         raise argparse.ArgumentTypeError(f"expected START:END in seconds, got {text!r}") from None
     if a < 0 or (b is not None and b <= a):
         raise argparse.ArgumentTypeError(f"range must have 0 <= START < END, got {text!r}")
+    return a, b
+
+
+def _clip_range(text: str) -> tuple[int, int | None]:
+    """``START:END`` clip numbers, END excluded; an empty START is 0, an empty END the last clip."""
+    start, sep, end = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        a = int(start) if start else 0
+        b = int(end) if end else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:END clip numbers, got {text!r}") from None
+    if a < 0 or (b is not None and b <= a):
+        raise argparse.ArgumentTypeError(f"clips must have 0 <= START < END, got {text!r}")
     return a, b
 
 

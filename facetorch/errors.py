@@ -14,6 +14,8 @@ Hierarchy::
     ├── FitError                         a model cannot be fitted from the data given
     ├── ModelFileError                   a model file of another format, truncated or unsafe
     └── MissingExtraError (also an ImportError)  an optional extra is not installed
+
+    FacetorchWarning (a UserWarning)     data changed on the way in (e.g. a video cut to its sound)
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ __all__ = [
     "FitError",
     "ModelFileError",
     "MissingExtraError",
+    "FacetorchWarning",
 ]
 
 
@@ -60,3 +63,7 @@ class ModelFileError(FacetorchError):
 
 class MissingExtraError(FacetorchError, ImportError):
     """An optional dependency is not installed; the message says how to install it."""
+
+
+class FacetorchWarning(UserWarning):
+    """Something facetorch did to the data that the user should know of (the CLI prints it as a note)."""

@@ -1,7 +1,9 @@
 """Lip-sync evaluation on a held-out recording, against baselines measured in the same run.
 
-:func:`evaluate` drives a model with the held-out audio alone and compares its mouth with the
-recording's, frame by frame at the video rate on the frames with usable landmarks, in the
+:func:`evaluate` drives a model with the held-out audio alone, each clip of the corpus on its own
+(its speech analysed alone, its trellis run alone), and compares its mouth with the recording's,
+frame by frame at the video rate on the frames with usable landmarks (pooled over the clips,
+and per clip in ``clip_opening_r``), in the
 mouth model's aligned frame (rigid alignment: head motion does not count, the opening does).
 Metrics: ``opening_r`` (Pearson r of the mouth opening), ``landmark_px`` / ``landmark_rel``
 (mean distance of the 20 mouth points, in px and over the mean mouth width), ``c_r`` /
@@ -30,7 +32,7 @@ from torch import Tensor
 
 from .appearance.shape import inside_image, procrustes
 from .errors import InputError
-from .io.corpus import Corpus
+from .io.corpus import SAMPLE_RATE, Corpus
 from .io.layout import mouth_opening
 from .model import TalkingHead
 from .speech.features import FRAME_RATE, resample_frames
@@ -171,6 +173,9 @@ class Evaluation:
     n_frames: int
     n_fallback: dict[str, int]
     ridge_alpha: float
+    clips: list[str] = field(default_factory=list)
+    clip_opening_r: dict[str, list[float]] = field(default_factory=dict)
+    """Per method, the opening r of each clip of :attr:`clips` (those with 3 usable frames or more)."""
 
     def table(self) -> str:
         """A plain-text table, one row per method (best model row first)."""
@@ -248,29 +253,73 @@ def evaluate(
         raise InputError(f"held-out corpus has {frames.numel()} usable frames; need at least 3")
     truth_c = mouth.encode(corpus.frames[frames], corpus.landmarks[frames].float())[0]
     truth_shape = procrustes(points[frames], mouth.mean_shape)[0]
+    ridge = RidgeRegression.fit(*_ridge_training_pairs(head)) if baselines else None
+    means = state_means(head) if baselines else None
+    results: dict[str, list[Tensor]] = {}
+    fallback: dict[str, int] = {"paper": 0, "dp": 0}
+    driven: list[tuple[str, Tensor]] = []  # each clip driven: its name and its rows among `frames`
+    offset = 0
+    for i, clip in enumerate(corpus.clips):
+        rows = usable[clip.start : clip.end].nonzero().squeeze(1)
+        wave, at = corpus.clip_audio(i), torch.arange(offset, offset + rows.numel())
+        offset += rows.numel()
+        if rows.numel() == 0 or wave.numel() < max(SAMPLE_RATE / head.fps, SAMPLE_RATE // FRAME_RATE):
+            continue  # nothing to score, or too short to analyse
+        driven.append((clip.name, at))
+        for name, c in _clip_results(head, wave, clip.n_frames, rows, weight, window, ridge, means, fallback).items():
+            results.setdefault(name, []).append(c)
+    keep = torch.cat([at for _, at in driven])
+    truth_c, truth_shape = truth_c[keep], truth_shape[keep]
+    pooled = {name: torch.cat(parts) for name, parts in results.items()}
+    scores = {name: _scores(c, head, truth_shape, truth_c) for name, c in pooled.items()}
+    sizes = [at.numel() for _, at in driven]
+    per_clip = {
+        name: [
+            _opening_r(part, head, truth)
+            for part, truth in zip(c.split(sizes), truth_shape.split(sizes), strict=True)
+            if part.shape[0] >= 3
+        ]
+        for name, c in pooled.items()
+    }
+    alpha = float("nan") if ridge is None else ridge.alpha
+    names = [name for name, at in driven if at.numel() >= 3]
+    return Evaluation(scores, int(keep.numel()), fallback, alpha, names, per_clip)
 
-    b_s = head.speech_parameters(corpus.audio)
-    n_video = corpus.n_frames
 
-    def at_video(c50):
-        return resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[frames]
+def _opening_r(c: Tensor, head: TalkingHead, truth_shape: Tensor) -> float:
+    """Mouth-opening correlation of parameters c (T, k) with the ground-truth shapes (T, 20, 2)."""
+    shape, _ = head.mouth.appearance.decode(c)
+    return float(pearson(mouth_opening(shape), mouth_opening(truth_shape)))
+
+
+def _clip_results(
+    head: TalkingHead,
+    wave: Tensor,
+    n_video: int,
+    rows: Tensor,
+    weight: float,
+    window: int,
+    ridge: RidgeRegression | None,
+    means: Tensor | None,
+    fallback: dict[str, int],
+) -> dict[str, Tensor]:
+    """Every method's mouth c (R, k) on one clip's usable frames ``rows``; adds to ``fallback``."""
+    b_s = head.speech_parameters(wave)
+
+    def at_video(c50: Tensor) -> Tensor:
+        return resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[rows]
 
     results: dict[str, Tensor] = {}
-    fallback: dict[str, int] = {}
     for method in ("paper", "dp"):
         anim = head.animate_speech(b_s, n_video, method, weight=weight, window=window)
-        results[method] = anim.mouth_c[frames]
-        fallback[method] = anim.n_fallback
-    alpha = float("nan")
-    if baselines:
+        results[method] = anim.mouth_c[rows]
+        fallback[method] += anim.n_fallback
+    if ridge is not None and means is not None:
         b_s = head.aligned(b_s)  # the baselines see the speech exactly as the model does
         decoded = head.dual.decode(b_s)
-        results["mean"] = torch.zeros_like(truth_c)
-        results["state_means"] = at_video(state_means(head)[decoded.states[0]])
+        results["mean"] = torch.zeros_like(results["dp"])
+        results["state_means"] = at_video(means[decoded.states[0]])
         nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)
         results["nearest"] = at_video(head.train_c[nearest])
-        ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
         results["ridge"] = at_video(ridge(context_stack(b_s[0])))
-        alpha = ridge.alpha
-    scores = {name: _scores(c, head, truth_shape, truth_c) for name, c in results.items()}
-    return Evaluation(scores, int(frames.numel()), fallback, alpha)
+    return results

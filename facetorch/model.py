@@ -51,6 +51,7 @@ Example:
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import json
 import math
@@ -211,25 +212,33 @@ def _digest(config: str, state: dict[str, Tensor]) -> str:
 def _paired_runs(
     corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, observed: Node
 ) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
-    """Per run of consecutive usable frames: mouth ``[c, b_hue, b_sat]`` and the observed mouth's
-    c interpolated onto the run's 50 Hz speech frames, and those frames' b_S (runs shorter than
-    2 speech frames dropped)."""
+    """Per run of consecutive usable frames of one clip: mouth ``[c, b_hue, b_sat]`` and the
+    observed mouth's c interpolated onto the run's 50 Hz speech frames, and those frames' b_S
+    (runs shorter than 2 speech frames dropped). Each clip's speech is analysed (MFCC, CMN) on
+    its own and no run crosses a clip boundary."""
     used = hierarchy.training_frames
     frames, landmarks = select_frames(corpus.frames, used), corpus.landmarks[used].float()
     c, b_hue, b_sat = hierarchy[LEAF].encode(frames, landmarks)
     seen = observed.encode(frames, landmarks)[0]
     params = torch.cat([c, b_hue, b_sat, seen], 1)  # (T_used, k + K_hue + K_sat + k_seen), in `used` order
-    b_s = speech(corpus.audio)[0]  # (M, ds)
+    starts = [clip.start for clip in corpus.clips]
+    b_s: dict[int, Tensor] = {}  # clip → its (M_i, ds), analysed when first needed
     runs, speech_runs = [], []
     offset = 0
     for a, b in _runs(used):
-        run = params[offset : offset + (b - a)]
+        for i in range(bisect.bisect_right(starts, a) - 1, bisect.bisect_left(starts, b)):
+            clip = corpus.clips[i]
+            lo, hi = max(a, clip.start), min(b, clip.end)
+            if i not in b_s:
+                wave = corpus.clip_audio(i)
+                b_s[i] = speech(wave)[0] if wave.numel() >= SAMPLE_RATE // FRAME_RATE else wave.new_zeros(0, 0)
+            j = _speech_frames_in_run(lo - clip.start, hi - clip.start, corpus.fps, b_s[i].shape[0])
+            if j.numel() < 2:
+                continue
+            run = params[offset + lo - a : offset + hi - a]
+            runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - (lo - clip.start)))
+            speech_runs.append(b_s[i][j])
         offset += b - a
-        j = _speech_frames_in_run(a, b, corpus.fps, b_s.shape[0])
-        if j.numel() < 2:
-            continue
-        runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - a))
-        speech_runs.append(b_s[j])
     width = params.shape[1] - seen.shape[1]
     return [r[:, :width] for r in runs], [r[:, width:] for r in runs], speech_runs
 
@@ -338,6 +347,9 @@ class TalkingHead(BufferModule):
     ) -> TalkingHead:
         """Train every part of the model from one corpus.
 
+        Each clip of the corpus is a recording of its own: its speech is analysed and CMN'd
+        alone, and no training pair, HMM sequence or lag estimate spans two clips.
+
         Args:
             corpus: the speaker's video, audio and landmarks.
             states: number of dual-HMM states V.
@@ -387,7 +399,9 @@ class TalkingHead(BufferModule):
                 texture_sigma=hmm_sigma,
             )
         )
-        speech = SpeechModel.fit(corpus.audio, variance=speech_variance, kind=speech_kind)
+        waves = [corpus.clip_audio(i) for i in range(len(corpus.clips))]
+        waves = [w for w in waves if w.numel() >= SAMPLE_RATE // FRAME_RATE]  # clips too short to analyse
+        speech = SpeechModel.fit(waves, variance=speech_variance, kind=speech_kind)
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(

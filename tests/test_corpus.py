@@ -11,7 +11,7 @@ import pytest
 import soundfile as sf
 import torch
 
-from facetorch.errors import CorpusError, InputError, LandmarkError, MediaError
+from facetorch.errors import CorpusError, FacetorchWarning, InputError, LandmarkError, MediaError
 from facetorch.io.audio import SAMPLE_RATE
 from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.io.video import write_video
@@ -194,12 +194,16 @@ def test_from_video_on_a_real_clip(real):
     assert corpus.landmarks.dtype == torch.float32 and corpus.layout == "ibug68"
 
 
-def test_from_video_refuses_the_30fps_clip_whose_sound_stops_early(real):
-    """Its 199 frames at 30 fps last 6.63 s, its AAC track 6.58 s: 1.7 frames short, refused.
+def test_from_video_takes_the_30fps_clip_whose_sound_stops_early_at_the_common_length(real):
+    """Its 199 frames at 30 fps last 6.63 s, its AAC track 6.58 s: 1.7 frames short, within the
+    tolerance: the two frames the sound does not reach are dropped, with a warning saying so.
     (That ``read_video`` keeps its 30 fps is in test_video.)"""
     path = real / "video" / "retalking_face_4_30fps.mp4"
-    with pytest.raises(MediaError, match=r"audio ends 0.06 s before the video \(6.58 s of audio for 6.63 s"):
-        Corpus.from_video(path, np.zeros((199, 68, 2)))
+    marks = torch.arange(199, dtype=torch.float32)[:, None, None].expand(199, 68, 2)
+    with pytest.warns(FacetorchWarning, match=r"audio ends 0.06 s before the video .* first 197 frames \(dropped 2\)"):
+        corpus = Corpus.from_video(path, marks)
+    assert corpus.n_frames == 197 and corpus.landmarks[-1, 0, 0] == 196
+    assert corpus.audio.shape[0] == round(197 / 30 * SAMPLE_RATE) and corpus.clips[0].end == 197
 
 
 def test_from_video_carries_landmarks_of_a_vfr_clip_through_the_resampling(real):

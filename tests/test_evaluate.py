@@ -11,6 +11,7 @@ from _trained import corpora, trained
 
 from facetorch.errors import InputError
 from facetorch.evaluate import BASELINES, Evaluation, RidgeRegression, context_stack, evaluate, pearson, state_means
+from facetorch.io.corpus import Corpus
 from facetorch.model import TalkingHead
 
 
@@ -115,3 +116,17 @@ def test_bad_held_out_corpus() -> None:
     few = test.slice(0, 0.08)
     with pytest.raises(InputError, match="usable frames"):
         evaluate(head, few)
+
+
+def test_each_clip_of_a_held_out_corpus_is_driven_as_a_recording_of_its_own(result: Evaluation) -> None:
+    """Two clips in one held-out corpus score each as the clip alone does (speech analysed and
+    the trellis run per clip), and pooled over both frames."""
+    head, test = trained(), corpora()[1]
+    other = corpora()[0].slice(1.0, 2.2)
+    both = evaluate(head, Corpus.concatenate([test, other]))
+    second = evaluate(head, other)
+    assert both.clips == ["clip", "clip#2"] and both.n_frames == result.n_frames + second.n_frames
+    for method in result.scores:
+        want = [result.scores[method].opening_r, second.scores[method].opening_r]
+        np.testing.assert_allclose(both.clip_opening_r[method], want, atol=1e-5)
+    assert both.n_fallback["dp"] == result.n_fallback["dp"] + second.n_fallback["dp"]

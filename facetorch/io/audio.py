@@ -255,7 +255,8 @@ def _read_av(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
             stream = container.streams.audio[0]
             sr = int(stream.rate)
             # AAC decoders emit whole 1024-sample frames: the padding past the stream's end is cut
-            known = stream.duration is not None and stream.time_base is not None
+            # (only AAC's: an MPEG program stream's MP2 duration ends at its last frame's start)
+            known = stream.duration is not None and stream.time_base is not None and stream.codec_context.name == "aac"
             left = max(1, round(float(stream.duration * stream.time_base) * sr)) if known else sys.maxsize
             frames = container.decode(stream)
             first = next(frames, None)  # the track starts at its time

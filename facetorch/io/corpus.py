@@ -1,22 +1,24 @@
-"""A training corpus: colour video frames, mono 32 kHz audio and per-frame landmarks.
+"""A training corpus: colour video frames, mono 32 kHz audio and per-frame landmarks, in clips.
 
 On disk a corpus is a folder: ``video.mp4`` (lossless RGB H.264, or ``frames/000000.png`` …,
 read only), ``audio.wav`` (any rate and channels: mixed down and resampled on load),
-``landmarks.npy`` ((T, L, 2) pixel x, y; NaN where no face was found) and ``meta.json`` (fps,
-layout, regions, sample rate, frame count, invalid frames, and the corpus's own metadata: a
-synthetic corpus's ground truth). ``load_corpus(save_corpus(c))`` gives back exactly ``c``;
-saving goes through a temporary folder renamed into place, replaces an existing corpus and
-refuses any other non-empty folder. Frame k covers [k / fps, (k + 1) / fps) and its audio
-starts at sample round(k / fps · 32000).
+``landmarks.npy`` ((T, L, 2) pixel x, y; NaN where no face was found) and ``meta.json`` (format
+version, fps, layout, regions, sample rate, frame count, invalid frames, clips, and the corpus's
+own metadata: a synthetic corpus's ground truth). A corpus holds one or more **clips**, separate
+recordings laid end to end (:class:`~facetorch.io.clips.Clip`: a name and a frame range); a
+version 1 folder (no ``format_version``) holds one. ``load_corpus(save_corpus(c))`` gives back
+exactly ``c``; saving goes through a temporary folder renamed into place, replaces an existing
+corpus and refuses any other non-empty folder. Frame k covers [k / fps, (k + 1) / fps) and its
+audio starts at sample round(k / fps · 32000).
 
 Example:
     >>> import torch
     >>> c = Corpus(frames=torch.zeros(50, 8, 8, 3, dtype=torch.uint8), fps=25.0,
     ...            audio=torch.zeros(64_000), landmarks=torch.zeros(50, 68, 2),
     ...            valid=torch.ones(50, dtype=torch.bool)).validate()
-    >>> part = c.slice(0.5, 1.5)
-    >>> part.n_frames, part.audio.shape[0]
-    (25, 32000)
+    >>> two = Corpus.concatenate([c, c.slice(0.5, 1.5)])
+    >>> [(clip.start, clip.end) for clip in two.clips], two.select_clips([1]).n_frames
+    ([(0, 50), (50, 75)], 25)
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,18 +40,50 @@ from tqdm.auto import tqdm
 
 from ..errors import CorpusError, InputError, LandmarkError, MediaError
 from .audio import SAMPLE_RATE, load_audio, read_audio_channels, resample_to, save_wav, to_mono
+from .clips import (
+    Clip,
+    align_audio,
+    check_clips,
+    join_meta,
+    landmarks_for,
+    load_landmarks,
+    parse_clips,
+    same_kind,
+    slice_meta,
+    video_files,
+)
 from .layout import IBUG68, get_layout
 from .video import decode_video, frame_rate_plan, read_video, write_video
 
-__all__ = ["Corpus", "SAMPLE_RATE", "load_corpus", "save_corpus"]
+__all__ = [
+    "Corpus",
+    "Clip",
+    "SAMPLE_RATE",
+    "CORPUS_FORMAT_VERSION",
+    "READABLE_CORPUS_VERSIONS",
+    "LENGTH_TOLERANCE",
+    "load_corpus",
+    "save_corpus",
+]
 
-_RESERVED = ("fps", "layout", "regions", "sample_rate", "n_frames", "invalid_indices")
+CORPUS_FORMAT_VERSION = 2
+"""Version of the corpus folder layout ``save_corpus`` writes: 2 records the clips in meta.json;
+version 1 (no ``format_version`` key) held one recording and loads as one clip."""
+
+READABLE_CORPUS_VERSIONS = (1, 2)
+"""Corpus folder versions ``load_corpus`` reads."""
+
+LENGTH_TOLERANCE = 3
+"""Video frames by which a video's sound may end before or after its picture and still be
+imported, at the common length (with a :class:`~facetorch.errors.FacetorchWarning`)."""
+
+_RESERVED = ("format_version", "fps", "layout", "regions", "sample_rate", "n_frames", "invalid_indices", "clips")
 """meta.json keys written by ``save_corpus``; the rest of meta.json is ``Corpus.meta``."""
 
 
 @dataclass
 class Corpus:
-    """One speaker's recording.
+    """One speaker's recordings: one or more clips laid end to end.
 
     Attributes:
         frames: (T, H, W, 3) uint8 RGB video frames.
@@ -60,6 +95,9 @@ class Corpus:
         regions: node name → landmark indices used to build that node.
         meta: free JSON-able metadata (for synthetic corpora: the ground truth).
         sample_rate: audio rate, always ``SAMPLE_RATE`` after loading.
+        clips: the recordings, tiling the frames in order (default: one clip of them all,
+            named after ``meta["source"]``'s stem, else ``"clip"``); clip i's audio is
+            :meth:`clip_audio`.
     """
 
     frames: torch.Tensor
@@ -71,6 +109,13 @@ class Corpus:
     regions: dict[str, list[int]] = field(default_factory=lambda: {k: list(v) for k, v in IBUG68.regions.items()})
     meta: dict[str, Any] = field(default_factory=dict)
     sample_rate: int = SAMPLE_RATE
+    clips: list[Clip] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.clips and isinstance(self.frames, torch.Tensor) and self.frames.ndim:
+            source = self.meta.get("source") if isinstance(self.meta, dict) else None
+            name = Path(source).stem if isinstance(source, str) and Path(source).stem else "clip"
+            self.clips = [Clip(name, 0, self.n_frames, source if isinstance(source, str) else None)]
 
     @property
     def n_frames(self) -> int:
@@ -140,7 +185,38 @@ class Corpus:
         expected = t / self.fps * self.sample_rate
         if abs(a.shape[0] - expected) > self.sample_rate / self.fps:
             fail(f"audio has {a.shape[0]} samples, {t} frames at {self.fps} fps need {round(expected)}")
+        problem = check_clips(self.clips, t)
+        if problem:
+            fail(problem)
         return self
+
+    def sample_at(self, frame: int) -> int:
+        """The first audio sample of a frame: round(frame / fps · sample_rate)."""
+        return round(frame / self.fps * self.sample_rate)
+
+    def clip_audio(self, i: int) -> torch.Tensor:
+        """(n,) the audio of clip ``i``: samples ``sample_at(start)`` to ``sample_at(end)`` (the last
+        clip's to the end of the audio)."""
+        clip = self.clips[i]
+        end = None if clip is self.clips[-1] else self.sample_at(clip.end)
+        return self.audio[self.sample_at(clip.start) : end]
+
+    def select_clips(self, which: Sequence[int] | slice) -> Corpus:
+        """The corpus of some clips (indices into :attr:`clips`, or a slice of them), in that order.
+
+        Raises:
+            InputError: no clip chosen, or an index out of range.
+        """
+        n = len(self.clips)
+        chosen = list(range(n))[which] if isinstance(which, slice) else [int(i) for i in which]
+        if not chosen:
+            raise InputError(f"no clip chosen of the corpus's {n}")
+        bad = [i for i in chosen if not -n <= i < n]
+        if bad:
+            raise InputError(f"clip {bad[0]} does not exist; the corpus has {n} (0 to {n - 1})")
+        if chosen == list(range(n)):
+            return self
+        return Corpus.concatenate([self._frames(self.clips[i].start, self.clips[i].end) for i in chosen])
 
     def slice(self, start_s: float, end_s: float) -> Corpus:
         """The part of the corpus between two times, in seconds, rounded to whole frames.
@@ -151,7 +227,8 @@ class Corpus:
         triples, as phone segments are) keep those that overlap the range, clipped to it and
         shifted so that the slice starts at 0; other lists with one entry per frame are cut
         like the frames; ``meta["invalid_frames"]`` is recounted and ``meta["slice"]``
-        records the range taken, in seconds of the original corpus.
+        records the range taken, in seconds of the original corpus. The clips that overlap
+        the range are kept, cut to it.
 
         Raises:
             InputError: if the range holds no frame.
@@ -160,14 +237,23 @@ class Corpus:
         k0, k1 = (min(max(math.floor(s * self.fps + 0.5), 0), t) for s in (start_s, end_s))
         if k1 <= k0:
             raise InputError(f"range {start_s}:{end_s} s holds no frame of a {self.duration:.2f} s corpus")
-        s0, s1 = (round(k / self.fps * self.sample_rate) for k in (k0, k1))
+        return self._frames(k0, k1)
+
+    def _frames(self, k0: int, k1: int) -> Corpus:
+        """Frames ``[k0, k1)`` (0 ≤ k0 < k1 ≤ T) as a corpus of their own (see :meth:`slice`)."""
+        s0, s1 = self.sample_at(k0), self.sample_at(k1)
         t0, t1 = k0 / self.fps, k1 / self.fps
-        meta = _slice_meta(self.meta, t, k0, k1, t0, t1)
+        meta = slice_meta(self.meta, self.n_frames, k0, k1, t0, t1)
         valid = self.valid[k0:k1].clone()
         if "invalid_frames" in meta:
             meta["invalid_frames"] = int((~valid).sum())
         origin = self.meta.get("slice", [0.0])[0]  # a slice of a slice counts from the original
         meta["slice"] = [origin + t0, origin + t1]
+        clips = [
+            Clip(c.name, max(c.start, k0) - k0, min(c.end, k1) - k0, c.source)
+            for c in self.clips
+            if c.end > k0 and c.start < k1
+        ]
         return replace(
             self,
             frames=self.frames[k0:k1].clone(),
@@ -175,7 +261,75 @@ class Corpus:
             landmarks=self.landmarks[k0:k1].clone(),
             valid=valid,
             meta=meta,
+            clips=clips,
         )
+
+    @classmethod
+    def concatenate(cls, corpora: Sequence[Corpus]) -> Corpus:
+        """Corpora of one speaker laid end to end, each clip staying a clip of its own.
+
+        Frame rate, frame size, layout and regions must agree. Each part's audio fills its
+        span of the joined timeline (cut or padded by the rounding of its last sample); a
+        clip name met again gets ``#2``, ``#3`` … appended; ``meta`` is joined by
+        :func:`~facetorch.io.clips.join_meta`.
+
+        Raises:
+            CorpusError: no corpus, or two that differ in rate, size, layout or regions (the
+                message names both clips).
+        """
+        return cls._join(list(corpora))
+
+    @classmethod
+    def _join(cls, parts: list[Corpus], consume: bool = False) -> Corpus:
+        """:meth:`concatenate`; with ``consume``, each part's frames are let go once copied
+        (``parts`` is emptied), so joining takes about the memory of the result."""
+        if not parts:
+            raise CorpusError("no corpus to concatenate")
+        first = parts[0]
+        for part in parts[1:]:
+            same_kind(first, part)
+        if len(parts) == 1:
+            return first
+        counts = [p.n_frames for p in parts]
+        starts = [sum(counts[:i]) for i in range(len(parts) + 1)]
+        clips: list[Clip] = []
+        taken: set[str] = set()
+        for part, start in zip(parts, starts[:-1], strict=True):
+            for clip in part.clips:
+                name, k = clip.name, 1
+                while name in taken:
+                    k += 1
+                    name = f"{clip.name}#{k}"
+                taken.add(name)
+                clips.append(Clip(name, clip.start + start, clip.end + start, clip.source))
+        fps, sr, (h, w), layout, regions = first.fps, first.sample_rate, first.size, first.layout, first.regions
+        del first  # with consume, each part's frames go once they are copied
+        sample = [round(k / fps * sr) for k in starts]
+        meta = join_meta([p.meta for p in parts], counts, [n / fps for n in counts])
+        frames = torch.empty(starts[-1], h, w, 3, dtype=torch.uint8)
+        audio = torch.zeros(sample[-1], dtype=torch.float32)
+        landmarks, valid = [], []
+        for i in range(len(counts)):
+            part = parts[0] if consume else parts[i]
+            frames[starts[i] : starts[i + 1]] = part.frames
+            n = min(sample[i + 1] - sample[i], part.audio.shape[0])
+            audio[sample[i] : sample[i] + n] = part.audio[:n]
+            landmarks.append(part.landmarks)
+            valid.append(part.valid)
+            if consume:
+                parts.pop(0)
+        return cls(
+            frames=frames,
+            fps=fps,
+            audio=audio,
+            landmarks=torch.cat(landmarks),
+            valid=torch.cat(valid),
+            layout=layout,
+            regions=regions,
+            meta=meta,
+            sample_rate=sr,
+            clips=clips,
+        ).validate()
 
     @classmethod
     def from_video(
@@ -193,8 +347,11 @@ class Corpus:
         carried along by the same index map). The audio track is mixed to mono,
         resampled to 32 kHz, aligned to the first frame's time, and cut to the video's
         length; a track shorter than the video by less than one frame is padded with
-        silence. Frames whose landmarks hold NaN are marked invalid and counted in
-        ``meta["invalid_frames"]``.
+        silence. A track that ends up to :data:`LENGTH_TOLERANCE` frames before or after
+        the picture is taken at the common length (the last frames dropped, or the sound
+        cut), with a :class:`~facetorch.errors.FacetorchWarning` saying so. Frames whose
+        landmarks hold NaN are marked invalid and counted in ``meta["invalid_frames"]``.
+        The corpus is one clip named after the video's stem.
 
         Args:
             video_path: a video file with an audio track.
@@ -203,15 +360,15 @@ class Corpus:
             progress: show a tqdm bar while decoding.
 
         Raises:
-            MediaError: the video is missing, corrupt, has no audio, or its audio ends
-                more than one frame before the video.
+            MediaError: the video is missing, corrupt, has no audio, or its audio ends more
+                than :data:`LENGTH_TOLERANCE` frames before or after the video.
             LandmarkError: landmarks unreadable, of the wrong shape, or with a frame or
                 point count that does not match (the message gives both counts).
         """
         video_path = Path(video_path)
         if not video_path.is_file():
             raise MediaError(f"{video_path}: no such video file")
-        points, name = _load_landmarks(landmarks)
+        points, name = load_landmarks(landmarks)
         try:
             lay = get_layout(layout)
         except KeyError as e:
@@ -230,7 +387,9 @@ class Corpus:
             raise LandmarkError(f"{name} has {points.shape[0]} frames, video {video_path} has {frames.shape[0]}{also}")
         channels, sr, start = read_audio_channels(video_path)
         wave = resample_to(to_mono(torch.from_numpy(channels)), sr, SAMPLE_RATE).to(torch.float32)
-        wave = _align_audio(wave, float(times[0]) - start, frames.shape[0], fps, video_path)
+        wave, n = align_audio(wave, float(times[0]) - start, frames.shape[0], fps, video_path, LENGTH_TOLERANCE)
+        if n < frames.shape[0]:
+            frames, points = frames[:n], points[:n]
         valid = torch.isfinite(points).flatten(1).all(1)
         meta = {"source": str(video_path), "invalid_frames": int((~valid).sum())}
         if index is not None:
@@ -245,6 +404,48 @@ class Corpus:
             regions={k: list(v) for k, v in lay.regions.items()},
             meta=meta,
         ).validate(video_path)
+
+    @classmethod
+    def from_videos(
+        cls,
+        videos: Sequence[str | os.PathLike],
+        landmarks: str | os.PathLike | Sequence[str | os.PathLike | np.ndarray | torch.Tensor],
+        layout: str = IBUG68.name,
+        *,
+        progress: bool = False,
+    ) -> Corpus:
+        """A corpus of several videos of one speaker, one clip each (:meth:`from_video`), in order.
+
+        Args:
+            videos: video files with sound; a folder stands for its videos, sorted by name
+                (:func:`~facetorch.io.clips.video_files`).
+            landmarks: a folder holding ``<stem>.npy`` or ``<stem>.dlib68.npy`` for every video
+                (:func:`~facetorch.io.clips.landmarks_for`), or one landmarks file or array per video.
+            layout, progress: as in :meth:`from_video`.
+
+        Raises:
+            MediaError, LandmarkError: as :meth:`from_video`, naming the video or landmarks file.
+            CorpusError: videos of different frame rates or sizes (naming both).
+        """
+        files = video_files(videos)
+        if isinstance(landmarks, (str, os.PathLike)) and Path(landmarks).is_dir():
+            marks: list = [landmarks_for(f, Path(landmarks)) for f in files]
+        elif isinstance(landmarks, (str, os.PathLike)) and len(files) == 1:
+            marks = [landmarks]
+        elif isinstance(landmarks, (str, os.PathLike)):
+            raise LandmarkError(f"{landmarks}: {len(files)} videos need a folder of landmarks files, one per video")
+        else:
+            marks = list(landmarks)
+            if len(marks) != len(files):
+                raise LandmarkError(f"{len(files)} videos but {len(marks)} landmarks")
+        parts: list[Corpus] = []
+        bar = tqdm(zip(files, marks, strict=True), total=len(files), desc="import", unit="clip", disable=not progress)
+        for file, mark in bar:
+            part = cls.from_video(file, mark, layout)
+            if parts:
+                same_kind(parts[0], part)
+            parts.append(part)
+        return cls._join(parts, consume=True)
 
 
 def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool = False) -> Path:
@@ -261,12 +462,14 @@ def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool 
     if clash:
         raise CorpusError(f"corpus meta uses reserved key(s) {clash}; they are written by save_corpus")
     meta = {
+        "format_version": CORPUS_FORMAT_VERSION,
         "fps": corpus.fps,
         "layout": corpus.layout,
         "regions": corpus.regions,
         "sample_rate": corpus.sample_rate,
         "n_frames": corpus.n_frames,
         "invalid_indices": (~corpus.valid).nonzero().flatten().tolist(),
+        "clips": [{k: v for k, v in asdict(c).items() if v is not None} for c in corpus.clips],
         **corpus.meta,
     }
     try:
@@ -298,10 +501,11 @@ def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool 
 
 
 def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corpus:
-    """Read a corpus folder (see the module docs).
+    """Read a corpus folder (see the module docs); a version 1 folder is one clip.
 
     Raises:
-        CorpusError: the folder or a part is missing or inconsistent.
+        CorpusError: the folder or a part is missing or inconsistent, or of a format version
+            other than :data:`READABLE_CORPUS_VERSIONS`.
         MediaError, LandmarkError: a part is unreadable.
     """
     directory = Path(directory)
@@ -315,6 +519,13 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
         raise CorpusError(f"{directory}/meta.json: unreadable ({e})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("fps"), (int, float)):
         raise CorpusError(f"{directory}/meta.json must be an object with a numeric 'fps'")
+    version = meta.get("format_version", 1)
+    if version not in READABLE_CORPUS_VERSIONS:
+        raise CorpusError(
+            f"{directory}: corpus format version {version}, this facetorch reads versions "
+            f"{', '.join(map(str, READABLE_CORPUS_VERSIONS))}"
+        )
+    clips = parse_clips(meta["clips"], f"{directory}/meta.json") if "clips" in meta else []
     fps = float(meta["fps"])
     if (directory / "video.mp4").is_file():
         frames, video_fps, _ = read_video(directory / "video.mp4", progress=progress)
@@ -327,8 +538,8 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
     if meta.get("n_frames", frames.shape[0]) != frames.shape[0]:
         raise CorpusError(f"{directory}: meta.json says {meta['n_frames']} frames, the video has {frames.shape[0]}")
     wave, sr = load_audio(directory / "audio.wav")
-    wave = _align_audio(wave, 0.0, frames.shape[0], fps, directory / "audio.wav")
-    points, _ = _load_landmarks(directory / "landmarks.npy")
+    wave, _ = align_audio(wave, 0.0, frames.shape[0], fps, directory / "audio.wav")
+    points, _ = load_landmarks(directory / "landmarks.npy")
     invalid = torch.zeros(points.shape[0], dtype=torch.bool)
     invalid[[i for i in meta.get("invalid_indices", []) if 0 <= i < len(invalid)]] = True
     layout = meta.get("layout", IBUG68.name)
@@ -346,64 +557,9 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
         regions=regions,
         meta={k: v for k, v in meta.items() if k not in _RESERVED},
         sample_rate=sr,
+        clips=clips,
     )
     return corpus.validate(directory)
-
-
-def _read_npy(path: str | os.PathLike, name: str) -> np.ndarray:
-    """A numeric .npy array, or a one-line :class:`LandmarkError` saying what the file is instead."""
-    try:
-        with open(path, "rb") as file:
-            try:
-                version = np.lib.format.read_magic(file)
-                header = (
-                    np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                )
-                dtype = header(file)[2]
-            except ValueError:
-                raise LandmarkError(f"{name}: not a .npy array file (another kind of file, or truncated)") from None
-        if dtype.hasobject:
-            raise LandmarkError(f"{name}: the array holds Python objects, not numbers")
-        return np.load(path, allow_pickle=False)
-    except LandmarkError:
-        raise
-    except FileNotFoundError:
-        raise LandmarkError(f"{name}: no such landmarks file") from None
-    except IsADirectoryError:
-        raise LandmarkError(f"{name}: is a folder, not a landmarks file") from None
-    except (OSError, ValueError) as e:
-        raise LandmarkError(
-            f"{name}: unreadable landmarks file, truncated or corrupt ({' '.join(str(e).split())})"
-        ) from None
-
-
-def _load_landmarks(landmarks: str | os.PathLike | np.ndarray | torch.Tensor) -> tuple[torch.Tensor, str]:
-    """(T, L, 2) float32 landmarks from a tensor, an array or a .npy file, and a name for messages."""
-    if isinstance(landmarks, (str, os.PathLike)):
-        name = str(landmarks)
-        array = _read_npy(landmarks, name)
-        points = torch.from_numpy(np.asarray(array))
-    else:
-        name = "landmarks"
-        points = torch.as_tensor(landmarks)
-    if points.ndim != 3 or points.shape[-1] != 2 or not (points.is_floating_point() or points.dtype.is_signed):
-        raise LandmarkError(f"{name} must have shape (T, L, 2) of numbers, got {tuple(points.shape)} {points.dtype}")
-    return points.to(torch.float32), name
-
-
-def _align_audio(wave: torch.Tensor, offset_s: float, n_frames: int, fps: float, source: Path) -> torch.Tensor:
-    """Cut a 32 kHz waveform to frames [0, T): drop ``offset_s`` seconds at the start (or
-    pad silence if negative), pad less than one frame at the end, refuse a larger gap."""
-    shift = round(offset_s * SAMPLE_RATE)
-    wave = wave[shift:] if shift >= 0 else torch.cat([wave.new_zeros(-shift), wave])
-    need = round(n_frames / fps * SAMPLE_RATE)
-    short = need - wave.shape[0]
-    if short >= SAMPLE_RATE / fps:
-        raise MediaError(
-            f"{source}: audio ends {short / SAMPLE_RATE:.2f} s before the video "
-            f"({wave.shape[0] / SAMPLE_RATE:.2f} s of audio for {n_frames / fps:.2f} s of video)"
-        )
-    return torch.cat([wave, wave.new_zeros(short)]) if short > 0 else wave[:need]
 
 
 def _read_png_frames(folder: Path, progress: bool) -> torch.Tensor:
@@ -436,30 +592,3 @@ def _replace_dir(new: Path, target: Path) -> None:
         old.rmdir()
         raise
     shutil.rmtree(old, ignore_errors=True)
-
-
-def _slice_meta(value: Any, t: int, k0: int, k1: int, t0: float, t1: float) -> Any:
-    """Cut per-frame lists and time segments in a meta tree (see ``Corpus.slice``)."""
-    if isinstance(value, dict):
-        return {k: _slice_meta(v, t, k0, k1, t0, t1) for k, v in value.items()}
-    if isinstance(value, list) and value and all(isinstance(s, dict) and {"start", "end"} <= s.keys() for s in value):
-        return [
-            {**s, "start": max(s["start"], t0) - t0, "end": min(s["end"], t1) - t0}
-            for s in value
-            if s["end"] > t0 and s["start"] < t1
-        ]
-    if isinstance(value, list) and value and all(_is_triple(s) for s in value):
-        return [[max(a, t0) - t0, min(b, t1) - t0, label] for a, b, label in value if b > t0 and a < t1]
-    if isinstance(value, list) and len(value) == t:
-        return value[k0:k1]
-    return value
-
-
-def _is_triple(s: Any) -> bool:
-    """A segment written as ``[start, end, label]``."""
-    return (
-        isinstance(s, list)
-        and len(s) == 3
-        and isinstance(s[2], str)
-        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in s[:2])
-    )
