@@ -214,9 +214,8 @@ class Corpus:
         bad = [i for i in chosen if not -n <= i < n]
         if bad:
             raise InputError(f"clip {bad[0]} does not exist; the corpus has {n} (0 to {n - 1})")
-        if chosen == list(range(n)):
-            return self
-        return Corpus.concatenate([self._frames(self.clips[i].start, self.clips[i].end) for i in chosen])
+        parts = [self._frames(self.clips[i].start, self.clips[i].end, copy=len(chosen) == 1) for i in chosen]
+        return Corpus._join(parts, consume=True)  # one copy of the clips chosen, made here
 
     def slice(self, start_s: float, end_s: float) -> Corpus:
         """The part of the corpus between two times, in seconds, rounded to whole frames.
@@ -239,12 +238,14 @@ class Corpus:
             raise InputError(f"range {start_s}:{end_s} s holds no frame of a {self.duration:.2f} s corpus")
         return self._frames(k0, k1)
 
-    def _frames(self, k0: int, k1: int) -> Corpus:
-        """Frames ``[k0, k1)`` (0 ≤ k0 < k1 ≤ T) as a corpus of their own (see :meth:`slice`)."""
+    def _frames(self, k0: int, k1: int, copy: bool = True) -> Corpus:
+        """Frames ``[k0, k1)`` (0 ≤ k0 < k1 ≤ T) as a corpus of their own (see :meth:`slice`),
+        sharing this corpus's tensors unless ``copy``."""
+        own = (lambda t: t.clone()) if copy else (lambda t: t)  # noqa: E731
         s0, s1 = self.sample_at(k0), self.sample_at(k1)
         t0, t1 = k0 / self.fps, k1 / self.fps
         meta = slice_meta(self.meta, self.n_frames, k0, k1, t0, t1)
-        valid = self.valid[k0:k1].clone()
+        valid = own(self.valid[k0:k1])
         if "invalid_frames" in meta:
             meta["invalid_frames"] = int((~valid).sum())
         origin = self.meta.get("slice", [0.0])[0]  # a slice of a slice counts from the original
@@ -256,9 +257,9 @@ class Corpus:
         ]
         return replace(
             self,
-            frames=self.frames[k0:k1].clone(),
-            audio=self.audio[s0:s1].clone(),
-            landmarks=self.landmarks[k0:k1].clone(),
+            frames=own(self.frames[k0:k1]),
+            audio=own(self.audio[s0:s1]),
+            landmarks=own(self.landmarks[k0:k1]),
             valid=valid,
             meta=meta,
             clips=clips,
