@@ -49,9 +49,7 @@ def main() -> None:
             for method in ("paper", "dp", "ridge"):
                 per = result.clip_opening_r[method]
                 se = statistics.stdev(per) / len(per) ** 0.5
-                cells.append(
-                    f"{method} {result.scores[method].opening_r:.3f} ({statistics.mean(per):.3f} ± {se:.3f})"
-                )
+                cells.append(f"{method} {result.scores[method].opening_r:.3f} ({statistics.mean(per):.3f} ± {se:.3f})")
             print(f"{n * 3:4d} s  CMN per {cmn:<7}  lag {head.lag}  " + "  ".join(cells), flush=True)
 
 
