@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import random
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,39 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
 """The real test material: ``../shared/data/real`` relative to the project root."""
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("facetorch", "run the suite the way another machine would")
+    group.addoption(
+        "--order",
+        default="file",
+        help="test order: file (default), reverse, or shuffle:SEED (a seeded permutation of all collected tests)",
+    )
+    group.addoption("--threads", type=int, default=0, help="torch.set_num_threads(N) for the session (0: torch's own)")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    order = config.getoption("--order")
+    if order not in ("file", "reverse") and not (order.startswith("shuffle:") and order[8:].isdigit()):
+        raise pytest.UsageError(f"--order {order!r}: expected file, reverse or shuffle:SEED")
+    if config.getoption("--threads") > 0:
+        torch.set_num_threads(config.getoption("--threads"))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    order = config.getoption("--order")
+    if order == "reverse":
+        items.reverse()
+    elif order.startswith("shuffle:"):
+        random.Random(int(order[8:])).shuffle(items)
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    return (
+        f"facetorch: order={config.getoption('--order')} torch threads={torch.get_num_threads()} "
+        f"cpu capability={torch.backends.cpu.get_cpu_capability()}"
+    )
 
 
 @pytest.fixture(scope="session")
