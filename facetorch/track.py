@@ -515,7 +515,7 @@ def load_keyframes(
             arrays = {k: data[k] for k in ("frames", "landmarks") if k in data}
     except FileNotFoundError:
         raise LandmarkError(f"{name}: no such keyframes file") from None
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, zipfile.BadZipFile) as e:  # BadZipFile: a member failing its CRC
         raise LandmarkError(f"{name}: unreadable keyframes file ({' '.join(str(e).split())})") from None
     missing = [k for k in ("frames", "landmarks") if k not in arrays]
     if missing:

@@ -122,6 +122,15 @@ def test_bad_audio_raises():
         mfcc(torch.full((2 * HOP,), float("inf")))
     with pytest.raises(InputError, match="floating-point"):
         mfcc(torch.zeros(2 * HOP, dtype=torch.int16))
+    # a corrupt float file's sample of 1e30 would square to inf in the power spectrum: refused, not NaN
+    huge = torch.zeros(4 * HOP)
+    huge[HOP] = 1e30
+    with pytest.raises(InputError, match="beyond 1e\\+06 times full scale"):
+        mfcc(huge)
+    with pytest.raises(InputError, match="beyond"):
+        MFCC().stream(huge.split(HOP))
+    huge[HOP] = 32768.0  # a float file in 16-bit units is sound: finite features
+    assert bool(torch.isfinite(mfcc(huge)).all())
     with pytest.raises(InputError, match="convert one with"):
         MFCC()(torch.zeros(2 * HOP, dtype=torch.float64))
 
@@ -219,6 +228,7 @@ def test_interpolate_at_matches_numpy_and_batches():
     pos = torch.tensor([0.0, 0.5, 2.25, 5.9, 6.0, 3.0], dtype=torch.float64)
     ref = np.stack([np.interp(pos.numpy(), np.arange(7), x[0, :, d].numpy()) for d in range(3)], 1)
     torch.testing.assert_close(interpolate_at(x[0], pos), torch.from_numpy(ref), atol=1e-12, rtol=0)
+    # bitwise is the contract: each clip of the float64 batch is computed alone
     assert torch.equal(interpolate_at(x, pos), torch.stack([interpolate_at(x[0], pos), interpolate_at(x[1], pos)]))
     assert torch.equal(
         interpolate_at(x[0, :1], torch.zeros(2, dtype=torch.float64)), x[0, :1].expand(2, -1)

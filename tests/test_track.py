@@ -165,11 +165,14 @@ def test_keyframes_file_of_another_kind_says_so(tmp_path):
     _keyframes(tmp_path / "keys.npz", [0, 5], np.full((2, 68, 2), 10.0))
     whole = (tmp_path / "keys.npz").read_bytes()
     (tmp_path / "truncated.npz").write_bytes(whole[: len(whole) // 2])
+    member = whole.index(b"NUMPY", whole.index(b"landmarks.npy")) + 200  # in the landmarks' data: fails its CRC
+    (tmp_path / "crc.npz").write_bytes(whole[:member] + bytes([whole[member] ^ 0xFF]) + whole[member + 1 :])
     (tmp_path / "text.npz").write_text("hello\n")
     (tmp_path / "folder.npz").mkdir()
     np.save(tmp_path / "array.npy", np.zeros((2, 68, 2)))
     cases = {
         "truncated.npz": "not a .npz keyframes file",
+        "crc.npz": "unreadable keyframes file .*CRC",
         "text.npz": "not a .npz keyframes file",
         "folder.npz": "is a folder",
         "array.npy": "not a .npz keyframes file",

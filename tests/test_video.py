@@ -91,6 +91,16 @@ def test_write_then_read_back(tmp_path, preset, threads):
     assert [p.name for p in tmp_path.iterdir()] == ["out.mp4"]
 
 
+def test_sound_beyond_full_scale_is_clipped(tmp_path):
+    """FFmpeg's AAC encoder refuses huge samples (a corrupt float file's): the soundtrack is clipped to ±1."""
+    frames = _smooth_frames(25, 16, 16)
+    loud = torch.zeros(SAMPLE_RATE)
+    loud[1000:1100] = 1e30
+    write_video(tmp_path / "loud.mp4", frames, loud)
+    back = load_audio(tmp_path / "loud.mp4")[0]
+    assert bool(torch.isfinite(back).all()) and float(back.abs().max()) < 2.0  # AAC rings a little past ±1
+
+
 def test_audio_blocks_equal_the_whole_waveform(tmp_path):
     """Sound given as blocks of any sizes (a generator, or stream_audio of a WAV) makes the
     same soundtrack as the whole tensor (the AAC encoder sees the same samples)."""

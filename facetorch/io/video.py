@@ -172,7 +172,7 @@ def write_video(
         path: output file; its suffix picks the container (``.mp4``, ``.mkv``, ...).
         frames: (T, H, W, 3) uint8 RGB, or an iterable of (t, H, W, 3) uint8 chunks,
             consumed one at a time (memory bounded by a chunk).
-        audio: (N,) float waveform at ``sample_rate`` in [-1, 1], or an iterable of (n,)
+        audio: (N,) float waveform at ``sample_rate`` in [-1, 1] (clipped to it), or an iterable of (n,)
             float blocks of it (any sizes, drawn as the video advances, on the encoding
             thread), or ``None`` for no sound.
         fps: frame rate, finite and positive; the stream stores it as a fraction of
@@ -348,7 +348,8 @@ def _sound_blocks(blocks: Iterable[torch.Tensor], path: Path) -> Iterator[np.nda
         if not bool(torch.isfinite(block).all()):
             raise InputError(f"audio for {path} holds NaN or infinite samples")
         total += block.numel()
-        yield block.detach().to("cpu", torch.float32).contiguous().numpy()
+        # clipped to full scale: AAC holds no more, and FFmpeg's encoder refuses huge samples
+        yield block.detach().to("cpu", torch.float32).clamp(-1.0, 1.0).contiguous().numpy()
     if total == 0:
         raise InputError(f"audio for {path} is empty")
 

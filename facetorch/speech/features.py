@@ -187,7 +187,7 @@ class MFCC(nn.Module):
                 raise InputError(f"audio pieces must be (n,) tensors, got {got}")
             if piece.dtype != dtype:
                 raise InputError(f"audio is {piece.dtype} but this MFCC module is {dtype}: convert one with .to()")
-            check_finite(piece, "audio")
+            _check_samples(piece)
             held.append(piece)
             total += piece.numel()
             ready = (total - half) // hop + 1  # frames whose windows lie in the samples read
@@ -518,6 +518,23 @@ def _float_dtype(wave: torch.Tensor) -> torch.dtype:
     return wave.dtype if wave.is_floating_point() else torch.get_default_dtype()
 
 
+MAX_AMPLITUDE = 1e6
+"""Largest sample magnitude analysed, in full-scale units (±1 is full scale): far above any
+recording (a float file in 16-bit units reaches 32768), far below where the float32 power
+spectrum overflows (about 1e17); larger samples are a corrupt file's, refused rather than NaN."""
+
+
+def _check_samples(wave: torch.Tensor) -> None:
+    """Raise ``InputError`` for NaN, infinite or absurdly large samples."""
+    check_finite(wave, "audio")
+    peak = float(wave.abs().max()) if wave.numel() else 0.0
+    if peak > MAX_AMPLITUDE:
+        raise InputError(
+            f"audio holds samples of magnitude up to {peak:.3g}, beyond {MAX_AMPLITUDE:g} times full scale "
+            "(corrupt samples?)"
+        )
+
+
 def _check_wave(wave: torch.Tensor, lengths: torch.Tensor | None, win: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Validate audio; return it as (B, N) with (B,) long lengths."""
     if not isinstance(wave, torch.Tensor) or not wave.is_floating_point():
@@ -526,7 +543,7 @@ def _check_wave(wave: torch.Tensor, lengths: torch.Tensor | None, win: int) -> t
         wave = wave[None]
     if wave.ndim != 2:
         raise InputError(f"audio must have shape (B, N) or (N,), got {tuple(wave.shape)}")
-    check_finite(wave, "audio")
+    _check_samples(wave)
     n = wave.shape[-1]
     if lengths is None:
         lengths = torch.full((wave.shape[0],), n, dtype=torch.long, device=wave.device)
