@@ -84,6 +84,7 @@ def test_appearance_state_dict_round_trip_and_float32():
     loaded = AppearanceModel.empty()
     loaded.load_state_dict(model.state_dict())
     c = model.encode(shapes.float(), textures.float())
+    # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
     assert torch.equal(loaded.encode(shapes.float(), textures.float()), c)
     assert torch.equal(loaded.decode(c)[0], model.decode(c)[0])
 
@@ -143,6 +144,7 @@ def test_colour_decode_differentiable_and_state_round_trip():
     assert torch.autograd.gradcheck(lambda u, v: model.decode(u * 0.01, v * 0.01), b)
     loaded = ColourModel.empty(dtype=torch.float64)
     loaded.load_state_dict(model.state_dict())
+    # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
     assert torch.equal(loaded.decode(*model.encode(hue, sat))[0], model.decode(*model.encode(hue, sat))[0])
     # constant colour: models with no components, decoding to the mean
     flat = ColourModel.fit(torch.full((5, 8), 0.3), torch.full((5, 8), 0.2))

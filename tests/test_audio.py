@@ -79,6 +79,7 @@ def test_save_wav_round_trip_is_exact(tmp_path):
     wave = torch.rand(1000) * 2 - 1
     save_wav(tmp_path / "a.wav", wave, SAMPLE_RATE)
     back, sr = load_audio(tmp_path / "a.wav")
+    # bitwise is the contract: float32 WAV stores the samples as they are; a 2-channel mean is one rounding either way
     assert sr == SAMPLE_RATE and torch.equal(back, wave)
     stereo = torch.rand(2, 1000) * 2 - 1
     save_wav(tmp_path / "s.wav", stereo, SAMPLE_RATE)
@@ -103,6 +104,7 @@ def test_save_wav_refuses_a_rate_that_is_not_a_positive_integer(tmp_path, sr):
     save_wav(target, torch.ones(10), SAMPLE_RATE)  # an existing file is left as it was
     with pytest.raises(InputError, match="positive integer"):
         save_wav(target, torch.zeros(10), sr)
+    # bitwise: float32 WAV stores the samples as they are
     assert [p.name for p in tmp_path.iterdir()] == ["a.wav"] and torch.equal(load_audio(target)[0], torch.ones(10))
 
 

@@ -155,6 +155,7 @@ def test_validate_names_the_problem():
 def test_slice_cuts_frames_audio_and_meta_in_step():
     corpus = _small_corpus()
     part = corpus.slice(0.12, 0.28)  # frames 3..6 (0.12 · 25 = 3, 0.28 · 25 = 7)
+    # bitwise: a slice copies frames and samples, it computes nothing
     assert torch.equal(part.frames, corpus.frames[3:7]) and torch.equal(part.valid, corpus.valid[3:7])
     assert torch.equal(part.audio, corpus.audio[3 * 1280 : 7 * 1280])
     assert part.meta["truth"]["opening"] == corpus.meta["truth"]["opening"][3:7]

@@ -64,6 +64,7 @@ def test_speech_model_is_gamma_weighted_moments_of_the_speech_and_its_deltas(fit
         torch.testing.assert_close(dual.speech_means[k], mean)
         torch.testing.assert_close(dual.speech_covars[k], cov, rtol=1e-6, atol=1e-8)
     # λS shares λA's chain
+    # bitwise: λS holds λA's chain itself, not a recomputation of it
     assert torch.equal(dual.speech.log_pi, dual.appearance.log_pi)
     assert torch.equal(dual.speech.log_T, dual.appearance.log_T)
 
@@ -72,6 +73,7 @@ def test_without_deltas_lambda_s_is_the_papers(fitted) -> None:
     dual, apps, speeches, _ = fitted
     plain = DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6)  # the default: no deltas
     assert plain.speech_deltas == 0 and plain.speech.n_features == 3
+    # integer states: the same λA fit (same seed, same data) allocates the same frames
     assert torch.equal(plain.alloc, dual.alloc)  # λA and the allocation do not depend on the speech
     gamma = torch.cat([plain.appearance.posteriors(a[None])[0] for a in apps])
     for k in range(3):
@@ -112,6 +114,7 @@ def test_decoding_speech_recovers_the_states_and_batches(fitted) -> None:
     batch = dual.decode(padded, lengths)
     for i, s in enumerate(speeches):
         one = dual.decode(s[None])
+        # integer states; the padded batch decodes each clip alone (its scores are the single clip's)
         assert torch.equal(batch.states[i, : lengths[i]], one.states[0])
         assert bool((batch.states[i, lengths[i] :] == -1).all())
     # the speech alone finds the state each training frame was allocated to, for most frames
@@ -124,6 +127,7 @@ def test_state_dict_round_trip(fitted) -> None:
     dual, _, speeches, _ = fitted
     again = DualHMM.from_state(dual.state_dict())
     for key, value in dual.state_dict().items():
+        # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
         assert torch.equal(again.state_dict()[key], value), key
     assert torch.equal(again.decode(speeches[0][None]).states, dual.decode(speeches[0][None]).states)
 

@@ -77,6 +77,7 @@ def test_pearson_matches_numpy() -> None:
     b[:, 1] += 2 * a[:, 1]
     ref = [np.corrcoef(a[:, i].numpy(), b[:, i].numpy())[0, 1] for i in range(3)]
     torch.testing.assert_close(pearson(a, b), torch.tensor(ref, dtype=torch.float64))
+    # exact zero is the contract: a constant side is scored 0 by rule, not computed
     assert float(pearson(torch.ones(5), torch.arange(5.0))) == 0.0
     # a constant whose mean is not exact in float32 (the mean mouth's case): still 0, not rounding noise
     constant = torch.full((500, 3), 0.1234567)

@@ -216,6 +216,7 @@ def test_state_dict_round_trip(fitted):
     loaded = Hierarchy.from_state(state, json.loads(json.dumps(model.config)))
     assert loaded.config == model.config and loaded["mouth"].texture_sigma == model["mouth"].texture_sigma
     for name, value in model.state_dict().items():
+        # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
         assert torch.equal(loaded.state_dict()[name], value), name
     got = loaded.encode(corpus.frames[:3], corpus.landmarks[:3])
     want = model.encode(corpus.frames[:3], corpus.landmarks[:3])
@@ -294,6 +295,7 @@ def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted
     got, want = model.encode(corpus.frames, lm64), model.encode(corpus.frames, corpus.landmarks)
     for name in want:
         for a, b in zip(got[name], want[name], strict=True):
+            # bitwise: float64 landmarks are rounded to float32 first, then the same ops run
             assert a.dtype == torch.float32 and torch.equal(a, b), name
     # a node fitted on float64 landmarks is float64 throughout, encodes and decodes its own
     # training frames, and is the float32 fit to float32 precision

@@ -116,11 +116,12 @@ def test_wikipedia_reference_values() -> None:
     )
     bwd = torch.tensor([[0.0661, 0.0455], [0.0906, 0.1503], [0.4593, 0.2437], [0.6900, 0.4100], [1.0, 1.0]], dtype=F64)
     fb = forward_backward(log_pi, log_T, lb)
-    assert round(float(fb.log_likelihood), 4) == -3.3725
+    # the reference values are printed to 4 decimals: within half a unit of the last digit, not rounded equal
+    assert float(fb.log_likelihood) == pytest.approx(-3.3725, abs=5e-5)
     torch.testing.assert_close(fb.log_gamma[0].exp(), fwd * bwd / (fwd * bwd).sum(1, keepdim=True), atol=2e-3, rtol=0)
     path, log_prob = viterbi(log_pi, log_T, lb)
     assert path[0].tolist() == [0, 0, 1, 0, 0]
-    assert round(float(log_prob), 4) == -4.4590
+    assert float(log_prob) == pytest.approx(-4.4590, abs=5e-5)
 
 
 # ----------------------------------------------------------------------------- batching, long sequences

@@ -116,6 +116,7 @@ def test_audio_read_in_pieces_animates_as_the_whole(head: TalkingHead) -> None:
     wave = corpora()[1].audio[: round(2.3 * SAMPLE_RATE)]
     whole = head.animate(wave)
     pieces = head.animate(iter(wave.split(9_999)))  # pieces as a file streams them, never cut on a frame
+    # integer trellis picks; the mouth_c they pick are compared within float32 rounding below
     assert torch.equal(pieces.trellis.index, whole.trellis.index)
     torch.testing.assert_close(pieces.mouth_c, whole.mouth_c)
     torch.testing.assert_close(head.speech_parameters(wave.split(777)), head.speech_parameters(wave))
@@ -172,6 +173,7 @@ def test_save_load_round_trips_exactly(head: TalkingHead, saved) -> None:
     a, b = head.state_dict(), again.state_dict()
     assert a.keys() == b.keys()
     for key in a:
+        # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
         assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
     assert again.config == head.config
     wave = corpora()[1].audio
@@ -219,6 +221,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     assert loaded.dual.speech_deltas == 0
     b = head.aligned(head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
     path, _ = loaded.dual.speech.decode(b)
+    # integer states of the same Viterbi on the same inputs
     assert torch.equal(loaded.dual.decode(b).viterbi, path)  # Viterbi of b_S alone
     assert loaded.animate(corpora()[1].audio[:SAMPLE_RATE]).mouth_c.shape[0] == 25
 
@@ -236,6 +239,7 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
         n_iter=3,
     )
     assert paper.observed is None and paper.observed_mouth is paper.mouth
+    # bitwise: λA observes the very tensor train_c (no recomputation)
     assert torch.equal(paper.dual.train_app, head.train_c)
     config = json.loads(json.dumps(paper.config))
     del config["observed"]
@@ -255,6 +259,7 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
     loaded = TalkingHead.load(old)
     assert loaded.observed is None
     wave = corpora()[1].audio[:SAMPLE_RATE]
+    # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
     assert torch.equal(loaded.animate(wave).trellis.index, paper.animate(wave).trellis.index)
 
 
@@ -346,6 +351,7 @@ def test_float64_model_saves_loads_and_animates_as_in_memory(head: TalkingHead, 
     double = TalkingHead.from_state(head.state_dict(), head.config).double()
     again = TalkingHead.load(double.save(tmp_path / "double.pt"))
     a, b = double.state_dict(), again.state_dict()
+    # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
     assert all(a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]) for key in a)
     wave = corpora()[1].audio[:SAMPLE_RATE].double()
     x, y = double.animate(wave), again.animate(wave)

@@ -128,6 +128,7 @@ def test_state_dict_round_trip():
     pca = PCA.fit(_data(), variance=0.9)
     loaded = PCA.from_state(pca.state_dict())
     for name, value in pca.state_dict().items():
+        # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
         assert torch.equal(loaded.state_dict()[name], value)
     empty = PCA.empty(dtype=torch.float32)
     empty.load_state_dict(pca.state_dict())  # resized, values cast to the receiver's dtype

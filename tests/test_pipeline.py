@@ -96,6 +96,7 @@ def test_render_streams_the_frames(head, synth):
     reference = torch.cat(
         list(render_chunks(head.hierarchy, anim.face_c, anim.face_hue, anim.face_sat, head.background, chunk=25))
     )
+    # bitwise is the contract: each frame is computed alone
     assert torch.equal(whole, reference)
     assert not torch.equal(whole[0], head.background)  # a face was drawn
 

@@ -56,6 +56,7 @@ def test_batch_equals_singles_and_chunks(fitted):
     whole = render(model, *codes["face"], corpus.frames, *pose)
     for i in (0, 7):
         one = render(model, *(x[i : i + 1] for x in codes["face"]), corpus.frames[i], pose[0][i], pose[1][i])
+        # bitwise is the contract: each frame is computed alone
         assert torch.equal(one[0], whole[i])
     chunks = list(render_chunks(model, *codes["face"], corpus.frames, *pose, chunk=16))
     assert [c.shape[0] for c in chunks] == [16, 16, 8]

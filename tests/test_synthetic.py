@@ -107,6 +107,7 @@ def test_other_frame_rate_and_length():
 
 def test_same_arguments_are_bit_identical(small):
     again = make_corpus(seconds=2.0, size=64, speaker=0, seed=0)
+    # bitwise is the contract: the same seed draws the same corpus
     assert torch.equal(small.frames, again.frames)
     assert torch.equal(small.audio, again.audio)
     assert torch.equal(small.landmarks, again.landmarks)

@@ -266,6 +266,7 @@ def test_confidence_in_unit_interval_and_sums_to_one():
     sums = conf.sum(-1)
     torch.testing.assert_close(sums[counts > 0], torch.ones_like(sums[counts > 0]))
     assert bool((sums[counts == 0] == 0).all()) and bool((conf[~mask] == 0).all())
+    # exact: the softmax of one cell is exp(0) / exp(0)
     assert float(conf[0, 0, 0]) == 1.0  # a one-cell column is certain
     for b, t in zip(*torch.nonzero(counts >= 2, as_tuple=True), strict=True):
         e = costs[b, t, : counts[b, t]].numpy()

@@ -187,6 +187,7 @@ def test_texture_image_texture_round_trip(frame: ReferenceFrame) -> None:
         [similarity(frame.points, 0.2, 1.6, (10.0, 8.0)), similarity(frame.points, -0.1, 1.4, (14.0, 12.0))]
     )
     images, mask = from_reference(tex, lm, frame, (80, 80))
+    # exact zero is the contract: pixels outside the mask are never written
     assert bool(mask.any()) and float(images[~mask.expand_as(images)].abs().max()) == 0.0
     back = to_reference(images, lm, frame)
     inner = torch.from_numpy(binary_erosion(frame.mask.numpy(), iterations=2))
@@ -336,6 +337,7 @@ def test_float32_default_and_modules_match_functions(frame: ReferenceFrame) -> N
     images = torch.rand(2, 3, 50, 50)
     lm = similarity(f32.points, 0.2, 1.3, (8.0, 6.0)).expand(2, -1, -1).contiguous()
     tex = ToReference(f32)(images, lm)
+    # bitwise: the module and the function run the same ops on the same float32 buffers
     assert tex.dtype == torch.float32 and torch.equal(tex, to_reference(images, lm, f32))
     assert torch.allclose(tex.double(), to_reference(images.double(), lm.double(), f32.double()), atol=1e-5)
     out, mask = FromReference(f32, (50, 50))(tex, lm)
