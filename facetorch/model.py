@@ -708,7 +708,7 @@ class TalkingHead(BufferModule):
             raise ModelFileError(
                 f"{path}: refused, the file holds pickled objects, not plain tensors ({what})"
             ) from None
-        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
+        except Exception as err:  # the unpickler of a damaged archive fails in many ways (bad UTF-8, keys, sizes)
             raise ModelFileError(
                 f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})"
             ) from None

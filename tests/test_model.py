@@ -319,7 +319,11 @@ def test_refused_model_files(saved, tmp_path) -> None:
     noise.write_bytes(bytes(range(256)) * 20)
     folder = tmp_path / "folder.pt"
     folder.mkdir()
+    bad_text = tmp_path / "bad-utf8.pt"  # a flipped byte in a pickled string: the unpickler's UnicodeDecodeError
+    at = data.index(b"facetorch.TalkingHead")
+    bad_text.write_bytes(data[:at] + b"\x82" + data[at + 1 :])
     cases = {
+        bad_text: "truncated or corrupt",
         truncated: "truncated",
         tampered: "corrupt",
         edited: "checksum does not match",
