@@ -668,7 +668,7 @@ class TalkingHead(BufferModule):
         The file is ``torch.save`` of a dict of plain tensors (the state dict), the JSON text of
         :attr:`config`, the format version and a SHA-256 of config and tensors — no pickled
         objects, so :meth:`load` can use ``torch.load(weights_only=True)`` and refuse a file
-        whose contents were altered.
+        whose contents were altered. The same model is the same bytes, whatever the file's name.
         """
         path = Path(path)
         config, state = json.dumps(self.config), self.state_dict()
@@ -679,8 +679,10 @@ class TalkingHead(BufferModule):
             "state": state,
             "sha256": _digest(config, state),
         }
-        with atomic_file(path) as tmp:
-            torch.save(payload, tmp)
+        # into an open file: torch.save names the archive's records after a path's file name (here a
+        # random temporary one), a file object's always "archive/", so the same model is the same bytes
+        with atomic_file(path) as tmp, open(tmp, "wb") as f:
+            torch.save(payload, f)
         return path
 
     @classmethod

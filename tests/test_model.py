@@ -278,6 +278,11 @@ def test_version_3_files_load_as_mfcc_models(head: TalkingHead, saved, tmp_path)
     assert torch.equal(loaded.animate(wave).trellis.index, head.animate(wave).trellis.index)
 
 
+def test_the_same_model_is_the_same_bytes_under_any_name(head: TalkingHead, tmp_path) -> None:
+    # bitwise is the contract: the file holds the model alone, not the (temporary) name it was written under
+    assert head.save(tmp_path / "a.pt").read_bytes() == head.save(tmp_path / "another-name.pt").read_bytes()
+
+
 def test_refused_model_files(saved, tmp_path) -> None:
     data = saved.read_bytes()
     truncated = tmp_path / "truncated.pt"
