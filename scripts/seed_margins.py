@@ -1,0 +1,70 @@
+"""The seeded figures the tests hold to a threshold, measured over several seeds, so that each
+threshold sits below the worst seed with a margin rather than on one measured value.
+
+For every figure it prints the value per seed, the worst, and the test's threshold; a figure
+whose worst seed is not past its threshold is marked FAIL (exit status 1).
+
+    .venv/bin/python scripts/seed_margins.py [--seeds 5] [--figure agreement]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+import torch
+
+from facetorch.model import TalkingHead
+from facetorch.synthetic import make_corpus
+
+
+def agreement(seed: int) -> dict[str, float]:
+    """test_model.test_speech_decodes_the_allocated_states_of_most_training_frames: λS's Viterbi
+    states of the training speech against the λA allocation, with the low-passed mouth and the
+    sharp one (60 s at 64 px, 16 states); corpus seed 1 + seed, fit seed = seed."""
+    from facetorch.appearance.hierarchy import LOWPASS_SIGMA
+
+    train = make_corpus(seconds=60.0, size=64, speaker=0, seed=1 + seed)
+
+    def score(head: TalkingHead) -> float:
+        runs = head.dual.train_speech.split(head.run_lengths.tolist())
+        decoded = torch.cat([head.dual.decode(r[None]).states[0] for r in runs])
+        return float((decoded == head.dual.alloc).double().mean())
+
+    low, sharp = (score(TalkingHead.fit(train, seed=seed, hmm_sigma=s)) for s in (LOWPASS_SIGMA, 0.0))
+    return {"low_passed": low, "low_passed - sharp": low - sharp}
+
+
+FIGURES: dict[str, tuple[Callable[[int], dict[str, float]], dict[str, float]]] = {
+    # figure: (measure(seed), {name: the test's lower bound})
+    "agreement": (agreement, {"low_passed": 0.45, "low_passed - sharp": 0.02}),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--seeds", type=int, default=5, help="seeds 0 .. N-1 (default 5)")
+    p.add_argument("--figure", choices=sorted(FIGURES), action="append", help="only these figures (default all)")
+    args = p.parse_args(argv)
+    failed = False
+    for name in args.figure or sorted(FIGURES):
+        measure, bounds = FIGURES[name]
+        rows = [measure(seed) for seed in range(args.seeds)]
+        for key, bound in bounds.items():
+            values = [r[key] for r in rows]
+            worst = min(values)
+            ok = worst > bound
+            failed |= not ok
+            print(
+                f"{name:12s} {key:22s} seeds {' '.join(f'{v:.3f}' for v in values)}  worst {worst:.3f}  "
+                f"test > {bound:g}  {'ok' if ok else 'FAIL'}",
+                flush=True,
+            )
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
