@@ -515,7 +515,7 @@ def load_keyframes(
             arrays = {k: data[k] for k in ("frames", "landmarks") if k in data}
     except FileNotFoundError:
         raise LandmarkError(f"{name}: no such keyframes file") from None
-    except (OSError, ValueError, zipfile.BadZipFile) as e:  # BadZipFile: a member failing its CRC
+    except Exception as e:  # a damaged archive fails in many ways: BadZipFile (a CRC), EOFError, ValueError
         raise LandmarkError(f"{name}: unreadable keyframes file ({' '.join(str(e).split())})") from None
     missing = [k for k in ("frames", "landmarks") if k not in arrays]
     if missing:

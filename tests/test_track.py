@@ -161,6 +161,25 @@ def test_keyframes_file_missing_or_incomplete(tmp_path):
         load_keyframes(tmp_path / "half.npz", 25, (64, 64))
 
 
+def test_every_byte_of_a_keyframes_file_flipped_is_refused_in_one_line_or_read(tmp_path):
+    """Each byte inverted in turn (headers, sizes, CRCs, data): a LandmarkError naming the file, or
+    keyframes read (a flip in the data changes a landmark or a frame number, not the shapes)."""
+    _keyframes(tmp_path / "keys.npz", [0, 5], np.full((2, 68, 2), 10.0))
+    whole = (tmp_path / "keys.npz").read_bytes()
+    refused = 0
+    for i in range(len(whole)):
+        path = tmp_path / "flipped.npz"
+        path.write_bytes(whole[:i] + bytes([whole[i] ^ 0xFF]) + whole[i + 1 :])
+        try:
+            frames, marks = load_keyframes(path, 25, (64, 64))
+        except LandmarkError as e:
+            assert str(path) in str(e) and "\n" not in str(e), i
+            refused += 1
+        else:
+            assert frames.shape == (2,) and marks.shape == (2, 68, 2), i
+    assert refused > len(whole) // 2  # most bytes are structure, not data
+
+
 def test_keyframes_file_of_another_kind_says_so(tmp_path):
     _keyframes(tmp_path / "keys.npz", [0, 5], np.full((2, 68, 2), 10.0))
     whole = (tmp_path / "keys.npz").read_bytes()
