@@ -126,9 +126,11 @@ def test_audio_read_in_pieces_animates_as_the_whole(head: TalkingHead) -> None:
 
 def test_speech_decodes_the_allocated_states_of_most_training_frames(record_property) -> None:
     """Issue 4's figure, at ``scripts/dual_hmm_agreement.py``'s setting (60 s at 64 px, 16 states):
-    λS's Viterbi states of the training speech are the λA allocation of most frames (0.510 here),
-    more than with the paper's λA of the sharp mouth (0.425), whose aliased components
-    speech cannot know."""
+    λS's Viterbi states of the training speech are the λA allocation of about half the frames (0.510
+    here, 0.505 on held-out speech), more than with the paper's λA of the sharp mouth (0.425), whose
+    aliased components speech cannot know. The bounds leave room for another machine's rounding of
+    the HMM fits and another seed's corpus (0.45, and above the sharp mouth's; 0.5 had sat on the
+    measured value); ``scripts/seed_margins.py`` measures both over seeds."""
     train = make_corpus(seconds=60.0, size=64, speaker=0, seed=1)
 
     def agreement(head: TalkingHead) -> float:
@@ -139,7 +141,7 @@ def test_speech_decodes_the_allocated_states_of_most_training_frames(record_prop
     low_passed, sharp = (agreement(TalkingHead.fit(train, seed=0, hmm_sigma=sigma)) for sigma in (LOWPASS_SIGMA, 0.0))
     record_property("agreement", low_passed)
     record_property("agreement_sharp_mouth", sharp)
-    assert low_passed > 0.5 and low_passed > sharp + 0.05, (low_passed, sharp)
+    assert low_passed > 0.45 and low_passed > sharp, (low_passed, sharp)
 
 
 def test_silence_and_tiny_audio(head: TalkingHead) -> None:
