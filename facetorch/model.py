@@ -71,7 +71,7 @@ from .animation.trellis import TrellisResult, smooth, trellis
 from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA, BufferModule
-from .errors import FitError, InputError, ModelFileError
+from .errors import FitError, InputError, MediaError, ModelFileError
 from .io.audio import atomic_file
 from .io.corpus import SAMPLE_RATE, Corpus
 from .speech.dual_hmm import Decoded, DualHMM
@@ -682,7 +682,10 @@ class TalkingHead(BufferModule):
         # into an open file: torch.save names the archive's records after a path's file name (here a
         # random temporary one), a file object's always "archive/", so the same model is the same bytes
         with atomic_file(path) as tmp, open(tmp, "wb") as f:
-            torch.save(payload, f)
+            try:
+                torch.save(payload, f)
+            except RuntimeError as err:  # the zip writer's own error for a write that failed (a full disk)
+                raise MediaError(f"cannot write {path}: {' '.join(str(err).split())[:120]} (disk full?)") from None
         return path
 
     @classmethod

@@ -260,7 +260,8 @@ def full_disk(files: Files, command: str, mechanism: str, log: Callable[[str], N
                     shutil.copyfile(p, q) if mechanism == "rlimit" else q.write_bytes(b"previous")
             before = {p: p.read_bytes() for p in outputs(command, out) if p.is_file()}
             p = subprocess.run(argv(files, command, out), capture_output=True, text=True, env=_env(), preexec_fn=limit)
-            err = p.stderr.strip()
+            lines = [x for x in p.stderr.replace("\r", "\n").splitlines() if x.strip() and "|" not in x]  # no tqdm bars
+            err = "\n".join(lines)
             problems = []
             if p.returncode != 2 or "\n" in err or not err.startswith("facetorch: error: "):
                 problems.append(f"exit {p.returncode}, stderr {err[-300:]!r}")

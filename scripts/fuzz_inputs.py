@@ -342,11 +342,15 @@ def silence_opening(head: TalkingHead, corpus: Corpus) -> float:
     return float(mouth_opening(corpus.landmarks[silent & corpus.valid]).max())
 
 
-def speech_rows(setup: Setup, corpus: Corpus, seconds_silence: float, seed: int, log) -> list[tuple[str, str, bool]]:
-    """(name, what happened, ok) per hard speech."""
+def speech_rows(
+    setup: Setup, corpus: Corpus, seconds_silence: float, seed: int, log, only: str = ""
+) -> list[tuple[str, str, bool]]:
+    """(name, what happened, ok) per hard speech (those whose name starts with ``only``)."""
     limit = silence_opening(setup.head, corpus)
     rows = []
     for name, wave in hard_speech(seconds_silence, seed).items():
+        if not name.startswith(only):
+            continue
         anim = animate_face(setup.head, wave)
         finite = all(bool(torch.isfinite(x).all()) for x in (anim.face_c, anim.face_landmarks, anim.mouth_c))
         opening = float(mouth_opening(anim.face_landmarks).max())
