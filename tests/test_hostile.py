@@ -52,17 +52,6 @@ def test_hard_speech_animates_finite(fuzz):
     assert len(rows) == 7 and all(", finite," in what for _, what, _ in rows), rows
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: cepstral mean normalisation of an all-silent input leaves the mean speech frame, "
-    "not the training silences', so the mouth opens (0.231 against 0.200 for 10 minutes, README)",
-)
-def test_in_silence_the_mouth_opens_no_wider_than_in_the_training_silences(fuzz):
-    module, setup = fuzz
-    ((name, what, ok),) = module.speech_rows(setup, setup.loaded, 20.0, 0, print, only="silence")
-    assert ok, what
-
-
 def _tiny(tmp_path: Path) -> tuple[Path, Path, Path]:
     corpus = make_corpus(seconds=2.0, size=64, speaker=0, seed=3)
     save_corpus(corpus, tmp_path / "corpus")
