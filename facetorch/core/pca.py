@@ -266,16 +266,22 @@ class PCA(BufferModule):
         """(…, D) data → (…, D) its projection onto the model, ``instance(project(x))``."""
         return self.instance(self.project(x))
 
-    def mahalanobis(self, b: torch.Tensor, squared: bool = False) -> torch.Tensor:
-        """(…, K) weights → (…) Mahalanobis distance ``sqrt(Σ b_k² / λ_k)`` from the mean.
+    @property
+    def floored_eigenvalues(self) -> torch.Tensor:
+        """(K,) the eigenvalues floored at ``eps · λ₁`` (and the dtype's smallest normal number).
 
-        Eigenvalues are floored at ``eps · λ₁`` (the inverse is regularised), so a
-        direction of (numerically) zero variance cannot produce inf or NaN.
+        The variances to divide by (Mahalanobis distances, whitening): a direction of
+        (numerically) zero variance cannot produce inf or NaN.
         """
-        self._check(b, self.n_components, "b")
         finfo = torch.finfo(self.eigenvalues.dtype)
         floor = (finfo.eps * self.eigenvalues.max()).clamp_min(finfo.tiny) if self.n_components else finfo.tiny
-        d2 = (b.pow(2) / self.eigenvalues.clamp_min(floor)).sum(-1)
+        return self.eigenvalues.clamp_min(floor)
+
+    def mahalanobis(self, b: torch.Tensor, squared: bool = False) -> torch.Tensor:
+        """(…, K) weights → (…) Mahalanobis distance ``sqrt(Σ b_k² / λ_k)`` from the mean, λ floored
+        (:attr:`floored_eigenvalues`)."""
+        self._check(b, self.n_components, "b")
+        d2 = (b.pow(2) / self.floored_eigenvalues).sum(-1)
         return d2 if squared else d2.sqrt()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
