@@ -1,83 +1,36 @@
 r"""The appearance-model tracker: landmarks for every frame from a few annotated keyframes.
 
-The paper annotates its training video semi-automatically with a downhill-simplex
-appearance-model tracker. Here the model is built from K keyframes (hand-made
-landmarks, or :mod:`facetorch.annotate`'s output) and every other frame is fitted,
-starting from its neighbour's result.
+:class:`TrackerModel` is fitted to K keyframes: a PCA of their rigidly aligned shapes, landmarks
+``L(p) = (x̄ + Σ_k b_k φ_k √λ_k) R(θ)ᵀ + c`` for ``p = (θ, c_x, c_y, b_1 … b_K)``, and a luminance
+subspace ``B = orth[P_g, 1]`` in the mean shape's reference frame, on a crop resized to about
+``pixels`` pixels. A frame's energy is ``E(p) = mean r² + α Σ_k b_k² / P`` (plus a trust region
+when refining another annotation), ``r = (I − B Bᵀ)(g(p) − ḡ)``: the texture is projected out.
+:func:`track` fits each frame from its neighbour's result, forward from the first keyframe, then
+backward, by ``method``: ``"gradient"`` (L-BFGS through the differentiable warp, the default) or
+``"simplex"`` (Nelder–Mead, the paper's), both :mod:`facetorch.core.optim`'s. Keyframe landmarks
+are kept as given. Frames (T, H, W, 3) uint8 RGB; landmarks (T, N, 2) pixel x, y.
 
-**Model** (:class:`TrackerModel`). The keyframe shapes are rigidly aligned (generalised
-Procrustes, no scale, :mod:`facetorch.shape`); their PCA keeps ``variance`` of the shape
-variation, with whitened modes :math:`\phi_k \sqrt{\lambda_k}`. A frame's landmarks are
-
-.. math::  L(p) = \bigl(\bar x + \textstyle\sum_k b_k \phi_k \sqrt{\lambda_k}\bigr) R(\theta)^\top + c,
-           \qquad p = (\theta, c_x, c_y, b_1 \dots b_K)
-
-with :math:`c` the image centroid of the points. The luminance (Y of YIQ) of each
-keyframe is warped to the shape-free frame of the mean shape (:func:`facetorch.warp.to_reference`)
-and gets a PCA :math:`\bar g + P_g b_g`. All work happens on a crop of the frame
-resized so that the mean shape covers about ``pixels`` pixels (antialiased), which sets
-the cost of a fit and not the video's resolution.
-
-**Objective.** For parameters p the image is sampled at :math:`L(p)` into the reference
-frame, :math:`g(p)`. The texture parameters are solved in closed form — the projection
-onto the texture subspace (with a constant, for a global brightness change) — so the
-residual is that of "projecting out" the appearance variation:
-
-.. math::  r(p) = (I - B B^\top)(g(p) - \bar g), \qquad B = \mathrm{orth}[P_g, \mathbf 1]
-
-.. math::  E(p) = \overline{r^2} + \alpha \textstyle\sum_k b_k^2 \,/\, P
-           \;[+\; \beta\, \overline{\max(0, \lVert L(p) - D \rVert - \rho)^2}]
-
-with a Gaussian shape prior α and, when refining another annotation D, a trust region:
-points may move up to ρ from D freely, farther at a quadratic cost β. Parameters are
-scaled so that one unit of each moves the points by about one working pixel (the angle
-by 1 / the shape's RMS radius, the shape weights in standard deviations), which both
-optimisers need.
-
-**Optimisers** (``method``):
-
-* ``"simplex"`` — Nelder–Mead over p (the paper's downhill simplex; SciPy's, one frame
-  at a time: the search is sequential in its nature and in the tracking order);
-* ``"gradient"`` — L-BFGS with a strong-Wolfe line search, the gradient of E taken
-  through the differentiable warp (:func:`~facetorch.warp.to_reference` is
-  differentiable in the landmarks; bilinear sampling gives the image gradient).
-
-Measured (``scripts/bench_track.py``, synthetic speaker at 256 px, 95 frames from 5
-keyframes, 2 cores under a load average of ~20): gradient (10 L-BFGS iterations)
-15.7 frames/s at 0.50 px mean error, simplex (30 evaluations per parameter) 2.5 frames/s
-at 0.43 px; at equal accuracy (0.40 px: 10 L-BFGS iterations vs 20 evaluations per
-parameter, 4000 working pixels) the gradient fit was ~8x faster. It is the default.
-
-**Order.** Tracking starts at the first keyframe and runs forward to the last frame and
-backward to the first, each frame initialised from the previous one's result. Keyframe
-landmarks are kept as given (the annotation is the truth) and restart the search.
-Under ``refine`` every frame is fitted, from halfway between its neighbour's result and
-the other annotation (continuity without drift), and held near the annotation; its
-texture subspace keeps less variance (0.9), so that it cannot absorb the annotation's
-jitter. Measured on WDA_KatieHill_000 (all 200 frames, 100 keyframes from dlib's
-output): the mean |second difference| of the mouth points drops from 4.17 to 3.84 px
-(−8 %) at a mean 0.78 px from dlib's points — modest, as most of that figure is the
-mouth's own motion. A frame fails when its fit error (RMS residual, grey levels of
-0–255) exceeds ``fail_factor`` times the median of the fitted frames, or its points
-leave the image; the next frame then restarts from the last good result.
-
-Paper departure: its tracker searches the combined appearance parameters c; with a
-handful of keyframes c ties texture to shape too tightly (K − 1 joint modes), so the
-texture here is free within its subspace and solved exactly for every candidate shape.
+Example:
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=0.4, size=64, seed=0)
+    >>> keys = select_keyframes(corpus.landmarks, 3)
+    >>> result = track(corpus.frames, keys, corpus.landmarks[keys])
+    >>> tuple(result.landmarks.shape) == tuple(corpus.landmarks.shape), int(result.failed.sum())
+    (True, 0)
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.optimize
 import torch
 import torch.nn.functional as F
 from scipy.spatial import ConvexHull
@@ -87,6 +40,7 @@ from .appearance.color import rgb_to_yiq
 from .appearance.shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
 from .appearance.warp import ReferenceFrame, to_reference
 from .core.checks import check_shape
+from .core.optim import lbfgs, nelder_mead
 from .core.pca import PCA, BufferModule
 from .errors import FitError, InputError, LandmarkError
 
@@ -198,7 +152,7 @@ class TrackerModel(BufferModule):
             torch.zeros(frame.n_pixels, 0, dtype=torch.float64),
             torch.tensor(scale, dtype=torch.float64),
         )
-        crops = [model.crop(f, p) for f, p in zip(frames, landmarks)]
+        crops = [model.crop(f, p) for f, p in zip(frames, landmarks, strict=True)]
         textures = torch.cat([model.texture(grey, points[None]) for grey, points in crops])
         # fitted in the textures' own float32, so that their rounding is no variance
         texture = PCA.fit(textures, variance=variance if texture_variance is None else texture_variance)
@@ -301,38 +255,26 @@ class TrackerModel(BufferModule):
 # --------------------------------------------------------------------------- fitting one frame
 
 
-def _fit_gradient(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
-    x = x0.clone().requires_grad_(True)
-    optimiser = torch.optim.LBFGS(
-        [x], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe", tolerance_grad=1e-7, tolerance_change=1e-10
+def _fit_gradient(energy: Callable[[torch.Tensor], torch.Tensor], x0: torch.Tensor, iterations: int) -> torch.Tensor:
+    """L-BFGS (strong Wolfe) from ``x0 (n,)`` on ``energy (1, n) → (1,)``, ``iterations`` iterations."""
+    x = lbfgs(
+        lambda x, rows: energy(x), x0[None], iterations, history_size=100, tolerance_grad=1e-7, tolerance_change=1e-10
     )
-
-    def closure() -> torch.Tensor:
-        optimiser.zero_grad()
-        value = energy(x[None])[0]
-        value.backward()
-        return value
-
-    optimiser.step(closure)
-    return x.detach()
+    return x[0]
 
 
-def _fit_simplex(energy, x0: torch.Tensor, iterations: int) -> torch.Tensor:
+def _fit_simplex(energy: Callable[[torch.Tensor], torch.Tensor], x0: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Nelder–Mead from ``x0 (n,)``, unit steps, ``iterations`` evaluations per parameter (in float64, as scipy's)."""
     dim = x0.numel()
-    start = x0.double().numpy()
-    simplex = np.vstack([start, start + np.eye(dim)])
 
-    def f(v: np.ndarray) -> float:
-        with torch.no_grad():
-            return float(energy(torch.from_numpy(v).to(x0.dtype)[None])[0])
+    def f(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        return energy(x.to(x0.dtype)).double()
 
-    result = scipy.optimize.minimize(
-        f,
-        start,
-        method="Nelder-Mead",
-        options={"initial_simplex": simplex, "maxfev": iterations * dim, "xatol": 1e-2, "fatol": 1e-9},
-    )
-    return torch.from_numpy(result.x).to(x0.dtype)
+    with torch.no_grad():
+        x, _ = nelder_mead(
+            f, x0.double()[None], max_iter=200 * dim - 1, max_eval=iterations * dim, xatol=1e-2, fatol=1e-9
+        )
+    return x[0].to(x0.dtype)
 
 
 _FITTERS = {"gradient": (_fit_gradient, 10), "simplex": (_fit_simplex, 30)}
@@ -461,7 +403,9 @@ def _run(
         grey, init = model.crop(frames[t], start)
         box = _box(start, frames.shape[1:3])
         work_guide = None if guide is None else model.to_work(guide, box)
-        energy = lambda p: model.objective(grey, p, prior, work_guide, trust, radius * float(model.scale))  # noqa: E731
+        energy = functools.partial(
+            model.objective, grey, prior=prior, guide=work_guide, trust=trust, radius=radius * float(model.scale)
+        )
         x0 = model.params(init[None])[0]
         x = x0 if pinned[t] else fitter(energy, x0, budget)
         with torch.no_grad():

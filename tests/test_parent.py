@@ -10,6 +10,7 @@ import scipy.optimize
 import torch
 
 from facetorch import parent
+from facetorch.animation.region import LeafRegion
 from facetorch.appearance.color import iq_from_hue_saturation
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
@@ -45,7 +46,7 @@ def test_approximation_recovers_the_frames_own_face(fitted):
     assert parent.objective(model, fit.c, mouth_c).mean() < 0.2 * parent.objective(model, 0 * fit.c, mouth_c).mean()
     # and its colour in the mouth region (as chroma I, Q) is far closer to the frame's than the mean's
     face = model.root
-    pixels = parent.LeafRegion(face, model["mouth"]).paste_pixels
+    pixels = LeafRegion(face, model["mouth"]).paste_pixels
 
     def chroma(b_hue, b_sat):
         return torch.stack(iq_from_hue_saturation(*face.colour.decode(b_hue, b_sat)), 1)[..., pixels]
@@ -58,7 +59,7 @@ def test_approximation_recovers_the_frames_own_face(fitted):
 def test_paste_warp_matches_from_reference(fitted):
     model, _ = fitted
     face, mouth = model.root, model["mouth"]
-    region = parent.LeafRegion(face, mouth)
+    region = LeafRegion(face, mouth)
     texture = torch.rand(2, 1, mouth.frame.n_pixels, dtype=torch.float64)
     mine = region.paste(texture)
     image = mouth.frame.unvectorize(texture)
@@ -125,31 +126,6 @@ def test_objective_is_differentiable(fitted):
 # --------------------------------------------------------------------------- downhill simplex
 
 
-def test_nelder_mead_takes_scipys_steps_on_a_known_function():
-    centres = torch.tensor([[1.0, -2.0, 0.5], [0.0, 3.0, -1.0], [2.0, 2.0, 2.0]], dtype=torch.float64)
-
-    def f(x, rows):  # a rotated, badly scaled quadratic plus a quartic, one optimum per frame
-        d = x - centres[rows]
-        return (d[:, 0] + 0.5 * d[:, 1]) ** 2 + 10 * d[:, 1] ** 2 + d[:, 2] ** 4 + d[:, 0] * d[:, 2]
-
-    x0 = torch.zeros(3, 3, dtype=torch.float64)
-    ours, fours = parent.nelder_mead(f, x0, step=0.5, max_iter=200, xatol=1e-8, fatol=1e-10)
-    for i in range(3):
-
-        def fun(x, i=i):
-            return float(f(torch.from_numpy(x)[None], torch.tensor([i])))
-
-        simplex = np.vstack([np.zeros(3), 0.5 * np.eye(3)])
-        ref = scipy.optimize.minimize(
-            fun,
-            np.zeros(3),
-            method="Nelder-Mead",
-            options={"initial_simplex": simplex, "maxiter": 201, "maxfev": 10**9, "xatol": 1e-8, "fatol": 1e-10},
-        )
-        np.testing.assert_allclose(ours[i].numpy(), ref.x, atol=1e-10)
-        assert float(fours[i]) == pytest.approx(ref.fun, abs=1e-12)
-
-
 def test_simplex_agrees_with_scipy_on_the_face(fitted):
     model, codes = fitted
     model.double()
@@ -201,7 +177,7 @@ def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
     model.double()
     try:
         face, mouth = model.root, model["mouth"]
-        region = parent.LeafRegion(face, mouth)
+        region = LeafRegion(face, mouth)
         lam = face.appearance.combined.eigenvalues
 
         def m(c):
@@ -274,7 +250,7 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
     model.double()
     try:
         mouth_c = codes["mouth"][0][:6].double()
-        region = parent.LeafRegion(model.root, model["mouth"])
+        region = LeafRegion(model.root, model["mouth"])
         lam = model.root.appearance.combined.eigenvalues
         jac = torch.autograd.functional.jacobian(lambda c: region.leaf_parameters(c[None])[0], torch.zeros_like(lam))
         weighted = jac.T / region.noise["leaf"]

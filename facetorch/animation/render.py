@@ -1,35 +1,15 @@
 r"""Rendering: model parameters → colour video frames over a background.
 
-For a node (the face) and parameters ``c, b_hue, b_sat`` per frame:
-
-1. eq. 1–3 give the aligned shape and the shape-free Y, hue and saturation;
-   ``(I, Q) = sat · (cos hue, sin hue)`` and YIQ → RGB (:meth:`Node.synthesize`);
-2. the shape is placed in the image at the node's mean pose, or at a given pose
-   (rotation, translation per frame, as :meth:`Node.extract` returns them);
-3. the texture is warped piecewise-affinely onto that shape
-   (:func:`facetorch.warp.from_reference`), clamped to [0, 1];
-4. it is blended over the background with a *feathered* alpha that belongs to the
-   texture: the reference frame's mask, eroded by ``feather`` pixels and blurred by a
-   Gaussian of σ = feather / 2 (:func:`feather_mask`, with
-   :func:`kornia.filters.gaussian_blur2d`), computed once and warped with the colour as
-   a fourth channel, so that it is ≈ 0 at the edge of the shape's hull and 1 half a
-   feather inside, where the warped texture meets the background without a seam.
-   Only the landmarks' bounding box is warped and blended (into a copy of the uint8
-   background), so the cost follows the face's area, not the image's; a pixel can
-   differ by one level between batchings (the crop's corner moves the warp's rounding).
-
-**Merging leaves by pasting** (``leaves=``): each given leaf's own synthesised texture is
-warped the same way into the rendered parent image, at the leaf's shape placed in the
-parent's frame (the rigid map of :class:`facetorch.parent.LeafRegion`) and then by the
-parent's pose, and blended with its own feathered mask. The other way of merging —
-pasting every leaf before the parent is projected — is
-:class:`facetorch.parent.ParentApproximation`.
-
-Long animations stream: :func:`render_chunks` yields uint8 chunks that
-:func:`facetorch.video.write_video` accepts, so memory is bounded by one chunk.
+For a node and parameters ``c (T, k)``, ``b_hue (T, K_hue)``, ``b_sat (T, K_sat)``, the node
+synthesises its aligned shape and RGB texture (:meth:`Node.synthesize`); the shape is placed at the
+node's mean pose or a given one; the texture, clamped to [0, 1], is warped onto it
+(:func:`facetorch.warp.from_reference`) and blended over the uint8 background with a feathered
+alpha that belongs to the texture (the reference frame's mask eroded by ``feather`` px, blurred by
+σ = feather / 2: :func:`feather_mask`), warped as a fourth channel. Only the landmarks' bounding box
+is touched (a pixel can differ by one level between batchings). ``leaves=`` pastes each leaf's own
+texture over the parent, at its shape placed in the parent's frame (:class:`LeafRegion`).
 
 Example:
-    >>> import torch
     >>> from facetorch.appearance.hierarchy import Hierarchy
     >>> from facetorch.synthetic import make_corpus
     >>> corpus = make_corpus(seconds=0.4, size=64, seed=2)
@@ -57,7 +37,7 @@ from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
-from .parent import LeafParameters, LeafRegion, _check_params
+from .region import LeafParameters, LeafRegion
 
 __all__ = ["feather_mask", "render", "render_chunks"]
 
@@ -171,7 +151,7 @@ class _Renderer:
     ) -> torch.Tensor:
         node = self.node
         c, b_hue, b_sat = (p[part] if p is not None else None for p in params)
-        c, b_hue, b_sat = _check_params(node, c, b_hue, b_sat, who=node.name)
+        c, b_hue, b_sat = node.check_parameters(c, b_hue, b_sat)
         batch = c.shape[0]
         per_frame = rotation is not None and rotation.dim() == 3
         pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
@@ -187,8 +167,8 @@ class _Renderer:
                 node.place(shape, *pose),
             )
             for name, region in self.regions.items():
-                leaf_params = _check_params(
-                    region.leaf, *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}"
+                leaf_params = region.leaf.check_parameters(
+                    *(p[part] if p is not None else None for p in self.leaves[name]), who=f"leaf {name!r}"
                 )
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")

@@ -33,7 +33,7 @@ from kornia.filters import gaussian_blur2d
 from torch import nn
 from tqdm.auto import tqdm
 
-from ..core.checks import check_shape
+from ..core.checks import check_finite, check_shape
 from ..core.pca import BufferModule
 from ..errors import FitError, InputError, LandmarkError
 from ..io.corpus import Corpus
@@ -283,6 +283,44 @@ class Node(BufferModule):
         return points
 
     # ------------------------------------------------------------------ synthesis
+
+    def check_parameters(
+        self, c: torch.Tensor, b_hue: torch.Tensor | None = None, b_sat: torch.Tensor | None = None, who: str = ""
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This node's parameters checked against its models; missing colour weights become the mean (zeros).
+
+        Args:
+            c: (B, k) appearance parameters.
+            b_hue, b_sat: (B, K_hue), (B, K_sat) colour weights, or None.
+            who: what the parameters are called in an error (default: the node's name).
+
+        Returns:
+            ``(c, b_hue, b_sat)``.
+
+        Raises:
+            InputError: on a non-float tensor, the wrong size (another model's), a frame-count
+                mismatch, or a value that is not finite.
+        """
+        who = who or self.name
+        sizes = {
+            "c": self.appearance.n_components,
+            "b_hue": self.colour.hue.n_components,
+            "b_sat": self.colour.sat.n_components,
+        }
+        out = []
+        for name, value in (("c", c), ("b_hue", b_hue), ("b_sat", b_sat)):
+            if value is None and name != "c":
+                value = c.new_zeros(c.shape[0], sizes[name])
+            if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+                raise InputError(
+                    f"{who} {name} must be a floating-point tensor, got {getattr(value, 'dtype', type(value).__name__)}"
+                )
+            check_shape(value, ["B", str(sizes[name])], f"{who} {name} (node {self.name!r}: {sizes[name]} weights)")
+            if value.shape[0] != c.shape[0]:
+                raise InputError(f"{who} {name} has {value.shape[0]} frames, c has {c.shape[0]}")
+            check_finite(value, f"{who} {name}")
+            out.append(value)
+        return out[0], out[1], out[2]
 
     def synthesize(
         self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor
