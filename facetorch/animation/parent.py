@@ -26,9 +26,8 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from ..appearance.color import hue_saturation, iq_from_hue_saturation, wrap_angle
+from ..appearance.color import hue_saturation, iq_from_hue_saturation
 from ..appearance.hierarchy import Hierarchy, Node
-from ..appearance.models import ColourModel
 from ..core.optim import Objective, lbfgs, nelder_mead
 from ..errors import InputError
 from .region import LeafParameters, LeafRegion
@@ -127,11 +126,9 @@ class ParentApproximation:
                 "shape_basis": app.shape.components[:, coords].T,
                 "lum_mean": app.texture.mean[pixels],
                 "lum_basis": app.texture.components[:, pixels].T,
-                "hue_offset": colour.hue_offset[pixels],
+                "pixels": pixels,
                 "hue_basis": colour.hue.components[:, pixels].T,
-                "hue_mean": _hue_difference(
-                    colour, mean_hue[0, pixels], mean_sat[0, pixels], colour.hue_offset[pixels]
-                ),
+                "hue_mean": colour.hue_difference(mean_hue[0, pixels], mean_sat[0, pixels], pixels),
                 "sat_mean": mean_sat[0, pixels],
                 "sat_basis": colour.sat.components[:, pixels].T,
             }
@@ -168,18 +165,10 @@ class ParentApproximation:
             b_x = b_x + (placed - rows["shape_mean"]).flatten(1) @ rows["shape_basis"]
             b_g = b_g + (lum - rows["lum_mean"]) @ rows["lum_basis"]
             hue, sat = hue_saturation(i, q)
-            b_hue = (
-                b_hue + (_hue_difference(colour, hue, sat, rows["hue_offset"]) - rows["hue_mean"]) @ rows["hue_basis"]
-            )
+            b_hue = b_hue + (colour.hue_difference(hue, sat, rows["pixels"]) - rows["hue_mean"]) @ rows["hue_basis"]
             b_sat = b_sat + (sat - rows["sat_mean"]) @ rows["sat_basis"]
         c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g], -1))
         return ParentFit(c, b_hue.expand(batch, -1), b_sat.expand(batch, -1))
-
-
-def _hue_difference(colour: ColourModel, hue: torch.Tensor, sat: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
-    """:meth:`ColourModel.hue_difference` on a subset of pixels (``offset`` = their hue offsets)."""
-    difference = wrap_angle(hue - offset)
-    return torch.where(sat >= colour.min_saturation, difference, torch.zeros_like(difference))
 
 
 def approximation(
@@ -233,7 +222,7 @@ class _Problem:
     def appearance(self, c: torch.Tensor, rows: torch.Tensor, shape_weight: float) -> torch.Tensor:
         """(R,) luminance χ² (+ ``shape_weight`` × the leaf-shape χ²) of parent parameters
         ``c (R, k)`` against frames ``rows (R,)``."""
-        shape, texture = self.region.decode_parent(c)
+        shape, texture = self.region.parent.appearance.decode(c, self.region.sub_pixels)
         got = self.region.sample(texture[:, None], self.region.parent_positions(shape))[:, 0]
         value = (self.target_lum[rows] - got).pow(2).sum(-1) / self.noise["lum"]
         if shape_weight:
@@ -432,7 +421,7 @@ def _fit(
 
     c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
     with torch.no_grad():
-        positions = problem.region.parent_positions(problem.region.decode_parent(c)[0])
+        positions = problem.region.parent_positions(parent.appearance.decode(c, problem.region.sub_pixels)[0])
     out = [c.detach()]
     for stage, term, scale in ((1, problem.hue, scales[1]), (2, problem.sat, scales[2])):
         x0 = start[stage]

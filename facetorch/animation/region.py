@@ -28,7 +28,6 @@ import torch
 
 from ..appearance.hierarchy import Node
 from ..appearance.shape import procrustes
-from ..core.checks import check_shape
 from ..core.pca import PCA
 
 __all__ = ["LeafRegion", "LeafParameters"]
@@ -247,7 +246,7 @@ class LeafRegion:
             the leaf's mean shape (as the leaf's own frames are), and (B, P_l) the parent
             luminance read in the leaf's reference frame (:meth:`sample`). Differentiable in c.
         """
-        shape, texture = self.decode_parent(c)
+        shape, texture = self.parent.appearance.decode(c, self.sub_pixels)
         lum = self.sample(texture[:, None], self.parent_positions(shape))[:, 0]
         return procrustes(shape[:, self.positions], self.leaf.mean_shape.to(c.dtype))[0], lum
 
@@ -328,15 +327,3 @@ class LeafRegion:
                 "hue": per_entry(hue.sum(), leaf_colour.hue),
                 "sat": per_entry(sat.sum(), leaf_colour.sat),
             }
-
-    def decode_parent(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Parent appearance parameters (B, k) → aligned shape (B, N_p, 2) and luminance on the sub pixels (B, S).
-
-        The appearance model's ``decode`` restricted to the pixels the leaf can read.
-        """
-        model = self.parent.appearance
-        check_shape(c, ["B", str(model.n_components)], "parent c")
-        b_x, b_g = model.combined.instance(c).split([model.shape.n_components, model.texture.n_components], -1)
-        shape = model.shape.instance(b_x / model.shape_weight).unflatten(-1, (model.n_points, 2))
-        texture = model.texture
-        return shape, texture.mean[self.sub_pixels] + b_g @ texture.components[:, self.sub_pixels]

@@ -132,19 +132,20 @@ class AppearanceModel(BufferModule):
         b_g = self.texture.project(texture)
         return self.combined.project(torch.cat([self.shape_weight * b_x, b_g], -1))
 
-    def decode(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def decode(self, c: torch.Tensor, pixels: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Shape and texture of appearance parameters (eq. 1–2), differentiable in c.
 
         Args:
             c: (B, k).
+            pixels: (S,) long, the texture entries to make (None: all P; the others cost nothing).
 
         Returns:
-            ``(shape, texture)``: (B, N, 2) aligned shapes and (B, P) luminance.
+            ``(shape, texture)``: (B, N, 2) aligned shapes and (B, P) or (B, S) luminance.
         """
         check_shape(c, ["B", str(self.n_components)], "c")
         weights = self.combined.instance(c)
         b_x, b_g = weights.split([self.shape.n_components, self.texture.n_components], -1)
-        return self._shape(b_x), self.texture.instance(b_g)
+        return self._shape(b_x), self.texture.instance(b_g, pixels)
 
     def decode_shape(self, c: torch.Tensor) -> torch.Tensor:
         """The shapes alone of appearance parameters (eq. 1): (B, k) → (B, N, 2), no texture made.
@@ -232,9 +233,14 @@ class ColourModel(BufferModule):
         sat_model = PCA.fit(sat, variance=variance, max_components=max_components)
         return cls(hue_model, sat_model, offset, floor)
 
-    def hue_difference(self, hue: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
-        """(B, P) wrapped hue − offset, 0 where ``sat < min_saturation`` (what the hue PCA models)."""
-        return _hue_difference(hue, sat, self.hue_offset, self.min_saturation)
+    def hue_difference(self, hue: torch.Tensor, sat: torch.Tensor, pixels: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, P) wrapped hue − offset, 0 where ``sat < min_saturation`` (what the hue PCA models).
+
+        ``pixels`` (P',) long: ``hue`` and ``sat`` (B, P') hold only these texture entries
+        (their offsets are used); None: all P.
+        """
+        offset = self.hue_offset if pixels is None else self.hue_offset[pixels]
+        return _hue_difference(hue, sat, offset, self.min_saturation)
 
     @property
     def n_pixels(self) -> int:

@@ -257,10 +257,12 @@ class PCA(BufferModule):
         self._check(x, self.dim, "x")
         return (x - self.mean) @ self.components.T
 
-    def instance(self, b: torch.Tensor) -> torch.Tensor:
-        """(…, K) weights → (…, D) data ``x̄ + P b``."""
+    def instance(self, b: torch.Tensor, entries: torch.Tensor | None = None) -> torch.Tensor:
+        """(…, K) weights → (…, D) data ``x̄ + P b``; with ``entries`` (E,) long, only those → (…, E)."""
         self._check(b, self.n_components, "b")
-        return self.mean + b @ self.components
+        if entries is None:
+            return self.mean + b @ self.components
+        return self.mean[entries] + b @ self.components[:, entries]
 
     def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
         """(…, D) data → (…, D) its projection onto the model, ``instance(project(x))``."""
