@@ -30,7 +30,7 @@ from .evaluate import Evaluation, evaluate
 from .io.audio import temporary_beside
 from .io.video import write_video
 from .model import TalkingHead
-from .pipeline import animate, render
+from .pipeline import animate, render_animation
 from .synthetic import make_corpus
 
 __all__ = ["DemoResult", "run_demo"]
@@ -107,7 +107,7 @@ def run_demo(
         test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=FPS, progress=progress)
         head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
         anim = animate(head, test.audio, trellis="dp", parent="approximation")
-        frames = torch.cat(list(render(head, anim, progress=progress)))
+        frames = torch.cat(list(render_animation(head, anim, progress=progress)))
         evaluation = evaluate(head, test)
         head.save(model)
         write_video(video, frames, test.audio, fps=head.fps)

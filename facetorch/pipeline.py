@@ -6,7 +6,7 @@ the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that car
 each frame's face c placed at the face's mean pose, where the frames are rendered. The
 :class:`Animation`'s ``mouth_landmarks`` (T, 20, 2) are points 48–67 of those face landmarks,
 the points of the mouth that is drawn (``anim.mouth.mouth_landmarks`` are the mouth model's
-own). :func:`render` streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job
+own). :func:`render_animation` streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job
 on paths (model and audio in; video and an ``.npz`` of the trajectories out, each atomic), a
 picklable top-level function for process pools and dask.
 
@@ -18,7 +18,7 @@ Example:
     >>> anim = animate(head, corpus.audio[:32000])
     >>> anim.face_landmarks.shape, anim.mouth_landmarks.shape, anim.face_c.shape[0]
     (torch.Size([25, 68, 2]), torch.Size([25, 20, 2]), 25)
-    >>> next(render(head, anim, chunk=8)).shape
+    >>> next(render_animation(head, anim, chunk=8)).shape
     torch.Size([8, 64, 64, 3])
 """
 
@@ -41,7 +41,7 @@ from .io.audio import atomic_file, stream_audio
 from .io.video import write_video
 from .model import MouthAnimation, TalkingHead
 
-__all__ = ["Animation", "animate", "render", "animate_file", "NPZ_KEYS"]
+__all__ = ["Animation", "animate", "render_animation", "animate_file", "NPZ_KEYS"]
 
 NPZ_KEYS = ("face_landmarks", "mouth_landmarks", "mouth_c", "face_c")
 """Arrays of the ``.npz`` that :func:`animate_file` writes, one row per video frame."""
@@ -123,7 +123,7 @@ def animate(
     return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
 
 
-def render(
+def render_animation(
     head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool = False, workers: int = 1
 ) -> Iterator[torch.Tensor]:
     """Frames of an animation over the model's background, a chunk at a time.
@@ -213,7 +213,7 @@ def animate_file(
             np.savez(f, **{k: v.detach().to(torch.float32).numpy() for k, v in arrays.items()})
     # as many rendering threads as torch threads, while x264 (on one thread, the least CPU a
     # frame) encodes on the encoder's thread
-    chunks = render(head, anim, progress=progress, workers=torch.get_num_threads())
+    chunks = render_animation(head, anim, progress=progress, workers=torch.get_num_threads())
     frames = write_video(out_mp4, chunks, stream_audio(audio_path), fps=anim.fps, preset="ultrafast", threads=1)
     seconds = time.perf_counter() - start
     audio_seconds = anim.n_frames / anim.fps

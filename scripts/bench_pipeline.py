@@ -109,7 +109,7 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
     from facetorch.animation.parent import fit_parent
     from facetorch.io.audio import SAMPLE_RATE, load_audio
     from facetorch.model import TalkingHead
-    from facetorch.pipeline import animate, render
+    from facetorch.pipeline import animate, render_animation
 
     stages: dict[str, dict[str, float]] = {}
     with torch.no_grad():
@@ -129,7 +129,7 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
         sample: list[torch.Tensor] = []
 
         def render_all(workers: int) -> None:
-            for chunk in render(head, anim, workers=workers):
+            for chunk in render_animation(head, anim, workers=workers):
                 if sum(map(len, sample)) < SAMPLE:
                     sample.append(chunk)
 

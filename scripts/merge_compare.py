@@ -18,7 +18,7 @@ import torch
 from PIL import Image
 
 from facetorch import parent
-from facetorch.animation.render import render
+from facetorch.animation.render import render_frames
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
 from facetorch.synthetic import make_corpus
@@ -89,7 +89,7 @@ shapes = {  # eye points of each variant's geometry (aligned frames; the ratio i
 closed = blink > 0.5
 results, images = {}, {}
 for name, (params, leaves) in variants.items():
-    out = render(model, *params, corpus.frames, *pose, leaves=leaves)
+    out = render_frames(model, *params, corpus.frames, *pose, leaves=leaves)
     images[name] = out
     err = (opening(shapes[name]) - truth_open).abs()
     results[name] = {

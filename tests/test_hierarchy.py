@@ -151,7 +151,7 @@ def test_extract_and_synthesize_reproduce_training_frames(fitted):
         assert torch.allclose(data["lum"], yiq[:, 0], atol=2e-5)
         assert torch.allclose(data["sat"], torch.hypot(yiq[:, 1], yiq[:, 2]), atol=2e-5)
         # synthesis from the frame's parameters is close to the frame's texture
-        texture, shape = node.synthesize(*node.encode(corpus.frames[:4], corpus.landmarks[:4]))
+        shape, texture = node.synthesize(*node.encode(corpus.frames[:4], corpus.landmarks[:4]))
         target = to_reference(images, points, node.frame)
         mse = ((texture - target) ** 2)[..., node.frame.mask].mean()
         assert float(10 * torch.log10(1 / mse)) > 22
@@ -224,7 +224,7 @@ def test_state_dict_round_trip(fitted):
         for a, b in zip(got[name], want[name], strict=True):
             assert torch.equal(a, b)
     c = want["mouth"]
-    assert torch.equal(loaded["mouth"].synthesize(*c)[0], model["mouth"].synthesize(*c)[0])
+    assert torch.equal(loaded["mouth"].synthesize(*c)[1], model["mouth"].synthesize(*c)[1])
     # a config from before the low-pass (no texture_sigma) samples the frames as they are
     old = json.loads(json.dumps(model.config))
     for node in (old["tree"], *old["tree"]["children"]):
@@ -249,7 +249,7 @@ def test_synthesis_is_differentiable(fitted):
 
         # only the first pixels, to keep the numerical Jacobian small
         def fn(c, h, s):
-            return mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[0][..., mouth.frame.mask][..., :40]
+            return mouth.synthesize(c * 0.1, h * 0.01, s * 0.01)[1][..., mouth.frame.mask][..., :40]
 
         assert torch.autograd.gradcheck(fn, params)
     finally:
@@ -307,9 +307,9 @@ def test_float64_landmarks_fit_a_float64_node_and_encode_on_a_float32_one(fitted
     decoded = {}
     for dtype, node in fits.items():
         c, hue, sat = node.encode(corpus.frames, corpus.landmarks.to(dtype))
-        texture, shape = node.synthesize(c, hue, sat)
+        shape, texture = node.synthesize(c, hue, sat)
         assert texture.dtype == shape.dtype == dtype
-        decoded[dtype] = texture, shape
+        decoded[dtype] = shape, texture
     assert fits[torch.float32].appearance.n_components == fits[torch.float64].appearance.n_components
     for a, b in zip(decoded[torch.float32], decoded[torch.float64], strict=True):
         torch.testing.assert_close(a.double(), b, rtol=0, atol=1e-4)

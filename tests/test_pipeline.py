@@ -19,7 +19,7 @@ from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
 from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.model import TalkingHead
-from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render
+from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render_animation
 
 
 @functools.cache
@@ -90,7 +90,7 @@ def test_animate_other_methods_and_options(head, synth):
 
 def test_render_streams_the_frames(head, synth):
     anim = animate(head, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE])
-    chunks = list(render(head, anim, chunk=10))
+    chunks = list(render_animation(head, anim, chunk=10))
     assert [c.shape[0] for c in chunks] == [10, 10, 5]
     whole = torch.cat(chunks)
     assert whole.shape == (25, 64, 64, 3) and whole.dtype == torch.uint8

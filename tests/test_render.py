@@ -9,7 +9,7 @@ import scipy.ndimage
 import torch
 
 from facetorch import parent
-from facetorch.animation.render import feather_mask, render, render_chunks
+from facetorch.animation.render import feather_mask, render_chunks, render_frames
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
 from facetorch.errors import InputError
@@ -41,13 +41,13 @@ def _psnr_in_hull(a: torch.Tensor, b: torch.Tensor, model: Hierarchy, landmarks:
 
 def test_render_of_own_parameters_resembles_the_frame(fitted):
     corpus, model, codes, pose = fitted
-    out = render(model, *codes["face"], corpus.frames, *pose)
+    out = render_frames(model, *codes["face"], corpus.frames, *pose)
     assert out.dtype == torch.uint8 and out.shape == corpus.frames.shape
     psnr = _psnr_in_hull(out, corpus.frames, model, corpus.landmarks)
     assert float(psnr.min()) > PSNR_FLOOR_DB
     # at the mean pose and over another background it is still the face, not the frame
     grey = torch.full_like(corpus.frames[0], 128)
-    moved = render(model, *codes["face"], grey)
+    moved = render_frames(model, *codes["face"], grey)
     assert float(_psnr_in_hull(moved, corpus.frames, model, corpus.landmarks).mean()) < float(psnr.mean())
 
 
@@ -62,9 +62,9 @@ def same_frames(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 def test_batch_equals_singles_and_chunks(fitted):
     corpus, model, codes, pose = fitted
-    whole = render(model, *codes["face"], corpus.frames, *pose)
+    whole = render_frames(model, *codes["face"], corpus.frames, *pose)
     for i in (0, 7):
-        one = render(model, *(x[i : i + 1] for x in codes["face"]), corpus.frames[i], pose[0][i], pose[1][i])
+        one = render_frames(model, *(x[i : i + 1] for x in codes["face"]), corpus.frames[i], pose[0][i], pose[1][i])
         assert same_frames(one[0], whole[i])
     chunks = list(render_chunks(model, *codes["face"], corpus.frames, *pose, chunk=16))
     assert [c.shape[0] for c in chunks] == [16, 16, 8]
@@ -81,17 +81,17 @@ def test_an_empty_trajectory_renders_no_frames_of_the_background_size(fitted):
     empty = {name: tuple(x[:0] for x in params) for name, params in codes.items()}
     height, width = corpus.frames.shape[1:3]
     for background in (corpus.frames[0], corpus.frames[:0]):
-        out = render(model, *empty["face"], background, *(x[:0] for x in pose), leaves={"mouth": empty["mouth"]})
+        out = render_frames(model, *empty["face"], background, *(x[:0] for x in pose), leaves={"mouth": empty["mouth"]})
         assert out.shape == (0, height, width, 3) and out.dtype == torch.uint8
     chunks = list(render_chunks(model, *empty["face"], corpus.frames[0], chunk=8, workers=2))
     assert [c.shape for c in chunks] == [(0, height, width, 3)]
     # and an empty trajectory is checked like any other
     with pytest.raises(InputError, match="weights"):
-        render(model, empty["face"][0][:, :-1], None, None, corpus.frames[0])
+        render_frames(model, empty["face"][0][:, :-1], None, None, corpus.frames[0])
     with pytest.raises(InputError, match="uint8"):
-        render(model, *empty["face"], corpus.frames[0].float())
+        render_frames(model, *empty["face"], corpus.frames[0].float())
     with pytest.raises(InputError, match="frames"):
-        render(model, *empty["face"], corpus.frames[:1])
+        render_frames(model, *empty["face"], corpus.frames[:1])
 
 
 def test_feather_mask_against_scipy_erosion():
@@ -111,8 +111,8 @@ def test_pasting_a_leaf_changes_only_its_region_and_restores_the_mouth(fitted):
     corpus, model, codes, pose = fitted
     mouth_c = codes["mouth"]
     face = parent.approximation(model, *mouth_c)
-    base = render(model, *face, corpus.frames, *pose)
-    pasted = render(model, *face, corpus.frames, *pose, leaves={"mouth": mouth_c})
+    base = render_frames(model, *face, corpus.frames, *pose)
+    pasted = render_frames(model, *face, corpus.frames, *pose, leaves={"mouth": mouth_c})
     # the mouth pixels: the frame's mouth hull, dilated by the feather's reach
     mframe = model["mouth"].frame
     hull = from_reference(torch.ones(corpus.n_frames, 1, *mframe.size), corpus.landmarks[:, 48:], mframe, corpus.size)[
@@ -140,21 +140,21 @@ def test_bad_input(fitted):
     corpus, model, codes, pose = fitted
     c, b_hue, b_sat = codes["face"]
     with pytest.raises(InputError, match="tensor"):
-        render(model, c.tolist(), b_hue, b_sat, corpus.frames[0])
+        render_frames(model, c.tolist(), b_hue, b_sat, corpus.frames[0])
     with pytest.raises(InputError, match="uint8"):
-        render(model, c, b_hue, b_sat, corpus.frames[0].float())
+        render_frames(model, c, b_hue, b_sat, corpus.frames[0].float())
     with pytest.raises(InputError, match="both"):
-        render(model, c, b_hue, b_sat, corpus.frames[0], rotation=pose[0])
+        render_frames(model, c, b_hue, b_sat, corpus.frames[0], rotation=pose[0])
     with pytest.raises(InputError, match="NaN"):
-        render(model, c.clone().fill_(float("nan")), b_hue, b_sat, corpus.frames[0])
+        render_frames(model, c.clone().fill_(float("nan")), b_hue, b_sat, corpus.frames[0])
     with pytest.raises(InputError, match="weights"):
-        render(model, c[:, :-1], b_hue, b_sat, corpus.frames[0])
+        render_frames(model, c[:, :-1], b_hue, b_sat, corpus.frames[0])
     with pytest.raises(InputError, match="frames"):
-        render(model, c, b_hue, b_sat, corpus.frames[:3])
+        render_frames(model, c, b_hue, b_sat, corpus.frames[:3])
     with pytest.raises(InputError, match="eyes"):
-        render(model, c, b_hue, b_sat, corpus.frames[0], leaves={"eyes": codes["mouth"]})
+        render_frames(model, c, b_hue, b_sat, corpus.frames[0], leaves={"eyes": codes["mouth"]})
     with pytest.raises(InputError, match="feather"):
-        render(model, c, b_hue, b_sat, corpus.frames[0], feather=-1.0)
+        render_frames(model, c, b_hue, b_sat, corpus.frames[0], feather=-1.0)
     with pytest.raises(InputError, match="workers"):
         next(render_chunks(model, c, b_hue, b_sat, corpus.frames[0], workers=0))
     with pytest.raises(InputError, match="NaN"):  # a worker's error reaches the caller

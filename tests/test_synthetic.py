@@ -14,7 +14,7 @@ from matplotlib.path import Path as PolyPath
 from facetorch.errors import InputError
 from facetorch.io.layout import IBUG68, mouth_opening
 from facetorch.synthetic import PHONE_NAMES, make_corpus, make_speaker
-from facetorch.synthetic.face import FaceMotion, landmarks, render
+from facetorch.synthetic.face import FaceMotion, draw_face, landmarks
 from facetorch.synthetic.motion import MAX_ANGLE, MAX_SHIFT
 from facetorch.synthetic.phones import PHONES, coarticulate, sample_script
 
@@ -181,9 +181,9 @@ def test_small_features_are_box_filtered():
     # pixel centre x of the big image is at (x + 1/2)/s − 1/2 of the small one: scale the shift, offset the centre
     big_pose = pose.clone()
     big_pose[:, :2] = pose[:, :2] * s + (s - 1) * (0.5 - torch.tensor(speaker.face_centre))
-    big = render(speaker, FaceMotion(controls, motion.blink, big_pose), size * s).double()
+    big = draw_face(speaker, FaceMotion(controls, motion.blink, big_pose), size * s).double()
     reference = big.unflatten(1, (size, s)).unflatten(3, (size, s)).mean((2, 4))
-    out = render(speaker, motion, size).double()
+    out = draw_face(speaker, motion, size).double()
     marks = landmarks(speaker, motion, size)
     for idx in (slice(48, 68), slice(36, 42), slice(42, 48)):
         lo = (marks[:, idx].amin((0, 1)) - 2).long().tolist()

@@ -15,7 +15,7 @@ Example:
     >>> corpus = make_corpus(seconds=0.4, size=64, seed=2)
     >>> model = Hierarchy.fit(corpus, variance=0.9)
     >>> c, b_hue, b_sat = model.encode(corpus.frames, corpus.landmarks)["face"]
-    >>> render(model, c, b_hue, b_sat, corpus.frames[0]).shape
+    >>> render_frames(model, c, b_hue, b_sat, corpus.frames[0]).shape
     torch.Size([10, 64, 64, 3])
 """
 
@@ -39,7 +39,7 @@ from ..core.checks import check_shape
 from ..errors import InputError
 from .region import LeafParameters, LeafRegion
 
-__all__ = ["feather_mask", "render", "render_chunks"]
+__all__ = ["feather_mask", "render_frames", "render_chunks"]
 
 
 def feather_mask(mask: torch.Tensor, feather: float) -> torch.Tensor:
@@ -157,7 +157,7 @@ class _Renderer:
         pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
         canvas = _canvas(background, part, batch)
         with torch.no_grad():
-            texture, shape = node.synthesize(c, b_hue, b_sat)
+            shape, texture = node.synthesize(c, b_hue, b_sat)
             _paint(
                 canvas,
                 background[None] if background.dim() == 3 else canvas,
@@ -172,7 +172,7 @@ class _Renderer:
                 )
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
-                leaf_texture, leaf_shape = region.leaf.synthesize(*leaf_params)
+                leaf_shape, leaf_texture = region.leaf.synthesize(*leaf_params)
                 _paint(
                     canvas,
                     canvas,
@@ -279,7 +279,7 @@ def _ordered_map(fn: Callable[[Any], torch.Tensor], items: Sequence[Any], worker
         torch.set_num_threads(caller_threads)  # new threads take the last count set: give them the caller's back
 
 
-def render(
+def render_frames(
     model: Hierarchy | Node,
     c: torch.Tensor,
     b_hue: torch.Tensor | None,

@@ -325,21 +325,22 @@ class Node(BufferModule):
     def synthesize(
         self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """RGB texture and shape of model parameters (eq. 1–3), differentiable.
+        """Shape and RGB texture of model parameters (eq. 1–3), differentiable.
 
         Args:
             c: (B, k) appearance parameters.
             b_hue, b_sat: (B, K_hue), (B, K_sat) colour weights.
 
         Returns:
-            ``(texture, shape)``: (B, 3, h, w) RGB in the reference frame (zero outside
-            its mask, not clamped to [0, 1]) and (B, N, 2) the aligned shape.
+            ``(shape, texture)``: (B, N, 2) the aligned shape and (B, 3, h, w) RGB in the
+            reference frame (zero outside its mask, not clamped to [0, 1]), in the order of
+            :meth:`AppearanceModel.decode`.
         """
         shape, lum = self.appearance.decode(c)
         hue, sat = self.colour.decode(b_hue, b_sat)
         i, q = iq_from_hue_saturation(hue, sat)
         yiq = self.frame.unvectorize(torch.stack([lum, i, q], 1))
-        return yiq_to_rgb(yiq), shape
+        return shape, yiq_to_rgb(yiq)
 
     def place(
         self, shape: torch.Tensor, rotation: torch.Tensor | None = None, translation: torch.Tensor | None = None

@@ -25,7 +25,7 @@ import torch
 from ..errors import InputError
 from ..io.corpus import SAMPLE_RATE, Corpus
 from ..io.layout import IBUG68
-from .face import FaceMotion, landmarks, render
+from .face import FaceMotion, draw_face, landmarks
 from .motion import blinks, head_pose
 from .phones import CONTROLS, PHONE_NAMES, PHONES, coarticulate, sample_script
 from .speaker import Speaker, make_speaker
@@ -95,7 +95,7 @@ def make_corpus(
         blink=blinks(times, seed),
         pose=head_pose(times, seed),
     )
-    frames = render(identity, motion, size, progress=progress)
+    frames = draw_face(identity, motion, size, progress=progress)
     points = landmarks(identity, motion.to(torch.float32), size)
     audio = synthesize(script, identity, seed, n_samples, SAMPLE_RATE)
     meta = {

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from .motion import MAX_SHIFT
 from .speaker import Speaker
 
-__all__ = ["FaceMotion", "mouth_params", "landmarks", "render", "SUPERSAMPLE_SIZE", "samples_per_pixel"]
+__all__ = ["FaceMotion", "mouth_params", "landmarks", "draw_face", "SUPERSAMPLE_SIZE", "samples_per_pixel"]
 
 SUPERSAMPLE_SIZE = 256
 """Image size whose pixel spacing the small features' samples match at every size (README: the synthetic speaker)."""
@@ -409,7 +409,7 @@ def _supersampled(img: torch.Tensor, g: _Grid, draw) -> None:
     img.copy_(torch.nn.functional.avg_pool2d(samples, n))
 
 
-def render(
+def draw_face(
     speaker: Speaker, motion: FaceMotion, size: int, chunk: int | None = None, progress: bool = False
 ) -> torch.Tensor:
     """Draw the face for every frame, anti-aliased.
@@ -463,7 +463,7 @@ def render(
     ]
     n = samples_per_pixel(size)
     frames = torch.empty(T, size, size, 3, dtype=torch.uint8)
-    for a in tqdm(range(0, T, chunk), disable=not progress, desc="render", unit="chunk"):
+    for a in tqdm(range(0, T, chunk), disable=not progress, desc="draw", unit="chunk"):
         b = min(a + chunk, T)
         pose = motion.pose[a:b]
         img = background.expand(b - a, -1, -1, -1).clone()
