@@ -214,10 +214,6 @@ class _Problem:
         self.hue_defined = (self.target_sat >= leaf.colour.min_saturation).to(c.dtype)
         self.target_shape = self.region.place_shape(leaf_shape)
         self.noise = self.region.noise
-        colour = parent.colour
-        sub = self.region.sub_pixels
-        self.hue_base, self.hue_basis = colour.hue_offset[sub] + colour.hue.mean[sub], colour.hue.components[:, sub]
-        self.sat_base, self.sat_basis = colour.sat.mean[sub], colour.sat.components[:, sub]
 
     def appearance(self, c: torch.Tensor, rows: torch.Tensor, shape_weight: float) -> torch.Tensor:
         """(R,) luminance χ² (+ ``shape_weight`` × the leaf-shape χ²) of parent parameters
@@ -238,14 +234,14 @@ class _Problem:
 
     def hue(self, b_hue: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """(R,) hue χ², ``2 (1 − cos Δ)`` where the leaf's hue is defined, at fixed read positions."""
-        hue = self.hue_base + b_hue @ self.hue_basis
+        hue = self.region.parent_hue(b_hue)
         got = self.region.sample(torch.stack([torch.cos(hue), torch.sin(hue)], 1), positions[rows])
         agreement = (got * self.target_dir[rows]).sum(1)
         return (2 * (1 - agreement) * self.hue_defined[rows]).sum(-1) / self.noise["hue"]
 
     def sat(self, b_sat: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """(R,) saturation χ² at fixed read positions."""
-        sat = (self.sat_base + b_sat @ self.sat_basis).clamp_min(0)
+        sat = self.region.parent_sat(b_sat)
         got = self.region.sample(sat[:, None], positions[rows])[:, 0]
         return (self.target_sat[rows] - got).pow(2).sum(-1) / self.noise["sat"]
 

@@ -255,6 +255,24 @@ class LeafRegion:
         parameters of :meth:`leaf_reading`. Differentiable in c."""
         return self.leaf.appearance.encode(*self.leaf_reading(c))
 
+    @functools.cached_property
+    def _colour_rows(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parent's colour models on :attr:`sub_pixels`: hue offset + mean (S,), hue basis (K_hue, S),
+        saturation mean (S,), saturation basis (K_sat, S)."""
+        colour, sub = self.parent.colour, self.sub_pixels
+        hue, sat = colour.hue, colour.sat
+        return colour.hue_offset[sub] + hue.mean[sub], hue.components[:, sub], sat.mean[sub], sat.components[:, sub]
+
+    def parent_hue(self, b_hue: torch.Tensor) -> torch.Tensor:
+        """(B, K_hue) parent hue weights → (B, S) the parent's hue on :attr:`sub_pixels` (offset + PCA, not wrapped)."""
+        base, basis = self._colour_rows[:2]
+        return base + b_hue @ basis
+
+    def parent_sat(self, b_sat: torch.Tensor) -> torch.Tensor:
+        """(B, K_sat) parent saturation weights → (B, S) the parent's saturation on :attr:`sub_pixels` (≥ 0)."""
+        mean, basis = self._colour_rows[2:]
+        return (mean + b_sat @ basis).clamp_min(0)
+
     def colour_reading(self, b_hue: torch.Tensor, b_sat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The parent's colour in the leaf region, as the leaf's colour data, at the mean parent shape.
 
@@ -266,10 +284,7 @@ class LeafRegion:
             difference from the leaf's offset, 0 where the saturation is below the leaf's
             floor) and the saturation.
         """
-        colour = self.parent.colour
-        sub = self.sub_pixels
-        hue = colour.hue_offset[sub] + colour.hue.mean[sub] + b_hue @ colour.hue.components[:, sub]
-        sat = (colour.sat.mean[sub] + b_sat @ colour.sat.components[:, sub]).clamp_min(0)
+        hue, sat = self.parent_hue(b_hue), self.parent_sat(b_sat)
         positions = self.parent_positions(self.parent.mean_shape[None]).expand(b_hue.shape[0], -1, -1)
         cos, sin, sat = self.sample(torch.stack([torch.cos(hue), torch.sin(hue), sat], 1), positions).unbind(1)
         return self.leaf.colour.hue_difference(torch.atan2(sin, cos), sat), sat
