@@ -23,6 +23,7 @@ from facetorch.appearance.warp import (
     to_reference,
     triangulate,
 )
+from facetorch.appearance.warp import barycentric as barycentric_of
 from facetorch.errors import InputError, ModelFileError
 
 # a small face-like outline: a ring of 10 points around 3 inner ones (well-conditioned Delaunay)
@@ -416,3 +417,17 @@ def test_bad_inputs_raise_input_errors(frame: ReferenceFrame) -> None:
         )
     with pytest.raises(InputError, match="texture vector"):
         frame.unvectorize(torch.zeros(1, 3, frame.n_pixels + 1))
+
+
+def test_barycentric_solves_the_triangles_linear_system_and_marks_degenerate_ones_outside() -> None:
+    g = torch.Generator().manual_seed(5)
+    vertices = torch.rand(50, 3, 2, generator=g, dtype=torch.float64) * 100
+    points = torch.rand(50, 2, generator=g, dtype=torch.float64) * 100
+    lam = barycentric_of(points, vertices)
+    # the independent reference: [v_0 v_1 v_2; 1 1 1] λ = [p; 1], solved by LAPACK
+    system = torch.cat([vertices.transpose(1, 2), torch.ones(50, 1, 3, dtype=torch.float64)], 1)
+    want = torch.linalg.solve(system, torch.cat([points, torch.ones(50, 1, dtype=torch.float64)], 1))
+    torch.testing.assert_close(lam, want, rtol=0, atol=1e-9)
+    flat = torch.tensor([[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]], dtype=torch.float64)  # collinear: no area
+    outside = barycentric_of(torch.tensor([[1.0, 1.0]], dtype=torch.float64), flat)
+    assert bool(torch.isfinite(outside).all()) and float(outside.amin()) < -1

@@ -28,6 +28,7 @@ import torch
 
 from ..appearance.hierarchy import Node
 from ..appearance.shape import procrustes
+from ..appearance.warp import barycentric
 from ..core.pca import PCA
 
 __all__ = ["LeafRegion", "LeafParameters"]
@@ -42,27 +43,11 @@ LeafParameters = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]
 # --------------------------------------------------------------------------- geometry
 
 
-def _barycentric(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
-    """Barycentric coordinates of ``points (..., 2)`` in triangles ``vertices (..., 3, 2)`` → (..., 3).
-
-    Degenerate triangles give coordinates far outside (never "inside"), without inf or NaN.
-    """
-    a, b, c = vertices.unbind(-2)
-    e1, e2, d = b - a, c - a, points - a
-    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
-    area = cross(e1, e2)
-    ok = area.abs() > 1e-12
-    area = torch.where(ok, area, torch.ones_like(area))
-    l1 = torch.where(ok, cross(d, e2) / area, torch.full_like(area, -1e6))
-    l2 = torch.where(ok, cross(e1, d) / area, torch.full_like(area, -1e6))
-    return torch.stack([1 - l1 - l2, l1, l2], -1)
-
-
 def _locate(points: torch.Tensor, vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Triangle (of ``triangles (M, 3)``) that best holds each point: the one whose smallest barycentric
     coordinate is largest (the containing one if any). ``points (..., Q, 2)``, ``vertices (..., N, 2)``
     → (..., Q) long."""
-    lam = _barycentric(points[..., :, None, :], vertices[..., triangles, :][..., None, :, :, :])
+    lam = barycentric(points[..., :, None, :], vertices[..., triangles, :][..., None, :, :, :])
     return lam.amin(-1).argmax(-1)
 
 
@@ -168,7 +153,7 @@ class LeafRegion:
         lo, hi = dst.amin(0) - 1, dst.amax(0) + 1
         near = ((centres >= lo) & (centres <= hi)).all(-1).nonzero().squeeze(1)
         tri = _locate(centres[near], dst, lframe.triangles)
-        lam = _barycentric(centres[near], dst[lframe.triangles[tri]])
+        lam = barycentric(centres[near], dst[lframe.triangles[tri]])
         inside = lam.amin(-1) >= _INSIDE
         src = (lam[inside, :, None] * lframe.points.double()[lframe.triangles[tri[inside]]]).sum(-2)
         index, weight = _taps(src, lframe.mask, _lookup(lframe.pixels, lframe.size))
@@ -221,12 +206,12 @@ class LeafRegion:
         )
         tri = self.start_triangle.expand(parent_shape.shape[0], -1)
         batch = torch.arange(parent_shape.shape[0])[:, None, None]
-        lam = _barycentric(q, parent_shape[batch, triangles[tri]])
+        lam = barycentric(q, parent_shape[batch, triangles[tri]])
         bad = (lam.detach().amin(-1) < _INSIDE).nonzero(as_tuple=True)
         if bad[0].numel():
             found = _locate(q.detach()[bad][:, None], parent_shape.detach()[bad[0]], triangles[self.candidates])
             tri = tri.index_put(bad, self.candidates[found[:, 0]])
-            lam = _barycentric(q, parent_shape[batch, triangles[tri]])
+            lam = barycentric(q, parent_shape[batch, triangles[tri]])
         corners = self.parent.frame.points.to(parent_shape.dtype)[triangles[tri]]  # (B, P_l, 3, 2)
         return (lam[..., None] * corners).sum(-2)
 

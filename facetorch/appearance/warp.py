@@ -84,6 +84,7 @@ from ..core.checks import check_finite, check_shape
 from ..errors import InputError, ModelFileError
 
 __all__ = [
+    "barycentric",
     "triangulate",
     "rasterize",
     "ReferenceFrame",
@@ -117,19 +118,25 @@ def _twice_area(v: torch.Tensor) -> torch.Tensor:
     return d[..., 0, 0] * d[..., 1, 1] - d[..., 0, 1] * d[..., 1, 0]
 
 
-def _barycentric_rows(v: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
-    """Barycentric coordinates as affine functions: ``L: (..., 3, 3)`` with ``λ = L @ (x, y, 1)``.
+def barycentric(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """Barycentric coordinates of ``points (..., 2)`` in triangles ``vertices (..., 3, 2)`` → (..., 3).
 
-    Args:
-        v: triangle vertices ``(..., 3, 2)``.
-        ok: ``(...)`` bool, triangles to solve; the others get a unit denominator so that
-            neither the values nor their gradients become infinite.
+    ``λ`` sums to 1 and ``points = Σ_a λ_a vertices_a``; differentiable in both. A degenerate
+    triangle (doubled area ≤ 1e-12) gives coordinates far outside (never "inside"), without inf or NaN.
+
+    Example:
+        >>> barycentric(torch.tensor([[1.0, 1.0]]), torch.tensor([[[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]]]))
+        tensor([[0.5000, 0.2500, 0.2500]])
     """
-    nxt = v[..., [1, 2, 0, 2, 0, 1], :]  # vertices a+1 and a+2 for a = 0, 1, 2
-    (x1, y1), (x2, y2) = nxt[..., :3, :].unbind(-1), nxt[..., 3:, :].unbind(-1)
-    rows = torch.stack([y1 - y2, x2 - x1, x1 * y2 - x2 * y1], dim=-1)
-    area2 = _twice_area(v)
-    return rows / torch.where(ok, area2, torch.ones_like(area2))[..., None, None]
+    a, b, c = vertices.unbind(-2)
+    e1, e2, d = b - a, c - a, points - a
+    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
+    area = cross(e1, e2)
+    ok = area.abs() > 1e-12
+    area = torch.where(ok, area, torch.ones_like(area))
+    l1 = torch.where(ok, cross(d, e2) / area, torch.full_like(area, -1e6))
+    l2 = torch.where(ok, cross(e1, d) / area, torch.full_like(area, -1e6))
+    return torch.stack([1 - l1 - l2, l1, l2], -1)
 
 
 def _degenerate(area2: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -554,10 +561,8 @@ class ReferenceFrame(nn.Module):
         if pixels.numel() == 0:
             raise InputError("reference frame: the triangles cover no pixel centre")
         tri = index.flatten()[pixels]
-        verts = self.points.double()[self.triangles]
-        rows = _barycentric_rows(verts, torch.ones(verts.shape[0], dtype=torch.bool, device=verts.device))[tri]
-        xy1 = torch.stack([pixels % width, torch.div(pixels, width, rounding_mode="floor"), torch.ones_like(pixels)], 1)
-        bary = (rows @ xy1.double()[:, :, None]).squeeze(-1)  # (P, 3)
+        xy = torch.stack([pixels % width, torch.div(pixels, width, rounding_mode="floor")], 1).double()
+        bary = barycentric(xy, self.points.double()[self.triangles[tri]])  # (P, 3)
         interp = torch.zeros(pixels.numel(), self.points.shape[0], dtype=torch.float64, device=bary.device)
         interp.scatter_(1, self.triangles[tri], bary)
         dtype = self.points.dtype
