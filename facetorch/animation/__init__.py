@@ -1,1 +1,1 @@
-"""Animation: the trellis over training mouths, the parent (face) fits, rendering of face parameters."""
+"""Animation: the trellis over training mouths, leaf regions, the parent (face) fits, rendering of face parameters."""

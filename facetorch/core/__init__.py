@@ -1,4 +1,4 @@
-"""The floor every layer stands on: argument checks, buffer-holding modules, PCA.
+"""The floor every layer stands on: argument checks, buffer-holding modules, PCA, batched minimisers.
 
 Nothing here imports another layer of facetorch.
 """
