@@ -5,7 +5,7 @@ exact landmarks. 5 keyframes are picked by ``select_keyframes`` on the ground tr
 the other 95 frames are tracked by
 
 * ``gradient`` — L-BFGS through the differentiable warp (the default),
-* ``simplex`` — SciPy's Nelder–Mead per frame (the paper's downhill simplex),
+* ``simplex`` — Nelder–Mead per frame (the paper's downhill simplex; scipy's steps, by :mod:`facetorch.core.optim`),
 
 each at its default budget. A second run of each on the same material gives the
 best-of-2 time (the machine may be shared: the least disturbed run is the closest to the
