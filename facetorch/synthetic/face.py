@@ -1,7 +1,7 @@
 """The synthetic face: analytic feature curves, their 68 iBUG landmarks, and a batched renderer.
 
 Every feature outline is an analytic curve of the mouth controls, blink and head pose
-(:func:`landmarks` gives the 68 points on them, exactly the drawn geometry); :func:`render`
+(:func:`landmarks` gives the 68 points on them, exactly the drawn geometry); :func:`draw_face`
 draws the face as signed-distance coverage, the small features supersampled, to
 (T, size, size, 3) uint8 frames.
 
@@ -9,7 +9,7 @@ Example:
     >>> import torch
     >>> from facetorch.synthetic.speaker import make_speaker
     >>> motion = FaceMotion(torch.full((2, 4), 0.5), torch.zeros(2), torch.zeros(2, 3))
-    >>> render(make_speaker(0), motion, 64).shape, landmarks(make_speaker(0), motion, 64).shape
+    >>> draw_face(make_speaker(0), motion, 64).shape, landmarks(make_speaker(0), motion, 64).shape
     (torch.Size([2, 64, 64, 3]), torch.Size([2, 68, 2]))
 """
 
