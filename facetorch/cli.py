@@ -429,7 +429,8 @@ def _animate(args: argparse.Namespace) -> str:
         )
     also = f" and {args.params}" if args.params else ""
     return (
-        f"wrote {args.out}{also}: {_count(s['frames'], 'frame')} at {s['fps']:g} fps from {s['audio_seconds']:.2f} s of audio "
+        f"wrote {args.out}{also}: {_count(s['frames'], 'frame')} at {s['fps']:g} fps "
+        f"from {s['audio_seconds']:.2f} s of audio "
         f"in {s['seconds']:.1f} s ({s['realtime_factor']:.1f}x real time)"
     )
 
@@ -588,7 +589,8 @@ def _track(args: argparse.Namespace) -> str:
         np.save(f, landmarks.numpy())
     return (
         f"wrote {args.out}: {_count(n_frames, 'frame')} from {_count(keys.numel(), 'keyframe')} ({args.method}), "
-        f"median fit error {float(result.error.nanmedian()):.2f} grey levels, {_count(int(result.failed.sum()), 'failed frame')}"
+        f"median fit error {float(result.error.nanmedian()):.2f} grey levels, "
+        f"{_count(int(result.failed.sum()), 'failed frame')}"
     )
 
 
@@ -597,7 +599,8 @@ def _track(args: argparse.Namespace) -> str:
 
 def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
-    return f"{_count(corpus.n_frames, 'frame')} {w}x{h} at {corpus.fps:g} fps, {corpus.audio.shape[0] / corpus.sample_rate:.2f} s of audio"
+    seconds = corpus.audio.shape[0] / corpus.sample_rate
+    return f"{_count(corpus.n_frames, 'frame')} {w}x{h} at {corpus.fps:g} fps, {seconds:.2f} s of audio"
 
 
 def _add_selection(p: argparse.ArgumentParser, verb: str) -> None:

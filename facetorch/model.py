@@ -145,7 +145,7 @@ def _runs(used: Tensor) -> list[tuple[int, int]]:
     breaks = (torch.diff(used) != 1).nonzero().squeeze(1) + 1
     starts = torch.cat([torch.zeros(1, dtype=torch.long), breaks])
     ends = torch.cat([breaks, torch.tensor([used.numel()])])
-    return [(int(used[s]), int(used[e - 1]) + 1) for s, e in zip(starts, ends)]
+    return [(int(used[s]), int(used[e - 1]) + 1) for s, e in zip(starts, ends, strict=True)]
 
 
 def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
@@ -187,7 +187,9 @@ def estimate_lag(app_runs: list[Tensor], speech_runs: list[Tensor], n_app: int, 
 
     def unexplained(lag: int) -> float:
         pairs = [
-            (a[: a.shape[0] - lag, :n_app], b[lag:]) for a, b in zip(app_runs, speech_runs) if a.shape[0] - lag >= 2
+            (a[: a.shape[0] - lag, :n_app], b[lag:])
+            for a, b in zip(app_runs, speech_runs, strict=True)
+            if a.shape[0] - lag >= 2
         ]
         y = torch.cat([a for a, _ in pairs]).double()
         x = torch.cat([b for _, b in pairs]).double()
@@ -405,7 +407,8 @@ class TalkingHead(BufferModule):
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(
-                f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; {states} states need more"
+                f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; "
+                f"{states} states need more"
             )
         if lag is None:
             lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
@@ -470,7 +473,8 @@ class TalkingHead(BufferModule):
         m = k_seen if app_components is None else app_components
         if not 1 <= m <= k_seen:
             raise InputError(
-                f"app_components must lie in [1, {k_seen}] (the observed mouth model's components), got {app_components}"
+                f"app_components must lie in [1, {k_seen}] (the observed mouth model's components), "
+                f"got {app_components}"
             )
         if lag < 0:
             raise InputError(f"lag must be ≥ 0 frames, got {lag}")

@@ -364,7 +364,10 @@ def simplex(
         if threshold is None:
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
-        appearance = lambda c, rows: problem.appearance(c, rows, shape_weight)  # noqa: E731
+
+        def appearance(c, rows):
+            return problem.appearance(c, rows, shape_weight)
+
         return _fit(
             parent,
             problem,
@@ -379,7 +382,10 @@ def simplex(
 
 def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
     if init is None:
-        zeros = lambda pca: leaf_c.new_zeros(leaf_c.shape[0], pca.n_components)  # noqa: E731
+
+        def zeros(pca):
+            return leaf_c.new_zeros(leaf_c.shape[0], pca.n_components)
+
         return ParentFit(zeros(parent.appearance.combined), zeros(parent.colour.hue), zeros(parent.colour.sat))
     c, b_hue, b_sat = parent.check_parameters(*init, who="init")
     if c.shape[0] != leaf_c.shape[0]:

@@ -664,4 +664,4 @@ def _pick(
 
 def _join(parts: list[TrellisResult]) -> TrellisResult:
     """The blocks' results side by side in time."""
-    return TrellisResult(*(None if field[0] is None else torch.cat(field, 1) for field in zip(*parts)))
+    return TrellisResult(*(None if field[0] is None else torch.cat(field, 1) for field in zip(*parts, strict=True)))

@@ -130,7 +130,10 @@ def barycentric(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
     """
     a, b, c = vertices.unbind(-2)
     e1, e2, d = b - a, c - a, points - a
-    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
+
+    def cross(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
     area = cross(e1, e2)
     ok = area.abs() > 1e-12
     area = torch.where(ok, area, torch.ones_like(area))
