@@ -1,40 +1,21 @@
-r"""The dual HMM: mouth appearance states decoded from speech (paper section 3.1).
+"""The dual HMM: mouth appearance states decoded from speech (paper section 3.1).
 
-Training pairs one 50 Hz speech vector ``b_n`` (speech PCA weights) with one mouth
-appearance vector ``c_n`` (the 25 fps parameters interpolated to 50 Hz), n = 1 … N.
-
-1. **λA** = (T_A, B_A, π_A): a full-covariance Gaussian HMM fitted on the c sequences by
-   Baum–Welch (:meth:`facetorch.hmm.GaussianHMM.fit`); its posteriors γ_n(k) = P(q_n = k | c).
-2. **λS** shares λA's transitions and initial distribution; its Gaussians are re-estimated
-   from the speech vectors with λA's posteriors as weights (Brand's "voice puppetry" trick)::
-
-       μ_S,k = Σ_n γ_n(k) s_n / Σ_n γ_n(k)
-       Σ_S,k = Σ_n γ_n(k) (s_n − μ_S,k)(s_n − μ_S,k)ᵀ / Σ_n γ_n(k)      (floored)
-
-   where s_n is b_n (``speech_deltas=0``, the default and the paper's λS) or, as an option,
-   b_n with its regression deltas Δb_n (``speech_deltas=1``) and ΔΔb_n (``2``) over ±2 frames
-   within its run (:func:`facetorch.speech.with_deltas`; a departure, the usual speech front
-   end). The deltas let λS see ±40/80 ms of the neighbouring sounds, on which the mouth state
-   depends (coarticulation). On the synthetic speaker (60 s, 16 states) they raise the share
-   of training speech frames decoded into their allocated state from 0.34 to 0.67 (``2``), but
-   on held-out speech only from 0.29 to 0.33, and the dp trellis's held-out mouth-opening
-   correlation falls from 0.94 to 0.92 — hence not the default (``scripts/dual_hmm_agreement.py``).
-   The b_S block of λS (``speech_means``, ``speech_covars``: each state Gaussian's marginal
-   on b_n) is what the trellis's speech distance uses, so equations (4) and (5) compare b_S
-   as the paper defines it whatever λS observes.
-3. **Allocation**: every training frame n — its c_n and its b_n together — is given to the
-   λA state nearest to c_n in Mahalanobis distance, (c_n − μ_A,k)ᵀ Σ_A,k⁻¹ (c_n − μ_A,k).
-   These groups are the trellis columns (:mod:`facetorch.trellis`).
-4. **Decoding** new speech (its b_S, and deltas taken the same way if λS observes them):
-   Viterbi through λS gives a λA state per 50 Hz frame. A state that received no training
-   frame at allocation cannot fill a trellis column; it is replaced by
-   the non-empty state whose λA mean is nearest in that state's Mahalanobis metric, and the
-   replacements are counted.
+Training pairs 50 Hz speech vectors b_n (N, d_S) with mouth appearance vectors c_n (N, d_A), the
+25 fps parameters interpolated to 50 Hz. **λA** = (T_A, B_A, π_A) is a full-covariance Gaussian
+HMM fitted on the c sequences by Baum–Welch, with posteriors γ_n(k). **λS** shares T_A and π_A;
+its Gaussians are re-estimated from the speech with γ as weights (Brand's voice puppetry):
+``μ_S,k = Σ_n γ_n(k) s_n / Σ_n γ_n(k)`` and the γ-weighted covariance about it (floored), where
+s_n is b_n (``speech_deltas=0``, the paper's λS) or b_n with its deltas (1) and ΔΔ (2). The
+b_S block of λS (``speech_means``, ``speech_covars``) is what the trellis's speech distance
+uses. **Allocation**: each training frame goes to the λA state nearest its c_n in Mahalanobis
+distance; these groups are the trellis columns. **Decoding** new speech: Viterbi through λS, a
+λA state per 50 Hz frame; a state without training frames is replaced by the non-empty state
+whose mean is nearest in its metric, and the replacements are counted.
 
 Example:
     >>> import torch
     >>> g = torch.Generator().manual_seed(0)
-    >>> labels = (torch.arange(400) // 20) % 2                        # two alternating "visemes"
+    >>> labels = (torch.arange(400) // 20) % 2  # two alternating "visemes"
     >>> app = torch.randn(400, 2, generator=g) * 0.1 + labels[:, None] * 3.0
     >>> speech = torch.randn(400, 3, generator=g) * 0.1 - labels[:, None] * 2.0
     >>> dual = DualHMM.fit([app], [speech], n_states=2, seed=0)
