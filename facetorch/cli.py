@@ -464,7 +464,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def _evaluate(args: argparse.Namespace) -> str:
     from .evaluate import evaluate
-    from .io.audio import atomic_file
+    from .io.files import atomic_file
     from .model import TalkingHead
 
     _input_file(args.model, "a model file")
@@ -517,7 +517,7 @@ def _annotate(args: argparse.Namespace) -> str:
     import numpy as np
 
     from .annotate import annotate_video
-    from .io.audio import atomic_file
+    from .io.files import atomic_file
 
     _input_file(args.video, "a video file")
     _output_file(args.out)
@@ -555,7 +555,7 @@ def _track(args: argparse.Namespace) -> str:
     import numpy as np
 
     from .errors import LandmarkError
-    from .io.audio import atomic_file
+    from .io.files import atomic_file
     from .io.clips import load_landmarks
     from .io.video import read_video
     from .track import load_keyframes, select_keyframes, track

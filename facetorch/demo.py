@@ -27,7 +27,7 @@ import torch
 
 from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
-from .io.audio import temporary_beside
+from .io.files import temporary_beside
 from .io.video import write_video
 from .model import TalkingHead
 from .pipeline import animate, render_animation

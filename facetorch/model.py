@@ -72,8 +72,8 @@ from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA, BufferModule
 from .errors import FitError, InputError, MediaError, ModelFileError
-from .io.audio import atomic_file
 from .io.corpus import SAMPLE_RATE, Corpus
+from .io.files import atomic_file, one_line
 from .speech.dual_hmm import Decoded, DualHMM
 from .speech.features import FRAME_RATE, SPEECH_KINDS, SpeechModel, interpolate_at, resample_frames
 from .speech.phones import require_phones
@@ -719,7 +719,7 @@ class TalkingHead(BufferModule):
             ) from None
         except Exception as err:  # the unpickler of a damaged archive fails in many ways (bad UTF-8, keys, sizes)
             raise ModelFileError(
-                f"{path}: not a readable model file (truncated or corrupt: {' '.join(str(err).split())[:120]})"
+                f"{path}: not a readable model file (truncated or corrupt: {one_line(err)[:120]})"
             ) from None
         if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":
             raise ModelFileError(f"{path}: not a facetorch model file")
@@ -741,4 +741,4 @@ class TalkingHead(BufferModule):
         try:
             return cls.from_state(state, json.loads(config))
         except (KeyError, RuntimeError, ValueError, TypeError) as err:
-            raise ModelFileError(f"{path}: inconsistent model file ({' '.join(str(err).split())[:120]})") from None
+            raise ModelFileError(f"{path}: inconsistent model file ({one_line(err)[:120]})") from None

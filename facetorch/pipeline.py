@@ -37,7 +37,8 @@ import torch
 
 from .animation.parent import ParentFit, fit_parent
 from .animation.render import render_chunks
-from .io.audio import atomic_file, stream_audio
+from .io.audio import stream_audio
+from .io.files import atomic_file
 from .io.video import write_video
 from .model import MouthAnimation, TalkingHead
 

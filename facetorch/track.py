@@ -43,6 +43,7 @@ from .core.checks import check_shape
 from .core.optim import lbfgs, nelder_mead
 from .core.pca import PCA, BufferModule
 from .errors import FitError, InputError, LandmarkError
+from .io.files import one_line
 
 __all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
 
@@ -460,7 +461,7 @@ def load_keyframes(
     except FileNotFoundError:
         raise LandmarkError(f"{name}: no such keyframes file") from None
     except Exception as e:  # a damaged archive fails in many ways: BadZipFile (a CRC), EOFError, ValueError
-        raise LandmarkError(f"{name}: unreadable keyframes file ({' '.join(str(e).split())})") from None
+        raise LandmarkError(f"{name}: unreadable keyframes file ({one_line(e)})") from None
     missing = [k for k in ("frames", "landmarks") if k not in arrays]
     if missing:
         raise LandmarkError(f"{name}: keyframes file lacks the array {missing[0]!r} (needs 'frames' and 'landmarks')")

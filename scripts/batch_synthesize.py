@@ -48,6 +48,7 @@ from tqdm.auto import tqdm
 
 from facetorch.cli import print_result
 from facetorch.errors import FacetorchError, InputError
+from facetorch.io.files import one_line
 from facetorch.model import TalkingHead
 from facetorch.pipeline import animate_file
 
@@ -141,17 +142,13 @@ def find_jobs(in_dir: Path, out_dir: Path) -> list[Job]:
     return [Job(p, out_dir / f"{p.stem}.mp4", out_dir / f"{p.stem}.npz") for p in files]
 
 
-def _reason(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__
-
-
 def _animate_or_reason(model: Path, audio: Path, video: Path, params: Path, **options: str) -> dict[str, Any] | str:
     """:func:`animate_file`'s summary, or the one-line reason it failed, returned rather than
     raised: a dask worker logs each task that raises over many lines, traceback and all."""
     try:
         return animate_file(model, audio, video, params, **options)
     except (FacetorchError, OSError) as e:
-        return _reason(e)
+        return one_line(e)
 
 
 def _serial_futures(jobs: list[Job], model: Path, options: dict[str, str]) -> Iterator[tuple[Job, Future]]:
@@ -191,7 +188,7 @@ def _dask_client(workers: int, scheduler: str | None) -> Iterator[Any]:
         try:
             client = Client(scheduler or cluster)
         except (OSError, TimeoutError, ValueError) as e:
-            raise InputError(f"cannot reach the dask scheduler at {scheduler}: {_reason(e)}") from None
+            raise InputError(f"cannot reach the dask scheduler at {scheduler}: {one_line(e)}") from None
         with client:
             n_workers = max(1, len(client.scheduler_info()["workers"]))
             client.run(torch.set_num_threads, max(1, (os.cpu_count() or 1) // n_workers))
@@ -289,7 +286,7 @@ def run_batch(
                     try:
                         result = future.result()
                     except (FacetorchError, OSError) as e:
-                        result = _reason(e)
+                        result = one_line(e)
                     if isinstance(result, str):  # the reason it failed
                         summary.failed.append((job.audio, result))
                         if report is not None:
@@ -379,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
             report=report,
         )
     except (FacetorchError, OSError) as e:
-        reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else _reason(e)
+        reason = f"{e.filename}: {e.strerror}" if isinstance(e, OSError) and e.filename and e.strerror else one_line(e)
         print(f"batch_synthesize: error: {reason}", file=sys.stderr)
         return 2
     unwritten = print_result(summary.line(), prog="batch_synthesize")

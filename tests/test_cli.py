@@ -325,7 +325,7 @@ _TERMINATED_MIDWAY = """
 import sys, time
 from pathlib import Path
 import facetorch.io.corpus
-from facetorch.io.audio import atomic_file
+from facetorch.io.files import atomic_file
 from facetorch.cli import main
 
 def saving_slowly(corpus, out, progress=False):

@@ -20,12 +20,10 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import torchaudio
 import torchaudio.functional as AF
 
 from ..errors import InputError, MediaError
+from .files import atomic_file, one_line, positive_int
 
 __all__ = [
     "SAMPLE_RATE",
@@ -46,8 +45,6 @@ __all__ = [
     "save_wav",
     "to_mono",
     "resample_to",
-    "atomic_file",
-    "temporary_beside",
 ]
 
 SAMPLE_RATE = 32_000
@@ -86,7 +83,7 @@ def resample_to(wave: torch.Tensor, sr: int, target: int = SAMPLE_RATE) -> torch
     Returns:
         (..., ceil(N · target / sr)) float waveform; ``wave`` itself if ``sr == target``.
     """
-    sr, target = _positive_int(sr, "sample rate"), _positive_int(target, "target sample rate")
+    sr, target = positive_int(sr, "sample rate"), positive_int(target, "target sample rate")
     if sr == target:
         return wave
     return AF.resample(wave, sr, target)
@@ -140,8 +137,8 @@ def stream_audio(
             unreadable or has no audio stream; NaN / infinite samples when the block
             holding them is reached; a file without samples at the end.
     """
-    sample_rate = _positive_int(sample_rate, f"sample_rate for {path}")
-    block_samples = _positive_int(block_samples, f"block_samples for {path}")
+    sample_rate = positive_int(sample_rate, f"sample_rate for {path}")
+    block_samples = positive_int(block_samples, f"block_samples for {path}")
     pieces = _decode(Path(path))
     sr, _ = next(pieces)
     mono = (to_mono(piece) for piece in pieces)
@@ -244,7 +241,7 @@ def _read_soundfile(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
             for data in file.blocks(_READ_FRAMES, dtype="float32", always_2d=True):
                 yield torch.from_numpy(data).T
     except (sf.LibsndfileError, RuntimeError) as e:
-        raise MediaError(f"{path}: unreadable or corrupt audio file ({_one_line(e)})") from None
+        raise MediaError(f"{path}: unreadable or corrupt audio file ({one_line(e)})") from None
 
 
 def _read_av(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
@@ -273,7 +270,7 @@ def _read_av(path: Path) -> Iterator[tuple[int, float] | torch.Tensor]:
     except MediaError:
         raise
     except (av.error.FFmpegError, OSError, ValueError) as e:
-        raise MediaError(f"{path}: unreadable or corrupt media file ({_one_line(e)})") from None
+        raise MediaError(f"{path}: unreadable or corrupt media file ({one_line(e)})") from None
 
 
 def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
@@ -292,7 +289,7 @@ def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
             positive integer (nothing is written).
         MediaError: if the file cannot be written (nothing is left behind).
     """
-    sr = _positive_int(sr, f"sample rate for {path}")
+    sr = positive_int(sr, f"sample rate for {path}")
     if wave.ndim not in (1, 2) or wave.shape[-1] == 0:
         raise InputError(f"wave must be a non-empty (N,) or (C, N) tensor, got {tuple(wave.shape)}")
     if not bool(torch.isfinite(wave).all()):
@@ -301,66 +298,3 @@ def save_wav(path: str | os.PathLike, wave: torch.Tensor, sr: int) -> None:
     data = data if data.ndim == 1 else data.T
     with atomic_file(path) as tmp:
         sf.write(tmp, data, sr, subtype="FLOAT", format="WAV")
-
-
-def temporary_beside(path: Path, suffix: str) -> Path:
-    """A new empty file ``.{name}.xxxx{suffix}`` in ``path``'s folder, readable as a finished file would be.
-
-    Raises:
-        OSError: if the folder cannot take a new file.
-    """
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    os.chmod(name, 0o644)  # mkstemp's 0600 would otherwise survive the rename
-    return Path(name)
-
-
-@contextlib.contextmanager
-def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it to ``path`` if the block succeeds.
-
-    On any error the temporary file is removed, so a reader never sees a half-written
-    ``path``. The temporary name keeps the suffix (``.out.mp4.xxxx.part.mp4``) so
-    that writers which guess a format from it still work.
-
-    Raises:
-        MediaError: if the folder cannot be written.
-    """
-    path = Path(path)
-    try:
-        tmp = temporary_beside(path, f".part{path.suffix}")
-    except OSError as e:
-        raise MediaError(f"cannot write {path}: {e.strerror or e}") from None
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise MediaError(f"cannot write {path}: {e.strerror or e}") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _positive_int(value: float, name: str) -> int:
-    """``value`` as an ``int`` if it is a whole number > 0 (``32000.0`` is, ``32000.7`` is not).
-
-    Raises:
-        InputError: ``"{name} must be a positive integer, got {value}"`` otherwise
-            (zero, negative, fractional, infinite, NaN or not a number).
-
-    Example:
-        >>> _positive_int(32000.0, "sample rate")
-        32000
-    """
-    try:
-        whole = math.isfinite(value) and value > 0 and int(value) == value
-    except (TypeError, ValueError):
-        whole = False
-    if not whole:
-        raise InputError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split()) or type(e).__name__

@@ -37,7 +37,8 @@ import torch
 from tqdm.auto import tqdm
 
 from ..errors import InputError, MediaError
-from .audio import SAMPLE_RATE, _one_line, _positive_int, atomic_file
+from .audio import SAMPLE_RATE
+from .files import atomic_file, one_line, positive_int
 
 __all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
 
@@ -117,7 +118,7 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
     except MediaError:
         raise
     except (av.error.FFmpegError, OSError, ValueError) as e:
-        raise MediaError(f"{path}: unreadable or corrupt video file ({_one_line(e)})") from None
+        raise MediaError(f"{path}: unreadable or corrupt video file ({one_line(e)})") from None
     if not times:
         raise MediaError(f"{path}: video stream holds no frames")
     if rate is None:
@@ -195,7 +196,7 @@ def write_video(
     """
     path = Path(path)
     rate = _frame_rate(fps, path)
-    sample_rate = _positive_int(sample_rate, f"sample_rate for {path}")
+    sample_rate = positive_int(sample_rate, f"sample_rate for {path}")
     if threads < 0:
         raise InputError(f"threads must be 0 (x264 chooses) or a positive number, got {threads}")
     sound = _soundtrack(audio, path)
@@ -243,7 +244,7 @@ def write_video(
             bar.close()
             encoder.finish()
     except av.error.FFmpegError as e:
-        raise MediaError(f"cannot encode {path}: {_one_line(e)}") from None
+        raise MediaError(f"cannot encode {path}: {one_line(e)}") from None
     return encoder.written
 
 
@@ -256,14 +257,14 @@ def _open_output(tmp: Path, path: Path) -> av.container.OutputContainer:
     try:
         return av.open(str(tmp), "w")
     except ValueError as e:  # PyAV: no container for this suffix
-        raise MediaError(f"cannot write {path}: {_one_line(e)} ({_CONTAINERS})") from None
+        raise MediaError(f"cannot write {path}: {one_line(e)} ({_CONTAINERS})") from None
 
 
 def _add_stream(out: av.container.OutputContainer, codec: str, rate: Fraction | int, path: Path) -> av.stream.Stream:
     try:
         return out.add_stream(codec, rate=rate)
     except ValueError as e:  # PyAV: the container cannot hold this codec
-        raise MediaError(f"cannot write {path}: {_one_line(e)} ({_CONTAINERS})") from None
+        raise MediaError(f"cannot write {path}: {one_line(e)} ({_CONTAINERS})") from None
 
 
 def _frame_rate(fps: float, path: Path) -> Fraction:
