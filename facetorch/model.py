@@ -69,8 +69,9 @@ from torch import Tensor
 
 from .animation.trellis import TrellisResult, smooth, trellis
 from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
+from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
-from .core.pca import PCA, BufferModule
+from .core.pca import PCA
 from .errors import FitError, InputError, MediaError, ModelFileError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.files import atomic_file, one_line

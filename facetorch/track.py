@@ -39,9 +39,10 @@ from tqdm.auto import tqdm
 from .appearance.color import rgb_to_yiq
 from .appearance.shape import generalized_procrustes, inside_image, procrustes, rotation_angle, rotation_matrix
 from .appearance.warp import ReferenceFrame, to_reference
+from .core.buffers import BufferModule
 from .core.checks import check_shape
 from .core.optim import lbfgs, nelder_mead
-from .core.pca import PCA, BufferModule
+from .core.pca import PCA
 from .errors import FitError, InputError, LandmarkError
 from .io.files import one_line
 

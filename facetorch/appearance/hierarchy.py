@@ -33,8 +33,8 @@ from kornia.filters import gaussian_blur2d
 from torch import nn
 from tqdm.auto import tqdm
 
+from ..core.buffers import BufferModule
 from ..core.checks import check_finite, check_shape
-from ..core.pca import BufferModule
 from ..errors import FitError, InputError, LandmarkError
 from ..io.corpus import Corpus
 from .color import circular_mean, hue_saturation, iq_from_hue_saturation, rgb_to_yiq, yiq_to_rgb

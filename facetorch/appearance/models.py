@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import torch
 
+from ..core.buffers import BufferModule
 from ..core.checks import check_finite, check_shape
-from ..core.pca import PCA, BufferModule
+from ..core.pca import PCA
 from ..errors import FitError, InputError
 from .color import circular_mean, wrap_angle
 

@@ -8,7 +8,8 @@ of ``components`` (K, D) (P = componentsᵀ) and their unbiased variances λ₁ 
 K is given, or the fewest components holding ``variance`` of the total; fitting is an exact
 SVD or, for large data, a seeded randomised one (:meth:`PCA.fit`); component signs are fixed
 (largest-magnitude entry positive). Learned state is in buffers that take the shapes of a
-loaded state (:class:`BufferModule`): ``PCA.from_state(state)`` rebuilds a model.
+loaded state (:class:`~facetorch.core.buffers.BufferModule`): ``PCA.from_state(state)``
+rebuilds a model.
 
 Example:
     >>> import torch
@@ -22,38 +23,21 @@ Example:
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import torch
-from torch import nn
 
 from ..errors import FitError, InputError
+from .buffers import BufferModule
 from .checks import check_finite, check_shape
 
-__all__ = ["BufferModule", "PCA"]
+__all__ = ["PCA"]
 
 _EXACT_MAX = 256
 """``method="auto"`` uses the exact SVD when min(N, D) is at most this."""
 
 _OVERSAMPLE = 10
 _POWER_ITERATIONS = 2
-
-
-class BufferModule(nn.Module):
-    """An ``nn.Module`` whose buffers are resized to the tensors of a loaded state dict.
-
-    Fitted models have data-dependent buffer shapes (number of components,
-    pixels, …). Subclasses of this can be constructed empty and then
-    ``load_state_dict`` any fitted state of the same structure; dtype and device
-    stay those of the receiving module, as with ordinary loading.
-    """
-
-    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
-        for name, buffer in self._buffers.items():
-            incoming = state_dict.get(prefix + name)
-            if buffer is not None and isinstance(incoming, torch.Tensor) and incoming.shape != buffer.shape:
-                self._buffers[name] = buffer.new_empty(incoming.shape)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 def _fix_signs(components: torch.Tensor) -> torch.Tensor:

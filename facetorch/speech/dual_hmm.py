@@ -32,8 +32,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from ..core.buffers import BufferModule
 from ..core.checks import check_finite, check_shape
-from ..core.pca import BufferModule
 from ..errors import FitError, InputError
 from .features import with_deltas
 from .hmm import GaussianHMM, gaussian_mstep
