@@ -211,12 +211,13 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 
 
 def _synth(args: argparse.Namespace) -> str:
+    from .core.rates import VIDEO_FPS
     from .io.corpus import save_corpus
     from .synthetic import make_corpus
 
     _output_folder(args.out_dir)
     corpus = make_corpus(
-        seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=25.0, progress=True
+        seconds=args.seconds, size=args.size, speaker=args.speaker, seed=args.seed, fps=VIDEO_FPS, progress=True
     )
     save_corpus(corpus, args.out_dir, progress=True)
     return f"wrote {args.out_dir}: {_describe(corpus)} (speaker {args.speaker}, seed {args.seed})"

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from .core.rates import VIDEO_FPS
 from .errors import InputError, MediaError
 from .evaluate import Evaluation, evaluate
 from .io.files import temporary_beside
@@ -34,9 +35,6 @@ from .pipeline import animate, render_animation
 from .synthetic import make_corpus
 
 __all__ = ["DemoResult", "run_demo"]
-
-FPS = 25.0
-"""Frame rate of the synthetic recordings."""
 
 MIN_TEST_FRAMES = 3
 """Frames the held-out evaluation scores at the least (:func:`facetorch.evaluate.evaluate`)."""
@@ -83,11 +81,11 @@ def run_demo(
             file cannot be written (nothing is left then).
         FacetorchError: from the training or the animation; nothing is written then.
     """
-    test_frames = round(test_seconds * FPS)
+    test_frames = round(test_seconds * VIDEO_FPS)
     if test_frames < MIN_TEST_FRAMES:
         raise InputError(
-            f"a {test_seconds:g} s test recording has {test_frames} frames at {FPS:g} fps; "
-            f"the held-out evaluation needs at least {MIN_TEST_FRAMES} ({MIN_TEST_FRAMES / FPS:g} s)"
+            f"a {test_seconds:g} s test recording has {test_frames} frames at {VIDEO_FPS:g} fps; "
+            f"the held-out evaluation needs at least {MIN_TEST_FRAMES} ({MIN_TEST_FRAMES / VIDEO_FPS:g} s)"
         )
     out = Path(out_dir)
     targets = [out / name for name in NAMES]
@@ -103,8 +101,8 @@ def run_demo(
     try:
         temporary.extend(temporary_beside(target, f".part{target.suffix}") for target in targets)
         video, comparison, model, scores = temporary
-        train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=FPS, progress=progress)
-        test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=FPS, progress=progress)
+        train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=VIDEO_FPS, progress=progress)
+        test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=VIDEO_FPS, progress=progress)
         head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
         anim = animate(head, test.audio, trellis="dp", parent="approximation")
         frames = torch.cat(list(render_animation(head, anim, progress=progress)))

@@ -31,11 +31,11 @@ import torch
 from torch import Tensor
 
 from .appearance.shape import inside_image, procrustes
+from .core.rates import SPEECH_RATE, resample_frames
 from .errors import InputError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.layout import mouth_opening
 from .model import TalkingHead
-from .speech.features import FRAME_RATE, resample_frames
 
 __all__ = [
     "MethodScores",
@@ -263,7 +263,7 @@ def evaluate(
         rows = usable[clip.start : clip.end].nonzero().squeeze(1)
         wave, at = corpus.clip_audio(i), torch.arange(offset, offset + rows.numel())
         offset += rows.numel()
-        if rows.numel() == 0 or wave.numel() < max(SAMPLE_RATE / head.fps, SAMPLE_RATE // FRAME_RATE):
+        if rows.numel() == 0 or wave.numel() < max(SAMPLE_RATE / head.fps, SAMPLE_RATE // SPEECH_RATE):
             continue  # nothing to score, or too short to analyse
         driven.append((clip.name, at))
         for name, c in _clip_results(head, wave, clip.n_frames, rows, weight, window, ridge, means, fallback).items():
@@ -307,7 +307,7 @@ def _clip_results(
     b_s = head.speech_parameters(wave)
 
     def at_video(c50: Tensor) -> Tensor:
-        return resample_frames(c50, FRAME_RATE, head.fps, n_out=n_video)[rows]
+        return resample_frames(c50, SPEECH_RATE, head.fps, n_out=n_video)[rows]
 
     results: dict[str, Tensor] = {}
     for method in ("paper", "dp"):

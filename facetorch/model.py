@@ -72,11 +72,12 @@ from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node
 from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA
+from .core.rates import SPEECH_RATE, VIDEO_FPS, interpolate_at, resample_frames
 from .errors import FitError, InputError, MediaError, ModelFileError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.files import atomic_file, one_line
 from .speech.dual_hmm import Decoded, DualHMM
-from .speech.features import FRAME_RATE, SPEECH_KINDS, SpeechModel, interpolate_at, resample_frames
+from .speech.features import SPEECH_KINDS, SpeechModel
 from .speech.phones import require_phones
 
 __all__ = [
@@ -151,8 +152,8 @@ def _runs(used: Tensor) -> list[tuple[int, int]]:
 
 def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
     """Speech frames j with a/fps ≤ j/50 ≤ (b−1)/fps (and j < n_speech)."""
-    j0 = math.ceil(a * FRAME_RATE / fps - 1e-9)
-    j1 = min(math.floor((b - 1) * FRAME_RATE / fps + 1e-9), n_speech - 1)
+    j0 = math.ceil(a * SPEECH_RATE / fps - 1e-9)
+    j1 = min(math.floor((b - 1) * SPEECH_RATE / fps + 1e-9), n_speech - 1)
     return torch.arange(j0, j1 + 1)
 
 
@@ -234,12 +235,12 @@ def _paired_runs(
             lo, hi = max(a, clip.start), min(b, clip.end)
             if i not in b_s:
                 wave = corpus.clip_audio(i)
-                b_s[i] = speech(wave)[0] if wave.numel() >= SAMPLE_RATE // FRAME_RATE else wave.new_zeros(0, 0)
+                b_s[i] = speech(wave)[0] if wave.numel() >= SAMPLE_RATE // SPEECH_RATE else wave.new_zeros(0, 0)
             j = _speech_frames_in_run(lo - clip.start, hi - clip.start, corpus.fps, b_s[i].shape[0])
             if j.numel() < 2:
                 continue
             run = params[offset + lo - a : offset + hi - a]
-            runs.append(interpolate_at(run, j * corpus.fps / FRAME_RATE - (lo - clip.start)))
+            runs.append(interpolate_at(run, j * corpus.fps / SPEECH_RATE - (lo - clip.start)))
             speech_runs.append(b_s[i][j])
         offset += b - a
     width = params.shape[1] - seen.shape[1]
@@ -286,7 +287,7 @@ class TalkingHead(BufferModule):
         train_sat: Tensor,
         background: Tensor,
         run_lengths: Tensor,
-        fps: float = 25.0,
+        fps: float = VIDEO_FPS,
         seed: int = 0,
         lag: int = 0,
         observed: Node | None = None,
@@ -403,7 +404,7 @@ class TalkingHead(BufferModule):
             )
         )
         waves = [corpus.clip_audio(i) for i in range(len(corpus.clips))]
-        waves = [w for w in waves if w.numel() >= SAMPLE_RATE // FRAME_RATE]  # clips too short to analyse
+        waves = [w for w in waves if w.numel() >= SAMPLE_RATE // SPEECH_RATE]  # clips too short to analyse
         speech = SpeechModel.fit(waves, variance=speech_variance, kind=speech_kind)
         app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
@@ -606,7 +607,7 @@ class TalkingHead(BufferModule):
         index = result.index[0]
         chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)
         smoothed = smooth(chosen[None], result.confidence, window=window, lengths=lengths)[0]
-        at_video = resample_frames(smoothed, FRAME_RATE, self.fps, n_out=n_frames)
+        at_video = resample_frames(smoothed, SPEECH_RATE, self.fps, n_out=n_frames)
         k, k_hue = self.train_c.shape[1], self.train_hue.shape[1]
         c, hue, sat = at_video[:, :k], at_video[:, k : k + k_hue], at_video[:, k + k_hue :]
         shape = self.mouth.appearance.decode_shape(c)

@@ -37,10 +37,10 @@ import json
 import torch
 from _corpora import synthetic_corpus
 
+from facetorch.core.rates import SPEECH_RATE, resample_frames
 from facetorch.io.corpus import Corpus
 from facetorch.model import TalkingHead
 from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
-from facetorch.speech.features import FRAME_RATE, resample_frames
 from facetorch.speech.hmm import forward_backward, viterbi
 from facetorch.synthetic import CONTROLS, PHONE_NAMES
 
@@ -61,8 +61,8 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
     # held out: the test mouth encoded by the trained model, at 50 Hz, beside its speech at t + lag
     c = head.observed_mouth.encode(test.frames, test.landmarks.float())[0][:, : dual.train_app.shape[1]]
     b = head.aligned(head.speech_parameters(test.audio))[0]
-    n = min(resample_frames(c, test.fps, FRAME_RATE).shape[0], b.shape[0] - head.lag)
-    c50 = resample_frames(c, test.fps, FRAME_RATE, n_out=n).to(dual.train_app.dtype)
+    n = min(resample_frames(c, test.fps, SPEECH_RATE).shape[0], b.shape[0] - head.lag)
+    c50 = resample_frames(c, test.fps, SPEECH_RATE, n_out=n).to(dual.train_app.dtype)
     test_alloc = mahalanobis_to_states(c50, dual.appearance.means, dual.appearance.covars).argmin(1)
     test_speech = dual.decode(b[None, :n]).states[0]
     return {
@@ -83,7 +83,7 @@ def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
     _one_run(head, train)
     controls = torch.tensor([train.meta["synthetic"]["controls"][name] for name in CONTROLS], dtype=torch.float64).T
     n = head.dual.alloc.numel()  # the paired mouths are 50 Hz frames 0 … n − 1 (speech at + lag)
-    u = resample_frames(controls, train.fps, FRAME_RATE, n_out=n)
+    u = resample_frames(controls, train.fps, SPEECH_RATE, n_out=n)
     terms = [torch.ones(n, 1, dtype=u.dtype), u]
     terms += [
         (u[:, :, None] * u[:, None]).flatten(1),
@@ -110,7 +110,7 @@ def phone_bound(head: TalkingHead, train: Corpus) -> float:
     segments = train.meta["synthetic"]["phones"]  # [[start_s, end_s, name], ...] in order
     ends = torch.tensor([end for _, end, _ in segments], dtype=torch.float64)
     names = torch.tensor([PHONE_NAMES.index(name) for _, _, name in segments])
-    speech_time = (torch.arange(n) + head.lag).double() / FRAME_RATE  # mouth t is paired with speech t + lag
+    speech_time = (torch.arange(n) + head.lag).double() / SPEECH_RATE  # mouth t is paired with speech t + lag
     phone = names[torch.searchsorted(ends, speech_time, right=True).clamp(max=len(names) - 1)]
     gamma = forward_backward(lam.log_pi, lam.log_T, lam.log_emission(head.dual.train_app)[None]).log_gamma[0].exp()
     counts = torch.zeros(len(PHONE_NAMES), lam.n_states, dtype=gamma.dtype).index_add_(0, phone, gamma) + 1e-3

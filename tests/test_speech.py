@@ -11,6 +11,7 @@ import torch
 import torchaudio.functional as AF
 
 from facetorch.core.pca import PCA
+from facetorch.core.rates import interpolate_at, resample_frames
 from facetorch.errors import InputError
 from facetorch.speech.features import (
     MFCC,
@@ -18,10 +19,8 @@ from facetorch.speech.features import (
     SpeechModel,
     cepstral_mean_norm,
     deltas,
-    interpolate_at,
     mfcc,
     n_speech_frames,
-    resample_frames,
     with_deltas,
 )
 

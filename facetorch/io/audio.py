@@ -34,6 +34,7 @@ import torch
 import torchaudio
 import torchaudio.functional as AF
 
+from ..core.rates import SAMPLE_RATE
 from ..errors import InputError, MediaError
 from .files import atomic_file, one_line, positive_int
 
@@ -46,9 +47,6 @@ __all__ = [
     "to_mono",
     "resample_to",
 ]
-
-SAMPLE_RATE = 32_000
-"""Audio rate of every corpus and of all speech analysis (the paper's 32 kHz)."""
 
 _SOUNDFILE_SUFFIXES = frozenset({".wav", ".flac", ".aif", ".aiff"})
 

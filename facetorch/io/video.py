@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..core.rates import SAMPLE_RATE, VIDEO_FPS
 from ..errors import InputError, MediaError
-from .audio import SAMPLE_RATE
 from .files import atomic_file, one_line, positive_int
 
 __all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
@@ -123,7 +123,7 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
         raise MediaError(f"{path}: video stream holds no frames")
     if rate is None:
         known = [t for t in times if t is not None]
-        rate = 1 / float(np.median(np.diff(known))) if len(known) > 1 else 25.0
+        rate = 1 / float(np.median(np.diff(known))) if len(known) > 1 else VIDEO_FPS
     rate = float(rate)
     timestamps = torch.tensor([t if t is not None else i / rate for i, t in enumerate(times)], dtype=torch.float64)
     if len(times) > 1 and not bool((torch.diff(timestamps) > 0).all()):
@@ -158,7 +158,7 @@ def write_video(
     path: str | os.PathLike,
     frames: torch.Tensor | Iterable[torch.Tensor],
     audio: torch.Tensor | Iterable[torch.Tensor] | None = None,
-    fps: float = 25.0,
+    fps: float = VIDEO_FPS,
     sample_rate: int = SAMPLE_RATE,
     *,
     lossless: bool = False,

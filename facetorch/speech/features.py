@@ -1,4 +1,4 @@
-"""Speech features: MFCC at 50 Hz, cepstral mean normalisation, frame-rate conversion, speech PCA.
+"""Speech features: MFCC at 50 Hz, cepstral mean normalisation, deltas, speech PCA.
 
 Pure tensor functions with modules beside them (``torchaudio.functional`` / ``transforms``
 style). **MFCC**: 20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024),
@@ -8,8 +8,9 @@ utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech 
 of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
 ``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
 centred at j / 50 s (the first window on sample 0, reflected before it), video frame i is at
-i / fps; a clip of N samples has ``1 + N // hop`` speech frames, and :func:`resample_frames`
-converts rates by linear interpolation in time, so video frame i lands on speech frame 2i at 25 fps.
+i / fps; a clip of N samples has ``1 + N // hop`` speech frames, and
+:func:`facetorch.core.rates.resample_frames` converts rates by linear interpolation in time, so
+video frame i lands on speech frame 2i at 25 fps.
 
 Example:
     >>> import torch
@@ -21,7 +22,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 
 import torch
@@ -30,10 +30,10 @@ from torch import nn
 
 from ..core.checks import check_finite
 from ..core.pca import PCA
+from ..core.rates import SAMPLE_RATE, SPEECH_RATE
 from ..errors import FitError, InputError
 
 __all__ = [
-    "FRAME_RATE",
     "N_MELS",
     "MFCC",
     "mfcc",
@@ -41,15 +41,10 @@ __all__ = [
     "DELTA_RADIUS",
     "deltas",
     "with_deltas",
-    "resample_frames",
-    "interpolate_at",
     "n_speech_frames",
     "SPEECH_KINDS",
     "SpeechModel",
 ]
-
-FRAME_RATE = 50
-"""Speech analysis rate in Hz: 20 ms windows every 20 ms."""
 
 N_MELS = 26
 """Number of triangular mel filters (HTK's customary count)."""
@@ -59,10 +54,10 @@ _LOG_FLOOR = 1e-6  # torchaudio's offset inside log() with log_mels=True
 
 def _hop(sample_rate: int) -> int:
     """Samples per speech frame (20 ms); also the window length."""
-    return round(sample_rate / FRAME_RATE)
+    return round(sample_rate / SPEECH_RATE)
 
 
-def n_speech_frames(n_samples: int | torch.Tensor, sample_rate: int = 32000) -> int | torch.Tensor:
+def n_speech_frames(n_samples: int | torch.Tensor, sample_rate: int = SAMPLE_RATE) -> int | torch.Tensor:
     """Number of 50 Hz speech frames of a clip of ``n_samples`` (``1 + n_samples // hop``).
 
     Frame ``j`` is centred at ``j / 50`` s, so the last one straddles the clip's end.
@@ -94,7 +89,7 @@ class MFCC(nn.Module):
         torch.Size([1, 51, 12])
     """
 
-    def __init__(self, sample_rate: int = 32000, n_coeffs: int = 12) -> None:
+    def __init__(self, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12) -> None:
         super().__init__()
         if n_coeffs < 1 or n_coeffs + 1 > N_MELS:
             raise InputError(f"n_coeffs must be in 1..{N_MELS - 1}, got {n_coeffs}")
@@ -229,7 +224,7 @@ class MFCC(nn.Module):
 
 def mfcc(
     wave: torch.Tensor,
-    sample_rate: int = 32000,
+    sample_rate: int = SAMPLE_RATE,
     n_coeffs: int = 12,
     lengths: torch.Tensor | None = None,
 ) -> torch.Tensor:
@@ -325,64 +320,6 @@ def with_deltas(x: torch.Tensor, order: int, lengths: torch.Tensor | None = None
     return torch.cat(parts, -1)
 
 
-def resample_frames(
-    x: torch.Tensor,
-    src_rate: float,
-    dst_rate: float,
-    n_out: int | None = None,
-) -> torch.Tensor:
-    """Linearly interpolate a frame sequence from ``src_rate`` to ``dst_rate`` (frames per second).
-
-    Source frame ``i`` is at ``i / src_rate`` s and output frame ``k`` at ``k / dst_rate`` s (the
-    module's timing convention); output times past the last source frame hold its value.
-
-    Args:
-        x: (B, T, D) or (T, D) frames.
-        src_rate, dst_rate: frame rates in Hz (e.g. 25 → 50 to pair video with speech).
-        n_out: number of output frames; default ``ceil(T · dst_rate / src_rate)`` (same duration).
-
-    Returns:
-        (B, n_out, D) or (n_out, D), same dtype.
-
-    Example:
-        >>> resample_frames(torch.tensor([[0.0], [2.0], [4.0]]), 25, 50, 6)[:, 0]
-        tensor([0., 1., 2., 3., 4., 4.])
-    """
-    if x.ndim not in (2, 3) or x.shape[-2] == 0:
-        raise InputError(f"frames must have shape (B, T, D) or (T, D) with T ≥ 1, got {tuple(x.shape)}")
-    if src_rate <= 0 or dst_rate <= 0:
-        raise InputError(f"frame rates must be positive, got {src_rate} → {dst_rate}")
-    t_in = x.shape[-2]
-    if n_out is None:
-        n_out = math.ceil(t_in * dst_rate / src_rate - 1e-9)
-    pos = (torch.arange(n_out, dtype=torch.float64, device=x.device) * (src_rate / dst_rate)).clamp(max=t_in - 1)
-    return interpolate_at(x, pos)
-
-
-def interpolate_at(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-    """Linear interpolation of frames at fractional positions along time.
-
-    Position ``p`` mixes frames ``⌊p⌋`` and ``⌊p⌋ + 1`` with weights ``1 − (p − ⌊p⌋)`` and
-    ``p − ⌊p⌋`` (the weights in the dtype of ``x``); :func:`resample_frames` is this at the
-    times of another frame rate.
-
-    Args:
-        x: (..., T, D) frames at integer positions 0 … T − 1.
-        pos: (n,) positions in [0, T − 1].
-
-    Returns:
-        (..., n, D), the dtype of ``x``.
-
-    Example:
-        >>> interpolate_at(torch.tensor([[0.0], [2.0]]), torch.tensor([0.0, 0.25, 1.0]))[:, 0]
-        tensor([0.0000, 0.5000, 2.0000])
-    """
-    left = pos.floor().long().clamp(0, max(x.shape[-2] - 2, 0))
-    right = (left + 1).clamp(max=x.shape[-2] - 1)
-    w = (pos - left).to(x.dtype)[:, None]
-    return x.index_select(-2, left) * (1 - w) + x.index_select(-2, right) * w
-
-
 SPEECH_KINDS = ("mfcc", "phones", "mfcc+phones")
 """What :class:`SpeechModel` analyses: CMN'd MFCCs (the paper), phone-class indicators
 (:func:`facetorch.speech.phones.phone_features`, the ``phones`` extra), or both side by side."""
@@ -402,7 +339,7 @@ class SpeechModel(nn.Module):
         kind: one of :data:`SPEECH_KINDS`.
     """
 
-    def __init__(self, pca: PCA, sample_rate: int = 32000, n_coeffs: int = 12, kind: str = "mfcc") -> None:
+    def __init__(self, pca: PCA, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12, kind: str = "mfcc") -> None:
         super().__init__()
         if kind not in SPEECH_KINDS:
             raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {kind!r}")
@@ -421,7 +358,7 @@ class SpeechModel(nn.Module):
         waves: torch.Tensor | Sequence[torch.Tensor],
         variance: float = 0.98,
         n_components: int | None = None,
-        sample_rate: int = 32000,
+        sample_rate: int = SAMPLE_RATE,
         n_coeffs: int = 12,
         kind: str = "mfcc",
     ) -> SpeechModel:

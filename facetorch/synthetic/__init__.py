@@ -22,8 +22,9 @@ import math
 
 import torch
 
+from ..core.rates import SAMPLE_RATE, VIDEO_FPS
 from ..errors import InputError
-from ..io.corpus import SAMPLE_RATE, Corpus
+from ..io.corpus import Corpus
 from ..io.layout import IBUG68
 from .face import FaceMotion, draw_face, landmarks
 from .motion import blinks, head_pose
@@ -61,7 +62,7 @@ def make_corpus(
     size: int = 128,
     speaker: int = 0,
     seed: int = 0,
-    fps: float = 25.0,
+    fps: float = VIDEO_FPS,
     progress: bool = False,
 ) -> Corpus:
     """Generate a synthetic talking-head corpus with exact ground truth.

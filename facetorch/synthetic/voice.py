@@ -20,7 +20,7 @@ import math
 import numpy as np
 import torch
 
-from ..speech.features import interpolate_at
+from ..core.rates import interpolate_at
 from .phones import PHONES, Script, coarticulate
 from .speaker import Speaker
 
