@@ -316,7 +316,7 @@ def _clip_results(
         fallback[method] += anim.n_fallback
     if ridge is not None and means is not None:
         b_s = head.aligned(b_s)  # the baselines see the speech exactly as the model does
-        decoded = head.dual.decode(b_s)
+        decoded = head.dual.viterbi(b_s)
         results["mean"] = torch.zeros_like(results["dp"])
         results["state_means"] = at_video(means[decoded.states[0]])
         nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)

@@ -38,14 +38,14 @@ README; all settings of :meth:`TalkingHead.fit`):
 Animation (:meth:`TalkingHead.animate`): new audio → b_S (aligned by the lag) → Viterbi through λS → the trellis over
 the allocated training frames (``"paper"`` or ``"dp"``, :mod:`facetorch.trellis`) → the chosen
 training mouths' c (and their hue/saturation weights) → confidence-weighted smoothing → back to
-the video rate → mouth landmarks (the shape part of c placed at the mouth's mean pose).
+the video rate → mouth shapes (the shape part of c).
 
 Example:
     >>> from facetorch.synthetic import make_corpus
     >>> corpus = make_corpus(seconds=4.0, size=64, speaker=0, seed=0)
     >>> head = TalkingHead.fit(corpus, states=4, seed=0)
     >>> anim = head.animate(corpus.audio[: 32000])
-    >>> anim.mouth_c.shape[0], anim.mouth_landmarks.shape
+    >>> anim.mouth_c.shape[0], anim.mouth_shape.shape
     (25, torch.Size([25, 20, 2]))
 """
 
@@ -67,7 +67,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from .animation.trellis import TrellisResult, smooth, trellis
+from .animation.trellis import TrellisResult, smooth
+from .animation.trellis import trellis as run_trellis
 from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
 from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
@@ -119,8 +120,8 @@ class MouthAnimation:
         mouth_c: (T, k) the same at the video rate.
         mouth_hue, mouth_sat: (T, K_hue), (T, K_sat) the chosen training frames' colour weights,
             smoothed with their confidences and resampled to the video rate as ``mouth_c`` is.
-        mouth_shape: (T, 20, 2) decoded mouth shapes in the mouth's aligned frame.
-        mouth_landmarks: (T, 20, 2) the shapes placed in image coordinates (mean mouth pose).
+        mouth_shape: (T, 20, 2) decoded mouth shapes in the mouth's aligned frame (the landmarks
+            of the face that carries them: :class:`facetorch.pipeline.Animation`).
         fps: video rate of the ``T`` frames.
     """
 
@@ -131,7 +132,6 @@ class MouthAnimation:
     mouth_hue: Tensor
     mouth_sat: Tensor
     mouth_shape: Tensor
-    mouth_landmarks: Tensor
     fps: float
 
     @property
@@ -574,7 +574,7 @@ class TalkingHead(BufferModule):
         self,
         b_s: Tensor,
         n_frames: int,
-        trellis_method: Literal["paper", "dp"] = "dp",
+        trellis: Literal["paper", "dp"] = "dp",
         weight: float = 1.0,
         window: int = 5,
         return_costs: bool = False,
@@ -584,34 +584,19 @@ class TalkingHead(BufferModule):
         check_shape(b_s, ["1", "M", str(self.dual.train_speech.shape[1])], "b_s")
         if n_frames < 1:
             raise InputError(f"n_frames must be at least 1, got {n_frames}")
-        if not weight >= 0:
-            raise InputError(f"weight must be ≥ 0, got {weight}")
         b_s = self.aligned(b_s)
-        decoded = self.dual.decode(b_s)
-        lengths = torch.tensor([b_s.shape[1]])
-        speech_spread, app_spread = self.dual.spread.tolist()
-        result = trellis(
-            decoded.states,
-            lengths,
-            b_s,
-            self.dual.train_speech,
-            self.dual.train_app,
-            self.dual.alloc,
-            torch.linalg.inv(self.dual.speech_covars),
-            torch.linalg.inv(self.dual.appearance.covars),
-            method=trellis_method,
-            weight=weight * speech_spread / app_spread,
-            return_costs=return_costs,
-            beam=beam,
+        decoded = self.dual.viterbi(b_s)
+        result = run_trellis(
+            decoded, self.dual, b_s, method=trellis, weight=weight, return_costs=return_costs, beam=beam
         )
         index = result.index[0]
         chosen = torch.cat([self.train_c[index], self.train_hue[index], self.train_sat[index]], 1)
-        smoothed = smooth(chosen[None], result.confidence, window=window, lengths=lengths)[0]
+        smoothed = smooth(chosen[None], result.confidence, window=window)[0]
         at_video = resample_frames(smoothed, SPEECH_RATE, self.fps, n_out=n_frames)
         k, k_hue = self.train_c.shape[1], self.train_hue.shape[1]
         c, hue, sat = at_video[:, :k], at_video[:, k : k + k_hue], at_video[:, k + k_hue :]
         shape = self.mouth.appearance.decode_shape(c)
-        return MouthAnimation(decoded, result, smoothed[:, :k], c, hue, sat, shape, self.mouth.place(shape), self.fps)
+        return MouthAnimation(decoded, result, smoothed[:, :k], c, hue, sat, shape, self.fps)
 
     # ------------------------------------------------------------------ state
 

@@ -5,9 +5,9 @@ the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that car
 (:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2): the shape of
 each frame's face c placed at the face's mean pose, where the frames are rendered. The
 :class:`Animation`'s ``mouth_landmarks`` (T, 20, 2) are points 48–67 of those face landmarks,
-the points of the mouth that is drawn (``anim.mouth.mouth_landmarks`` are the mouth model's
-own). :func:`render_animation` streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job
-on paths (model and audio in; video and an ``.npz`` of the trajectories out, each atomic), a
+the points of the mouth that is drawn. :func:`render_animation` streams (t, H, W, 3) uint8 chunks;
+:func:`animate_file` is the whole job on paths (model and audio in; video and an ``.npz`` of the
+trajectories out, each atomic), a
 picklable top-level function for process pools and dask.
 
 Example:
@@ -56,7 +56,7 @@ class Animation:
         mouth: the mouth trajectory (:class:`~facetorch.model.MouthAnimation`; 50 Hz detail too).
         face: the face parameters (c (T, k), b_hue (T, K_hue), b_sat (T, K_sat)).
         face_landmarks: (T, 68, 2) pixel x, y of the face shape of ``face.c`` at the face's mean pose.
-        mouth_landmarks: (T, 20, 2) the mouth points of ``face_landmarks`` (see the module notes).
+        mouth_landmarks: (T, 20, 2) the mouth points (48–67) of ``face_landmarks``: the mouth drawn.
         fps: video frame rate.
     """
 

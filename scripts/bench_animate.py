@@ -75,11 +75,11 @@ def main() -> None:
     ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
     with torch.inference_mode():
         t_speech = best(lambda: head.speech_parameters(wave), args.repeat)
-        t_decode = best(lambda: head.dual.decode(b_s), args.repeat)
+        t_decode = best(lambda: head.dual.viterbi(b_s), args.repeat)
         t_beam = best(lambda: head.animate(wave, trellis="dp"), args.repeat)
         t_paper = best(lambda: head.animate(wave, trellis="paper"), args.repeat)
         t_state = best(
-            lambda: head.dual.appearance.means[head.dual.decode(head.speech_parameters(wave)).states[0]], args.repeat
+            lambda: head.dual.appearance.means[head.dual.viterbi(head.speech_parameters(wave)).states[0]], args.repeat
         )
         t_ridge = best(lambda: ridge(context_stack(head.speech_parameters(wave)[0])), args.repeat)
         beam = head.animate(wave, trellis="dp").trellis

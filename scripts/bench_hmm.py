@@ -33,7 +33,7 @@ import torch
 from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
 from threadpoolctl import threadpool_limits
 
-from facetorch import hmm
+from facetorch.speech import recursions
 from facetorch.speech.hmm import GaussianHMM
 
 K, D = 32, 10
@@ -93,8 +93,8 @@ def decode_figures(
     """hmmlearn's Viterbi (``reference()`` → (log-prob, path)) against ours in float32 and float64 on
     the same frames: times, speed-ups, and whether the paths are hmmlearn's."""
     t_ref, c_ref, (lp_ref, path_ref) = best(reference, repeat)
-    t_ours, c_ours, (path32, _) = best(lambda: m32.decode(x32), repeat)
-    t_ours64, _, (path64, lp64) = best(lambda: m64.decode(x64), repeat)
+    t_ours, c_ours, (path32, _) = best(lambda: m32.viterbi(x32), repeat)
+    t_ours64, _, (path64, lp64) = best(lambda: m64.viterbi(x64), repeat)
     return {
         f"{job}_hmmlearn_s": t_ref,
         f"{job}_ours_s": t_ours,
@@ -160,15 +160,15 @@ def run(repeat: int) -> None:
     # where the batch decode's time goes (float32): emissions, the forward max-plus loop, the backtrack
     log_b = m32.log_emission(batch32)
     lb = log_b.transpose(0, 1)
-    delta = hmm._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb)
+    delta = recursions._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb)
     last = torch.full((64,), 999)
     log_T_t = m32.log_T.T.contiguous()
     fig |= {
         "batch_hmmlearn_emissions_s": best(lambda: ref._compute_log_likelihood(batch_x), repeat)[0],
         "batch_ours_emissions_s": best(lambda: m32.log_emission(batch32), repeat)[0],
-        "batch_ours_viterbi_s": best(lambda: hmm.viterbi(m32.log_pi, m32.log_T, log_b), repeat)[0],
-        "batch_ours_forward_s": best(lambda: hmm._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb), repeat)[0],
-        "batch_ours_backtrack_s": best(lambda: hmm._backtrack(delta, log_T_t, last), repeat)[0],
+        "batch_ours_viterbi_s": best(lambda: recursions.viterbi(m32.log_pi, m32.log_T, log_b), repeat)[0],
+        "batch_ours_forward_s": best(lambda: recursions._viterbi_run(m32.log_pi + lb[0], m32.log_T, lb), repeat)[0],
+        "batch_ours_backtrack_s": best(lambda: recursions._backtrack(delta, log_T_t, last), repeat)[0],
     }
     print(
         "        where it goes: hmmlearn emissions {batch_hmmlearn_emissions_s:.3f} s; ours emissions "

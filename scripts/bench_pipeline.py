@@ -117,7 +117,7 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
         wave, _ = _timed(stages, "audio load", lambda: load_audio(audio))
         n_frames = round(wave.numel() / SAMPLE_RATE * head.fps)
         b_s = _timed(stages, "speech features", lambda: head.speech_parameters(wave))
-        _timed(stages, "state decoding", lambda: head.dual.decode(head.aligned(b_s)))
+        _timed(stages, "state decoding", lambda: head.dual.viterbi(head.aligned(b_s)))
         mouth = _timed(stages, "decoding + trellis dp + smoothing", lambda: head.animate_speech(b_s, n_frames, "dp"))
         _timed(stages, "decoding + trellis paper + smoothing", lambda: head.animate_speech(b_s, n_frames, "paper"))
         _timed(

@@ -37,10 +37,11 @@ import json
 import torch
 from _corpora import synthetic_corpus
 
+from facetorch.core.gaussian import cholesky, mahalanobis
 from facetorch.core.rates import SPEECH_RATE, resample_frames
 from facetorch.io.corpus import Corpus
 from facetorch.model import TalkingHead
-from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.speech.dual_hmm import DualHMM
 from facetorch.speech.hmm import forward_backward, viterbi
 from facetorch.synthetic import CONTROLS, PHONE_NAMES
 
@@ -52,8 +53,8 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
     """The four figures of the module docstring for one dual HMM trained on ``head``'s pairs."""
     runs = head.run_lengths.tolist()
     alloc = dual.alloc
-    speech = torch.cat([dual.decode(r[None]).states[0] for r in dual.train_speech.split(runs)])
-    mouth = torch.cat([dual.appearance.decode(r[None])[0][0] for r in dual.train_app.split(runs)])
+    speech = torch.cat([dual.viterbi(r[None]).states[0] for r in dual.train_speech.split(runs)])
+    mouth = torch.cat([dual.appearance.viterbi(r[None])[0][0] for r in dual.train_app.split(runs)])
     near = torch.zeros_like(alloc, dtype=torch.bool)
     for run in torch.arange(alloc.numel()).split(runs):
         for shift in range(-2, 3):
@@ -63,8 +64,8 @@ def agreement(head: TalkingHead, dual: DualHMM, test: Corpus) -> dict[str, float
     b = head.aligned(head.speech_parameters(test.audio))[0]
     n = min(resample_frames(c, test.fps, SPEECH_RATE).shape[0], b.shape[0] - head.lag)
     c50 = resample_frames(c, test.fps, SPEECH_RATE, n_out=n).to(dual.train_app.dtype)
-    test_alloc = mahalanobis_to_states(c50, dual.appearance.means, dual.appearance.covars).argmin(1)
-    test_speech = dual.decode(b[None, :n]).states[0]
+    test_alloc = mahalanobis(c50, dual.appearance.means, cholesky(dual.appearance.covars)).argmin(1)
+    test_speech = dual.viterbi(b[None, :n]).states[0]
     return {
         "train": float((speech == alloc).double().mean()),
         "within_2": float(near.double().mean()),
@@ -100,7 +101,7 @@ def articulation_bound(head: TalkingHead, train: Corpus) -> tuple[float, float]:
         seed=0,
         speech_deltas=head.dual.speech_deltas,
     )
-    return float((dual.decode(dual.train_speech[None]).states[0] == dual.alloc).double().mean()), r2
+    return float((dual.viterbi(dual.train_speech[None]).states[0] == dual.alloc).double().mean()), r2
 
 
 def phone_bound(head: TalkingHead, train: Corpus) -> float:

@@ -9,7 +9,7 @@ import torch
 import torchaudio.functional as AF
 
 from facetorch.errors import FitError, InputError
-from facetorch.speech.dual_hmm import DualHMM, mahalanobis_to_states
+from facetorch.speech.dual_hmm import DualHMM
 from facetorch.speech.hmm import GaussianHMM
 
 
@@ -82,8 +82,8 @@ def test_without_deltas_lambda_s_is_the_papers(fitted) -> None:
         torch.testing.assert_close(plain.speech.covars[k], cov, rtol=1e-6, atol=1e-8)
     assert torch.equal(plain.speech_covars, plain.speech.covars)
     # decoding is Viterbi through λS of b alone
-    path, _ = plain.speech.decode(speeches[0][None])
-    assert torch.equal(plain.decode(speeches[0][None]).viterbi, path)
+    path, _ = plain.speech.viterbi(speeches[0][None])
+    assert torch.equal(plain.viterbi(speeches[0][None]).viterbi, path)
 
 
 def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> None:
@@ -96,7 +96,6 @@ def test_allocation_is_the_argmin_of_directly_computed_mahalanobis(fitted) -> No
         ],
         1,
     )
-    torch.testing.assert_close(mahalanobis_to_states(c, dual.appearance.means, dual.appearance.covars), direct)
     assert torch.equal(dual.alloc, direct.argmin(1))
     assert torch.equal(dual.counts, torch.bincount(direct.argmin(1), minlength=3))
     # the states are the visemes (up to naming)
@@ -111,9 +110,9 @@ def test_decoding_speech_recovers_the_states_and_batches(fitted) -> None:
     dual, apps, speeches, _ = fitted
     padded = torch.nn.utils.rnn.pad_sequence(speeches, batch_first=True)
     lengths = torch.tensor([s.shape[0] for s in speeches])
-    batch = dual.decode(padded, lengths)
+    batch = dual.viterbi(padded, lengths)
     for i, s in enumerate(speeches):
-        one = dual.decode(s[None])
+        one = dual.viterbi(s[None])
         # integer states; the padded batch decodes each clip alone (its scores are the single clip's)
         assert torch.equal(batch.states[i, : lengths[i]], one.states[0])
         assert bool((batch.states[i, lengths[i] :] == -1).all())
@@ -129,7 +128,7 @@ def test_state_dict_round_trip(fitted) -> None:
     for key, value in dual.state_dict().items():
         # bitwise is the contract: a round trip restores the buffers exactly (the same ops, the same bits)
         assert torch.equal(again.state_dict()[key], value), key
-    assert torch.equal(again.decode(speeches[0][None]).states, dual.decode(speeches[0][None]).states)
+    assert torch.equal(again.viterbi(speeches[0][None]).states, dual.viterbi(speeches[0][None]).states)
 
 
 def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() -> None:
@@ -149,7 +148,7 @@ def test_empty_state_falls_back_to_the_nearest_non_empty_state_and_is_counted() 
     assert dual.fallback.tolist() == [0, 1, 2, 1]
     # speech near state 3's speech mean decodes to state 3, which is replaced by 1, and counted
     probe = torch.cat([speech[:10], speech_means[3].expand(7, 3), speech[10:20]])
-    out = dual.decode(probe[None])
+    out = dual.viterbi(probe[None])
     assert int((out.viterbi[0] == 3).sum()) == 7
     assert bool((out.states[0][out.viterbi[0] == 3] == 1).all())
     assert int(out.n_fallback[0]) == 7
@@ -184,7 +183,7 @@ def test_bad_input() -> None:
         DualHMM.fit([], [], n_states=2)
     dual = DualHMM.fit(app, speech, n_states=2, seed=0)
     with pytest.raises(InputError):
-        dual.decode(speech[None, :, :2])  # wrong speech dimension
+        dual.viterbi(speech[None, :, :2])  # wrong speech dimension
 
 
 def test_speech_of_another_dtype_is_cast_to_the_appearance_dtype(fitted) -> None:
@@ -197,15 +196,3 @@ def test_speech_of_another_dtype_is_cast_to_the_appearance_dtype(fitted) -> None
     assert single.train_speech.dtype == single.speech.means.dtype == torch.float32
     with pytest.raises(InputError, match="appearance sequences must share one dtype"):
         DualHMM.fit([apps[0], apps[1].float()], speeches, n_states=3)
-
-
-def test_mahalanobis_to_states_checks_its_arguments() -> None:
-    eye = torch.eye(2).expand(2, 2, 2)
-    with pytest.raises(InputError, match=r"means must have shape \(K, 3\)"):
-        mahalanobis_to_states(torch.zeros(4, 3), torch.zeros(2, 2), eye)
-    with pytest.raises(InputError, match=r"covars must have shape \(2, 2, 2\)"):
-        mahalanobis_to_states(torch.zeros(4, 2), torch.zeros(2, 2), torch.eye(2)[None])
-    with pytest.raises(InputError, match=r"covars\[1\] is not positive definite"):
-        mahalanobis_to_states(torch.zeros(4, 2), torch.zeros(2, 2), torch.stack([torch.eye(2), torch.zeros(2, 2)]))
-    with pytest.raises(InputError, match="share a dtype"):
-        mahalanobis_to_states(torch.zeros(4, 2, dtype=torch.float64), torch.zeros(2, 2), eye)

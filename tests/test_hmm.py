@@ -11,9 +11,9 @@ import pytest
 import torch
 from hmmlearn.hmm import GaussianHMM as HmmlearnHMM
 
-from facetorch import hmm
 from facetorch.errors import FitError, InputError
-from facetorch.speech.hmm import GaussianHMM, forward_backward, gaussian_log_prob, gaussian_mstep, viterbi
+from facetorch.speech import recursions
+from facetorch.speech.hmm import GaussianHMM, forward_backward, viterbi
 
 F64 = torch.float64
 
@@ -136,7 +136,7 @@ def test_batch_of_mixed_lengths_equals_single_runs(monkeypatch: pytest.MonkeyPat
     lb[torch.arange(700) >= lengths[:, None]] = float("nan")  # padding must be ignored
     fb = forward_backward(log_pi, log_T, lb, lengths)
     path, log_prob = viterbi(log_pi, log_T, lb, lengths)
-    monkeypatch.setattr(hmm, "_GRAIN", 0)  # no segmentation: the plain sequential recursion
+    monkeypatch.setattr(recursions, "_GRAIN", 0)  # no segmentation: the plain sequential recursion
     for i, n in enumerate(lengths.tolist()):
         one = forward_backward(log_pi, log_T, lb[i : i + 1, :n])
         torch.testing.assert_close(fb.log_gamma[i, :n], one.log_gamma[0])
@@ -158,7 +158,7 @@ def test_segmented_viterbi_equals_sequential(monkeypatch: pytest.MonkeyPatch, sh
     log_pi, log_T = random_chain(k, g, sharp=sharp)
     lb = torch.randn(2, 6000, k, generator=g, dtype=F64)
     path, log_prob = viterbi(log_pi, log_T, lb, torch.tensor([6000, 4321]))
-    monkeypatch.setattr(hmm, "_GRAIN", 0)
+    monkeypatch.setattr(recursions, "_GRAIN", 0)
     ref, ref_lp = viterbi(log_pi, log_T, lb, torch.tensor([6000, 4321]))
     assert bool((path == ref).all())
     torch.testing.assert_close(log_prob, ref_lp)
@@ -182,81 +182,6 @@ def test_long_sequence_stays_finite_and_exact() -> None:
     chosen = joint.gather(1, path[0, :, None])[:, 0]
     assert bool((chosen >= joint.amax(-1) - 1e-4).all())  # the argmax, up to float32 rounding
     assert float(log_prob) == pytest.approx(float(joint.amax(-1).sum()), rel=1e-6)
-
-
-# ----------------------------------------------------------------------------- emissions and M-step
-
-
-def test_gaussian_log_prob_matches_torch_distributions(monkeypatch: pytest.MonkeyPatch) -> None:
-    g = torch.Generator().manual_seed(4)
-    means, covars = random_gaussians(5, 3, g)
-    x = 100 + torch.randn(2, 40, 3, generator=g, dtype=F64)  # far from the origin: centring matters
-    means = means + 100
-    ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[..., None, :])
-    monkeypatch.setattr(hmm, "_BLOCK", 7 * 9)  # several blocks of 7 frames (9 monomials each)
-    torch.testing.assert_close(gaussian_log_prob(x, means, covars), ref)
-    torch.testing.assert_close(
-        gaussian_log_prob(x.float(), means.float(), covars.float()), ref.float(), atol=1e-3, rtol=1e-4
-    )
-    with pytest.raises(InputError, match=r"covars\[2\] is not positive definite"):
-        gaussian_log_prob(x, means, covars.index_fill(0, torch.tensor([2]), 0.0))
-    # differentiable (through its own unblocked branch, which must give the same values)
-    inputs = (
-        x[0, :4].clone().requires_grad_(),
-        means[:2].clone().requires_grad_(),
-        covars[:2].clone().requires_grad_(),
-    )
-    torch.testing.assert_close(gaussian_log_prob(*inputs), ref[0, :4, :2], rtol=1e-12, atol=0)
-
-    def sym(x, m, c):
-        return gaussian_log_prob(x, m, (c + c.mT) / 2)
-
-    assert torch.autograd.gradcheck(sym, inputs)
-
-
-def test_gaussian_log_prob_float32_on_ill_conditioned_states() -> None:
-    """Narrow states (covariance eigenvalues down to 1e-3, the floor's regime) far from the origin:
-    where a state competes for a frame, the float32 densities are as close to float64 as those of
-    torch.distributions (which whitens by Cholesky) are."""
-    g = torch.Generator().manual_seed(12)
-    k, d = 6, 5
-    q = torch.linalg.qr(torch.randn(k, d, d, generator=g, dtype=F64))[0]
-    covars = (q * torch.logspace(0, -3, d, dtype=F64)) @ q.mT
-    means = 50 + 3 * torch.randn(k, d, generator=g, dtype=F64)
-    pick = torch.randint(k, (800,), generator=g)
-    x = means[pick] + torch.tensor([0.3, 0.03], dtype=F64).repeat(400)[:, None] * torch.randn(
-        800, d, generator=g, dtype=F64
-    )
-    ref = torch.distributions.MultivariateNormal(means, covars).log_prob(x[:, None])
-    peer = torch.distributions.MultivariateNormal(means.float(), covars.float()).log_prob(x.float()[:, None])
-    ours = gaussian_log_prob(x.float(), means.float(), covars.float())
-    competing = ref >= ref.amax(1, keepdim=True) - 50
-    peer_err = (peer.double() - ref)[competing].abs().max()
-    assert float((ours.double() - ref)[competing].abs().max()) <= 4 * float(peer_err) + 1e-3
-    torch.testing.assert_close(gaussian_log_prob(x, means, covars), ref, rtol=1e-10, atol=1e-10)
-
-
-def test_gaussian_mstep_weighted_estimates_and_floor() -> None:
-    g = torch.Generator().manual_seed(5)
-    x = torch.randn(500, 3, generator=g, dtype=F64) * torch.tensor([1.0, 10.0, 0.1], dtype=F64)
-    w = torch.rand(500, 4, generator=g, dtype=F64)
-    w[:, 3] = 0  # an empty state gets the pooled estimate
-    means, covars = gaussian_mstep(x, w, covar_floor=0.0)
-    for k in range(3):
-        mean = (w[:, k : k + 1] * x).sum(0) / w[:, k].sum()
-        cov = ((x - mean).T * w[:, k]) @ (x - mean) / w[:, k].sum()
-        torch.testing.assert_close(means[k], mean)
-        torch.testing.assert_close(covars[k], cov)
-    row = w.sum(1)
-    torch.testing.assert_close(means[3], (row[:, None] * x).sum(0) / row.sum())
-    torch.testing.assert_close(covars[3], torch.cov(x.T, correction=0, aweights=row))
-    # the floor: Σ ⪰ 0.5 · diag(σ²), with σ² the feature variances
-    one = torch.zeros(500, 1, dtype=F64)
-    one[:5] = 1  # five frames: a singular scatter
-    w = torch.cat([one, torch.ones_like(one)], 1)
-    _, floored = gaussian_mstep(x, w, covar_floor=0.5)
-    scale = torch.cov(x.T, correction=0, aweights=w.sum(1)).diagonal().sqrt()  # σ of the weighted frames
-    assert float(torch.linalg.eigvalsh(floored[0] / scale / scale[:, None]).min()) >= 0.5 - 1e-9
 
 
 # ----------------------------------------------------------------------------- the model
@@ -295,7 +220,7 @@ def test_fit_recovers_a_known_model_and_em_never_decreases(known: dict) -> None:
     assert all(b >= a - 1e-6 * abs(a) for a, b in itertools.pairwise(history))
     assert not any(model.monitor.reseeded)
     assert json.loads(json.dumps(model.monitor.to_dict()))["n_frames"] == 1001
-    path, _ = model.decode(known["x"][0])
+    path, _ = model.viterbi(known["x"][0])
     assert float((order[known["q"][0]] == path[0]).double().mean()) > 0.97
 
 
@@ -334,7 +259,7 @@ def test_model_agrees_with_hmmlearn(known: dict) -> None:
     ref = hmmlearn_of(model)
     flat, lengths = torch.cat(xs).numpy(), [len(s) for s in xs]
     log_prob, path = ref.decode(flat, lengths, algorithm="viterbi")
-    ours_path, ours_lp = model.decode(xs)
+    ours_path, ours_lp = model.viterbi(xs)
     valid = ours_path >= 0
     assert ours_path[valid].tolist() == path.tolist()
     assert float(ours_lp.sum()) == pytest.approx(log_prob, rel=1e-12)
@@ -364,10 +289,10 @@ def test_state_dict_round_trip_and_dtypes(known: dict) -> None:
     empty.load_state_dict(model.state_dict())
     x = known["x"][1].float()
     for other in (again, empty):
-        assert other.decode(x)[0].tolist() == model.decode(x)[0].tolist()
+        assert other.viterbi(x)[0].tolist() == model.viterbi(x)[0].tolist()
         torch.testing.assert_close(other.log_likelihood(x), model.log_likelihood(x))
     wide = model.to(F64)
-    assert wide.decode(known["x"][1])[0].tolist() == model.decode(x)[0].tolist()
+    assert wide.viterbi(known["x"][1])[0].tolist() == model.viterbi(x)[0].tolist()
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -377,7 +302,7 @@ def test_bad_sequences_are_refused(known: dict) -> None:
     model = GaussianHMM(known["log_pi"], known["log_T"], known["means"], known["covars"])
     x = known["x"][0]
     with pytest.raises(InputError, match="at least one frame"):
-        model.decode([x, x[:0]])
+        model.viterbi([x, x[:0]])
     with pytest.raises(InputError, match="at least one frame"):
         model.log_likelihood(x[None], torch.tensor([0]))
     with pytest.raises(InputError, match=r"lengths must lie in \[1, 5\]"):
@@ -387,7 +312,7 @@ def test_bad_sequences_are_refused(known: dict) -> None:
     nan = x.clone()
     nan[17, 1] = float("nan")
     with pytest.raises(InputError, match="1 frames with NaN"):
-        model.decode(nan)
+        model.viterbi(nan)
     with pytest.raises(InputError, match="NaN"):
         GaussianHMM.fit([nan], n_states=2)
     with pytest.raises(FitError, match="2 frames cannot fit 3 states"):
@@ -411,7 +336,7 @@ def test_impossible_sequences_are_refused_not_nan() -> None:
     # beyond its length the impossible frame is padding: the short sequence is fine
     fb = forward_backward(log_pi, log_T, batch, torch.tensor([3, 2, 2]))
     assert fb.log_likelihood.tolist() == [0.0, 0.0, 0.0]
-    assert hmm._forward_log_likelihood(log_pi, log_T, batch, torch.tensor([3, 3, 2])).tolist() == [0.0, -inf, 0.0]
+    assert recursions.forward_log_likelihood(log_pi, log_T, batch, torch.tensor([3, 3, 2])).tolist() == [0.0, -inf, 0.0]
     path, log_prob = viterbi(log_pi, log_T, batch)
     assert log_prob.tolist() == [0.0, -inf, -inf] and bool(((path >= 0) & (path < 2)).all())
     for args in (
@@ -433,7 +358,7 @@ def test_singular_and_constant_data_are_regularised(known: dict) -> None:
         assert bool(torch.isfinite(model.covars).all())
         assert bool((torch.linalg.eigvalsh(model.covars) > 0).all())
         post = model.posteriors(data)
-        path, log_prob = model.decode(data)
+        path, log_prob = model.viterbi(data)
         assert bool(torch.isfinite(post).all()) and bool(torch.isfinite(log_prob).all())
         torch.testing.assert_close(post.sum(-1), torch.ones(1, len(data)))
         assert bool(((path >= 0) & (path < 4)).all())

@@ -55,9 +55,9 @@ def test_animation_has_one_frame_per_video_frame(head: TalkingHead, seconds: flo
     anim = head.animate(wave)
     t = round(wave.numel() / SAMPLE_RATE * head.fps)
     assert anim.mouth_c.shape == (t, head.train_c.shape[1])
-    assert anim.mouth_landmarks.shape == (t, 20, 2) and anim.mouth_shape.shape == (t, 20, 2)
+    assert anim.mouth_shape.shape == (t, 20, 2)
     assert anim.mouth_hue.shape == (t, head.train_hue.shape[1]) and anim.mouth_sat.shape == (t, head.train_sat.shape[1])
-    assert bool(torch.isfinite(anim.mouth_landmarks).all())
+    assert bool(torch.isfinite(anim.mouth_shape).all())
 
 
 def test_chosen_mouths_are_training_mouths_and_smoothing_is_optional(head: TalkingHead) -> None:
@@ -135,7 +135,7 @@ def test_speech_decodes_the_allocated_states_of_most_training_frames(record_prop
 
     def agreement(head: TalkingHead) -> float:
         runs = head.dual.train_speech.split(head.run_lengths.tolist())
-        decoded = torch.cat([head.dual.decode(r[None]).states[0] for r in runs])
+        decoded = torch.cat([head.dual.viterbi(r[None]).states[0] for r in runs])
         return float((decoded == head.dual.alloc).double().mean())
 
     low_passed, sharp = (agreement(TalkingHead.fit(train, seed=0, hmm_sigma=sigma)) for sigma in (LOWPASS_SIGMA, 0.0))
@@ -182,7 +182,7 @@ def test_save_load_round_trips_exactly(head: TalkingHead, saved) -> None:
     for method in ("paper", "dp"):
         x, y = head.animate(wave, trellis=method), again.animate(wave, trellis=method)
         assert torch.equal(x.trellis.index, y.trellis.index)
-        assert torch.equal(x.mouth_landmarks, y.mouth_landmarks)
+        assert torch.equal(x.mouth_shape, y.mouth_shape)
 
 
 def _payload(path) -> dict:
@@ -222,9 +222,9 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     loaded = TalkingHead.load(old)
     assert loaded.dual.speech_deltas == 0
     b = head.aligned(head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
-    path, _ = loaded.dual.speech.decode(b)
+    path, _ = loaded.dual.speech.viterbi(b)
     # integer states of the same Viterbi on the same inputs
-    assert torch.equal(loaded.dual.decode(b).viterbi, path)  # Viterbi of b_S alone
+    assert torch.equal(loaded.dual.viterbi(b).viterbi, path)  # Viterbi of b_S alone
     assert loaded.animate(corpora()[1].audio[:SAMPLE_RATE]).mouth_c.shape[0] == 25
 
 
@@ -367,4 +367,4 @@ def test_float64_model_saves_loads_and_animates_as_in_memory(head: TalkingHead, 
     wave = corpora()[1].audio[:SAMPLE_RATE].double()
     x, y = double.animate(wave), again.animate(wave)
     assert x.mouth_c.dtype == torch.float64
-    assert torch.equal(x.trellis.index, y.trellis.index) and torch.equal(x.mouth_landmarks, y.mouth_landmarks)
+    assert torch.equal(x.trellis.index, y.trellis.index) and torch.equal(x.mouth_shape, y.mouth_shape)

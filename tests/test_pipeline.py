@@ -66,12 +66,14 @@ def test_animate_lengths_and_landmarks(head, synth):
     root = head.hierarchy.root
     torch.testing.assert_close(anim.face_landmarks, root.place(root.appearance.decode(expected.c)[0]))
     assert torch.equal(anim.mouth_landmarks, anim.face_landmarks[:, 48:68])
-    # the face's mouth lies on the mouth the speech generated (within a pixel or two at 64 px) ...
-    error = (anim.mouth_landmarks - anim.mouth.mouth_landmarks).norm(dim=-1).mean()
+    # the face's mouth lies on the mouth the speech generated, placed at the mouth's mean pose
+    # (within a pixel or two at 64 px) ...
+    generated = head.mouth.place(anim.mouth.mouth_shape)
+    error = (anim.mouth_landmarks - generated).norm(dim=-1).mean()
     assert error < 1.5
     # ... and follows its movement: closer to it than the mean mouth is
-    mean_mouth = anim.mouth.mouth_landmarks.mean(0)
-    assert error < (anim.mouth.mouth_landmarks - mean_mouth).norm(dim=-1).mean() or error < 0.3
+    mean_mouth = generated.mean(0)
+    assert error < (generated - mean_mouth).norm(dim=-1).mean() or error < 0.3
 
 
 def test_animate_other_methods_and_options(head, synth):

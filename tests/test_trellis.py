@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+import facetorch.animation.smoothing
 import facetorch.animation.trellis
 from facetorch.animation.trellis import column_confidence, columns, smooth, trellis, trellis_dp, trellis_paper
 from facetorch.errors import InputError
+from facetorch.speech.dual_hmm import Allocation, DualHMM
 
 
 def _spd(k: int, d: int, gen: torch.Generator) -> torch.Tensor:
@@ -28,6 +30,7 @@ def _problem(seed: int, b: int = 3, m: int = 7, k: int = 4, n: int = 30, ds: int
     lengths[0] = m
     states = torch.randint(0, k, (b, m), generator=gen)
     states[torch.arange(m) >= lengths[:, None]] = -1
+    speech_covars, app_covars = _spd(k, ds, gen), _spd(k, dc, gen)
     return dict(
         states=states,
         lengths=lengths,
@@ -35,9 +38,25 @@ def _problem(seed: int, b: int = 3, m: int = 7, k: int = 4, n: int = 30, ds: int
         train_speech=torch.randn(n, ds, generator=gen, dtype=torch.float64),
         train_app=torch.randn(n, dc, generator=gen, dtype=torch.float64),
         alloc=alloc,
-        speech_icov=_spd(k, ds, gen),
-        app_icov=_spd(k, dc, gen),
+        speech_covars=speech_covars,
+        app_covars=app_covars,
+        speech_icov=torch.linalg.inv(speech_covars),  # the references' metrics
+        app_icov=torch.linalg.inv(app_covars),
     )
+
+
+def _args(p: dict) -> tuple:
+    """(states, lengths, speech, allocation) of a problem: the trellis's arguments."""
+    frames = Allocation.from_covariances(
+        p["train_speech"], p["train_app"], p["alloc"], p["speech_covars"], p["app_covars"]
+    )
+    return p["states"], p["lengths"], p["speech"], frames
+
+
+def _run(p: dict, method: str, weight: float = 1.0, return_costs: bool = False):
+    if method == "paper":
+        return trellis_paper(*_args(p), return_costs=return_costs)
+    return trellis_dp(*_args(p), weight=weight, return_costs=return_costs)
 
 
 def _quad(x: torch.Tensor, a: torch.Tensor) -> float:
@@ -69,7 +88,7 @@ def test_columns_group_frames_by_state():
 @pytest.mark.parametrize("seed", range(5))
 def test_paper_costs_equal_loop_of_eq_4_and_5(seed):
     p = _problem(seed)
-    result = trellis_paper(**p, return_costs=True)
+    result = trellis_paper(*_args(p), return_costs=True)
     for b in range(len(p["lengths"])):
         for t in range(int(p["lengths"][b])):
             q = int(p["states"][b, t])
@@ -107,7 +126,7 @@ def _brute_force(p: dict, b: int, weight: float):
 @pytest.mark.parametrize("seed, weight", [(s, w) for s in range(8) for w in (0.0, 0.3, 1.0, 5.0)])
 def test_dp_equals_brute_force_over_all_paths(seed, weight):
     p = _problem(seed, b=2, m=4, k=3, n=9, ds=2, dc=2)
-    result = trellis_dp(**p, weight=weight, return_costs=True)
+    result = trellis_dp(*_args(p), weight=weight, return_costs=True)
     for b in range(2):
         path, total, cols = _brute_force(p, b, weight)
         length = len(path)
@@ -147,7 +166,7 @@ def test_beam_dp_is_the_best_path_within_the_beam(seed, weight, beam):
     the nearest-speech path's."""
     p = _problem(seed, b=2, m=4, k=2, n=12, ds=2, dc=2)
     assert int(torch.bincount(p["alloc"]).max()) > beam  # the beam prunes
-    result = trellis_dp(**p, weight=weight, beam=beam)
+    result = trellis_dp(*_args(p), weight=weight, beam=beam)
     for b in range(2):
         path, total = _beam_brute_force(p, b, weight, beam)
         assert result.index[b, : len(path)].tolist() == list(path)
@@ -163,9 +182,9 @@ def test_beam_dp_is_the_best_path_within_the_beam(seed, weight, beam):
 def test_beam_as_wide_as_the_columns_is_the_exact_dp():
     p = _problem(4, b=3, m=12, k=4, n=80, ds=3, dc=3)
     width = int(torch.bincount(p["alloc"]).max())
-    exact = trellis_dp(**p, weight=0.8, return_costs=True)
+    exact = trellis_dp(*_args(p), weight=0.8, return_costs=True)
     for beam in (width - 1, width):
-        wide = trellis_dp(**p, weight=0.8, return_costs=True, beam=beam)
+        wide = trellis_dp(*_args(p), weight=0.8, return_costs=True, beam=beam)
         if beam == width:  # the exact programme itself
             for a, b in zip(wide, exact, strict=True):
                 torch.testing.assert_close(a, b, rtol=0, atol=0)
@@ -175,29 +194,29 @@ def test_beam_as_wide_as_the_columns_is_the_exact_dp():
 @pytest.mark.parametrize("steps", [1, 3])
 def test_beam_dp_in_blocks_of_steps_and_batches(steps, monkeypatch):
     p = _problem(13, b=3, m=11, k=4, n=60, ds=3, dc=2)
-    whole = trellis_dp(**p, weight=0.7, beam=4)
+    whole = trellis_dp(*_args(p), weight=0.7, beam=4)
     for b in range(3):
         n = int(p["lengths"][b])
         single = dict(
             p, states=p["states"][b : b + 1, :n], lengths=p["lengths"][b : b + 1], speech=p["speech"][b : b + 1, :n]
         )
-        assert trellis_dp(**single, weight=0.7, beam=4).index[0].tolist() == whole.index[b, :n].tolist()
+        assert trellis_dp(*_args(single), weight=0.7, beam=4).index[0].tolist() == whole.index[b, :n].tolist()
     width = int(torch.bincount(p["alloc"]).max())
     monkeypatch.setattr(facetorch.animation.trellis, "_BLOCK_CELLS", steps * 3 * width)
-    blocked = trellis_dp(**p, weight=0.7, beam=4)
+    blocked = trellis_dp(*_args(p), weight=0.7, beam=4)
     assert blocked.index.tolist() == whole.index.tolist()
 
 
 @pytest.mark.parametrize("method", ["paper", "dp"])
 def test_batch_of_mixed_lengths_equals_one_by_one(method):
     p = _problem(11, b=4, m=9, k=5, n=60, ds=4, dc=3)
-    batch = trellis(**p, method=method, weight=0.7, return_costs=True)
+    batch = _run(p, method, weight=0.7, return_costs=True)
     for b in range(4):
         n = int(p["lengths"][b])
         single = dict(
             p, states=p["states"][b : b + 1, :n], lengths=p["lengths"][b : b + 1], speech=p["speech"][b : b + 1, :n]
         )
-        one = trellis(**single, method=method, weight=0.7, return_costs=True)
+        one = _run(single, method, weight=0.7, return_costs=True)
         assert batch.index[b, :n].tolist() == one.index[0].tolist()
         torch.testing.assert_close(batch.cost[b, :n], one.cost[0])
         torch.testing.assert_close(batch.confidence[b, :n], one.confidence[0])
@@ -213,24 +232,24 @@ def test_blocks_of_steps_equal_one_block(method, keep, steps, monkeypatch):
     _KEEP_CELLS, recomputing them from checkpoints on the way back): any block size gives the
     one-block result."""
     p = _problem(12, b=3, m=11, k=4, n=40, ds=3, dc=2)
-    whole = trellis(**p, method=method, weight=0.7, return_costs=True)
+    whole = _run(p, method, weight=0.7, return_costs=True)
     p_width = int(torch.bincount(p["alloc"]).max())
     monkeypatch.setattr(facetorch.animation.trellis, "_BLOCK_CELLS", steps * 3 * p_width)
     if not keep:
         monkeypatch.setattr(facetorch.animation.trellis, "_KEEP_CELLS", 0)
-    blocked = trellis(**p, method=method, weight=0.7, return_costs=True)
+    blocked = _run(p, method, weight=0.7, return_costs=True)
     assert blocked.index.tolist() == whole.index.tolist()
     for a, b in zip(blocked, whole, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    assert trellis(**p, method=method, weight=0.7).costs is None  # the tables only when asked for
+    assert _run(p, method, weight=0.7).costs is None  # the tables only when asked for
 
 
 @pytest.mark.parametrize("method", ["paper", "dp"])
 def test_float32_agrees_with_float64(method):
     p = _problem(3, b=2, m=30, k=4, n=200, ds=6, dc=5)
-    ref = trellis(**p, method=method)
+    ref = _run(p, method)
     p32 = {k: v.float() if v.is_floating_point() else v for k, v in p.items()}
-    ours = trellis(**p32, method=method)
+    ours = _run(p32, method)
     assert ours.cost.dtype == torch.float32
     agree = (ours.index == ref.index).double().mean()
     assert float(agree) > 0.95
@@ -240,7 +259,7 @@ def test_float32_agrees_with_float64(method):
 
 def test_dp_total_is_no_worse_than_paper_path():
     p = _problem(5, b=2, m=20, k=4, n=80, ds=3, dc=3)
-    dp, paper = trellis_dp(**p), trellis_paper(**p)
+    dp, paper = trellis_dp(*_args(p)), trellis_paper(*_args(p))
 
     def path_cost(index, b):
         n = int(p["lengths"][b])
@@ -320,7 +339,7 @@ def test_smoothing_in_blocks_of_steps_equals_one_block(window, steps, monkeypatc
     confidence[1, 4:9] = 0.0  # windows with no weight fall back to the plain mean
     lengths = torch.tensor([17, 12, 3])
     whole = smooth(c, confidence, window, lengths)
-    monkeypatch.setattr(facetorch.animation.trellis, "_SMOOTH_STEPS", steps)
+    monkeypatch.setattr(facetorch.animation.smoothing, "_SMOOTH_STEPS", steps)
     torch.testing.assert_close(smooth(c, confidence, window, lengths), whole, rtol=1e-12, atol=1e-12)
 
 
@@ -338,21 +357,53 @@ def test_bad_input():
     states = p["states"].clone()
     states[0, 0] = 2
     with pytest.raises(InputError, match=r"states \[2\] have no allocated training frame"):
-        trellis(**dict(empty, states=states))
-    with pytest.raises(InputError, match="not positive definite"):
-        trellis(**dict(p, app_icov=-p["app_icov"]), method="dp")
+        _run(dict(empty, states=states), "paper")
+    with pytest.raises(InputError, match=r"app_covars\[0\] is not positive definite"):
+        _run(dict(p, app_covars=-p["app_covars"]), "dp")
     with pytest.raises(InputError, match="lengths"):
-        trellis(**dict(p, lengths=torch.tensor([0, 1, 1])))
+        _run(dict(p, lengths=torch.tensor([0, 1, 1])), "paper")
     with pytest.raises(InputError, match="states must lie"):
-        trellis(**dict(p, states=torch.full_like(p["states"], 9)))
+        _run(dict(p, states=torch.full_like(p["states"], 9)), "paper")
     bad = p["speech"].clone()
     bad[0, 0, 0] = float("nan")
     with pytest.raises(InputError, match="NaN"):
-        trellis(**dict(p, speech=bad))
-    with pytest.raises(InputError, match="method"):
-        trellis(**p, method="beam")
+        _run(dict(p, speech=bad), "paper")
     for beam in (0, 2.5):
         with pytest.raises(InputError, match="beam must be a positive number"):
-            trellis(**p, method="dp", beam=beam)
+            trellis_dp(*_args(p), beam=beam)
     with pytest.raises(InputError, match="shape"):
-        trellis(**dict(p, speech=p["speech"][..., :2]))
+        _run(dict(p, speech=p["speech"][..., :2]), "paper")
+
+
+@pytest.fixture(scope="module")
+def dual() -> DualHMM:
+    g = torch.Generator().manual_seed(0)
+    labels = (torch.arange(600) // 15) % 3
+    app = torch.randn(600, 2, generator=g, dtype=torch.float64) + 3.0 * labels[:, None]
+    speech = torch.randn(600, 3, generator=g, dtype=torch.float64) - 2.0 * labels[:, None]
+    return DualHMM.fit([app], [speech], n_states=3, seed=0)
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.5, 2.0])
+def test_front_door_is_the_dual_hmms_trellis_with_the_spread_weight(dual, weight):
+    """trellis(decoded, dual, speech) is trellis_paper / trellis_dp of the dual's allocation, the dp
+    weight relative to the typical within-state distances (spread), over the decoded lengths."""
+    g = torch.Generator().manual_seed(1)
+    speech = dual.train_speech[:40].reshape(2, 20, 3) + 0.3 * torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    lengths = torch.tensor([20, 13])
+    decoded = dual.viterbi(speech, lengths)
+    frames = dual.allocation()
+    relative = weight * float(dual.spread[0] / dual.spread[1])
+    for method, direct in (
+        ("paper", trellis_paper(decoded.states, lengths, speech, frames, return_costs=True)),
+        ("dp", trellis_dp(decoded.states, lengths, speech, frames, weight=relative, return_costs=True)),
+    ):
+        ours = trellis(decoded, dual, speech, method=method, weight=weight, return_costs=True)
+        assert ours.index.tolist() == direct.index.tolist()
+        for a, b in zip(ours, direct, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        assert bool((ours.index[1, 13:] == -1).all())
+    with pytest.raises(InputError, match="method"):
+        trellis(decoded, dual, speech, method="beam")
+    with pytest.raises(InputError, match="weight"):
+        trellis(decoded, dual, speech, method="paper", weight=-1.0)

@@ -28,8 +28,8 @@ evaluated once per distinct pair (Q_{t−1}, Q_t) and gathered for every t.
 **As a dynamic programme** (:func:`trellis_dp`): the min-sum path over the same columns,
 ``Σ_t d_S(t, j_t) + w Σ_{t≥2} d_A(t; j_{t−1}, j_t)``, by the Viterbi recursion
 ``D_t(j) = d_S(t, j) + min_i [D_{t−1}(i) + w d_A(t; i, j)]``. Each step needs all P_{t−1} × P_t
-distances; with the Cholesky factor ``Σ_A⁻¹(Q_t) = L Lᵀ`` and whitened vectors
-``z = (c − μ_{Q_t}) L`` they are ``|z_i|² + |z_j|² − 2 z_i · z_j``, so the inner minimum is one
+distances; with the whitening ``Σ_A⁻¹(Q_t) = W Wᵀ`` (:func:`facetorch.core.gaussian.whitening`) and
+whitened vectors ``z = (c − μ_{Q_t}) W`` they are ``|z_i|² + |z_j|² − 2 z_i · z_j``, so the inner minimum is one
 batched matrix product of ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` followed by a row
 minimum. The whitened columns are computed once per state and per distinct (Q_{t−1}, Q_t)
 pair. The forward pass keeps only the values D; the back-pointer of each chosen cell is
@@ -60,6 +60,8 @@ import torch
 
 from ..core.checks import check_finite, check_shape
 from ..errors import InputError
+from ..speech.dual_hmm import Allocation, Decoded, DualHMM
+from .smoothing import column_confidence, smooth
 
 __all__ = [
     "Columns",
@@ -139,9 +141,6 @@ def columns(alloc: torch.Tensor, n_states: int) -> Columns:
 _BLOCK_CELLS = 1 << 20
 """Cells (utterances × steps × largest column) whose costs are held at once: 1 Mi, 4 MB a table in float32."""
 
-_SMOOTH_STEPS = 1 << 13
-"""Steps smoothed at once (8192, 164 s at 50 Hz)."""
-
 _KEEP_CELLS = 1 << 24
 """Largest dynamic programme whose values D are all kept for the way back (16 Mi cells, 64 MB
 in float32); beyond it they are recomputed a block at a time from checkpoints."""
@@ -155,11 +154,11 @@ class _Trellis(NamedTuple):
     lengths: torch.Tensor  # (B,) long
     speech: torch.Tensor  # (B, M, ds), zero beyond each length
     cols: Columns
-    speech_chol: torch.Tensor  # (K, ds, ds) Cholesky factors of Σ_S⁻¹
+    speech_white: torch.Tensor  # (K, ds, ds) whitening W of each state, Σ_S⁻¹ = W Wᵀ
     speech_centre: torch.Tensor  # (K, ds) column means of b
     speech_keys: torch.Tensor  # (K, P, ds) each column's b whitened under its own state
     train_app: torch.Tensor  # (N, dc)
-    app_chol: torch.Tensor  # (K, dc, dc) Cholesky factors of Σ_A⁻¹
+    app_white: torch.Tensor  # (K, dc, dc) the same for Σ_A⁻¹
     app_centre: torch.Tensor  # (K, dc) column means of c
     app_keys: torch.Tensor  # (K, P, dc) each column whitened under its own state
     steps: int  # steps per block
@@ -177,7 +176,7 @@ class _Trellis(NamedTuple):
     def speech_cost(self, t0: int, t1: int) -> torch.Tensor:
         """d_S(t, j) of steps ``[t0, t1)``: (B, S, P), +inf at padding cells (finite beyond a length)."""
         states = self.states[:, t0:t1]
-        cost = _column_distances(self.speech[:, t0:t1], states, self.speech_centre, self.speech_keys, self.speech_chol)
+        cost = _column_distances(self.speech[:, t0:t1], states, self.speech_centre, self.speech_keys, self.speech_white)
         return cost.masked_fill_(self.cols.members[states] < 0, float("inf"))
 
 
@@ -185,11 +184,7 @@ def trellis_paper(
     states: torch.Tensor,
     lengths: torch.Tensor,
     speech: torch.Tensor,
-    train_speech: torch.Tensor,
-    train_app: torch.Tensor,
-    alloc: torch.Tensor,
-    speech_icov: torch.Tensor,
-    app_icov: torch.Tensor,
+    allocation: Allocation,
     return_costs: bool = False,
 ) -> TrellisResult:
     """The trellis exactly as printed (eq. 4 and 5): each column's argmin of its own cost.
@@ -199,28 +194,26 @@ def trellis_paper(
             each length.
         lengths: (B,) long, frames per utterance, 1 ≤ lengths ≤ M.
         speech: (B, M, ds) the input speech parameters b_S.
-        train_speech: (N, ds) the training speech parameters.
-        train_app: (N, dc) the training mouth appearance parameters c (at 50 Hz).
-        alloc: (N,) long, the λA state each training frame was allocated to.
-        speech_icov: (K, ds, ds) inverse covariances of the λS states.
-        app_icov: (K, dc, dc) inverse covariances of the λA states.
+        allocation: the training frames b_n (N, ds) and c_n (N, dc), their λA states and the
+            states' whitenings (:meth:`facetorch.dual_hmm.DualHMM.allocation`, or
+            :meth:`~facetorch.dual_hmm.Allocation.from_covariances`).
         return_costs: also return the (B, M, P) tables ``costs`` (E of eq. 4 and 5) and ``mask``.
 
     Returns:
         :class:`TrellisResult`.
 
     Raises:
-        InputError: wrong shapes, non-finite values, a state outside [0, K), a state with no
-            allocated training frame, or an inverse covariance that is not positive definite.
+        InputError: wrong shapes, non-finite values, a state outside [0, K), or a state with no
+            allocated training frame.
     """
-    tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    tr = _prepare(states, lengths, speech, allocation)
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
     k_prev, k_cur = pairs.unbind(-1)
     # closed form of Σ_i d_A over the previous column, per pair: tr(A S) + r (c_j − μ)ᵀ A (c_j − μ)
     prev_centre = tr.app_centre[k_prev]
-    white = _whiten(tr.train_app, tr.cols.members[k_prev], prev_centre, tr.app_chol[k_cur])  # (U, P, dc)
+    white = _whiten(tr.train_app, tr.cols.members[k_prev], prev_centre, tr.app_white[k_cur])  # (U, P, dc)
     trace = white.pow(2).sum((1, 2))  # tr(A S) = Σ_i |(c_i − μ) L|²
-    offset = _whiten(tr.train_app, tr.cols.members[k_cur], prev_centre, tr.app_chol[k_cur])
+    offset = _whiten(tr.train_app, tr.cols.members[k_cur], prev_centre, tr.app_white[k_cur])
     spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * offset.pow(2).sum(-1)  # (U, P)
     parts = []
     for t0, t1 in tr.blocks():
@@ -236,11 +229,7 @@ def trellis_dp(
     states: torch.Tensor,
     lengths: torch.Tensor,
     speech: torch.Tensor,
-    train_speech: torch.Tensor,
-    train_app: torch.Tensor,
-    alloc: torch.Tensor,
-    speech_icov: torch.Tensor,
-    app_icov: torch.Tensor,
+    allocation: Allocation,
     weight: float = 1.0,
     return_costs: bool = False,
     beam: int | None = None,
@@ -251,8 +240,7 @@ def trellis_dp(
     (see the module docstring), batched over utterances, in blocks of steps.
 
     Args:
-        states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov:
-            as in :func:`trellis_paper`.
+        states, lengths, speech, allocation: as in :func:`trellis_paper`.
         weight: weight of the appearance distance to the predecessor (≥ 0; 0 gives the
             per-column nearest speech).
         return_costs: also return the (B, M, P) tables ``costs`` and ``mask``;
@@ -270,17 +258,18 @@ def trellis_dp(
     Example:
         >>> eye = torch.eye(1)[None].repeat(2, 1, 1)
         >>> train = torch.tensor([[0.0], [0.1], [5.0], [4.0]])   # frames 0, 1 in state 0; 2, 3 in 1
-        >>> alloc, states, speech = torch.tensor([0, 0, 1, 1]), torch.tensor([[0, 1, 0]]), torch.zeros(1, 3, 1)
-        >>> trellis_dp(states, torch.tensor([3]), speech, train, train, alloc, eye, eye).index
+        >>> frames = Allocation.from_covariances(train, train, torch.tensor([0, 0, 1, 1]), eye, eye)
+        >>> states, speech = torch.tensor([[0, 1, 0]]), torch.zeros(1, 3, 1)
+        >>> trellis_dp(states, torch.tensor([3]), speech, frames).index
         tensor([[1, 3, 1]])
-        >>> trellis_paper(states, torch.tensor([3]), speech, train, train, alloc, eye, eye).index
+        >>> trellis_paper(states, torch.tensor([3]), speech, frames).index
         tensor([[0, 3, 0]])
     """
     if not weight >= 0:
         raise InputError(f"weight must be ≥ 0, got {weight}")
     if beam is not None and not (isinstance(beam, int) and beam >= 1):
         raise InputError(f"beam must be a positive number of cells (or None), got {beam!r}")
-    tr = _prepare(states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    tr = _prepare(states, lengths, speech, allocation)
     b, m = tr.states.shape
     p = tr.cols.members.shape[1]
     if beam is not None and beam < p:
@@ -291,7 +280,7 @@ def trellis_dp(
     # whitened under Σ_A⁻¹(Q_t) and centred on Q_t's column: z_cur for column Q_t (per state),
     # z_prev for column Q_{t−1} (per pair); zero at padding
     z_cur = tr.app_keys
-    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_chol[k_cur])
+    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_white[k_cur])
     left = torch.cat([z_cur, torch.ones(*z_cur.shape[:2], 1, dtype=dtype, device=device)], -1)  # [z_j, 1]
     right = torch.cat([-2 * weight * z_prev, weight * z_prev.pow(2).sum(-1, keepdim=True)], -1)
     cur_norm = weight * z_cur.pow(2).sum(-1)  # (K, P)
@@ -354,7 +343,7 @@ def _chosen_costs(tr: _Trellis, index: torch.Tensor, weight: float, return_costs
     before = torch.cat([chosen[:, :1], chosen[:, :-1]], 1)
     parts = []
     for t0, t1 in tr.blocks():
-        jump = _column_distances(before[:, t0:t1], tr.states[:, t0:t1], tr.app_centre, tr.app_keys, tr.app_chol)
+        jump = _column_distances(before[:, t0:t1], tr.states[:, t0:t1], tr.app_centre, tr.app_keys, tr.app_white)
         if t0 == 0:
             jump[:, 0] = 0.0
         parts.append(_pick(tr, t0, t1, tr.speech_cost(t0, t1) + weight * jump, index[:, t0:t1], return_costs))
@@ -372,7 +361,7 @@ def _beam_path(tr: _Trellis, weight: float, beam: int) -> torch.Tensor:
     b, m = tr.states.shape
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
     k_prev, k_cur = pairs.unbind(-1)
-    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_chol[k_cur])  # (U, P, dc)
+    z_prev = _whiten(tr.train_app, tr.cols.members[k_prev], tr.app_centre[k_cur], tr.app_white[k_cur])  # (U, P, dc)
     rows = torch.arange(b, device=tr.states.device)[:, None]
     cand = torch.empty(b, m, beam, dtype=torch.long, device=tr.states.device)
     back = torch.zeros(b, m, beam, dtype=torch.long, device=tr.states.device)
@@ -404,117 +393,40 @@ def _beam_path(tr: _Trellis, weight: float, beam: int) -> torch.Tensor:
 
 
 def trellis(
-    states: torch.Tensor,
-    lengths: torch.Tensor,
+    decoded: Decoded,
+    dual: DualHMM,
     speech: torch.Tensor,
-    train_speech: torch.Tensor,
-    train_app: torch.Tensor,
-    alloc: torch.Tensor,
-    speech_icov: torch.Tensor,
-    app_icov: torch.Tensor,
     method: Literal["paper", "dp"] = "paper",
     weight: float = 1.0,
     return_costs: bool = False,
     beam: int | None = None,
 ) -> TrellisResult:
-    """Front door: :func:`trellis_paper` (``method="paper"``) or :func:`trellis_dp` (``"dp"``).
+    """The trellis of a dual HMM's decoded speech: :func:`trellis_paper` or :func:`trellis_dp`.
 
-    ``weight`` and ``beam`` only affect ``"dp"``. Arguments and result as in :func:`trellis_paper`.
+    Args:
+        decoded: :meth:`DualHMM.viterbi` of ``speech`` (states (B, M), -1 beyond each length).
+        dual: the dual HMM, which hands over its :meth:`~DualHMM.allocation`.
+        speech: (B, M, ds) the speech parameters b_S that were decoded.
+        method: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (the min-sum path).
+        weight: ``"dp"`` only: the appearance weight relative to the speech distance, both
+            divided by their typical within-state size (:attr:`DualHMM.spread`), so 1 weighs a
+            typical jump between mouths like a typical speech mismatch.
+        return_costs: also return the (B, M, P) cost tables.
+        beam: ``"dp"`` only: None (exact) or the cells per step the path may use (:func:`trellis_dp`).
     """
-    args = (states, lengths, speech, train_speech, train_app, alloc, speech_icov, app_icov)
+    if not weight >= 0:
+        raise InputError(f"weight must be ≥ 0, got {weight}")
+    allocation = dual.allocation()
+    lengths = (decoded.states >= 0).sum(1)
     if method == "paper":
-        return trellis_paper(*args, return_costs=return_costs)
+        return trellis_paper(decoded.states, lengths, speech, allocation, return_costs=return_costs)
     if method == "dp":
-        return trellis_dp(*args, weight=weight, return_costs=return_costs, beam=beam)
+        speech_spread, app_spread = allocation.spread.tolist()
+        relative = weight * speech_spread / app_spread
+        return trellis_dp(
+            decoded.states, lengths, speech, allocation, weight=relative, return_costs=return_costs, beam=beam
+        )
     raise InputError(f"trellis method must be 'paper' or 'dp', got {method!r}")
-
-
-def column_confidence(costs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Section 4's confidences: per column normalise costs to sum 1, subtract from 1, renormalise.
-
-    For a column of n cells with costs e_j this is ``(1 − e_j / Σe) / (n − 1)``: values in [0, 1]
-    that sum to 1, the cheapest cell the most confident. A one-cell column has confidence 1 (the
-    only choice); a column whose costs are all zero is uniform (1/n); padding is 0.
-
-    Args:
-        costs: (B, M, P) non-negative costs (anything where ``mask`` is False).
-        mask: (B, M, P) bool, the real cells.
-
-    Returns:
-        (B, M, P) confidences.
-
-    Example:
-        >>> column_confidence(torch.tensor([[[1.0, 3.0, 0.0]]]), torch.tensor([[[True, True, False]]]))
-        tensor([[[0.7500, 0.2500, 0.0000]]])
-    """
-    if costs.shape != mask.shape:
-        raise InputError(f"costs {tuple(costs.shape)} and mask {tuple(mask.shape)} must have the same shape")
-    e = costs.masked_fill(~mask, 0.0)
-    n = mask.sum(-1, keepdim=True).to(e.dtype)
-    total = e.sum(-1, keepdim=True)
-    share = torch.where(total > 0, e / total.clamp_min(torch.finfo(e.dtype).tiny), 1.0 / n.clamp_min(1))
-    rest = (1.0 - share) * mask
-    norm = rest.sum(-1, keepdim=True)
-    return torch.where(norm > 0, rest / norm.clamp_min(torch.finfo(e.dtype).tiny), mask.to(e.dtype))
-
-
-def smooth(
-    c: torch.Tensor,
-    confidence: torch.Tensor,
-    window: int = 5,
-    lengths: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Confidence-weighted moving mean over an odd window (section 4).
-
-    ``out_t = Σ_{|s−t| ≤ h} w_s c_s / Σ_{|s−t| ≤ h} w_s`` with ``h = window // 2`` and s limited to
-    the utterance (the window shrinks at the edges). Where every weight in a window is zero the
-    plain mean of that window is used.
-
-    Args:
-        c: (B, M, D) the chosen appearance parameters.
-        confidence: (B, M) non-negative weights (the chosen cells' confidences).
-        window: odd window length in frames (5 at 50 Hz = 100 ms).
-        lengths: (B,) frames per utterance, or None (all M).
-
-    Returns:
-        (B, M, D) smoothed; zero beyond each length.
-
-    Example:
-        >>> smooth(torch.tensor([[[0.0], [3.0], [6.0]]]), torch.tensor([[1.0, 1.0, 2.0]]), window=3)[0, :, 0]
-        tensor([1.5000, 3.7500, 5.0000])
-    """
-    check_shape(c, ["B", "M", "D"], "c")
-    check_shape(confidence, [str(c.shape[0]), str(c.shape[1])], "confidence")
-    if window < 1 or window % 2 == 0:
-        raise InputError(f"smoothing window must be a positive odd number of frames, got {window}")
-    m, half = c.shape[1], window // 2
-    valid = torch.ones_like(confidence, dtype=torch.bool) if lengths is None else _time_mask(lengths, m)
-    v = valid.to(c.dtype)
-    w = confidence.to(c.dtype) * v
-    # in blocks of steps with the window's reach on each side (exact: a window about a step of
-    # the block lies within it), so long utterances need a block's temporaries
-    out = torch.empty_like(c)
-    for t0 in range(0, m, _SMOOTH_STEPS):
-        t1 = min(t0 + _SMOOTH_STEPS, m)
-        a, b = max(t0 - half, 0), min(t1 + half, m)
-        out[:, t0:t1] = _weighted_mean(c[:, a:b], w[:, a:b], v[:, a:b], window)[:, t0 - a : t1 - a]
-    return out
-
-
-def _weighted_mean(c: torch.Tensor, w: torch.Tensor, v: torch.Tensor, window: int) -> torch.Tensor:
-    """:func:`smooth` of (B, S, D) steps with weights ``w`` and validity ``v`` (B, S), zero padded at both ends."""
-
-    def window_sum(x: torch.Tensor) -> torch.Tensor:  # (B, S, E) → (B, S, E)
-        return torch.nn.functional.avg_pool1d(
-            x.transpose(1, 2), window, stride=1, padding=window // 2, count_include_pad=True
-        ).transpose(1, 2)
-
-    sums = window_sum(torch.cat([w[..., None] * c, w[..., None], v[..., None] * c, v[..., None]], -1))
-    d = c.shape[-1]
-    weighted, weight, plain, count = sums[..., :d], sums[..., d : d + 1], sums[..., d + 1 : -1], sums[..., -1:]
-    tiny = torch.finfo(c.dtype).tiny
-    out = torch.where(weight > 0, weighted / weight.clamp_min(tiny), plain / count.clamp_min(tiny))
-    return out * v[..., None]
 
 
 def _time_mask(lengths: torch.Tensor, m: int) -> torch.Tensor:
@@ -522,42 +434,31 @@ def _time_mask(lengths: torch.Tensor, m: int) -> torch.Tensor:
     return torch.arange(m, device=lengths.device) < lengths[:, None]
 
 
-def _cholesky(icov: torch.Tensor, name: str) -> torch.Tensor:
-    chol, info = torch.linalg.cholesky_ex(icov)
-    if bool((info != 0).any()):
-        bad = torch.nonzero(info).flatten().tolist()
-        raise InputError(f"{name} of states {bad} is not positive definite")
-    return chol
-
-
 def _prepare(
     states: torch.Tensor,
     lengths: torch.Tensor,
     speech: torch.Tensor,
-    train_speech: torch.Tensor,
-    train_app: torch.Tensor,
-    alloc: torch.Tensor,
-    speech_icov: torch.Tensor,
-    app_icov: torch.Tensor,
+    allocation: Allocation,
 ) -> _Trellis:
     """Validate, build the columns and whiten them under their states."""
     check_shape(states, ["B", "M"], "states")
     b, m = states.shape
     check_shape(speech, [str(b), str(m), "ds"], "speech")
     ds = speech.shape[-1]
-    check_shape(train_speech, ["N", str(ds)], "train_speech")
+    train_speech, train_app, alloc, speech_white, app_white, _ = allocation
+    check_shape(train_speech, ["N", str(ds)], "allocation.speech")
     n = train_speech.shape[0]
-    check_shape(train_app, [str(n), "dc"], "train_app")
+    check_shape(train_app, [str(n), "dc"], "allocation.appearance")
     dc = train_app.shape[-1]
-    check_shape(alloc, [str(n)], "alloc")
-    check_shape(speech_icov, ["K", str(ds), str(ds)], "speech_icov")
-    k = speech_icov.shape[0]
-    check_shape(app_icov, [str(k), str(dc), str(dc)], "app_icov")
+    check_shape(alloc, [str(n)], "allocation.alloc")
+    check_shape(speech_white, ["K", str(ds), str(ds)], "allocation.speech_whitening")
+    k = speech_white.shape[0]
+    check_shape(app_white, [str(k), str(dc), str(dc)], "allocation.app_whitening")
     if not speech.is_floating_point():
         raise InputError(f"speech must be floating point, got {speech.dtype}")
     dtype = speech.dtype
     train_speech, train_app = train_speech.to(dtype), train_app.to(dtype)
-    speech_icov, app_icov = speech_icov.to(dtype), app_icov.to(dtype)
+    speech_white, app_white = speech_white.to(dtype), app_white.to(dtype)
     lengths = torch.as_tensor(lengths, dtype=torch.long, device=states.device)
     check_shape(lengths, [str(b)], "lengths")
     if b == 0 or bool(((lengths < 1) | (lengths > m)).any()):
@@ -566,10 +467,10 @@ def _prepare(
     speech = torch.where(valid[..., None], speech, 0.0)  # whatever pads the input is not used
     for x, name in (
         (speech, "speech"),
-        (train_speech, "train_speech"),
-        (train_app, "train_app"),
-        (speech_icov, "speech_icov"),
-        (app_icov, "app_icov"),
+        (train_speech, "allocation.speech"),
+        (train_app, "allocation.appearance"),
+        (speech_white, "allocation.speech_whitening"),
+        (app_white, "allocation.app_whitening"),
     ):
         check_finite(x, name)
     states = states.long()
@@ -584,10 +485,8 @@ def _prepare(
     states = torch.where(valid, states, last)  # steps beyond a length repeat its last state
 
     # the whitened speech and appearance columns (d_S and d_A are made from them block by block)
-    speech_chol = _cholesky(speech_icov, "speech_icov")
-    speech_centre, speech_keys = _column_keys(train_speech, cols.members, speech_chol)
-    app_chol = _cholesky(app_icov, "app_icov")
-    app_centre, app_keys = _column_keys(train_app, cols.members, app_chol)
+    speech_centre, speech_keys = _column_keys(train_speech, cols.members, speech_white)
+    app_centre, app_keys = _column_keys(train_app, cols.members, app_white)
     steps = max(1, _BLOCK_CELLS // (b * cols.members.shape[1]))
     return _Trellis(
         states,
@@ -595,11 +494,11 @@ def _prepare(
         lengths,
         speech,
         cols,
-        speech_chol,
+        speech_white,
         speech_centre,
         speech_keys,
         train_app,
-        app_chol,
+        app_white,
         app_centre,
         app_keys,
         steps,
@@ -613,28 +512,28 @@ def _pairs(states: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.stack([codes // k, codes % k], -1), pair_of
 
 
-def _whiten(values: torch.Tensor, members: torch.Tensor, centre: torch.Tensor, chol: torch.Tensor) -> torch.Tensor:
-    """Columns ``members`` (n, P) of ``values`` (N, d) as ``(v − centre) L``: (n, P, d), zero at padding.
+def _whiten(values: torch.Tensor, members: torch.Tensor, centre: torch.Tensor, white: torch.Tensor) -> torch.Tensor:
+    """Columns ``members`` (n, P) of ``values`` (N, d) as ``(v − centre) W``: (n, P, d), zero at padding.
 
-    ``centre`` (n, d) and ``chol`` (n, d, d) are per column; with ``Σ⁻¹ = L Lᵀ`` Mahalanobis
+    ``centre`` (n, d) and ``white`` (n, d, d) are per column; with ``Σ⁻¹ = W Wᵀ`` Mahalanobis
     distances become Euclidean ones between whitened vectors.
     """
-    return ((values[members.clamp_min(0)] - centre[:, None]) @ chol) * (members >= 0)[..., None]
+    return ((values[members.clamp_min(0)] - centre[:, None]) @ white) * (members >= 0)[..., None]
 
 
-def _column_keys(values: torch.Tensor, members: torch.Tensor, chol: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _column_keys(values: torch.Tensor, members: torch.Tensor, white: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per state: the column mean (K, d) and the column whitened under its own state (K, P, d)."""
     present = (members >= 0)[..., None]
     centre = (values[members.clamp_min(0)] * present).sum(1) / present.sum(1).clamp_min(1)
-    return centre, _whiten(values, members, centre, chol)
+    return centre, _whiten(values, members, centre, white)
 
 
 def _column_distances(
-    query: torch.Tensor, states: torch.Tensor, centre: torch.Tensor, keys: torch.Tensor, chol: torch.Tensor
+    query: torch.Tensor, states: torch.Tensor, centre: torch.Tensor, keys: torch.Tensor, white: torch.Tensor
 ) -> torch.Tensor:
     """``(q_t − v_j)ᵀ Σ⁻¹(Q_t) (q_t − v_j)`` for every cell j of column Q_t: (B, M, P).
 
-    ``query`` (B, M, d), ``states`` (B, M); ``centre``, ``keys``, ``chol`` from :func:`_column_keys`.
+    ``query`` (B, M, d), ``states`` (B, M); ``centre``, ``keys``, ``white`` as in :func:`_column_keys`.
     One matrix product per state (a loop over states, not frames); padding cells hold garbage.
     """
     b, m, d = query.shape
@@ -643,7 +542,7 @@ def _column_distances(
     key_norm = keys.pow(2).sum(-1)
     for state in torch.unique(flat_states).tolist():
         rows = torch.nonzero(flat_states == state).flatten()
-        q = (flat_query[rows] - centre[state]) @ chol[state]
+        q = (flat_query[rows] - centre[state]) @ white[state]
         out[rows] = (q.pow(2).sum(-1, keepdim=True) + key_norm[state] - 2 * q @ keys[state].T).clamp_min(0)
     return out.view(b, m, -1)
 

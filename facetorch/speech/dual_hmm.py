@@ -19,7 +19,7 @@ Example:
     >>> app = torch.randn(400, 2, generator=g) * 0.1 + labels[:, None] * 3.0
     >>> speech = torch.randn(400, 3, generator=g) * 0.1 - labels[:, None] * 2.0
     >>> dual = DualHMM.fit([app], [speech], n_states=2, seed=0)
-    >>> decoded = dual.decode(speech[None])
+    >>> decoded = dual.viterbi(speech[None])
     >>> float((decoded.states[0] == dual.alloc).float().mean())
     1.0
 """
@@ -34,11 +34,52 @@ from torch import Tensor
 
 from ..core.buffers import BufferModule
 from ..core.checks import check_finite, check_shape
+from ..core.gaussian import cholesky, gaussian_mstep, mahalanobis, whitening
 from ..errors import FitError, InputError
 from .features import with_deltas
-from .hmm import GaussianHMM, gaussian_mstep
+from .hmm import GaussianHMM
 
-__all__ = ["DualHMM", "Decoded", "mahalanobis_to_states"]
+__all__ = ["Allocation", "DualHMM", "Decoded"]
+
+
+class Allocation(NamedTuple):
+    """What the trellis needs of a dual HMM: the allocated training frames and each state's metric.
+
+    Attributes:
+        speech: (N, ds) the training speech vectors b_n.
+        appearance: (N, dc) the training appearance vectors c_n.
+        alloc: (N,) long, the λA state of every training frame.
+        speech_whitening: (K, ds, ds) W with Σ_S⁻¹ = W Wᵀ per state (λS's b_S block), so that
+            ``|(b − b') W_k|²`` is the speech distance under state k.
+        app_whitening: (K, dc, dc) the same for λA's covariances.
+        spread: (2,) the typical size of the two distances (:attr:`DualHMM.spread`).
+    """
+
+    speech: Tensor
+    appearance: Tensor
+    alloc: Tensor
+    speech_whitening: Tensor
+    app_whitening: Tensor
+    spread: Tensor
+
+    @classmethod
+    def from_covariances(
+        cls,
+        speech: Tensor,
+        appearance: Tensor,
+        alloc: Tensor,
+        speech_covars: Tensor,
+        app_covars: Tensor,
+        spread: Tensor | None = None,
+    ) -> Allocation:
+        """Factor each covariance (K, d, d) once into its whitening; ``spread`` defaults to ones.
+
+        Raises:
+            InputError: a covariance that is not positive definite.
+        """
+        speech_w = whitening(cholesky(speech_covars, "speech_covars"))
+        app_w = whitening(cholesky(app_covars, "app_covars"))
+        return cls(speech, appearance, alloc, speech_w, app_w, appearance.new_ones(2) if spread is None else spread)
 
 
 class Decoded(NamedTuple):
@@ -55,39 +96,6 @@ class Decoded(NamedTuple):
     viterbi: Tensor
     n_fallback: Tensor
     log_prob: Tensor
-
-
-def mahalanobis_to_states(x: Tensor, means: Tensor, covars: Tensor) -> Tensor:
-    """Squared Mahalanobis distance of every vector to every state, under each state's Σ⁻¹.
-
-    Args:
-        x: (N, D) vectors.
-        means: (K, D) state means.
-        covars: (K, D, D) state covariances (positive definite).
-
-    Returns:
-        (N, K) ``(x_n − μ_k)ᵀ Σ_k⁻¹ (x_n − μ_k)``.
-
-    Raises:
-        InputError: on shapes that do not agree, dtypes that differ, or a covariance that is
-            not positive definite.
-
-    Example:
-        >>> mahalanobis_to_states(torch.tensor([[2.0, 0.0]]), torch.zeros(1, 2), 4 * torch.eye(2)[None])
-        tensor([[1.]])
-    """
-    check_shape(x, ["N", "D"], "x")
-    d = str(x.shape[1])
-    check_shape(means, ["K", d], "means")
-    check_shape(covars, [str(means.shape[0]), d, d], "covars")
-    if not x.dtype == means.dtype == covars.dtype:
-        raise InputError(f"x, means and covars must share a dtype, got {x.dtype}, {means.dtype}, {covars.dtype}")
-    chol, info = torch.linalg.cholesky_ex(covars)  # (K, D, D)
-    if bool((info > 0).any()):
-        raise InputError(f"covars[{int(info.nonzero()[0])}] is not positive definite")
-    diff = x[None] - means[:, None]  # (K, N, D)
-    z = torch.linalg.solve_triangular(chol, diff.transpose(1, 2), upper=False)  # (K, D, N)
-    return z.square().sum(1).T
 
 
 def _as_sequences(x: Sequence[Tensor] | Tensor, name: str) -> list[Tensor]:
@@ -204,7 +212,7 @@ class DualHMM(BufferModule):
 
         Returns:
             the model in the appearance's dtype: speech of another dtype is cast to it, as
-            :meth:`decode` casts new speech to the model's.
+            :meth:`viterbi` casts new speech to the model's.
 
         Raises:
             InputError: if the sequences do not pair up, hold NaN, or the appearance
@@ -237,18 +245,26 @@ class DualHMM(BufferModule):
 
     def _allocate(self) -> None:
         """Allocate training frames to their nearest λA state; compute the fallback map."""
-        d = mahalanobis_to_states(self.train_app, self.appearance.means, self.appearance.covars)
+        app_chol = cholesky(self.appearance.covars, "appearance covars")
+        d = mahalanobis(self.train_app, self.appearance.means, app_chol)
         self.alloc = d.argmin(1)
         counts = torch.bincount(self.alloc, minlength=self.n_states)
         # distance from state k's mean to every state j's mean, in state k's metric; non-empty j only
-        between = mahalanobis_to_states(self.appearance.means, self.appearance.means, self.appearance.covars).T
+        between = mahalanobis(self.appearance.means, self.appearance.means, app_chol).T
         between = torch.where(counts[None] > 0, between, torch.inf)
         self.fallback = torch.where(counts > 0, torch.arange(self.n_states), between.argmin(1))
         rows = torch.arange(self.alloc.numel())
-        speech = mahalanobis_to_states(self.train_speech, self.speech_means, self.speech_covars)[rows, self.alloc]
+        speech_chol = cholesky(self.speech_covars, "speech covars")
+        speech = mahalanobis(self.train_speech, self.speech_means, speech_chol)[rows, self.alloc]
         self.spread = torch.stack([speech.mean(), d[rows, self.alloc].mean()])
 
-    def decode(self, speech: Tensor, lengths: Tensor | None = None) -> Decoded:
+    def allocation(self) -> Allocation:
+        """The training frames, their states and the states' metrics, for :func:`facetorch.trellis.trellis`."""
+        return Allocation.from_covariances(
+            self.train_speech, self.train_app, self.alloc, self.speech_covars, self.appearance.covars, self.spread
+        )
+
+    def viterbi(self, speech: Tensor, lengths: Tensor | None = None) -> Decoded:
         """Viterbi through λS (of b_S and its deltas), then empty states replaced by their fallback.
 
         Args:
@@ -259,7 +275,7 @@ class DualHMM(BufferModule):
             :class:`Decoded` with ``states`` ready for the trellis.
         """
         check_shape(speech, ["B", "M", str(self.train_speech.shape[1])], "speech")
-        path, log_prob = self.speech.decode(self.speech_observations(speech, lengths), lengths)
+        path, log_prob = self.speech.viterbi(self.speech_observations(speech, lengths), lengths)
         states = torch.where(path >= 0, self.fallback[path.clamp(min=0)], path)
         n_fallback = ((states != path) & (path >= 0)).sum(1)
         return Decoded(states, path, n_fallback, log_prob)
