@@ -91,18 +91,20 @@ __all__ = [
     "estimate_lag",
 ]
 
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 """Version of the model-file layout written by :meth:`TalkingHead.save`.
 
-Version 4: the speech model names its features (``speech.kind``: MFCCs, phone classes or
-both, :data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models.
+Version 5: the MFCC analysis constants (window, mel filters, DCT) are no longer stored: they
+follow from the config, and older files' copies are ignored. Version 4: the speech model names
+its features (``speech.kind``: MFCCs, phone classes or both,
+:data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models.
 Version 3: the dual HMM observes a mouth model of its own (:attr:`TalkingHead.observed`, the
 mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
 deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load
 and behave as before: their λA observed the hierarchy's mouth itself, and the number of
 deltas is read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4)
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 """Model-file versions :meth:`TalkingHead.load` reads."""
 
 LEAF = "mouth"
@@ -621,6 +623,8 @@ class TalkingHead(BufferModule):
     @classmethod
     def from_state(cls, state_dict: dict[str, Tensor], config: dict[str, Any]) -> TalkingHead:
         """Rebuild a model from ``state_dict()`` and :attr:`config`."""
+        legacy = "speech.mfcc."  # the analysis constants that files before version 4 stored
+        state_dict = {k: v for k, v in state_dict.items() if not k.startswith(legacy)}
         prefix = "hierarchy."
         hierarchy = Hierarchy.from_state(
             {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"]

@@ -226,6 +226,11 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     # integer states of the same Viterbi on the same inputs
     assert torch.equal(loaded.dual.viterbi(b).viterbi, path)  # Viterbi of b_S alone
     assert loaded.animate(corpora()[1].audio[:SAMPLE_RATE]).mouth_c.shape[0] == 25
+    # files before version 4 also held the MFCC constants, which loading ignores
+    stored = {**state, "speech.mfcc.transform.dct_mat": torch.zeros(26, 13)}
+    legacy = tmp_path / "version-3.pt"
+    torch.save({**payload, "format_version": 3, "state": stored, "sha256": _digest(payload["config"], stored)}, legacy)
+    assert torch.equal(TalkingHead.load(legacy).speech.mfcc.dct, head.speech.mfcc.dct)
 
 
 def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingHead, saved, tmp_path) -> None:

@@ -63,6 +63,42 @@ def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
     return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=1)[:, 1 : n_coeffs + 1]
 
 
+def test_mfcc_is_torchaudios_transform_and_the_module_is_the_functional():
+    """mfcc() computes torchaudio.transforms.MFCC(log_mels=True) of the paper's analysis from its
+    constants; MFCC.forward calls mfcc() with the constants it holds (bitwise the same: the
+    contract), which are not part of its state."""
+    import torchaudio
+
+    wave = 0.1 * torch.randn(2, SR // 2 + 77, generator=torch.Generator().manual_seed(3))
+    transform = torchaudio.transforms.MFCC(
+        sample_rate=SR,
+        n_mfcc=13,
+        dct_type=2,
+        norm="ortho",
+        log_mels=True,
+        melkwargs=dict(
+            n_fft=N_FFT,
+            win_length=HOP,
+            hop_length=HOP,
+            f_min=0.0,
+            f_max=SR / 2,
+            n_mels=N_MELS,
+            window_fn=torch.hamming_window,
+            wkwargs={"periodic": False},
+            power=2.0,
+            center=True,
+            pad_mode="reflect",
+            mel_scale="htk",
+            norm=None,
+        ),
+    )
+    ref = transform(wave)[:, 1:].transpose(1, 2)
+    torch.testing.assert_close(mfcc(wave), ref, rtol=0, atol=1e-5)
+    assert torch.equal(MFCC()(wave), mfcc(wave))
+    assert torch.equal(MFCC().double()(wave.double()), mfcc(wave.double()))
+    assert MFCC().state_dict() == {}
+
+
 def _tone(freq: float, seconds: float = 1.0, amp: float = 0.3) -> torch.Tensor:
     t = torch.arange(int(seconds * SR), dtype=torch.float64) / SR
     return amp * torch.sin(2 * torch.pi * freq * t)

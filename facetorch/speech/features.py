@@ -3,7 +3,8 @@
 Pure tensor functions with modules beside them (``torchaudio.functional`` / ``transforms``
 style). **MFCC**: 20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024),
 power spectrum, 26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor
-(1e-6), orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12). **CMN** subtracts each
+(1e-6), orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12): torchaudio's MFCC transform,
+computed by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds. **CMN** subtracts each
 utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
 of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
 ``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
@@ -23,9 +24,11 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from typing import NamedTuple
 
 import torch
 import torchaudio
+import torchaudio.functional as AF
 from torch import nn
 
 from ..core.checks import check_finite
@@ -35,6 +38,8 @@ from ..errors import FitError, InputError
 
 __all__ = [
     "N_MELS",
+    "BLOCK_FRAMES",
+    "MelBasis",
     "MFCC",
     "mfcc",
     "cepstral_mean_norm",
@@ -70,14 +75,121 @@ def n_speech_frames(n_samples: int | torch.Tensor, sample_rate: int = SAMPLE_RAT
     return 1 + n_samples // _hop(sample_rate)
 
 
-class MFCC(nn.Module):
+class MelBasis(NamedTuple):
+    """The constants of the mel-cepstral analysis at one sample rate (see the module docstring).
+
+    Attributes:
+        window: (W,) symmetric Hamming window of 20 ms (W = hop = sample_rate / 50).
+        filters: (n_fft // 2 + 1, N_MELS) HTK triangular mel filters from 0 Hz to Nyquist.
+        dct: (N_MELS, n_coeffs + 1) orthonormal DCT-II (c0 included, dropped after).
+    """
+
+    window: torch.Tensor
+    filters: torch.Tensor
+    dct: torch.Tensor
+
+    @classmethod
+    def make(
+        cls, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12, dtype: torch.dtype | None = None, device=None
+    ) -> MelBasis:
+        """The basis in ``dtype`` (made in float32, as torchaudio's transforms are, then cast).
+
+        Raises:
+            InputError: ``n_coeffs`` outside 1 … N_MELS − 1.
+        """
+        if n_coeffs < 1 or n_coeffs + 1 > N_MELS:
+            raise InputError(f"n_coeffs must be in 1..{N_MELS - 1}, got {n_coeffs}")
+        win = _hop(sample_rate)
+        n_fft = 1 << (win - 1).bit_length()
+        window = torch.hamming_window(win, periodic=False, dtype=torch.float32)
+        filters = AF.melscale_fbanks(n_fft // 2 + 1, 0.0, sample_rate / 2, N_MELS, sample_rate, None, "htk")
+        dct = AF.create_dct(n_coeffs + 1, N_MELS, "ortho")
+        return cls(*(t.to(device=device, dtype=dtype or torch.get_default_dtype()) for t in (window, filters, dct)))
+
+
+BLOCK_FRAMES = 1500
+"""Speech frames analysed at once (30 s): an hour of audio needs no hour-long STFT."""
+
+
+def mfcc(
+    wave: torch.Tensor,
+    sample_rate: int = SAMPLE_RATE,
+    n_coeffs: int = 12,
+    lengths: torch.Tensor | None = None,
+    basis: MelBasis | None = None,
+    block_frames: int = BLOCK_FRAMES,
+) -> torch.Tensor:
     """Mel-frequency cepstral coefficients c1..c``n_coeffs`` at 50 Hz (see the module docstring).
 
-    A thin wrapper of ``torchaudio.transforms.MFCC(log_mels=True)`` that fixes the paper's analysis
-    (20 ms Hamming windows, 20 ms hop), drops c0, puts time before coefficients, checks its input,
-    and can treat a zero-padded batch of clips of different lengths exactly as one by one. Long
-    audio is analysed in blocks of ``block_frames`` frames (30 s), so memory stays that of a block
-    beyond the input and output; the blocks give the same frames as one whole analysis.
+    torchaudio's ``transforms.MFCC(log_mels=True)`` with the paper's analysis (20 ms Hamming
+    windows, 20 ms hop), c0 dropped, time before coefficients, and a zero-padded batch of clips
+    of different lengths treated exactly as one by one. Long audio is analysed in blocks of
+    ``block_frames`` frames, which give the same frames as one whole analysis.
+
+    Args:
+        wave: (B, N) or (N,) float waveform(s) at ``sample_rate``.
+        sample_rate: audio rate in Hz.
+        n_coeffs: cepstral coefficients kept after dropping c0 (the paper keeps 12).
+        lengths: (B,) valid samples per clip of a zero-padded batch, or None (all N).
+            Each clip is then analysed as if alone (its end reflected, not the padding);
+            frames beyond ``n_speech_frames(lengths)`` are zero.
+        basis: the analysis constants (:class:`MFCC` passes its own); None makes them for
+            ``sample_rate``, ``n_coeffs`` and the dtype of ``wave``.
+        block_frames: frames analysed at once.
+
+    Returns:
+        (B, T, n_coeffs) with ``T = n_speech_frames(N)``.
+
+    Raises:
+        InputError: non-float or non-finite audio, a clip shorter than one 20 ms frame, or a
+            basis of another dtype than the audio.
+
+    Example:
+        >>> mfcc(torch.zeros(2, 6400)).shape   # silence is fine: the log floor keeps it finite
+        torch.Size([2, 11, 12])
+    """
+    hop = _hop(sample_rate)
+    wave, lengths = _check_wave(wave, lengths, hop)
+    if basis is None:
+        basis = MelBasis.make(sample_rate, n_coeffs, wave.dtype, wave.device)
+    if wave.dtype != basis.dct.dtype:
+        raise InputError(f"audio is {wave.dtype} but the MFCC analysis is {basis.dct.dtype}: convert one with .to()")
+    n_frames = n_speech_frames(wave.shape[-1], sample_rate)
+    out = wave.new_empty(wave.shape[0], n_frames, basis.dct.shape[1] - 1)
+    for start in range(0, n_frames, block_frames):
+        stop = min(start + block_frames, n_frames)
+        out[:, start:stop] = _mfcc_block(wave, lengths, start, stop, basis)
+    valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, sample_rate)[:, None]
+    return out * valid[..., None]
+
+
+def _mfcc_block(
+    wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int, basis: MelBasis, offset: int = 0
+) -> torch.Tensor:
+    """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs); ``wave[:, 0]`` is sample ``offset``.
+
+    The samples they see (±half a window about each centre ``j · hop``) are cut out with one
+    frame to spare before ``start``, whose window would see the cut (it is dropped), and with
+    each clip reflected about its own last sample past its end, so that padding never
+    enters a window; the first block keeps the STFT's own reflection at sample 0.
+    """
+    hop = basis.window.shape[0]
+    half = hop // 2
+    first = max(start - 1, 0)
+    pos = torch.arange(first * hop, (stop - 1) * hop + half, device=wave.device)
+    end = lengths[:, None] - 1
+    index = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0) - offset
+    segment = wave.gather(1, index.expand(wave.shape[0], -1))
+    n_fft = 2 * (basis.filters.shape[0] - 1)
+    power = AF.spectrogram(segment, 0, basis.window, n_fft, hop, hop, 2.0, False, True, "reflect", True)
+    mel = torch.matmul(power.transpose(-1, -2), basis.filters).transpose(-1, -2)
+    cepstra = torch.matmul(torch.log(mel + _LOG_FLOOR).transpose(-1, -2), basis.dct).transpose(-1, -2)
+    return cepstra[:, 1:, start - first : stop - first].transpose(1, 2)
+
+
+class MFCC(nn.Module):
+    """:func:`mfcc` as a module holding its :class:`MelBasis` (non-persistent buffers, made from
+    ``sample_rate`` and ``n_coeffs``), with a streaming analysis of long clips (:meth:`stream`).
 
     Args:
         sample_rate: audio rate in Hz.
@@ -89,65 +201,32 @@ class MFCC(nn.Module):
         torch.Size([1, 51, 12])
     """
 
+    window: torch.Tensor
+    filters: torch.Tensor
+    dct: torch.Tensor
+
     def __init__(self, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12) -> None:
         super().__init__()
-        if n_coeffs < 1 or n_coeffs + 1 > N_MELS:
-            raise InputError(f"n_coeffs must be in 1..{N_MELS - 1}, got {n_coeffs}")
+        basis = MelBasis.make(sample_rate, n_coeffs, torch.float32)
         self.sample_rate = int(sample_rate)
         self.n_coeffs = int(n_coeffs)
         self.win_length = _hop(sample_rate)
-        self.n_fft = 1 << (self.win_length - 1).bit_length()
-        self.block_frames = 1500  # frames analysed at once (30 s): an hour of audio needs no hour-long STFT
-        self.transform = torchaudio.transforms.MFCC(
-            sample_rate=self.sample_rate,
-            n_mfcc=self.n_coeffs + 1,
-            dct_type=2,
-            norm="ortho",
-            log_mels=True,
-            melkwargs=dict(
-                n_fft=self.n_fft,
-                win_length=self.win_length,
-                hop_length=self.win_length,
-                f_min=0.0,
-                f_max=self.sample_rate / 2,
-                n_mels=N_MELS,
-                window_fn=torch.hamming_window,
-                wkwargs={"periodic": False},
-                power=2.0,
-                center=True,
-                pad_mode="reflect",
-                mel_scale="htk",
-                norm=None,
-            ),
-        )
+        self.block_frames = BLOCK_FRAMES
+        for name, value in basis._asdict().items():
+            self.register_buffer(name, value, persistent=False)  # constants of the config, not learned
+
+    @property
+    def basis(self) -> MelBasis:
+        """The module's analysis constants."""
+        return MelBasis(self.window, self.filters, self.dct)
 
     def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """MFCCs of one clip or a batch.
-
-        Args:
-            wave: (B, N) or (N,) float waveform(s) at ``sample_rate``.
-            lengths: (B,) valid samples per clip of a zero-padded batch, or None (all N).
-                Each clip is then analysed as if alone (its end reflected, not the padding);
-                frames beyond ``n_speech_frames(lengths)`` are zero.
-
-        Returns:
-            (B, T, n_coeffs) with ``T = n_speech_frames(N)``.
+        """:func:`mfcc` of one clip (N,) or a batch (B, N) with ``lengths``: (B, T, n_coeffs).
 
         Raises:
-            InputError: non-float or non-finite audio, a dtype other than the module's, or a
-                clip shorter than one 20 ms frame.
+            InputError: as :func:`mfcc`; audio of another dtype than the module's.
         """
-        wave, lengths = _check_wave(wave, lengths, self.win_length)
-        dtype = self.transform.dct_mat.dtype
-        if wave.dtype != dtype:
-            raise InputError(f"audio is {wave.dtype} but this MFCC module is {dtype}: convert one with .to()")
-        n_frames = n_speech_frames(wave.shape[-1], self.sample_rate)
-        out = wave.new_empty(wave.shape[0], n_frames, self.n_coeffs)
-        for start in range(0, n_frames, self.block_frames):
-            stop = min(start + self.block_frames, n_frames)
-            out[:, start:stop] = self._block(wave, lengths, start, stop)
-        valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, self.sample_rate)[:, None]
-        return out * valid[..., None]
+        return mfcc(wave, self.sample_rate, self.n_coeffs, lengths, self.basis, self.block_frames)
 
     def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
         """MFCCs of one long clip read as consecutive pieces, analysed a block at a time as they come.
@@ -172,7 +251,7 @@ class MFCC(nn.Module):
             >>> n, torch.allclose(whole, pieces, atol=1e-5)
             (40000, True)
         """
-        hop, half, dtype = self.win_length, self.win_length // 2, self.transform.dct_mat.dtype
+        hop, half, dtype, basis = self.win_length, self.win_length // 2, self.dct.dtype, self.basis
         out: list[torch.Tensor] = []
         held: list[torch.Tensor] = []  # the pieces of samples offset … total − 1
         offset, total, start = 0, 0, 0  # start: the next frame to analyse
@@ -190,7 +269,7 @@ class MFCC(nn.Module):
                 continue
             wave, length = torch.cat(held)[None], torch.tensor([total])
             while ready - start >= self.block_frames:
-                out.append(self._block(wave, length, start, start + self.block_frames, offset))
+                out.append(_mfcc_block(wave, length, start, start + self.block_frames, basis, offset))
                 start += self.block_frames
             keep = (start - 1) * hop  # the next block starts with one frame to spare
             held, offset = [wave[0, keep - offset :]], keep
@@ -200,41 +279,10 @@ class MFCC(nn.Module):
             )
         wave, length, n_frames = torch.cat(held)[None], torch.tensor([total]), n_speech_frames(total, self.sample_rate)
         out += [
-            self._block(wave, length, t, min(t + self.block_frames, n_frames), offset)
+            _mfcc_block(wave, length, t, min(t + self.block_frames, n_frames), basis, offset)
             for t in range(start, n_frames, self.block_frames)
         ]
         return torch.cat(out, 1), total
-
-    def _block(self, wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int, offset: int = 0) -> torch.Tensor:
-        """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs); ``wave[:, 0]`` is sample ``offset``.
-
-        The samples they see (±half a window about each centre ``j · hop``) are cut out with one
-        frame to spare before ``start``, whose window would see the cut (it is dropped), and with
-        each clip reflected about its own last sample past its end, so that padding never
-        enters a window; the first block keeps the STFT's own reflection at sample 0.
-        """
-        hop, half = self.win_length, self.win_length // 2
-        first = max(start - 1, 0)
-        pos = torch.arange(first * hop, (stop - 1) * hop + half, device=wave.device)
-        end = lengths[:, None] - 1
-        index = torch.where(pos <= end, pos, 2 * end - pos).clamp_min(0) - offset
-        segment = wave.gather(1, index.expand(wave.shape[0], -1))
-        return self.transform(segment)[:, 1:, start - first : stop - first].transpose(1, 2)
-
-
-def mfcc(
-    wave: torch.Tensor,
-    sample_rate: int = SAMPLE_RATE,
-    n_coeffs: int = 12,
-    lengths: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Functional form of :class:`MFCC`: (B, N) or (N,) waveform → (B, T, n_coeffs) at 50 Hz.
-
-    Example:
-        >>> mfcc(torch.zeros(2, 6400)).shape   # silence is fine: the log floor keeps it finite
-        torch.Size([2, 11, 12])
-    """
-    return MFCC(sample_rate, n_coeffs).to(device=wave.device, dtype=_float_dtype(wave))(wave, lengths)
 
 
 def cepstral_mean_norm(x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
