@@ -52,13 +52,9 @@ Example:
 from __future__ import annotations
 
 import bisect
-import hashlib
 import json
 import math
 import os
-import pickle
-import re
-import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,7 +72,8 @@ from .core.pca import PCA
 from .core.rates import SPEECH_RATE, VIDEO_FPS, interpolate_at, resample_frames
 from .errors import FitError, InputError, MediaError, ModelFileError
 from .io.corpus import SAMPLE_RATE, Corpus
-from .io.files import atomic_file, one_line
+from .io.files import one_line
+from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, write_model_file
 from .speech.dual_hmm import Decoded, DualHMM
 from .speech.features import SPEECH_KINDS, SpeechModel
 from .speech.phones import require_phones
@@ -90,22 +87,6 @@ __all__ = [
     "DP_BEAM",
     "estimate_lag",
 ]
-
-FORMAT_VERSION = 5
-"""Version of the model-file layout written by :meth:`TalkingHead.save`.
-
-Version 5: the MFCC analysis constants (window, mel filters, DCT) are no longer stored: they
-follow from the config, and older files' copies are ignored. Version 4: the speech model names
-its features (``speech.kind``: MFCCs, phone classes or both,
-:data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models.
-Version 3: the dual HMM observes a mouth model of its own (:attr:`TalkingHead.observed`, the
-mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
-deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load
-and behave as before: their λA observed the hierarchy's mouth itself, and the number of
-deltas is read from λS's dimension."""
-
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
-"""Model-file versions :meth:`TalkingHead.load` reads."""
 
 LEAF = "mouth"
 
@@ -203,16 +184,6 @@ def estimate_lag(app_runs: list[Tensor], speech_runs: list[Tensor], n_app: int, 
 
     lags = [lag for lag in range(max_lag + 1) if any(a.shape[0] - lag >= 2 for a in app_runs)]
     return min(lags, key=unexplained)
-
-
-def _digest(config: str, state: dict[str, Tensor]) -> str:
-    """SHA-256 of the config text and every tensor's name, dtype, shape and bytes, in key order."""
-    h = hashlib.sha256(config.encode())
-    for name in sorted(state):
-        t = state[name].detach().cpu().contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()
 
 
 def _paired_runs(
@@ -658,30 +629,9 @@ class TalkingHead(BufferModule):
         return model
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the model to one ``.pt`` file, atomically.
-
-        The file is ``torch.save`` of a dict of plain tensors (the state dict), the JSON text of
-        :attr:`config`, the format version and a SHA-256 of config and tensors — no pickled
-        objects, so :meth:`load` can use ``torch.load(weights_only=True)`` and refuse a file
-        whose contents were altered. The same model is the same bytes, whatever the file's name.
-        """
-        path = Path(path)
-        config, state = json.dumps(self.config), self.state_dict()
-        payload = {
-            "format": "facetorch.TalkingHead",
-            "format_version": FORMAT_VERSION,
-            "config": config,
-            "state": state,
-            "sha256": _digest(config, state),
-        }
-        # into an open file: torch.save names the archive's records after a path's file name (here a
-        # random temporary one), a file object's always "archive/", so the same model is the same bytes
-        with atomic_file(path) as tmp, open(tmp, "wb") as f:
-            try:
-                torch.save(payload, f)
-            except RuntimeError as err:  # the zip writer's own error for a write that failed (a full disk)
-                raise MediaError(f"cannot write {path}: {' '.join(str(err).split())[:120]} (disk full?)") from None
-        return path
+        """Write the model to one ``.pt`` file, atomically (:func:`facetorch.io.model_file.write_model_file`:
+        plain tensors, the JSON text of :attr:`config`, the format version and a checksum)."""
+        return write_model_file(path, json.dumps(self.config), self.state_dict())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TalkingHead:
@@ -692,43 +642,7 @@ class TalkingHead(BufferModule):
                 version, or one holding pickled objects (refused by ``weights_only=True``).
         """
         path = Path(path)
-        if path.is_dir():
-            raise ModelFileError(f"{path}: is a folder, not a model file")
-        if not path.is_file():
-            raise ModelFileError(f"{path}: no such model file")
-        if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is not ours
-            raise ModelFileError(
-                f"{path}: not a readable model file (no torch.save archive: another kind of file, or truncated)"
-            )
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as err:
-            found = re.search(r"GLOBAL ([\w.]+)", str(err))
-            what = f"it needs {found.group(1)}" if found else "unsafe content"
-            raise ModelFileError(
-                f"{path}: refused, the file holds pickled objects, not plain tensors ({what})"
-            ) from None
-        except Exception as err:  # the unpickler of a damaged archive fails in many ways (bad UTF-8, keys, sizes)
-            raise ModelFileError(
-                f"{path}: not a readable model file (truncated or corrupt: {one_line(err)[:120]})"
-            ) from None
-        if not isinstance(payload, dict) or payload.get("format") != "facetorch.TalkingHead":
-            raise ModelFileError(f"{path}: not a facetorch model file")
-        version = payload.get("format_version")
-        if version not in READABLE_VERSIONS:
-            raise ModelFileError(
-                f"{path}: model file format version {version}, this facetorch reads versions "
-                f"{', '.join(map(str, READABLE_VERSIONS))}"
-            )
-        state, config = payload.get("state"), payload.get("config")
-        if not (
-            isinstance(state, dict) and isinstance(config, str) and all(isinstance(v, Tensor) for v in state.values())
-        ):
-            raise ModelFileError(f"{path}: inconsistent model file (no state dict of tensors and config text)")
-        if payload.get("sha256") != _digest(config, state):
-            raise ModelFileError(
-                f"{path}: refused, the model's checksum does not match its contents (tampered or corrupt)"
-            )
+        state, config = read_model_file(path)
         try:
             return cls.from_state(state, json.loads(config))
         except (KeyError, RuntimeError, ValueError, TypeError) as err:

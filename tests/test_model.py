@@ -13,7 +13,8 @@ from _trained import corpora, trained
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA
 from facetorch.errors import InputError, ModelFileError
 from facetorch.io.corpus import SAMPLE_RATE
-from facetorch.model import FORMAT_VERSION, TalkingHead, _digest
+from facetorch.io.model_file import FORMAT_VERSION, digest
+from facetorch.model import TalkingHead
 from facetorch.synthetic import make_corpus
 
 
@@ -218,7 +219,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     for name in ("alloc", "fallback", "spread"):
         state[f"dual.{name}"] = getattr(with_delta.dual, name)
     old = tmp_path / "version-1.pt"
-    torch.save({**payload, "format_version": 1, "state": state, "sha256": _digest(payload["config"], state)}, old)
+    torch.save({**payload, "format_version": 1, "state": state, "sha256": digest(payload["config"], state)}, old)
     loaded = TalkingHead.load(old)
     assert loaded.dual.speech_deltas == 0
     b = head.aligned(head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
@@ -229,7 +230,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     # files before version 4 also held the MFCC constants, which loading ignores
     stored = {**state, "speech.mfcc.transform.dct_mat": torch.zeros(26, 13)}
     legacy = tmp_path / "version-3.pt"
-    torch.save({**payload, "format_version": 3, "state": stored, "sha256": _digest(payload["config"], stored)}, legacy)
+    torch.save({**payload, "format_version": 3, "state": stored, "sha256": digest(payload["config"], stored)}, legacy)
     assert torch.equal(TalkingHead.load(legacy).speech.mfcc.dct, head.speech.mfcc.dct)
 
 
@@ -259,7 +260,7 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
             "format_version": 2,
             "config": text,
             "state": state,
-            "sha256": _digest(text, state),
+            "sha256": digest(text, state),
         },
         old,
     )
@@ -312,7 +313,7 @@ def test_refused_model_files(saved, tmp_path) -> None:
     inconsistent = tmp_path / "inconsistent.pt"
     payload = _payload(saved)
     payload["config"] = json.dumps({**json.loads(payload["config"]), "hierarchy": {}})
-    payload["sha256"] = _digest(payload["config"], payload["state"])  # consistent checksum, inconsistent model
+    payload["sha256"] = digest(payload["config"], payload["state"])  # consistent checksum, inconsistent model
     torch.save(payload, inconsistent)
     edited = tmp_path / "edited.pt"
     payload = _payload(saved)
@@ -321,7 +322,7 @@ def test_refused_model_files(saved, tmp_path) -> None:
     forged = tmp_path / "forged.pt"  # a consistent checksum over a config no model has
     payload = _payload(saved)
     payload["config"] = json.dumps({**json.loads(payload["config"]), "fps": 0})
-    payload["sha256"] = _digest(payload["config"], payload["state"])
+    payload["sha256"] = digest(payload["config"], payload["state"])
     torch.save(payload, forged)
     raw_pickle = tmp_path / "raw.pt"
     raw_pickle.write_bytes(pickle.dumps({"format": "facetorch.TalkingHead"}))
