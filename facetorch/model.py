@@ -1,44 +1,15 @@
-r"""The trained talking head: hierarchy + speech model + dual HMM, and animation from speech.
+r"""The trained talking head (:class:`TalkingHead`): hierarchy + speech model + dual HMM.
 
-Training (:meth:`TalkingHead.fit`) follows the paper's sections 2–3:
+Training (:meth:`TalkingHead.fit`, paper sections 2–3): the hierarchy (face → mouth) is fitted
+on the usable frames; the mouth's c and colour weights are interpolated from the video rate
+onto the 50 Hz speech frames of each run of usable frames (:mod:`facetorch.core.rates`); the
+speech model gives b_S; the mouth at t is paired with the speech at t + L, L the audio-visual
+lag (:func:`estimate_lag`), and the dual HMM is fitted on the pairs. The choices beyond the
+paper (the lag, every cepstrum kept, relative dp weight, ``speech_deltas``, ``app_components``,
+``hmm_sigma``) are settings of :meth:`TalkingHead.fit`; README says why and what they measure.
 
-1. the hierarchy (face → mouth) is fitted on the corpus frames (:class:`~facetorch.hierarchy.Hierarchy`);
-2. the mouth's appearance parameters c and colour weights (b_hue, b_sat) are encoded for every
-   usable frame and, per run of consecutive usable frames, interpolated linearly from the video
-   rate onto the 50 Hz speech frames that fall inside the run (speech frame j is at j / 50 s,
-   video frame i at i / fps — :mod:`facetorch.speech`'s convention);
-3. the speech model (MFCC → CMN → PCA) is fitted on the corpus audio and gives b_S per speech frame;
-4. the mouth at 50 Hz frame t is paired with the speech at t + L, L the audio-visual lag
-   (:func:`estimate_lag`), and the dual HMM is fitted on the paired (c, b_S) runs
-   (:class:`~facetorch.dual_hmm.DualHMM`).
-
-Choices beyond the paper (measured in ``notes/lipsync_log.md`` of the project, reported in the
-README; all settings of :meth:`TalkingHead.fit`):
-
-* **Audio-visual lag.** Lips move before the sound they make (40–80 ms for the synthetic
-  speaker, similar for people). The paper pairs speech and mouth at the same instant, so
-  every λS Gaussian mixes the speech of a phone with the mouth of the next one; pairing the
-  mouth at t with the speech at t + L, L chosen on the training pairs by a linear fit
-  (0–120 ms), lifted held-out mouth-opening correlation from 0.62 to 0.91 (dp) on the
-  synthetic speaker. New speech is aligned the same way (:meth:`TalkingHead.aligned`).
-* **Speech PCA keeps every cepstrum** by default (``speech_variance=1``): 98 % of the CMN'd
-  MFCC variance is held by the first 4–5 coefficients (the spectral slope), and the formant
-  detail that tells phones apart lives in the rest.
-* ``speech_deltas`` (option, default 0 = the paper's λS) lets λS observe Δ (1) or Δ and ΔΔ (2)
-  of b_S besides b_S (:class:`~facetorch.dual_hmm.DualHMM`); the trellis still compares b_S
-  alone. Measured on the synthetic speaker it makes λS agree more often with the allocation
-  on the training speech but hardly on held-out speech, and lowers the dp lip-sync slightly.
-* **Relative dp weight.** The dp trellis adds a speech distance and an appearance distance of
-  different sizes (they grow with the dimensions); each is divided by its typical
-  within-state size (:attr:`DualHMM.spread`), so ``weight=1`` balances them.
-* ``app_components`` lets λA model only the leading mouth components (the rest can be
-  texture noise that dominates full-covariance Mahalanobis distances); at 64 px the mouth
-  model keeps 6 components and using all of them measured best, so the default is all.
-
-Animation (:meth:`TalkingHead.animate`): new audio → b_S (aligned by the lag) → Viterbi through λS → the trellis over
-the allocated training frames (``"paper"`` or ``"dp"``, :mod:`facetorch.trellis`) → the chosen
-training mouths' c (and their hue/saturation weights) → confidence-weighted smoothing → back to
-the video rate → mouth shapes (the shape part of c).
+Animation (:meth:`TalkingHead.animate`): b_S aligned by the lag → Viterbi through λS → the
+trellis → the chosen mouths' c, hue, saturation → smoothing → the video rate (:class:`MouthAnimation`).
 
 Example:
     >>> from facetorch.synthetic import make_corpus

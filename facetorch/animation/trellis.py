@@ -1,55 +1,21 @@
-r"""The trellis: choosing one training mouth per speech frame (paper section 3.2 and section 4).
+r"""The trellis: one training mouth per speech frame (paper section 3.2 and section 4).
 
-The dual HMM decodes new speech into a state sequence ``Q_1 … Q_M`` of the appearance HMM λA
-(50 Hz). Every training frame ``n`` was allocated to one λA state ``alloc[n]`` and carries both
-its mouth appearance ``c_n`` and its speech parameters ``b_n``. **Column t** of the trellis holds
-the training frames allocated to ``Q_t`` (:func:`columns`); picking one cell per column gives a
-mouth trajectory made of real training mouths.
+The dual HMM decodes new speech into λA states ``Q_1 … Q_M`` (50 Hz); **column t** holds the
+training frames allocated to ``Q_t`` (:func:`columns`), each with its mouth c_n and speech b_n.
+Distances are Mahalanobis under the states' *inverse* covariances (DESIGN.md)::
 
-Distances are Mahalanobis under the *inverse* covariances of the states (the paper prints Σ;
-DESIGN.md fixes Σ⁻¹)::
+    d_S(t, j) = (b_j − b_t)ᵀ Σ_S⁻¹(Q_t) (b_j − b_t)          training cell j vs input frame t
+    d_A(t; i, j) = (c_i − c_j)ᵀ Σ_A⁻¹(Q_t) (c_i − c_j)       cell i of column t−1 vs cell j
 
-    d_S(t, j) = (b_j − b_t)ᵀ Σ_S⁻¹(Q_t) (b_j − b_t)          speech: training cell j vs input frame t
-    d_A(t; i, j) = (c_i − c_j)ᵀ Σ_A⁻¹(Q_t) (c_i − c_j)       appearance: cell i of column t−1 vs j
+* :func:`trellis_paper`: eq. 4–5 as printed, ``E(j, t) = [Σ_{i ∈ column t−1} d_A(t; i, j)] · d_S(t, j)``,
+  each column's argmin;
+* :func:`trellis_dp`: the min-sum path of ``Σ_t d_S + w Σ_t d_A`` (Viterbi over the cells);
+* :func:`trellis`: either, for a :class:`~facetorch.dual_hmm.DualHMM`'s decoded speech;
+* :func:`column_confidence`, :func:`smooth` (section 4, :mod:`facetorch.animation.smoothing`).
 
-**As printed** (:func:`trellis_paper`, eq. 4 and 5)::
-
-    E(j, 1) = d_S(1, j)
-    E(j, t) = [ Σ_{i ∈ column t−1} d_A(t; i, j) ] × d_S(t, j)        t = 2 … M
-
-and each column's pick is the argmin of its own E. The sum over the previous column does not
-depend on any choice, so it has a closed form in that column's size r, mean μ and scatter
-S = Σ_i (c_i − μ)(c_i − μ)ᵀ::
-
-    Σ_i d_A(t; i, j) = tr(Σ_A⁻¹(Q_t) S) + r · (c_j − μ)ᵀ Σ_A⁻¹(Q_t) (c_j − μ)
-
-evaluated once per distinct pair (Q_{t−1}, Q_t) and gathered for every t.
-
-**As a dynamic programme** (:func:`trellis_dp`): the min-sum path over the same columns,
-``Σ_t d_S(t, j_t) + w Σ_{t≥2} d_A(t; j_{t−1}, j_t)``, by the Viterbi recursion
-``D_t(j) = d_S(t, j) + min_i [D_{t−1}(i) + w d_A(t; i, j)]``. Each step needs all P_{t−1} × P_t
-distances; with the whitening ``Σ_A⁻¹(Q_t) = W Wᵀ`` (:func:`facetorch.core.gaussian.whitening`) and
-whitened vectors ``z = (c − μ_{Q_t}) W`` they are ``|z_i|² + |z_j|² − 2 z_i · z_j``, so the inner minimum is one
-batched matrix product of ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` followed by a row
-minimum. The whitened columns are computed once per state and per distinct (Q_{t−1}, Q_t)
-pair. The forward pass keeps only the values D; the back-pointer of each chosen cell is
-recovered on the way back (one P-vector per step), which is exact and avoids an arg-reduction
-over every P × P matrix. A cell's cost in the DP's table is its cost *given the chosen
-predecessor*, ``d_S(t, j) + w d_A(t; j*_{t−1}, j)``: the chosen cells' costs sum to the optimal
-total, and the confidences compare each chosen mouth with the alternatives in its context.
-
-**Memory.** Nothing of size M × P (speech frames × the largest column) is held at once: the
-steps are taken in blocks of at most ``_BLOCK_CELLS`` cells, each block's costs made, used
-and dropped. Beyond ``_KEEP_CELLS`` (minutes of speech) the dynamic programme's forward pass
-keeps only the values D of the block it is in and of each block's last step (a checkpoint);
-the way back recomputes a block's values from the checkpoint before it — the forward pass
-is run once more on every block but the last, and an hour of speech takes the memory of a
-block. The per-cell tables are returned only if
-asked for (``return_costs=True``, to look at a trellis).
-
-**Confidence** (section 4, :func:`column_confidence`): per column the costs are normalised to
-sum 1, subtracted from 1 and renormalised; **smoothing** (:func:`smooth`) is the
-confidence-weighted moving mean of the chosen appearance parameters.
+Results are :class:`TrellisResult` (B, M); all batched over utterances of different lengths,
+in blocks of steps so that no (M, P) table is held unless asked for (``return_costs``).
+See :func:`trellis_dp` for its example.
 """
 
 from __future__ import annotations
@@ -205,6 +171,10 @@ def trellis_paper(
     Raises:
         InputError: wrong shapes, non-finite values, a state outside [0, K), or a state with no
             allocated training frame.
+
+    The sum over the previous column depends on no choice: with that column's size r, mean μ
+    and scatter S it is ``tr(Σ_A⁻¹(Q_t) S) + r (c_j − μ)ᵀ Σ_A⁻¹(Q_t) (c_j − μ)``, evaluated once
+    per distinct pair (Q_{t−1}, Q_t).
     """
     tr = _prepare(states, lengths, speech, allocation)
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
@@ -254,6 +224,13 @@ def trellis_dp(
 
     Returns:
         :class:`TrellisResult`; ``cost.sum(1)`` is each utterance's optimal total.
+
+    ``D_t(j) = d_S(t, j) + min_i [D_{t−1}(i) + w d_A(t; i, j)]``; with whitened vectors
+    ``z = (c − μ_{Q_t}) W`` (``Σ_A⁻¹ = W Wᵀ``) the inner minimum is one batched matrix product of
+    ``[z_j, 1]`` with ``[−2w z_i, D_{t−1}(i) + w |z_i|²]`` and a row minimum. The forward pass keeps
+    only D (beyond ``_KEEP_CELLS``, only each block's last step, recomputing a block on the way
+    back); back-pointers are recovered on the path. A cell's cost in the table is its cost given
+    the chosen predecessor, so the chosen cells' costs sum to the optimum.
 
     Example:
         >>> eye = torch.eye(1)[None].repeat(2, 1, 1)

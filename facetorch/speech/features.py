@@ -1,11 +1,11 @@
 """Speech features: MFCC at 50 Hz, cepstral mean normalisation, deltas, speech PCA.
 
-Pure tensor functions with modules beside them (``torchaudio.functional`` / ``transforms``
-style). **MFCC**: 20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024),
-power spectrum, 26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor
-(1e-6), orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12): torchaudio's MFCC transform,
-computed by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds. **CMN** subtracts each
-utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
+Functions with modules beside them (``torchaudio.functional`` / ``transforms`` style). **MFCC**:
+20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024), power spectrum,
+26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor (1e-6),
+orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12): torchaudio's MFCC transform, computed
+by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds. **CMN**
+subtracts each utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
 of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
 ``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
 centred at j / 50 s (the first window on sample 0, reflected before it), video frame i is at

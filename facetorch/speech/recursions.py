@@ -1,14 +1,12 @@
 r"""HMM recursions on log-emission tensors: forward–backward and Viterbi, batched in log space.
 
-A chain of K states has log initial probabilities ``log_pi`` (K,) and log transitions
-``log_T`` (K, K) (row i = from state i); a batch of B sequences is given by its log emission
-probabilities ``log_b`` (B, T, K) and ``lengths`` (B,), positions at or beyond a length ignored.
+A chain is ``log_pi`` (K,) and ``log_T`` (K, K) (row i = from state i); a batch of sequences is
+its log emissions ``log_b`` (B, T, K) and ``lengths`` (B,) (positions beyond a length ignored).
 
 * :func:`forward_backward`: posteriors γ (B, T, K), expected transition counts ξ (B, K, K) and
-  log P(x | λ) (B,); per-step normalised in log space (Rabiner 1989), so float32 stays exact
-  over 10⁵ frames;
+  log P(x | λ) (B,), normalised per step in log space (Rabiner 1989);
 * :func:`viterbi`: the most probable paths (B, T) and their log-probabilities (B,), exactly the
-  sequential recursion (hmmlearn's backtrack), run on segments of long sequences at once.
+  sequential recursion, run on segments of long sequences at once.
 
 Example (the forward–backward example of Wikipedia, as in hmmlearn's tests):
     >>> import torch
