@@ -21,6 +21,7 @@ from functools import partial
 import torch
 
 from facetorch.animation.trellis import columns, smooth, trellis_dp, trellis_paper
+from facetorch.speech.dual_hmm import Allocation
 
 K, N, M, DC, DS = 16, 9000, 9000, 10, 10
 PEER_STEPS = 100
@@ -40,16 +41,21 @@ def problem(seed: int = 0) -> dict:
     states[0] = jumps[0]
     for t in range(1, M):
         states[t] = states[t - 1] if stay[t] else jumps[t]
+    speech_covars, app_covars = spd(K, DS, gen), spd(K, DC, gen)
+    train_speech, train_app = torch.randn(N, DS, generator=gen), torch.randn(N, DC, generator=gen)
     return dict(
         states=states[None],
         lengths=torch.tensor([M]),
         speech=torch.randn(1, M, DS, generator=gen),
-        train_speech=torch.randn(N, DS, generator=gen),
-        train_app=torch.randn(N, DC, generator=gen),
+        allocation=Allocation.from_covariances(train_speech, train_app, alloc, speech_covars, app_covars),
+        train_app=train_app,
         alloc=alloc,
-        speech_icov=spd(K, DS, gen),
-        app_icov=spd(K, DC, gen),
+        app_icov=torch.linalg.inv(app_covars),
     )
+
+
+def trellis_args(p: dict) -> dict:
+    return {key: p[key] for key in ("states", "lengths", "speech", "allocation")}
 
 
 def naive_dp_steps(p: dict, steps: int) -> float:
@@ -98,8 +104,8 @@ def main() -> None:
     print(f"M={M} K={K} N={N} P_max={cols.members.shape[1]} dc={DC} ds={DS}")
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        paper_s, paper_cpu, _ = timed(lambda: trellis_paper(**p))  # also warms up the allocator
-        dp_s, dp_cpu, result = timed(lambda: trellis_dp(**p), repeat=1, warm_up=False)
+        paper_s, paper_cpu, _ = timed(lambda: trellis_paper(**trellis_args(p)))  # also warms up the allocator
+        dp_s, dp_cpu, result = timed(lambda: trellis_dp(**trellis_args(p)), repeat=1, warm_up=False)
         c = p["train_app"][result.index[0]][None]
         smooth_s, _, _ = timed(partial(smooth, c, result.confidence))
         naive_s = naive_dp_steps(p, PEER_STEPS) * (M / PEER_STEPS)
