@@ -112,9 +112,7 @@ def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
 
 
 DP_BEAM = 128
-"""Cells per step of the ``"dp"`` trellis in :meth:`TalkingHead.animate`: each step's 128
-training frames nearest in speech (the measured loss against the exact programme is in the
-README); None gives the exact programme."""
+"""Cells per step of :meth:`TalkingHead.animate`'s ``"dp"`` trellis, nearest in speech (README: its cost)."""
 
 MAX_LAG = 6
 """Largest audio-visual lag :func:`estimate_lag` considers: 6 frames at 50 Hz = 120 ms."""
@@ -600,8 +598,7 @@ class TalkingHead(BufferModule):
         return model
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the model to one ``.pt`` file, atomically (:func:`facetorch.io.model_file.write_model_file`:
-        plain tensors, the JSON text of :attr:`config`, the format version and a checksum)."""
+        """Write the model to one ``.pt`` file atomically (:func:`~facetorch.io.model_file.write_model_file`)."""
         return write_model_file(path, json.dumps(self.config), self.state_dict())
 
     @classmethod

@@ -279,7 +279,7 @@ def test_version_3_files_load_as_mfcc_models(head: TalkingHead, saved, tmp_path)
     state, text = head.state_dict(), json.dumps(config)
     old = tmp_path / "version-3.pt"
     payload = {"format": "facetorch.TalkingHead", "format_version": 3, "config": text, "state": state}
-    torch.save({**payload, "sha256": _digest(text, state)}, old)
+    torch.save({**payload, "sha256": digest(text, state)}, old)
     loaded = TalkingHead.load(old)
     assert loaded.speech.kind == "mfcc"
     wave = corpora()[1].audio[:SAMPLE_RATE]
