@@ -29,8 +29,9 @@ import numpy as np
 import torch
 
 from ..core.checks import check_finite, check_shape
+from ..core.rates import interpolate_at
 from ..errors import InputError, MissingExtraError
-from .features import interpolate_at, n_speech_frames
+from .features import n_speech_frames
 
 __all__ = [
     "CLASSES",
