@@ -556,8 +556,8 @@ def _track(args: argparse.Namespace) -> str:
     import numpy as np
 
     from .errors import LandmarkError
-    from .io.files import atomic_file
     from .io.clips import load_landmarks
+    from .io.files import atomic_file
     from .io.video import read_video
     from .track import load_keyframes, select_keyframes, track
 
