@@ -41,7 +41,7 @@ from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA
 from .core.rates import SPEECH_RATE, VIDEO_FPS, interpolate_at, resample_frames
-from .errors import FitError, InputError, MediaError, ModelFileError
+from .errors import FitError, InputError, ModelFileError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.files import one_line
 from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, write_model_file
