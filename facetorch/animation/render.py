@@ -26,7 +26,8 @@ import sys
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -37,6 +38,7 @@ from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
+from .blend import detail_layer, match_seam
 from .region import LeafParameters, LeafRegion
 
 __all__ = ["feather_mask", "render_frames", "render_chunks"]
@@ -65,13 +67,16 @@ def feather_mask(mask: torch.Tensor, feather: float) -> torch.Tensor:
     return gaussian_blur2d(eroded, (size, size), (sigma, sigma), border_type="constant")
 
 
-def _canvas(background: torch.Tensor, part: slice, batch: int) -> torch.Tensor:
-    """(H, W, 3) or (T, H, W, 3) uint8 → a fresh (B, H, W, 3) uint8 canvas for frames ``part``."""
+def _canvas(background: torch.Tensor, part: slice, batch: int, index: torch.Tensor | None = None) -> torch.Tensor:
+    """(H, W, 3) or (T, H, W, 3) uint8 → a fresh (B, H, W, 3) uint8 canvas for frames ``part``
+    (frame t on ``background[index[t]]`` when an index is given)."""
     if background.dtype != torch.uint8:
         raise InputError(f"background must be uint8 RGB, got {background.dtype}")
     if background.dim() == 3:
         background = background[None]
     check_shape(background, ["B", "H", "W", "3"], "background")
+    if index is not None:
+        return background[index[part]]
     if background.shape[0] == 1:
         return background.expand(batch, -1, -1, -1).clone()
     if background[part].shape[0] != batch:
@@ -91,6 +96,68 @@ def _texture_alpha(node: Node, feather: float) -> torch.Tensor:
     return alpha[..., radius : alpha.shape[-2] - radius, radius : alpha.shape[-1] - radius]
 
 
+@dataclass(frozen=True)
+class _Seam:
+    """How a face is matched to the frame it goes into (``blend="seam"``).
+
+    ``ring``: px inside the outline where the colour difference is read (:func:`match_seam`);
+    ``detail``: σ px of the frame's detail layer kept where ``keep`` (1, 1, h, w) — 1 outside
+    the mouth and jaw in the node's reference frame — is 1 (0: no detail kept).
+    """
+
+    ring: int
+    detail: float
+    keep: torch.Tensor
+
+
+def _keep_mask(node: Node, margin: float) -> torch.Tensor:
+    """(1, 1, h, w) 1 in the node's reference frame away from the lower face (mouth and lower jaw).
+
+    The lower face is the convex hull of the mouth (48–67) and jaw points 3–13 of the node's
+    mean shape, grown by ``margin`` px and blurred by σ = margin / 2.
+    """
+    frame = node.frame
+    lower = [i for i in (*range(3, 14), *range(48, 68)) if bool((node.indices == i).any())]
+    if not lower:
+        return torch.ones(1, 1, *frame.size)
+    points = frame.points[node.positions(lower)].double()
+    hull = _convex_hull(points)
+    ys, xs = torch.meshgrid(torch.arange(frame.size[0]), torch.arange(frame.size[1]), indexing="ij")
+    grid = torch.stack([xs, ys], -1).double()  # (h, w, 2)
+    edge = hull.roll(-1, 0) - hull
+    normal = torch.stack([edge[:, 1], -edge[:, 0]], -1)
+    normal = normal / torch.linalg.vector_norm(normal, dim=-1, keepdim=True)
+    # signed distance outside each edge (counter-clockwise hull: outside where the cross product is negative)
+    outside = ((grid[..., None, :] - hull) * normal).sum(-1).amax(-1)
+    lower_face = (outside <= margin).float()[None, None]
+    return 1 - feather_mask(lower_face, 0.0) if margin <= 0 else 1 - _blur(lower_face, margin / 2)
+
+
+def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    size = 2 * math.ceil(3 * sigma) + 1
+    return gaussian_blur2d(image, (size, size), (sigma, sigma), border_type="replicate")
+
+
+def _convex_hull(points: torch.Tensor) -> torch.Tensor:
+    """(N, 2) → (M, 2) the convex hull's vertices in clockwise image order (monotone chain)."""
+    pts = sorted(set(map(tuple, points.tolist())))
+
+    def chain(seq: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        out: list[tuple[float, float]] = []
+        for p in seq:
+            while (
+                len(out) >= 2
+                and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1]) - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0]))
+                <= 0
+            ):
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = chain(pts), chain(pts[::-1])
+    return torch.tensor(lower[:-1] + upper[:-1], dtype=points.dtype)
+
+
 def _paint(
     canvas: torch.Tensor,
     under: torch.Tensor,
@@ -98,6 +165,7 @@ def _paint(
     texture: torch.Tensor,
     alpha: torch.Tensor,
     landmarks: torch.Tensor,
+    seam: _Seam | None = None,
 ) -> None:
     """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas``.
 
@@ -105,6 +173,8 @@ def _paint(
     holds the pixels blended over (one background for all, or the canvas itself). Only
     the landmarks' bounding box (over the batch) is touched: the warp paints an image of
     that size, at landmarks moved to its corner, and the blend works on that crop alone.
+    With ``seam``, the face's colour is first matched to ``under`` along its outline
+    (:func:`match_seam`) and, away from the lower face, its detail replaced by ``under``'s.
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
@@ -114,24 +184,47 @@ def _paint(
     x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height), strict=True))
     if x1 <= x0 or y1 <= y0:
         return
-    rgba = torch.cat([texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)], 1)
+    channels = [texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)]
+    if seam is not None:
+        channels.append(seam.keep.to(texture.dtype).expand(texture.shape[0], -1, -1, -1))
+    rgba = torch.cat(channels, 1)
     # colour in 0.5 .. 255.5 (the warp's weights sum to one, so it commutes with the offset):
     # the truncating cast to uint8 of the blend below then rounds
     rgba[:, :3].clamp_(0, 1).mul_(255).add_(0.5)
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
     image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
-    colour, weight = image.split([3, 1], 1)
+    colour, weight = image[:, :3], image[:, 3:4]
     base = under[:, y0:y1, x0:x1].permute(0, 3, 1, 2).to(image.dtype).add_(0.5)
+    if seam is not None:
+        base = base.expand_as(colour)
+        colour = colour + match_seam(colour, base, weight, seam.ring, tolerance=0.15 * 255)
+        if seam.detail > 0:  # the face's detail layer read off its composite, so the outline makes no edge
+            face_detail = detail_layer(torch.lerp(base, colour, weight), seam.detail)
+            colour = colour + image[:, 4:5].clamp(0, 1) * (detail_layer(base, seam.detail) - face_detail)
+        colour = colour.clamp_(0.5, 255.5)
     canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(torch.lerp(base.expand_as(colour), colour, weight))
 
 
 class _Renderer:
     """A node and its leaf regions, ready to render batches."""
 
-    def __init__(self, model: Hierarchy | Node, leaves: Mapping[str, LeafParameters] | None, feather: float) -> None:
+    def __init__(
+        self,
+        model: Hierarchy | Node,
+        leaves: Mapping[str, LeafParameters] | None,
+        feather: float,
+        blend: str = "alpha",
+        detail: float = 0.0,
+    ) -> None:
         self.node = model.root if isinstance(model, Hierarchy) else model
         if not isinstance(self.node, Node):
             raise InputError(f"expected a Hierarchy or a Node, got {type(model).__name__}")
+        if blend not in ("alpha", "seam"):
+            raise InputError(f"blend must be 'alpha' or 'seam', got {blend!r}")
+        if not (math.isfinite(detail) and detail >= 0):
+            raise InputError(f"detail must be a non-negative number of pixels, got {detail}")
+        ring = max(int(round(feather)), 1) if math.isfinite(feather) else 1
+        self.seam = _Seam(ring, detail, _keep_mask(self.node, 2.0 * ring)) if blend == "seam" else None
         self.leaves = dict(leaves or {})
         self.regions = {}
         for name in self.leaves:
@@ -148,6 +241,8 @@ class _Renderer:
         background: torch.Tensor,
         rotation: torch.Tensor | None,
         translation: torch.Tensor | None,
+        index: torch.Tensor | None = None,
+        points: torch.Tensor | None = None,
     ) -> torch.Tensor:
         node = self.node
         c, b_hue, b_sat = (p[part] if p is not None else None for p in params)
@@ -155,16 +250,17 @@ class _Renderer:
         batch = c.shape[0]
         per_frame = rotation is not None and rotation.dim() == 3
         pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
-        canvas = _canvas(background, part, batch)
+        canvas = _canvas(background, part, batch, index)
         with torch.no_grad():
             shape, texture = node.synthesize(c, b_hue, b_sat)
             _paint(
                 canvas,
-                background[None] if background.dim() == 3 else canvas,
+                background[None] if background.dim() == 3 and index is None else canvas,
                 node,
                 texture,
                 self.alpha,
-                node.place(shape, *pose),
+                node.place(shape, *pose) if points is None else points[part],
+                self.seam,
             )
             for name, region in self.regions.items():
                 leaf_params = region.leaf.check_parameters(
@@ -210,6 +306,10 @@ def render_chunks(
     chunk: int = 64,
     progress: bool = False,
     workers: int = 1,
+    background_index: torch.Tensor | None = None,
+    blend: Literal["alpha", "seam"] = "alpha",
+    detail: float = 0.0,
+    landmarks: torch.Tensor | None = None,
 ) -> Iterator[torch.Tensor]:
     """Render frames a chunk at a time (for :func:`facetorch.video.write_video`).
 
@@ -217,9 +317,11 @@ def render_chunks(
         model: a hierarchy (its root is rendered) or a node.
         c: (T, k) appearance parameters of the node.
         b_hue, b_sat: (T, K_hue), (T, K_sat) colour weights (None: the mean colour).
-        background: (H, W, 3) one uint8 frame for all, or (T, H, W, 3).
+        background: (H, W, 3) one uint8 frame for all, or (T, H, W, 3); or (P, H, W, 3)
+            plates with ``background_index``.
         rotation, translation: the pose per frame, (T, 2, 2) and (T, 2), or one (2, 2)
-            and (2,) for all; None: the node's mean pose.
+            and (2,) for all; None: the node's mean pose. ``rotation`` may be any linear
+            map, e.g. a scaled rotation (:func:`facetorch.plates.plate_pose`).
         feather: width of the soft mask edge in pixels.
         leaves: leaf name → (c, b_hue, b_sat), each (T, ·), pasted over the rendered node.
         chunk: frames per chunk.
@@ -227,6 +329,13 @@ def render_chunks(
         workers: chunks rendered at the same time, each by its own thread with one torch
             thread (the operators release the GIL); at most ``2 · workers`` chunks are
             held. 1 renders on the calling thread with its torch threads.
+        background_index: (T,) long, the plate each frame is rendered into (None: see ``background``).
+        blend: ``"alpha"``, the feathered alpha alone; ``"seam"``, the face's colour matched to
+            the background along its outline first (:func:`facetorch.blend.match_seam`).
+        detail: with ``"seam"``, σ px of the background's detail layer that replaces the
+            face's away from the mouth and lower jaw (:func:`facetorch.blend.detail_layer`; 0: none).
+        landmarks: (T, N, 2) image points to render the node at, instead of its shape placed
+            by the pose (which still places the leaves), e.g. from :func:`facetorch.plates.on_plates`.
 
     Yields:
         (t, H, W, 3) uint8 frames, t ≤ chunk, in order; the same for any ``workers``.
@@ -244,12 +353,24 @@ def render_chunks(
         raise InputError(f"workers must be a positive number of threads, got {workers}")
     n_frames = c.shape[0]
     _check_pose(rotation, translation, n_frames)
-    if background.dim() == 4 and background.shape[0] != n_frames:
+    if background_index is not None:
+        check_shape(background_index, [str(n_frames)], "background_index")
+        if background.dim() != 4 or (
+            n_frames and not 0 <= int(background_index.min()) <= int(background_index.max()) < background.shape[0]
+        ):
+            raise InputError(
+                f"background_index must index the {background.shape[0]} frames of a (P, H, W, 3) background"
+            )
+    elif background.dim() == 4 and background.shape[0] != n_frames:
         raise InputError(f"background has {background.shape[0]} frames, the parameters have {n_frames}")
-    renderer = _Renderer(model, leaves, feather)
+    renderer = _Renderer(model, leaves, feather, blend, detail)
+    if landmarks is not None:
+        check_shape(landmarks, [str(n_frames), str(renderer.node.n_points), "2"], "landmarks")
     parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)] or [slice(0, 0)]
     chunks = _ordered_map(
-        lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation), parts, workers
+        lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation, background_index, landmarks),
+        parts,
+        workers,
     )
     yield from tqdm(chunks, total=len(parts), desc="render", disable=not progress)
 

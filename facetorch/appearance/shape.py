@@ -27,7 +27,15 @@ import torch
 from ..core.checks import check_finite, check_shape
 from ..errors import InputError
 
-__all__ = ["rotation_matrix", "rotation_angle", "procrustes", "generalized_procrustes", "place", "inside_image"]
+__all__ = [
+    "rotation_matrix",
+    "rotation_angle",
+    "procrustes",
+    "similarity",
+    "generalized_procrustes",
+    "place",
+    "inside_image",
+]
 
 
 def rotation_matrix(angle: torch.Tensor) -> torch.Tensor:
@@ -100,6 +108,46 @@ def procrustes(
     translation = tgt_c.expand_as(src_c) - (rotation @ src_c[..., None])[..., 0]
     aligned = source @ rotation.transpose(-1, -2) + translation[..., None, :]
     return aligned, rotation, translation
+
+
+def similarity(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Least-squares similarity (rotation, uniform scale, translation) of shapes onto targets.
+
+    The one place scale is fitted: to put a model's shape onto another image's face
+    (:mod:`facetorch.animation.plates`), never to align training shapes. In 2-D the
+    Umeyama solution has a closed form: with centred points s̃, ỹ, ``a = Σ s̃·ỹ``,
+    ``b = Σ s̃ × ỹ``, ``sR = [[a, −b], [b, a]] / Σ‖s̃‖²``.
+
+    Args:
+        source: (B, N, 2) shapes.
+        target: (B, N, 2) the points they should land on.
+
+    Returns:
+        ``(linear, translation)``: (B, 2, 2) ``s·R`` and (B, 2) ``t`` minimising
+        ``Σ ‖s·R·sₙ + t − yₙ‖²``; apply as ``source @ linearᵀ + t``.
+
+    Raises:
+        InputError: on wrong shapes, non-finite points, or a source collapsed to one point.
+
+    Example:
+        >>> sq = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]])
+        >>> linear, t = similarity(sq, 2 * sq + 3)
+        >>> linear[0].tolist(), t[0].tolist()
+        ([[2.0, 0.0], [0.0, 2.0]], [3.0, 3.0])
+    """
+    check_shape(source, ["B", "N", "2"], "source")
+    check_shape(target, ["B", "N", "2"], "target")
+    check_finite(source, "source")
+    check_finite(target, "target")
+    src_c, tgt_c = source.mean(-2), target.mean(-2)
+    s, y = source - src_c[:, None], target - tgt_c[:, None]
+    norm = s.square().sum((-1, -2))
+    if bool((norm == 0).any()):
+        raise InputError("similarity: a source shape has all its points at one place")
+    a = (s * y).sum((-1, -2)) / norm
+    b = (s[..., 0] * y[..., 1] - s[..., 1] * y[..., 0]).sum(-1) / norm
+    linear = torch.stack([torch.stack([a, -b], -1), torch.stack([b, a], -1)], -2)
+    return linear, tgt_c - (linear @ src_c[..., None])[..., 0]
 
 
 def place(shape: torch.Tensor, rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,238 @@
+r"""Background plates: stretches of the training video that the face is rendered into, at their pose.
+
+A still background makes a frozen head. :class:`Plates` keeps a few stretches of real
+training frames (where the mouth is calmest: the rendered face covers the plate's, and a
+plate's open jaw would show below a closed one) with their landmarks, and plays them so
+that they continue smoothly (:meth:`Plates.sequence`): forward through a stretch, turning
+back at its ends (ping-pong: the step at a turn equals the step before it), and cutting to
+another stretch only where two frames' landmarks are as close as consecutive frames of the
+recording mostly are (:data:`STABLE_POINTS`; :data:`CUT_QUANTILE` of its steps). So the head moves as the person's
+own did, and no frame-to-frame change of the sequence exceeds the recording's.
+
+The face is put onto each plate at the plate's pose (:func:`plate_pose`): the synthesised
+face shape is mapped onto the plate's landmarks by the least-squares similarity
+(:func:`facetorch.shape.similarity`) of the points the animation does not move — brows,
+nose and eyes, not the mouth and jaw.
+
+Example:
+    >>> import torch
+    >>> from facetorch.synthetic import make_corpus
+    >>> corpus = make_corpus(seconds=2.0, size=64, seed=0)
+    >>> plates = Plates.select(corpus.frames, corpus.landmarks, torch.arange(50), max_frames=20, stretch=10)
+    >>> plates.frames.shape, plates.run_lengths.tolist(), plates.sequence(25).shape
+    (torch.Size([20, 64, 64, 3]), [10, 10], torch.Size([25]))
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..appearance.hierarchy import Node
+from ..appearance.shape import similarity
+from ..core.checks import check_shape
+from ..core.pca import BufferModule
+from ..errors import InputError
+from ..io.layout import IBUG68, mouth_opening
+
+__all__ = ["Plates", "STABLE_POINTS", "SNAP_WEIGHTS", "CUT_QUANTILE", "landmark_steps", "plate_pose", "on_plates"]
+
+STABLE_POINTS = IBUG68.regions["brows"] + IBUG68.regions["nose"] + IBUG68.regions["eyes"]
+"""iBUG-68 points the animation does not move (brows, nose, eyes): the pose is fitted on them."""
+
+
+CUT_QUANTILE = 0.9
+"""A cut between stretches may change the landmarks by at most this quantile of the recording's steps."""
+
+
+SNAP_WEIGHTS = torch.zeros(68)
+"""How far each iBUG-68 point of the placed face moves onto the plate's own point: 1 for
+:data:`STABLE_POINTS` and the upper jaw (0–2, 14–16), fading over jaw 3–4 and 12–13 to 0 on
+the lower jaw and mouth, which the animation moves."""
+SNAP_WEIGHTS[list(STABLE_POINTS)] = 1.0
+SNAP_WEIGHTS[[0, 1, 2, 14, 15, 16]] = 1.0
+SNAP_WEIGHTS[[3, 13]] = 2 / 3
+SNAP_WEIGHTS[[4, 12]] = 1 / 3
+
+
+def landmark_steps(landmarks: Tensor) -> Tensor:
+    """(T, 68, 2) → (T − 1,) mean displacement in pixels of the :data:`STABLE_POINTS` between consecutive frames."""
+    check_shape(landmarks, ["T", "68", "2"], "landmarks")
+    points = landmarks[:, list(STABLE_POINTS)]
+    return torch.linalg.vector_norm(points[1:] - points[:-1], dim=-1).mean(-1)
+
+
+def _distances(landmarks: Tensor) -> Tensor:
+    """(P, 68, 2) → (P, P) mean distance of the stable points between every two frames."""
+    points = landmarks[:, list(STABLE_POINTS)]
+    return torch.linalg.vector_norm(points[:, None] - points[None], dim=-1).mean(-1)
+
+
+def plate_pose(node: Node, shape: Tensor, landmarks: Tensor) -> tuple[Tensor, Tensor]:
+    """The pose that puts aligned face shapes onto plates' landmarks, in :meth:`Node.place`'s convention.
+
+    Args:
+        node: the face node (68 points).
+        shape: (B, 68, 2) aligned face shapes (e.g. ``node.appearance.decode_shape(c)``).
+        landmarks: (B, 68, 2) the plates' landmarks.
+
+    Returns:
+        ``(linear, translation)``, (B, 2, 2) and (B, 2), such that
+        ``node.place(shape, linear, translation)`` is the similarity of ``shape`` fitted on
+        :data:`STABLE_POINTS` to ``landmarks`` (``linear`` is a scaled rotation, not a rotation).
+    """
+    check_shape(shape, ["B", "68", "2"], "shape")
+    check_shape(landmarks, [str(shape.shape[0]), "68", "2"], "landmarks")
+    positions = node.positions(list(STABLE_POINTS))
+    linear, t = similarity(shape[:, positions], landmarks[:, list(STABLE_POINTS)].to(shape.dtype))
+    # place(x, L, u) = (x − u) @ L = x @ linearᵀ + t  ⇔  L = linearᵀ, u = −t @ L⁻¹
+    rotation = linear.transpose(-1, -2)
+    return rotation, -(t[:, None] @ torch.linalg.inv(rotation))[:, 0]
+
+
+def on_plates(node: Node, shape: Tensor, landmarks: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Aligned face shapes put onto plates: the landmarks to render the face at, and the pose.
+
+    The shape is placed by :func:`plate_pose`; then each point moves onto the plate's own by
+    :data:`SNAP_WEIGHTS` (what the model's shape cannot match of the plate's outline —
+    a head turned a little, the brows' own shape — would otherwise show as a second outline).
+
+    Args:
+        node: the face node (68 points).
+        shape: (B, 68, 2) aligned face shapes.
+        landmarks: (B, 68, 2) the plates' landmarks.
+
+    Returns:
+        ``(points, rotation, translation)``: (B, 68, 2) image landmarks in the node's point
+        order, and the pose of :func:`plate_pose` (for leaves placed by it).
+    """
+    rotation, translation = plate_pose(node, shape, landmarks)
+    placed = node.place(shape, rotation, translation)
+    weight = SNAP_WEIGHTS.to(shape.dtype)[node.indices][None, :, None]
+    return torch.lerp(placed, landmarks[:, node.indices].to(shape.dtype), weight), rotation, translation
+
+
+class Plates(BufferModule):
+    """Stretches of training frames with their landmarks, played as a moving background.
+
+    Buffers: ``frames`` (P, H, W, 3) uint8, ``landmarks`` (P, 68, 2) float pixel x, y,
+    ``run_lengths`` (R,) long, the stretches' lengths (their concatenation is ``frames``),
+    ``threshold`` () float, the largest landmark change (px, :func:`landmark_steps`) a cut
+    between stretches may make: the recording's median step.
+    """
+
+    frames: Tensor
+    landmarks: Tensor
+    run_lengths: Tensor
+    threshold: Tensor
+
+    def __init__(self, frames: Tensor, landmarks: Tensor, run_lengths: Tensor, threshold: Tensor) -> None:
+        super().__init__()
+        self.register_buffer("frames", frames)
+        self.register_buffer("landmarks", landmarks)
+        self.register_buffer("run_lengths", run_lengths)
+        self.register_buffer("threshold", threshold)
+
+    @classmethod
+    def empty(cls, dtype: torch.dtype = torch.float32) -> Plates:
+        """No plates (a model trained before plates existed): the still background is used."""
+        none = torch.zeros(0, dtype=dtype)
+        frames = torch.zeros(0, 0, 0, 3, dtype=torch.uint8)
+        return cls(frames, none.view(0, 68, 2), torch.zeros(0, dtype=torch.long), none.new_zeros(()))
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+    @classmethod
+    def select(
+        cls, frames: Tensor, landmarks: Tensor, usable: Tensor, max_frames: int = 96, stretch: int = 48
+    ) -> Plates:
+        """Pick calm stretches of a video, spread over its length.
+
+        The usable frames are cut into ``max_frames // stretch`` equal parts; in each, the
+        window of ``stretch`` consecutive usable frames with the smallest mean mouth opening
+        (:func:`facetorch.layout.mouth_opening`) is kept. Spreading them over the video lets
+        the head visit the places the person's did.
+
+        Args:
+            frames: (T, H, W, 3) uint8 training video.
+            landmarks: (T, 68, 2) its landmarks.
+            usable: (U,) sorted indices of frames with usable landmarks.
+            max_frames: most frames kept (the model file holds them).
+            stretch: frames per stretch (shortened to the longest run of usable frames if that is shorter).
+
+        Raises:
+            InputError: no 2 consecutive usable frames, or bad sizes.
+        """
+        check_shape(frames, ["T", "H", "W", "3"], "frames")
+        check_shape(landmarks, [str(frames.shape[0]), "68", "2"], "landmarks")
+        if max_frames < 2 or stretch < 2:
+            raise InputError(f"plates need max_frames and stretch of at least 2, got {max_frames} and {stretch}")
+        n = frames.shape[0]
+        ok = torch.zeros(n, dtype=torch.bool)
+        ok[usable.long()] = True
+        ahead = torch.zeros(n + 1, dtype=torch.long)  # usable frames in a row from each frame on
+        for i in range(n - 1, -1, -1):
+            ahead[i] = ahead[i + 1] + 1 if ok[i] else 0
+        stretch = min(stretch, max_frames, int(ahead.max()))
+        if stretch < 2:
+            raise InputError("plates need 2 consecutive usable frames; the video has none")
+        opening = torch.full((n,), float("inf"), dtype=torch.float64)
+        opening[ok] = mouth_opening(landmarks[ok].double()).nan_to_num(float("inf"))
+        score = opening.unfold(0, stretch, 1).mean(-1)  # (n − stretch + 1,) window means
+        score[ahead[: score.shape[0]] < stretch] = float("inf")
+        parts = max(min(max_frames // stretch, n // stretch), 1)
+        bounds = torch.linspace(0, score.shape[0], parts + 1).round().long().tolist()
+        starts: list[int] = []
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            a = max(a, starts[-1] + stretch) if starts else a
+            if a < b and torch.isfinite(score[a:b]).any():
+                starts.append(a + int(score[a:b].argmin()))
+        index = torch.cat([torch.arange(s, s + stretch) for s in starts])
+        steps = landmark_steps(landmarks.float().nan_to_num())[ok[1:] & ok[:-1]]
+        return cls(
+            frames[index].clone(),
+            landmarks[index].float().clone(),
+            torch.full((len(starts),), stretch, dtype=torch.long),
+            steps.quantile(CUT_QUANTILE).float(),
+        )
+
+    def sequence(self, n_frames: int) -> Tensor:
+        """(n_frames,) plate indices that play the stretches smoothly (see the module notes).
+
+        Within a stretch the frames play in order, turning at its ends. Once half a stretch
+        has played, the first frame whose stable landmarks lie within :attr:`threshold` of a
+        frame of another stretch cuts to it (the stretch visited longest ago first), which
+        then plays on towards its farther end.
+
+        Raises:
+            InputError: no plates, or a negative length.
+        """
+        if len(self) == 0:
+            raise InputError("the model has no background plates")
+        if n_frames < 0:
+            raise InputError(f"n_frames must be ≥ 0, got {n_frames}")
+        ends = self.run_lengths.cumsum(0).tolist()
+        starts = [0, *ends[:-1]]
+        near = _distances(self.landmarks) <= float(self.threshold)
+        visited = [-1] * len(starts)
+        run, frame, direction, stay = 0, 0, 1, 0
+        out = []
+        for t in range(n_frames):
+            out.append(frame)
+            visited[run], stay = t, stay + 1
+            if stay >= max(int(self.run_lengths[run]) // 2, 1):
+                order = sorted((r for r in range(len(starts)) if r != run), key=visited.__getitem__)
+                for r in order:
+                    hits = near[frame, starts[r] : ends[r]].nonzero()[:, 0]
+                    if hits.numel():
+                        run, stay = r, 0
+                        frame = starts[r] + int(hits[hits.numel() // 2])
+                        direction = 1 if frame - starts[r] < ends[r] - frame else -1
+                        break
+                if stay == 0:
+                    continue
+            if not starts[run] <= frame + direction < ends[run]:
+                direction = -direction
+            frame += direction
+        return torch.tensor(out, dtype=torch.long)

@@ -1,0 +1,183 @@
+"""Background plates: the similarity fit, the face placed at a plate's pose, calm stretches, a smooth sequence,
+and a frame's own parameters rendered into itself (seam matching, detail)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+
+from facetorch.animation.blend import match_seam
+from facetorch.animation.plates import STABLE_POINTS, Plates, landmark_steps, on_plates, plate_pose
+from facetorch.animation.render import render_chunks
+from facetorch.appearance.hierarchy import Hierarchy
+from facetorch.appearance.shape import similarity
+from facetorch.appearance.warp import from_reference
+from facetorch.io.layout import mouth_opening
+from facetorch.pipeline import DETAIL_SIGMA
+from facetorch.synthetic import make_corpus
+
+PSNR_FLOOR_DB = 29.0
+"""A frame's own parameters at its own pose on itself, seam-matched with its detail kept: measured
+38.4-39.1 dB mean, 31.6-32.1 dB worst frame inside the face hull over corpus seeds 4-6 (96 px, 40
+frames; 33.5-33.8 / 30.2-31.4 dB without the detail layer)."""
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    corpus = make_corpus(seconds=1.6, size=96, speaker=1, seed=4)
+    model = Hierarchy.fit(corpus)
+    return corpus, model, model.root.encode(corpus.frames, corpus.landmarks)
+
+
+def _rotation(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+
+
+def test_similarity_inverts_a_known_transform_and_is_the_least_squares_fit():
+    g = torch.Generator().manual_seed(0)
+    source = torch.randn(3, 12, 2, generator=g, dtype=torch.float64) * 20
+    scale, angle, shift = torch.tensor([0.7, 1.0, 1.9]), (-0.4, 0.0, 2.5), torch.tensor([[3.0, -1.0], [0, 0], [50, 7]])
+    linear = torch.stack([s * _rotation(a) for s, a in zip(scale.tolist(), angle, strict=True)])
+    target = source @ linear.transpose(-1, -2) + shift.double()[:, None]
+    fit, t = similarity(source, target)
+    assert torch.allclose(fit, linear, atol=1e-12) and torch.allclose(t, shift.double(), atol=1e-10)
+    # with noise: a generic least-squares solve for (a, b, tx, ty), x' = a x − b y + tx, y' = b x + a y + ty
+    noisy = target + torch.randn(target.shape, generator=g, dtype=torch.float64)
+    fit, t = similarity(source, noisy)
+    for i in range(3):
+        x, y = source[i].unbind(-1)
+        one, zero = torch.ones_like(x), torch.zeros_like(x)
+        design = torch.cat([torch.stack([x, -y, one, zero], 1), torch.stack([y, x, zero, one], 1)])
+        a, b, tx, ty = torch.linalg.lstsq(design, torch.cat([noisy[i, :, 0], noisy[i, :, 1]])).solution.tolist()
+        assert torch.allclose(fit[i], torch.tensor([[a, -b], [b, a]], dtype=torch.float64), atol=1e-10)
+        assert torch.allclose(t[i], torch.tensor([tx, ty], dtype=torch.float64), atol=1e-8)
+
+
+def test_plate_pose_puts_a_shape_back_where_a_known_similarity_took_it(fitted):
+    corpus, model, (c, _, _) = fitted
+    root = model.root
+    shape = root.appearance.decode_shape(c[:3]).double()
+    root = copy.deepcopy(root).double()  # the fixture stays float32
+    moved = torch.stack(
+        [
+            s * shape[i] @ _rotation(a).T + torch.tensor(u)
+            for i, (s, a, u) in enumerate(
+                [(0.8, 0.3, (40.0, 30.0)), (1.0, 0.0, (48.0, 50.0)), (1.3, -0.2, (45.0, 44.0))]
+            )
+        ]
+    )
+    rotation, translation = plate_pose(root, shape, moved)
+    assert torch.allclose(root.place(shape, rotation, translation), moved, atol=1e-9)
+    # on_plates: the stable points land on the plate's own, and the mouth stays where the similarity put it
+    plate = moved.clone()
+    plate[:, list(STABLE_POINTS)] += 0.5
+    points, _, _ = on_plates(root, shape, plate)
+    fitted_place = root.place(shape, *plate_pose(root, shape, plate))
+    assert torch.allclose(points[:, list(STABLE_POINTS)], plate[:, list(STABLE_POINTS)], atol=1e-9)
+    assert torch.allclose(points[:, 48:68], fitted_place[:, 48:68], atol=1e-9)
+
+
+def _wandering_face(n: int, seed: int) -> torch.Tensor:
+    """(n, 68, 2) landmarks of a head that sways about a rest pose (an AR(1) walk) and opens its mouth now and then."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(68, 2, generator=g) * 40 - 20
+    noise = torch.randn(n, 3, generator=g) * torch.tensor([0.8, 0.8, 0.01])
+    walk = torch.zeros(n, 3)
+    for t in range(1, n):
+        walk[t] = 0.95 * walk[t - 1] + noise[t]
+    marks = torch.stack([(base @ _rotation(float(w[2])).float().T) + w[:2] + 60 for w in walk])
+    opening = torch.sin(torch.arange(n) / 3.0).clamp_min(0) * 4
+    marks[:, 57:60, 1] += opening[:, None]
+    marks[:, 65:68, 1] += opening[:, None]
+    return marks
+
+
+def test_select_keeps_the_calmest_window_of_each_part():
+    marks = _wandering_face(300, 1)
+    frames = torch.zeros(300, 2, 2, 3, dtype=torch.uint8)
+    usable = torch.cat([torch.arange(0, 140), torch.arange(150, 300)])  # a gap the stretches cannot span
+    plates = Plates.select(frames, marks, usable, max_frames=96, stretch=24)
+    assert plates.run_lengths.tolist() == [24] * 4 and len(plates) == 96
+    opening = mouth_opening(marks.double())
+    starts = [int(((marks == plates.landmarks[i]).all(-1).all(-1)).nonzero()[0]) for i in range(0, 96, 24)]
+    ok = torch.zeros(300, dtype=torch.bool)
+    ok[usable] = True
+    bounds = torch.linspace(0, 300 - 24 + 1, 5).round().long().tolist()
+    for s, a, b in zip(starts, bounds[:-1], bounds[1:], strict=True):
+        candidates = [w for w in range(a, b) if bool(ok[w : w + 24].all())]
+        best = min(candidates, key=lambda w: float(opening[w : w + 24].mean()))
+        assert s == best  # brute force over the part's windows
+        assert torch.equal(plates.landmarks[starts.index(s) * 24 :][:24], marks[s : s + 24])
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_plate_sequence_has_no_jump(seed):
+    marks = _wandering_face(300, seed)
+    plates = Plates.select(torch.zeros(300, 2, 2, 3, dtype=torch.uint8), marks, torch.arange(300))
+    sequence = plates.sequence(400)
+    assert sequence.shape == (400,) and 0 <= int(sequence.min()) and int(sequence.max()) < len(plates)
+    steps = landmark_steps(plates.landmarks[sequence])
+    recording = landmark_steps(marks)
+    assert float(steps.max()) <= float(recording.max())
+    # every step is either one along the recording (forward or back) or a cut within the threshold
+    along = (sequence[1:] - sequence[:-1]).abs() == 1
+    within = torch.tensor([int(a) // 48 == int(b) // 48 for a, b in zip(sequence[:-1], sequence[1:], strict=True)])
+    assert bool((along & within).logical_or(steps <= plates.threshold).all())
+    assert len(set((sequence // 48).tolist())) == 2  # both stretches are played
+    assert plates.sequence(0).shape == (0,)
+
+
+def test_a_frame_rendered_at_its_own_parameters_on_itself_reproduces_it(fitted):
+    corpus, model, codes = fitted
+    root = model.root
+    shape = root.appearance.decode_shape(codes[0])
+    points, rotation, translation = on_plates(root, shape, corpus.landmarks)
+    n = corpus.n_frames
+    out = torch.cat(
+        list(
+            render_chunks(
+                model,
+                *codes,
+                corpus.frames,
+                rotation,
+                translation,
+                background_index=torch.arange(n),
+                blend="seam",
+                detail=DETAIL_SIGMA,
+                landmarks=points,
+                chunk=16,
+            )
+        )
+    )
+    hull = from_reference(torch.ones(n, 1, *root.frame.size), corpus.landmarks, root.frame, corpus.size)[1][:, 0]
+    mse = ((out.float() - corpus.frames.float()).pow(2).mean(-1) * hull).sum((1, 2)) / hull.sum((1, 2))
+    psnr = 10 * torch.log10(255.0**2 / mse)
+    assert float(psnr.min()) > PSNR_FLOOR_DB
+    # pixels beyond the face's bounding box are the plate's own bytes (nothing is blended there)
+    far = torch.ones(n, *corpus.size, dtype=torch.bool)
+    lo, hi = corpus.landmarks.amin((0, 1)).floor().long(), corpus.landmarks.amax((0, 1)).ceil().long()
+    far[:, max(int(lo[1]), 0) : int(hi[1]) + 2, max(int(lo[0]), 0) : int(hi[0]) + 2] = False
+    assert torch.equal(out[far], corpus.frames[far])
+
+
+def test_match_seam_is_the_membrane_of_the_ring_difference():
+    face, frame = torch.zeros(2, 3, 40, 48), torch.zeros(2, 3, 40, 48)
+    frame[0] += 0.1  # a constant offset is matched everywhere
+    frame[1, :, :, :24] += 0.1  # left half brighter, right half darker: the offset ramps between
+    frame[1, :, :, 24:] -= 0.1
+    alpha = torch.zeros(2, 1, 40, 48)
+    alpha[..., 5:35, 5:43] = 1
+    offset = match_seam(face, frame, alpha, ring=2)
+    assert torch.allclose(offset[0, :, 10:30, 10:38], torch.full((3, 20, 28), 0.1), atol=1e-3)
+    row = offset[1, 0, 20]
+    assert float(row[8]) > 0.07 and float(row[40]) < -0.07 and abs(float(row[24])) < 0.03
+    assert bool((row[8:40].diff() <= 1e-4).all())  # monotone across the face, as a harmonic function is here
+    # ring pixels that are not the same skin (beyond the tolerance) are not used
+    frame[0, :, 5:7] = 1.0
+    assert torch.allclose(
+        match_seam(face, frame, alpha, ring=2)[0, :, 10:30, 10:38], torch.full((3, 20, 28), 0.1), atol=0.02
+    )
