@@ -19,11 +19,11 @@ blur) replace the face's.
 
 Example:
     >>> import torch
-    >>> face, frame = torch.zeros(1, 3, 32, 32), torch.full((1, 3, 32, 32), 0.2)
+    >>> face, frame = torch.zeros(1, 3, 32, 32), torch.full((1, 3, 32, 32), 0.1)
     >>> alpha = torch.zeros(1, 1, 32, 32); alpha[..., 4:28, 4:28] = 1
     >>> offset = match_seam(face, frame, alpha, ring=2)
     >>> round(float(offset[0, 0, 16, 16]), 3)
-    0.2
+    0.1
 """
 
 from __future__ import annotations

@@ -132,7 +132,7 @@ def similarity(source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor
     Example:
         >>> sq = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]])
         >>> linear, t = similarity(sq, 2 * sq + 3)
-        >>> linear[0].tolist(), t[0].tolist()
+        >>> (linear[0] + 0.0).tolist(), t[0].tolist()  # + 0.0: no negative zero
         ([[2.0, 0.0], [0.0, 2.0]], [3.0, 3.0])
     """
     check_shape(source, ["B", "N", "2"], "source")
