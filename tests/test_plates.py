@@ -16,8 +16,10 @@ from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.shape import similarity
 from facetorch.appearance.warp import from_reference
 from facetorch.io.layout import mouth_opening
-from facetorch.pipeline import DETAIL_SIGMA
 from facetorch.synthetic import make_corpus
+
+DETAIL_SIGMA = 4.0
+"""σ (px) of the detail layer kept (the pipeline's default)."""
 
 PSNR_FLOOR_DB = 29.0
 """A frame's own parameters at its own pose on itself, seam-matched with its detail kept: measured
