@@ -398,18 +398,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         metavar="OUT.mp4",
         help=f"video to write; its name ends in {', '.join(VIDEO_SUFFIXES)} (the container)",
     )
-    p.add_argument(
-        "--trellis",
-        choices=("paper", "dp"),
-        default="dp",
-        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
-    )
-    p.add_argument(
-        "--parent",
-        choices=("approximation", "simplex", "gradient"),
-        default="approximation",
-        help="how the mouth drives the face (default approximation, the fastest)",
-    )
+    add_animation_options(p)
     p.add_argument(
         "--params", metavar="OUT.npz", default=None, help="also write the per-frame landmarks and parameters here"
     )
@@ -602,6 +591,22 @@ def _describe(corpus: Corpus) -> str:
     h, w = corpus.size
     seconds = corpus.audio.shape[0] / corpus.sample_rate
     return f"{_count(corpus.n_frames, 'frame')} {w}x{h} at {corpus.fps:g} fps, {seconds:.2f} s of audio"
+
+
+def add_animation_options(p: argparse.ArgumentParser) -> None:
+    """--trellis and --parent, the choices of how audio drives the face (animate, the batch script)."""
+    p.add_argument(
+        "--trellis",
+        choices=("paper", "dp"),
+        default="dp",
+        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
+    )
+    p.add_argument(
+        "--parent",
+        choices=("approximation", "simplex", "gradient"),
+        default="approximation",
+        help="how the mouth drives the face (default approximation, the fastest)",
+    )
 
 
 def _add_selection(p: argparse.ArgumentParser, verb: str) -> None:

@@ -46,7 +46,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from facetorch.cli import print_result
+from facetorch.cli import add_animation_options, print_result
 from facetorch.errors import FacetorchError, InputError
 from facetorch.io.files import one_line
 from facetorch.model import TalkingHead
@@ -341,18 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="dask scheduler address, e.g. tcp://host:8786; implies --executor dask "
         "(default: none; --executor dask then starts a local cluster)",
     )
-    p.add_argument(
-        "--trellis",
-        choices=("paper", "dp"),
-        default="dp",
-        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
-    )
-    p.add_argument(
-        "--parent",
-        choices=("approximation", "simplex", "gradient"),
-        default="approximation",
-        help="how the mouth drives the face (default approximation, the fastest)",
-    )
+    add_animation_options(p)
     return p
 
 
