@@ -50,6 +50,8 @@ _SUBMODULES = {
     "smoothing": "animation.smoothing",
     "parent": "animation.parent",
     "render": "animation.render",
+    "plates": "animation.plates",
+    "blend": "animation.blend",
 }
 """Each submodule name of the package and the module (under ``facetorch``) it stands for."""
 _EXPORTS = {

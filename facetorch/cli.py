@@ -405,7 +405,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
 
 
 def _animate(args: argparse.Namespace) -> str:
-    from .pipeline import animate_file
+    from .pipeline import animate_file, load_model
 
     _input_file(args.model, "a model file")
     _input_file(args.audio, "an audio file")
@@ -414,8 +414,22 @@ def _animate(args: argparse.Namespace) -> str:
         _output_file(args.params)
     _distinct(("MODEL.pt", args.model), ("AUDIO", args.audio), ("-o", args.out), ("--params", args.params))
     with _naming(args.audio, args.model, args.out, args.params):
+        if args.background is None:
+            if load_model(args.model).plates is None:
+                print(
+                    f"facetorch: note: {args.model} has no background plates (format version < 6): "
+                    "animating over the still background",
+                    file=sys.stderr,
+                )
         s = animate_file(
-            args.model, args.audio, args.out, args.params, trellis=args.trellis, parent=args.parent, progress=True
+            args.model,
+            args.audio,
+            args.out,
+            args.params,
+            trellis=args.trellis,
+            parent=args.parent,
+            progress=True,
+            background=args.background,
         )
     also = f" and {args.params}" if args.params else ""
     return (
@@ -594,7 +608,7 @@ def _describe(corpus: Corpus) -> str:
 
 
 def add_animation_options(p: argparse.ArgumentParser) -> None:
-    """--trellis and --parent, the choices of how audio drives the face (animate, the batch script)."""
+    """--trellis, --parent and --background: how audio drives the face and what it is drawn over."""
     p.add_argument(
         "--trellis",
         choices=("paper", "dp"),
@@ -606,6 +620,13 @@ def add_animation_options(p: argparse.ArgumentParser) -> None:
         choices=("approximation", "simplex", "gradient"),
         default="approximation",
         help="how the mouth drives the face (default approximation, the fastest)",
+    )
+    p.add_argument(
+        "--background",
+        choices=("still", "video"),
+        default=None,
+        help="render into stretches of the training video at their head pose (video, the default when the "
+        "model has them), or over one still frame at the mean pose (still)",
     )
 
 

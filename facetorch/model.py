@@ -34,6 +34,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
+from .animation.plates import Plates
 from .animation.trellis import TrellisResult, smooth
 from .animation.trellis import trellis as run_trellis
 from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
@@ -203,7 +204,9 @@ class TalkingHead(BufferModule):
 
     Submodules: :attr:`hierarchy`, :attr:`speech`, :attr:`dual`, and :attr:`observed`: the
     mouth model the dual HMM observes (``dual.train_app`` holds its c of the same frames,
-    the leading ``app_components``), or None when λA observes the hierarchy's mouth itself.
+    the leading ``app_components``), or None when λA observes the hierarchy's mouth itself;
+    :attr:`plates`: stretches of the training video to render into
+    (:class:`~facetorch.plates.Plates`), or None (a model file older than version 6).
 
     Attributes:
         fps: the training video's frame rate (animations come out at this rate).
@@ -233,6 +236,7 @@ class TalkingHead(BufferModule):
         seed: int = 0,
         lag: int = 0,
         observed: Node | None = None,
+        plates: Plates | None = None,
     ) -> None:
         super().__init__()
         if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
@@ -243,6 +247,7 @@ class TalkingHead(BufferModule):
         self.speech = speech
         self.dual = dual
         self.observed = observed
+        self.plates = plates
         self.register_buffer("train_c", train_c)
         self.register_buffer("train_hue", train_hue)
         self.register_buffer("train_sat", train_sat)
@@ -289,6 +294,7 @@ class TalkingHead(BufferModule):
         covar_floor: float = 1e-3,
         hmm_sigma: float = LOWPASS_SIGMA,
         speech_kind: str = "mfcc",
+        plate_frames: int = 96,
         progress: bool = False,
     ) -> TalkingHead:
         """Train every part of the model from one corpus.
@@ -318,6 +324,8 @@ class TalkingHead(BufferModule):
             speech_kind: the speech features, one of
                 :data:`~facetorch.speech.features.SPEECH_KINDS` (``"phones"`` and
                 ``"mfcc+phones"`` need the ``phones`` extra).
+            plate_frames: most training frames kept as background plates (:meth:`Plates.select`;
+                0: none, the animation renders over one still frame).
             progress: tqdm bars on the long steps.
 
         Raises:
@@ -356,7 +364,7 @@ class TalkingHead(BufferModule):
             )
         if lag is None:
             lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
-        return cls.from_pairs(
+        head = cls.from_pairs(
             hierarchy,
             speech,
             app_runs,
@@ -374,6 +382,9 @@ class TalkingHead(BufferModule):
             observed=observed,
             observed_runs=None if observed is None else seen_runs,
         )
+        if plate_frames > 0 and corpus.landmarks.shape[1] == 68:
+            head.plates = Plates.select(corpus.frames, corpus.landmarks, used, max_frames=max(plate_frames, 2))
+        return head
 
     @classmethod
     def from_pairs(
@@ -553,6 +564,7 @@ class TalkingHead(BufferModule):
             "n_states": self.n_states,
             "hierarchy": self.hierarchy.config,
             "observed": None if self.observed is None else node_config(self.observed),
+            "plates": self.plates is not None,
             "speech": {
                 "sample_rate": self.speech.sample_rate,
                 "n_coeffs": self.speech.mfcc.n_coeffs,
@@ -593,6 +605,7 @@ class TalkingHead(BufferModule):
             config["seed"],
             config["lag"],
             observed,
+            Plates.empty(z.dtype) if config.get("plates") else None,  # (none before version 6)
         )
         model.load_state_dict(state_dict)
         return model

@@ -3,7 +3,12 @@
 :func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a (N,) 32 kHz waveform:
 the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that carry it
 (:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2): the shape of
-each frame's face c placed at the face's mean pose, where the frames are rendered. The
+each frame's face c placed where the frames are rendered: at the face's mean pose over one
+still training frame (``background="still"``, the only background of model files older than
+version 6), or (``"video"``, the default for a model that has plates) on stretches of the
+training video played smoothly (:meth:`~facetorch.animation.plates.Plates.sequence`), at each
+plate's own pose (:func:`~facetorch.animation.plates.on_plates`), the face's colour matched to the
+plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``). The
 :class:`Animation`'s ``mouth_landmarks`` (T, 20, 2) are points 48–67 of those face landmarks,
 the points of the mouth that is drawn. :func:`render_animation` streams (t, H, W, 3) uint8 chunks;
 :func:`animate_file` is the whole job on paths (model and audio in; video and an ``.npz`` of the
@@ -36,13 +41,29 @@ import numpy as np
 import torch
 
 from .animation.parent import ParentFit, fit_parent
+from .animation.plates import on_plates
 from .animation.render import render_chunks
+from .errors import InputError
 from .io.audio import stream_audio
 from .io.files import atomic_file
 from .io.video import write_video
 from .model import MouthAnimation, TalkingHead
 
-__all__ = ["Animation", "animate", "render_animation", "animate_file", "NPZ_KEYS"]
+__all__ = [
+    "Animation",
+    "animate",
+    "render_animation",
+    "animate_file",
+    "load_model",
+    "background_for",
+    "NPZ_KEYS",
+    "DETAIL_SIGMA",
+]
+
+Background = Literal["still", "video"]
+
+DETAIL_SIGMA = 4.0
+"""σ (px) of the plate's detail layer kept over the face with the ``"video"`` background."""
 
 NPZ_KEYS = ("face_landmarks", "mouth_landmarks", "mouth_c", "face_c")
 """Arrays of the ``.npz`` that :func:`animate_file` writes, one row per video frame."""
@@ -55,9 +76,13 @@ class Animation:
     Attributes:
         mouth: the mouth trajectory (:class:`~facetorch.model.MouthAnimation`; 50 Hz detail too).
         face: the face parameters (c (T, k), b_hue (T, K_hue), b_sat (T, K_sat)).
-        face_landmarks: (T, 68, 2) pixel x, y of the face shape of ``face.c`` at the face's mean pose.
-        mouth_landmarks: (T, 20, 2) the mouth points (48–67) of ``face_landmarks``: the mouth drawn.
+        face_landmarks: (T, 68, 2) pixel x, y where the face of ``face.c`` is rendered: at the
+            face's mean pose (``"still"``) or on each frame's plate (``"video"``).
+        mouth_landmarks: (T, 20, 2) the mouth points of ``face_landmarks`` (see the module notes).
         fps: video frame rate.
+        background: ``"still"`` or ``"video"``.
+        plate_index: (T,) long, each frame's plate (``"video"``), else None.
+        pose: ((T, 2, 2), (T, 2)) the face's pose on its plate (:func:`facetorch.plates.on_plates`), or None.
     """
 
     mouth: MouthAnimation
@@ -65,6 +90,9 @@ class Animation:
     face_landmarks: torch.Tensor
     mouth_landmarks: torch.Tensor
     fps: float
+    background: Background = "still"
+    plate_index: torch.Tensor | None = None
+    pose: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def n_frames(self) -> int:
@@ -92,11 +120,28 @@ class Animation:
         return self.face.b_sat
 
 
+def background_for(head: TalkingHead, background: Background | None) -> Background:
+    """The background an animation uses: ``"video"`` when the model has plates and none is asked for.
+
+    Raises:
+        InputError: ``"video"`` asked of a model without plates, or an unknown name.
+    """
+    if background not in (None, "still", "video"):
+        raise InputError(f"background must be 'still' or 'video', got {background!r}")
+    if background == "video" and head.plates is None:
+        raise InputError(
+            "the model has no background plates (a file older than format version 6, or trained "
+            "with plate_frames=0): use the still background"
+        )
+    return background or ("still" if head.plates is None else "video")
+
+
 def animate(
     head: TalkingHead,
     wave: torch.Tensor | Iterable[torch.Tensor],
     trellis: Literal["paper", "dp"] = "dp",
     parent: Literal["approximation", "simplex", "gradient"] = "approximation",
+    background: Background | None = None,
     **parent_options: Any,
 ) -> Animation:
     """Animate the whole face from speech.
@@ -107,27 +152,43 @@ def animate(
             consecutive pieces (:func:`facetorch.audio.stream_audio`), read once.
         trellis: ``"dp"`` or ``"paper"`` (:meth:`TalkingHead.animate`).
         parent: how the face is driven by the mouth (:func:`facetorch.parent.fit_parent`).
+        background: ``"still"``, ``"video"`` or None (:func:`background_for`; see the module notes).
         parent_options: passed to that method (e.g. ``max_iter``, ``prior``).
 
     Returns:
         :class:`Animation` of T = round(N / 32000 · fps) frames.
 
     Raises:
-        InputError: audio shorter than a frame or not finite, an unknown method or option.
+        InputError: audio shorter than a frame or not finite, an unknown method or option,
+            ``"video"`` for a model without plates.
     """
+    background = background_for(head, background)
     mouth = head.animate(wave, trellis=trellis)
     face = fit_parent(parent, head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat, **parent_options)
     root = head.hierarchy.root
     shape = root.appearance.decode_shape(face.c.detach())
-    face_landmarks = root.place(shape)
     mouth_points = root.positions(head.mouth.indices)
-    return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
+    if background == "still":
+        face_landmarks = root.place(shape)
+        return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
+    index = head.plates.sequence(face.c.shape[0])
+    face_landmarks, rotation, translation = on_plates(root, shape, head.plates.landmarks[index])
+    return Animation(
+        mouth,
+        face,
+        face_landmarks,
+        face_landmarks[:, mouth_points],
+        head.fps,
+        "video",
+        index,
+        (rotation, translation),
+    )
 
 
 def render_animation(
     head: TalkingHead, anim: Animation, chunk: int = 32, progress: bool = False, workers: int = 1
 ) -> Iterator[torch.Tensor]:
-    """Frames of an animation over the model's background, a chunk at a time.
+    """Frames of an animation over its background (the model's still frame or plates), a chunk at a time.
 
     Args:
         head, anim: the model and its animation.
@@ -138,6 +199,24 @@ def render_animation(
     Yields:
         (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.video.write_video`.
     """
+    if anim.background == "video":
+        if head.plates is None or anim.plate_index is None or anim.pose is None:
+            raise InputError("a video-background animation needs the model's plates and the animation's plate index")
+        return render_chunks(
+            head.hierarchy,
+            anim.face.c,
+            anim.face.b_hue,
+            anim.face.b_sat,
+            head.plates.frames,
+            *anim.pose,
+            chunk=chunk,
+            progress=progress,
+            workers=workers,
+            background_index=anim.plate_index,
+            blend="seam",
+            detail=DETAIL_SIGMA,
+            landmarks=anim.face_landmarks,
+        )
     return render_chunks(
         head.hierarchy,
         anim.face.c,
@@ -156,7 +235,8 @@ def _cached_model(path: str, mtime_ns: int, size: int) -> TalkingHead:
     return TalkingHead.load(path)
 
 
-def _load_model(path: str | os.PathLike) -> TalkingHead:
+def load_model(path: str | os.PathLike) -> TalkingHead:
+    """:meth:`TalkingHead.load`, read once per process (cached by path, modification time and size)."""
     path = Path(path).resolve()
     try:
         stat = path.stat()
@@ -173,6 +253,7 @@ def animate_file(
     trellis: Literal["paper", "dp"] = "dp",
     parent: Literal["approximation", "simplex", "gradient"] = "approximation",
     progress: bool = False,
+    background: Background | None = None,
 ) -> dict[str, Any]:
     """One file's job: animate an audio file with a model file, write the video (and parameters).
 
@@ -188,7 +269,7 @@ def animate_file(
         audio_path: WAV/FLAC of any rate and width, or any media file with an audio track.
         out_mp4: the video to write.
         out_npz: the parameters to write, or None.
-        trellis, parent: as :func:`animate`.
+        trellis, parent, background: as :func:`animate`.
         progress: tqdm bars for the rendering.
 
     Returns:
@@ -200,9 +281,9 @@ def animate_file(
         ModelFileError, MediaError, InputError: one-line messages naming the file.
     """
     start = time.perf_counter()
-    head = _load_model(model_path)
+    head = load_model(model_path)
     with torch.no_grad():  # gradient fitting re-enables autograd for its own search
-        anim = animate(head, stream_audio(audio_path), trellis=trellis, parent=parent)
+        anim = animate(head, stream_audio(audio_path), trellis=trellis, parent=parent, background=background)
     if out_npz is not None:
         arrays = {
             "face_landmarks": anim.face_landmarks,
@@ -224,6 +305,7 @@ def animate_file(
         "params": None if out_npz is None else str(out_npz),
         "frames": frames,
         "fps": anim.fps,
+        "background": anim.background,
         "audio_seconds": audio_seconds,
         "seconds": seconds,
         "realtime_factor": audio_seconds / seconds,

@@ -1,7 +1,7 @@
 """Batch synthesis: every audio file of a folder -> a talking-head video and its parameters.
 
     .venv/bin/python scripts/batch_synthesize.py MODEL.pt IN_DIR OUT_DIR [--workers N]
-        [--executor process|dask] [--scheduler ADDRESS] [--trellis dp|paper] [--parent ...]
+        [--executor process|dask] [--scheduler ADDRESS] [--trellis dp|paper] [--parent ...] [--background still|video]
 
 Each audio or media file IN_DIR/<stem>.<ext> (wav, flac, mp3, m4a, mp4, ...) becomes
 OUT_DIR/<stem>.mp4 (H.264 + AAC) and OUT_DIR/<stem>.npz, made by
@@ -217,6 +217,7 @@ def run_batch(
     scheduler: str | None = None,
     trellis: str = "dp",
     parent: str = "approximation",
+    background: str | None = None,
     progress: bool = False,
     report=None,
 ) -> BatchSummary:
@@ -231,7 +232,7 @@ def run_batch(
             is given, else process.
         scheduler: a dask scheduler address (``tcp://host:8786``); None: a local cluster.
             Only the dask executor has one.
-        trellis, parent: as :func:`facetorch.pipeline.animate_file`.
+        trellis, parent, background: as :func:`facetorch.pipeline.animate_file`.
         progress: one overall tqdm bar.
         report: called with each failure's one-line message (file: reason) as it happens.
 
@@ -268,7 +269,7 @@ def run_batch(
     summary = BatchSummary(skipped=[j.audio for j in jobs if j.complete])
     todo = [j for j in jobs if not j.complete]
     start = time.perf_counter()
-    options = {"trellis": trellis, "parent": parent}
+    options = {"trellis": trellis, "parent": parent, "background": background}
     if todo:
         with ExitStack() as stack:
             if executor == "dask":  # connected (or refused) before OUT_DIR is made
@@ -361,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
             args.scheduler,
             args.trellis,
             args.parent,
+            args.background,
             progress=True,
             report=report,
         )

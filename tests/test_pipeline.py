@@ -14,7 +14,9 @@ import torch
 from test_render import same_frames
 
 from facetorch.animation.parent import approximation
-from facetorch.animation.render import render_chunks
+from facetorch.animation.plates import on_plates
+from facetorch.animation.render import _texture_alpha, render_chunks
+from facetorch.appearance.warp import from_reference
 from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
 from facetorch.io.audio import SAMPLE_RATE, load_audio
@@ -54,7 +56,7 @@ def imagine(real, tmp_path_factory) -> Path:
 
 def test_animate_lengths_and_landmarks(head, synth):
     wave = synth(4.0, 64, 0, 0).audio[: int(1.7 * SAMPLE_RATE)]
-    anim = animate(head, wave)
+    anim = animate(head, wave, background="still")
     t = round(1.7 * head.fps)
     assert anim.n_frames == t and anim.fps == head.fps == 25.0
     assert anim.face_c.shape[0] == anim.face_hue.shape[0] == anim.face_sat.shape[0] == anim.mouth_c.shape[0] == t
@@ -74,6 +76,13 @@ def test_animate_lengths_and_landmarks(head, synth):
     # ... and follows its movement: closer to it than the mean mouth is
     mean_mouth = generated.mean(0)
     assert error < (generated - mean_mouth).norm(dim=-1).mean() or error < 0.3
+    # over the video background (the default of a model with plates) the same face sits on each frame's plate
+    moving = animate(head, wave)
+    assert moving.background == "video" and moving.plate_index.shape == (t,)
+    torch.testing.assert_close(moving.face_c, anim.face_c)
+    points, _, _ = on_plates(root, root.appearance.decode_shape(anim.face_c), head.plates.landmarks[moving.plate_index])
+    torch.testing.assert_close(moving.face_landmarks, points)
+    assert torch.equal(moving.mouth_landmarks, moving.face_landmarks[:, 48:68])
 
 
 def test_animate_other_methods_and_options(head, synth):
@@ -91,7 +100,7 @@ def test_animate_other_methods_and_options(head, synth):
 
 
 def test_render_streams_the_frames(head, synth):
-    anim = animate(head, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE])
+    anim = animate(head, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE], background="still")
     chunks = list(render_animation(head, anim, chunk=10))
     assert [c.shape[0] for c in chunks] == [10, 10, 5]
     whole = torch.cat(chunks)
@@ -101,6 +110,22 @@ def test_render_streams_the_frames(head, synth):
     )
     assert same_frames(whole, reference)  # up to float32 rounding: chunks of 10 against one of 25
     assert not torch.equal(whole[0], head.background)  # a face was drawn
+
+
+def test_the_still_background_reproduces_the_alpha_blend_at_the_mean_pose(head, synth):
+    """``background="still"`` is the renderer before plates: the face at its mean pose over the model's one
+    frame, blended by its feathered alpha; checked against that blend computed here on the whole frame."""
+    anim = animate(head, synth(4.0, 64, 0, 0).audio[:SAMPLE_RATE], background="still")
+    whole = torch.cat(list(render_animation(head, anim, chunk=10)))
+    root = head.hierarchy.root
+    shape, texture = root.synthesize(anim.face_c, anim.face_hue, anim.face_sat)
+    alpha = _texture_alpha(root, 3.0).expand(texture.shape[0], -1, -1, -1)
+    image, _ = from_reference(torch.cat([texture.clamp(0, 1), alpha], 1), root.place(shape), root.frame, head.size)
+    under = head.background.permute(2, 0, 1).float() / 255
+    expected = torch.lerp(under.expand_as(image[:, :3]), image[:, :3], image[:, 3:]) * 255
+    diff = (whole.permute(0, 3, 1, 2).float() - expected).abs()
+    assert float(diff.max()) <= 1.0  # rounding (the renderer warps the face's bounding box, not the frame)
+    torch.testing.assert_close(anim.face_landmarks, root.place(shape))  # decode_shape against decode: rounding
 
 
 def _read_back(path: Path) -> tuple[int, float, float, float]:
@@ -158,3 +183,45 @@ def test_cli_animate_missing_audio_is_one_line(model_path, tmp_path, capsys):
     assert status == 2 and out == ""
     assert err.count("\n") == 1 and err.startswith("facetorch: error: ") and str(missing) in err
     assert list(tmp_path.iterdir()) == []
+
+
+def _older_file(head: TalkingHead, path: Path) -> Path:
+    """The model as a format-version-4 file would hold it: no plates, no plates entry in the config."""
+    import json
+
+    from facetorch.model import _digest
+
+    state = {k: v for k, v in head.state_dict().items() if not k.startswith("plates.")}
+    config = {k: v for k, v in head.config.items() if k != "plates"}
+    config["format_version"] = 4
+    text = json.dumps(config)
+    payload = {"format": "facetorch.TalkingHead", "format_version": 4, "config": text, "state": state}
+    torch.save({**payload, "sha256": _digest(text, state)}, path)
+    return path
+
+
+def test_an_older_model_animates_over_the_still_background_and_says_so(head, imagine, tmp_path, capsys):
+    old = _older_file(head, tmp_path / "old.pt")
+    assert TalkingHead.load(old).plates is None
+    out = tmp_path / "old.mp4"
+    status = main(["animate", str(old), str(imagine), "-o", str(out)])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    notes = [line for line in captured.err.splitlines() if line.startswith("facetorch: note:")]
+    assert len(notes) == 1 and "no background plates" in notes[0] and "still" in notes[0]
+    # --background video is refused in one line, before any work
+    refused = tmp_path / "refused.mp4"
+    status = main(["animate", str(old), str(imagine), "-o", str(refused), "--background", "video"])
+    captured = capsys.readouterr()
+    assert status == 2 and captured.out == ""
+    assert captured.err.count("\n") == 1 and captured.err.startswith("facetorch: error: ")
+    assert "no background plates" in captured.err and not refused.exists()
+    # the current model: the plates by default, the still frame when asked, and no note
+    for background, expected in ((None, "video"), ("still", "still")):
+        summary = animate_file(
+            tmp_path / "new.pt" if (tmp_path / "new.pt").exists() else head.save(tmp_path / "new.pt"),
+            imagine,
+            tmp_path / f"{expected}.mp4",
+            background=background,
+        )
+        assert summary["background"] == expected

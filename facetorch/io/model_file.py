@@ -33,20 +33,22 @@ from .files import atomic_file, one_line
 
 __all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "digest", "read_model_file", "write_model_file"]
 
-FORMAT_VERSION = 5
+FORMAT_VERSION = 6
 """Version of the model-file layout written by :meth:`facetorch.model.TalkingHead.save`.
 
-Version 5: the MFCC analysis constants (window, mel filters, DCT) are no longer stored: they
-follow from the config, and older files' copies are ignored. Version 4: the speech model names
-its features (``speech.kind``: MFCCs, phone classes or both,
-:data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models.
-Version 3: the dual HMM observes a mouth model of its own
-(:attr:`facetorch.model.TalkingHead.observed`, the mouth low-passed), which older readers would
-ignore. Version 2: λS may observe b_S with its deltas (``speech_deltas``,
-:class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load and behave as before: their
-λA observed the hierarchy's mouth itself, and the number of deltas is read from λS's dimension."""
+Version 6: the model holds background plates (:attr:`facetorch.model.TalkingHead.plates`:
+stretches of the training video as uint8 frames with their landmarks); older files have none and
+animate over the still background. Version 5: the MFCC analysis constants (window, mel filters,
+DCT) are no longer stored: they follow from the config, and older files' copies are ignored.
+Version 4: the speech model names its features (``speech.kind``: MFCCs, phone classes or both,
+:data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models. Version
+3: the dual HMM observes a mouth model of its own (:attr:`facetorch.model.TalkingHead.observed`,
+the mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
+deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load and
+behave as before: their λA observed the hierarchy's mouth itself, and the number of deltas is
+read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 """Model-file versions :func:`read_model_file` (and so :meth:`facetorch.model.TalkingHead.load`) reads."""
 
 
