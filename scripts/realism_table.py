@@ -42,7 +42,7 @@ from facetorch.io.audio import load_audio
 from facetorch.io.corpus import SAMPLE_RATE, Corpus
 from facetorch.io.video import read_video
 from facetorch.model import TalkingHead
-from facetorch.pipeline import DETAIL_SIGMA, animate, render
+from facetorch.pipeline import DETAIL_SIGMA, animate, render_animation
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 GRID_CLIPS = ("bbaf3s", "bbbf7s", "bbbm1s", "bbbs7a", "bbbz8n", "bbifzp")
@@ -174,7 +174,7 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
     animated = {}
     for background in ("still", "video"):
         anim = animate(head, wave, background=background)
-        out = torch.cat(list(render(head, anim, workers=max(torch.get_num_threads(), 1))))
+        out = torch.cat(list(render_animation(head, anim, workers=max(torch.get_num_threads(), 1))))
         n = min(out.shape[0], test.n_frames)
         ok = test.valid[:n].nonzero()[:, 0]
         p, s = scores(out[ok], test.frames[ok])
