@@ -186,17 +186,17 @@ def test_cli_animate_missing_audio_is_one_line(model_path, tmp_path, capsys):
 
 
 def _older_file(head: TalkingHead, path: Path) -> Path:
-    """The model as a format-version-4 file would hold it: no plates, no plates entry in the config."""
+    """The model as a format-version-5 file would hold it: no plates, no plates entry in the config."""
     import json
 
-    from facetorch.model import _digest
+    from facetorch.io.model_file import digest
 
     state = {k: v for k, v in head.state_dict().items() if not k.startswith("plates.")}
     config = {k: v for k, v in head.config.items() if k != "plates"}
-    config["format_version"] = 4
+    config["format_version"] = 5
     text = json.dumps(config)
-    payload = {"format": "facetorch.TalkingHead", "format_version": 4, "config": text, "state": state}
-    torch.save({**payload, "sha256": _digest(text, state)}, path)
+    payload = {"format": "facetorch.TalkingHead", "format_version": 5, "config": text, "state": state}
+    torch.save({**payload, "sha256": digest(text, state)}, path)
     return path
 
 
