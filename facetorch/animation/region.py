@@ -27,8 +27,8 @@ from collections.abc import Callable
 import torch
 
 from ..appearance.hierarchy import Node
+from ..appearance.raster import barycentric
 from ..appearance.shape import procrustes
-from ..appearance.warp import barycentric
 from ..core.pca import PCA
 
 __all__ = ["LeafRegion", "LeafParameters"]
