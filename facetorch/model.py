@@ -2,9 +2,9 @@ r"""The trained talking head (:class:`TalkingHead`): hierarchy + speech model + 
 
 Training (:meth:`TalkingHead.fit`, paper sections 2–3): the hierarchy (face → mouth) is fitted
 on the usable frames; the mouth's c and colour weights are interpolated from the video rate
-onto the 50 Hz speech frames of each run of usable frames (:mod:`facetorch.core.rates`); the
+onto the 50 Hz speech frames of each run of usable frames (:mod:`facetorch.pairs`); the
 speech model gives b_S; the mouth at t is paired with the speech at t + L, L the audio-visual
-lag (:func:`estimate_lag`), and the dual HMM is fitted on the pairs. The choices beyond the
+lag (:func:`facetorch.pairs.estimate_lag`), and the dual HMM is fitted on the pairs. The choices beyond the
 paper (the lag, every cepstrum kept, relative dp weight, ``speech_deltas``, ``app_components``,
 ``hmm_sigma``) are settings of :meth:`TalkingHead.fit`; README says why and what they measure.
 
@@ -22,7 +22,6 @@ Example:
 
 from __future__ import annotations
 
-import bisect
 import json
 import math
 import os
@@ -41,11 +40,12 @@ from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node
 from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA
-from .core.rates import SPEECH_RATE, VIDEO_FPS, interpolate_at, resample_frames
+from .core.rates import SPEECH_RATE, VIDEO_FPS, resample_frames
 from .errors import FitError, InputError, ModelFileError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.files import one_line
 from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, write_model_file
+from .pairs import LEAF, MAX_LAG, estimate_lag, paired_runs
 from .speech.dual_hmm import Decoded, DualHMM
 from .speech.features import SPEECH_KINDS, SpeechModel
 from .speech.phones import require_phones
@@ -59,8 +59,6 @@ __all__ = [
     "DP_BEAM",
     "estimate_lag",
 ]
-
-LEAF = "mouth"
 
 
 @dataclass
@@ -95,99 +93,8 @@ class MouthAnimation:
         return int(self.decoded.n_fallback.sum())
 
 
-def _runs(used: Tensor) -> list[tuple[int, int]]:
-    """Maximal runs ``[a, b)`` of consecutive integers in a sorted index tensor."""
-    if used.numel() == 0:
-        return []
-    breaks = (torch.diff(used) != 1).nonzero().squeeze(1) + 1
-    starts = torch.cat([torch.zeros(1, dtype=torch.long), breaks])
-    ends = torch.cat([breaks, torch.tensor([used.numel()])])
-    return [(int(used[s]), int(used[e - 1]) + 1) for s, e in zip(starts, ends, strict=True)]
-
-
-def _speech_frames_in_run(a: int, b: int, fps: float, n_speech: int) -> Tensor:
-    """Speech frames j with a/fps ≤ j/50 ≤ (b−1)/fps (and j < n_speech)."""
-    j0 = math.ceil(a * SPEECH_RATE / fps - 1e-9)
-    j1 = min(math.floor((b - 1) * SPEECH_RATE / fps + 1e-9), n_speech - 1)
-    return torch.arange(j0, j1 + 1)
-
-
 DP_BEAM = 128
 """Cells per step of :meth:`TalkingHead.animate`'s ``"dp"`` trellis, nearest in speech (README: its cost)."""
-
-MAX_LAG = 6
-"""Largest audio-visual lag :func:`estimate_lag` considers: 6 frames at 50 Hz = 120 ms."""
-
-
-def estimate_lag(app_runs: list[Tensor], speech_runs: list[Tensor], n_app: int, max_lag: int = MAX_LAG) -> int:
-    """The audio-visual lag L (50 Hz frames) at which one speech frame best predicts the mouth.
-
-    For L = 0 … ``max_lag`` the mouth parameters c(t) (first ``n_app`` columns of the runs)
-    are regressed linearly on [b_S(t + L), 1] by least squares, pooled over the runs; the L
-    with the smallest residual variance relative to the variance of c wins.
-
-    Args:
-        app_runs: runs of 50 Hz mouth parameters (T_i, ≥ n_app).
-        speech_runs: the same frames' speech parameters (T_i, ds).
-        n_app: how many leading columns of ``app_runs`` are c.
-        max_lag: largest lag tried.
-
-    Example:
-        >>> g = torch.Generator().manual_seed(0)
-        >>> s = torch.randn(300, 2, generator=g)
-        >>> c = torch.cat([s[2:] @ torch.tensor([[1.0], [2.0]]), torch.zeros(2, 1)])   # c(t) = f(b(t + 2))
-        >>> estimate_lag([c], [s], 1)
-        2
-    """
-
-    def unexplained(lag: int) -> float:
-        pairs = [
-            (a[: a.shape[0] - lag, :n_app], b[lag:])
-            for a, b in zip(app_runs, speech_runs, strict=True)
-            if a.shape[0] - lag >= 2
-        ]
-        y = torch.cat([a for a, _ in pairs]).double()
-        x = torch.cat([b for _, b in pairs]).double()
-        x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
-        residual = y - x @ torch.linalg.lstsq(x, y).solution
-        return float(residual.square().sum() / (y - y.mean(0)).square().sum())
-
-    lags = [lag for lag in range(max_lag + 1) if any(a.shape[0] - lag >= 2 for a in app_runs)]
-    return min(lags, key=unexplained)
-
-
-def _paired_runs(
-    corpus: Corpus, hierarchy: Hierarchy, speech: SpeechModel, observed: Node
-) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
-    """Per run of consecutive usable frames of one clip: mouth ``[c, b_hue, b_sat]`` and the
-    observed mouth's c interpolated onto the run's 50 Hz speech frames, and those frames' b_S
-    (runs shorter than 2 speech frames dropped). Each clip's speech is analysed (MFCC, CMN) on
-    its own and no run crosses a clip boundary."""
-    used = hierarchy.training_frames
-    frames, landmarks = select_frames(corpus.frames, used), corpus.landmarks[used].float()
-    c, b_hue, b_sat = hierarchy[LEAF].encode(frames, landmarks)
-    seen = observed.encode(frames, landmarks)[0]
-    params = torch.cat([c, b_hue, b_sat, seen], 1)  # (T_used, k + K_hue + K_sat + k_seen), in `used` order
-    starts = [clip.start for clip in corpus.clips]
-    b_s: dict[int, Tensor] = {}  # clip → its (M_i, ds), analysed when first needed
-    runs, speech_runs = [], []
-    offset = 0
-    for a, b in _runs(used):
-        for i in range(bisect.bisect_right(starts, a) - 1, bisect.bisect_left(starts, b)):
-            clip = corpus.clips[i]
-            lo, hi = max(a, clip.start), min(b, clip.end)
-            if i not in b_s:
-                wave = corpus.clip_audio(i)
-                b_s[i] = speech(wave)[0] if wave.numel() >= SAMPLE_RATE // SPEECH_RATE else wave.new_zeros(0, 0)
-            j = _speech_frames_in_run(lo - clip.start, hi - clip.start, corpus.fps, b_s[i].shape[0])
-            if j.numel() < 2:
-                continue
-            run = params[offset + lo - a : offset + hi - a]
-            runs.append(interpolate_at(run, j * corpus.fps / SPEECH_RATE - (lo - clip.start)))
-            speech_runs.append(b_s[i][j])
-        offset += b - a
-    width = params.shape[1] - seen.shape[1]
-    return [r[:, :width] for r in runs], [r[:, width:] for r in runs], speech_runs
 
 
 class TalkingHead(BufferModule):
@@ -356,7 +263,7 @@ class TalkingHead(BufferModule):
         waves = [corpus.clip_audio(i) for i in range(len(corpus.clips))]
         waves = [w for w in waves if w.numel() >= SAMPLE_RATE // SPEECH_RATE]  # clips too short to analyse
         speech = SpeechModel.fit(waves, variance=speech_variance, kind=speech_kind)
-        app_runs, seen_runs, speech_runs = _paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
+        app_runs, seen_runs, speech_runs = paired_runs(corpus, hierarchy, speech, observed or hierarchy[LEAF])
         if sum(r.shape[0] for r in app_runs) < 2 * states:
             raise FitError(
                 f"only {sum(r.shape[0] for r in app_runs)} speech frames pair with usable video frames; "

@@ -18,7 +18,7 @@ from facetorch.io.audio import SAMPLE_RATE
 from facetorch.io.clips import Clip
 from facetorch.io.corpus import LENGTH_TOLERANCE, Corpus, load_corpus, save_corpus
 from facetorch.io.video import write_video
-from facetorch.model import _paired_runs
+from facetorch.pairs import paired_runs
 from facetorch.speech.features import SpeechModel
 from facetorch.synthetic import make_corpus
 
@@ -124,16 +124,16 @@ def test_no_training_pair_crosses_a_clip_boundary():
     hierarchy = Hierarchy.fit(both, leaves=("mouth",))
     used, n, mouth = hierarchy.training_frames, a.n_frames, hierarchy["mouth"]
     speech = SpeechModel.fit([a.audio, b.audio])
-    joined = _paired_runs(both, hierarchy, speech, mouth)
+    joined = paired_runs(both, hierarchy, speech, mouth)
     alone = [
-        _paired_runs(part, _subset(hierarchy, frames), speech, mouth)
+        paired_runs(part, _subset(hierarchy, frames), speech, mouth)
         for part, frames in ((a, used[used < n]), (b, used[used >= n] - n))
     ]
     for got, want in zip(joined, (x + y for x, y in zip(*alone, strict=True)), strict=True):
         assert len(got) == len(want) >= 2
         for g, w in zip(got, want, strict=True):
             torch.testing.assert_close(g, w, rtol=0, atol=1e-5)
-    one = _paired_runs(Corpus(**{**both.__dict__, "clips": []}), hierarchy, speech, mouth)
+    one = paired_runs(Corpus(**{**both.__dict__, "clips": []}), hierarchy, speech, mouth)
     assert len(one[0]) < len(joined[0]) or not all(
         torch.allclose(g, w, atol=1e-3) for g, w in zip(one[2], joined[2], strict=False)
     )
