@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from facetorch import cli
+from facetorch import cli, commands
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.errors import CorpusError, InputError
 from facetorch.io.audio import SAMPLE_RATE
@@ -247,7 +247,7 @@ def _selection(corpus_dir, held_out: bool, **given) -> list[str]:
     args = argparse.Namespace(
         **{"corpus": str(corpus_dir), "range": None, "clips": None, "holdout_every": None, **given}
     )
-    return [c.name for c in cli._load_range(args, held_out).clips]
+    return [c.name for c in commands._load_range(args, held_out).clips]
 
 
 def test_clips_and_holdout_every_select_complementary_clips(tmp_path):
