@@ -2,18 +2,15 @@
 
 :func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a (N,) 32 kHz waveform:
 the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that carry it
-(:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2): the shape of
-each frame's face c placed where the frames are rendered: at the face's mean pose over one
-still training frame (``background="still"``, the only background of model files older than
-version 6), or (``"video"``, the default for a model that has plates) on stretches of the
-training video played smoothly (:meth:`~facetorch.animation.plates.Plates.sequence`), at each
-plate's own pose (:func:`~facetorch.animation.plates.on_plates`), the face's colour matched to the
-plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``). The
-:class:`Animation`'s ``mouth_landmarks`` (T, 20, 2) are points 48–67 of those face landmarks,
-the points of the mouth that is drawn. :func:`render_animation` streams (t, H, W, 3) uint8 chunks;
-:func:`animate_file` is the whole job on paths (model and audio in; video and an ``.npz`` of the
-trajectories out, each atomic), a
-picklable top-level function for process pools and dask.
+(:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2) where the
+frames are rendered: at the face's mean pose over one still training frame (``background="still"``,
+the only one of model files older than version 6), or (``"video"``, the default with plates) on
+stretches of the training video played smoothly (:meth:`~facetorch.animation.plates.Plates.sequence`)
+at each plate's own pose (:func:`~facetorch.animation.plates.on_plates`), the face's colour matched
+to the plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``).
+``Animation.mouth_landmarks`` (T, 20, 2) are points 48–67 of those. :func:`render_animation`
+streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job on paths (model and audio
+in; video and an ``.npz`` of the trajectories out, each atomic), a picklable top-level function.
 
 Example:
     >>> from facetorch.model import TalkingHead
@@ -82,7 +79,7 @@ class Animation:
         fps: video frame rate.
         background: ``"still"`` or ``"video"``.
         plate_index: (T,) long, each frame's plate (``"video"``), else None.
-        pose: ((T, 2, 2), (T, 2)) the face's pose on its plate (:func:`facetorch.plates.on_plates`), or None.
+        pose: ((T, 2, 2), (T, 2)) the face's pose on its plate (:func:`facetorch.animation.plates.on_plates`), or None.
     """
 
     mouth: MouthAnimation
@@ -148,10 +145,10 @@ def animate(
 
     Args:
         head: a trained talking head.
-        wave: (N,) mono waveform at 32 kHz (:func:`facetorch.audio.load_audio`), or its
-            consecutive pieces (:func:`facetorch.audio.stream_audio`), read once.
+        wave: (N,) mono waveform at 32 kHz (:func:`facetorch.io.audio.load_audio`), or its
+            consecutive pieces (:func:`facetorch.io.audio.stream_audio`), read once.
         trellis: ``"dp"`` or ``"paper"`` (:meth:`TalkingHead.animate`).
-        parent: how the face is driven by the mouth (:func:`facetorch.parent.fit_parent`).
+        parent: how the face is driven by the mouth (:func:`facetorch.animation.parent.fit_parent`).
         background: ``"still"``, ``"video"`` or None (:func:`background_for`; see the module notes).
         parent_options: passed to that method (e.g. ``max_iter``, ``prior``).
 
@@ -194,10 +191,10 @@ def render_animation(
         head, anim: the model and its animation.
         chunk: frames per chunk.
         progress: a tqdm bar.
-        workers: threads rendering chunks at the same time (:func:`facetorch.render.render_chunks`).
+        workers: threads rendering chunks at the same time (:func:`facetorch.animation.render.render_chunks`).
 
     Yields:
-        (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.video.write_video`.
+        (t, H, W, 3) uint8 RGB, t ≤ ``chunk``; ready for :func:`facetorch.io.video.write_video`.
     """
     if anim.background == "video":
         if head.plates is None or anim.plate_index is None or anim.pose is None:
@@ -258,7 +255,7 @@ def animate_file(
     """One file's job: animate an audio file with a model file, write the video (and parameters).
 
     The audio is streamed from the file twice — for the speech analysis, then into the
-    video — so an hour of it is never held whole (:func:`facetorch.audio.stream_audio`).
+    video — so an hour of it is never held whole (:func:`facetorch.io.audio.stream_audio`).
     The video (H.264 + AAC, the model's fps, streamed a chunk at a time) and the ``.npz``
     (:data:`NPZ_KEYS`, float32) are each written to a temporary file and renamed when
     complete, so an output that exists is whole; the ``.npz`` is written first, the video

@@ -420,8 +420,8 @@ def _run(
 
 @contextlib.contextmanager
 def _one_thread() -> Iterator[None]:
-    """Run on one intra-op thread: a frame's tensors are small, and on a busy machine
-    waiting for a second thread at every op costs more than it gains (measured ~4x)."""
+    """Run on one intra-op thread: a frame's tensors are small, so a second thread costs more at
+    every op than it gains (README: Speed)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

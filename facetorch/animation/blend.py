@@ -1,21 +1,13 @@
 r"""Putting a rendered face into a real frame: colour matched at the outline, the frame's detail kept.
 
-**Seam matching (gradient-domain / Poisson cloning).** Pasting a face rendered from a model
-into a frame leaves a step where the model's colour and luminance differ from the frame's.
-Poisson cloning (Pérez et al. 2003) keeps the face's gradients and takes the frame's values
-on the boundary; its solution is the face plus the *membrane* (harmonic) interpolant of the
-difference frame − face on the boundary. :func:`match_seam` computes that offset: the
-difference is read on a ring just inside the face's outline (where face and frame both show
-skin), ring pixels that differ too much (hair, a background seen where the outlines do not
-agree) are left out, and Laplace's equation is solved on a coarse grid (the offset is smooth
-by construction) by cascadic multigrid: exact at 4 × 4, then Jacobi sweeps on each finer
-grid started from the coarser solution. Multi-band (Laplacian pyramid) blending was not used:
-its coarse bands blend over a wide zone, so the frame's own features would show inside the
-face; here everything inside the outline is the face's, shifted by a smooth offset.
-
-**Detail transfer** (:func:`detail_layer`): the face model cannot carry fine texture (skin,
-lashes, highlights); outside the mouth the frame's own high frequencies (frame − its Gaussian
-blur) replace the face's.
+:func:`match_seam` is gradient-domain (Poisson) cloning (Pérez et al. 2003): the face keeps its
+gradients and takes the frame's values on its outline, i.e. it gains the membrane (harmonic)
+interpolant of frame − face on the boundary. The difference is read on a ring just inside the
+outline, ring pixels that differ too much (hair, background) are left out, and Laplace's equation
+is solved on a coarse grid by cascadic multigrid (exact at 4 × 4, then Jacobi sweeps on each finer
+grid from the coarser solution). :func:`detail_layer` is the frame's own high frequencies (frame −
+its Gaussian blur), which replace the face's outside the mouth. README (video-realism) says why
+not multi-band blending.
 
 Example:
     >>> import torch

@@ -43,9 +43,8 @@ _REL_AREA2 = 1e-10
 _MAX_FOLD = 8
 """Most triangle-pixel entries per output pixel (shapes folded over themselves more often are refused)."""
 _BLOCK = 8
-"""Frames warped together: bigger batches run block by block into the full outputs, which keeps
-the per-pixel temporaries small enough to be reused from block to block instead of being
-allocated afresh (on a 2-core machine the fresh pages, not the arithmetic, dominated at batch 64)."""
+"""Frames warped together: bigger batches run block by block into the full outputs, so that the
+per-pixel temporaries are reused from block to block (README: Speed)."""
 
 
 def twice_area(v: torch.Tensor) -> torch.Tensor:

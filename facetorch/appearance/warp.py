@@ -1,72 +1,25 @@
 r"""Differentiable piecewise-affine warps between images and a shape-free reference frame.
 
-A shape with landmarks :math:`v_1 \dots v_N` is cut into triangles (a Delaunay
-triangulation of the node's mean shape). A point :math:`p` inside triangle
-:math:`k = (i, j, l)` has barycentric coordinates :math:`\lambda(p) = (\lambda_i,
-\lambda_j, \lambda_l)`, :math:`\sum \lambda = 1`, :math:`p = \sum \lambda_a v_a`. The
-piecewise-affine map from shape ``dst`` to shape ``src`` sends :math:`p` to
-:math:`\sum_a \lambda_a(p; \mathrm{dst})\, \mathrm{src}_a`: affine inside every
-triangle, continuous across shared edges. Warping an image by it samples, for every
-output pixel, the input image at that point (bilinear).
+The map from shape ``dst`` to shape ``src`` (the same triangles) sends a point with barycentric
+coordinates λ in triangle k of ``dst`` to Σ_a λ_a src_a: affine inside every triangle, continuous
+across shared edges; a warp samples its input (bilinear) there for every output pixel.
+:func:`to_reference` (image at landmarks → shape-free texture) samples the fixed pixels of a
+:class:`ReferenceFrame` at ``frame.interpolation @ landmarks``; :func:`from_reference` (texture →
+image, a case of :func:`piecewise_affine_warp`) scan-converts the destination every frame
+(:mod:`facetorch.appearance.raster`) and samples along each scan row by its triangle's affine map.
+Both are differentiable in the pixel values and in the landmarks.
 
-Two directions matter for appearance models:
-
-* :func:`to_reference` — image at landmarks → *shape-free texture*: the output pixels
-  are the fixed pixels of a :class:`ReferenceFrame` (the mean shape's triangles), so
-  their triangle and barycentric coordinates are precomputed once, and the sampling
-  positions are a fixed linear map of the landmarks, ``coords = W @ landmarks`` with a
-  dense ``(P, N)`` interpolation matrix ``W`` (three non-zeros per row).
-* :func:`from_reference` (a case of :func:`piecewise_affine_warp`) — texture → image at
-  landmarks: the destination triangles move with every frame, so every frame is
-  scan-converted: each triangle's pixel rows come from its bounding box, each row's
-  span lies between the crossings of the two edges that span it (no per-pixel
-  point-in-triangle test), and all frames, triangles and rows are one flat tensor whose
-  pixels each keep the highest scan row covering them (a single ``scatter_reduce``,
-  which also settles where a folded shape overlaps itself). The per-pixel triangle is
-  discrete; the sampling positions are affine along every scan row, ``base + x·slope``
-  from the per-triangle map ``p ↦ J_k p + t_k`` (a closed-form 2 × 2 solve per
-  triangle, see :func:`_affine_maps`), so they carry gradient to both the ``src`` and the
-  ``dst`` landmarks. One gather of the four numbers per scan row gives the sampling
-  grid of the shapes' bounding box, and one ``grid_sample`` fills it. Batches run in
-  blocks of 8 frames, painted straight into the full output, so that the per-pixel
-  temporaries are reused rather than allocated afresh for every frame of a large batch.
-
-Sampling is bilinear with the pixel-map convention of
-:func:`kornia.geometry.transform.remap` with ``align_corners=True`` (pixel centres at
-integer coordinates), so gradients reach the pixel values too. It calls
-:func:`torch.nn.functional.grid_sample` directly, which is what ``remap`` runs after
-stacking its two maps and normalising them pixel by pixel: here the normalisation to
-``[-1, 1]`` is folded into the landmarks (``to_reference``) or into the per-triangle
-affine maps (``from_reference``), which saves two passes over every sampled position
-(measured 1.3–2× faster sampling at 64 × 256²); the tests check equality with ``remap``.
-
-Conventions:
-    - Pixel coordinates are ``(x, y)`` = (column, row); pixel centres sit at integer
-      coordinates, pixel ``(0, 0)`` is the centre of the top-left pixel, so an image of
-      width ``W`` spans ``x`` in ``[-0.5, W - 0.5]``.
-    - Pixel centres on an edge follow the top-left rule of GPU rasterisers: inside on a
-      left edge (or a horizontal top edge), outside on a right or bottom one; so a
-      pixel on an edge shared by two triangles belongs to exactly one of them, and the
-      right/bottom outline of a shape is open. Where a folded shape overlaps itself,
-      the triangle with the highest index wins (more than 8-fold overlap raises).
-    - Output pixels whose centre lies outside every destination triangle are zero and
-      ``False`` in the returned mask; textures are zero outside the frame's mask.
-    - Samples that fall outside the input image read zeros (``padding_mode="zeros"``,
-      bilinear weights fade at the border) or the clamped edge pixel
-      (``padding_mode="border"``); landmarks may lie anywhere.
-    - Destination triangles of (numerically) zero area cover no pixels; triangles of a
-      reference frame must have non-zero area (:func:`triangulate` drops degenerate
-      ones, a :class:`ReferenceFrame` built from explicit triangles raises).
+Conventions: pixel ``(x, y)`` = (column, row), centres at integer coordinates; sampling as
+:func:`kornia.geometry.transform.remap` with ``align_corners=True``; edges follow the top-left
+rule; output pixels outside every triangle are zero and ``False`` in the mask; samples outside the
+input read zeros or the edge (``padding_mode``); a reference frame's triangles have non-zero area.
 
 Example:
-    >>> import torch
     >>> shape = torch.tensor([[0., 0.], [20., 0.], [20., 16.], [0., 16.], [9., 7.]])
     >>> frame = ReferenceFrame.from_shape(shape)
-    >>> frame.size, frame.triangles.shape
-    ((21, 25), torch.Size([4, 3]))
     >>> image = torch.rand(1, 3, 40, 40)
-    >>> tex = to_reference(image, (shape + 5).unsqueeze(0), frame)   # (1, 3, 21, 25)
-    >>> back, mask = from_reference(tex, (shape + 5).unsqueeze(0), frame, (40, 40))
+    >>> tex = to_reference(image, (shape + 5)[None], frame)   # (1, 3, 21, 25)
+    >>> back, mask = from_reference(tex, (shape + 5)[None], frame, (40, 40))
     >>> bool(torch.allclose(back[..., 8:20, 8:24], image[..., 8:20, 8:24], atol=1e-4))
     True
 """
