@@ -235,9 +235,9 @@ def annotate_video(
     progress: bool = False,
     ensemble: bool = True,
 ) -> tuple[torch.Tensor, AnnotationReport]:
-    """Landmarks of every frame of a video, read at a constant rate (as :func:`~facetorch.video.read_video`).
+    """Landmarks of every frame of a video, read at a constant rate (as :func:`~facetorch.io.video.read_video`).
 
-    The frames are those :meth:`facetorch.corpus.Corpus.from_video` makes of the file,
+    The frames are those :meth:`facetorch.io.corpus.Corpus.from_video` makes of the file,
     so the result can be imported with it as it is.
 
     Args:

@@ -42,7 +42,7 @@ __all__ = [
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv")
 """Endings of the names 'animate' writes: the containers that hold its H.264 + AAC streams
-(:func:`facetorch.video.write_video` picks the container by the suffix)."""
+(:func:`facetorch.io.video.write_video` picks the container by the suffix)."""
 
 
 def synth_command(args: argparse.Namespace) -> str:

@@ -113,7 +113,7 @@ class TalkingHead(BufferModule):
     mouth model the dual HMM observes (``dual.train_app`` holds its c of the same frames,
     the leading ``app_components``), or None when λA observes the hierarchy's mouth itself;
     :attr:`plates`: stretches of the training video to render into
-    (:class:`~facetorch.plates.Plates`), or None (a model file older than version 6).
+    (:class:`~facetorch.animation.plates.Plates`), or None (a model file older than version 6).
 
     Attributes:
         fps: the training video's frame rate (animations come out at this rate).
@@ -123,6 +123,8 @@ class TalkingHead(BufferModule):
             generated from) the speech at t + lag (:func:`estimate_lag`).
     """
 
+    observed: Node | None
+    plates: Plates | None
     train_c: Tensor
     train_hue: Tensor
     train_sat: Tensor
@@ -217,7 +219,7 @@ class TalkingHead(BufferModule):
             speech_variance: fraction kept by the speech PCA (default 1: every cepstrum, see
                 the module docstring).
             speech_deltas: deltas of b_S that λS observes besides b_S: 0 (default) none, the
-                paper's λS; 1 Δ; 2 Δ and ΔΔ (:class:`~facetorch.dual_hmm.DualHMM`).
+                paper's λS; 1 Δ; 2 Δ and ΔΔ (:class:`~facetorch.speech.dual_hmm.DualHMM`).
             app_components: how many leading mouth appearance components λA models (and the
                 allocation and the trellis's appearance distance use); None for all of c.
                 The animation always outputs the whole c of the chosen training frames.
@@ -366,7 +368,7 @@ class TalkingHead(BufferModule):
     def speech_parameters(self, wave: Tensor | Iterable[Tensor]) -> Tensor:
         """(N,) mono waveform at 32 kHz, or its consecutive (n_i,) pieces → (1, M, ds) speech parameters b_S.
 
-        Pieces (e.g. :func:`facetorch.audio.stream_audio` of a file) are analysed as they come,
+        Pieces (e.g. :func:`facetorch.io.audio.stream_audio` of a file) are analysed as they come,
         so long audio is never held whole.
         """
         return self._speech(wave)[0]
@@ -407,8 +409,8 @@ class TalkingHead(BufferModule):
         """Mouth animation for new speech.
 
         Args:
-            wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.audio.load_audio`), or
-                its consecutive pieces (:func:`facetorch.audio.stream_audio`), read once.
+            wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.io.audio.load_audio`), or
+                its consecutive pieces (:func:`facetorch.io.audio.stream_audio`), read once.
             trellis: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (min-sum dynamic programme).
             weight: relative appearance weight of the ``"dp"`` trellis: both distances are
                 divided by their typical within-state size (:attr:`DualHMM.spread`), so 1

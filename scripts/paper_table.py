@@ -1,7 +1,7 @@
 """The paper's table (section 6): face parameters recovered from ground-truth mouth parameters.
 
 For 100 evenly spaced training frames, the mouth's own parameters (c, b_hue, b_sat,
-encoded from the frame) drive each parent-fitting method of ``facetorch.parent``; the
+encoded from the frame) drive each parent-fitting method of ``facetorch.animation.parent``; the
 recovered face c is compared with the frame's own face c by the Mahalanobis distance
 under the face model's combined eigenvalues, d = sqrt(Σ (ĉ_k − c_k)² / λ_k). Reported:
 mean and variance of d (and of d²), seconds per frame (the fastest of repeated runs

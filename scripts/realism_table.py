@@ -5,7 +5,7 @@ For each recording the model is trained on its first part and judged on the held
 (a) **reconstruction**: each held-out frame's own face parameters rendered at its own pose
     into itself, PSNR / SSIM (kornia.metrics, 11-px window) inside the face hull and in a band
     of ±``--band`` px across its outline (the seam); ``before`` = the rigid pose and the
-    feathered alpha alone, ``after`` = the pose of :func:`facetorch.plates.on_plates`, the
+    feathered alpha alone, ``after`` = the pose of :func:`facetorch.animation.plates.on_plates`, the
     seam matched and the plate's detail kept (what ``--background video`` renders);
 (b) **re-animation** from the held-out audio against the real held-out frames, full frame,
     over the still background and over the plates;

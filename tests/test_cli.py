@@ -196,7 +196,7 @@ def test_animate_refuses_an_unwritable_video_before_the_work(model_path, speech,
 
 
 def test_train_and_demo_refuse_unwritable_outputs_before_the_work(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    monkeypatch.setattr("facetorch.io.corpus.load_corpus", _never)
     monkeypatch.setattr("facetorch.demo.run_demo", _never)
     (tmp_path / "corpus").mkdir()
     for out, words in _bad_outputs(tmp_path)[4:]:  # the folder and writability cases
@@ -217,7 +217,7 @@ def test_one_path_cannot_be_two_outputs_or_an_input(model_path, speech, tmp_path
     write_video(copy, torch.zeros(3, 16, 16, 3, dtype=torch.uint8), torch.zeros(SAMPLE_RATE // 10), fps=25.0)
     assert main(["animate", str(model_path), str(copy), "-o", str(copy)]) == 2
     _one_error_line(capsys, "both AUDIO and -o")
-    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    monkeypatch.setattr("facetorch.io.corpus.load_corpus", _never)
     assert main(["evaluate", str(model_path), str(tmp_path), "--json", str(model_path)]) == 2
     _one_error_line(capsys, "both MODEL.pt and --json")
 
@@ -430,7 +430,7 @@ def test_train_and_evaluate_refuse_an_output_inside_the_corpus(model_path, tmp_p
     corpus = tmp_path / "c"
     save_corpus(_tiny_corpus(1.0, 64, 25.0), corpus)
     before = {p.name: p.read_bytes() for p in corpus.iterdir()}
-    monkeypatch.setattr("facetorch.corpus.load_corpus", _never)
+    monkeypatch.setattr("facetorch.io.corpus.load_corpus", _never)
     assert main(["train", str(corpus), "-o", str(corpus / "audio.wav")]) == 2
     _one_error_line(capsys, f"{corpus / 'audio.wav'} (-o) is inside the corpus folder {corpus}")
     assert main(["train", str(corpus), "-o", f"{tmp_path}/./c/new.pt"]) == 2  # a new file in it is refused too
@@ -447,7 +447,7 @@ def test_train_and_evaluate_refuse_an_output_inside_the_corpus(model_path, tmp_p
 
 
 def test_import_refuses_an_input_inside_the_corpus_it_replaces(small_video, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("facetorch.corpus.Corpus.from_video", _never)
+    monkeypatch.setattr("facetorch.io.corpus.Corpus.from_video", _never)
     corpus = tmp_path / "c"
     save_corpus(_tiny_corpus(0.4, 32, 25.0), corpus)
     marks = corpus / "landmarks.npy"

@@ -11,7 +11,7 @@ own did, and no frame-to-frame change of the sequence exceeds the recording's.
 
 The face is put onto each plate at the plate's pose (:func:`plate_pose`): the synthesised
 face shape is mapped onto the plate's landmarks by the least-squares similarity
-(:func:`facetorch.shape.similarity`) of the points the animation does not move — brows,
+(:func:`facetorch.appearance.shape.similarity`) of the points the animation does not move — brows,
 nose and eyes, not the mouth and jaw.
 
 Example:
@@ -151,7 +151,7 @@ class Plates(BufferModule):
 
         The usable frames are cut into ``max_frames // stretch`` equal parts; in each, the
         window of ``stretch`` consecutive usable frames with the smallest mean mouth opening
-        (:func:`facetorch.layout.mouth_opening`) is kept. Spreading them over the video lets
+        (:func:`facetorch.io.layout.mouth_opening`) is kept. Spreading them over the video lets
         the head visit the places the person's did.
 
         Args:

@@ -3,7 +3,7 @@ r"""Rendering: model parameters → colour video frames over a background.
 For a node and parameters ``c (T, k)``, ``b_hue (T, K_hue)``, ``b_sat (T, K_sat)``, the node
 synthesises its aligned shape and RGB texture (:meth:`Node.synthesize`); the shape is placed at the
 node's mean pose or a given one; the texture, clamped to [0, 1], is warped onto it
-(:func:`facetorch.warp.from_reference`) and blended over the uint8 background with a feathered
+(:func:`facetorch.appearance.warp.from_reference`) and blended over the uint8 background with a feathered
 alpha that belongs to the texture (the reference frame's mask eroded by ``feather`` px, blurred by
 σ = feather / 2: :func:`feather_mask`), warped as a fourth channel. Only the landmarks' bounding box
 is touched (a pixel can differ by one level between batchings). ``leaves=`` pastes each leaf's own
@@ -311,7 +311,7 @@ def render_chunks(
     detail: float = 0.0,
     landmarks: torch.Tensor | None = None,
 ) -> Iterator[torch.Tensor]:
-    """Render frames a chunk at a time (for :func:`facetorch.video.write_video`).
+    """Render frames a chunk at a time (for :func:`facetorch.io.video.write_video`).
 
     Args:
         model: a hierarchy (its root is rendered) or a node.
@@ -321,7 +321,7 @@ def render_chunks(
             plates with ``background_index``.
         rotation, translation: the pose per frame, (T, 2, 2) and (T, 2), or one (2, 2)
             and (2,) for all; None: the node's mean pose. ``rotation`` may be any linear
-            map, e.g. a scaled rotation (:func:`facetorch.plates.plate_pose`).
+            map, e.g. a scaled rotation (:func:`facetorch.animation.plates.plate_pose`).
         feather: width of the soft mask edge in pixels.
         leaves: leaf name → (c, b_hue, b_sat), each (T, ·), pasted over the rendered node.
         chunk: frames per chunk.
@@ -331,11 +331,11 @@ def render_chunks(
             held. 1 renders on the calling thread with its torch threads.
         background_index: (T,) long, the plate each frame is rendered into (None: see ``background``).
         blend: ``"alpha"``, the feathered alpha alone; ``"seam"``, the face's colour matched to
-            the background along its outline first (:func:`facetorch.blend.match_seam`).
+            the background along its outline first (:func:`facetorch.animation.blend.match_seam`).
         detail: with ``"seam"``, σ px of the background's detail layer that replaces the
-            face's away from the mouth and lower jaw (:func:`facetorch.blend.detail_layer`; 0: none).
+            face's away from the mouth and lower jaw (:func:`facetorch.animation.blend.detail_layer`; 0: none).
         landmarks: (T, N, 2) image points to render the node at, instead of its shape placed
-            by the pose (which still places the leaves), e.g. from :func:`facetorch.plates.on_plates`.
+            by the pose (which still places the leaves), e.g. from :func:`facetorch.animation.plates.on_plates`.
 
     Yields:
         (t, H, W, 3) uint8 frames, t ≤ chunk, in order; the same for any ``workers``.

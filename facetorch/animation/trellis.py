@@ -10,7 +10,7 @@ Distances are Mahalanobis under the states' *inverse* covariances (DESIGN.md)::
 * :func:`trellis_paper`: eq. 4–5 as printed, ``E(j, t) = [Σ_{i ∈ column t−1} d_A(t; i, j)] · d_S(t, j)``,
   each column's argmin;
 * :func:`trellis_dp`: the min-sum path of ``Σ_t d_S + w Σ_t d_A`` (Viterbi over the cells);
-* :func:`trellis`: either, for a :class:`~facetorch.dual_hmm.DualHMM`'s decoded speech;
+* :func:`trellis`: either, for a :class:`~facetorch.speech.dual_hmm.DualHMM`'s decoded speech;
 * :func:`column_confidence`, :func:`smooth` (section 4, :mod:`facetorch.animation.smoothing`).
 
 Results are :class:`TrellisResult` (B, M); all batched over utterances of different lengths,
@@ -161,8 +161,8 @@ def trellis_paper(
         lengths: (B,) long, frames per utterance, 1 ≤ lengths ≤ M.
         speech: (B, M, ds) the input speech parameters b_S.
         allocation: the training frames b_n (N, ds) and c_n (N, dc), their λA states and the
-            states' whitenings (:meth:`facetorch.dual_hmm.DualHMM.allocation`, or
-            :meth:`~facetorch.dual_hmm.Allocation.from_covariances`).
+            states' whitenings (:meth:`facetorch.speech.dual_hmm.DualHMM.allocation`, or
+            :meth:`~facetorch.speech.dual_hmm.Allocation.from_covariances`).
         return_costs: also return the (B, M, P) tables ``costs`` (E of eq. 4 and 5) and ``mask``.
 
     Returns:

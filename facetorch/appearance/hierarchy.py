@@ -116,10 +116,10 @@ class Node(BufferModule):
     textures are sampled (part of :attr:`Hierarchy.config`).
     Buffers: ``indices (N,)`` long, the area's points in the layout;
     ``mean_rotation (2, 2)`` and ``mean_translation (2,)``, the mean pose (image →
-    aligned, see :mod:`facetorch.shape`). Submodules: ``frame``
-    (:class:`~facetorch.warp.ReferenceFrame` of the mean shape), ``appearance``
-    (:class:`~facetorch.appearance.AppearanceModel`), ``colour``
-    (:class:`~facetorch.appearance.ColourModel`), ``subnodes`` (``nn.ModuleDict``
+    aligned, see :mod:`facetorch.appearance.shape`). Submodules: ``frame``
+    (:class:`~facetorch.appearance.warp.ReferenceFrame` of the mean shape), ``appearance``
+    (:class:`~facetorch.appearance.models.AppearanceModel`), ``colour``
+    (:class:`~facetorch.appearance.models.ColourModel`), ``subnodes`` (``nn.ModuleDict``
     name → child Node; not ``children``, which ``nn.Module`` uses for its own traversal).
     """
 

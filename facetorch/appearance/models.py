@@ -66,7 +66,7 @@ class AppearanceModel(BufferModule):
         """Fit to a training set.
 
         Args:
-            shapes: (T, N, 2) aligned shapes (see :func:`facetorch.shape.generalized_procrustes`).
+            shapes: (T, N, 2) aligned shapes (see :func:`facetorch.appearance.shape.generalized_procrustes`).
             textures: (T, P) shape-free luminance textures.
             variance: fraction of variance kept by each of the three PCAs.
             max_components: at most this many components in each PCA (see :meth:`PCA.fit`).

@@ -344,7 +344,7 @@ class Corpus:
         """Build a corpus from a video file with sound and its per-frame landmarks.
 
         Frames are read at a constant rate (a variable-rate file is resampled by its
-        timestamps, see ``facetorch.video``; landmarks made on its decoded frames are
+        timestamps, see ``facetorch.io.video``; landmarks made on its decoded frames are
         carried along by the same index map). The audio track is mixed to mono,
         resampled to 32 kHz, aligned to the first frame's time, and cut to the video's
         length; a track shorter than the video by less than one frame is padded with

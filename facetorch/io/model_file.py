@@ -44,7 +44,7 @@ Version 4: the speech model names its features (``speech.kind``: MFCCs, phone cl
 :data:`~facetorch.speech.features.SPEECH_KINDS`); files of versions 1–3 are MFCC models. Version
 3: the dual HMM observes a mouth model of its own (:attr:`facetorch.model.TalkingHead.observed`,
 the mouth low-passed), which older readers would ignore. Version 2: λS may observe b_S with its
-deltas (``speech_deltas``, :class:`~facetorch.dual_hmm.DualHMM`). Version 1 and 2 files load and
+deltas (``speech_deltas``, :class:`~facetorch.speech.dual_hmm.DualHMM`). Version 1 and 2 files load and
 behave as before: their λA observed the hierarchy's mouth itself, and the number of deltas is
 read from λS's dimension."""
 

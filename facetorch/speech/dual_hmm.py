@@ -112,8 +112,8 @@ class DualHMM(BufferModule):
     """λA on mouth appearance, λS on speech sharing λA's chain, and the training-frame allocation.
 
     Submodules:
-        appearance: :class:`~facetorch.hmm.GaussianHMM` λA over c (dimension dc).
-        speech: :class:`~facetorch.hmm.GaussianHMM` λS over b_S and its deltas (dimension
+        appearance: :class:`~facetorch.speech.hmm.GaussianHMM` λA over c (dimension dc).
+        speech: :class:`~facetorch.speech.hmm.GaussianHMM` λS over b_S and its deltas (dimension
             ds · (1 + ``speech_deltas``)), same π and T.
 
     Buffers:
@@ -206,7 +206,7 @@ class DualHMM(BufferModule):
             speech: the paired speech parameter sequences, each (T_i, ds), same lengths.
             n_states: number of HMM states V.
             n_iter, tol, seed, covar_floor, progress: Baum–Welch settings of λA
-                (:meth:`facetorch.hmm.GaussianHMM.fit`); ``covar_floor`` floors λS too.
+                (:meth:`facetorch.speech.hmm.GaussianHMM.fit`); ``covar_floor`` floors λS too.
             speech_deltas: orders of deltas of the speech λS observes besides it: 0 (default)
                 none, the paper's λS; 1 Δ; 2 Δ and ΔΔ (see the module docstring).
 
@@ -259,7 +259,7 @@ class DualHMM(BufferModule):
         self.spread = torch.stack([speech.mean(), d[rows, self.alloc].mean()])
 
     def allocation(self) -> Allocation:
-        """The training frames, their states and the states' metrics, for :func:`facetorch.trellis.trellis`."""
+        """The training frames, their states and metrics, for :func:`facetorch.animation.trellis.trellis`."""
         return Allocation.from_covariances(
             self.train_speech, self.train_app, self.alloc, self.speech_covars, self.appearance.covars, self.spread
         )

@@ -233,7 +233,7 @@ class MFCC(nn.Module):
 
         The frames are those of ``self(torch.cat(list(pieces)))``, but only the samples of the
         frames not analysed yet are held (a block of frames and the piece being read), so an hour
-        of audio streamed from a file (:func:`facetorch.audio.stream_audio`) needs the memory of
+        of audio streamed from a file (:func:`facetorch.io.audio.stream_audio`) needs the memory of
         a block.
 
         Args:

@@ -76,7 +76,7 @@ def make_corpus(
         progress: show a tqdm bar while rendering.
 
     Returns:
-        A :class:`~facetorch.corpus.Corpus` with layout ``"ibug68"``, all frames valid and
+        A :class:`~facetorch.io.corpus.Corpus` with layout ``"ibug68"``, all frames valid and
         ``meta["synthetic"]`` holding ``speaker``, ``seed``, ``size``, ``phones``
         ([[start_s, end_s, name], ...]), per-frame ``controls`` (opening, width, rounding,
         jaw), ``blink`` (0 open … 1 closed), ``pose`` (dx, dy in pixels, angle_deg) and
