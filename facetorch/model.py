@@ -491,6 +491,7 @@ class TalkingHead(BufferModule):
             {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"]
         )
         dtype = state_dict["speech.pca.mean"].dtype  # loading copies into the receiving buffers' dtype
+        state_dict.setdefault("speech.silence_offset", torch.zeros(0, dtype=dtype))  # (none before version 7)
         speech = SpeechModel(PCA.empty(dtype=dtype), **config["speech"]).to(dtype)
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)

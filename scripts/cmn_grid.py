@@ -39,7 +39,7 @@ def main() -> None:
     for n in args.train:
         train = Corpus.from_videos(pool[:n], GRID / "landmarks")
         for cmn in ("clip", "speaker"):
-            features.cepstral_mean_norm = original if cmn == "clip" else (lambda x, lengths=None: x)
+            features.cepstral_mean_norm = original if cmn == "clip" else (lambda x, *_: x)
             try:
                 head = TalkingHead.fit(train, states=args.states, seed=0)
                 result = evaluate(head, test)

@@ -50,6 +50,8 @@ def test_hard_speech_animates_finite(fuzz):
     module, setup = fuzz
     rows = module.speech_rows(setup, setup.loaded, 20.0, 0, print)
     assert len(rows) == 7 and all(", finite," in what for _, what, _ in rows), rows
+    # in silence the mouth opens no wider than in the training silences (the CMN fallback)
+    assert all(ok for name, _, ok in rows if name.startswith("silence")), rows
 
 
 def _tiny(tmp_path: Path) -> tuple[Path, Path, Path]:

@@ -33,10 +33,12 @@ from .files import atomic_file, one_line
 
 __all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "digest", "read_model_file", "write_model_file"]
 
-FORMAT_VERSION = 6
+FORMAT_VERSION = 7
 """Version of the model-file layout written by :meth:`facetorch.model.TalkingHead.save`.
 
-Version 6: the model holds background plates (:attr:`facetorch.model.TalkingHead.plates`:
+Version 7: the speech model holds the speaker's silence offset for CMN
+(``speech.silence_offset``, :mod:`facetorch.speech.cmn`); older files have none and keep plain
+CMN. Version 6: the model holds background plates (:attr:`facetorch.model.TalkingHead.plates`:
 stretches of the training video as uint8 frames with their landmarks); older files have none and
 animate over the still background. Version 5: the MFCC analysis constants (window, mel filters,
 DCT) are no longer stored: they follow from the config, and older files' copies are ignored.
@@ -48,7 +50,7 @@ deltas (``speech_deltas``, :class:`~facetorch.speech.dual_hmm.DualHMM`). Version
 behave as before: their λA observed the hierarchy's mouth itself, and the number of deltas is
 read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 """Model-file versions :func:`read_model_file` (and so :meth:`facetorch.model.TalkingHead.load`) reads."""
 
 

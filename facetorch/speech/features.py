@@ -5,7 +5,8 @@ Functions with modules beside them (``torchaudio.functional`` / ``transforms`` s
 26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor (1e-6),
 orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12): torchaudio's MFCC transform, computed
 by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds. **CMN**
-subtracts each utterance's mean vector. **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
+subtracts each utterance's mean vector (:mod:`facetorch.speech.cmn`: an utterance with almost no
+speech is anchored on its quiet frames instead). **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
 of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
 ``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
 centred at j / 50 s (the first window on sample 0, reflected before it), video frame i is at
@@ -30,11 +31,14 @@ import torch
 import torchaudio
 import torchaudio.functional as AF
 from torch import nn
+from torch.nn import functional as F
 
+from ..core.buffers import BufferModule
 from ..core.checks import check_finite
 from ..core.pca import PCA
 from ..core.rates import SAMPLE_RATE, SPEECH_RATE
 from ..errors import FitError, InputError
+from .cmn import cepstral_mean_norm, frame_mask, silence_offset, speech_activity
 
 __all__ = [
     "N_MELS",
@@ -55,6 +59,9 @@ N_MELS = 26
 """Number of triangular mel filters (HTK's customary count)."""
 
 _LOG_FLOOR = 1e-6  # torchaudio's offset inside log() with log_mels=True
+
+ENERGY_FLOOR = 1e-10
+"""Added to a frame's sample variance before its energy is taken in dB (digital silence: −100 dB)."""
 
 
 def _hop(sample_rate: int) -> int:
@@ -118,7 +125,8 @@ def mfcc(
     lengths: torch.Tensor | None = None,
     basis: MelBasis | None = None,
     block_frames: int = BLOCK_FRAMES,
-) -> torch.Tensor:
+    energy: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Mel-frequency cepstral coefficients c1..c``n_coeffs`` at 50 Hz (see the module docstring).
 
     torchaudio's ``transforms.MFCC(log_mels=True)`` with the paper's analysis (20 ms Hamming
@@ -136,9 +144,11 @@ def mfcc(
         basis: the analysis constants (:class:`MFCC` passes its own); None makes them for
             ``sample_rate``, ``n_coeffs`` and the dtype of ``wave``.
         block_frames: frames analysed at once.
+        energy: also return each frame's energy in dB: the variance of its samples (the DC
+            removed, unwindowed) plus ``ENERGY_FLOOR``, for :func:`~facetorch.speech.cmn.speech_activity`.
 
     Returns:
-        (B, T, n_coeffs) with ``T = n_speech_frames(N)``.
+        (B, T, n_coeffs) with ``T = n_speech_frames(N)``; with ``energy``, also (B, T).
 
     Raises:
         InputError: non-float or non-finite audio, a clip shorter than one 20 ms frame, or a
@@ -156,17 +166,19 @@ def mfcc(
         raise InputError(f"audio is {wave.dtype} but the MFCC analysis is {basis.dct.dtype}: convert one with .to()")
     n_frames = n_speech_frames(wave.shape[-1], sample_rate)
     out = wave.new_empty(wave.shape[0], n_frames, basis.dct.shape[1] - 1)
+    level = wave.new_empty(wave.shape[0], n_frames)
     for start in range(0, n_frames, block_frames):
         stop = min(start + block_frames, n_frames)
-        out[:, start:stop] = _mfcc_block(wave, lengths, start, stop, basis)
+        out[:, start:stop], level[:, start:stop] = _mfcc_block(wave, lengths, start, stop, basis)
     valid = torch.arange(n_frames, device=wave.device) < n_speech_frames(lengths, sample_rate)[:, None]
-    return out * valid[..., None]
+    return (out * valid[..., None], level * valid) if energy else out * valid[..., None]
 
 
 def _mfcc_block(
     wave: torch.Tensor, lengths: torch.Tensor, start: int, stop: int, basis: MelBasis, offset: int = 0
-) -> torch.Tensor:
-    """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs); ``wave[:, 0]`` is sample ``offset``.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames ``start ≤ j < stop``: (B, stop − start, n_coeffs) cepstra and (B, stop − start) energies
+    in dB; ``wave[:, 0]`` is sample ``offset``.
 
     The samples they see (±half a window about each centre ``j · hop``) are cut out with one
     frame to spare before ``start``, whose window would see the cut (it is dropped), and with
@@ -184,7 +196,9 @@ def _mfcc_block(
     power = AF.spectrogram(segment, 0, basis.window, n_fft, hop, hop, 2.0, False, True, "reflect", True)
     mel = torch.matmul(power.transpose(-1, -2), basis.filters).transpose(-1, -2)
     cepstra = torch.matmul(torch.log(mel + _LOG_FLOOR).transpose(-1, -2), basis.dct).transpose(-1, -2)
-    return cepstra[:, 1:, start - first : stop - first].transpose(1, 2)
+    frames = F.pad(segment[:, None], (half, half), mode="reflect")[:, 0].unfold(1, hop, hop)  # the windows' samples
+    energy = 10 * torch.log10(frames[:, start - first : stop - first].var(-1, correction=0) + ENERGY_FLOOR)
+    return cepstra[:, 1:, start - first : stop - first].transpose(1, 2), energy
 
 
 class MFCC(nn.Module):
@@ -220,15 +234,17 @@ class MFCC(nn.Module):
         """The module's analysis constants."""
         return MelBasis(self.window, self.filters, self.dct)
 
-    def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """:func:`mfcc` of one clip (N,) or a batch (B, N) with ``lengths``: (B, T, n_coeffs).
+    def forward(
+        self, wave: torch.Tensor, lengths: torch.Tensor | None = None, energy: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """:func:`mfcc` of one clip (N,) or a batch (B, N) with ``lengths``: (B, T, n_coeffs) (and (B, T)).
 
         Raises:
             InputError: as :func:`mfcc`; audio of another dtype than the module's.
         """
-        return mfcc(wave, self.sample_rate, self.n_coeffs, lengths, self.basis, self.block_frames)
+        return mfcc(wave, self.sample_rate, self.n_coeffs, lengths, self.basis, self.block_frames, energy)
 
-    def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
+    def stream(self, pieces: Iterable[torch.Tensor], energy: bool = False) -> tuple[torch.Tensor, ...]:
         """MFCCs of one long clip read as consecutive pieces, analysed a block at a time as they come.
 
         The frames are those of ``self(torch.cat(list(pieces)))``, but only the samples of the
@@ -238,9 +254,11 @@ class MFCC(nn.Module):
 
         Args:
             pieces: (n_i,) float waveforms at ``sample_rate``, of any sizes, that make up the clip.
+            energy: also return the frames' energies (as :func:`mfcc`).
 
         Returns:
-            (mfcc, N): (1, T, n_coeffs) with ``T = n_speech_frames(N)``, and the clip's N samples.
+            (mfcc, N): (1, T, n_coeffs) with ``T = n_speech_frames(N)``, and the clip's N samples;
+            with ``energy``, (mfcc, energy (1, T), N).
 
         Raises:
             InputError: as :meth:`forward`, for any piece, or for a clip shorter than one frame.
@@ -282,29 +300,8 @@ class MFCC(nn.Module):
             _mfcc_block(wave, length, t, min(t + self.block_frames, n_frames), basis, offset)
             for t in range(start, n_frames, self.block_frames)
         ]
-        return torch.cat(out, 1), total
-
-
-def cepstral_mean_norm(x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-    """Subtract each utterance's mean feature vector over its valid frames.
-
-    Args:
-        x: (B, T, D) features.
-        lengths: (B,) valid frames per utterance, or None (all T).
-
-    Returns:
-        (B, T, D), zero-mean over each utterance's first ``lengths[b]`` frames; zero beyond.
-
-    Example:
-        >>> x = torch.tensor([[[1.0], [3.0], [9.0]]])
-        >>> cepstral_mean_norm(x, torch.tensor([2]))[0, :, 0]
-        tensor([-1.,  1.,  0.])
-    """
-    if x.ndim != 3:
-        raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
-    valid = _frame_mask(x, lengths)[..., None]
-    mean = (x * valid).sum(1, keepdim=True) / valid.sum(1, keepdim=True).clamp_min(1)
-    return (x - mean) * valid
+        cepstra, level = (torch.cat(parts, 1) for parts in zip(*out, strict=True))
+        return (cepstra, level, total) if energy else (cepstra, total)
 
 
 DELTA_RADIUS = 2
@@ -335,7 +332,7 @@ def deltas(x: torch.Tensor, lengths: torch.Tensor | None = None, radius: int = D
         raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
     if radius < 1:
         raise InputError(f"delta radius must be at least 1 frame, got {radius}")
-    valid = _frame_mask(x, lengths)
+    valid = frame_mask(x, lengths)
     last = (valid.sum(1, keepdim=True) - 1).clamp_min(0)  # (B, 1) each utterance's last frame
     t = torch.arange(x.shape[1], device=x.device)
     filled = x.gather(1, torch.minimum(t, last)[..., None].expand_as(x))  # its last frame over its padding
@@ -362,7 +359,7 @@ def with_deltas(x: torch.Tensor, order: int, lengths: torch.Tensor | None = None
         raise InputError(f"delta order must be 0, 1 or 2, got {order}")
     if x.ndim != 3:
         raise InputError(f"features must have shape (B, T, D), got {tuple(x.shape)}")
-    parts = [x * _frame_mask(x, lengths)[..., None]]
+    parts = [x * frame_mask(x, lengths)[..., None]]
     for _ in range(order):
         parts.append(deltas(parts[-1], lengths))
     return torch.cat(parts, -1)
@@ -373,7 +370,7 @@ SPEECH_KINDS = ("mfcc", "phones", "mfcc+phones")
 (:func:`facetorch.speech.phones.phone_features`, the ``phones`` extra), or both side by side."""
 
 
-class SpeechModel(nn.Module):
+class SpeechModel(BufferModule):
     """Waveform → speech parameters ``b_S``: MFCC, CMN (and/or phone features), then a speech PCA.
 
     Build it with :meth:`fit`; the PCA lives in buffers, so ``state_dict`` / ``.to(dtype)`` work,
@@ -385,15 +382,27 @@ class SpeechModel(nn.Module):
         sample_rate: audio rate in Hz.
         n_coeffs: MFCC coefficients per frame (c1..c``n_coeffs``).
         kind: one of :data:`SPEECH_KINDS`.
+        silence_offset: (n_coeffs,) the speaker's silence offset for CMN
+            (:func:`~facetorch.speech.cmn.silence_offset`), or None / (0,): plain CMN always.
     """
 
-    def __init__(self, pca: PCA, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12, kind: str = "mfcc") -> None:
+    silence_offset: torch.Tensor
+
+    def __init__(
+        self,
+        pca: PCA,
+        sample_rate: int = SAMPLE_RATE,
+        n_coeffs: int = 12,
+        kind: str = "mfcc",
+        silence_offset: torch.Tensor | None = None,
+    ) -> None:
         super().__init__()
         if kind not in SPEECH_KINDS:
             raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {kind!r}")
         self.mfcc = MFCC(sample_rate, n_coeffs)
         self.pca = pca
         self.kind = kind
+        self.register_buffer("silence_offset", torch.zeros(0) if silence_offset is None else silence_offset)
 
     @property
     def sample_rate(self) -> int:
@@ -412,7 +421,8 @@ class SpeechModel(nn.Module):
     ) -> SpeechModel:
         """Fit the speech PCA on the features (:meth:`features`) of one waveform or a list of them.
 
-        Each waveform is its own utterance for CMN; the frames of all are pooled for the PCA.
+        Each waveform is its own utterance for CMN, and those with speech give the silence
+        offset (:mod:`facetorch.speech.cmn`); the frames of all are pooled for the PCA.
 
         Args:
             waves: (N,) waveform or a list of (N_i,) waveforms at ``sample_rate``.
@@ -441,9 +451,14 @@ class SpeechModel(nn.Module):
                 f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}"
             )
         analysis = cls(PCA.empty(), sample_rate, n_coeffs, kind).to(_float_dtype(waves[0]))
-        frames = torch.cat([analysis.features(w)[0] for w in waves])
+        analysed = [analysis.mfcc(w, energy=True) for w in waves]
+        offsets = [silence_offset(c, speech_activity(e)) for c, e in analysed]
+        offsets = [o for o in offsets if o.numel()]
+        if offsets:
+            analysis.silence_offset = torch.stack(offsets).mean(0)
+        frames = torch.cat([analysis._features(w, None, c, e)[0] for w, (c, e) in zip(waves, analysed, strict=True)])
         pca = PCA.fit(frames, variance=variance, n_components=n_components)
-        return cls(pca, sample_rate, n_coeffs, kind).to(frames.dtype)
+        return cls(pca, sample_rate, n_coeffs, kind, analysis.silence_offset).to(frames.dtype)
 
     def features(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """The analysis before the PCA: (B, N) or (N,) waveform → (B, T, D); zero beyond each length.
@@ -454,9 +469,17 @@ class SpeechModel(nn.Module):
         Raises:
             MissingExtraError: phone features without the ``phones`` extra.
         """
+        cepstra, energy = self.mfcc(wave, lengths, energy=True)  # also checks the audio
+        return self._features(wave, lengths, cepstra, energy)
+
+    def _features(
+        self, wave: torch.Tensor, lengths: torch.Tensor | None, cepstra: torch.Tensor, energy: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`features` from the clip's MFCCs (B, T, n_coeffs) and energies (B, T)."""
         frames = None if lengths is None else n_speech_frames(torch.as_tensor(lengths), self.sample_rate)
-        cepstra = self.mfcc(wave, lengths)  # also checks the audio
-        parts = [cepstral_mean_norm(cepstra, frames)] if "mfcc" in self.kind else []
+        parts = []
+        if "mfcc" in self.kind:
+            parts.append(cepstral_mean_norm(cepstra, frames, speech_activity(energy, frames), self.silence_offset))
         if "phones" in self.kind:
             from .phones import phone_features  # the optional extra, imported when used
 
@@ -485,8 +508,8 @@ class SpeechModel(nn.Module):
                 raise InputError("audio pieces must be (n,) tensors" + ("" if held else ", got none"))
             wave = torch.cat(held)
             return self(wave), wave.numel()
-        frames, n = self.mfcc.stream(pieces)
-        return self.pca.project(cepstral_mean_norm(frames)), n
+        frames, energy, n = self.mfcc.stream(pieces, energy=True)
+        return self.pca.project(cepstral_mean_norm(frames, None, speech_activity(energy), self.silence_offset)), n
 
     def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """Speech parameters b_S: (B, N) or (N,) waveform → (B, T, k); zero beyond each length.
@@ -496,7 +519,7 @@ class SpeechModel(nn.Module):
         b = self.pca.project(self.features(wave, lengths))
         if lengths is None:
             return b
-        return b * _frame_mask(b, n_speech_frames(torch.as_tensor(lengths), self.sample_rate))[..., None]
+        return b * frame_mask(b, n_speech_frames(torch.as_tensor(lengths), self.sample_rate))[..., None]
 
 
 def _float_dtype(wave: torch.Tensor) -> torch.dtype:
@@ -539,14 +562,3 @@ def _check_wave(wave: torch.Tensor, lengths: torch.Tensor | None, win: int) -> t
     if wave.shape[0] == 0 or bool((lengths < win).any()):
         raise InputError(f"audio is shorter than one speech frame ({win} samples = 20 ms): lengths {lengths.tolist()}")
     return wave, lengths
-
-
-def _frame_mask(x: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
-    """(B, T) bool: frame t of utterance b is within its length."""
-    b, t = x.shape[0], x.shape[1]
-    if lengths is None:
-        return torch.ones(b, t, dtype=torch.bool, device=x.device)
-    lengths = torch.as_tensor(lengths, device=x.device)
-    if lengths.shape != (b,):
-        raise InputError(f"lengths must have shape ({b},), got {tuple(lengths.shape)}")
-    return torch.arange(t, device=x.device) < lengths[:, None]
