@@ -20,6 +20,7 @@ was and no temporary file. Exit status 1 if anything failed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import random
 import resource
@@ -230,6 +231,20 @@ def kill_run(files: Files, command: str, trial: int, rng: random.Random, log: Ca
     return counts
 
 
+FREE_BYTES = 8192
+"""Space left on the tiny tmpfs when a command starts: less than any of their outputs needs."""
+
+
+def fill(folder: Path, free: int) -> None:
+    """Fill the file system of ``folder`` with a filler file, then give back ``free`` bytes of it."""
+    filler = folder / "filler"
+    with filler.open("wb", buffering=0) as f:
+        with contextlib.suppress(OSError):  # ENOSPC: full
+            while True:
+                f.write(b"\0" * 4096)
+    filler.write_bytes(b"\0" * max(filler.stat().st_size - free, 0))
+
+
 def full_disk(files: Files, command: str, mechanism: str, log: Callable[[str], None]) -> str:
     """Run ``command`` on a full disk: 'clean' (one line, exit 2, previous output kept, no temporary),
     'failed' (and why, logged) or 'unavailable' (no tmpfs)."""
@@ -239,7 +254,7 @@ def full_disk(files: Files, command: str, mechanism: str, log: Callable[[str], N
         if mechanism == "tmpfs":
             folder = folder / "disk"
             folder.mkdir()
-            size = "64k" if command != "import" else "32k"
+            size = "256k"
             if subprocess.run(
                 ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)], capture_output=True
             ).returncode:
@@ -258,6 +273,8 @@ def full_disk(files: Files, command: str, mechanism: str, log: Callable[[str], N
             else:
                 for p, q in zip(outputs(command, files.previous[command]), outputs(command, out), strict=True):
                     shutil.copyfile(p, q) if mechanism == "rlimit" else q.write_bytes(b"previous")
+            if mechanism == "tmpfs":
+                fill(folder, FREE_BYTES)
             before = {p: p.read_bytes() for p in outputs(command, out) if p.is_file()}
             p = subprocess.run(argv(files, command, out), capture_output=True, text=True, env=_env(), preexec_fn=limit)
             lines = [x for x in p.stderr.replace("\r", "\n").splitlines() if x.strip() and "|" not in x]  # no tqdm bars
