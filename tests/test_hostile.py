@@ -104,3 +104,5 @@ def test_sigkill_leaves_previous_or_complete_outputs_and_a_full_disk_one_line(tm
         pytest.skip("no RLIMIT_FSIZE on this system")
     assert faults.full_disk(files, "animate", "rlimit", log.append) == "clean", log
     assert faults.full_disk(files, "train", "rlimit", log.append) == "clean", log
+    # a real full file system (ENOSPC), where one can be mounted (root)
+    assert faults.full_disk(files, "animate", "tmpfs", log.append) in ("clean", "unavailable"), log
