@@ -66,7 +66,7 @@ def silence(seed: int) -> dict[str, float]:
 FIGURES: dict[str, tuple[Callable[[int], dict[str, float]], dict[str, float]]] = {
     # figure: (measure(seed), {name: the test's lower bound})
     "agreement": (agreement, {"low_passed": 0.45, "low_passed - sharp": 0.0}),
-    "held_out": (held_out, {"paper opening r": 0.3, "dp opening r": 0.3}),
+    "held_out": (held_out, {"paper opening r": 0.15, "dp opening r": 0.15}),
     "silence": (silence, {"training silences - silence": -1e-3}),
 }
 

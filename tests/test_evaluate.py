@@ -27,7 +27,8 @@ def test_every_method_is_scored_and_the_model_beats_the_mean_mouth(result: Evalu
     assert mean.opening_r == 0.0  # a constant opening does not correlate
     for method in ("paper", "dp"):
         s = result.scores[method]
-        assert s.opening_r > 0.3, (method, s.opening_r)
+        # 0.925 / 0.884 with these corpora; 0.25-0.93 over corpus seeds 0-4 (scripts/seed_margins.py)
+        assert s.opening_r > 0.15, (method, s.opening_r)
         assert s.c_r_mean > mean.c_r_mean
         assert np.isfinite([s.landmark_px, s.landmark_rel]).all()
     assert result.n_fallback == {"paper": 0, "dp": 0}
