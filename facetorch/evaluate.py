@@ -11,7 +11,9 @@ Metrics: ``opening_r`` (Pearson r of the mouth opening), ``landmark_px`` / ``lan
 lag-aligned speech and trained on the same pairs, the baselines ``mean`` (c = 0),
 ``state_means`` (each λS Viterbi state's γ-weighted mean c), ``nearest`` (the training frame
 nearest in b_S) and ``ridge`` (ridge regression from ±3 frames of b_S, penalty by 5-fold
-cross-validation).
+cross-validation); with the phones extra also the untrained ``phone_table`` (each recognised
+phone's fixed openness, :func:`~facetorch.speech.phones.openness`, of the raw speech), which
+has an opening only: its landmark and c scores are NaN.
 
 Example:
     >>> import torch
@@ -25,6 +27,7 @@ Example:
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -36,6 +39,7 @@ from .errors import InputError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.layout import mouth_opening
 from .model import TalkingHead
+from .speech.phones import openness, phones_available
 
 __all__ = [
     "MethodScores",
@@ -46,9 +50,20 @@ __all__ = [
     "state_means",
     "RidgeRegression",
     "BASELINES",
+    "baselines_available",
 ]
 
-BASELINES = ("mean", "state_means", "nearest", "ridge")
+BASELINES = ("mean", "state_means", "nearest", "ridge", "phone_table")
+"""Every baseline; ``phone_table`` needs the phones extra (:func:`baselines_available`)."""
+OPENING_ONLY = ("phone_table",)
+"""Baselines that predict a mouth opening, not a mouth: scored by opening r alone."""
+
+
+def baselines_available() -> tuple[str, ...]:
+    """The :data:`BASELINES` this installation scores (all but ``phone_table`` without the phones extra)."""
+    return BASELINES if phones_available() else tuple(b for b in BASELINES if b != "phone_table")
+
+
 CONTEXT = 3
 
 
@@ -178,18 +193,32 @@ class Evaluation:
     """Per method, the opening r of each clip of :attr:`clips` (those with 3 usable frames or more)."""
 
     def table(self) -> str:
-        """A plain-text table, one row per method (best model row first)."""
+        """A plain-text table, one row per method (best model row first); ``—`` where a method has no score."""
         head = f"{'method':<13} {'opening r':>9} {'mouth px':>9} {'/ width':>8} {'c r':>6}"
         rows = [head, "-" * len(head)]
         for name, s in self.scores.items():
-            rows.append(
-                f"{name:<13} {s.opening_r:>9.3f} {s.landmark_px:>9.2f} {s.landmark_rel:>8.3f} {s.c_r_mean:>6.3f}"
-            )
+            cells = [_cell(s.landmark_px, 9, 2), _cell(s.landmark_rel, 8, 3), _cell(s.c_r_mean, 6, 3)]
+            rows.append(f"{name:<13} {s.opening_r:>9.3f} " + " ".join(cells))
         return "\n".join(rows)
 
     def to_json(self) -> str:
-        """All figures as JSON."""
-        return json.dumps(asdict(self), indent=2)
+        """All figures as JSON (``null`` where a method has no score)."""
+        return json.dumps(_nan_to_none(asdict(self)), indent=2)
+
+
+def _cell(value: float, width: int, digits: int) -> str:
+    return f"{'—':>{width}}" if math.isnan(value) else f"{value:>{width}.{digits}f}"
+
+
+def _nan_to_none(value: object) -> object:
+    """``value`` with every NaN float (nested in dicts and lists) replaced by None, for strict JSON."""
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_nan_to_none(v) for v in value]
+    return value
 
 
 def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) -> MethodScores:
@@ -231,7 +260,7 @@ def evaluate(
         head: a trained model.
         corpus: a held-out recording of the same speaker with landmarks.
         weight, window: the ``dp`` trellis weight and the smoothing window (as in :meth:`TalkingHead.animate`).
-        baselines: also score :data:`BASELINES`.
+        baselines: also score :func:`baselines_available`.
 
     Returns:
         :class:`Evaluation` (``paper`` and ``dp`` rows first).
@@ -271,11 +300,14 @@ def evaluate(
     keep = torch.cat([at for _, at in driven])
     truth_c, truth_shape = truth_c[keep], truth_shape[keep]
     pooled = {name: torch.cat(parts) for name, parts in results.items()}
-    scores = {name: _scores(c, head, truth_shape, truth_c) for name, c in pooled.items()}
+    scores = {
+        name: _opening_scores(c[:, 0], truth_shape) if name in OPENING_ONLY else _scores(c, head, truth_shape, truth_c)
+        for name, c in pooled.items()
+    }
     sizes = [at.numel() for _, at in driven]
     per_clip = {
         name: [
-            _opening_r(part, head, truth)
+            _opening_r(part, head, truth, name in OPENING_ONLY)
             for part, truth in zip(c.split(sizes), truth_shape.split(sizes), strict=True)
             if part.shape[0] >= 3
         ]
@@ -286,10 +318,16 @@ def evaluate(
     return Evaluation(scores, int(keep.numel()), fallback, alpha, names, per_clip)
 
 
-def _opening_r(c: Tensor, head: TalkingHead, truth_shape: Tensor) -> float:
-    """Mouth-opening correlation of parameters c (T, k) with the ground-truth shapes (T, 20, 2)."""
-    shape, _ = head.mouth.appearance.decode(c)
-    return float(pearson(mouth_opening(shape), mouth_opening(truth_shape)))
+def _opening_r(c: Tensor, head: TalkingHead, truth_shape: Tensor, opening_only: bool = False) -> float:
+    """Mouth-opening correlation of parameters c (T, k), or of an opening (T, 1), with the true shapes (T, 20, 2)."""
+    opening = c[:, 0] if opening_only else mouth_opening(head.mouth.appearance.decode(c)[0])
+    return float(pearson(opening, mouth_opening(truth_shape)))
+
+
+def _opening_scores(opening: Tensor, truth_shape: Tensor) -> MethodScores:
+    """Scores of a predicted opening (T,): its r; no landmarks or c to score (NaN)."""
+    nan = float("nan")
+    return MethodScores(float(pearson(opening, mouth_opening(truth_shape))), nan, nan, nan)
 
 
 def _clip_results(
@@ -322,4 +360,6 @@ def _clip_results(
         nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)
         results["nearest"] = at_video(head.train_c[nearest])
         results["ridge"] = at_video(ridge(context_stack(b_s[0])))
+        if phones_available():
+            results["phone_table"] = at_video(openness(wave)[:, None])  # the raw speech: no lag, no training
     return results

@@ -9,10 +9,23 @@ import pytest
 import torch
 from _trained import corpora, trained
 
+from facetorch.appearance.shape import procrustes
+from facetorch.core.rates import SPEECH_RATE, resample_frames
 from facetorch.errors import InputError
-from facetorch.evaluate import BASELINES, Evaluation, RidgeRegression, context_stack, evaluate, pearson, state_means
+from facetorch.evaluate import (
+    BASELINES,
+    Evaluation,
+    RidgeRegression,
+    baselines_available,
+    context_stack,
+    evaluate,
+    pearson,
+    state_means,
+)
 from facetorch.io.corpus import Corpus
+from facetorch.io.layout import mouth_opening
 from facetorch.model import TalkingHead
+from facetorch.speech import phones
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +34,10 @@ def result() -> Evaluation:
 
 
 def test_every_method_is_scored_and_the_model_beats_the_mean_mouth(result: Evaluation) -> None:
-    assert list(result.scores) == ["paper", "dp", *BASELINES]
+    assert list(result.scores) == ["paper", "dp", *baselines_available()]
+    assert ("phone_table" in result.scores) == phones.phones_available() and set(baselines_available()) <= set(
+        BASELINES
+    )
     assert result.n_frames == corpora()[1].n_frames
     mean = result.scores["mean"]
     assert mean.opening_r == 0.0  # a constant opening does not correlate
@@ -45,12 +61,26 @@ def test_table_and_json(result: Evaluation) -> None:
 
 def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> None:
     head, test = trained(), corpora()[1]
-    from facetorch.appearance.shape import procrustes
-
     truth = procrustes(test.landmarks[:, head.mouth.indices].float(), head.mouth.mean_shape)[0]
     mean_shape = head.mouth.appearance.decode(torch.zeros(1, head.train_c.shape[1]))[0]
     dist = (truth - mean_shape).norm(dim=-1).mean()
     assert result.scores["mean"].landmark_px == pytest.approx(float(dist), rel=1e-5)
+
+
+@pytest.mark.skipif(not phones.phones_available(), reason="the phones extra is not installed")
+def test_phone_table_is_the_untrained_openness_of_the_raw_speech(result: Evaluation) -> None:
+    """The phone table's opening r is that of the recognised phones' fixed openness, read at the
+    video frames, against the recorded opening; it has no mouth, so no landmark or c score."""
+    head, test = trained(), corpora()[1]
+    track = phones.openness(test.audio)[:, None]
+    predicted = resample_frames(track, SPEECH_RATE, test.fps, n_out=test.n_frames)[:, 0]
+    truth = procrustes(test.landmarks[:, head.mouth.indices].float(), head.mouth.mean_shape)[0]
+    score = result.scores["phone_table"]
+    assert score.opening_r == pytest.approx(float(pearson(predicted, mouth_opening(truth))), abs=1e-5)
+    assert np.isnan([score.landmark_px, score.landmark_rel, score.c_r_mean]).all() and score.c_r == []
+    assert result.clip_opening_r["phone_table"] == [pytest.approx(score.opening_r, abs=1e-5)]
+    assert json.loads(result.to_json())["scores"]["phone_table"]["landmark_px"] is None  # strict JSON
+    assert result.table().splitlines()[2 + list(result.scores).index("phone_table")].split()[2] == "—"
 
 
 def test_state_means_are_the_appearance_hmm_means() -> None:
