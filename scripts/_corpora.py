@@ -1,4 +1,4 @@
-"""Synthetic corpora for the scripts, cached under /tmp (generation is the slow part).
+"""Corpora for the scripts, cached under /tmp: synthetic ones (generation is the slow part) and imported videos.
 
 A cached corpus is ``torch.save`` of its plain tensors and JSON text, read back with
 ``weights_only=True``; it is rebuilt whenever the file is missing or unreadable.
@@ -12,7 +12,8 @@ from pathlib import Path
 
 import torch
 
-from facetorch.io.corpus import Corpus
+from facetorch.errors import FacetorchError
+from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.synthetic import VERSION, make_corpus
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
@@ -52,4 +53,17 @@ def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int
         tmp,
     )
     tmp.replace(path)
+    return corpus
+
+
+def imported_corpus(name: str, videos: list[Path], landmarks: Path) -> Corpus:
+    """``Corpus.from_videos(videos, landmarks)`` saved as a corpus folder under the cache, read back when there."""
+    folder = CACHE / name
+    try:
+        return load_corpus(folder)
+    except FacetorchError:
+        pass
+    corpus = Corpus.from_videos(videos, landmarks)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    save_corpus(corpus, folder)
     return corpus

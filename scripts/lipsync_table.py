@@ -1,38 +1,162 @@
-"""The held-out lip-sync table (issue 5): both trellises against four baselines, one run.
+"""The held-out lip-sync tables (issues 5, 17): both trellises against every baseline, one run.
 
 Synthetic (default): train on 60 s of the synthetic speaker (seed 1), test on 20 s of other
-speech by the same speaker (seed 2), 25 fps. Corpora are cached under /tmp (see _corpora.py).
+speech by the same speaker (seed 2), 25 fps. ``--real``: WDA_KatieHill_000, first 6 s / last 2 s,
+then every WAV in ../shared/data/real/audio/ drives the model (length, frames, fallbacks, the
+spread of the mouth opening). ``--grid``: GRID s1 (../shared/data/grid_s1, imported once into a
+corpus folder under /tmp), tested on its 40 clips 4, 9, …, 199 (``--holdout-every 5``), trained
+on ``--sizes`` seconds of the other 160 (clips spread evenly over them), then the small real
+talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cached under /tmp.
 
     .venv/bin/python scripts/lipsync_table.py [--size 64] [--states 16] [--weight 1] [--window 5]
-    .venv/bin/python scripts/lipsync_table.py --real      # WDA_KatieHill_000: first 6 s / last 2 s
+    .venv/bin/python scripts/lipsync_table.py --real
+    .venv/bin/python scripts/lipsync_table.py --grid [--sizes 15 60 180 480] [--speech mfcc] [--lag L]
 
-``--real`` also drives the trained model with every WAV in ../shared/data/real/audio/ and
-reports, per file, its length, the animation's frames, the fallback count and the spread of
-the mouth opening (whether the mouth moves at all). Prints the table(s); the LAST line is one
-JSON object with every figure.
+Prints the table(s) (``--grid``: markdown, per-clip opening r as mean ± standard error); the
+LAST line is one JSON object with every figure.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import inspect
 import json
+import math
+import statistics
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
-from _corpora import synthetic_corpus
+from _corpora import CACHE, imported_corpus, synthetic_corpus
 
-from facetorch.evaluate import evaluate
+from facetorch.evaluate import Evaluation, evaluate
 from facetorch.io.audio import load_audio
 from facetorch.io.corpus import Corpus
 from facetorch.io.layout import mouth_opening
+from facetorch.io.model_file import FORMAT_VERSION
 from facetorch.model import TalkingHead
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+REAL, GRID = DATA / "real", DATA / "grid_s1"
+HOLDOUT_EVERY = 5
+SMALL = (("WDA_KatieHill_000", 6.0, 2.0), ("German_20s", 15.0, 5.0))
+"""The small real talkers: name, seconds trained on (from the start), seconds tested on (the end)."""
+
+
+def cached_fit(train: Corpus, name: str, options: dict) -> TalkingHead:
+    """``TalkingHead.fit(train, **options)``, from the model cache when this data and every fit setting match."""
+    settings = {
+        k: v.default for k, v in inspect.signature(TalkingHead.fit).parameters.items() if k not in ("cls", "corpus")
+    }
+    settings.update(options, progress=False)
+    key = json.dumps({"data": name, "clips": [c.name for c in train.clips], "format": FORMAT_VERSION, **settings})
+    path = CACHE / "models" / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+    if path.is_file():
+        return TalkingHead.load(path)
+    head = TalkingHead.fit(train, **options)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head.save(path)
+    return head
+
+
+def grid_rows(sizes: list[float]) -> Iterator[tuple[str, Corpus, Corpus]]:
+    """(data, train, test) of GRID s1 for each training size, then of the small real talkers, one at a time."""
+    corpus = imported_corpus("grid_s1", sorted((GRID / "video").glob("*.mpg")), GRID / "landmarks")
+    n = len(corpus.clips)
+    test = corpus.select_clips([i for i in range(n) if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1])
+    pool = [i for i in range(n) if i % HOLDOUT_EVERY != HOLDOUT_EVERY - 1]
+    for seconds in sizes:
+        k = min(max(round(seconds * corpus.fps / corpus.clips[0].n_frames), 1), len(pool))
+        yield "GRID s1", corpus.select_clips([pool[i * len(pool) // k] for i in range(k)]), test
+    del corpus, test
+    for name, train_s, test_s in SMALL:
+        clip = Corpus.from_video(REAL / "video" / f"{name}.mp4", REAL / "landmarks" / f"{name}.dlib68.npy")
+        yield name, clip.slice(0.0, train_s), clip.slice(clip.duration - test_s, clip.duration)
+
+
+COLUMNS = ("opening_r", "clip_r", "clip_r_se", "landmark_px", "landmark_rel", "c_r_mean")
+
+
+def _clip_stats(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error of per-clip figures (SE NaN with one clip)."""
+    mean = statistics.fmean(values)
+    return mean, statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else float("nan")
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "—" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def grid_table(args: argparse.Namespace, options: dict) -> None:
+    """Train and score every GRID size and small talker; print the markdown tables and the JSON line."""
+    figures: list[dict] = []
+    for data, train, test in grid_rows(args.sizes):
+        t0 = time.perf_counter()
+        head = cached_fit(train, data.replace(" ", "_"), options)
+        t1 = time.perf_counter()
+        result: Evaluation = evaluate(head, test, weight=args.weight, window=args.window)
+        methods = {}
+        for method, s in result.scores.items():
+            mean, se = _clip_stats(result.clip_opening_r[method])
+            figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean)
+            methods[method] = dict(zip(COLUMNS, figures_of, strict=True))
+        figures.append(
+            {
+                "data": data,
+                "train_s": round(train.duration, 1),
+                "train_clips": len(train.clips),
+                "test_s": round(test.duration, 1),
+                "test_clips": len(result.clips),
+                "states": head.n_states,
+                "lag_frames": head.lag,
+                "seconds": {"fit": round(t1 - t0, 1), "evaluate": round(time.perf_counter() - t1, 1)},
+                "methods": methods,
+            }
+        )
+        print(
+            f"# {data} {train.duration:.0f} s: fit {t1 - t0:.0f} s, evaluate {time.perf_counter() - t1:.0f} s",
+            flush=True,
+        )
+    names = list(figures[0]["methods"])
+    print("\n| data | training | " + " | ".join(names) + " |")
+    print("|---|---|" + "---|" * len(names))
+    for f in figures:
+        best = max(names, key=lambda m: f["methods"][m]["opening_r"])
+        cells = [
+            (f"**{f['methods'][m]['opening_r']:.3f}**" if m == best else f"{f['methods'][m]['opening_r']:.3f}")
+            for m in names
+        ]
+        print(
+            f"| {f['data']} → {f['test_clips']} clip(s), {f['test_s']:g} s | {f['train_s']:g} s | "
+            + " | ".join(cells)
+            + " |"
+        )
+    print("\n| data | training | method | opening r | per-clip r (mean ± SE) | mouth px | / mouth width | c r |")
+    print("|---|---|---|---|---|---|---|---|")
+    for f in figures:
+        for m, s in f["methods"].items():
+            clip = _fmt(s["clip_r"], 3) + ("" if math.isnan(s["clip_r_se"]) else f" ± {s['clip_r_se']:.3f}")
+            print(
+                f"| {f['data']} | {f['train_s']:g} s | {m} | {s['opening_r']:.3f} | {clip} | "
+                f"{_fmt(s['landmark_px'], 2)} | {_fmt(s['landmark_rel'], 3)} | {_fmt(s['c_r_mean'], 3)} |"
+            )
+    info = {"table": "lipsync-grid", "options": options, "weight": args.weight, "window": args.window}
+    for f in figures:  # strict JSON: no score is null
+        f["methods"] = {
+            m: {k: None if math.isnan(v) else round(v, 4) for k, v in s.items()} for m, s in f["methods"].items()
+        }
+    print(json.dumps({**info, "rows": figures}))
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--real", action="store_true", help="the real clip instead of the synthetic speaker")
+    p.add_argument("--grid", action="store_true", help="GRID s1 and the small real talkers (issue 17)")
+    p.add_argument("--sizes", type=float, nargs="+", default=[15.0, 60.0, 180.0, 480.0], help="--grid training seconds")
+    p.add_argument("--speech", default=None, help="fit's speech_kind: mfcc, phones or mfcc+phones")
+    p.add_argument("--deltas", type=int, default=None, help="fit's speech_deltas")
+    p.add_argument("--lag", type=int, default=None, help="audio-visual lag in 50 Hz frames (default: estimated)")
     p.add_argument("--size", type=int, default=64, help="synthetic image size (default 64)")
     p.add_argument("--train-seconds", type=float, default=60.0)
     p.add_argument("--test-seconds", type=float, default=20.0)
@@ -40,7 +164,11 @@ def main() -> None:
     p.add_argument("--weight", type=float, default=1.0, help="relative appearance weight of the dp trellis")
     p.add_argument("--window", type=int, default=5, help="smoothing window at 50 Hz")
     args = p.parse_args()
-    options = {} if args.states is None else {"states": args.states}
+    chosen = {"states": args.states, "speech_kind": args.speech, "speech_deltas": args.deltas, "lag": args.lag}
+    options = {k: v for k, v in chosen.items() if v is not None}
+    if args.grid:
+        grid_table(args, options)
+        return
 
     t0 = time.perf_counter()
     if args.real:
