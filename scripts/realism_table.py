@@ -12,6 +12,8 @@ For each recording the model is trained on its first part and judged on the held
 (c) **head motion**: the spread (norm of the per-axis standard deviation) of the nose centre
     (points 27-35) of the animation's landmarks against the recording's over the same frames,
     and the largest frame-to-frame landmark step of the plate sequence against the recording's;
+(s) **storage**: the model file's size, its plates raw (format versions 6, 7) against H.264 (version 8),
+    and the plates' PSNR against the training frames they were taken from;
 (d) a PNG grid (``--grid``): per recording, rows of real | reconstruction before | after |
     animation (video) | animation (still), then mouth close-ups of the same.
 
@@ -25,6 +27,7 @@ training length (hierarchy only), for the README's choice of defaults.
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
@@ -145,6 +148,23 @@ def spread(landmarks: torch.Tensor) -> float:
     return float(landmarks[:, 27:36].mean(1).std(0).norm())
 
 
+def storage(head: TalkingHead, train: Corpus) -> str:
+    """The model file's size, its plates raw against encoded, and their PSNR against their training frames."""
+    plates = head.plates
+    with tempfile.TemporaryDirectory() as folder:
+        size = head.save(Path(folder) / "m.pt").stat().st_size
+    marks = train.landmarks.nan_to_num()
+    index = torch.tensor([int((marks == m).all(-1).all(-1).nonzero()[0]) for m in plates.landmarks])
+    mse = (plates.frames.double() - train.frames[index].double()).square().mean((1, 2, 3))
+    psnr = 10 * torch.log10(255**2 / mse)
+    raw, coded = plates.frames.numel(), plates.video.numel()
+    return (
+        f"(s) model file {size / 1e6:.1f} MB ({(size - coded + raw) / 1e6:.1f} MB with the plates raw); "
+        f"{len(plates)} plates {raw / 1e6:.1f} MB raw, {coded / 1e6:.2f} MB H.264 ({raw / coded:.0f}x), "
+        f"PSNR {float(psnr.mean()):.2f} dB mean, {float(psnr.min()):.2f} dB worst"
+    )
+
+
 def _held(test: Corpus, every: int) -> torch.Tensor:
     return test.valid.nonzero()[:, 0][::every]
 
@@ -160,6 +180,7 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         f"\n## {name}: {train.n_frames} training frames, {held.numel()} held-out, {test.size[1]}x{test.size[0]} px "
         f"(fit {fit_s:.0f} s, face model {head.hierarchy.root.appearance.n_components} components)"
     )
+    print(storage(head, train))
     print("(a) reconstruction      hull PSNR  hull SSIM  seam PSNR  seam SSIM")
     recon = {}
     for label, after in (("before", False), ("after", True)):

@@ -185,19 +185,33 @@ def test_cli_animate_missing_audio_is_one_line(model_path, tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def _older_file(head: TalkingHead, path: Path) -> Path:
-    """The model as a format-version-5 file would hold it: no plates, no plates entry in the config."""
+def _older_file(head: TalkingHead, path: Path, version: int = 5) -> Path:
+    """The model as a file of an older format version would hold it: version 5 without plates (nor
+    a plates entry in the config), version 6 with the plates' frames raw."""
     import json
 
     from facetorch.io.model_file import digest
 
     state = {k: v for k, v in head.state_dict().items() if not k.startswith("plates.")}
     config = {k: v for k, v in head.config.items() if k != "plates"}
-    config["format_version"] = 5
+    if version == 6:
+        kept = ("landmarks", "run_lengths", "threshold")
+        state |= {f"plates.{k}": getattr(head.plates, k) for k in kept} | {"plates.frames": head.plates.frames}
+        config["plates"] = True
+    config["format_version"] = version
     text = json.dumps(config)
-    payload = {"format": "facetorch.TalkingHead", "format_version": 5, "config": text, "state": state}
+    payload = {"format": "facetorch.TalkingHead", "format_version": version, "config": text, "state": state}
     torch.save({**payload, "sha256": digest(text, state)}, path)
     return path
+
+
+def test_a_version_6_model_with_raw_plates_loads_them_encoded(head, tmp_path):
+    loaded = TalkingHead.load(_older_file(head, tmp_path / "v6.pt", version=6))
+    assert torch.equal(loaded.plates.landmarks, head.plates.landmarks)
+    # the raw frames re-encoded and decoded: within the codec's loss of them (test_video's floor)
+    mse = (loaded.plates.frames.double() - head.plates.frames.double()).square().mean()
+    assert float(10 * torch.log10(255**2 / mse)) > 38.0
+    assert "plates.frames" not in loaded.state_dict() and "plates.video" in loaded.state_dict()  # saved encoded
 
 
 def test_an_older_model_animates_over_the_still_background_and_says_so(head, imagine, tmp_path, capsys):

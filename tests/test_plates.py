@@ -116,6 +116,24 @@ def test_select_keeps_the_calmest_window_of_each_part():
         assert torch.equal(plates.landmarks[starts.index(s) * 24 :][:24], marks[s : s + 24])
 
 
+def test_plates_store_their_frames_encoded_and_read_raw_version_6_state():
+    corpus = make_corpus(seconds=1.2, size=64, seed=2)
+    plates = Plates.select(corpus.frames, corpus.landmarks, torch.arange(30), max_frames=20, stretch=10)
+    assert "frames" not in plates.state_dict() and plates.video.numel() < plates.frames.numel() / 10
+    starts = [int(((corpus.landmarks == plates.landmarks[i]).all(-1).all(-1)).nonzero()[0]) for i in (0, 10)]
+    raw = torch.cat([corpus.frames[s : s + 10] for s in starts])
+    assert plates.frames.shape == raw.shape
+    mse = (plates.frames.double() - raw.double()).square().mean()
+    assert float(10 * torch.log10(255**2 / mse)) > 38.0  # test_video's floor of the codec
+    loaded = Plates.empty()
+    loaded.load_state_dict(plates.state_dict())
+    assert torch.equal(loaded.frames, plates.frames)  # bitwise: the same stream decoded
+    old = {k: v for k, v in plates.state_dict().items() if k not in ("video", "packets")}
+    older = Plates.empty()
+    older.load_state_dict({**old, "frames": raw})  # format versions 6 and 7: the frames raw
+    assert torch.equal(older.video, plates.video) and torch.equal(older.frames, plates.frames)
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_the_plate_sequence_has_no_jump(seed):
     marks = _wandering_face(300, seed)

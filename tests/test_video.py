@@ -1,4 +1,4 @@
-"""Video I/O: constant-rate reading (VFR resampled by timestamps), H.264 + AAC writing."""
+"""Video I/O: constant-rate reading (VFR resampled by timestamps), H.264 + AAC writing, frames in memory as H.264."""
 
 from __future__ import annotations
 
@@ -13,7 +13,15 @@ import torch
 
 from facetorch.errors import InputError, MediaError
 from facetorch.io.audio import SAMPLE_RATE, load_audio, save_wav, stream_audio
-from facetorch.io.video import decode_video, frame_rate_plan, read_video, write_video
+from facetorch.io.video import (
+    decode_frames,
+    decode_video,
+    encode_frames,
+    frame_rate_plan,
+    read_video,
+    write_video,
+)
+from facetorch.synthetic import make_corpus
 
 
 def _smooth_frames(t: int, h: int, w: int) -> torch.Tensor:
@@ -247,3 +255,41 @@ def test_bad_video_files_raise_one_line_naming_the_file(tmp_path, real, kind):
     with pytest.raises(MediaError) as err:
         read_video(path)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+ENCODED_PSNR_FLOOR_DB = 38.0
+"""Frames through encode_frames at its default crf, worst frame: measured 41.0-41.4 dB on synthetic
+face corpora of seeds 0-3 (64 px, 25 frames)."""
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_encoded_frames_decode_close_to_the_frames_and_are_deterministic(seed):
+    frames = make_corpus(seconds=1.0, size=64, seed=seed).frames
+    data, sizes = encode_frames(frames)
+    assert data.dtype == torch.uint8 and sizes.shape == (frames.shape[0],) and int(sizes.sum()) == data.numel()
+    assert data.numel() < frames.numel() / 10  # what it is for: the model file holds plates small
+    out = decode_frames(data, sizes)
+    assert out.shape == frames.shape and out.dtype == torch.uint8
+    mse = (out.double() - frames.double()).square().mean((1, 2, 3))
+    assert float((10 * torch.log10(255**2 / mse)).min()) > ENCODED_PSNR_FLOOR_DB
+    again, sizes_again = encode_frames(frames.clone())
+    assert torch.equal(again, data) and torch.equal(sizes_again, sizes)  # bitwise: a model file's bytes
+
+
+def test_encoded_frames_at_crf_0_lose_only_the_colour_conversion_rounding():
+    """qp 0 is lossless in YUV; RGB → limited-range YUV → RGB in 8 bits moves a channel by at most 2
+    (one rounding per conversion, scaled by the range's 255/219 stretch)."""
+    frames = torch.randint(0, 256, (4, 9, 11, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    out = decode_frames(*encode_frames(frames, crf=0))
+    assert out.shape == frames.shape and int((out.int() - frames.int()).abs().max()) <= 3
+
+
+def test_encoded_frames_refuse_bad_input():
+    assert decode_frames(*encode_frames(torch.zeros(0, 4, 4, 3, dtype=torch.uint8))).shape == (0, 0, 0, 3)
+    with pytest.raises(InputError, match="uint8"):
+        encode_frames(torch.zeros(2, 4, 4, 3))
+    data, sizes = encode_frames(_smooth_frames(3, 16, 16))
+    with pytest.raises(MediaError, match="packets"):
+        decode_frames(data[:-1], sizes)
+    with pytest.raises(MediaError, match="decode"):
+        decode_frames(torch.full_like(data, 7), sizes)

@@ -25,6 +25,8 @@ Example:
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -34,6 +36,7 @@ from ..core.checks import check_shape
 from ..core.pca import BufferModule
 from ..errors import InputError
 from ..io.layout import IBUG68, mouth_opening
+from ..io.video import decode_frames, encode_frames
 
 __all__ = ["Plates", "STABLE_POINTS", "SNAP_WEIGHTS", "CUT_QUANTILE", "landmark_steps", "plate_pose", "on_plates"]
 
@@ -115,23 +118,45 @@ def on_plates(node: Node, shape: Tensor, landmarks: Tensor) -> tuple[Tensor, Ten
 class Plates(BufferModule):
     """Stretches of training frames with their landmarks, played as a moving background.
 
-    Buffers: ``frames`` (P, H, W, 3) uint8, ``landmarks`` (P, 68, 2) float pixel x, y,
-    ``run_lengths`` (R,) long, the stretches' lengths (their concatenation is ``frames``),
-    ``threshold`` () float, the largest landmark change (px, :func:`landmark_steps`) a cut
-    between stretches may make: the recording's median step.
+    Buffers: ``video`` (N,) uint8 and ``packets`` (P,) long, the frames as an H.264 stream
+    and its packet sizes (:func:`facetorch.io.video.encode_frames`, visually lossless: a
+    model file holds them at a 25th of their raw size); ``landmarks`` (P, 68, 2) float pixel
+    x, y; ``run_lengths`` (R,) long, the stretches' lengths (their concatenation is the
+    frames); ``threshold`` () float, the largest landmark change (px, :func:`landmark_steps`)
+    a cut between stretches may make. :attr:`frames` (P, H, W, 3) uint8 is the stream
+    decoded (on first use). A state dict of format version 6 or 7 (raw ``frames``) loads too:
+    its frames are encoded.
     """
 
-    frames: Tensor
+    video: Tensor
+    packets: Tensor
     landmarks: Tensor
     run_lengths: Tensor
     threshold: Tensor
 
     def __init__(self, frames: Tensor, landmarks: Tensor, run_lengths: Tensor, threshold: Tensor) -> None:
         super().__init__()
-        self.register_buffer("frames", frames)
+        video, packets = encode_frames(frames)
+        self.register_buffer("video", video)
+        self.register_buffer("packets", packets)
         self.register_buffer("landmarks", landmarks)
         self.register_buffer("run_lengths", run_lengths)
         self.register_buffer("threshold", threshold)
+        self._frames: Tensor | None = None
+
+    @property
+    def frames(self) -> Tensor:
+        """(P, H, W, 3) uint8 the plate frames, decoded from :attr:`video` once."""
+        if self._frames is None:
+            self._frames = decode_frames(self.video, self.packets)
+        return self._frames
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        raw = state_dict.pop(prefix + "frames", None)  # format versions 6 and 7 held the frames raw
+        if raw is not None:
+            state_dict[prefix + "video"], state_dict[prefix + "packets"] = encode_frames(raw)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._frames = None
 
     @classmethod
     def empty(cls, dtype: torch.dtype = torch.float32) -> Plates:
@@ -141,7 +166,7 @@ class Plates(BufferModule):
         return cls(frames, none.view(0, 68, 2), torch.zeros(0, dtype=torch.long), none.new_zeros(()))
 
     def __len__(self) -> int:
-        return int(self.frames.shape[0])
+        return int(self.landmarks.shape[0])
 
     @classmethod
     def select(

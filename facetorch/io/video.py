@@ -9,7 +9,8 @@ output frame k takes the decoded frame nearest to t_0 + k / fps, the earlier one
 padded by repeating the last row / column) with an AAC mono track, encoding a chunk on a thread
 while the next is made (an iterable must not overwrite a chunk it has yielded: two are held);
 ``lossless=True`` writes RGB H.264 at qp = 0, which decodes bit-exactly. The output is written
-beside the target and renamed into place when complete.
+beside the target and renamed into place when complete. :func:`encode_frames` /
+:func:`decode_frames` hold frames in memory as H.264 packets (the model file's background plates).
 
 Example:
     >>> import torch
@@ -40,7 +41,15 @@ from ..core.rates import SAMPLE_RATE, VIDEO_FPS
 from ..errors import InputError, MediaError
 from .files import atomic_file, one_line, positive_int
 
-__all__ = ["read_video", "decode_video", "frame_rate_plan", "write_video"]
+__all__ = [
+    "read_video",
+    "decode_video",
+    "frame_rate_plan",
+    "write_video",
+    "encode_frames",
+    "decode_frames",
+    "PLATE_CRF",
+]
 
 _CFR_TOLERANCE = 0.25
 """Largest deviation of a frame interval from 1 / fps, in frames, still counted as constant rate."""
@@ -246,6 +255,65 @@ def write_video(
     except av.error.FFmpegError as e:
         raise MediaError(f"cannot encode {path}: {one_line(e)}") from None
     return encoder.written
+
+
+PLATE_CRF = 10
+"""x264 constant rate factor of :func:`encode_frames` (yuv444p): visually lossless, see README."""
+
+
+def encode_frames(frames: torch.Tensor, crf: int = PLATE_CRF) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames as an in-memory H.264 stream: (T, H, W, 3) uint8 → ((N,) uint8 bytes, (T,) long packet sizes).
+
+    x264 on one thread (preset ``fast``, yuv444p, no container), so the same frames are the
+    same bytes on any machine; any size, odd or even. :func:`decode_frames` inverts it up to
+    the codec's loss (``crf``; 0 is near-lossless, only the RGB ↔ YUV rounding is lost).
+
+    Example:
+        >>> frames = torch.randint(0, 256, (3, 5, 7, 3), dtype=torch.uint8)
+        >>> data, sizes = encode_frames(frames, crf=0)
+        >>> decode_frames(data, sizes).shape, int(sizes.sum()) == data.numel()
+        (torch.Size([3, 5, 7, 3]), True)
+    """
+    check = torch.as_tensor(frames)
+    if check.ndim != 4 or check.shape[-1] != 3 or check.dtype != torch.uint8:
+        raise InputError(f"frames to encode must be (T, H, W, 3) uint8, got {tuple(check.shape)} {check.dtype}")
+    if check.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.uint8), torch.zeros(0, dtype=torch.long)
+    codec = av.CodecContext.create("libx264", "w")
+    codec.width, codec.height, codec.pix_fmt = check.shape[2], check.shape[1], "yuv444p"
+    codec.time_base, codec.thread_count = Fraction(1, 25), 1
+    codec.options = {"crf": str(crf), "preset": "fast"}
+    packets: list[bytes] = []
+    for i, image in enumerate(check.cpu().contiguous().numpy()):
+        frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv444p")
+        frame.pts = i
+        packets += [bytes(p) for p in codec.encode(frame)]
+    packets += [bytes(p) for p in codec.encode(None)]
+    data = torch.frombuffer(bytearray(b"".join(packets)), dtype=torch.uint8)
+    return data, torch.tensor([len(p) for p in packets], dtype=torch.long)
+
+
+def decode_frames(data: torch.Tensor, sizes: torch.Tensor) -> torch.Tensor:
+    """(N,) uint8 bytes and (K,) packet sizes of :func:`encode_frames` → (T, H, W, 3) uint8 frames.
+
+    Raises:
+        MediaError: the bytes are not such a stream (sizes that do not add up, or undecodable).
+    """
+    if data.ndim != 1 or sizes.ndim != 1 or int(sizes.sum()) != data.numel() or bool((sizes <= 0).any()):
+        raise MediaError(f"encoded frames: {data.numel()} bytes do not split into packets of the stored sizes")
+    if sizes.numel() == 0:
+        return torch.zeros(0, 0, 0, 3, dtype=torch.uint8)
+    codec = av.CodecContext.create("h264", "r")
+    codec.thread_count = 1
+    blob, images, at = data.numpy().tobytes(), [], 0
+    try:
+        for size in sizes.tolist():
+            images += [f.to_ndarray(format="rgb24") for f in codec.decode(av.Packet(blob[at : at + size]))]
+            at += size
+        images += [f.to_ndarray(format="rgb24") for f in codec.decode(None)]
+    except av.error.FFmpegError as e:
+        raise MediaError(f"encoded frames: cannot decode ({one_line(e)})") from None
+    return torch.from_numpy(np.stack(images))
 
 
 _CONTAINERS = "H.264 + AAC go in .mp4, .m4v, .mov or .mkv"
