@@ -212,7 +212,10 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         f"{float(landmark_steps(test.landmarks.nan_to_num())[both].max()):.2f} px"
     )
     pictures.append(
-        _picture(frames, landmarks, [recon["before"], recon["after"], animated["video"], animated["still"]])
+        _picture(
+            [(frames, landmarks), (recon["before"], landmarks), (recon["after"], landmarks)]
+            + [animated["video"], animated["still"]]
+        )
     )
 
 
