@@ -1,12 +1,9 @@
 r"""Triangles on the pixel grid: barycentric coordinates, Delaunay triangulation, scan conversion.
 
-:func:`rasterize` gives the triangle covering every pixel centre. It scan-converts: each
-triangle's pixel rows come from its bounding box, each row's span lies between the crossings of
-the two edges that span it (no per-pixel point-in-triangle test), and all frames, triangles and
-rows are one flat tensor whose pixels each keep the highest scan row covering them (a single
-``scatter_reduce``, which also settles where a folded shape overlaps itself). :class:`Raster`
-keeps the per-row tables that :mod:`facetorch.appearance.warp` samples along; batches are
-rasterised and painted in blocks of 8 frames (:func:`paint_in_blocks`).
+:func:`rasterize` gives the triangle covering every pixel centre, by scan conversion (README:
+Speed says how); :class:`Raster` keeps the per-scan-row tables that
+:mod:`facetorch.appearance.warp` samples along, and :func:`paint_in_blocks` rasterises and paints
+a batch 8 frames at a time.
 
 Conventions: pixel ``(x, y)`` = (column, row), centres at integer coordinates; the top-left
 rule of GPU rasterisers on edges (inside on a left or horizontal top edge, outside on a right
@@ -15,7 +12,6 @@ triangle index wins an overlap (more than 8-fold overlap raises); zero-area tria
 nothing.
 
 Example:
-    >>> import torch
     >>> tri = triangulate(torch.tensor([[0., 0.], [4., 0.], [0., 3.], [4., 3.]]))
     >>> rasterize(torch.tensor([[[0., 0.], [4., 0.], [0., 3.], [4., 3.]]]), tri, (4, 5)).ge(0).sum().item()
     12
