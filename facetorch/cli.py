@@ -406,8 +406,8 @@ def add_animation_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trellis",
         choices=("paper", "dp"),
-        default="dp",
-        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default dp)",
+        default="paper",  # model.TRELLIS (not imported here: the CLI starts without torch)
+        help="mouth trellis: eq. 4-5 as printed, or dynamic programme (default paper)",
     )
     p.add_argument(
         "--parent",

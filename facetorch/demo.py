@@ -2,7 +2,7 @@
 
 :func:`run_demo` makes a synthetic speaker (:mod:`facetorch.synthetic`) saying one thing
 for training and another for testing, trains a :class:`~facetorch.model.TalkingHead` on the
-first, animates the second's audio alone (mouth by the ``dp`` trellis, face by the parent
+first, animates the second's audio alone (mouth by the default ``paper`` trellis, face by the parent
 approximation), renders it in colour and writes:
 
 * ``demo.mp4`` — the animation with the test audio;
@@ -104,7 +104,7 @@ def run_demo(
         train = make_corpus(seconds=train_seconds, size=size, speaker=speaker, seed=1, fps=VIDEO_FPS, progress=progress)
         test = make_corpus(seconds=test_seconds, size=size, speaker=speaker, seed=2, fps=VIDEO_FPS, progress=progress)
         head = TalkingHead.fit(train, states=states, seed=0, progress=progress)
-        anim = animate(head, test.audio, trellis="dp", parent="approximation")
+        anim = animate(head, test.audio, parent="approximation")
         frames = torch.cat(list(render_animation(head, anim, progress=progress)))
         evaluation = evaluate(head, test)
         head.save(model)

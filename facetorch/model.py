@@ -57,6 +57,7 @@ __all__ = [
     "READABLE_VERSIONS",
     "MAX_LAG",
     "DP_BEAM",
+    "TRELLIS",
     "estimate_lag",
 ]
 
@@ -95,6 +96,8 @@ class MouthAnimation:
 
 DP_BEAM = 128
 """Cells per step of :meth:`TalkingHead.animate`'s ``"dp"`` trellis, nearest in speech (README: its cost)."""
+TRELLIS = "paper"
+"""The default trellis of :meth:`TalkingHead.animate` (README: it wins the real-speech table)."""
 
 
 class TalkingHead(BufferModule):
@@ -400,7 +403,7 @@ class TalkingHead(BufferModule):
     def animate(
         self,
         wave: Tensor | Iterable[Tensor],
-        trellis: Literal["paper", "dp"] = "dp",
+        trellis: Literal["paper", "dp"] = TRELLIS,
         weight: float = 1.0,
         window: int = 5,
         return_costs: bool = False,
@@ -411,7 +414,8 @@ class TalkingHead(BufferModule):
         Args:
             wave: (N,) mono waveform at 32 kHz (see :func:`facetorch.io.audio.load_audio`), or
                 its consecutive pieces (:func:`facetorch.io.audio.stream_audio`), read once.
-            trellis: ``"paper"`` (eq. 4–5 as printed) or ``"dp"`` (min-sum dynamic programme).
+            trellis: ``"paper"`` (eq. 4–5 as printed; :data:`TRELLIS`, the default) or ``"dp"``
+                (min-sum dynamic programme).
             weight: relative appearance weight of the ``"dp"`` trellis: both distances are
                 divided by their typical within-state size (:attr:`DualHMM.spread`), so 1
                 weighs a typical jump between mouths like a typical speech mismatch.
@@ -436,7 +440,7 @@ class TalkingHead(BufferModule):
         self,
         b_s: Tensor,
         n_frames: int,
-        trellis: Literal["paper", "dp"] = "dp",
+        trellis: Literal["paper", "dp"] = TRELLIS,
         weight: float = 1.0,
         window: int = 5,
         return_costs: bool = False,

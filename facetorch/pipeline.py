@@ -44,7 +44,7 @@ from .errors import InputError
 from .io.audio import stream_audio
 from .io.files import atomic_file
 from .io.video import write_video
-from .model import MouthAnimation, TalkingHead
+from .model import TRELLIS, MouthAnimation, TalkingHead
 
 __all__ = [
     "Animation",
@@ -136,7 +136,7 @@ def background_for(head: TalkingHead, background: Background | None) -> Backgrou
 def animate(
     head: TalkingHead,
     wave: torch.Tensor | Iterable[torch.Tensor],
-    trellis: Literal["paper", "dp"] = "dp",
+    trellis: Literal["paper", "dp"] = TRELLIS,
     parent: Literal["approximation", "simplex", "gradient"] = "approximation",
     background: Background | None = None,
     **parent_options: Any,
@@ -147,7 +147,7 @@ def animate(
         head: a trained talking head.
         wave: (N,) mono waveform at 32 kHz (:func:`facetorch.io.audio.load_audio`), or its
             consecutive pieces (:func:`facetorch.io.audio.stream_audio`), read once.
-        trellis: ``"dp"`` or ``"paper"`` (:meth:`TalkingHead.animate`).
+        trellis: ``"paper"`` or ``"dp"`` (:meth:`TalkingHead.animate`).
         parent: how the face is driven by the mouth (:func:`facetorch.animation.parent.fit_parent`).
         background: ``"still"``, ``"video"`` or None (:func:`background_for`; see the module notes).
         parent_options: passed to that method (e.g. ``max_iter``, ``prior``).
@@ -247,7 +247,7 @@ def animate_file(
     audio_path: str | os.PathLike,
     out_mp4: str | os.PathLike,
     out_npz: str | os.PathLike | None = None,
-    trellis: Literal["paper", "dp"] = "dp",
+    trellis: Literal["paper", "dp"] = TRELLIS,
     parent: Literal["approximation", "simplex", "gradient"] = "approximation",
     progress: bool = False,
     background: Background | None = None,
