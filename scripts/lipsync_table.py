@@ -84,6 +84,13 @@ def _clip_stats(values: list[float]) -> tuple[float, float]:
     return mean, statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else float("nan")
 
 
+def _json_number(v: float | list[float]) -> float | list | None:
+    """Rounded for the JSON line; NaN (no score) as null, for strict JSON."""
+    if isinstance(v, list):
+        return [_json_number(x) for x in v]
+    return None if math.isnan(v) else round(v, 4)
+
+
 def _fmt(value: float, digits: int) -> str:
     return "—" if math.isnan(value) else f"{value:.{digits}f}"
 
@@ -101,6 +108,7 @@ def grid_table(args: argparse.Namespace, options: dict) -> None:
             mean, se = _clip_stats(result.clip_opening_r[method])
             figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean)
             methods[method] = dict(zip(COLUMNS, figures_of, strict=True))
+            methods[method]["clips"] = result.clip_opening_r[method]  # per clip, for paired differences
         figures.append(
             {
                 "data": data,
@@ -142,10 +150,8 @@ def grid_table(args: argparse.Namespace, options: dict) -> None:
                 f"{_fmt(s['landmark_px'], 2)} | {_fmt(s['landmark_rel'], 3)} | {_fmt(s['c_r_mean'], 3)} |"
             )
     info = {"table": "lipsync-grid", "options": options, "weight": args.weight, "window": args.window}
-    for f in figures:  # strict JSON: no score is null
-        f["methods"] = {
-            m: {k: None if math.isnan(v) else round(v, 4) for k, v in s.items()} for m, s in f["methods"].items()
-        }
+    for f in figures:
+        f["methods"] = {m: {k: _json_number(v) for k, v in s.items()} for m, s in f["methods"].items()}
     print(json.dumps({**info, "rows": figures}))
 
 
