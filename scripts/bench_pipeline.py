@@ -21,6 +21,7 @@ Other processes on the machine inflate wall times (and two-thread runs most): th
 average is printed with the figures.
 
     .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2] [--trellis dp|paper]
+        [--background still|video]
 
 The LAST printed line is one JSON object with the figures.
 """
@@ -179,12 +180,12 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
     print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
 
 
-def _child(model: str, audio: str, out: str, threads: int, trellis: str) -> None:
+def _child(model: str, audio: str, out: str, threads: int, trellis: str, background: str | None) -> None:
     torch.set_num_threads(threads)
     from facetorch.pipeline import animate_file
 
     cpu = time.process_time()
-    summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis)
+    summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis, background=background)
     summary["cpu_s"] = time.process_time() - cpu
     summary["peak_rss_mb"] = _peak_rss_mb()
     with np.load(Path(out).with_suffix(".npz")) as arrays:
@@ -233,13 +234,19 @@ def main() -> None:
     p.add_argument("--train-seconds", type=float, default=30.0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--trellis", choices=["dp", "paper"], default="dp", help="trellis of the end-to-end runs")
+    p.add_argument(
+        "--background",
+        choices=["still", "video"],
+        default=None,
+        help="background of the end-to-end runs (default: the model's)",
+    )
     p.add_argument("--no-breakdown", action="store_true", help="only the end-to-end runs")
     p.add_argument("--child", nargs=3, metavar=("MODEL", "AUDIO", "OUT"), help=argparse.SUPPRESS)
     p.add_argument("--breakdown-child", nargs=3, metavar=("MODEL", "AUDIO", "FOLDER"), help=argparse.SUPPRESS)
     p.add_argument("--encoder-child", nargs=3, metavar=("AUDIO", "OUT", "FRAMES"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
-        return _child(*args.child, args.threads, args.trellis)
+        return _child(*args.child, args.threads, args.trellis, args.background)
     if args.breakdown_child:
         return _breakdown_child(*args.breakdown_child, args.threads)
     if args.encoder_child:
@@ -248,6 +255,7 @@ def main() -> None:
 
     model = _model(args.train_seconds)
     threads = ["--threads", str(args.threads), "--trellis", args.trellis]
+    threads += ["--background", args.background] if args.background else []
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
