@@ -168,7 +168,8 @@ def test_grid_clips_import_whole_with_their_mp2_sound(real):
     corpus = Corpus.from_videos(videos, grid / "landmarks")
     assert [(c.name, c.n_frames) for c in corpus.clips] == [(v.stem, 75) for v in videos]
     assert corpus.clips[1].start == 75 and corpus.audio.shape[0] == 150 * SAMPLE_RATE // 25
-    assert float(corpus.clip_audio(0)[-600:].abs().max()) == 0.0  # the 0.022 s (704 samples) of padding
+    # the 0.022 s (704 samples) of padding: written as zeros, so exactly zero (bitwise is the contract)
+    assert float(corpus.clip_audio(0)[-600:].abs().max()) == 0.0
     assert float(corpus.clip_audio(0)[-2000:-800].abs().max()) > 0.0  # ... and the sound up to it
 
 
