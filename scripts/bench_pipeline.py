@@ -101,7 +101,7 @@ def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]
     return result
 
 
-def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
+def _breakdown_child(model: str, audio: str, folder: str, threads: int, trellis: str, background: str | None) -> None:
     """Each stage of animate_file on its own, in the order the job runs them."""
     torch.set_num_threads(threads)
     import av
@@ -126,7 +126,7 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int) -> None:
             "parent approximation",
             lambda: fit_parent("approximation", head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat),
         )
-        anim = animate(head, wave)
+        anim = animate(head, wave, trellis=trellis, background=background)
         sample: list[torch.Tensor] = []
 
         def render_all(workers: int) -> None:
@@ -248,7 +248,7 @@ def main() -> None:
     if args.child:
         return _child(*args.child, args.threads, args.trellis, args.background)
     if args.breakdown_child:
-        return _breakdown_child(*args.breakdown_child, args.threads)
+        return _breakdown_child(*args.breakdown_child, args.threads, args.trellis, args.background)
     if args.encoder_child:
         audio, out, frames = args.encoder_child
         return _encoder_child(audio, out, int(frames), args.threads)
