@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from facetorch.animation.blend import match_seam
+from facetorch.animation.blend import _jacobi, detail_layer, match_seam, ring_mask
 from facetorch.animation.plates import STABLE_POINTS, Plates, landmark_steps, on_plates, plate_pose
 from facetorch.animation.render import render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
@@ -201,3 +201,35 @@ def test_match_seam_is_the_membrane_of_the_ring_difference():
     assert torch.allclose(
         match_seam(face, frame, alpha, ring=2)[0, :, 10:30, 10:38], torch.full((3, 20, 28), 0.1), atol=0.02
     )
+
+
+@pytest.mark.parametrize("ring", [1, 3])
+def test_ring_mask_is_the_inside_within_ring_px_of_an_outside_pixel(ring):
+    torch.manual_seed(ring)
+    alpha = (torch.rand(2, 1, 17, 23) < 0.7).float()
+    inside = alpha > 0.5
+    brute = torch.zeros_like(alpha)
+    for b, y, x in inside[:, 0].nonzero().tolist():  # the image's own border does not count as outside
+        window = inside[b, 0, max(y - ring, 0) : y + ring + 1, max(x - ring, 0) : x + ring + 1]
+        brute[b, 0, y, x] = float(not bool(window.all()))
+    assert torch.equal(ring_mask(alpha, ring), brute)  # {0, 1} values: exact
+
+
+def test_jacobi_sweeps_are_the_replicate_padded_four_neighbour_mean():
+    torch.manual_seed(0)
+    u, value = torch.rand(2, 3, 9, 7, dtype=torch.float64), torch.rand(2, 3, 9, 7, dtype=torch.float64)
+    known = torch.rand(2, 1, 9, 7) < 0.3
+    expected = u
+    for _ in range(5):
+        p = torch.nn.functional.pad(expected, (1, 1, 1, 1), mode="replicate")
+        mean = (p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2] + p[..., 1:-1, 2:]) / 4
+        expected = torch.where(known, value, mean)
+    assert torch.allclose(_jacobi(u, value, known, 5), expected, rtol=0, atol=1e-12)
+
+
+def test_detail_layer_is_linear():
+    torch.manual_seed(0)
+    a, b = torch.rand(2, 3, 30, 30, dtype=torch.float64), torch.rand(2, 3, 30, 30, dtype=torch.float64)
+    w = torch.rand(2, 1, 30, 30, dtype=torch.float64)
+    # what the renderer relies on: D(a) - D(lerp(a, b, w)) = D(w (a - b))
+    assert torch.allclose(detail_layer(a, 2.0) - detail_layer(torch.lerp(a, b, w), 2.0), detail_layer(w * (a - b), 2.0))

@@ -38,16 +38,25 @@ _SWEEPS = 30
 def ring_mask(alpha: torch.Tensor, ring: int) -> torch.Tensor:
     """(B, 1, H, W) {0, 1}: pixels with ``alpha > 0.5`` that lie within ``ring`` px of its outside."""
     inside = (alpha > 0.5).to(alpha.dtype)
-    eroded = 1 - F.max_pool2d(1 - inside, 2 * ring + 1, stride=1, padding=ring)
-    return inside - eroded
+    size = 2 * ring + 1  # a square window's maximum is its rows' maximum of its columns' maximum
+    outside = F.max_pool2d(1 - inside, (size, 1), stride=1, padding=(ring, 0))
+    outside = F.max_pool2d(outside, (1, size), stride=1, padding=(0, ring))
+    return inside - (1 - outside)
 
 
 def _jacobi(u: torch.Tensor, value: torch.Tensor, known: torch.Tensor, sweeps: int) -> torch.Tensor:
     """Sweeps of u ← mean of its 4 neighbours (borders replicated), held at ``value`` where ``known``."""
-    for _ in range(sweeps):
-        p = F.pad(u, (1, 1, 1, 1), mode="replicate")
-        mean = (p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2] + p[..., 1:-1, 2:]) / 4
-        u = torch.where(known, value, mean)
+    mean = torch.empty_like(u)
+    for _ in range(sweeps):  # the four shifted neighbours summed in place, as a replicate pad would give them
+        mean[..., 1:, :] = u[..., :-1, :]
+        mean[..., :1, :] = u[..., :1, :]
+        mean[..., :-1, :] += u[..., 1:, :]
+        mean[..., -1:, :] += u[..., -1:, :]
+        mean[..., :, 1:] += u[..., :, :-1]
+        mean[..., :, :1] += u[..., :, :1]
+        mean[..., :, :-1] += u[..., :, 1:]
+        mean[..., :, -1:] += u[..., :, -1:]
+        u = torch.where(known, value, mean / 4)
     return u
 
 

@@ -198,9 +198,11 @@ def _paint(
     if seam is not None:
         base = base.expand_as(colour)
         colour = colour + match_seam(colour, base, weight, seam.ring, tolerance=0.15 * 255)
-        if seam.detail > 0:  # the face's detail layer read off its composite, so the outline makes no edge
-            face_detail = detail_layer(torch.lerp(base, colour, weight), seam.detail)
-            colour = colour + image[:, 4:5].clamp(0, 1) * (detail_layer(base, seam.detail) - face_detail)
+        if seam.detail > 0:
+            # under's detail less that of the composite (so the outline makes no edge); the layer is
+            # linear: D(base) − D(lerp(base, colour, weight)) = D(weight · (base − colour)), one blur
+            detail = detail_layer(weight * (base - colour), seam.detail)
+            colour = colour + image[:, 4:5].clamp(0, 1) * detail
         colour = colour.clamp_(0.5, 255.5)
     canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(torch.lerp(base.expand_as(colour), colour, weight))
 
