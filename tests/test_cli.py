@@ -36,6 +36,16 @@ def test_every_subcommand_explains_itself(capsys):
         assert f"usage: facetorch {name}" in out and "example:\n  facetorch " + name in out
 
 
+def test_help_states_the_corpus_length_tolerance(capsys):
+    # cli spells the tolerance out so that --help imports no torch: it must stay the corpus's own
+    from facetorch import cli
+    from facetorch.io import corpus
+
+    assert cli.LENGTH_TOLERANCE == corpus.LENGTH_TOLERANCE
+    assert main(["import", "--help"]) == 0
+    assert f"up to {corpus.LENGTH_TOLERANCE} frames" in " ".join(capsys.readouterr().out.split())
+
+
 def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys):
     missing = tmp_path / "nothing.mp4"
     status = main(
