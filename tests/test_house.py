@@ -21,6 +21,9 @@ MAX_LINES = 600
 MAX_DOCSTRING_LINES = 25
 ROLE = re.compile(r":(?:func|class|meth|data|attr|mod|exc|obj):`~?(facetorch(?:\.\w+)+)`")
 """A Sphinx cross reference to a facetorch object, e.g. ``:func:`~facetorch.appearance.warp.to_reference```."""
+RELATIVE = re.compile(r":(?:func|class|meth|data|attr|mod|exc|obj):`~?((?!facetorch\.)[A-Za-z_][\w.]*)`")
+"""A cross reference written relative to where it stands, e.g. ``:meth:`fit``` in a class, ``:func:`match_seam```."""
+THIRD_PARTY = ("torch", "kornia", "numpy", "scipy", "av")
 LAYERS = {"core": 0, "errors": 0, "io": 1, "appearance": 2, "speech": 3, "animation": 4}
 """Rank of each layer (a top-level room); anything else is the product, on top (README: Architecture)."""
 PRODUCT = 5
@@ -68,6 +71,58 @@ def _resolves(dotted: str) -> bool:
     return False
 
 
+def _class_docstrings(tree: ast.Module) -> list[tuple[str, ast.ClassDef | None]]:
+    """Every docstring of the module with the class it stands in (None outside a class)."""
+    found: list[tuple[str, ast.ClassDef | None]] = []
+
+    def visit(node: ast.AST, cls: ast.ClassDef | None) -> None:
+        for child in ast.iter_child_nodes(node):
+            if (
+                isinstance(child, ast.Expr)
+                and isinstance(child.value, ast.Constant)
+                and isinstance(child.value.value, str)
+            ):
+                found.append((child.value.value, cls))
+            visit(child, child if isinstance(child, ast.ClassDef) else cls)
+
+    visit(tree, None)
+    return found
+
+
+def _instance_attributes(cls: ast.ClassDef) -> set[str]:
+    """Names a class's methods assign as ``self.name = ...`` (attributes no class attribute shows)."""
+    return {
+        target.attr
+        for node in ast.walk(cls)
+        if isinstance(node, (ast.Assign, ast.AnnAssign))
+        for target in (node.targets if isinstance(node, ast.Assign) else [node.target])
+        if isinstance(target, ast.Attribute) and isinstance(target.value, ast.Name) and target.value.id == "self"
+    }
+
+
+def _resolves_relative(target: str, module: object, cls: ast.ClassDef | None) -> bool:
+    """Whether a relative reference names an object as Sphinx would look for it: in the enclosing
+    class (its attributes, annotations or ``self.x`` assignments), then in the module's namespace
+    (imported names included), then, for ``torch.…`` and the like, in that library."""
+
+    def lookup(obj: object, parts: list[str]) -> bool:
+        for i, attr in enumerate(parts):
+            if not hasattr(obj, attr):
+                annotated = any(attr in vars(c).get("__annotations__", {}) for c in getattr(obj, "__mro__", ()))
+                return annotated and i == len(parts) - 1
+            obj = getattr(obj, attr)
+        return True
+
+    parts = target.split(".")
+    if cls is not None and (
+        lookup(getattr(module, cls.name), parts) or parts == [parts[0]] and parts[0] in _instance_attributes(cls)
+    ):
+        return True
+    if lookup(module, parts):
+        return True
+    return parts[0] in THIRD_PARTY and lookup(importlib.import_module(parts[0]), parts[1:])
+
+
 def _rank(module: str) -> int:
     parts = module.split(".")
     return LAYERS.get(parts[1], PRODUCT) if len(parts) > 1 else PRODUCT
@@ -81,6 +136,13 @@ def test_the_rules_see_the_whole_package():
     assert _resolves("facetorch.model.TalkingHead.train_c")  # an annotated buffer
     for wrong in ("facetorch.warp.to_reference", "facetorch.appearance.warp.no_such", "facetorch.model.estimate_lag"):
         assert not _resolves(wrong), wrong
+    pca, region = importlib.import_module("facetorch.core.pca"), importlib.import_module("facetorch.animation.region")
+    classes = {c.name: c for p in MODULES for c in ast.walk(_tree(p)) if isinstance(c, ast.ClassDef)}
+    assert _resolves_relative("fit", pca, classes["PCA"]) and _resolves_relative("torch.nn.functional.pad", pca, None)
+    assert _resolves_relative("paste_pixels", region, classes["LeafRegion"])  # assigned in __init__
+    for wrong in ("no_such", "fit.no_such", "torch.no_such"):
+        assert not _resolves_relative(wrong, pca, classes["PCA"]), wrong
+    assert RELATIVE.findall(":meth:`fit` and :func:`~torch.where`, not :func:`facetorch.x`") == ["fit", "torch.where"]
     assert ROLE.findall("see :func:`~facetorch.a.b` and :class:`facetorch.c.D`, not ``facetorch.e``") == [
         "facetorch.a.b",
         "facetorch.c.D",
@@ -110,6 +172,19 @@ def test_every_cross_reference_in_a_docstring_names_a_real_object():
         }
     )
     assert not broken, "cross references to nothing:\n" + "\n".join(broken)
+
+
+def test_every_relative_cross_reference_names_a_real_object():
+    broken = sorted(
+        {
+            f"{_name(p)}{f' ({cls.name})' if cls else ''}: {target}"
+            for p in MODULES
+            for doc, cls in _class_docstrings(_tree(p))
+            for target in RELATIVE.findall(doc)
+            if not _resolves_relative(target, importlib.import_module(_name(p)), cls)
+        }
+    )
+    assert not broken, "relative cross references to nothing:\n" + "\n".join(broken)
 
 
 def test_every_public_name_of_the_package_resolves():

@@ -428,7 +428,7 @@ class Hierarchy(BufferModule):
             max_components: at most this many components in every PCA (None: no cap).
                 Hue and saturation textures are dominated by quantisation noise where
                 colour is flat, so a high variance fraction would need nearly one
-                component per frame; :attr:`PCA.explained_variance_ratio` tells what
+                component per frame; :attr:`~facetorch.core.pca.PCA.explained_variance_ratio` tells what
                 each model reached.
             progress: tqdm bars over the texture extraction.
             root: region of the root node.
