@@ -60,6 +60,9 @@ def _terminate(signum: int, frame: object) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit status (0 success, 2 error, 130 interrupted, 141 closed
     output, 143 terminated)."""
+    # read when torch loads (after this): OpenMP's threads sleep between parallel regions instead of
+    # spinning, which on a busy machine makes the many small operations many times slower (README: speed)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import torch
@@ -17,6 +18,14 @@ from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.synthetic import VERSION, make_corpus
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
+
+
+def openmp_as_the_cli() -> str:
+    """Run this script under the OpenMP wait policy that ``facetorch``'s command line sets
+    (``PASSIVE`` unless ``OMP_WAIT_POLICY`` is given): re-executes it once if unset. Returns the policy."""
+    if "OMP_WAIT_POLICY" not in os.environ:  # read when torch loads: too late to set in this process
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+    return os.environ["OMP_WAIT_POLICY"]
 
 
 def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int = 0) -> Corpus:

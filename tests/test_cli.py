@@ -4,6 +4,7 @@ nothing behind; import and synth write loadable corpora; --help states defaults,
 from __future__ import annotations
 
 import importlib.util
+import os
 import signal
 import subprocess
 import sys
@@ -362,6 +363,28 @@ def test_sigterm_midway_is_status_143_and_leaves_no_temporary(tmp_path):
     _, err = run.communicate(timeout=30)
     assert run.returncode == 143 and err.endswith("facetorch: error: terminated\n")
     assert list(tmp_path.iterdir()) == []
+
+
+_WAIT_POLICY = """
+import os, sys
+from facetorch.cli import main
+assert "torch" not in sys.modules  # the command loads torch, after main has set the policy
+main(["synth", sys.argv[1], "--seconds", "0.2", "--size", "32"])
+assert "torch" in sys.modules
+print(os.environ.get("OMP_WAIT_POLICY"))
+"""
+
+
+@pytest.mark.parametrize("given, expected", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_the_command_line_lets_openmp_threads_sleep_unless_told(tmp_path, given, expected):
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    run = subprocess.run(
+        [sys.executable, "-c", _WAIT_POLICY, str(tmp_path / "c")], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.splitlines()[-1] == expected
 
 
 # --- errors name the file ------------------------------------------------------------------------
