@@ -174,17 +174,25 @@ def trellis_paper(
 
     The sum over the previous column depends on no choice: with that column's size r, mean μ
     and scatter S it is ``tr(Σ_A⁻¹(Q_t) S) + r (c_j − μ)ᵀ Σ_A⁻¹(Q_t) (c_j − μ)``, evaluated once
-    per distinct pair (Q_{t−1}, Q_t).
+    per distinct pair (Q_{t−1}, Q_t): the trace from the states' scatters and precisions, the
+    quadratic as ``|z_j + δ|²`` from column Q_t's whitened keys z_j and the whitened shift of
+    the means δ = (μ_{Q_t} − μ) W, so a pair costs (column size × dc), not × dc².
     """
     tr = _prepare(states, lengths, speech, allocation)
     pairs, pair_of = _pairs(tr.states, len(tr.cols.counts))
     k_prev, k_cur = pairs.unbind(-1)
-    # closed form of Σ_i d_A over the previous column, per pair: tr(A S) + r (c_j − μ)ᵀ A (c_j − μ)
-    prev_centre = tr.app_centre[k_prev]
-    white = _whiten(tr.train_app, tr.cols.members[k_prev], prev_centre, tr.app_white[k_cur])  # (U, P, dc)
-    trace = white.pow(2).sum((1, 2))  # tr(A S) = Σ_i |(c_i − μ) L|²
-    offset = _whiten(tr.train_app, tr.cols.members[k_cur], prev_centre, tr.app_white[k_cur])
-    spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * offset.pow(2).sum(-1)  # (U, P)
+    present = (tr.cols.members >= 0)[..., None]
+    centred = (tr.train_app[tr.cols.members.clamp_min(0)] - tr.app_centre[:, None]) * present  # (K, P, dc)
+    scatter = centred.transpose(1, 2) @ centred  # (K, dc, dc)
+    precision = tr.app_white @ tr.app_white.transpose(1, 2)  # Σ_A⁻¹ = W Wᵀ
+    trace = (precision[k_cur] * scatter[k_prev]).sum((1, 2))  # (U,) tr(A S)
+    shift = ((tr.app_centre[k_cur] - tr.app_centre[k_prev])[:, None] @ tr.app_white[k_cur])[:, 0]  # (U, dc) δ
+    quad = torch.empty(len(pairs), tr.app_keys.shape[1], dtype=trace.dtype, device=trace.device)
+    for state in torch.unique(k_cur).tolist():
+        rows = torch.nonzero(k_cur == state).flatten()
+        keys, d = tr.app_keys[state], shift[rows]  # (P, dc), (u, dc)
+        quad[rows] = (keys.pow(2).sum(-1) + 2 * d @ keys.T + d.pow(2).sum(-1, keepdim=True)).clamp_min(0)
+    spread = trace[:, None] + tr.cols.counts[k_prev][:, None] * quad  # (U, P)
     parts = []
     for t0, t1 in tr.blocks():
         factor = spread[pair_of[:, t0:t1]]  # (B, S, P)
