@@ -38,7 +38,7 @@ from .core.rates import SPEECH_RATE, resample_frames
 from .errors import InputError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.layout import mouth_opening
-from .model import TalkingHead
+from .model import DP_BEAM, TalkingHead
 from .speech.phones import openness, phones_available
 
 __all__ = [
@@ -252,14 +252,20 @@ def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
 
 
 def evaluate(
-    head: TalkingHead, corpus: Corpus, weight: float = 1.0, window: int = 5, baselines: bool = True
+    head: TalkingHead,
+    corpus: Corpus,
+    weight: float = 1.0,
+    window: int = 5,
+    baselines: bool = True,
+    beam: int | None = DP_BEAM,
 ) -> Evaluation:
     """Drive the model with a held-out corpus's audio and score its mouth against the recording.
 
     Args:
         head: a trained model.
         corpus: a held-out recording of the same speaker with landmarks.
-        weight, window: the ``dp`` trellis weight and the smoothing window (as in :meth:`TalkingHead.animate`).
+        weight, window, beam: the ``dp`` trellis weight, the smoothing window and the ``dp`` beam
+            (as in :meth:`TalkingHead.animate`; None: the exact programme).
         baselines: also score :func:`baselines_available`.
 
     Returns:
@@ -295,7 +301,9 @@ def evaluate(
         if rows.numel() == 0 or wave.numel() < max(SAMPLE_RATE / head.fps, SAMPLE_RATE // SPEECH_RATE):
             continue  # nothing to score, or too short to analyse
         driven.append((clip.name, at))
-        for name, c in _clip_results(head, wave, clip.n_frames, rows, weight, window, ridge, means, fallback).items():
+        for name, c in _clip_results(
+            head, wave, clip.n_frames, rows, weight, window, beam, ridge, means, fallback
+        ).items():
             results.setdefault(name, []).append(c)
     keep = torch.cat([at for _, at in driven])
     truth_c, truth_shape = truth_c[keep], truth_shape[keep]
@@ -337,6 +345,7 @@ def _clip_results(
     rows: Tensor,
     weight: float,
     window: int,
+    beam: int | None,
     ridge: RidgeRegression | None,
     means: Tensor | None,
     fallback: dict[str, int],
@@ -349,7 +358,7 @@ def _clip_results(
 
     results: dict[str, Tensor] = {}
     for method in ("paper", "dp"):
-        anim = head.animate_speech(b_s, n_video, method, weight=weight, window=window)
+        anim = head.animate_speech(b_s, n_video, method, weight=weight, window=window, beam=beam)
         results[method] = anim.mouth_c[rows]
         fallback[method] += anim.n_fallback
     if ridge is not None and means is not None:

@@ -3,7 +3,11 @@
 Default (synthetic): a model trained on a 3-minute synthetic corpus at 64 px (corpus and model
 cached under /tmp; training is not timed) driven by 3 minutes of audio (the corpus's own, so
 every state's column is full size: the slow case). ``--model M.pt --audio A`` times a real
-model instead (e.g. trained on 8 minutes of GRID s1, ``facetorch train``) on real speech.
+model instead on real speech. ``--grid``: the 8-minute GRID s1 model that
+``scripts/bench_train.py`` leaves (unless ``--model``) driven by ``--grid-seconds`` of held-out
+GRID speech (the clips 4, 9, 14, … that training left out, concatenated); ``--holdout`` also
+scores the ``dp`` trellis with its beam and exact on all 40 held-out clips (opening r,
+:func:`facetorch.evaluate.evaluate`, with ``paper`` as the reference).
 
 Timed per stage (best of ``--repeat``): speech parameters (MFCC → CMN → PCA, phones if the
 model has them), the λS Viterbi decode, and the whole ``TalkingHead.animate`` call with each
@@ -17,6 +21,7 @@ whose chosen training mouth differs.
 
     .venv/bin/python scripts/bench_animate.py [--seconds 180] [--repeat 3]
     .venv/bin/python scripts/bench_animate.py --model grid8.pt --audio speech30s.wav --repeat 1
+    .venv/bin/python scripts/bench_animate.py --grid [--grid-seconds 30] [--holdout]
 
 The whole ``facetorch animate`` job (face, rendering, H.264 + AAC at 256 × 256, and the hour's
 memory) is measured by ``scripts/bench_pipeline.py``.
@@ -28,16 +33,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
+from pathlib import Path
 
 import torch
-from _corpora import CACHE, synthetic_corpus
+from _corpora import CACHE, imported_corpus, openmp_as_the_cli, synthetic_corpus
 
 from facetorch.errors import ModelFileError
-from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack
+from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack, evaluate
 from facetorch.io.audio import load_audio
 from facetorch.model import DP_BEAM, FORMAT_VERSION, TalkingHead
 from facetorch.synthetic import VERSION
+
+GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1"
+HOLDOUT_EVERY = 5
+GRID_MODEL = CACHE / "models" / f"bench-train-grid_s1-8min-model{FORMAT_VERSION}.pt"
+"""What ``scripts/bench_train.py`` leaves: ``facetorch train`` on the 160 clips not held out."""
 
 
 def best(fn, repeat: int) -> float:
@@ -49,6 +61,29 @@ def best(fn, repeat: int) -> float:
     return min(times)
 
 
+def held_out_speech(seconds: float) -> torch.Tensor:
+    """The held-out GRID s1 clips (every ``HOLDOUT_EVERY``-th, in order) concatenated up to ``seconds``."""
+    videos = sorted((GRID / "video").glob("*.mpg"))[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY]
+    waves, total = [], 0
+    for video in videos:
+        if total >= seconds * 32000:
+            break
+        waves.append(load_audio(video)[0])
+        total += waves[-1].numel()
+    return torch.cat(waves)[: round(seconds * 32000)]
+
+
+def holdout_scores(head: TalkingHead) -> dict[str, float]:
+    """Opening r on the 40 held-out GRID clips: ``paper``, ``dp`` with the beam and exact ``dp``."""
+    corpus = imported_corpus("grid_s1", sorted((GRID / "video").glob("*.mpg")), GRID / "landmarks")
+    test = corpus.select_clips(range(HOLDOUT_EVERY - 1, len(corpus.clips), HOLDOUT_EVERY))
+    del corpus
+    with torch.inference_mode():
+        beam = evaluate(head, test, baselines=False).scores
+        exact = evaluate(head, test, baselines=False, beam=None).scores
+    return {"paper": beam["paper"].opening_r, "dp_beam": beam["dp"].opening_r, "dp_exact": exact["dp"].opening_r}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=180.0, help="synthetic: corpus and audio length")
@@ -56,9 +91,22 @@ def main() -> None:
     p.add_argument("--audio", help="the speech to animate (with --model; default: the synthetic corpus's)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--no-exact", action="store_true", help="skip the exact dp (slow with large models)")
+    p.add_argument("--grid", action="store_true", help="the 8-minute GRID s1 model on held-out GRID speech")
+    p.add_argument("--grid-seconds", type=float, default=30.0, help="--grid: seconds of held-out speech")
+    p.add_argument("--holdout", action="store_true", help="--grid: opening r of beam and exact dp, 40 clips")
     args = p.parse_args()
+    policy = openmp_as_the_cli()
     torch.set_num_threads(2)
-    if args.model:
+    t_load = float("nan")
+    if args.grid:
+        model = Path(args.model or GRID_MODEL)
+        if not model.is_file():
+            raise SystemExit(f"bench_animate: {model} is missing: run scripts/bench_train.py first (or --model)")
+        t_load = best(lambda: TalkingHead.load(model), args.repeat)
+        head = TalkingHead.load(model)
+        wave = held_out_speech(args.grid_seconds) if args.audio is None else load_audio(args.audio)[0]
+    elif args.model:
+        t_load = best(lambda: TalkingHead.load(args.model), args.repeat)
         head = TalkingHead.load(args.model)
         wave = load_audio(args.audio)[0]
     else:
@@ -89,11 +137,14 @@ def main() -> None:
             exact = head.animate(wave, trellis="dp", beam=None).trellis
             loss = float(beam.cost.sum() / exact.cost.sum() - 1)
             differ = float((beam.index != exact.index).float().mean())
+    scores = holdout_scores(head) if args.grid and args.holdout else {}
     n = head.dual.train_app.shape[0]
     print(
         f"model: {head.n_states} states, {n} training frames at 50 Hz (largest column {int(head.dual.counts.max())}); "
-        f"audio {seconds:.1f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}; beam {DP_BEAM}"
+        f"audio {seconds:.1f} s = {b_s.shape[1]} speech frames; threads {torch.get_num_threads()}; beam {DP_BEAM}; "
+        f"OMP_WAIT_POLICY {policy}; load average {os.getloadavg()[0]:.1f}"
     )
+    print(f"loading the model        {t_load:7.3f} s")
     print(f"speech parameters        {t_speech:7.3f} s")
     print(f"lambda_S Viterbi         {t_decode:7.3f} s")
     for name, t in (("dp, beam", t_beam), ("dp, exact", t_exact), ("paper", t_paper)):
@@ -104,11 +155,13 @@ def main() -> None:
     )
     print(f"peer state_means         {t_state:7.3f} s   beam dp / state_means = {t_beam / t_state:.1f}x")
     print(f"peer ridge               {t_ridge:7.3f} s   beam dp / ridge = {t_beam / t_ridge:.1f}x")
+    if scores:
+        print("held-out opening r, 40 GRID clips: " + ", ".join(f"{k} {v:.4f}" for k, v in scores.items()))
     print(
         json.dumps(
             {
                 "bench": "animate",
-                "model": args.model or "synthetic",
+                "model": str(model) if args.grid else args.model or "synthetic",
                 "audio_s": round(seconds, 1),
                 "train_frames_50hz": n,
                 "largest_column": int(head.dual.counts.max()),
@@ -126,6 +179,10 @@ def main() -> None:
                 "beam_frames_differ": round(differ, 4),
                 "state_means_s": round(t_state, 3),
                 "ridge_s": round(t_ridge, 3),
+                "load_s": round(t_load, 3),
+                "holdout_opening_r": {k: round(v, 4) for k, v in scores.items()},
+                "load_average": round(os.getloadavg()[0], 1),
+                "omp_wait_policy": policy,
             }
         )
     )

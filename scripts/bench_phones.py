@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
 import torch
+from _corpora import openmp_as_the_cli
 
 from facetorch.io.audio import load_audio
 from facetorch.speech.features import MFCC
@@ -41,6 +43,7 @@ def main() -> None:
     p.add_argument("--clips", type=int, default=20)
     p.add_argument("--repeat", type=int, default=3)
     args = p.parse_args()
+    policy = openmp_as_the_cli()
     torch.set_num_threads(2)
     waves = [load_audio(f)[0] for f in sorted(GRID.glob("*.mpg"))[: args.clips]]
     seconds = sum(w.numel() for w in waves) / 32000
@@ -48,7 +51,10 @@ def main() -> None:
     mfcc = MFCC()
     t_phones = best(lambda: [phone_features(w) for w in waves], args.repeat)
     t_mfcc = best(lambda: [mfcc(w) for w in waves], args.repeat)
-    print(f"{len(waves)} clips, {seconds:.1f} s of speech; threads {torch.get_num_threads()}")
+    print(
+        f"{len(waves)} clips, {seconds:.1f} s of speech; threads {torch.get_num_threads()}, OMP_WAIT_POLICY {policy}; "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
     print(f"phone features  {t_phones:7.3f} s   {seconds / t_phones:6.1f}x real time (target >= 10x)")
     ratio = t_phones / t_mfcc
     print(f"peer MFCC       {t_mfcc:7.3f} s   {seconds / t_mfcc:6.1f}x real time; phones / MFCC = {ratio:.1f}x")
@@ -61,6 +67,8 @@ def main() -> None:
                 "mfcc_s": round(t_mfcc, 3),
                 "realtime_phones": round(seconds / t_phones, 1),
                 "realtime_mfcc": round(seconds / t_mfcc, 1),
+                "load_average": round(os.getloadavg()[0], 1),
+                "omp_wait_policy": policy,
             }
         )
     )
