@@ -11,30 +11,42 @@ their shapes at that scale. Both directions are timed, at batch 1 and batch 64:
   re-triangulates the destination, so it is compared only on the pixels that both
   assign to the same three landmarks.
 
-Peers: scikit-image ``PiecewiseAffineTransform.from_estimate`` + ``warp`` (order 1), and
+Peers: scikit-image ``PiecewiseAffineTransform.from_estimate`` + ``warp`` (order 1),
 OpenCV per-triangle ``warpAffine`` of the bounding box + ``fillConvexPoly`` mask
-(anti-aliased, as the common face-morphing recipe does). The peers have no batch mode:
-they are called frame by frame. Ours (one call on the whole batch) and OpenCV (one pass
-over the batch) are timed in turn (30 rounds at batch 1, 7 at batch 64), and each keeps
-its best round, divided by the number of frames: interleaving exposes both to the same
-load, and the best round is the least disturbed one, so the ratio stays meaningful on a
-shared machine. scikit-image, far slower, gets its best of 2 passes over the first 8 frames.
-Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of
-our mask eroded by 2 px.
+(anti-aliased, as the common face-morphing recipe does), and a bare
+``torch.nn.functional.grid_sample`` over as many pixels as the warp fills (the frame's P
+mask pixels; for texture → image the pixels it paints), reading the same images at the
+same positions, precomputed: the floor of any warp that samples bilinearly. The peers
+have no batch mode: they are called frame by frame. Ours (one call on the whole batch),
+OpenCV (one pass over the batch), grid_sample and scikit-image (far slower: one pass over
+the first 8 frames) are timed in turn (30 rounds at batch 1, 7 at batch 64), and each keeps
+its best round, divided by its number of frames: interleaving exposes all to the same load,
+and the best round is the least disturbed one, so the ratios stay meaningful on a shared
+machine. Agreement is the max / mean absolute
+difference (images in [0, 1]) over the pixels of our mask eroded by 2 px.
+
+Targets (issue 16): at batch 1 at least 60x scikit-image and 2.5x OpenCV, at most 4x the
+bare grid_sample, in both directions; at batch 64 50x and 2x. ``--busy`` starts a second
+process spinning on one core for the whole run (the first line says so, with its pid),
+to show whether the figures hold when the machine is not idle.
 
 Threads: torch and OpenCV run with ``--threads`` (default 1); when torch's own default
 differs (it uses every core), ours is timed once more with that default, which is what a
 user gets without calling ``torch.set_num_threads``.
 
-Run: ``.venv/bin/python scripts/bench_warp.py`` (about a minute on 2 idle cores).
+Run: ``.venv/bin/python scripts/bench_warp.py [--busy] [--batch 1 64] [--threads 1]`` (about a
+minute on 2 idle cores).
 The last line is a JSON object with the figures.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -51,6 +63,8 @@ REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" /
 SIZE = 256
 FACE = 150.0
 DEFAULT_THREADS = torch.get_num_threads()
+TARGETS = {1: (60, 2.5, 4.0), 64: (50, 2.0, 4.0)}
+"""Per batch: at least this speed-up over scikit-image and OpenCV, at most this multiple of grid_sample."""
 
 
 def read_pts(path: Path) -> np.ndarray:
@@ -133,22 +147,120 @@ def interleaved(fns: dict, rounds: int) -> dict:
     return best
 
 
-def per_frame_ms(fn, items: list, rounds: int) -> float:
-    """A peer called frame by frame: best of ``rounds`` passes over ``items``, per frame."""
-    return best_ms(lambda: [fn(item) for item in items], rounds) / len(items)
-
-
 def agreement(ours: np.ndarray, theirs: np.ndarray, masks: np.ndarray) -> tuple[float, float]:
     inner = np.stack([binary_erosion(m, iterations=2) for m in masks])
     diff = np.abs(ours - theirs)[inner]
     return float(diff.max()), float(diff.mean())
 
 
-def measure_batch(
-    batch: int, photos: np.ndarray, shapes: np.ndarray, frame: ReferenceFrame, rng: np.random.Generator, threads: int
-) -> dict:
-    """Both directions at one batch size: our times, the peers', and the agreement with each."""
+def cover_positions(dst: torch.Tensor, frame: ReferenceFrame, size: tuple[int, int]) -> torch.Tensor:
+    """``(B, 1, n, 2)`` normalised texture positions that ``from_reference`` samples for the pixels it paints.
+
+    Brute force (barycentric coordinates of every covered pixel centre in its triangle), each
+    frame's list cycled to the batch's mean count ``n``, for the bare ``grid_sample`` peer.
+    """
+    index = rasterize(dst, frame.triangles, size)
+    h, w = frame.size
+    ref = frame.points.double()
+    lists = []
+    for b in range(dst.shape[0]):
+        ys, xs = torch.nonzero(index[b] >= 0, as_tuple=True)
+        tri = frame.triangles[index[b, ys, xs]]  # (n, 3)
+        v = dst[b].double()[tri]  # (n, 3, 2)
+        e1, e2, q = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0], torch.stack([xs, ys], 1).double() - v[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        l1 = (q[:, 0] * e2[:, 1] - q[:, 1] * e2[:, 0]) / det
+        l2 = (e1[:, 0] * q[:, 1] - e1[:, 1] * q[:, 0]) / det
+        lam = torch.stack([1 - l1 - l2, l1, l2], 1)
+        pos = (lam[:, :, None] * ref[tri]).sum(1) * torch.tensor([2 / (w - 1), 2 / (h - 1)]) - 1
+        lists.append(pos.float())
+    n = round(sum(len(p) for p in lists) / len(lists))
+    return torch.stack([p[torch.arange(n) % len(p)] for p in lists])[:, None]
+
+
+@contextlib.contextmanager
+def busy_core(enabled: bool):
+    """With ``enabled``, a second process spinning on one core for the duration (yields its pid)."""
+    if not enabled:
+        yield None
+        return
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it reach the run queue before the first timing
+        yield spinner.pid
+    finally:
+        spinner.kill()
+        spinner.wait()
+
+
+def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = False) -> dict:
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    photos, shapes = faces()
     mean = shapes.mean(0)
+    frame = ReferenceFrame.from_shape(torch.tensor(mean - mean.mean(0), dtype=torch.float32))
+    triangles = frame.triangles.numpy()
+    h, w = frame.size
+    with busy_core(busy) as spinner:
+        results: dict = {
+            "bench": "warp",
+            "frame": [h, w],
+            "pixels": frame.n_pixels,
+            "triangles": len(triangles),
+            "threads": {
+                "torch": torch.get_num_threads(),
+                "opencv": cv2.getNumThreads(),
+                "torch_default": DEFAULT_THREADS,
+            },
+            "busy": spinner is not None,
+            "load_average": list(os.getloadavg()),
+        }
+        print(
+            f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
+            f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
+            f"load average {os.getloadavg()[0]:.1f}"
+            + (f"; busy: a second process (pid {spinner}) spins on one core throughout" if spinner else "")
+        )
+        for batch in batches:
+            results[f"batch{batch}"] = row = bench_batch(batch, photos, shapes, mean, frame, rng)
+            for name, r in row.items():
+                sk_cmp = r["vs_skimage_max_mean"]
+                print(
+                    f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | "
+                    f"skimage {r['skimage_ms']:7.2f} ({r['speedup_vs_skimage']:6.1f}x) | "
+                    f"OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
+                    f"grid_sample {r['grid_sample_ms']:6.3f} (ours {r['ours_over_grid_sample']:4.2f}x) | "
+                    f"|diff| skimage max/mean {sk_cmp[0]:.2e}/{sk_cmp[1]:.2e}, "
+                    f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}"
+                )
+                if "ours_ms_default_threads" in r:
+                    print(
+                        f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame "
+                        f"with torch's default {DEFAULT_THREADS} threads"
+                    )
+        results["load_average_after"] = list(os.getloadavg())
+    met = []
+    for batch in batches:
+        for name, r in results[f"batch{batch}"].items():
+            sk, cv, gs = TARGETS[1 if batch == 1 else 64]
+            ok = r["speedup_vs_skimage"] >= sk and r["speedup_vs_opencv"] >= cv and r["ours_over_grid_sample"] <= gs
+            met.append(ok)
+            print(
+                f"batch {batch:2d} {name:14s} targets >= {sk}x scikit-image, >= {cv}x OpenCV, <= {gs}x grid_sample: "
+                + ("met" if ok else "NOT met")
+            )
+    results["targets_met"] = all(met)
+    print(f"load average now {os.getloadavg()[0]:.1f}")
+    print(json.dumps(results))
+    return results
+
+
+def bench_batch(
+    batch: int, photos: np.ndarray, shapes: np.ndarray, mean: np.ndarray, frame: ReferenceFrame, rng
+) -> dict:
+    """Both directions at ``batch`` frames: ours, OpenCV and ``grid_sample`` interleaved, scikit-image after."""
     ref_pts = frame.points.double().numpy()
     triangles = frame.triangles.numpy()
     h, w = frame.size
@@ -164,42 +276,39 @@ def measure_batch(
     n_sk = min(batch, 8)
     rounds = 30 if batch == 1 else 7
     row: dict = {}
+    sample = torch.nn.functional.grid_sample
 
-    # image → texture
+    # image → texture; the bare grid_sample reads the same images at the same P positions
+    to_grid = (frame.interpolation @ lm * torch.tensor([2 / (SIZE - 1), 2 / (SIZE - 1)]) - 1)[:, None]
     best = interleaved(
         {
             "ours": lambda: to_reference(images, lm, frame),
             "opencv": lambda: [opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)],
+            "grid_sample": lambda: sample(images, to_grid, mode="bilinear", align_corners=True),
+            "skimage": lambda: [skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)],
         },
         rounds,
     )
-    ours_to, cv_to = best["ours"] / batch, best["opencv"] / batch
-    sk_to = per_frame_ms(lambda b: skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)), list(range(n_sk)), 2)
     sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
     cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
     ref_mask = np.broadcast_to(frame.mask.numpy(), (batch, h, w))
-    row["to_reference"] = {
-        "ours_ms": ours_to,
-        "skimage_ms": sk_to,
-        "opencv_ms": cv_to,
-        "speedup_vs_skimage": sk_to / ours_to,
-        "speedup_vs_opencv": cv_to / ours_to,
-        "vs_skimage_max_mean": agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk]),
-        "vs_opencv_max_mean": agreement(tex_np, cv_out, ref_mask),
-    }
+    row["to_reference"] = figures(best, batch, n_sk)
+    row["to_reference"]["vs_skimage_max_mean"] = agreement(tex_np[:n_sk], sk_out, ref_mask[:n_sk])
+    row["to_reference"]["vs_opencv_max_mean"] = agreement(tex_np, cv_out, ref_mask)
 
-    # texture → image
+    # texture → image; the bare grid_sample reads the same textures at as many positions as we paint pixels
+    from_grid = cover_positions(dst, frame, (SIZE, SIZE))
     best = interleaved(
         {
             "ours": lambda: from_reference(tex, dst, frame, (SIZE, SIZE)),
             "opencv": lambda: [
                 opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)
             ],
+            "grid_sample": lambda: sample(tex, from_grid, mode="bilinear", align_corners=True),
+            "skimage": lambda: [skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)],
         },
         rounds,
     )
-    ours_from, cv_from = best["ours"] / batch, best["opencv"] / batch
-    sk_from = per_frame_ms(lambda b: skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)), list(range(n_sk)), 2)
     out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
     out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
     # scikit-image re-triangulates the destination (scipy Delaunay of dst): compare only the
@@ -214,17 +323,16 @@ def measure_batch(
         same[b] = ((theirs == ours_tri).all(1) & (index[b].reshape(-1) >= 0)).reshape(SIZE, SIZE)
     sk_out = np.stack([skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)])
     cv_out = np.stack([opencv_warp(tex_np[b], ref_pts, dst_np[b], triangles, (SIZE, SIZE)) for b in range(batch)])
-    row["from_reference"] = {
-        "ours_ms": ours_from,
-        "skimage_ms": sk_from,
-        "opencv_ms": cv_from,
-        "speedup_vs_skimage": sk_from / ours_from,
-        "speedup_vs_opencv": cv_from / ours_from,
-        "vs_skimage_max_mean": agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same),
-        "vs_opencv_max_mean": agreement(out_np, cv_out, mask_np),
-        "share_of_pixels_compared_with_skimage": float((mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)),
-    }
-    if DEFAULT_THREADS != threads:  # what a user gets without choosing a thread count
+    row["from_reference"] = figures(best, batch, n_sk)
+    row["from_reference"]["vs_skimage_max_mean"] = agreement(out_np[:n_sk], sk_out, mask_np[:n_sk] & same)
+    row["from_reference"]["vs_opencv_max_mean"] = agreement(out_np, cv_out, mask_np)
+    row["from_reference"]["share_of_pixels_compared_with_skimage"] = float(
+        (mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)
+    )
+    row["from_reference"]["grid_sample_pixels"] = int(from_grid.shape[2])
+    row["to_reference"]["grid_sample_pixels"] = frame.n_pixels
+    if DEFAULT_THREADS != torch.get_num_threads():  # what a user gets without choosing a thread count
+        threads = torch.get_num_threads()
         torch.set_num_threads(DEFAULT_THREADS)
         row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
         row["from_reference"]["ours_ms_default_threads"] = (
@@ -234,63 +342,19 @@ def measure_batch(
     return row
 
 
-def main(threads: int = 1) -> dict:
-    torch.set_num_threads(threads)
-    cv2.setNumThreads(threads)
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    photos, shapes = faces()
-    mean = shapes.mean(0)
-    frame = ReferenceFrame.from_shape(torch.tensor(mean - mean.mean(0), dtype=torch.float32))
-    triangles = frame.triangles.numpy()
-    h, w = frame.size
-    results: dict = {
-        "bench": "warp",
-        "frame": [h, w],
-        "pixels": frame.n_pixels,
-        "triangles": len(triangles),
-        "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads(), "torch_default": DEFAULT_THREADS},
-        "load_average": list(os.getloadavg()),
+def figures(best: dict, batch: int, n_skimage: int) -> dict:
+    """Per-frame times of one direction (scikit-image ran on ``n_skimage`` frames a round) and our speed-ups."""
+    ours, opencv, bare = (best[k] / batch for k in ("ours", "opencv", "grid_sample"))
+    skimage_ms = best["skimage"] / n_skimage
+    return {
+        "ours_ms": ours,
+        "skimage_ms": skimage_ms,
+        "opencv_ms": opencv,
+        "grid_sample_ms": bare,
+        "speedup_vs_skimage": skimage_ms / ours,
+        "speedup_vs_opencv": opencv / ours,
+        "ours_over_grid_sample": ours / bare,
     }
-    print(
-        f"reference frame {h}x{w}, {frame.n_pixels} pixels, {len(triangles)} triangles; "
-        f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, "
-        f"load average {os.getloadavg()[0]:.1f}"
-    )
-    for batch in (1, 64):
-        row = measure_batch(batch, photos, shapes, frame, rng, threads)
-        results[f"batch{batch}"] = row
-        for name, r in row.items():
-            sk_max, sk_mean = r["vs_skimage_max_mean"] or (float("nan"), float("nan"))
-            print(
-                f"batch {batch:2d} {name:14s} ours {r['ours_ms']:7.3f} ms/frame | skimage {r['skimage_ms']:7.2f} "
-                f"({r['speedup_vs_skimage']:6.1f}x) | OpenCV {r['opencv_ms']:6.2f} ({r['speedup_vs_opencv']:5.1f}x) | "
-                f"|diff| skimage max/mean {sk_max:.2e}/{sk_mean:.2e}, "
-                f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}"
-            )
-            if "ours_ms_default_threads" in r:
-                print(
-                    f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame"
-                    f" with torch's default {DEFAULT_THREADS} threads"
-                )
-    worst = min(
-        results[f"batch{b}"][d][k]
-        for b in (1, 64)
-        for d in ("to_reference", "from_reference")
-        for k in ("speedup_vs_skimage",)
-    )
-    worst_cv = min(
-        results[f"batch{b}"][d]["speedup_vs_opencv"] for b in (1, 64) for d in ("to_reference", "from_reference")
-    )
-    results["min_speedup_vs_skimage"], results["min_speedup_vs_opencv"] = worst, worst_cv
-    results["load_average_after"] = list(os.getloadavg())
-    results["targets_met"] = bool(worst >= 50 and worst_cv >= 2)
-    print(
-        f"worst speed-up: {worst:.1f}x vs scikit-image (target 50x), {worst_cv:.1f}x vs OpenCV (target 2x); "
-        f"load average now {os.getloadavg()[0]:.1f}"
-    )
-    print(json.dumps(results))
-    return results
 
 
 if __name__ == "__main__":
@@ -298,4 +362,7 @@ if __name__ == "__main__":
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (default 1)")
-    main(parser.parse_args().threads)
+    parser.add_argument("--batch", type=int, nargs="+", default=[1, 64], help="batch sizes (default 1 64)")
+    parser.add_argument("--busy", action="store_true", help="a second process keeps one core busy throughout")
+    args = parser.parse_args()
+    main(args.threads, tuple(args.batch), args.busy)
