@@ -1,12 +1,16 @@
-"""End-to-end speed and memory of ``facetorch animate`` (issue 7): audio file → mp4 + npz at 256 × 256.
+"""End-to-end speed and memory of ``facetorch animate`` (issues 7, 16): audio file → mp4 + npz.
 
 Target: 3 minutes of audio with the parent approximation, end to end (model and audio
 loading, mouth animation, face fitting, rendering, H.264 + AAC encoding), at least 20×
 faster than real time on 2 cores (≤ 9 s); peak memory printed; a longer audio
 (``--long-seconds 3600``: the hour) shows whether memory stays bounded.
 
-The model is trained once on a synthetic corpus at 256 px (cached under /tmp, not timed).
-The driving audio is held-out speech of the same speaker, tiled to the length wanted.
+The model is trained once on a synthetic corpus at 256 px (``--size``; cached under /tmp,
+not timed), or is a trained model file (``--model``, e.g. one of a real 512 px speaker). The
+driving audio is held-out speech of the same speaker, tiled to the length wanted, or a file
+(``--audio``). ``--parent gradient`` times the gradient fit of the face instead of the
+approximation (issue 16's target for it: at least real time at 512 px; the approximation's
+at least 20×).
 Every measurement runs in a fresh process, so its peak resident memory (``VmHWM``) is
 its own:
 
@@ -20,8 +24,9 @@ its own:
 Other processes on the machine inflate wall times (and two-thread runs most): the load
 average is printed with the figures.
 
-    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2] [--trellis dp|paper]
-        [--background still|video]
+    .venv/bin/python scripts/bench_pipeline.py [--seconds 180] [--long-seconds 3600] [--threads 2]
+        [--trellis dp|paper] [--background still|video] [--size 256] [--parent approximation|gradient]
+        [--model M.pt] [--audio A.wav]
 
 The LAST printed line is one JSON object with the figures.
 """
@@ -45,21 +50,22 @@ import torch
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
 SIZE = 256
+"""Frame size of the synthetic model (``--size``)."""
 SAMPLE = 256
 """Rendered frames the video stages are timed on, cycled to the full length."""
 
 
-def _model(train_seconds: float) -> Path:
+def _model(train_seconds: float, size: int) -> Path:
     from facetorch.errors import ModelFileError
     from facetorch.model import FORMAT_VERSION, TalkingHead
     from facetorch.synthetic import VERSION, make_corpus
 
-    path = CACHE / f"bench-pipeline-{train_seconds:g}s-{SIZE}px-v{VERSION}-model{FORMAT_VERSION}.pt"
+    path = CACHE / f"bench-pipeline-{train_seconds:g}s-{size}px-v{VERSION}-model{FORMAT_VERSION}.pt"
     try:
         TalkingHead.load(path)
     except ModelFileError:
         CACHE.mkdir(parents=True, exist_ok=True)
-        TalkingHead.fit(make_corpus(seconds=train_seconds, size=SIZE, speaker=0, seed=1), states=16, seed=0).save(path)
+        TalkingHead.fit(make_corpus(seconds=train_seconds, size=size, speaker=0, seed=1), states=16, seed=0).save(path)
     return path
 
 
@@ -101,7 +107,9 @@ def _timed(stages: dict[str, dict[str, float]], name: str, fn: Callable[[], Any]
     return result
 
 
-def _breakdown_child(model: str, audio: str, folder: str, threads: int, trellis: str, background: str | None) -> None:
+def _breakdown_child(
+    model: str, audio: str, folder: str, threads: int, trellis: str, background: str | None, parent: str
+) -> None:
     """Each stage of animate_file on its own, in the order the job runs them."""
     torch.set_num_threads(threads)
     import av
@@ -121,11 +129,10 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int, trellis:
         _timed(stages, "state decoding", lambda: head.dual.viterbi(head.aligned(b_s)))
         mouth = _timed(stages, "decoding + trellis dp + smoothing", lambda: head.animate_speech(b_s, n_frames, "dp"))
         _timed(stages, "decoding + trellis paper + smoothing", lambda: head.animate_speech(b_s, n_frames, "paper"))
-        _timed(
-            stages,
-            "parent approximation",
-            lambda: fit_parent("approximation", head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat),
-        )
+        drive = (mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat)
+        for method in dict.fromkeys(("approximation", parent)):
+            _timed(stages, f"parent {method}", lambda method=method: fit_parent(method, head.hierarchy, *drive))
+        # the renderer's work does not depend on the face fit
         anim = animate(head, wave, trellis=trellis, background=background)
         sample: list[torch.Tensor] = []
 
@@ -180,12 +187,14 @@ def _breakdown_child(model: str, audio: str, folder: str, threads: int, trellis:
     print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
 
 
-def _child(model: str, audio: str, out: str, threads: int, trellis: str, background: str | None) -> None:
+def _child(model: str, audio: str, out: str, threads: int, trellis: str, background: str | None, parent: str) -> None:
     torch.set_num_threads(threads)
     from facetorch.pipeline import animate_file
 
     cpu = time.process_time()
-    summary = animate_file(model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis, background=background)
+    summary = animate_file(
+        model, audio, out, Path(out).with_suffix(".npz"), trellis=trellis, background=background, parent=parent
+    )
     summary["cpu_s"] = time.process_time() - cpu
     summary["peak_rss_mb"] = _peak_rss_mb()
     with np.load(Path(out).with_suffix(".npz")) as arrays:
@@ -193,14 +202,14 @@ def _child(model: str, audio: str, out: str, threads: int, trellis: str, backgro
     print(json.dumps(summary))
 
 
-def _encoder_child(audio: str, out: str, frames: int, threads: int) -> None:
+def _encoder_child(audio: str, out: str, frames: int, threads: int, size: int) -> None:
     torch.set_num_threads(threads)
     from facetorch.io.audio import load_audio
     from facetorch.io.video import write_video
 
     wave, _ = load_audio(audio)
     g = torch.Generator().manual_seed(0)
-    still = (torch.rand(1, SIZE, SIZE, 3, generator=g) * 255).to(torch.uint8)
+    still = (torch.rand(1, size, size, 3, generator=g) * 255).to(torch.uint8)
     chunk = still.expand(64, -1, -1, -1).clone()
 
     def shifts():
@@ -241,25 +250,34 @@ def main() -> None:
         help="background of the end-to-end runs (default: the model's)",
     )
     p.add_argument("--no-breakdown", action="store_true", help="only the end-to-end runs")
+    p.add_argument("--size", type=int, default=SIZE, help="frame size of the synthetic model (default 256)")
+    p.add_argument("--parent", choices=["approximation", "gradient"], default="approximation", help="face fit")
+    p.add_argument("--model", type=Path, help="a trained model file instead of the synthetic one")
+    p.add_argument("--audio", type=Path, help="an audio file instead of the synthetic speech (--seconds ignored)")
     p.add_argument("--child", nargs=3, metavar=("MODEL", "AUDIO", "OUT"), help=argparse.SUPPRESS)
     p.add_argument("--breakdown-child", nargs=3, metavar=("MODEL", "AUDIO", "FOLDER"), help=argparse.SUPPRESS)
     p.add_argument("--encoder-child", nargs=3, metavar=("AUDIO", "OUT", "FRAMES"), help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child:
-        return _child(*args.child, args.threads, args.trellis, args.background)
+        return _child(*args.child, args.threads, args.trellis, args.background, args.parent)
     if args.breakdown_child:
-        return _breakdown_child(*args.breakdown_child, args.threads, args.trellis, args.background)
+        return _breakdown_child(*args.breakdown_child, args.threads, args.trellis, args.background, args.parent)
     if args.encoder_child:
         audio, out, frames = args.encoder_child
-        return _encoder_child(audio, out, int(frames), args.threads)
+        return _encoder_child(audio, out, int(frames), args.threads, args.size)
 
-    model = _model(args.train_seconds)
-    threads = ["--threads", str(args.threads), "--trellis", args.trellis]
+    size = args.size
+    if args.model:  # its own frame size
+        from facetorch.model import TalkingHead
+
+        size = TalkingHead.load(args.model).size[0]
+    model = args.model or _model(args.train_seconds, size)
+    threads = ["--threads", str(args.threads), "--trellis", args.trellis, "--parent", args.parent, "--size", str(size)]
     threads += ["--background", args.background] if args.background else []
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        audio = _audio(args.seconds, folder)
+        audio = args.audio or _audio(args.seconds, folder)
         breakdown = (
             None if args.no_breakdown else _run("--breakdown-child", str(model), str(audio), str(folder), *threads)
         )
@@ -273,13 +291,15 @@ def main() -> None:
     load_after = os.getloadavg()[0]
 
     frames = ours["frames"]
+    seconds = ours["realtime_factor"] * ours["seconds"]  # of audio
+    goal = 20.0 if args.parent == "approximation" else 1.0
     print(
-        f"model: {model.name}; {SIZE}x{SIZE}, parent approximation, {args.trellis} trellis; "
+        f"model: {model.name}; {size}x{size}, parent {args.parent}, {args.trellis} trellis; "
         f"{args.threads} torch threads, {os.cpu_count()} cores; "
         f"load average {load_before:.1f} before, {load_after:.1f} after"
     )
     if breakdown is not None:
-        print(f"breakdown, each stage on its own ({frames} frames, {args.seconds:g} s of audio):")
+        print(f"breakdown, each stage on its own ({frames} frames, {seconds:g} s of audio):")
         for name, t in breakdown["stages"].items():
             per_frame = (
                 f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame"
@@ -290,15 +310,14 @@ def main() -> None:
                 f"  {name:40s} {t['wall_s']:7.2f} s wall {t['cpu_s']:7.2f} s CPU  "
                 f"peak RSS so far {t['peak_rss_mb']:5.0f} MB{per_frame}"
             )
-    target = args.seconds / 20
     print(
-        f"{args.seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
-        f"{ours['realtime_factor']:5.1f}x real time (target >= 20x, <= {target:.1f} s: "
-        f"{'met' if ours['realtime_factor'] >= 20 else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB"
+        f"{seconds:6.0f} s of audio: animate_file {ours['seconds']:6.2f} s wall ({ours['cpu_s']:.1f} s CPU) = "
+        f"{ours['realtime_factor']:5.1f}x real time (target >= {goal:g}x, <= {seconds / goal:.1f} s: "
+        f"{'met' if ours['realtime_factor'] >= goal else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB"
     )
     print(
         f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s "
-        f"({args.seconds / encoder['seconds']:.1f}x real time); "
+        f"({seconds / encoder['seconds']:.1f}x real time); "
         f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
     )
     if long_run is not None:
@@ -307,16 +326,18 @@ def main() -> None:
             f"{args.long_seconds:6.0f} s of audio: animate_file {long_run['seconds']:6.1f} s = "
             f"{long_run['realtime_factor']:5.1f}x real time, "
             f"peak RSS {long_run['peak_rss_mb']:.0f} MB ({long_run['peak_rss_mb'] / ours['peak_rss_mb']:.2f}x the "
-            f"{args.seconds:g} s run's, for {args.long_seconds / args.seconds:.0f}x the audio: "
+            f"{seconds:g} s run's, for {args.long_seconds / seconds:.0f}x the audio: "
             f"{growth_kb:.1f} KB more per extra video frame; "
             f"the .npz's own arrays are {long_run['kept_kb_per_frame']:.1f} KB a frame)"
         )
     figures: dict[str, Any] = {
         "bench": "pipeline",
-        "size": SIZE,
+        "size": size,
+        "parent": args.parent,
+        "model": str(model),
         "threads": args.threads,
         "trellis": args.trellis,
-        "audio_s": args.seconds,
+        "audio_s": seconds,
         "frames": frames,
         "seconds": round(ours["seconds"], 2),
         "cpu_s": round(ours["cpu_s"], 2),
@@ -324,7 +345,7 @@ def main() -> None:
         "peak_rss_mb": round(ours["peak_rss_mb"]),
         "encoder_s": round(encoder["seconds"], 2),
         "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2),
-        "target_realtime": 20.0,
+        "target_realtime": goal,
         "load_average_before": round(load_before, 1),
         "load_average_after": round(load_after, 1),
     }
