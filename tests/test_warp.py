@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -147,6 +149,38 @@ def test_rasterize_folded_shape_gives_each_pixel_one_triangle() -> None:
     assert bool((index[~closed.any(1)] == -1).all())
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rasterize_equals_a_per_pixel_test_on_random_and_folded_shapes(seed: int) -> None:
+    # brute force: a pixel centre belongs to the highest-index triangle whose three edge
+    # functions are all positive (orientation made positive first); the random vertices put
+    # no centre on an edge, so the top-left rule never decides, and centres within 1e-9 px of
+    # an edge are left out all the same. Frames 1-3 move every vertex by up to 9 px: triangles
+    # fold over each other and flip, and some vertices leave the (34, 38) image
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(24, 2, generator=g, dtype=torch.float64) * torch.tensor([44.0, 40.0]) - 3
+    tri = triangulate(base)
+    pts = base + torch.cat([torch.zeros(1, 24, 2), 18 * torch.rand(3, 24, 2, generator=g) - 9]).double()
+    size = (34, 38)
+    index = rasterize(pts, tri, size)
+    y, x = torch.meshgrid(torch.arange(size[0]), torch.arange(size[1]), indexing="ij")
+    p = torch.stack([x.flatten(), y.flatten()], 1).double()[:, None, None, :]  # (P, 1, 1, 2)
+    overlaps = []
+    for b in range(pts.shape[0]):
+        v = pts[b][tri]  # (M, 3, 2)
+        d = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        flip = (d[0][:, 0] * d[1][:, 1] - d[0][:, 1] * d[1][:, 0]) < 0
+        v = torch.where(flip[:, None, None], v[:, [0, 2, 1]], v)
+        a, e = v, v.roll(-1, 1) - v  # edge a -> a + e, (M, 3, 2)
+        fn = e[..., 0] * (p[..., 1] - a[..., 1]) - e[..., 1] * (p[..., 0] - a[..., 0])  # (P, M, 3)
+        clear = ((fn.abs() / e.norm(dim=-1)) > 1e-9).all(-1).all(-1)  # (P,)
+        inside = (fn > 0).all(-1)  # (P, M)
+        highest = torch.where(inside, torch.arange(tri.shape[0]), -1).amax(1)
+        assert int(clear.sum()) > 0.95 * clear.numel()
+        assert torch.equal(index[b].flatten()[clear], highest[clear])
+        overlaps.append(int(inside.sum(1).max()))
+    assert overlaps[0] == 1 and max(overlaps[1:]) >= 2  # frame 0 tiles the plane, the moved ones fold
+
+
 # ------------------------------------------------------------------ warps against references
 
 
@@ -166,6 +200,28 @@ def test_to_reference_equals_kornia_remap_at_the_interpolated_positions(frame: R
     pos = frame.interpolation @ lm  # (B, P, 2)
     expected = remap(image, pos[:, None, :, 0], pos[:, None, :, 1], align_corners=True)[:, :, 0]
     assert torch.allclose(frame.vectorize(to_reference(image, lm, frame)), expected, atol=1e-12)
+
+
+def test_converted_frame_warps_with_its_own_buffers() -> None:
+    # the frame keeps derived matrices per dtype; converting it must not leave the old ones in use
+    frame = ReferenceFrame.from_shape(SHAPE.float())
+    image = torch.rand(1, 3, 48, 56, dtype=torch.float64)
+    lm = similarity(frame.points.double(), 0.3, 1.2, (20.0, 3.0))[None]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and building them says nothing
+        to_reference(image, lm, frame)  # float64 images, float32 frame: weights read in float32
+        frame.double()
+        tex = to_reference(image, lm, frame)
+        out, _ = from_reference(tex, lm, frame, (48, 56))
+    pos = frame.interpolation @ lm
+    expected = remap(image, pos[:, None, :, 0], pos[:, None, :, 1], align_corners=True)[:, :, 0]
+    assert torch.allclose(frame.vectorize(tex), expected, atol=1e-12)
+    fresh = ReferenceFrame(frame.points, frame.triangles, frame.size)  # float64 from the start
+    # bitwise: the same float64 buffers and the same operations, so the same numbers
+    assert torch.equal(out, from_reference(tex, lm, fresh, (48, 56))[0])
+    copied = copy.deepcopy(frame)  # with its derived matrices built: they are not copied but rebuilt
+    assert torch.equal(to_reference(image, lm, copied), tex)  # bitwise: the same buffers and operations
+    assert torch.equal(from_reference(tex, lm, copied, (48, 56))[0], out)
 
 
 def test_a_global_affine_map_is_reproduced(frame: ReferenceFrame) -> None:

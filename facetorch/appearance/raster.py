@@ -19,9 +19,9 @@ Example:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from scipy.spatial import Delaunay, QhullError
 from torch import nn
@@ -29,7 +29,7 @@ from torch import nn
 from ..core.checks import check_finite, check_shape
 from ..errors import InputError
 
-__all__ = ["barycentric", "triangulate", "rasterize", "Raster", "paint_in_blocks", "in_blocks"]
+__all__ = ["barycentric", "triangulate", "rasterize", "Raster", "corner_indices", "paint_in_blocks", "in_blocks"]
 
 _MIN_AREA2 = 1e-9
 """Twice the area (px²) below which a destination triangle is treated as degenerate."""
@@ -43,8 +43,8 @@ _BLOCK = 8
 per-pixel temporaries are reused from block to block (README: Speed)."""
 
 
-def twice_area(v: torch.Tensor) -> torch.Tensor:
-    """Signed doubled area of triangles ``v: (..., 3, 2)`` → ``(...)``; > 0 when (x, y) turn left."""
+def twice_area(v: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+    """Signed doubled area of triangles ``v: (..., 3, 2)`` (tensor or array) → ``(...)``; > 0 when (x, y) turn left."""
     d = v[..., 1:, :] - v[..., :1, :]
     return d[..., 0, 0] * d[..., 1, 1] - d[..., 0, 1] * d[..., 1, 0]
 
@@ -116,18 +116,34 @@ def triangulate(points: torch.Tensor) -> torch.Tensor:
     return triangles
 
 
+def corner_indices(triangles: torch.Tensor) -> np.ndarray:
+    """``(M, 9)`` landmark indices per triangle: its 3 vertices, then the lower and the higher index of its 3 edges.
+
+    Edge e joins vertices e and e + 1; taking its endpoints in landmark-index order makes a
+    shared edge the same numbers in both triangles. :class:`Raster` takes them.
+    """
+    tri = triangles.detach().cpu().numpy()
+    nxt = tri[:, [1, 2, 0]]
+    return np.concatenate([tri, np.minimum(tri, nxt), np.maximum(tri, nxt)], 1)
+
+
 class Raster:
     """The scan row covering every pixel centre in the bounding box of the destination shapes.
 
     Scan conversion with the top-left rule: row ``y`` of a triangle runs over the pixel
     centres ``ceil(x_L) ≤ x < ceil(x_R)`` between the crossings of its two edges that
-    span ``y`` (an edge spans ``min(y_a, y_b) ≤ y < max(y_a, y_b)``). A shared edge's
-    crossing is computed from its endpoints in landmark-index order, so it is the same
-    number for both triangles: neighbours neither overlap nor leave gaps, and a pixel
-    centre on a shared edge belongs to exactly one of them. The scan rows of all frames
-    and triangles form one flat list, and so do their pixels; every pixel takes the
-    highest row number listing it (one ``scatter_reduce`` "amax"), i.e. the highest
-    triangle index, which settles the overlaps of folded shapes at no extra cost.
+    span ``y`` (an edge spans ``min(y_a, y_b) ≤ y < max(y_a, y_b)``): the long edge, from
+    the top vertex to the bottom one, and above the middle vertex the edge from the top,
+    below it the edge to the bottom. A shared edge's crossing is computed from its
+    endpoints in landmark-index order, so it is the same number for both triangles:
+    neighbours neither overlap nor leave gaps, and a pixel centre on a shared edge belongs
+    to exactly one of them. The scan rows of all frames and triangles form one flat list,
+    and so do their pixels; every pixel takes the highest row number listing it (one
+    unbuffered maximum), i.e. the highest triangle index, which settles the overlaps of
+    folded shapes at no extra cost. Runs in NumPy (float64) on the CPU: a discrete
+    assignment, not differentiable.
+
+    Args: ``vertices (B, N, 2)``; ``corners (M, 9)`` from :func:`corner_indices`; ``size (H, W)``.
 
     Attributes: ``box = (y0, y1, x0, x1)``, the rows ``y0 ≤ y < y1`` and columns
     ``x0 ≤ x < x1`` holding every frame's triangles (clamped to the image, at least one
@@ -136,74 +152,58 @@ class Raster:
     long (CPU), 1 + the number of the scan row covering each pixel, 0 where none.
     """
 
-    def __init__(self, vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> None:
+    def __init__(self, vertices: torch.Tensor, corners: np.ndarray, size: tuple[int, int]) -> None:
         height, width = size
-        batch, n_tri = vertices.shape[0], triangles.shape[0]
-        tri = triangles.cpu()
-        with torch.no_grad():
-            points = vertices.detach().cpu().double()
-            v = points.index_select(1, tri.flatten()).view(batch, n_tri, 3, 2)
-            self.ok = ok = twice_area(v).abs() > _MIN_AREA2  # (B, M)
-            # the three edges, endpoints in landmark-index order (so that a shared edge gets
-            # identical numbers), as lines x = c + k·y spanning min(y_a, y_b) ≤ y < max(y_a, y_b):
-            # (B, M, 3) each; a horizontal edge spans no row, so its line (inf or NaN) is never read
-            nxt = tri.roll(-1, 1)
-            ends = torch.stack([torch.minimum(tri, nxt), torch.maximum(tri, nxt)])  # (2, M, 3)
-            a, b = points.index_select(1, ends.flatten()).view(batch, 2, n_tri, 3, 2).unbind(1)
-            (xa, ya), (xb, yb) = a.unbind(-1), b.unbind(-1)
-            slope = (xb - xa) / (yb - ya)
-            c = xa - slope * ya
-            # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
-            # within the image, and the box holding them all
-            extent = torch.stack([v.amin(2), v.amax(2)]).clamp_(-1, max(height, width) + 1).ceil_()  # (2, B, M, 2)
-            x0, y0, x1, y1 = (
-                int(t) for t in torch.cat([extent[0].flatten(0, 1).amin(0), extent[1].flatten(0, 1).amax(0)]).tolist()
-            )
-            x0, y0 = min(max(x0, 0), width - 1), min(max(y0, 0), height - 1)
-            x1, y1 = max(min(x1, width), x0 + 1), max(min(y1, height), y0 + 1)
-            self.box = (y0, y1, x0, x1)
-            box_h, box_w = y1 - y0, x1 - x0
-            first, stop = extent[..., 1].clamp_(0, height)
-            n_rows = torch.where(ok, stop - first, 0).long().flatten()
-            # the scan rows of all frames and triangles, one flat list: every row gathers its
-            # triangle's lines, ``origin`` (its first row's y less that row's number in the list)
-            # and its frame's offset in the (B, box) raster
-            self.tri_of_row = torch.repeat_interleave(n_rows)
-            origin = first - (torch.cumsum(n_rows, 0) - n_rows).view(batch, n_tri)
-            offset = torch.arange(
-                -y0 * box_w - x0, (batch * box_h - y0) * box_w - x0, box_h * box_w, dtype=torch.float64
-            )
-            per_triangle = [
-                ya,
-                yb,
-                c,
-                slope,
-                origin[..., None].expand(-1, -1, 3),
-                offset[:, None, None].expand(-1, n_tri, 3),
-            ]
-            ya, yb, c, slope, origin, offset = (
-                torch.stack(per_triangle).view(6, batch * n_tri, 3).index_select(1, self.tri_of_row)
-            )
-            self.y = origin[:, 0] + torch.arange(self.tri_of_row.numel())  # (R,)
-            y = self.y[:, None]
-            spans = (ya <= y) ^ (yb <= y)  # (R, 3): y between the endpoints, the lower one included
-            cross = torch.addcmul(c, slope, y)
-            ends = torch.stack(
-                [torch.where(spans, cross, math.inf).amin(1), torch.where(spans, cross, -math.inf).amax(1)]
-            )
-            x_left, x_right = ends.clamp_(x0, x1).ceil_()  # (R,) each
-            n_pix = (x_right - x_left).clamp_(min=0).long()
-            total = int(n_pix.sum())
-            if total > _MAX_FOLD * batch * height * width:
-                raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
-            # list the pixels: every scan row's flat index in the (B, box) raster at its first pixel,
-            # less the row's first entry number; adding the entry number gives every pixel
-            start = torch.add(x_left, self.y, alpha=box_w).add_(offset[:, 0]).long()
-            start -= torch.cumsum(n_pix, 0) - n_pix
-            row = torch.repeat_interleave(n_pix)
-            flat = start.index_select(0, row).add_(torch.arange(total))
-            key = torch.zeros(batch * box_h * box_w, dtype=torch.long).scatter_reduce_(0, flat, row.add_(1), "amax")
-            self.key = key.view(batch, box_h, box_w)
+        points = vertices.detach().cpu().numpy().astype(np.float64, copy=False)
+        batch, n_tri = points.shape[0], corners.shape[0]
+        every = points[:, corners].reshape(batch * n_tri, 9, 2)  # vertices, edge starts, edge ends
+        v, a, b = every[:, :3], every[:, 3:6], every[:, 6:]
+        vy = v[..., 1]
+        ok = np.abs(twice_area(v)) > _MIN_AREA2  # (B·M,)
+        with np.errstate(divide="ignore", invalid="ignore"):  # horizontal edges span no row: never read
+            slope = (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
+            lines = np.stack([a[..., 0] - slope * a[..., 1], slope], -1)  # (B·M, 3, 2): x = c + k·y per edge
+        # the vertices top to bottom; edge e is opposite vertex e + 2, so the long edge is the one
+        # opposite the middle vertex, the upper short one opposite the bottom, the lower one the top
+        order = np.argsort(vy, axis=1, kind="stable")
+        each = np.arange(batch * n_tri)
+        edges = lines[each[:, None], (order[:, [1, 2, 0]] + 1) % 3]  # long, upper, lower
+        # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
+        # within the image, and the box holding them all
+        far = max(height, width) + 1
+        lo, hi = np.ceil(v.min(1).clip(-1, far)), np.ceil(v.max(1).clip(-1, far))  # (B·M, 2) each
+        x0, y0 = (min(max(int(e), 0), n - 1) for e, n in zip(lo.min(0), (width, height), strict=True))
+        x1, y1 = (min(int(e), n) for e, n in zip(hi.max(0), (width, height), strict=True))
+        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+        self.box = (y0, y1, x0, x1)
+        box_h, box_w = y1 - y0, x1 - x0
+        first = lo[:, 1].clip(0, height)
+        n_rows = np.where(ok, hi[:, 1].clip(0, height) - first, 0).astype(np.int64)
+        # the scan rows of all frames and triangles, one flat list; each reads the long edge and,
+        # above or below the middle vertex, the upper or the lower short edge
+        tri_of_row = np.repeat(each, n_rows)
+        origin = first - (np.cumsum(n_rows) - n_rows)  # a row's y less its number in the list
+        frame_start = (each // n_tri * box_h - y0) * box_w - x0  # of the (B, box) raster
+        y_mid = vy[each, order[:, 1]]
+        per_row = np.column_stack([edges.reshape(-1, 6), y_mid, origin, frame_start])[tri_of_row]  # (R, 9)
+        y = per_row[:, 7] + np.arange(tri_of_row.size)
+        short = np.where((y < per_row[:, 6])[:, None], per_row[:, 2:4], per_row[:, 4:6])
+        cross = per_row[:, 0] + per_row[:, 1] * y, short[:, 0] + short[:, 1] * y
+        left, right = np.minimum(*cross), np.maximum(*cross)
+        x_left = np.ceil(left.clip(x0, x1))
+        n_pix = (np.ceil(right.clip(x0, x1)) - x_left).astype(np.int64)
+        total = int(n_pix.sum())
+        if total > _MAX_FOLD * batch * height * width:
+            raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
+        # list the pixels: every scan row's flat index in the (B, box) raster at its first pixel,
+        # less the row's first entry number; adding the entry number gives every pixel
+        start = (per_row[:, 8] + y * box_w + x_left).astype(np.int64) - (np.cumsum(n_pix) - n_pix)
+        row = np.repeat(np.arange(tri_of_row.size), n_pix)
+        key = np.zeros(batch * box_h * box_w, dtype=np.int64)
+        np.maximum.at(key, start[row] + np.arange(total), row + 1)
+        self.ok = torch.from_numpy(ok.reshape(batch, n_tri))
+        self.tri_of_row, self.y = torch.from_numpy(tri_of_row), torch.from_numpy(y)
+        self.key = torch.from_numpy(key).view(batch, box_h, box_w)
         self.n_tri = n_tri
 
     def triangle_index(self, size: tuple[int, int]) -> torch.Tensor:
@@ -244,7 +244,7 @@ def rasterize(vertices: torch.Tensor, triangles: torch.Tensor, size: tuple[int, 
     check_finite(vertices, "vertices")
     check_triangles(triangles, vertices.shape[1])
     size = check_size(size)
-    return Raster(vertices, triangles, size).triangle_index(size).to(vertices.device)
+    return Raster(vertices, corner_indices(triangles), size).triangle_index(size).to(vertices.device)
 
 
 def in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -262,16 +262,17 @@ def in_blocks(fn, *batched: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 def paint_in_blocks(
-    sample, dst: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int], like: torch.Tensor
+    sample, dst: torch.Tensor, corners: np.ndarray, size: tuple[int, int], like: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Rasterise ``dst`` and paint ``sample(raster, block)``'s ``(b, C, box)`` samples, ``_BLOCK`` frames at a time.
 
+    ``corners``: the triangles' :func:`corner_indices`.
     Every block is painted straight into its box of the ``(B, C, h, w)`` output (dtype and
     device of ``like``, C = ``like.shape[1]``); returns it and the ``(B, 1, h, w)`` mask.
     """
     batch, channels = dst.shape[0], like.shape[1]
     if batch <= _BLOCK:  # one block: pad its box out to the full size
-        raster = Raster(dst, triangles, size)
+        raster = Raster(dst, corners, size)
         y0, y1, x0, x1 = raster.box
         margins = (x0, size[1] - x1, y0, size[0] - y1)
         mask = (raster.key > 0).to(dst.device)[:, None]
@@ -280,7 +281,7 @@ def paint_in_blocks(
     mask = torch.zeros(batch, 1, *size, dtype=torch.bool, device=dst.device)
     for lo in range(0, batch, _BLOCK):
         block = slice(lo, min(lo + _BLOCK, batch))
-        raster = Raster(dst[block], triangles, size)
+        raster = Raster(dst[block], corners, size)
         y0, y1, x0, x1 = raster.box
         out[block, :, y0:y1, x0:x1] = sample(raster, block)
         mask[block, 0, y0:y1, x0:x1] = raster.key > 0

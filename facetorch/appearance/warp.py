@@ -4,9 +4,10 @@ The map from shape ``dst`` to shape ``src`` (the same triangles) sends a point w
 coordinates λ in triangle k of ``dst`` to Σ_a λ_a src_a: affine inside every triangle, continuous
 across shared edges; a warp samples its input (bilinear) there for every output pixel.
 :func:`to_reference` (image at landmarks → shape-free texture) samples the fixed pixels of a
-:class:`ReferenceFrame` at ``frame.interpolation @ landmarks``; :func:`from_reference` (texture →
-image, a case of :func:`piecewise_affine_warp`) scan-converts the destination every frame
-(:mod:`facetorch.appearance.raster`) and samples along each scan row by its triangle's affine map.
+:class:`ReferenceFrame` at ``frame.interpolation @ landmarks`` (a sparse product);
+:func:`from_reference` (texture → image, a case of :func:`piecewise_affine_warp`) scan-converts
+the destination every frame (:mod:`facetorch.appearance.raster`) and samples along each scan
+row by its triangle's affine map.
 Both are differentiable in the pixel values and in the landmarks.
 
 Conventions: pixel ``(x, y)`` = (column, row), centres at integer coordinates; sampling as
@@ -27,6 +28,8 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -38,6 +41,7 @@ from .raster import (
     barycentric,
     check_size,
     check_triangles,
+    corner_indices,
     degenerate,
     in_blocks,
     paint_in_blocks,
@@ -63,42 +67,43 @@ __all__ = [
 # --------------------------------------------------------------------------- the warp
 
 
-def _affine_maps(
-    src: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, ok: torch.Tensor, src_size: tuple[int, int]
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _source_corners(src: torch.Tensor, triangles: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``src (B, N, 2)`` pixel x, y in an image of ``size (H, W)`` → ``(B, M, 3, 2)`` float64 triangle corners in
+    the ``[-1, 1]`` (``align_corners=True``) coordinates of ``grid_sample``."""
+    height, width = size
+    scale = torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=torch.float64, device=src.device)
+    return (src.double() * scale - 1).index_select(1, triangles.flatten()).view(src.shape[0], -1, 3, 2)
+
+
+def _affine_maps(source: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
     """Per-triangle affine maps from destination pixels to normalised source coordinates.
 
-    The map of triangle k sends ``p = (x, y)`` to ``Σ λ_a(p; dst_k) src_{k,a} = J_k p + t_k``.
+    The map of triangle k sends ``p = (x, y)`` to ``Σ λ_a(p; dst_k) s_{k,a} = J_k p + t_k``.
     With the edge vectors ``E = (d_1 - d_0, d_2 - d_0)`` and ``F = (s_1 - s_0, s_2 - s_0)``
-    as rows, ``E J^T = F`` (one batched 2 × 2 solve) and ``t = s_0 - J d_0``. The source
-    points are first put in the ``[-1, 1]`` (``align_corners=True``) coordinates of
-    ``grid_sample``, so the maps come out in them. Computed in float64, differentiable in
-    ``src`` and ``dst``; the destination triangles not ``ok (B, M)`` (degenerate: they own
-    no pixel) solve the identity instead, which keeps values and gradients finite.
+    as rows, ``E J^T = F``, solved in closed form (``J^T = adj(E) F / det E``), and
+    ``t = s_0 - J d_0``. Computed in float64, differentiable in ``source`` and ``dst``; the
+    destination triangles not ``ok (B, M)`` (degenerate: they own no pixel) divide by 1
+    instead of their determinant, which keeps values and gradients finite.
+
+    Args:
+        source: ``(B or 1, M, 3, 2)`` the triangles' source corners from :func:`_source_corners`.
+        dst: ``(B, N, 2)`` destination pixel x, y.
 
     Returns:
-        ``(J^T (B, M, 2, 2), t (B, M, 2))``: row 0 of ``J^T`` is ``∂/∂x``, row 1 ``∂/∂y``.
+        ``(B, M, 3, 2)``: per triangle the rows ``t``, ``∂/∂x`` and ``∂/∂y`` of the map.
     """
     batch, n_tri = dst.shape[0], triangles.shape[0]
-    height, width = src_size
-    scale = torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=torch.float64, device=dst.device)
-    corners = (
-        torch.stack([dst.double(), src.double() * scale - 1])
-        .index_select(2, triangles.flatten())
-        .view(2, batch, n_tri, 3, 2)
-    )
-    d, s = corners  # (B, M, 3, 2) each
-    edges, spokes = corners[..., 1:, :] - corners[..., :1, :]  # E, F: (B, M, 2, 2) each
-    ok = ok.to(dst.device)[..., None, None]
-    jacobian_t = torch.linalg.solve(
-        torch.where(ok, edges, torch.eye(2, dtype=torch.float64, device=dst.device)), spokes
-    )
-    return jacobian_t, s[..., 0, :] - (d[..., :1, :] @ jacobian_t).squeeze(-2)
+    d = dst.double().index_select(1, triangles.flatten()).view(batch, n_tri, 3, 2)
+    edges, spokes = d[..., 1:, :] - d[..., :1, :], source[..., 1:, :] - source[..., :1, :]  # E, F: (B, M, 2, 2)
+    (ex1, ey1), (ex2, ey2) = edges[..., 0, :].unbind(-1), edges[..., 1, :].unbind(-1)
+    det = torch.where(ok.to(dst.device), ex1 * ey2 - ey1 * ex2, 1.0)[..., None, None]
+    jacobian_t = torch.stack([ey2, -ey1, -ex2, ex1], -1).view(batch, n_tri, 2, 2) @ spokes / det
+    return torch.cat([source[..., :1, :] - d[..., :1, :] @ jacobian_t, jacobian_t], -2)
 
 
 def _sample(
     image: torch.Tensor,
-    src: torch.Tensor,
+    source: torch.Tensor,
     dst: torch.Tensor,
     triangles: torch.Tensor,
     raster: Raster,
@@ -106,23 +111,21 @@ def _sample(
 ) -> torch.Tensor:
     """Bilinear samples of ``image`` over the raster's box → ``(B, C, box_h, box_w)``, zero where no triangle covers.
 
-    Along a scan row at height y the source position is affine in x: ``base + x · slope``
-    with ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every
-    scan row form a ``(4, 1 + R)`` table, and one gather by ``raster.key`` reads them for
-    every pixel of the box (column 0 sends uncovered pixels far outside the image).
+    ``source``: the triangles' normalised source corners (:func:`_source_corners`). Along a
+    scan row at height y the source position is affine in x: ``base + x · slope`` with
+    ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every scan
+    row form a ``(1 + R, 4)`` table, and one gather by ``raster.key`` reads them for every
+    pixel of the box (row 0, all −5, sends uncovered pixels, x ≥ 0, to −5 − 5x: outside the image).
     """
     y0, y1, x0, x1 = raster.box
     dtype, device = image.dtype, image.device
-    jacobian_t, shift = (t.to(dtype) for t in _affine_maps(src, dst, triangles, raster.ok, tuple(image.shape[-2:])))
-    tri_of_row = raster.tri_of_row.to(device)
-    per_row = torch.cat([shift, jacobian_t.flatten(-2)], -1).flatten(0, 1).index_select(0, tri_of_row)  # (R, 6)
-    base = torch.addcmul(per_row[:, :2], per_row[:, 4:], raster.y.to(device=device, dtype=dtype)[:, None])
-    rows = torch.cat([base, per_row[:, 2:4]], 1)  # (R, 4)
-    table = torch.cat([rows.new_tensor([[-5.0], [-5.0], [0.0], [0.0]]), rows.t()], 1)
+    maps = _affine_maps(source, dst, triangles, raster.ok).to(dtype).flatten(0, 1)
+    per_row = maps.index_select(0, raster.tri_of_row.to(device))  # (R, 3, 2): t, ∂/∂x, ∂/∂y
+    base = torch.addcmul(per_row[:, 0], per_row[:, 2], raster.y.to(device=device, dtype=dtype)[:, None])
+    table = nn.functional.pad(torch.cat([base, per_row[:, 1]], 1), (0, 0, 1, 0), value=-5.0)
     key = raster.key.to(device)
-    taps = table.index_select(1, key.flatten()).view(4, *key.shape)  # (4, B, box_h, box_w)
-    x = torch.arange(x0, x1, dtype=dtype, device=device)
-    grid = torch.addcmul(taps[:2], taps[2:], x).permute(1, 2, 3, 0)
+    taps = table.index_select(0, key.flatten()).view(*key.shape, 4)  # (B, box_h, box_w, 4)
+    grid = torch.addcmul(taps[..., :2], taps[..., 2:], torch.arange(x0, x1, dtype=dtype, device=device)[:, None])
     samples = nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
     return samples if padding_mode == "zeros" else samples * (key > 0)[:, None]
 
@@ -169,9 +172,10 @@ def piecewise_affine_warp(
     size = check_size(size)
 
     def sample(raster: Raster, block: slice) -> torch.Tensor:
-        return _sample(image[block], src[block], dst[block], triangles, raster, padding_mode)
+        source = _source_corners(src[block], triangles, tuple(image.shape[-2:]))
+        return _sample(image[block], source, dst[block], triangles, raster, padding_mode)
 
-    return paint_in_blocks(sample, dst, triangles, size, image)
+    return paint_in_blocks(sample, dst, corner_indices(triangles), size, image)
 
 
 class ReferenceFrame(nn.Module):
@@ -183,7 +187,8 @@ class ReferenceFrame(nn.Module):
     Derived, rebuilt on construction and after ``load_state_dict`` (not saved):
     ``pixels (P,)`` flat indices of the mask pixels (row-major), ``pixel_triangle (P,)``,
     ``barycentric (P, 3)`` and the dense interpolation matrix ``interpolation (P, N)``
-    with ``interpolation @ points`` = the pixel centres.
+    with ``interpolation @ points`` = the pixel centres (:func:`to_reference` multiplies by
+    its sparse CSR copy, kept per dtype until a conversion replaces the buffer).
 
     Args:
         points: ``(N, 2)`` vertices in frame pixel coordinates.
@@ -275,6 +280,38 @@ class ReferenceFrame(nn.Module):
         dtype = self.points.dtype
         self.mask, self.pixels, self.pixel_triangle = mask, pixels, tri
         self.barycentric, self.interpolation = bary.to(dtype), interp.to(dtype)
+        self._derived: dict[object, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._corners = corner_indices(self.triangles)  # (M, 9), for the scan conversion
+
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave the derived matrices behind (sparse tensors cannot be deep-copied)."""
+        return {**self.__dict__, "_derived": {}}
+
+    def _cached(self, key: object, source: torch.Tensor, build: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """``build()``, kept under ``key`` while the buffer ``source`` it reads stays (a conversion replaces it)."""
+        hit = self._derived.get(key)
+        if hit is None or hit[0] is not source:
+            hit = self._derived[key] = (source, build())
+        return hit[1]
+
+    def _sparse_interpolation(self, dtype: torch.dtype) -> torch.Tensor:
+        """``interpolation`` as a ``(P, N)`` sparse CSR matrix of ``dtype`` (its three non-zeros a row)."""
+
+        def build() -> torch.Tensor:
+            corners = self.triangles[self.pixel_triangle]  # (P, 3)
+            rows = torch.arange(0, corners.numel() + 1, 3, device=corners.device)
+            values = self.interpolation.gather(1, corners).to(dtype).flatten()
+            with warnings.catch_warnings():  # "sparse CSR support is in beta", once per process
+                warnings.simplefilter("ignore", UserWarning)
+                shape = tuple(self.interpolation.shape)
+                return torch.sparse_csr_tensor(rows, corners.flatten(), values, shape, check_invariants=False)
+
+        return self._cached(("interpolation", dtype), self.interpolation, build)
+
+    def _normalised_corners(self) -> torch.Tensor:
+        """``(1, M, 3, 2)`` float64: the triangles' corners in the ``grid_sample`` coordinates of the frame."""
+        points = self.points
+        return self._cached("corners", points, lambda: _source_corners(points[None], self.triangles, self.size))
 
     @staticmethod
     def _rebuild_after_load(module: nn.Module, incompatible_keys: object) -> None:
@@ -299,8 +336,7 @@ class ReferenceFrame(nn.Module):
     def unvectorize(self, vec: torch.Tensor) -> torch.Tensor:
         """``(B, C, P)`` texture vector → ``(B, C, h, w)`` texture, zero outside the mask."""
         check_shape(vec, ["B", "C", str(self.n_pixels)], "texture vector")
-        out = vec.new_zeros(*vec.shape[:2], self.size[0] * self.size[1])
-        return out.index_copy(2, self.pixels, vec).view(*vec.shape[:2], *self.size)
+        return vec.new_zeros(*vec.shape[:2], *self.size).masked_scatter_(self.mask, vec)
 
     def extra_repr(self) -> str:
         n_points, n_triangles = self.points.shape[0], self.triangles.shape[0]
@@ -333,7 +369,7 @@ def to_reference(
     # interpolation rows sum to 1, so normalising the landmarks normalises every sampling position
     height, width = images.shape[-2:]
     normalised = landmarks.to(images.dtype) * images.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)]) - 1
-    weights = frame.interpolation.to(images.dtype)
+    weights = frame._sparse_interpolation(images.dtype)
     grid = (weights @ normalised.transpose(0, 1).reshape(n_points, 2 * batch)).view(-1, batch, 2).transpose(0, 1)
 
     def sample_block(images: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor]:
@@ -371,15 +407,15 @@ def from_reference(
     _check_landmarks(landmarks, batch, frame.points.shape[0], "landmarks")
     size = check_size(size)
     weight = frame.mask.to(textures.dtype)
+    source = frame._normalised_corners()
 
     def sample(raster: Raster, block: slice) -> torch.Tensor:
         dst = landmarks[block]
-        src = frame.points.to(dst.dtype).expand(dst.shape[0], -1, -1)
         both = torch.cat([textures[block] * weight, weight.expand(dst.shape[0], 1, -1, -1)], 1)
-        value, cover = _sample(both, src, dst, frame.triangles, raster, "zeros").split([channels, 1], 1)
+        value, cover = _sample(both, source, dst, frame.triangles, raster, "zeros").split([channels, 1], 1)
         return value / cover.clamp_min(1e-6)
 
-    return paint_in_blocks(sample, landmarks, frame.triangles, size, textures)
+    return paint_in_blocks(sample, landmarks, frame._corners, size, textures)
 
 
 # --------------------------------------------------------------------------- modules
