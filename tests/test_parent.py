@@ -265,6 +265,29 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         model.float()
 
 
+WARM_TOLERANCE = {"c": 0.05, "b_hue": 0.1, "b_sat": 0.02}
+"""Most whitened difference (prior standard deviations) between a warm-started and a cold gradient fit,
+per stage. Over corpus seeds 0-4 the worst were 0.017, 0.041 and 0.0047 (seed 3, this test's: 0.0042,
+0.041, 0.0047): L-BFGS on the sum of the frames' objectives stops after its evaluations, not at each
+frame's minimum, so warm and cold fits agree to this, not to float rounding."""
+
+
+def test_warm_started_gradient_lands_within_tolerance_of_the_cold_fit(fitted):
+    # warm: every frame starts from the previous frame's cold fit instead of its own approximation
+    model, codes = fitted
+    mouth = [x[:12] for x in codes["mouth"]]
+    cold = parent.gradient(model, *mouth)
+    first = parent.approximation(model, *[x[:1] for x in mouth])
+    init = parent.ParentFit(*(torch.cat([f, c[:-1]]) for f, c in zip(first, cold, strict=True)))
+    warm = parent.gradient(model, *mouth, init=init)
+    face = model.root
+    models = (face.appearance.combined, face.colour.hue, face.colour.sat)
+    for name, pca, w, c in zip(parent.ParentFit._fields, models, warm, cold, strict=True):
+        assert float(((w - c) / pca.floored_eigenvalues.sqrt()).abs().max()) < WARM_TOLERANCE[name]
+    start = (init.c - cold.c) / face.appearance.combined.floored_eigenvalues.sqrt()
+    assert float(start[1:].abs().amax(1).min()) > 2 * WARM_TOLERANCE["c"]  # the warm starts were not the answers
+
+
 def test_fit_parent_front_door(fitted):
     model, codes = fitted
     mouth = [x[:2] for x in codes["mouth"]]
