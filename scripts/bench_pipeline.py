@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _corpora import openmp_as_the_cli
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
 SIZE = 256
@@ -235,6 +236,7 @@ def _run(*args: str) -> dict:
 
 
 def main() -> None:
+    policy = openmp_as_the_cli()  # as `facetorch animate` runs (children inherit it)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=180.0, help="audio of the main measurement")
     p.add_argument(
@@ -295,7 +297,7 @@ def main() -> None:
     goal = 20.0 if args.parent == "approximation" else 1.0
     print(
         f"model: {model.name}; {size}x{size}, parent {args.parent}, {args.trellis} trellis; "
-        f"{args.threads} torch threads, {os.cpu_count()} cores; "
+        f"{args.threads} torch threads, {os.cpu_count()} cores, OMP_WAIT_POLICY={policy}; "
         f"load average {load_before:.1f} before, {load_after:.1f} after"
     )
     if breakdown is not None:
@@ -347,6 +349,7 @@ def main() -> None:
         "ours_vs_encoder": round(ours["seconds"] / encoder["seconds"], 2),
         "target_realtime": goal,
         "load_average_before": round(load_before, 1),
+        "omp_wait_policy": policy,
         "load_average_after": round(load_after, 1),
     }
     if breakdown is not None:
