@@ -18,6 +18,10 @@ from facetorch.io.corpus import Corpus, load_corpus, save_corpus
 from facetorch.synthetic import VERSION, make_corpus
 
 CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
+GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1"
+"""GRID s1 beside the checkout: ``video/*.mpg`` (200 clips of 3 s) and ``landmarks/``."""
+HOLDOUT_EVERY = 5
+"""The lip-sync table's held-out GRID clips: every 5th (clips 4, 9, …, 199), :func:`held_out`."""
 
 
 def openmp_as_the_cli() -> str:
@@ -63,6 +67,21 @@ def synthetic_corpus(seconds: float, size: int = 64, speaker: int = 0, seed: int
     )
     tmp.replace(path)
     return corpus
+
+
+def grid_videos() -> list[Path]:
+    """GRID s1's clips in name order."""
+    return sorted((GRID / "video").glob("*.mpg"))
+
+
+def held_out(clip: int) -> bool:
+    """Whether GRID clip number ``clip`` is one of the held-out ones (``--holdout-every 5``)."""
+    return clip % HOLDOUT_EVERY == HOLDOUT_EVERY - 1
+
+
+def grid_corpus() -> Corpus:
+    """All of GRID s1 as one corpus of clips, imported into ``CACHE / "grid_s1"`` on first use."""
+    return imported_corpus("grid_s1", grid_videos(), GRID / "landmarks")
 
 
 def imported_corpus(name: str, videos: list[Path], landmarks: Path) -> Corpus:

@@ -38,16 +38,14 @@ import time
 from pathlib import Path
 
 import torch
-from _corpora import CACHE, imported_corpus, openmp_as_the_cli, synthetic_corpus
+from _corpora import CACHE, grid_corpus, grid_videos, held_out, openmp_as_the_cli, synthetic_corpus
 
 from facetorch.errors import ModelFileError
 from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack, evaluate
-from facetorch.io.audio import load_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.model import DP_BEAM, FORMAT_VERSION, TalkingHead
 from facetorch.synthetic import VERSION
 
-GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1"
-HOLDOUT_EVERY = 5
 GRID_MODEL = CACHE / "models" / f"bench-train-grid_s1-8min-model{FORMAT_VERSION}.pt"
 """What ``scripts/bench_train.py`` leaves: ``facetorch train`` on the 160 clips not held out."""
 
@@ -62,21 +60,21 @@ def best(fn, repeat: int) -> float:
 
 
 def held_out_speech(seconds: float) -> torch.Tensor:
-    """The held-out GRID s1 clips (every ``HOLDOUT_EVERY``-th, in order) concatenated up to ``seconds``."""
-    videos = sorted((GRID / "video").glob("*.mpg"))[HOLDOUT_EVERY - 1 :: HOLDOUT_EVERY]
+    """The held-out GRID s1 clips (``_corpora.held_out``, in order) concatenated up to ``seconds``."""
+    videos = [video for i, video in enumerate(grid_videos()) if held_out(i)]
     waves, total = [], 0
     for video in videos:
-        if total >= seconds * 32000:
+        if total >= seconds * SAMPLE_RATE:
             break
         waves.append(load_audio(video)[0])
         total += waves[-1].numel()
-    return torch.cat(waves)[: round(seconds * 32000)]
+    return torch.cat(waves)[: round(seconds * SAMPLE_RATE)]
 
 
 def holdout_scores(head: TalkingHead) -> dict[str, float]:
     """Opening r on the 40 held-out GRID clips: ``paper``, ``dp`` with the beam and exact ``dp``."""
-    corpus = imported_corpus("grid_s1", sorted((GRID / "video").glob("*.mpg")), GRID / "landmarks")
-    test = corpus.select_clips(range(HOLDOUT_EVERY - 1, len(corpus.clips), HOLDOUT_EVERY))
+    corpus = grid_corpus()
+    test = corpus.select_clips([i for i in range(len(corpus.clips)) if held_out(i)])
     del corpus
     with torch.inference_mode():
         beam = evaluate(head, test, baselines=False).scores
@@ -118,7 +116,7 @@ def main() -> None:
             head = TalkingHead.fit(corpus)
             head.save(path)
         wave = corpus.audio if args.audio is None else load_audio(args.audio)[0]
-    seconds = wave.numel() / 32000
+    seconds = wave.numel() / SAMPLE_RATE
     b_s = head.speech_parameters(wave)
     ridge = RidgeRegression.fit(*_ridge_training_pairs(head))
     with torch.inference_mode():

@@ -17,16 +17,13 @@ import argparse
 import json
 import os
 import time
-from pathlib import Path
 
 import torch
-from _corpora import openmp_as_the_cli
+from _corpora import grid_videos, openmp_as_the_cli
 
-from facetorch.io.audio import load_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.speech.features import MFCC
 from facetorch.speech.phones import phone_features
-
-GRID = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid_s1" / "video"
 
 
 def best(fn, repeat: int) -> float:
@@ -45,8 +42,8 @@ def main() -> None:
     args = p.parse_args()
     policy = openmp_as_the_cli()
     torch.set_num_threads(2)
-    waves = [load_audio(f)[0] for f in sorted(GRID.glob("*.mpg"))[: args.clips]]
-    seconds = sum(w.numel() for w in waves) / 32000
+    waves = [load_audio(f)[0] for f in grid_videos()[: args.clips]]
+    seconds = sum(w.numel() for w in waves) / SAMPLE_RATE
     phone_features(waves[0])  # the decoder is made once per process (not timed)
     mfcc = MFCC()
     t_phones = best(lambda: [phone_features(w) for w in waves], args.repeat)

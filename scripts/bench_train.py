@@ -30,17 +30,15 @@ from functools import partial
 from pathlib import Path
 
 import torch
-from _corpora import CACHE, imported_corpus, openmp_as_the_cli
+from _corpora import CACHE, HOLDOUT_EVERY, grid_corpus, held_out, openmp_as_the_cli
 
-from facetorch.io.audio import load_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.io.model_file import FORMAT_VERSION
 from facetorch.model import TalkingHead
 from facetorch.speech.dual_hmm import DualHMM
 from facetorch.speech.features import SpeechModel
 
 ROOT = Path(__file__).resolve().parents[1]
-GRID = ROOT.parent / "shared" / "data" / "grid_s1"
-HOLDOUT_EVERY = 5
 FIT = {k: v.default for k, v in inspect.signature(TalkingHead.fit).parameters.items() if k not in ("cls", "corpus")}
 
 
@@ -48,7 +46,7 @@ def corpus_folder() -> Path:
     """The GRID s1 corpus folder under the cache, imported on first use (not timed)."""
     folder = CACHE / "grid_s1"
     if not (folder / "meta.json").is_file():
-        imported_corpus("grid_s1", sorted((GRID / "video").glob("*.mpg")), GRID / "landmarks")
+        grid_corpus()
     return folder
 
 
@@ -57,7 +55,7 @@ def training_waves(folder: Path) -> list[torch.Tensor]:
     meta = json.loads((folder / "meta.json").read_text())
     audio, rate = load_audio(folder / "audio.wav", meta["sample_rate"])
     at = [round(c["start"] / meta["fps"] * rate) for c in meta["clips"]] + [audio.numel()]
-    return [audio[at[i] : at[i + 1]] for i in range(len(meta["clips"])) if i % HOLDOUT_EVERY != HOLDOUT_EVERY - 1]
+    return [audio[at[i] : at[i + 1]] for i in range(len(meta["clips"])) if not held_out(i)]
 
 
 def train(folder: Path, out: Path) -> float:
@@ -93,7 +91,7 @@ def main() -> None:
     out = CACHE / "models" / f"bench-train-grid_s1-8min-model{FORMAT_VERSION}.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
     waves = training_waves(folder)
-    seconds = sum(w.numel() for w in waves) / 32000
+    seconds = sum(w.numel() for w in waves) / SAMPLE_RATE
 
     def speech_fit() -> float:
         return timed(lambda: SpeechModel.fit(waves, variance=FIT["speech_variance"], kind=FIT["speech_kind"]))

@@ -28,18 +28,17 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from _corpora import CACHE, imported_corpus, synthetic_corpus
+from _corpora import CACHE, grid_corpus, held_out, synthetic_corpus
 
 from facetorch.evaluate import Evaluation, evaluate
-from facetorch.io.audio import load_audio
+from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.io.corpus import Corpus
 from facetorch.io.layout import mouth_opening
 from facetorch.io.model_file import FORMAT_VERSION
 from facetorch.model import TalkingHead
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-REAL, GRID = DATA / "real", DATA / "grid_s1"
-HOLDOUT_EVERY = 5
+REAL = DATA / "real"
 SMALL = (("WDA_KatieHill_000", 6.0, 2.0), ("German_20s", 15.0, 5.0))
 """The small real talkers: name, seconds trained on (from the start), seconds tested on (the end)."""
 
@@ -62,10 +61,10 @@ def cached_fit(train: Corpus, name: str, options: dict) -> TalkingHead:
 
 def grid_rows(sizes: list[float]) -> Iterator[tuple[str, Corpus, Corpus]]:
     """(data, train, test) of GRID s1 for each training size, then of the small real talkers, one at a time."""
-    corpus = imported_corpus("grid_s1", sorted((GRID / "video").glob("*.mpg")), GRID / "landmarks")
+    corpus = grid_corpus()
     n = len(corpus.clips)
-    test = corpus.select_clips([i for i in range(n) if i % HOLDOUT_EVERY == HOLDOUT_EVERY - 1])
-    pool = [i for i in range(n) if i % HOLDOUT_EVERY != HOLDOUT_EVERY - 1]
+    test = corpus.select_clips([i for i in range(n) if held_out(i)])
+    pool = [i for i in range(n) if not held_out(i)]
     for seconds in sizes:
         k = min(max(round(seconds * corpus.fps / corpus.clips[0].n_frames), 1), len(pool))
         yield "GRID s1", corpus.select_clips([pool[i * len(pool) // k] for i in range(k)]), test
@@ -227,7 +226,7 @@ def main() -> None:
             opening = mouth_opening(anim.mouth_shape)
             row = {
                 "file": wav.name,
-                "seconds": round(wave.numel() / 32000, 2),
+                "seconds": round(wave.numel() / SAMPLE_RATE, 2),
                 "frames": anim.mouth_c.shape[0],
                 "n_fallback": anim.n_fallback,
                 "opening_std": round(float(opening.std()), 4),
