@@ -37,14 +37,16 @@ def test_every_subcommand_explains_itself(capsys):
         assert f"usage: facetorch {name}" in out and "example:\n  facetorch " + name in out
 
 
-def test_help_states_the_corpus_length_tolerance(capsys):
-    # cli spells the tolerance out so that --help imports no torch: it must stay the corpus's own
-    from facetorch import cli
+def test_help_states_the_library_defaults_it_spells_out(capsys):
+    # cli spells these out so that --help imports no torch: they must stay the library's own
+    from facetorch import cli, model
     from facetorch.io import corpus
 
     assert cli.LENGTH_TOLERANCE == corpus.LENGTH_TOLERANCE
     assert main(["import", "--help"]) == 0
     assert f"up to {corpus.LENGTH_TOLERANCE} frames" in " ".join(capsys.readouterr().out.split())
+    animate = build_parser()._subparsers._group_actions[0].choices["animate"]
+    assert animate.get_default("trellis") == model.TRELLIS
 
 
 def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys):
