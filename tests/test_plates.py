@@ -4,14 +4,15 @@ and a frame's own parameters rendered into itself (seam matching, detail)."""
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import pytest
 import torch
 
-from facetorch.animation.blend import _jacobi, detail_layer, match_seam, ring_mask
+from facetorch.animation.blend import _jacobi, _membrane, detail_layer, match_seam, ring_mask, seam_offsets
 from facetorch.animation.plates import STABLE_POINTS, Plates, landmark_steps, on_plates, plate_pose
-from facetorch.animation.render import render_chunks
+from facetorch.animation.render import _keep_mask, _texture_alpha, render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.shape import similarity
 from facetorch.appearance.warp import from_reference
@@ -233,3 +234,80 @@ def test_detail_layer_is_linear():
     w = torch.rand(2, 1, 30, 30, dtype=torch.float64)
     # what the renderer relies on: D(a) - D(lerp(a, b, w)) = D(w (a - b))
     assert torch.allclose(detail_layer(a, 2.0) - detail_layer(torch.lerp(a, b, w), 2.0), detail_layer(w * (a - b), 2.0))
+
+
+def test_seam_offsets_equal_the_dense_average_pool_of_the_ring_difference():
+    torch.manual_seed(0)
+    face, frame = torch.rand(3, 3, 45, 70, dtype=torch.float64), torch.rand(3, 3, 45, 70, dtype=torch.float64)
+    alpha = torch.zeros(3, 1, 45, 70, dtype=torch.float64)
+    alpha[0, :, 4:40, 6:60], alpha[1, :, 10:45, 0:30] = 1, 1  # frame 1 touches the image's border; frame 2 has no ring
+    diff = frame - face
+    weight = ring_mask(alpha, 2) * (diff.abs().mean(1, keepdim=True) <= 0.4)
+    factor = math.ceil(70 / 32)  # cells of 3 × 3 px, the last row and column cut off by the image
+    pool = functools.partial(torch.nn.functional.avg_pool2d, kernel_size=factor, ceil_mode=True)
+    dense = _membrane(pool(diff * weight), pool(weight)) * weight.flatten(1).any(1)[:, None, None, None]
+    coarse = seam_offsets(face, frame, alpha, ring=2, tolerance=0.4)
+    assert coarse.shape == (3, 3, 15, 24) and torch.allclose(coarse, dense, rtol=0, atol=1e-12)
+    assert float(coarse[2].abs().max()) == 0.0  # no ring: no offset
+
+
+def _dense_seam_render(model, codes, plates, points, ring, sigma):
+    """The seam composite written densely over the batch's landmark box (the renderer's form before it
+    finished each frame on its own box, read the ring sparsely and blurred only where the detail is kept)."""
+    root = model.root
+    _, texture = root.synthesize(*codes)
+    height, width = plates.shape[1:3]
+    x0, y0 = (max(int(v), 0) for v in points.amin((0, 1)).floor().tolist())
+    x1, y1 = min(int(points[..., 0].max().ceil()) + 1, width), min(int(points[..., 1].max().ceil()) + 1, height)
+    n = texture.shape[0]
+    rgba = torch.cat(
+        [
+            texture.clamp(0, 1) * 255 + 0.5,
+            _texture_alpha(root, 3.0).expand(n, -1, -1, -1),
+            _keep_mask(root, 2.0 * ring).expand(n, -1, -1, -1),
+        ],
+        1,
+    )
+    corner = torch.tensor([x0, y0], dtype=points.dtype)
+    image = from_reference(rgba, points - corner, root.frame, (y1 - y0, x1 - x0))[0]
+    colour, weight, keep = image[:, :3], image[:, 3:4], image[:, 4:5]
+    base = plates[:, y0:y1, x0:x1].permute(0, 3, 1, 2).float() + 0.5
+    diff = base - colour
+    inside = (weight > 0.5).float()
+    near = torch.nn.functional.max_pool2d(1 - inside, 2 * ring + 1, stride=1, padding=ring)
+    used = inside * near * (diff.abs().mean(1, keepdim=True) <= 0.15 * 255)
+    factor = max(1, math.ceil(max(y1 - y0, x1 - x0) / 32))
+    pool = functools.partial(torch.nn.functional.avg_pool2d, kernel_size=factor, ceil_mode=True)
+    offset = torch.nn.functional.interpolate(
+        _membrane(pool(diff * used), pool(used)), size=(y1 - y0, x1 - x0), mode="bilinear", align_corners=False
+    )
+    colour = colour + offset * used.flatten(1).any(1)[:, None, None, None]
+    colour = colour + keep.clamp(0, 1) * detail_layer(weight * (base - colour), sigma)
+    out = plates.clone()
+    out[:, y0:y1, x0:x1] = torch.lerp(base, colour.clamp(0.5, 255.5), weight).permute(0, 2, 3, 1).to(torch.uint8)
+    return out
+
+
+def test_the_seam_path_equals_its_dense_form(fitted):
+    corpus, model, codes = fitted
+    shape = model.root.appearance.decode_shape(codes[0])
+    points, rotation, translation = on_plates(model.root, shape, corpus.landmarks)
+    n = corpus.n_frames
+    (out,) = render_chunks(
+        model,
+        *codes,
+        corpus.frames,
+        rotation,
+        translation,
+        background_index=torch.arange(n),
+        blend="seam",
+        detail=DETAIL_SIGMA,
+        landmarks=points,
+        chunk=n,
+    )
+    with torch.no_grad():
+        dense = _dense_seam_render(model, codes, corpus.frames, points, 3, DETAIL_SIGMA)
+    # float32 sums in another order (and, on a frame's own box, the blur's replicated edge where the
+    # weight is ~0): none differ on this fixture; on a 512 px model, 0.006 % of values by at most 3 levels
+    d = (out.int() - dense.int()).abs()
+    assert int(d.max()) <= 3 and float((d > 0).float().mean()) < 1e-3

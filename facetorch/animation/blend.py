@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from kornia.filters import gaussian_blur2d
 
-__all__ = ["match_seam", "detail_layer", "ring_mask"]
+__all__ = ["match_seam", "seam_offsets", "detail_layer", "ring_mask"]
 
 _COARSE = 32
 """Longest side of the grid the membrane is solved on."""
@@ -37,11 +37,19 @@ _SWEEPS = 30
 
 def ring_mask(alpha: torch.Tensor, ring: int) -> torch.Tensor:
     """(B, 1, H, W) {0, 1}: pixels with ``alpha > 0.5`` that lie within ``ring`` px of its outside."""
-    inside = (alpha > 0.5).to(alpha.dtype)
-    size = 2 * ring + 1  # a square window's maximum is its rows' maximum of its columns' maximum
-    outside = F.max_pool2d(1 - inside, (size, 1), stride=1, padding=(ring, 0))
-    outside = F.max_pool2d(outside, (1, size), stride=1, padding=(0, ring))
-    return inside - (1 - outside)
+    inside = alpha > 0.5
+    outside = ~inside
+    # the outside dilated by a (2 ring + 1)² square, a bool OR of shifted copies (rows, then columns);
+    # the image's own border does not count as outside
+    rows = outside.clone()
+    for k in range(1, ring + 1):
+        rows[..., k:, :] |= outside[..., :-k, :]
+        rows[..., :-k, :] |= outside[..., k:, :]
+    near = rows.clone()
+    for k in range(1, ring + 1):
+        near[..., k:] |= rows[..., :-k]
+        near[..., :-k] |= rows[..., k:]
+    return (inside & near).to(alpha.dtype)
 
 
 def _jacobi(u: torch.Tensor, value: torch.Tensor, known: torch.Tensor, sweeps: int) -> torch.Tensor:
@@ -85,6 +93,39 @@ def _membrane(weighted: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     return F.interpolate(u, size=(height, width), mode="bilinear", align_corners=False)
 
 
+def seam_offsets(
+    face: torch.Tensor, frame: torch.Tensor, alpha: torch.Tensor, ring: int, tolerance: float = 0.15
+) -> torch.Tensor:
+    """:func:`match_seam`'s offset on its coarse grid, before the bilinear upsampling to (H, W).
+
+    The grid's cells are ``f × f`` pixels, f = ⌈max(H, W) / 32⌉ (the last row and column of cells
+    cut off by the image); each cell holds the mean of frame − face over its used ring pixels.
+    Only the ring pixels are read.
+
+    Returns:
+        (B, 3, ⌈H / f⌉, ⌈W / f⌉); 0 for a frame with no usable ring pixel.
+    """
+    batch, channels, height, width = face.shape
+    factor = max(1, math.ceil(max(height, width) / _COARSE))
+    rows, cols = math.ceil(height / factor), math.ceil(width / factor)
+    b, y, x = (ring_mask(alpha, max(int(ring), 1))[:, 0] > 0).nonzero(as_tuple=True)
+    diff = frame[b, :, y, x] - face[b, :, y, x]  # (n, C) at the ring pixels
+    used = diff.abs().mean(1) <= tolerance
+    b, y, x, diff = b[used], y[used], x[used], diff[used]
+    if not b.numel():
+        return face.new_zeros(batch, channels, rows, cols)
+    cell = (b * rows + y // factor) * cols + x // factor
+    summed = face.new_zeros(batch * rows * cols, channels).index_add_(0, cell, diff)
+    count = face.new_zeros(batch * rows * cols).index_add_(0, cell, torch.ones_like(diff[:, 0]))
+    # the average pool's weights: a cell's pixels inside the image
+    span = torch.arange(max(rows, cols), dtype=face.dtype, device=face.device) * factor
+    size = (height - span[:rows]).clamp(max=factor)[:, None] * (width - span[:cols]).clamp(max=factor)
+    summed = summed.view(batch, rows, cols, channels).permute(0, 3, 1, 2) / size
+    count = count.view(batch, 1, rows, cols) / size
+    coarse = _membrane(summed, count)
+    return coarse * (count.flatten(1) > 0).any(1).to(coarse.dtype)[:, None, None, None]
+
+
 def match_seam(
     face: torch.Tensor, frame: torch.Tensor, alpha: torch.Tensor, ring: int, tolerance: float = 0.15
 ) -> torch.Tensor:
@@ -100,18 +141,11 @@ def match_seam(
 
     Returns:
         (B, 3, H, W) offset to add to ``face``: harmonic inside, equal to frame − face on the
-        ring (where used); 0 for a frame with no usable ring pixel.
+        ring (where used); 0 for a frame with no usable ring pixel. It is :func:`seam_offsets`
+        upsampled bilinearly.
     """
-    diff = frame - face
-    weight = ring_mask(alpha, max(int(ring), 1)) * (diff.abs().mean(1, keepdim=True) <= tolerance).to(diff.dtype)
-    if not bool(weight.any()):
-        return torch.zeros_like(face)
-    factor = max(1, math.ceil(max(face.shape[-2:]) / _COARSE))
-    coarse = _membrane(
-        F.avg_pool2d(diff * weight, factor, ceil_mode=True), F.avg_pool2d(weight, factor, ceil_mode=True)
-    )
-    offset = F.interpolate(coarse, size=face.shape[-2:], mode="bilinear", align_corners=False)
-    return offset * weight.flatten(1).any(1).to(offset.dtype)[:, None, None, None]
+    coarse = seam_offsets(face, frame, alpha, ring, tolerance)
+    return F.interpolate(coarse, size=face.shape[-2:], mode="bilinear", align_corners=False)
 
 
 def detail_layer(image: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -38,7 +38,7 @@ from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
-from .blend import detail_layer, match_seam
+from .blend import detail_layer, seam_offsets
 from .region import LeafParameters, LeafRegion
 
 __all__ = ["feather_mask", "render_frames", "render_chunks"]
@@ -100,7 +100,7 @@ def _texture_alpha(node: Node, feather: float) -> torch.Tensor:
 class _Seam:
     """How a face is matched to the frame it goes into (``blend="seam"``).
 
-    ``ring``: px inside the outline where the colour difference is read (:func:`match_seam`);
+    ``ring``: px inside the outline where the colour difference is read (:func:`~facetorch.animation.blend.match_seam`);
     ``detail``: σ px of the frame's detail layer kept where ``keep`` (1, 1, h, w) — 1 outside
     the mouth and jaw in the node's reference frame — is 1 (0: no detail kept).
     """
@@ -174,37 +174,68 @@ def _paint(
     the landmarks' bounding box (over the batch) is touched: the warp paints an image of
     that size, at landmarks moved to its corner, and the blend works on that crop alone.
     With ``seam``, the face's colour is first matched to ``under`` along its outline
-    (:func:`match_seam`) and, away from the lower face, its detail replaced by ``under``'s.
+    (:func:`~facetorch.animation.blend.match_seam`) and, away from the lower face, its detail replaced
+    by ``under``'s (:func:`_seam_blend`), a frame at a time on its own landmarks' box (which keeps a
+    frame's working set in cache).
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
     if not points.shape[0]:  # no frames: nothing to paint (and no bounding box)
         return
-    x0, y0 = (max(int(v), 0) for v in points.amin((0, 1)).floor().tolist())
-    x1, y1 = (min(int(v) + 1, n) for v, n in zip(points.amax((0, 1)).ceil().tolist(), (width, height), strict=True))
-    if x1 <= x0 or y1 <= y0:
+    box = _box(points.amin((0, 1)), points.amax((0, 1)), height, width)
+    if box is None:
         return
+    x0, y0, x1, y1 = box
     channels = [texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)]
     if seam is not None:
         channels.append(seam.keep.to(texture.dtype).expand(texture.shape[0], -1, -1, -1))
     rgba = torch.cat(channels, 1)
-    # colour in 0.5 .. 255.5 (the warp's weights sum to one, so it commutes with the offset):
-    # the truncating cast to uint8 of the blend below then rounds
-    rgba[:, :3].clamp_(0, 1).mul_(255).add_(0.5)
+    rgba[:, :3].clamp_(0, 1).mul_(255)
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
     image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
     colour, weight = image[:, :3], image[:, 3:4]
-    base = under[:, y0:y1, x0:x1].permute(0, 3, 1, 2).to(image.dtype).add_(0.5)
-    if seam is not None:
-        base = base.expand_as(colour)
-        colour = colour + match_seam(colour, base, weight, seam.ring, tolerance=0.15 * 255)
-        if seam.detail > 0:
-            # under's detail less that of the composite (so the outline makes no edge); the layer is
-            # linear: D(base) − D(lerp(base, colour, weight)) = D(weight · (base − colour)), one blur
-            detail = detail_layer(weight * (base - colour), seam.detail)
-            colour = colour + image[:, 4:5].clamp(0, 1) * detail
-        colour = colour.clamp_(0.5, 255.5)
-    canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(torch.lerp(base.expand_as(colour), colour, weight))
+    below = under[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # (1 or B, 3, h, w) uint8
+    if seam is None:
+        # + 0.5: the truncating cast to uint8 then rounds
+        blend = torch.lerp(below.to(image.dtype).expand_as(colour), colour, weight).add_(0.5)
+        canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(blend)
+        return
+    coarse = seam_offsets(colour, below.expand_as(colour), weight, seam.ring, tolerance=0.15 * 255)
+    for b, (low, high) in enumerate(zip(points.amin(1), points.amax(1), strict=True)):
+        own = _box(low, high, height, width)  # outside it the frame's weight is 0: the canvas stays
+        if own is not None:
+            u0, v0, u1, v1 = own
+            window = (slice(v0 - y0, v1 - y0), slice(u0 - x0, u1 - x0))
+            canvas[b, v0:v1, u0:u1].permute(2, 0, 1).copy_(
+                _seam_blend(image[b], below[b if below.shape[0] > 1 else 0], coarse[b], window, seam)
+            )
+
+
+def _box(low: torch.Tensor, high: torch.Tensor, height: int, width: int) -> tuple[int, int, int, int] | None:
+    """(2,) lowest and highest x, y → the pixel box ``(x0, y0, x1, y1)`` that holds them, clipped to the image."""
+    x0, y0 = (max(int(v), 0) for v in low.floor().tolist())
+    x1, y1 = (min(int(v) + 1, n) for v, n in zip(high.ceil().tolist(), (width, height), strict=True))
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def _seam_blend(
+    image: torch.Tensor, below: torch.Tensor, coarse: torch.Tensor, window: tuple[slice, slice], seam: _Seam
+) -> torch.Tensor:
+    """One frame's composite over ``window`` of its crop: (3, h', w') float, 0.5 above the colour (to round).
+
+    ``image`` (5, h, w): the warped colour (0 .. 255), alpha and keep; ``below`` (3, h, w) uint8;
+    ``coarse``: the frame's :func:`~facetorch.animation.blend.seam_offsets`. The colour gains the seam
+    offset; where keep > 0 its detail is replaced by ``below``'s: below's detail less that of the
+    composite (so the outline makes no edge); the layer is linear, D(below) − D(lerp(below, colour,
+    weight)) = D(weight · (below − colour)), one blur over the window (edges replicated).
+    """
+    offset = F.interpolate(coarse[None], size=image.shape[-2:], mode="bilinear", align_corners=False)[0]
+    colour, weight, keep = (image[channels][(..., *window)] for channels in (slice(0, 3), slice(3, 4), slice(4, 5)))
+    base = below[(..., *window)].to(image.dtype)
+    colour = colour + offset[(..., *window)]
+    if seam.detail > 0:
+        colour += keep.clamp(0, 1) * detail_layer((weight * (base - colour))[None], seam.detail)[0]
+    return torch.lerp(base, colour.clamp_(0, 255), weight).add_(0.5)
 
 
 class _Renderer:
