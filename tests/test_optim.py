@@ -7,7 +7,7 @@ import pytest
 import scipy.optimize
 import torch
 
-from facetorch.core.optim import lbfgs, nelder_mead
+from facetorch.core.optim import bfgs, lbfgs, nelder_mead
 
 CENTRES = torch.tensor([[1.0, -2.0, 0.5], [0.0, 3.0, -1.0], [2.0, 2.0, 2.0]], dtype=torch.float64)
 
@@ -69,3 +69,27 @@ def test_lbfgs_reaches_each_problems_optimum_and_keeps_its_best():
     assert bool((convex(x, rows) <= torch.stack(trace).amin(0)).all())  # the best seen, per problem
     short = lbfgs(_f, x0, max_iter=1)  # one step on the non-convex one: never worse than the start
     assert bool((_f(short, rows) <= _f(x0, rows)).all())
+
+
+def test_bfgs_reaches_each_problems_optimum_and_stops_each_on_its_own():
+    stretch = torch.tensor([[1.0, 1.0, 1.0], [3.0, 0.5, 1.0], [0.3, 2.0, 4.0]], dtype=torch.float64)
+    centres, stretch = torch.cat([CENTRES, CENTRES[2:]]), torch.cat([stretch, stretch[2:]])
+    calls = torch.zeros(4, dtype=torch.long)
+
+    def convex(x, rows):  # lbfgs's, each problem stretched its own way: the shared first Hessian fits one
+        calls.index_add_(0, rows, torch.ones_like(rows))
+        d = (x - centres[rows]) * stretch[rows]
+        return (d[:, 0] + 0.5 * d[:, 1]) ** 2 + 10 * d[:, 1] ** 2 + d[:, 2] ** 4 + 0.1 * d[:, 2] ** 2
+
+    starts = torch.zeros(4, 3, dtype=torch.float64)
+    starts[3] = centres[3]  # problem 3 is problem 2 started at its answer
+    trace: list[torch.Tensor] = []
+    x = bfgs(convex, starts, max_iter=200, xtol=1e-9, trace=trace)
+    torch.testing.assert_close(x, centres, atol=1e-4, rtol=0)
+    # problem 3 is evaluated once, at its start, and stops; the others step (problem 0 also gives the probes)
+    assert int(calls[3]) == 1 and int(calls[1:3].min()) > 3
+    assert all(bool((b <= a).all()) for a, b in zip(trace, trace[1:], strict=False))  # only downhill steps
+    torch.testing.assert_close(trace[0], convex(starts, torch.arange(4)))
+    x0 = torch.zeros(3, 3, dtype=torch.float64)
+    short = bfgs(_f, x0, max_iter=1)  # one step on the non-convex one: never worse than the start
+    assert bool((_f(short, torch.arange(3)) <= _f(x0, torch.arange(3))).all())

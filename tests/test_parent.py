@@ -236,10 +236,9 @@ def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
 
     before, after = objective(start.c), objective(fit.c)
     torch.testing.assert_close(trace[0], before, rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(trace[-1], after, rtol=1e-4, atol=1e-3)
     assert bool((after <= before + 1e-3).all()) and float(after.sum()) < 0.9 * float(before.sum())
-    values = torch.stack(trace).sum(1)
-    third = len(values) // 3
-    assert values[-third:].mean() < values[:third].mean()  # downhill, on average over the run
+    assert all(bool((b <= a).all()) for a, b in pairwise(trace))  # every frame's steps only go downhill
     assert _distance(model, fit.c, face_c).mean() < _distance(model, start.c, face_c).mean()
 
 
@@ -265,11 +264,69 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         model.float()
 
 
-WARM_TOLERANCE = {"c": 0.05, "b_hue": 0.1, "b_sat": 0.02}
+WARM_TOLERANCE = {"c": 0.005, "b_hue": 0.02, "b_sat": 0.001}
 """Most whitened difference (prior standard deviations) between a warm-started and a cold gradient fit,
-per stage. Over corpus seeds 0-4 the worst were 0.017, 0.041 and 0.0047 (seed 3, this test's: 0.0042,
-0.041, 0.0047): L-BFGS on the sum of the frames' objectives stops after its evaluations, not at each
-frame's minimum, so warm and cold fits agree to this, not to float rounding."""
+per stage. Each frame's BFGS stops within ``xtol`` = 1e-3 of its minimum; over corpus seeds 0-4 the worst
+were 0.00069, 0.0048 and 0.00009 (seed 3, this test's: 0.00002, 0.0023, 0.00009)."""
+
+REFERENCE_TOLERANCE = {"c": 0.005, "b_hue": 0.02, "b_sat": 0.001}
+"""Most whitened difference between the (float32) gradient fit and scipy's BFGS run to convergence on
+each frame's float64 objective, per stage; over corpus seeds 0-4 the worst were 0.00044, 0.0046, 0.00003."""
+
+
+def _scipy_minimiser(f, x0):
+    # the per-frame reference: scipy's BFGS to a tight gradient tolerance, one frame at a time
+    out = []
+    for i in range(x0.shape[0]):
+
+        def fun(z, i=i):
+            x = torch.from_numpy(z)[None].requires_grad_(True)
+            value = f(x, torch.tensor([i]))
+            (grad,) = torch.autograd.grad(value.sum(), x)
+            return float(value.detach()), grad[0].numpy()
+
+        result = scipy.optimize.minimize(fun, x0[i].numpy(), jac=True, method="BFGS", options={"gtol": 1e-9})
+        out.append(torch.from_numpy(result.x))
+    return torch.stack(out)
+
+
+def test_gradient_lands_within_tolerance_of_each_frames_minimum(fitted):
+    model, codes = fitted
+    mouth = [x[:8] for x in codes["mouth"]]
+    fit = parent.gradient(model, *mouth)
+    model.double()
+    try:
+        face, drive = model.root, [x.double() for x in mouth]
+        problem = parent._Problem(face, model["mouth"], *drive)
+        start = parent._start(face, drive[0], parent.approximation(face, *drive))
+        with torch.enable_grad():
+            reference = parent._fit(
+                face, problem, start, lambda f, x0, tr: _scipy_minimiser(f, x0), problem.leaf, None, 1.0
+            )
+        models = (face.appearance.combined, face.colour.hue, face.colour.sat)
+        for name, pca, a, b in zip(parent.ParentFit._fields, models, fit, reference, strict=True):
+            assert float(((a.double() - b) / pca.floored_eigenvalues.sqrt()).abs().max()) < REFERENCE_TOLERANCE[name]
+        moved = (start.b_hue - reference.b_hue) / face.colour.hue.floored_eigenvalues.sqrt()
+        assert float(moved.abs().amax(1).min()) > 10 * REFERENCE_TOLERANCE["b_hue"]  # the colour was fitted, too
+    finally:
+        model.float()
+
+
+def test_fixed_reads_equal_sampling_the_whole_region(fitted):
+    model, codes = fitted
+    face, mouth = model.root, model["mouth"]
+    region = LeafRegion(face, mouth)
+    shape = face.appearance.decode_shape(codes["face"][0][:5])
+    positions = region.parent_positions(shape)
+    reads = region.fixed_reads(positions)
+    b_hue, b_sat = codes["face"][1][:5], codes["face"][2][:5]
+    rows = torch.tensor([4, 0, 2])
+    hue = region.parent_hue(b_hue[rows])
+    whole = region.sample(torch.stack([torch.cos(hue), torch.sin(hue)], 1), positions[rows])
+    torch.testing.assert_close(reads.hue(b_hue[rows], rows), whole, atol=1e-6, rtol=1e-6)
+    whole = region.sample(region.parent_sat(b_sat[rows])[:, None], positions[rows])[:, 0]
+    torch.testing.assert_close(reads.sat(b_sat[rows], rows), whole, atol=1e-6, rtol=1e-6)
+    assert reads.hue_basis.shape[1] < region.sub_pixels.numel()  # fewer entries than the whole region
 
 
 def test_warm_started_gradient_lands_within_tolerance_of_the_cold_fit(fitted):

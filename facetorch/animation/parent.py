@@ -7,7 +7,7 @@ frames and gives a :class:`ParentFit` ``(c (B, k), b_hue (B, K_hue), b_sat (B, K
 
 * :func:`approximation` (5.2): paste the decoded leaf into the mean parent, project;
 * :func:`simplex` (5.1): Nelder–Mead on the luminance χ² :func:`objective`, from the mean;
-* :func:`gradient`: the MAP c given the leaf, L-BFGS on :func:`leaf_objective` through the sampling.
+* :func:`gradient`: the MAP c given the leaf, batched BFGS on :func:`leaf_objective` through the sampling.
 
 Example:
     >>> from facetorch.appearance.hierarchy import Hierarchy
@@ -28,9 +28,9 @@ import torch
 
 from ..appearance.color import hue_saturation, iq_from_hue_saturation
 from ..appearance.hierarchy import Hierarchy, Node
-from ..core.optim import Objective, lbfgs, nelder_mead
+from ..core.optim import Objective, bfgs, nelder_mead
 from ..errors import InputError
-from .region import LeafParameters, LeafRegion
+from .region import FixedReads, LeafParameters, LeafRegion
 
 __all__ = [
     "ParentFit",
@@ -42,6 +42,9 @@ __all__ = [
     "gradient",
     "fit_parent",
 ]
+
+_PROBE = 0.3
+"""The gradient fit's central-difference step for BFGS's first Hessian (prior standard deviations)."""
 
 _BLOCK = 1024
 """Frames the approximation pastes and projects at once (its per-pixel temporaries are a block's)."""
@@ -232,18 +235,14 @@ class _Problem:
         miss = self.target_c[rows] - (self.region.leaf_parameters(c) - self.region.leaf_offset)
         return (miss.pow(2) / self.noise["leaf"]).sum(-1)
 
-    def hue(self, b_hue: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    def hue(self, b_hue: torch.Tensor, rows: torch.Tensor, reads: FixedReads) -> torch.Tensor:
         """(R,) hue χ², ``2 (1 − cos Δ)`` where the leaf's hue is defined, at fixed read positions."""
-        hue = self.region.parent_hue(b_hue)
-        got = self.region.sample(torch.stack([torch.cos(hue), torch.sin(hue)], 1), positions[rows])
-        agreement = (got * self.target_dir[rows]).sum(1)
+        agreement = (reads.hue(b_hue, rows) * self.target_dir[rows]).sum(1)
         return (2 * (1 - agreement) * self.hue_defined[rows]).sum(-1) / self.noise["hue"]
 
-    def sat(self, b_sat: torch.Tensor, rows: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    def sat(self, b_sat: torch.Tensor, rows: torch.Tensor, reads: FixedReads) -> torch.Tensor:
         """(R,) saturation χ² at fixed read positions."""
-        sat = self.region.parent_sat(b_sat)
-        got = self.region.sample(sat[:, None], positions[rows])[:, 0]
-        return (self.target_sat[rows] - got).pow(2).sum(-1) / self.noise["sat"]
+        return (self.target_sat[rows] - reads.sat(b_sat, rows)).pow(2).sum(-1) / self.noise["sat"]
 
 
 def _frame_problem(
@@ -422,13 +421,15 @@ def _fit(
         return f
 
     c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
-    with torch.no_grad():
-        positions = problem.region.parent_positions(parent.appearance.decode(c, problem.region.sub_pixels)[0])
     out = [c.detach()]
+    if colour:
+        with torch.no_grad():
+            shape = parent.appearance.decode_shape(c)
+            reads = problem.region.fixed_reads(problem.region.parent_positions(shape))
     for stage, term, scale in ((1, problem.hue, scales[1]), (2, problem.sat, scales[2])):
         x0 = start[stage]
         searched = colour and x0.shape[1] > 0
-        out.append(minimise(whitened(term, scale, positions), x0 / scale, None).detach() * scale if searched else x0)
+        out.append(minimise(whitened(term, scale, reads), x0 / scale, None).detach() * scale if searched else x0)
     return ParentFit(*out)
 
 
@@ -443,17 +444,18 @@ def gradient(
     leaf: str = "mouth",
     init: ParentFit | None = None,
     prior: float = 1.0,
-    max_iter: int = 100,
+    max_iter: int = 50,
     colour: bool = True,
     trace: list[torch.Tensor] | None = None,
+    xtol: float = 1e-3,
 ) -> ParentFit:
-    """Gradient fitting: the MAP parent parameters given the leaf, by L-BFGS through the sampling.
+    """Gradient fitting: the MAP parent parameters given the leaf, by batched BFGS through the sampling.
 
     Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k c_k²/λ_k``,
-    in whitened coordinates, all frames at once (the sum of their independent objectives;
-    every frame keeps the best point it has seen, so none ends worse than its start). Then
-    hue over b_hue and saturation over b_sat (pixel χ², the shape held at the found c) with
-    the same prior weight.
+    in whitened coordinates, every frame its own BFGS (:func:`facetorch.core.optim.bfgs`: its
+    own steps and stop, only downhill, so none ends worse than its start). Then hue over b_hue
+    and saturation over b_sat (pixel χ², the shape held at the found c, the reads' taps built
+    once) with the same prior weight.
 
     Args:
         model: a hierarchy, or the parent node.
@@ -462,9 +464,11 @@ def gradient(
         init: starting parameters; None: :func:`approximation`.
         prior: weight of the Mahalanobis prior; 1 is the MAP estimate (the data term's
             variances are the parent model's own unexplained variances, not a tuning knob).
-        max_iter: L-BFGS function evaluations per stage (most).
+        max_iter: most BFGS steps per frame and stage.
         colour: also fit b_hue and b_sat (else they stay at the initialisation's).
-        trace: if a list, the appearance stage's objective at every evaluation (B,) is appended.
+        trace: if a list, the appearance stage's objective (B,) at the start and after every step is appended.
+        xtol: a frame's stage has converged once its quasi-Newton step is below this in every
+            whitened coordinate (prior standard deviations).
 
     Returns:
         the parent's :class:`ParentFit`.
@@ -477,7 +481,14 @@ def gradient(
         )
     with torch.enable_grad():
         return _fit(
-            parent, problem, start, lambda f, x0, tr: lbfgs(f, x0, max_iter, tr), problem.leaf, trace, prior, colour
+            parent,
+            problem,
+            start,
+            lambda f, x0, tr: bfgs(f, x0, max_iter, xtol, tr, _PROBE),
+            problem.leaf,
+            trace,
+            prior,
+            colour,
         )
 
 

@@ -31,7 +31,7 @@ from ..appearance.raster import barycentric
 from ..appearance.shape import procrustes
 from ..core.pca import PCA
 
-__all__ = ["LeafRegion", "LeafParameters"]
+__all__ = ["LeafRegion", "LeafParameters", "FixedReads"]
 
 _INSIDE = -1e-6
 """Barycentric slack: a point whose smallest barycentric coordinate is above this is inside."""
@@ -114,6 +114,34 @@ def _unexplained(read: Callable[[torch.Tensor], torch.Tensor], scale: torch.Tens
         reading = read(torch.cat([torch.diag(scale), -torch.diag(scale)]))
         spread = (((reading[:k] - reading[k:]) / 2) @ leaf.components.T).pow(2).sum(0)
     return (eig - spread).clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
+
+
+class FixedReads:
+    """The parent's colour read at fixed positions in the leaf region, the taps built once.
+
+    Built by :meth:`LeafRegion.fixed_reads` from read positions (B, P_l, 2); the bilinear taps
+    of every frame are kept, and the parent's colour models only on the region's ``sub_pixels``
+    entries some tap touches. :meth:`hue` and :meth:`sat` equal :meth:`LeafRegion.sample` of
+    :meth:`LeafRegion.parent_hue` / :meth:`LeafRegion.parent_sat` (cos, sin of the hue) at those
+    positions, within float rounding, at the cost of the touched entries.
+    """
+
+    def __init__(self, region: LeafRegion, positions: torch.Tensor) -> None:
+        index, self.weight = _taps(positions, region.sub_mask, region.sub_lookup)
+        entries, self.index = torch.unique(index, return_inverse=True)
+        hue_base, hue_basis, sat_mean, sat_basis = region._colour_rows
+        self.hue_base, self.hue_basis = hue_base[entries], hue_basis[:, entries]
+        self.sat_mean, self.sat_basis = sat_mean[entries], sat_basis[:, entries]
+
+    def hue(self, b_hue: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """(R, K_hue) parent hue weights of frames ``rows (R,)`` → (R, 2, P_l) cos, sin of the hue read there."""
+        hue = self.hue_base + b_hue @ self.hue_basis
+        return _gather(torch.stack([torch.cos(hue), torch.sin(hue)], 1), self.index[rows], self.weight[rows])
+
+    def sat(self, b_sat: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """(R, K_sat) parent saturation weights of frames ``rows (R,)`` → (R, P_l) the saturation read there."""
+        sat = (self.sat_mean + b_sat @ self.sat_basis).clamp_min(0)
+        return _gather(sat[:, None], self.index[rows], self.weight[rows])[:, 0]
 
 
 class LeafRegion:
@@ -219,6 +247,10 @@ class LeafRegion:
         """(B, C, S) parent values on :attr:`sub_pixels` read at ``positions (B, P_l, 2)`` → (B, C, P_l)."""
         index, weight = _taps(positions, self.sub_mask, self.sub_lookup)
         return _gather(parent_values, index, weight)
+
+    def fixed_reads(self, positions: torch.Tensor) -> FixedReads:
+        """The parent's colour read at fixed ``positions (B, P_l, 2)`` (:class:`FixedReads`)."""
+        return FixedReads(self, positions)
 
     def leaf_reading(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The leaf region of the parent synthesised from c, as the leaf's own data.

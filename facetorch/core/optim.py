@@ -20,7 +20,10 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["Objective", "nelder_mead", "lbfgs"]
+__all__ = ["Objective", "nelder_mead", "lbfgs", "bfgs"]
+
+_HALVINGS = 10
+"""Most step halvings of a batched BFGS line search: a direction no 2⁻¹⁰ of which decreases f is spent."""
 
 Objective = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """``f(x (R, n), rows (R,)) → (R,)``: the value of every point for its problem."""
@@ -182,3 +185,96 @@ def lbfgs(
 
     optimiser.step(closure)
     return best
+
+
+def _value_and_grad(f: Objective, x: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``f(x, rows)`` (R,) and its gradient (R, n): one backward of the sum (the rows are independent)."""
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        value = f(x, rows)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+    return value.detach(), grad
+
+
+def bfgs(
+    f: Objective,
+    x0: torch.Tensor,
+    max_iter: int = 50,
+    xtol: float = 1e-3,
+    trace: list[torch.Tensor] | None = None,
+    probe: float = 1.0,
+) -> torch.Tensor:
+    """Batched BFGS: B independent minimisations, each with its own inverse Hessian, step and stop.
+
+    The inverse Hessian starts from the central difference of the gradient at the first
+    problem's start, ``±probe`` along every axis (2n points in one evaluation), symmetrised,
+    its eigenvalues floored at 1e-3 of the largest: where the problems' Hessians hardly
+    differ (whitened least squares of similar frames) every first step is nearly Newton's.
+    A problem stops once its quasi-Newton step ``H⁻¹ ∇f`` moves no coordinate by more than
+    ``xtol`` (it is then about that far from its minimum), after ``max_iter`` steps, or when
+    10 halvings of a step (Armijo backtracking, per problem) find no decrease. Only downhill
+    steps are taken, so no problem ends worse than its start. ``f`` must be differentiable.
+
+    Args:
+        f: objective ``f(x (R, n), rows (R,)) → (R,)``.
+        x0: (B, n) starting points.
+        max_iter: most steps per problem.
+        xtol: the step (max-norm, in x's units) below which a problem has converged.
+        trace: if a list, the values (B,) at the start and after every step are appended.
+        probe: the central difference's step.
+
+    Returns:
+        (B, n) the minimisers (detached).
+    """
+    batch, n = x0.shape
+    rows = torch.arange(batch, device=x0.device)
+    x = x0.detach().clone()
+    fx, grad = _value_and_grad(f, x, rows)
+    if trace is not None:
+        trace.append(fx.clone())
+    eye = torch.eye(n, dtype=x0.dtype, device=x0.device)
+    _, probed = _value_and_grad(f, x[:1] + probe * torch.cat([eye, -eye]), rows[:1].expand(2 * n))
+    hessian = (probed[:n] - probed[n:]) / (2 * probe)
+    lam, vec = torch.linalg.eigh((hessian + hessian.T) / 2)
+    lam = lam.clamp_min(1e-3 * float(lam.abs().max().clamp_min(torch.finfo(x0.dtype).tiny)))
+    inverse = ((vec / lam) @ vec.T).expand(batch, n, n).clone()
+    live = torch.ones(batch, dtype=torch.bool, device=x0.device)
+    for _ in range(max_iter):
+        at = live.nonzero().squeeze(1)
+        g = grad[at]
+        direction = -(inverse[at] @ g[:, :, None])[..., 0]
+        slope = (g * direction).sum(1)
+        flip = slope >= 0  # not a descent direction (a poor inverse): fall back to the gradient
+        direction = torch.where(flip[:, None], -g, direction)
+        slope = torch.where(flip, -(g * g).sum(1), slope)
+        going = direction.abs().amax(1) > xtol
+        live[at[~going]] = False
+        at, g, direction, slope = at[going], g[going], direction[going], slope[going]
+        if at.numel() == 0:
+            break
+        step = torch.ones_like(slope)
+        new_x, new_f, new_g = x[at].clone(), fx[at].clone(), g.clone()
+        pending = torch.arange(at.numel(), device=x0.device)
+        for _ in range(_HALVINGS):  # backtracking: each try evaluates only the problems still without a step
+            trial = x[at[pending]] + step[pending, None] * direction[pending]
+            value, gradient = _value_and_grad(f, trial, at[pending])
+            accept = value <= fx[at[pending]] + 1e-4 * step[pending] * slope[pending]
+            done = pending[accept]
+            new_x[done], new_f[done], new_g[done] = trial[accept], value[accept], gradient[accept]
+            pending = pending[~accept]
+            if pending.numel() == 0:
+                break
+            step[pending] /= 2
+        moved = torch.ones(at.numel(), dtype=torch.bool, device=x0.device)
+        moved[pending] = False
+        s, y = new_x - x[at], new_g - g
+        sy = (s * y).sum(1)
+        update = moved & (sy > 1e-12 * (s.norm(dim=1) * y.norm(dim=1)).clamp_min(torch.finfo(x0.dtype).tiny))
+        rho = torch.where(update, 1 / torch.where(update, sy, 1.0), 0.0)[:, None, None]
+        left = eye - rho * s[:, :, None] * y[:, None, :]
+        inverse[at] = left @ inverse[at] @ left.transpose(1, 2) + rho * s[:, :, None] * s[:, None, :]
+        x[at], fx[at], grad[at] = new_x, new_f, new_g
+        live[at[~moved]] = False
+        if trace is not None:
+            trace.append(fx.clone())
+    return x
