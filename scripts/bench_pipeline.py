@@ -217,7 +217,7 @@ def _encoder_child(audio: str, out: str, frames: int, threads: int, size: int) -
         return (torch.roll(chunk, s, 2)[: min(64, frames - s * 64)] for s in range(0, (frames + 63) // 64))
 
     start, cpu = time.perf_counter(), time.process_time()
-    write_video(out, shifts(), wave, fps=25.0)
+    write_video(out, shifts(), wave, fps=25.0, preset="ultrafast", threads=1)  # animate_file's settings
     print(
         json.dumps(
             {
@@ -318,7 +318,8 @@ def main() -> None:
         f"{'met' if ours['realtime_factor'] >= goal else 'NOT met'}), peak RSS {ours['peak_rss_mb']:.0f} MB"
     )
     print(
-        f"peer, encoder alone on {frames} frames + AAC: {encoder['seconds']:.2f} s "
+        f"peer, encoder alone on {frames} frames + AAC (x264 ultrafast, 1 thread, as animate_file): "
+        f"{encoder['seconds']:.2f} s, {encoder['cpu_s'] / frames * 1000:.2f} ms CPU a frame "
         f"({seconds / encoder['seconds']:.1f}x real time); "
         f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
     )

@@ -230,12 +230,12 @@ def _seam_blend(
     weight)) = D(weight · (below − colour)), one blur over the window (edges replicated).
     """
     offset = F.interpolate(coarse[None], size=image.shape[-2:], mode="bilinear", align_corners=False)[0]
-    colour, weight, keep = (image[channels][(..., *window)] for channels in (slice(0, 3), slice(3, 4), slice(4, 5)))
+    colour = offset[(..., *window)].add_(image[:3][(..., *window)])
+    weight, keep = image[3:4][(..., *window)], image[4:5][(..., *window)]
     base = below[(..., *window)].to(image.dtype)
-    colour = colour + offset[(..., *window)]
     if seam.detail > 0:
-        colour += keep.clamp(0, 1) * detail_layer((weight * (base - colour))[None], seam.detail)[0]
-    return torch.lerp(base, colour.clamp_(0, 255), weight).add_(0.5)
+        colour.addcmul_(keep.clamp(0, 1), detail_layer((base - colour).mul_(weight)[None], seam.detail)[0])
+    return base.lerp_(colour.clamp_(0, 255), weight).add_(0.5)
 
 
 class _Renderer:
