@@ -101,8 +101,8 @@ class _Seam:
     """How a face is matched to the frame it goes into (``blend="seam"``).
 
     ``ring``: px inside the outline where the colour difference is read (:func:`~facetorch.animation.blend.match_seam`);
-    ``detail``: σ px of the frame's detail layer kept where ``keep`` (1, 1, h, w) — 1 outside
-    the mouth and jaw in the node's reference frame — is 1 (0: no detail kept).
+    ``detail``: σ px of the frame's detail layer kept where ``keep`` (1, 1, P), at the node's
+    mask pixels — 1 outside the mouth and jaw of its reference frame — is 1 (0: no detail kept).
     """
 
     ring: int
@@ -167,7 +167,10 @@ def _paint(
     landmarks: torch.Tensor,
     seam: _Seam | None = None,
 ) -> None:
-    """Blend a node's texture (B, 3, h, w) and alpha (1, 1, h, w), warped to ``landmarks``, into ``canvas``.
+    """Blend a node's texture and alpha, warped to ``landmarks``, into ``canvas``.
+
+    ``texture`` (B, 3, P) and ``alpha`` (1, 1, P) are the node's mask pixels
+    (:meth:`~facetorch.appearance.warp.ReferenceFrame.vectorize`; the warp reads no others).
 
     ``canvas`` (B, H, W, 3) uint8 is written in place; ``under`` (1 or B, H, W, 3) uint8
     holds the pixels blended over (one background for all, or the canvas itself). Only
@@ -186,11 +189,10 @@ def _paint(
     if box is None:
         return
     x0, y0, x1, y1 = box
-    channels = [texture, alpha.to(texture.dtype).expand(texture.shape[0], -1, -1, -1)]
+    channels = [texture.clamp(0, 1).mul_(255), alpha.to(texture.dtype).expand(texture.shape[0], -1, -1)]
     if seam is not None:
-        channels.append(seam.keep.to(texture.dtype).expand(texture.shape[0], -1, -1, -1))
-    rgba = torch.cat(channels, 1)
-    rgba[:, :3].clamp_(0, 1).mul_(255)
+        channels.append(seam.keep.to(texture.dtype).expand(texture.shape[0], -1, -1))
+    rgba = node.frame.unvectorize(torch.cat(channels, 1))
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
     image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
     colour, weight = image[:, :3], image[:, 3:4]
@@ -257,15 +259,19 @@ class _Renderer:
         if not (math.isfinite(detail) and detail >= 0):
             raise InputError(f"detail must be a non-negative number of pixels, got {detail}")
         ring = max(int(round(feather)), 1) if math.isfinite(feather) else 1
-        self.seam = _Seam(ring, detail, _keep_mask(self.node, 2.0 * ring)) if blend == "seam" else None
+        keep = self.node.frame.vectorize(_keep_mask(self.node, 2.0 * ring)) if blend == "seam" else None
+        self.seam = None if keep is None else _Seam(ring, detail, keep)
         self.leaves = dict(leaves or {})
         self.regions = {}
         for name in self.leaves:
             if name not in self.node.subnodes:
                 raise InputError(f"node {self.node.name!r} has no child {name!r}; children: {list(self.node.subnodes)}")
             self.regions[name] = LeafRegion(self.node, self.node.subnodes[name])
-        self.alpha = _texture_alpha(self.node, feather)
-        self.leaf_alpha = {name: _texture_alpha(region.leaf, feather) for name, region in self.regions.items()}
+        self.alpha = self.node.frame.vectorize(_texture_alpha(self.node, feather))
+        self.leaf_alpha = {
+            name: region.leaf.frame.vectorize(_texture_alpha(region.leaf, feather))
+            for name, region in self.regions.items()
+        }
 
     def __call__(
         self,
@@ -285,7 +291,7 @@ class _Renderer:
         pose = (rotation[part], translation[part]) if per_frame else (rotation, translation)
         canvas = _canvas(background, part, batch, index)
         with torch.no_grad():
-            shape, texture = node.synthesize(c, b_hue, b_sat)
+            shape, texture = node.synthesize_pixels(c, b_hue, b_sat)
             _paint(
                 canvas,
                 background[None] if background.dim() == 3 and index is None else canvas,
@@ -301,7 +307,7 @@ class _Renderer:
                 )
                 if leaf_params[0].shape[0] != batch:
                     raise InputError(f"leaf {name!r} has {leaf_params[0].shape[0]} frames, the parent has {batch}")
-                leaf_shape, leaf_texture = region.leaf.synthesize(*leaf_params)
+                leaf_shape, leaf_texture = region.leaf.synthesize_pixels(*leaf_params)
                 _paint(
                     canvas,
                     canvas,

@@ -60,7 +60,7 @@ YIQ_TO_RGB: torch.Tensor = torch.linalg.inv(RGB_TO_YIQ)
 def _apply(matrix: torch.Tensor, image: torch.Tensor, name: str) -> torch.Tensor:
     check_shape(image, ["*", "3", "H", "W"], name)
     m = matrix.to(device=image.device, dtype=image.dtype)
-    return torch.einsum("ij,...jhw->...ihw", m, image)
+    return (m @ image.flatten(-2)).unflatten(-1, image.shape[-2:])  # one matrix product over the pixels
 
 
 def rgb_to_yiq(image: torch.Tensor) -> torch.Tensor:

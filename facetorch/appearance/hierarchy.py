@@ -336,11 +336,18 @@ class Node(BufferModule):
             reference frame (zero outside its mask, not clamped to [0, 1]), in the order of
             :meth:`AppearanceModel.decode`.
         """
+        shape, rgb = self.synthesize_pixels(c, b_hue, b_sat)
+        return shape, self.frame.unvectorize(rgb)
+
+    def synthesize_pixels(
+        self, c: torch.Tensor, b_hue: torch.Tensor, b_sat: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`synthesize` with the texture as its mask pixels: (B, N, 2) and (B, 3, P) RGB in
+        :meth:`~facetorch.appearance.warp.ReferenceFrame.vectorize` order (the colour converted there alone)."""
         shape, lum = self.appearance.decode(c)
         hue, sat = self.colour.decode(b_hue, b_sat)
         i, q = iq_from_hue_saturation(hue, sat)
-        yiq = self.frame.unvectorize(torch.stack([lum, i, q], 1))
-        return shape, yiq_to_rgb(yiq)
+        return shape, yiq_to_rgb(torch.stack([lum, i, q], 1)[..., None])[..., 0]
 
     def place(
         self, shape: torch.Tensor, rotation: torch.Tensor | None = None, translation: torch.Tensor | None = None
