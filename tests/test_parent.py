@@ -327,6 +327,13 @@ def test_fixed_reads_equal_sampling_the_whole_region(fitted):
     whole = region.sample(region.parent_sat(b_sat[rows])[:, None], positions[rows])[:, 0]
     torch.testing.assert_close(reads.sat(b_sat[rows], rows), whole, atol=1e-6, rtol=1e-6)
     assert reads.hue_basis.shape[1] < region.sub_pixels.numel()  # fewer entries than the whole region
+    # the colour reading (the noise model's) reads the whole region at the mean shape as the leaf sees it
+    mean = region.parent_positions(face.mean_shape[None]).expand(3, -1, -1)
+    hue, sat = region.parent_hue(b_hue[rows]), region.parent_sat(b_sat[rows])
+    cos, sin, sat = region.sample(torch.stack([torch.cos(hue), torch.sin(hue), sat], 1), mean).unbind(1)
+    got_hue, got_sat = region.colour_reading(b_hue[rows], b_sat[rows])
+    torch.testing.assert_close(got_sat, sat, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(got_hue, mouth.colour.hue_difference(torch.atan2(sin, cos), sat), atol=1e-5, rtol=1e-5)
 
 
 def test_warm_started_gradient_lands_within_tolerance_of_the_cold_fit(fitted):

@@ -301,10 +301,15 @@ class LeafRegion:
             difference from the leaf's offset, 0 where the saturation is below the leaf's
             floor) and the saturation.
         """
-        hue, sat = self.parent_hue(b_hue), self.parent_sat(b_sat)
-        positions = self.parent_positions(self.parent.mean_shape[None]).expand(b_hue.shape[0], -1, -1)
-        cos, sin, sat = self.sample(torch.stack([torch.cos(hue), torch.sin(hue), sat], 1), positions).unbind(1)
+        rows = b_hue.new_zeros(b_hue.shape[0], dtype=torch.long)
+        cos, sin = self._mean_reads.hue(b_hue, rows).unbind(1)
+        sat = self._mean_reads.sat(b_sat, rows)
         return self.leaf.colour.hue_difference(torch.atan2(sin, cos), sat), sat
+
+    @functools.cached_property
+    def _mean_reads(self) -> FixedReads:
+        """The reads of the parent's colour at the mean parent shape (one frame's taps)."""
+        return self.fixed_reads(self.parent_positions(self.parent.mean_shape[None]).detach())
 
     @functools.cached_property
     def leaf_offset(self) -> torch.Tensor:
