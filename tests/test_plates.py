@@ -10,7 +10,15 @@ import math
 import pytest
 import torch
 
-from facetorch.animation.blend import _jacobi, _membrane, detail_layer, match_seam, ring_mask, seam_offsets
+from facetorch.animation.blend import (
+    _jacobi,
+    _membrane,
+    bilinear_matrix,
+    detail_layer,
+    match_seam,
+    ring_mask,
+    seam_offsets,
+)
 from facetorch.animation.plates import STABLE_POINTS, Plates, landmark_steps, on_plates, plate_pose
 from facetorch.animation.render import _keep_mask, _texture_alpha, render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
@@ -311,3 +319,13 @@ def test_the_seam_path_equals_its_dense_form(fitted):
     # weight is ~0): none differ on this fixture; on a 512 px model, 0.006 % of values by at most 3 levels
     d = (out.int() - dense.int()).abs()
     assert int(d.max()) <= 3 and float((d > 0).float().mean()) < 1e-3
+
+
+@pytest.mark.parametrize(("size", "out"), [((5, 7), (23, 40)), ((31, 29), (307, 282)), ((4, 4), (4, 9))])
+def test_bilinear_matrices_resample_as_interpolate(size, out):
+    torch.manual_seed(1)
+    image = torch.randn(2, 3, *size, dtype=torch.float64)
+    rows, cols = bilinear_matrix(size[0], out[0], torch.float64), bilinear_matrix(size[1], out[1], torch.float64)
+    expected = torch.nn.functional.interpolate(image, size=out, mode="bilinear", align_corners=False)
+    assert torch.allclose(rows @ image @ cols.T, expected, rtol=0, atol=1e-12)
+    assert torch.allclose(rows.sum(1), torch.ones(out[0], dtype=torch.float64))  # weights sum to one

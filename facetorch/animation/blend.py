@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from kornia.filters import gaussian_blur2d
 
-__all__ = ["match_seam", "seam_offsets", "detail_layer", "ring_mask"]
+__all__ = ["match_seam", "seam_offsets", "bilinear_matrix", "detail_layer", "ring_mask"]
 
 _COARSE = 32
 """Longest side of the grid the membrane is solved on."""
@@ -142,10 +142,28 @@ def match_seam(
     Returns:
         (B, 3, H, W) offset to add to ``face``: harmonic inside, equal to frame − face on the
         ring (where used); 0 for a frame with no usable ring pixel. It is :func:`seam_offsets`
-        upsampled bilinearly.
+        upsampled bilinearly (:func:`bilinear_matrix`).
     """
     coarse = seam_offsets(face, frame, alpha, ring, tolerance)
-    return F.interpolate(coarse, size=face.shape[-2:], mode="bilinear", align_corners=False)
+    rows, cols = (bilinear_matrix(n, m, face.dtype) for n, m in zip(coarse.shape[-2:], face.shape[-2:], strict=True))
+    return rows @ coarse @ cols.T
+
+
+def bilinear_matrix(n_in: int, n_out: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(n_out, n_in) the weights of bilinear resampling along one axis, as ``F.interpolate`` (``align_corners=False``).
+
+    Output sample i reads the input at s = (i + ½) · n_in / n_out − ½ (at least 0), between
+    ⌊s⌋ and ⌊s⌋ + 1 (the last sample repeated). ``rows @ image @ colsᵀ`` resamples an image;
+    a slice of the rows gives a window of the output at the cost of that window alone.
+    """
+    at = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp_min(0)
+    low = at.floor().long().clamp_max(n_in - 1)
+    step = (at - low).to(dtype)
+    weights = torch.zeros(n_out, n_in, dtype=dtype)
+    out = torch.arange(n_out)
+    weights.index_put_((out, low), 1 - step, accumulate=True)
+    weights.index_put_((out, (low + 1).clamp_max(n_in - 1)), step, accumulate=True)
+    return weights
 
 
 def detail_layer(image: torch.Tensor, sigma: float) -> torch.Tensor:

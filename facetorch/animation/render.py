@@ -38,7 +38,7 @@ from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
-from .blend import detail_layer, seam_offsets
+from .blend import bilinear_matrix, detail_layer, seam_offsets
 from .region import LeafParameters, LeafRegion
 
 __all__ = ["feather_mask", "render_frames", "render_chunks"]
@@ -203,13 +203,16 @@ def _paint(
         canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(blend)
         return
     coarse = seam_offsets(colour, below.expand_as(colour), weight, seam.ring, tolerance=0.15 * 255)
+    # the offset's bilinear upsampling to the crop, as two matrices (a frame reads its window's rows of them)
+    resample = [bilinear_matrix(n, m, image.dtype) for n, m in zip(coarse.shape[-2:], image.shape[-2:], strict=True)]
     for b, (low, high) in enumerate(zip(points.amin(1), points.amax(1), strict=True)):
         own = _box(low, high, height, width)  # outside it the frame's weight is 0: the canvas stays
         if own is not None:
             u0, v0, u1, v1 = own
             window = (slice(v0 - y0, v1 - y0), slice(u0 - x0, u1 - x0))
+            offset = resample[0][window[0]] @ coarse[b] @ resample[1][window[1]].T
             canvas[b, v0:v1, u0:u1].permute(2, 0, 1).copy_(
-                _seam_blend(image[b], below[b if below.shape[0] > 1 else 0], coarse[b], window, seam)
+                _seam_blend(image[b], below[b if below.shape[0] > 1 else 0], offset, window, seam)
             )
 
 
@@ -221,18 +224,18 @@ def _box(low: torch.Tensor, high: torch.Tensor, height: int, width: int) -> tupl
 
 
 def _seam_blend(
-    image: torch.Tensor, below: torch.Tensor, coarse: torch.Tensor, window: tuple[slice, slice], seam: _Seam
+    image: torch.Tensor, below: torch.Tensor, offset: torch.Tensor, window: tuple[slice, slice], seam: _Seam
 ) -> torch.Tensor:
     """One frame's composite over ``window`` of its crop: (3, h', w') float, 0.5 above the colour (to round).
 
     ``image`` (5, h, w): the warped colour (0 .. 255), alpha and keep; ``below`` (3, h, w) uint8;
-    ``coarse``: the frame's :func:`~facetorch.animation.blend.seam_offsets`. The colour gains the seam
-    offset; where keep > 0 its detail is replaced by ``below``'s: below's detail less that of the
-    composite (so the outline makes no edge); the layer is linear, D(below) − D(lerp(below, colour,
-    weight)) = D(weight · (below − colour)), one blur over the window (edges replicated).
+    ``offset`` (3, h', w'): the seam offset over the window (:func:`~facetorch.animation.blend.match_seam`).
+    The colour gains the offset; where keep > 0 its detail is replaced by ``below``'s: below's
+    detail less that of the composite (so the outline makes no edge); the layer is linear,
+    D(below) − D(lerp(below, colour, weight)) = D(weight · (below − colour)), one blur over the
+    window (edges replicated).
     """
-    offset = F.interpolate(coarse[None], size=image.shape[-2:], mode="bilinear", align_corners=False)[0]
-    colour = offset[(..., *window)].add_(image[:3][(..., *window)])
+    colour = offset.add_(image[:3][(..., *window)])
     weight, keep = image[3:4][(..., *window)], image[4:5][(..., *window)]
     base = below[(..., *window)].to(image.dtype)
     if seam.detail > 0:
