@@ -7,6 +7,7 @@ import copy
 import functools
 import math
 
+import kornia
 import pytest
 import torch
 
@@ -329,3 +330,12 @@ def test_bilinear_matrices_resample_as_interpolate(size, out):
     expected = torch.nn.functional.interpolate(image, size=out, mode="bilinear", align_corners=False)
     assert torch.allclose(rows @ image @ cols.T, expected, rtol=0, atol=1e-12)
     assert torch.allclose(rows.sum(1), torch.ones(out[0], dtype=torch.float64))  # weights sum to one
+
+
+@pytest.mark.parametrize(("shape", "sigma"), [((2, 3, 70, 45), 4.0), ((1, 2, 9, 30), 4.0), ((1, 1, 40, 33), 1.5)])
+def test_detail_layer_is_the_image_less_kornias_replicate_padded_gaussian_blur(shape, sigma):
+    torch.manual_seed(2)
+    image = torch.randn(shape, dtype=torch.float64) * 50
+    size = 2 * math.ceil(3 * sigma) + 1  # (frames smaller than the kernel are replicated beyond their edge)
+    blurred = kornia.filters.gaussian_blur2d(image, (size, size), (sigma, sigma), border_type="replicate")
+    assert torch.allclose(detail_layer(image, sigma), image - blurred, rtol=0, atol=1e-10)

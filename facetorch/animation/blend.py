@@ -20,11 +20,11 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import gaussian_blur2d
 
 __all__ = ["match_seam", "seam_offsets", "bilinear_matrix", "detail_layer", "ring_mask"]
 
@@ -167,6 +167,38 @@ def bilinear_matrix(n_in: int, n_out: int, dtype: torch.dtype = torch.float32) -
 
 
 def detail_layer(image: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(B, C, H, W) → its high frequencies: the image minus its Gaussian blur of σ = ``sigma`` px."""
-    size = 2 * math.ceil(3 * sigma) + 1
-    return image - gaussian_blur2d(image, (size, size), (sigma, sigma), border_type="replicate")
+    """(B, C, H, W) → its high frequencies: the image minus its Gaussian blur of σ = ``sigma`` px.
+
+    The blur is ``kornia.filters.gaussian_blur2d``'s (2⌈3σ⌉ + 1 taps, edges replicated), taken
+    as banded matrix products, :data:`_BAND` rows or columns of the output at a time (faster on
+    the CPU than the convolution; README, speed).
+    """
+    *_, height, width = image.shape
+    flat = image.reshape(-1, height, width)
+    radius = math.ceil(3 * sigma)
+    across, down = (_blur_matrix(n, float(sigma), image.dtype) for n in (width, height))
+    rows = torch.empty_like(flat)
+    for a in range(0, width, _BAND):
+        b, lo, hi = min(a + _BAND, width), max(a - radius, 0), min(a + _BAND + radius, width)
+        rows[..., a:b] = flat[..., lo:hi] @ across[a:b, lo:hi].T
+    blurred = torch.empty_like(flat)
+    for a in range(0, height, _BAND):
+        b, lo, hi = min(a + _BAND, height), max(a - radius, 0), min(a + _BAND + radius, height)
+        blurred[:, a:b] = down[a:b, lo:hi] @ rows[:, lo:hi]
+    return image - blurred.view_as(image)
+
+
+_BAND = 32
+"""Output rows or columns per matrix product of :func:`detail_layer`'s blur."""
+
+
+@functools.lru_cache(maxsize=16)
+def _blur_matrix(n: int, sigma: float, dtype: torch.dtype) -> torch.Tensor:
+    """(n, n) banded: ``(M @ v)[i] = Σ_j g_j v[clamp(i + j, 0, n − 1)]``, g the normalised Gaussian of σ on −r … r."""
+    radius = math.ceil(3 * sigma)
+    offsets = torch.arange(-radius, radius + 1)
+    taps = torch.exp(-(offsets.double() ** 2) / (2 * sigma**2))
+    rows = torch.arange(n)[:, None].expand(-1, offsets.numel())
+    matrix = torch.zeros(n, n, dtype=torch.float64)
+    matrix.index_put_((rows, (rows + offsets).clamp(0, n - 1)), (taps / taps.sum()).expand_as(rows), accumulate=True)
+    return matrix.to(dtype)
