@@ -17,11 +17,9 @@ has an opening only: its landmark and c scores are NaN.
 
 Example:
     >>> import torch
-    >>> x = torch.randn(20, 2, generator=torch.Generator().manual_seed(0))
-    >>> y = x @ torch.tensor([[1.0], [-2.0]]) + 3.0
-    >>> ridge = RidgeRegression.fit(x, y, alphas=(1e-6,))
-    >>> torch.allclose(ridge(x), y, atol=1e-3), round(float(pearson(y[:, 0], 2 * y[:, 0] + 1)), 4)
-    (True, 1.0)
+    >>> y = torch.randn(20, generator=torch.Generator().manual_seed(0))
+    >>> round(float(pearson(y, 2 * y + 1)), 4)
+    1.0
 """
 
 from __future__ import annotations
@@ -35,6 +33,7 @@ from torch import Tensor
 
 from .appearance.shape import inside_image, procrustes
 from .core.rates import SPEECH_RATE, resample_frames
+from .core.ridge import RidgeRegression, context_stack
 from .errors import InputError
 from .io.corpus import SAMPLE_RATE, Corpus
 from .io.layout import mouth_opening
@@ -46,9 +45,7 @@ __all__ = [
     "Evaluation",
     "evaluate",
     "pearson",
-    "context_stack",
     "state_means",
-    "RidgeRegression",
     "BASELINES",
     "baselines_available",
 ]
@@ -65,6 +62,7 @@ def baselines_available() -> tuple[str, ...]:
 
 
 CONTEXT = 3
+"""Frames either side of each speech frame that the ``ridge`` baseline reads (±60 ms)."""
 
 
 def pearson(a: Tensor, b: Tensor) -> Tensor:
@@ -95,78 +93,6 @@ def _centred(x: Tensor) -> tuple[Tensor, Tensor]:
     centred = x - x.mean(0)
     rounding = 4 * torch.finfo(x.dtype).eps * x.abs().amax(0) * x.shape[0] ** 0.5
     return centred, centred.square().sum(0).sqrt() > rounding
-
-
-def context_stack(x: Tensor, radius: int = CONTEXT) -> Tensor:
-    """Stack each frame with its ±radius neighbours (edges repeated).
-
-    Args:
-        x: (T, D) frames.
-        radius: frames either side.
-
-    Returns:
-        (T, (2·radius + 1)·D), neighbours in time order.
-
-    Example:
-        >>> context_stack(torch.tensor([[1.0], [2.0], [3.0]]), 1)
-        tensor([[1., 1., 2.],
-                [1., 2., 3.],
-                [2., 3., 3.]])
-    """
-    t = torch.arange(x.shape[0])
-    offsets = torch.arange(-radius, radius + 1)
-    return x[(t[:, None] + offsets).clamp(0, x.shape[0] - 1)].flatten(1)
-
-
-@dataclass
-class RidgeRegression:
-    """Linear map with intercept, ``y ≈ x W + b``, fitted by ridge regression.
-
-    Attributes:
-        weight: (D_in, D_out); bias: (D_out,); alpha: the penalty used.
-    """
-
-    weight: Tensor
-    bias: Tensor
-    alpha: float
-
-    @classmethod
-    def fit(
-        cls, x: Tensor, y: Tensor, alphas: tuple[float, ...] = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0), folds: int = 5
-    ) -> RidgeRegression:
-        """Fit, choosing ``alpha`` by contiguous k-fold cross-validation (mean squared error).
-
-        Args:
-            x: (N, D_in) inputs; y: (N, D_out) targets.
-        """
-        x, y = x.double(), y.double()
-        n = x.shape[0]
-        bounds = torch.linspace(0, n, folds + 1).long()
-
-        def solve(xs: Tensor, ys: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-            mx, my = xs.mean(0), ys.mean(0)
-            xc = xs - mx
-            w = torch.linalg.solve(
-                xc.T @ xc + alpha * xs.shape[0] * torch.eye(xs.shape[1], dtype=xs.dtype), xc.T @ (ys - my)
-            )
-            return w, my - mx @ w
-
-        def cv_error(alpha: float) -> float:
-            err = 0.0
-            for f in range(folds):
-                test = torch.zeros(n, dtype=torch.bool)
-                test[bounds[f] : bounds[f + 1]] = True
-                w, b = solve(x[~test], y[~test], alpha)
-                err += float((x[test] @ w + b - y[test]).square().sum())
-            return err
-
-        best = min(alphas, key=cv_error) if n >= 2 * folds else alphas[len(alphas) // 2]
-        w, b = solve(x, y, best)
-        return cls(w.float(), b.float(), best)
-
-    def __call__(self, x: Tensor) -> Tensor:
-        """(N, D_in) → (N, D_out)."""
-        return x.to(self.weight.dtype) @ self.weight + self.bias
 
 
 @dataclass
@@ -248,7 +174,7 @@ def state_means(head: TalkingHead) -> Tensor:
 def _ridge_training_pairs(head: TalkingHead) -> tuple[Tensor, Tensor]:
     """Context-stacked training speech and the paired c, stacking within each training run."""
     runs = head.dual.train_speech.split(head.run_lengths.tolist())
-    return torch.cat([context_stack(r) for r in runs]), head.train_c
+    return torch.cat([context_stack(r, CONTEXT) for r in runs]), head.train_c
 
 
 def evaluate(
@@ -368,7 +294,7 @@ def _clip_results(
         results["state_means"] = at_video(means[decoded.states[0]])
         nearest = torch.cdist(b_s[0], head.dual.train_speech).argmin(1)
         results["nearest"] = at_video(head.train_c[nearest])
-        results["ridge"] = at_video(ridge(context_stack(b_s[0])))
+        results["ridge"] = at_video(ridge(context_stack(b_s[0], CONTEXT)))
         if phones_available():
             results["phone_table"] = at_video(openness(wave)[:, None])  # the raw speech: no lag, no training
     return results

@@ -40,8 +40,9 @@ from pathlib import Path
 import torch
 from _corpora import CACHE, grid_corpus, grid_videos, held_out, openmp_as_the_cli, synthetic_corpus
 
+from facetorch.core.ridge import RidgeRegression, context_stack
 from facetorch.errors import ModelFileError
-from facetorch.evaluate import RidgeRegression, _ridge_training_pairs, context_stack, evaluate
+from facetorch.evaluate import CONTEXT, _ridge_training_pairs, evaluate
 from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.model import DP_BEAM, FORMAT_VERSION, TalkingHead
 from facetorch.synthetic import VERSION
@@ -127,7 +128,7 @@ def main() -> None:
         t_state = best(
             lambda: head.dual.appearance.means[head.dual.viterbi(head.speech_parameters(wave)).states[0]], args.repeat
         )
-        t_ridge = best(lambda: ridge(context_stack(head.speech_parameters(wave)[0])), args.repeat)
+        t_ridge = best(lambda: ridge(context_stack(head.speech_parameters(wave)[0], CONTEXT)), args.repeat)
         beam = head.animate(wave, trellis="dp").trellis
         t_exact, loss, differ = float("nan"), float("nan"), float("nan")
         if not args.no_exact:

@@ -15,9 +15,7 @@ from facetorch.errors import InputError
 from facetorch.evaluate import (
     BASELINES,
     Evaluation,
-    RidgeRegression,
     baselines_available,
-    context_stack,
     evaluate,
     pearson,
     state_means,
@@ -116,27 +114,6 @@ def test_pearson_matches_numpy() -> None:
     assert bool((pearson(constant, torch.randn(500, 3)) == 0).all())
     tiny = torch.randn(500, dtype=torch.float64) * 1e-9  # small but real variation is kept
     assert float(pearson(tiny, 2 * tiny + 1)) == pytest.approx(1.0)
-
-
-def test_context_stack_is_a_clamped_window() -> None:
-    x = torch.arange(12.0).reshape(6, 2)
-    out = context_stack(x, 2)
-    for t in range(6):
-        ref = torch.cat([x[min(max(t + o, 0), 5)] for o in range(-2, 3)])
-        assert torch.equal(out[t], ref)
-
-
-def test_ridge_recovers_a_linear_map_and_matches_the_normal_equations() -> None:
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(400, 5, generator=g, dtype=torch.float64)
-    w, b = torch.randn(5, 2, generator=g, dtype=torch.float64), torch.tensor([1.0, -2.0], dtype=torch.float64)
-    y = x @ w + b + 0.01 * torch.randn(400, 2, generator=g, dtype=torch.float64)
-    ridge = RidgeRegression.fit(x, y)
-    assert ridge.alpha == 1e-2  # the least penalty wins on almost noise-free data
-    xc = x - x.mean(0)
-    ref = torch.linalg.solve(xc.T @ xc + ridge.alpha * 400 * torch.eye(5, dtype=torch.float64), xc.T @ (y - y.mean(0)))
-    torch.testing.assert_close(ridge.weight.double(), ref, rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(ridge(x).double(), x @ ref + (y.mean(0) - x.mean(0) @ ref), rtol=1e-4, atol=1e-4)
 
 
 def test_bad_held_out_corpus() -> None:
