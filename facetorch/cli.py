@@ -27,6 +27,9 @@ from .errors import FacetorchError, FacetorchWarning
 from .io.layout import IBUG68
 
 LENGTH_TOLERANCE = 3  # facetorch.io.corpus.LENGTH_TOLERANCE, spelt out so that --help imports no torch
+SPEECH_KINDS = ("fbank", "mfcc", "phones", "mfcc+phones", "fbank+phones")  # facetorch.speech.features's
+SPEECH_KIND = "fbank"  # facetorch.model.SPEECH_KIND
+MOUTH_CONTEXT = 8  # facetorch.speech.speech_model.MOUTH_CONTEXT
 
 __all__ = [
     "main",
@@ -275,8 +278,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         commands.train_command,
         "train a talking head on a corpus",
         "Train a speaker's model on a corpus folder (from 'facetorch synth' or 'facetorch import'):\n"
-        "the face -> mouth hierarchy of appearance and colour models, the speech model (MFCC,\n"
-        "CMN, PCA) and the dual HMM of mouth states. Writes one .pt file of plain tensors.",
+        "the face -> mouth hierarchy of appearance and colour models, the speech model (log mel\n"
+        "energies or MFCCs, CMN, PCA, the mouth map) and the dual HMM of mouth states. Writes one\n"
+        ".pt file of plain tensors. The paper's speech parameters: --speech mfcc.",
         "facetorch train corpus/ -o speaker.pt --states 16 --range 0:60",
     )
     p.add_argument("corpus", metavar="CORPUS_DIR", help="corpus folder")
@@ -286,10 +290,20 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     _add_selection(p, "train on")
     p.add_argument(
         "--speech",
-        choices=("mfcc", "phones", "mfcc+phones"),
-        default="mfcc",
-        help="speech features: MFCCs (the paper), pocketsphinx phone classes, or both "
-        "(phones need the extra: pip install 'facetorch[phones]'; default mfcc)",
+        choices=SPEECH_KINDS,
+        default=SPEECH_KIND,
+        help="speech features: log mel energies (fbank), MFCCs (the paper), pocketsphinx phone "
+        "classes, or a spectrum and the phones (phones need the extra: pip install "
+        f"'facetorch[phones]'; default {SPEECH_KIND})",
+    )
+    p.add_argument(
+        "--speech-context",
+        type=_bounded_int(0, 50),
+        default=None,
+        metavar="K",
+        help="frames either side (20 ms each) that the mouth map reads: the speech parameters become "
+        "the speech's linear prediction of the mouth; 0: no map, the speech PCA as in the paper "
+        f"(default {MOUTH_CONTEXT} for fbank kinds, 0 for the others)",
     )
 
 

@@ -102,7 +102,14 @@ def train_command(args: argparse.Namespace) -> str:
         require_phones()
     corpus = _load_range(args, held_out=False)
     with _naming(args.corpus):
-        head = TalkingHead.fit(corpus, states=args.states, seed=args.seed, speech_kind=args.speech, progress=True)
+        head = TalkingHead.fit(
+            corpus,
+            states=args.states,
+            seed=args.seed,
+            speech_kind=args.speech,
+            speech_context=args.speech_context,
+            progress=True,
+        )
     head.save(args.out)
     return (
         f"wrote {args.out}: {_count(head.n_states, 'state')}, {_count(head.dual.train_app.shape[0], 'training frame')} "

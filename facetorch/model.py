@@ -47,11 +47,12 @@ from .io.files import one_line
 from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, write_model_file
 from .pairs import LEAF, MAX_LAG, estimate_lag, paired_runs
 from .speech.dual_hmm import Decoded, DualHMM
-from .speech.features import SPEECH_KINDS, SpeechModel
 from .speech.phones import require_phones
+from .speech.speech_model import SPEECH_KINDS, SpeechModel, default_context, mouth_map_dims
 
 __all__ = [
     "TalkingHead",
+    "SPEECH_KIND",
     "MouthAnimation",
     "FORMAT_VERSION",
     "READABLE_VERSIONS",
@@ -98,6 +99,11 @@ DP_BEAM = 128
 """Cells per step of :meth:`TalkingHead.animate`'s ``"dp"`` trellis, nearest in speech (README: its cost)."""
 TRELLIS = "paper"
 """The default trellis of :meth:`TalkingHead.animate` (README: it wins the real-speech table)."""
+
+SPEECH_KIND = "fbank"
+"""The speech features :meth:`TalkingHead.fit` analyses by default: log mel energies, read by a
+mouth map over ±:data:`~facetorch.speech.speech_model.MOUTH_CONTEXT` frames (README: what it gains
+on real speech over the paper's MFCCs)."""
 
 
 class TalkingHead(BufferModule):
@@ -205,7 +211,8 @@ class TalkingHead(BufferModule):
         n_iter: int = 50,
         covar_floor: float = 1e-3,
         hmm_sigma: float = LOWPASS_SIGMA,
-        speech_kind: str = "mfcc",
+        speech_kind: str = SPEECH_KIND,
+        speech_context: int | None = None,
         plate_frames: int = 96,
         progress: bool = False,
     ) -> TalkingHead:
@@ -234,8 +241,14 @@ class TalkingHead(BufferModule):
                 (:attr:`observed`; see the module notes); 0 lets λA observe the hierarchy's
                 mouth itself, as the paper.
             speech_kind: the speech features, one of
-                :data:`~facetorch.speech.features.SPEECH_KINDS` (``"phones"`` and
-                ``"mfcc+phones"`` need the ``phones`` extra).
+                :data:`~facetorch.speech.speech_model.SPEECH_KINDS` (those with ``phones`` need
+                the ``phones`` extra); default :data:`SPEECH_KIND`, log mel energies;
+                ``"mfcc"`` with ``speech_context=0`` is the paper's b_S.
+            speech_context: frames either side that the speech model's mouth map reads
+                (:meth:`~facetorch.speech.speech_model.SpeechModel.with_mouth_map`: b_S becomes
+                the speech context's linear prediction of the mouth c, fitted on the training
+                pairs after the lag); 0: no map, b_S is the speech PCA's, as in the paper;
+                None: :func:`~facetorch.speech.speech_model.default_context` of the kind.
             plate_frames: most training frames kept as background plates (:meth:`Plates.select`;
                 0: none, the animation renders over one still frame).
             progress: tqdm bars on the long steps.
@@ -276,6 +289,14 @@ class TalkingHead(BufferModule):
             )
         if lag is None:
             lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
+        context = default_context(speech_kind) if speech_context is None else speech_context
+        if context > 0:
+            k = hierarchy[LEAF].appearance.n_components
+            n_pairs = sum(max(r.shape[0] - lag, 0) for r in app_runs)
+            speech = speech.with_mouth_map(
+                speech_runs, [r[:, :k] for r in app_runs], lag, context, mouth_map_dims(n_pairs, states)
+            )
+            speech_runs = [speech.readout(r[None])[0] for r in speech_runs]
         head = cls.from_pairs(
             hierarchy,
             speech,
@@ -478,11 +499,7 @@ class TalkingHead(BufferModule):
             "hierarchy": self.hierarchy.config,
             "observed": None if self.observed is None else node_config(self.observed),
             "plates": self.plates is not None,
-            "speech": {
-                "sample_rate": self.speech.sample_rate,
-                "n_coeffs": self.speech.mfcc.n_coeffs,
-                "kind": self.speech.kind,
-            },
+            "speech": self.speech.config,
         }
 
     @classmethod
@@ -495,7 +512,8 @@ class TalkingHead(BufferModule):
             {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}, config["hierarchy"]
         )
         dtype = state_dict["speech.pca.mean"].dtype  # loading copies into the receiving buffers' dtype
-        state_dict.setdefault("speech.silence_offset", torch.zeros(0, dtype=dtype))  # (none before version 7)
+        for name in ("silence_offset", "map_weight", "map_bias"):  # (none before versions 7, 9, 9)
+            state_dict.setdefault(f"speech.{name}", torch.zeros(0, dtype=dtype))
         speech = SpeechModel(PCA.empty(dtype=dtype), **config["speech"]).to(dtype)
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)

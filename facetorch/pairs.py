@@ -25,7 +25,7 @@ from torch import Tensor
 from .appearance.hierarchy import Hierarchy, Node, select_frames
 from .core.rates import SPEECH_RATE, interpolate_at
 from .io.corpus import SAMPLE_RATE, Corpus
-from .speech.features import SpeechModel
+from .speech.speech_model import SpeechModel
 
 __all__ = ["LEAF", "MAX_LAG", "estimate_lag", "paired_runs"]
 

@@ -6,7 +6,7 @@ into a corpus folder under the cache (``scripts/_corpora.py``, as ``lipsync_tabl
 160 (8 minutes) at the defaults. Timed (wall clock): the whole command in a child process (reading
 the corpus, hierarchy, speech model, pairs and lag, dual HMM, plates, writing the model file), and
 the named peers measured in the same run, around it: the speech analysis of the same 160 clips
-(:meth:`facetorch.speech.features.SpeechModel.fit`, before and after the command) and the
+(:meth:`facetorch.speech.speech_model.SpeechModel.fit`, before and after the command) and the
 dual-HMM fit alone on the trained model's own training pairs
 (:meth:`facetorch.speech.dual_hmm.DualHMM.fit`). The load average is printed with each; the
 peers run under the OpenMP wait policy the command sets (``OMP_WAIT_POLICY=PASSIVE`` unless set).
@@ -36,7 +36,7 @@ from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.io.model_file import FORMAT_VERSION
 from facetorch.model import TalkingHead
 from facetorch.speech.dual_hmm import DualHMM
-from facetorch.speech.features import SpeechModel
+from facetorch.speech.speech_model import SpeechModel
 
 ROOT = Path(__file__).resolve().parents[1]
 FIT = {k: v.default for k, v in inspect.signature(TalkingHead.fit).parameters.items() if k not in ("cls", "corpus")}

@@ -10,7 +10,7 @@ talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cac
 
     .venv/bin/python scripts/lipsync_table.py [--size 64] [--states 16] [--weight 1] [--window 5]
     .venv/bin/python scripts/lipsync_table.py --real
-    .venv/bin/python scripts/lipsync_table.py --grid [--sizes 15 60 180 480] [--speech mfcc] [--lag L]
+    .venv/bin/python scripts/lipsync_table.py --grid [--sizes 15 60 180 480] [--speech mfcc] [--context K] [--lag L]
 
 Prints the table(s) (``--grid``: markdown, per-clip opening r as mean ± standard error); the
 LAST line is one JSON object with every figure.
@@ -159,7 +159,8 @@ def main() -> None:
     p.add_argument("--real", action="store_true", help="the real clip instead of the synthetic speaker")
     p.add_argument("--grid", action="store_true", help="GRID s1 and the small real talkers (issue 17)")
     p.add_argument("--sizes", type=float, nargs="+", default=[15.0, 60.0, 180.0, 480.0], help="--grid training seconds")
-    p.add_argument("--speech", default=None, help="fit's speech_kind: mfcc, phones or mfcc+phones")
+    p.add_argument("--speech", default=None, help="fit's speech_kind: fbank, mfcc, phones, mfcc+phones, fbank+phones")
+    p.add_argument("--context", type=int, default=None, help="fit's speech_context: the mouth map's ±frames (0: none)")
     p.add_argument("--deltas", type=int, default=None, help="fit's speech_deltas")
     p.add_argument("--lag", type=int, default=None, help="audio-visual lag in 50 Hz frames (default: estimated)")
     p.add_argument("--size", type=int, default=64, help="synthetic image size (default 64)")
@@ -169,7 +170,13 @@ def main() -> None:
     p.add_argument("--weight", type=float, default=1.0, help="relative appearance weight of the dp trellis")
     p.add_argument("--window", type=int, default=5, help="smoothing window at 50 Hz")
     args = p.parse_args()
-    chosen = {"states": args.states, "speech_kind": args.speech, "speech_deltas": args.deltas, "lag": args.lag}
+    chosen = {
+        "states": args.states,
+        "speech_kind": args.speech,
+        "speech_context": args.context,
+        "speech_deltas": args.deltas,
+        "lag": args.lag,
+    }
     options = {k: v for k, v in chosen.items() if v is not None}
     if args.grid:
         grid_table(args, options)

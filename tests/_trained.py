@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import cache
 
 from facetorch.io.corpus import Corpus
-from facetorch.model import TalkingHead
+from facetorch.model import SPEECH_KIND, TalkingHead
 from facetorch.synthetic import make_corpus
 
 
@@ -16,6 +16,6 @@ def corpora() -> tuple[Corpus, Corpus]:
 
 
 @cache
-def trained() -> TalkingHead:
-    """A 6-state model of the training corpus."""
-    return TalkingHead.fit(corpora()[0], states=6, seed=0, n_iter=10)
+def trained(speech_kind: str = SPEECH_KIND) -> TalkingHead:
+    """A 6-state model of the training corpus (``speech_kind="mfcc"``: the paper's speech parameters)."""
+    return TalkingHead.fit(corpora()[0], states=6, seed=0, n_iter=10, speech_kind=speech_kind)

@@ -41,12 +41,17 @@ def test_help_states_the_library_defaults_it_spells_out(capsys):
     # cli spells these out so that --help imports no torch: they must stay the library's own
     from facetorch import cli, model
     from facetorch.io import corpus
+    from facetorch.speech import speech_model as features
 
     assert cli.LENGTH_TOLERANCE == corpus.LENGTH_TOLERANCE
     assert main(["import", "--help"]) == 0
     assert f"up to {corpus.LENGTH_TOLERANCE} frames" in " ".join(capsys.readouterr().out.split())
-    animate = build_parser()._subparsers._group_actions[0].choices["animate"]
-    assert animate.get_default("trellis") == model.TRELLIS
+    commands = build_parser()._subparsers._group_actions[0].choices
+    assert commands["animate"].get_default("trellis") == model.TRELLIS
+    assert cli.SPEECH_KINDS == features.SPEECH_KINDS and cli.MOUTH_CONTEXT == features.MOUTH_CONTEXT
+    assert commands["train"].get_default("speech") == model.SPEECH_KIND == cli.SPEECH_KIND
+    assert main(["train", "--help"]) == 0
+    assert f"default {features.MOUTH_CONTEXT} for fbank kinds" in " ".join(capsys.readouterr().out.split())
 
 
 def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys):

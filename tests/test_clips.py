@@ -19,7 +19,7 @@ from facetorch.io.clips import Clip
 from facetorch.io.corpus import LENGTH_TOLERANCE, Corpus, load_corpus, save_corpus
 from facetorch.io.video import write_video
 from facetorch.pairs import paired_runs
-from facetorch.speech.features import SpeechModel
+from facetorch.speech.speech_model import SpeechModel
 from facetorch.synthetic import make_corpus
 
 

@@ -19,7 +19,8 @@ from facetorch.speech.cmn import (
     silence_offset,
     speech_activity,
 )
-from facetorch.speech.features import SpeechModel, mfcc
+from facetorch.speech.features import mfcc
+from facetorch.speech.speech_model import SpeechModel
 from facetorch.synthetic import make_corpus
 
 SR = 32000

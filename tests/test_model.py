@@ -14,7 +14,8 @@ from facetorch.appearance.hierarchy import LOWPASS_SIGMA
 from facetorch.errors import InputError, ModelFileError
 from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.io.model_file import FORMAT_VERSION, digest
-from facetorch.model import TalkingHead
+from facetorch.model import SPEECH_KIND, TalkingHead
+from facetorch.speech.speech_model import MOUTH_CONTEXT, mouth_map_dims
 from facetorch.synthetic import make_corpus
 
 
@@ -26,6 +27,17 @@ def head() -> TalkingHead:
 @pytest.fixture(scope="module")
 def saved(head: TalkingHead, tmp_path_factory: pytest.TempPathFactory):
     return head.save(tmp_path_factory.mktemp("model") / "speaker.pt")
+
+
+@pytest.fixture(scope="module")
+def paper_head() -> TalkingHead:
+    """The model with the paper's speech parameters (MFCC PCA, no mouth map): what files before version 9 hold."""
+    return trained("mfcc")
+
+
+@pytest.fixture(scope="module")
+def paper_saved(paper_head: TalkingHead, tmp_path_factory: pytest.TempPathFactory):
+    return paper_head.save(tmp_path_factory.mktemp("model") / "paper.pt")
 
 
 def test_training_pairs_every_50hz_frame(head: TalkingHead) -> None:
@@ -87,13 +99,19 @@ def test_dp_weight_zero_is_the_per_column_speech_nearest(head: TalkingHead) -> N
         assert int(anim.trellis.index[0, t]) == int(cells[d.argmin()])
 
 
-def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead) -> None:
+def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead, paper_head: TalkingHead) -> None:
     lead_ms = corpora()[0].meta["synthetic"]["lead_ms"]  # the synthetic mouth leads its sound by this
     assert 1 <= head.lag <= 5 and abs(head.lag * 20 - lead_ms) <= 40, (head.lag, lead_ms)
-    # training pairs: the mouth at t with the speech at t + lag
+    assert paper_head.lag == head.lag  # estimated on the PCA's b_S, before the mouth map
+    # training pairs: the mouth at t with the speech at t + lag (the corpus is one run)
     train = corpora()[0]
-    b = head.speech_parameters(train.audio)[0]
-    torch.testing.assert_close(head.dual.train_speech, b[head.lag : head.lag + head.dual.train_speech.shape[0]])
+    assert head.run_lengths.numel() == 1
+    for model in (paper_head, head):
+        b = model.speech_parameters(train.audio)[0]
+        n = model.dual.train_speech.shape[0]
+        # the map stacks ±context frames within the run: its last `context` frames repeat the run's end
+        inner = n - model.speech.context
+        torch.testing.assert_close(model.dual.train_speech[:inner], b[model.lag : model.lag + inner])
     # animation: frame t is driven by b_S(t + lag), the end repeating the last frame
     x = torch.arange(5.0).reshape(1, 5, 1)
     expected = torch.tensor([min(t + head.lag, 4) for t in range(5)], dtype=torch.float32)
@@ -111,6 +129,23 @@ def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead) -> None:
         n_iter=3,
     )
     assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
+
+
+def test_default_speech_parameters_are_the_mouth_map_of_log_mel_energies(head, paper_head) -> None:
+    assert head.speech.kind == SPEECH_KIND == "fbank" and head.speech.context == MOUTH_CONTEXT and head.speech.mapped
+    n_pairs, k = head.dual.train_speech.shape[0], head.train_c.shape[1]
+    assert head.dual.train_speech.shape[1] == min(k, mouth_map_dims(n_pairs, head.n_states))
+    assert paper_head.speech.kind == "mfcc" and not paper_head.speech.mapped
+    assert paper_head.dual.train_speech.shape[1] == paper_head.speech.pca.n_components  # the paper's b_S
+    # the map's b_S are coordinates of predicted mouths: a linear read of them explains more of the
+    # training mouths than one of the paper's b_S does
+
+    def explained(model: TalkingHead) -> float:
+        c = model.train_c - model.train_c.mean(0)
+        residual = model.dual.train_speech @ torch.linalg.lstsq(model.dual.train_speech, c).solution - c
+        return float(1 - residual.square().sum() / c.square().sum())
+
+    assert explained(head) > explained(paper_head)
 
 
 def test_audio_read_in_pieces_animates_as_the_whole(head: TalkingHead) -> None:
@@ -190,26 +225,26 @@ def _payload(path) -> dict:
     return torch.load(path, weights_only=True)
 
 
-def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved, tmp_path) -> None:
+def test_version_1_files_load_as_lambda_s_of_b_s_alone(paper_head: TalkingHead, paper_saved, tmp_path) -> None:
     # a version-1 file: its λS observes b_S alone (no deltas); here the current model with a
     # λS that observes its b_S and Δb_S, cut back to the b_S block and written as version 1
-    payload = _payload(saved)
+    payload = _payload(paper_saved)
     with_delta = TalkingHead.from_pairs(
-        head.hierarchy,
-        head.speech,
-        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-        [head.dual.train_speech],
-        head.background,
-        head.fps,
+        paper_head.hierarchy,
+        paper_head.speech,
+        [torch.cat([paper_head.train_c, paper_head.train_hue, paper_head.train_sat], 1)],
+        [paper_head.dual.train_speech],
+        paper_head.background,
+        paper_head.fps,
         states=3,
         n_iter=3,
         speech_deltas=1,
-        observed=head.observed,
-        observed_runs=[head.dual.train_app],
+        observed=paper_head.observed,
+        observed_runs=[paper_head.dual.train_app],
     )
     assert with_delta.dual.speech_deltas == 1
     state = {k: v for k, v in payload["state"].items()}
-    ds = head.dual.train_speech.shape[1]
+    ds = paper_head.dual.train_speech.shape[1]
     state["dual.speech.means"] = with_delta.dual.speech.means[:, :ds].contiguous()
     state["dual.speech.covars"] = with_delta.dual.speech_covars.contiguous()
     for name in ("log_pi", "log_T"):
@@ -222,7 +257,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     torch.save({**payload, "format_version": 1, "state": state, "sha256": digest(payload["config"], state)}, old)
     loaded = TalkingHead.load(old)
     assert loaded.dual.speech_deltas == 0
-    b = head.aligned(head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
+    b = paper_head.aligned(paper_head.speech_parameters(corpora()[1].audio[:SAMPLE_RATE]))
     path, _ = loaded.dual.speech.viterbi(b)
     # integer states of the same Viterbi on the same inputs
     assert torch.equal(loaded.dual.viterbi(b).viterbi, path)  # Viterbi of b_S alone
@@ -231,7 +266,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(head: TalkingHead, saved,
     stored = {**state, "speech.mfcc.transform.dct_mat": torch.zeros(26, 13)}
     legacy = tmp_path / "version-3.pt"
     torch.save({**payload, "format_version": 3, "state": stored, "sha256": digest(payload["config"], stored)}, legacy)
-    assert torch.equal(TalkingHead.load(legacy).speech.mfcc.dct, head.speech.mfcc.dct)
+    assert torch.equal(TalkingHead.load(legacy).speech.analysis.dct, paper_head.speech.analysis.dct)
 
 
 def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingHead, saved, tmp_path) -> None:
@@ -271,19 +306,21 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
     assert torch.equal(loaded.animate(wave).trellis.index, paper.animate(wave).trellis.index)
 
 
-def test_version_3_files_load_as_mfcc_models(head: TalkingHead, saved, tmp_path) -> None:
+def test_version_3_files_load_as_mfcc_models(paper_head: TalkingHead, tmp_path) -> None:
     # a version-3 file: its speech model names no features (they were always MFCCs)
-    config = json.loads(json.dumps(head.config))
-    del config["speech"]["kind"]
+    config = json.loads(json.dumps(paper_head.config))
+    for name in ("kind", "n_mels", "context"):  # (the last two since version 9)
+        del config["speech"][name]
     config["format_version"] = 3
-    state, text = head.state_dict(), json.dumps(config)
+    state = {k: v for k, v in paper_head.state_dict().items() if not k.startswith("speech.map_")}
+    text = json.dumps(config)
     old = tmp_path / "version-3.pt"
     payload = {"format": "facetorch.TalkingHead", "format_version": 3, "config": text, "state": state}
     torch.save({**payload, "sha256": digest(text, state)}, old)
     loaded = TalkingHead.load(old)
     assert loaded.speech.kind == "mfcc"
     wave = corpora()[1].audio[:SAMPLE_RATE]
-    assert torch.equal(loaded.animate(wave).trellis.index, head.animate(wave).trellis.index)
+    assert torch.equal(loaded.animate(wave).trellis.index, paper_head.animate(wave).trellis.index)
 
 
 def test_the_same_model_is_the_same_bytes_under_any_name(head: TalkingHead, tmp_path) -> None:

@@ -10,7 +10,8 @@ import torch
 from facetorch.errors import MissingExtraError
 from facetorch.io.audio import load_audio
 from facetorch.speech import phones
-from facetorch.speech.features import SpeechModel, n_speech_frames
+from facetorch.speech.features import n_speech_frames
+from facetorch.speech.speech_model import SpeechModel
 
 needs_extra = pytest.mark.skipif(
     not phones.phones_available(), reason="the phones extra is not installed: pip install 'facetorch[phones]'"

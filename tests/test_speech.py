@@ -12,17 +12,20 @@ import torchaudio.functional as AF
 
 from facetorch.core.pca import PCA
 from facetorch.core.rates import interpolate_at, resample_frames
-from facetorch.errors import InputError
+from facetorch.core.ridge import context_stack
+from facetorch.errors import FitError, InputError
+from facetorch.speech.cmn import cepstral_mean_norm
 from facetorch.speech.features import (
+    FBANK_MELS,
     MFCC,
     N_MELS,
-    SpeechModel,
-    cepstral_mean_norm,
+    LogMel,
     deltas,
     mfcc,
     n_speech_frames,
     with_deltas,
 )
+from facetorch.speech.speech_model import SpeechModel, mouth_map_dims
 
 SR = 32000
 HOP = 640
@@ -50,8 +53,8 @@ def _mel_filterbank(n_mels: int = N_MELS, sr: int = SR, n_fft: int = N_FFT) -> n
     return fb
 
 
-def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
-    """(T, n_coeffs) float64: centred 20 ms symmetric-Hamming frames, |rfft|², mel, log, DCT-II."""
+def _reference_log_mel(wave: np.ndarray, n_mels: int = N_MELS) -> np.ndarray:
+    """(T, n_mels) float64: centred 20 ms symmetric-Hamming frames, |rfft|², mel, log."""
     padded = np.pad(wave, N_FFT // 2, mode="reflect")
     n_frames = 1 + wave.size // HOP
     window = np.zeros(N_FFT)
@@ -59,8 +62,12 @@ def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
     window[start : start + HOP] = np.hamming(HOP)
     frames = np.stack([padded[j * HOP : j * HOP + N_FFT] * window for j in range(n_frames)])
     power = np.abs(np.fft.rfft(frames, axis=1)) ** 2
-    log_mel = np.log(power @ _mel_filterbank() + 1e-6)
-    return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=1)[:, 1 : n_coeffs + 1]
+    return np.log(power @ _mel_filterbank(n_mels) + 1e-6)
+
+
+def _reference_mfcc(wave: np.ndarray, n_coeffs: int = 12) -> np.ndarray:
+    """(T, n_coeffs) float64: the log mel energies' DCT-II, c0 dropped."""
+    return scipy.fft.dct(_reference_log_mel(wave), type=2, norm="ortho", axis=1)[:, 1 : n_coeffs + 1]
 
 
 def test_mfcc_is_torchaudios_transform_and_the_module_is_the_functional():
@@ -114,6 +121,21 @@ def test_mfcc_matches_float64_reference():
     np.testing.assert_allclose(ours, ref, atol=1e-4, rtol=0)
     ours32 = mfcc(torch.from_numpy(wave).float())[0].numpy()
     np.testing.assert_allclose(ours32, ref, atol=5e-3, rtol=0)
+
+
+def test_log_mel_matches_float64_reference_and_streams():
+    rng = np.random.default_rng(2)
+    wave = 0.1 * rng.standard_normal(SR + 321)
+    wave[5000:12000] += 0.5 * np.sin(2 * np.pi * 300 * np.arange(7000) / SR)
+    analysis = LogMel().double()
+    ours = analysis(torch.from_numpy(wave))[0].numpy()
+    ref = _reference_log_mel(wave, FBANK_MELS)
+    assert ours.shape == ref.shape == (n_speech_frames(wave.size, SR), FBANK_MELS)
+    np.testing.assert_allclose(ours, ref, atol=1e-4, rtol=0)  # the filters are made in float32, as torchaudio's
+    pieces, n = analysis.stream(torch.from_numpy(wave).split(9_000))
+    assert n == wave.size
+    torch.testing.assert_close(pieces[0], torch.from_numpy(ours), rtol=0, atol=1e-9)
+    assert LogMel().state_dict() == {}
 
 
 def test_filterbank_matches_torchaudio():
@@ -306,6 +328,71 @@ def test_speech_model_fit_forward_and_state(real):
     restored.load_state_dict(model.state_dict())
     torch.testing.assert_close(restored(wave), model(wave))
     assert model.float()(wave.float()).dtype == torch.float32
+
+
+def _mouth_of(b: torch.Tensor, lag: int, weight: torch.Tensor) -> torch.Tensor:
+    """A mouth run (T, m) that is an exact linear function of the speech at t + lag ± 1 (its end repeated)."""
+    return context_stack(b, 1)[(torch.arange(b.shape[0]) + lag).clamp(max=b.shape[0] - 1)] @ weight + 0.5
+
+
+def test_mouth_map_recovers_a_linear_mouth_and_reads_like_the_pairs(real):
+    data, sr = sf.read(real / "audio" / "RD_Radio31_000.wav", dtype="float64", always_2d=True)
+    wave = AF.resample(torch.from_numpy(data.mean(1)[: 6 * sr]), sr, SR)
+    clips = [wave[: 3 * SR], wave[3 * SR :]]
+    plain = SpeechModel.fit(clips, variance=1.0, kind="fbank")
+    assert not plain.mapped and plain.pca.dim == FBANK_MELS
+    b = [plain(c)[0] for c in clips]  # (151, 40) each: 300 pairs for 120 weights a mouth parameter
+    weight = torch.randn(3, FBANK_MELS, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    weight[:, 8:] = 0  # the mouth reads the leading components, which the smallest penalty hardly shrinks
+    mouths = [_mouth_of(r, 2, weight.flatten(0, 1)) for r in b]
+    mapped = plain.with_mouth_map(b, mouths, lag=2, context=1)
+    assert mapped.mapped and mapped.context == 1 and mapped.map_weight.shape == (3 * FBANK_MELS, 3)
+    for clip, mouth in zip(clips, mouths, strict=True):  # b_S(t + lag) of the whole clip predicts the mouth at t
+        out = mapped(clip)[0]
+        assert out.shape == (n_speech_frames(clip.numel()), 3)
+        # every direction kept: b_S are the predicted mouths' coordinates in an orthonormal basis
+        ones = torch.ones(out.shape[0] - 2, 1, dtype=out.dtype)
+        fit = torch.linalg.lstsq(torch.cat([out[2:], ones], 1), mouth[:-2]).solution
+        # (up to ridge's shrinkage, a few per cent; a frame off in the pairing misses by more than the mouth's sd)
+        torch.testing.assert_close(fit[:3] @ fit[:3].T, torch.eye(3, dtype=fit.dtype), rtol=0, atol=0.1)
+        err = (torch.cat([out[2:], ones], 1) @ fit - mouth[:-2]).square().mean().sqrt() / mouth.std()
+        assert err < 0.05, err
+    # one direction kept: the predicted mouths' leading one, so the mouths' own leading one
+    leading = plain.with_mouth_map(b, mouths, lag=2, context=1, max_dims=1)
+    out, mouth = leading(clips[0])[0], mouths[0]
+    main = torch.linalg.svd(torch.cat(mouths) - torch.cat(mouths).mean(0), full_matrices=False).Vh[0]
+    assert out.shape[1] == 1 and abs(float(torch.corrcoef(torch.stack([out[2:, 0], mouth[:-2] @ main]))[0, 1])) > 0.99
+    # a zero-padded batch equals the clips one by one; the stream equals the whole clip
+    a, c = wave[:SR], wave[SR : SR + SR // 3]
+    batch = torch.stack([a, torch.nn.functional.pad(c, (0, SR - c.numel()))])
+    out = mapped(batch, torch.tensor([SR, c.numel()]))
+    nc = n_speech_frames(c.numel())
+    torch.testing.assert_close(out[0], mapped(a)[0])
+    torch.testing.assert_close(out[1, :nc], mapped(c)[0])
+    assert not out[1, nc:].any()
+    streamed, n = mapped.stream(wave.split(11_111))
+    assert n == wave.numel()
+    torch.testing.assert_close(streamed, mapped(wave), rtol=1e-6, atol=1e-8)
+    # the map and its context are state and config
+    restored = SpeechModel(PCA.empty(dtype=torch.float64), **mapped.config).double()
+    restored.load_state_dict(mapped.state_dict())
+    torch.testing.assert_close(restored(wave), mapped(wave))
+    with pytest.raises(InputError, match="already has a mouth map"):
+        mapped.with_mouth_map(b, b, 2, 1)
+    with pytest.raises(InputError, match="same frames"):
+        plain.with_mouth_map(b, [m[:-1] for m in mouths], 2, 1)
+    with pytest.raises(FitError, match="longer than the audio-visual lag"):
+        plain.with_mouth_map([r[:3] for r in b], [m[:3] for m in mouths], 3, 1)
+    with pytest.raises(InputError, match="at least 1 direction"):
+        plain.with_mouth_map(b, mouths, 2, 1, max_dims=0)
+
+
+def test_mouth_map_dims_is_the_largest_covariance_the_frames_per_state_estimate():
+    for n_pairs, n_states in [(24_000, 16), (3_000, 16), (750, 16), (10, 16), (1_000_000, 4)]:
+        d = mouth_map_dims(n_pairs, n_states)
+        per_state = n_pairs / n_states
+        assert d == 1 or d * (d + 1) / 2 <= per_state  # brute force: d fits, d + 1 does not
+        assert (d + 1) * (d + 2) / 2 > per_state
 
 
 def test_speech_model_on_silence_is_finite():

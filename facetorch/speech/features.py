@@ -1,13 +1,14 @@
-"""Speech features: MFCC at 50 Hz, cepstral mean normalisation, deltas, speech PCA.
+"""Speech features at 50 Hz: MFCC, log mel energies, deltas (cepstral mean normalisation beside them).
 
 Functions with modules beside them (``torchaudio.functional`` / ``transforms`` style). **MFCC**:
 20 ms symmetric Hamming windows every 20 ms (640 samples at 32 kHz, FFT 1024), power spectrum,
 26 HTK-scale mel filters from 0 Hz to Nyquist, natural log with a fixed floor (1e-6),
 orthonormal DCT-II; c0 dropped, c1..c12 kept, (B, T, 12): torchaudio's MFCC transform, computed
-by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds. **CMN**
+by :func:`mfcc` from its constants (:class:`MelBasis`), which :class:`MFCC` holds; **log mel
+energies** (:class:`LogMel`) are the same analysis with 40 filters and no DCT. **CMN**
 subtracts each utterance's mean vector (:mod:`facetorch.speech.cmn`: an utterance with almost no
-speech is anchored on its quiet frames instead). **Speech PCA** (:class:`SpeechModel`) gives the speech parameters b_S
-of eq. 4–5. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
+speech is anchored on its quiet frames instead); the speech parameters b_S of eq. 4–5 are
+:mod:`facetorch.speech.speech_model`'s. **Deltas** (optional): HTK regressions over ±2 frames, ends replicated,
 ``Δx[t] = Σ_{θ=1,2} θ (x[t+θ] − x[t−θ]) / 10``, and ΔΔ = Δ(Δx). **Timing**: speech frame j is
 centred at j / 50 s (the first window on sample 0, reflected before it), video frame i is at
 i / fps; a clip of N samples has ``1 + N // hop`` speech frames, and
@@ -16,6 +17,7 @@ video frame i lands on speech frame 2i at 25 fps.
 
 Example:
     >>> import torch
+    >>> from facetorch.speech.cmn import cepstral_mean_norm
     >>> wave = torch.randn(32000)  # 1 s at 32 kHz
     >>> feats = cepstral_mean_norm(mfcc(wave))
     >>> feats.shape, bool(feats.mean(1).abs().max() < 1e-4)
@@ -24,7 +26,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from typing import NamedTuple
 
 import torch
@@ -33,30 +35,30 @@ import torchaudio.functional as AF
 from torch import nn
 from torch.nn import functional as F
 
-from ..core.buffers import BufferModule
 from ..core.checks import check_finite
-from ..core.pca import PCA
 from ..core.rates import SAMPLE_RATE, SPEECH_RATE
-from ..errors import FitError, InputError
-from .cmn import cepstral_mean_norm, frame_mask, silence_offset, speech_activity
+from ..errors import InputError
+from .cmn import frame_mask
 
 __all__ = [
     "N_MELS",
     "BLOCK_FRAMES",
     "MelBasis",
     "MFCC",
+    "LogMel",
+    "FBANK_MELS",
     "mfcc",
-    "cepstral_mean_norm",
     "DELTA_RADIUS",
     "deltas",
     "with_deltas",
     "n_speech_frames",
-    "SPEECH_KINDS",
-    "SpeechModel",
 ]
 
 N_MELS = 26
-"""Number of triangular mel filters (HTK's customary count)."""
+"""Number of triangular mel filters of the MFCCs (HTK's customary count)."""
+
+FBANK_MELS = 40
+"""Number of mel filters of the log mel energies (:class:`LogMel`, the ``fbank`` speech features)."""
 
 _LOG_FLOOR = 1e-6  # torchaudio's offset inside log() with log_mels=True
 
@@ -83,12 +85,13 @@ def n_speech_frames(n_samples: int | torch.Tensor, sample_rate: int = SAMPLE_RAT
 
 
 class MelBasis(NamedTuple):
-    """The constants of the mel-cepstral analysis at one sample rate (see the module docstring).
+    """The constants of the mel analysis at one sample rate (see the module docstring).
 
     Attributes:
         window: (W,) symmetric Hamming window of 20 ms (W = hop = sample_rate / 50).
-        filters: (n_fft // 2 + 1, N_MELS) HTK triangular mel filters from 0 Hz to Nyquist.
-        dct: (N_MELS, n_coeffs + 1) orthonormal DCT-II (c0 included, dropped after).
+        filters: (n_fft // 2 + 1, n_mels) HTK triangular mel filters from 0 Hz to Nyquist.
+        dct: (n_mels, D) what multiplies the log mel energies: the orthonormal DCT-II's rows
+            c1..c``n_coeffs`` (c0 dropped) for MFCCs, the identity for log mel energies.
     """
 
     window: torch.Tensor
@@ -97,20 +100,30 @@ class MelBasis(NamedTuple):
 
     @classmethod
     def make(
-        cls, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12, dtype: torch.dtype | None = None, device=None
+        cls,
+        sample_rate: int = SAMPLE_RATE,
+        n_coeffs: int = 12,
+        dtype: torch.dtype | None = None,
+        device=None,
+        n_mels: int = N_MELS,
+        cepstral: bool = True,
     ) -> MelBasis:
         """The basis in ``dtype`` (made in float32, as torchaudio's transforms are, then cast).
 
+        ``cepstral=False`` gives the ``n_mels`` log mel energies themselves (``n_coeffs`` unused).
+
         Raises:
-            InputError: ``n_coeffs`` outside 1 … N_MELS − 1.
+            InputError: ``n_coeffs`` outside 1 … n_mels − 1, or fewer than 2 mel filters.
         """
-        if n_coeffs < 1 or n_coeffs + 1 > N_MELS:
-            raise InputError(f"n_coeffs must be in 1..{N_MELS - 1}, got {n_coeffs}")
+        if n_mels < 2:
+            raise InputError(f"n_mels must be at least 2, got {n_mels}")
+        if cepstral and (n_coeffs < 1 or n_coeffs + 1 > n_mels):
+            raise InputError(f"n_coeffs must be in 1..{n_mels - 1}, got {n_coeffs}")
         win = _hop(sample_rate)
         n_fft = 1 << (win - 1).bit_length()
         window = torch.hamming_window(win, periodic=False, dtype=torch.float32)
-        filters = AF.melscale_fbanks(n_fft // 2 + 1, 0.0, sample_rate / 2, N_MELS, sample_rate, None, "htk")
-        dct = AF.create_dct(n_coeffs + 1, N_MELS, "ortho")
+        filters = AF.melscale_fbanks(n_fft // 2 + 1, 0.0, sample_rate / 2, n_mels, sample_rate, None, "htk")
+        dct = AF.create_dct(n_coeffs + 1, n_mels, "ortho")[:, 1:] if cepstral else torch.eye(n_mels)
         return cls(*(t.to(device=device, dtype=dtype or torch.get_default_dtype()) for t in (window, filters, dct)))
 
 
@@ -165,7 +178,7 @@ def mfcc(
     if wave.dtype != basis.dct.dtype:
         raise InputError(f"audio is {wave.dtype} but the MFCC analysis is {basis.dct.dtype}: convert one with .to()")
     n_frames = n_speech_frames(wave.shape[-1], sample_rate)
-    out = wave.new_empty(wave.shape[0], n_frames, basis.dct.shape[1] - 1)
+    out = wave.new_empty(wave.shape[0], n_frames, basis.dct.shape[1])
     level = wave.new_empty(wave.shape[0], n_frames)
     for start in range(0, n_frames, block_frames):
         stop = min(start + block_frames, n_frames)
@@ -194,11 +207,11 @@ def _mfcc_block(
     segment = wave.gather(1, index.expand(wave.shape[0], -1))
     n_fft = 2 * (basis.filters.shape[0] - 1)
     power = AF.spectrogram(segment, 0, basis.window, n_fft, hop, hop, 2.0, False, True, "reflect", True)
-    mel = torch.matmul(power.transpose(-1, -2), basis.filters).transpose(-1, -2)
-    cepstra = torch.matmul(torch.log(mel + _LOG_FLOOR).transpose(-1, -2), basis.dct).transpose(-1, -2)
+    mel = torch.matmul(power.transpose(-1, -2), basis.filters)  # (B, frames, n_mels)
+    cepstra = torch.matmul(torch.log(mel + _LOG_FLOOR), basis.dct)
     frames = F.pad(segment[:, None], (half, half), mode="reflect")[:, 0].unfold(1, hop, hop)  # the windows' samples
     energy = 10 * torch.log10(frames[:, start - first : stop - first].var(-1, correction=0) + ENERGY_FLOOR)
-    return cepstra[:, 1:, start - first : stop - first].transpose(1, 2), energy
+    return cepstra[:, start - first : stop - first], energy
 
 
 class MFCC(nn.Module):
@@ -208,6 +221,8 @@ class MFCC(nn.Module):
     Args:
         sample_rate: audio rate in Hz.
         n_coeffs: cepstral coefficients kept after dropping c0 (the paper keeps 12).
+        basis: the analysis constants, if not those of ``sample_rate`` and ``n_coeffs``
+            (:class:`LogMel` passes a log-mel basis); ``n_coeffs`` is then its features per frame.
 
     Example:
         >>> wave = torch.sin(2 * torch.pi * 440 * torch.arange(32000) / 32000)
@@ -219,11 +234,11 @@ class MFCC(nn.Module):
     filters: torch.Tensor
     dct: torch.Tensor
 
-    def __init__(self, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12) -> None:
+    def __init__(self, sample_rate: int = SAMPLE_RATE, n_coeffs: int = 12, basis: MelBasis | None = None) -> None:
         super().__init__()
-        basis = MelBasis.make(sample_rate, n_coeffs, torch.float32)
+        basis = MelBasis.make(sample_rate, n_coeffs, torch.float32) if basis is None else basis
         self.sample_rate = int(sample_rate)
-        self.n_coeffs = int(n_coeffs)
+        self.n_coeffs = basis.dct.shape[1]
         self.win_length = _hop(sample_rate)
         self.block_frames = BLOCK_FRAMES
         for name, value in basis._asdict().items():
@@ -304,6 +319,20 @@ class MFCC(nn.Module):
         return (cepstra, level, total) if energy else (cepstra, total)
 
 
+class LogMel(MFCC):
+    """Log mel energies at 50 Hz: :class:`MFCC`'s analysis (its windows, filters, blocks and
+    :meth:`~MFCC.stream`) without the DCT, (B, T, n_mels), ``n_mels`` filters from 0 Hz to Nyquist.
+
+    Example:
+        >>> wave = torch.sin(2 * torch.pi * 440 * torch.arange(32000) / 32000)
+        >>> LogMel(n_mels=40)(wave).shape
+        torch.Size([1, 51, 40])
+    """
+
+    def __init__(self, sample_rate: int = SAMPLE_RATE, n_mels: int = FBANK_MELS) -> None:
+        super().__init__(sample_rate, basis=MelBasis.make(sample_rate, n_mels=n_mels, cepstral=False))
+
+
 DELTA_RADIUS = 2
 """Frames either side of the regression deltas (±40 ms at 50 Hz, HTK's customary window)."""
 
@@ -363,167 +392,6 @@ def with_deltas(x: torch.Tensor, order: int, lengths: torch.Tensor | None = None
     for _ in range(order):
         parts.append(deltas(parts[-1], lengths))
     return torch.cat(parts, -1)
-
-
-SPEECH_KINDS = ("mfcc", "phones", "mfcc+phones")
-"""What :class:`SpeechModel` analyses: CMN'd MFCCs (the paper), phone-class indicators
-(:func:`facetorch.speech.phones.phone_features`, the ``phones`` extra), or both side by side."""
-
-
-class SpeechModel(BufferModule):
-    """Waveform → speech parameters ``b_S``: MFCC, CMN (and/or phone features), then a speech PCA.
-
-    Build it with :meth:`fit`; the PCA lives in buffers, so ``state_dict`` / ``.to(dtype)`` work,
-    and ``SpeechModel(PCA.empty()).load_state_dict(state)`` restores a saved one.
-
-    Args:
-        pca: the speech PCA over the features (``n_coeffs`` CMN'd MFCCs, then the phone
-            classes if ``kind`` has them).
-        sample_rate: audio rate in Hz.
-        n_coeffs: MFCC coefficients per frame (c1..c``n_coeffs``).
-        kind: one of :data:`SPEECH_KINDS`.
-        silence_offset: (n_coeffs,) the speaker's silence offset for CMN
-            (:func:`~facetorch.speech.cmn.silence_offset`), or None / (0,): plain CMN always.
-    """
-
-    silence_offset: torch.Tensor
-
-    def __init__(
-        self,
-        pca: PCA,
-        sample_rate: int = SAMPLE_RATE,
-        n_coeffs: int = 12,
-        kind: str = "mfcc",
-        silence_offset: torch.Tensor | None = None,
-    ) -> None:
-        super().__init__()
-        if kind not in SPEECH_KINDS:
-            raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {kind!r}")
-        self.mfcc = MFCC(sample_rate, n_coeffs)
-        self.pca = pca
-        self.kind = kind
-        self.register_buffer("silence_offset", torch.zeros(0) if silence_offset is None else silence_offset)
-
-    @property
-    def sample_rate(self) -> int:
-        """Audio rate in Hz."""
-        return self.mfcc.sample_rate
-
-    @classmethod
-    def fit(
-        cls,
-        waves: torch.Tensor | Sequence[torch.Tensor],
-        variance: float = 0.98,
-        n_components: int | None = None,
-        sample_rate: int = SAMPLE_RATE,
-        n_coeffs: int = 12,
-        kind: str = "mfcc",
-    ) -> SpeechModel:
-        """Fit the speech PCA on the features (:meth:`features`) of one waveform or a list of them.
-
-        Each waveform is its own utterance for CMN, and those with speech give the silence
-        offset (:mod:`facetorch.speech.cmn`); the frames of all are pooled for the PCA.
-
-        Args:
-            waves: (N,) waveform or a list of (N_i,) waveforms at ``sample_rate``.
-            variance: fraction of the variance the PCA keeps (ignored if ``n_components`` given).
-            n_components: number of components to keep, or None.
-            kind: the features, one of :data:`SPEECH_KINDS`.
-
-        Raises:
-            InputError: a waveform that is not (N,) (a (B, N) batch or (C, N) channels would
-                be analysed as one long utterance), bad audio (see :class:`MFCC`).
-            FitError: too few frames for a PCA.
-
-        Example:
-            >>> wave = torch.randn(32000, dtype=torch.float64)
-            >>> model = SpeechModel.fit(wave, n_components=4)
-            >>> model(wave).shape
-            torch.Size([1, 51, 4])
-        """
-        if isinstance(waves, torch.Tensor):
-            waves = [waves]
-        if len(waves) == 0:
-            raise FitError("no training speech given")
-        bad = [tuple(getattr(w, "shape", ())) for w in waves if not isinstance(w, torch.Tensor) or w.ndim != 1]
-        if bad:
-            raise InputError(
-                f"training speech must be (N,) waveforms, one per utterance (a list for several), got shape {bad[0]}"
-            )
-        analysis = cls(PCA.empty(), sample_rate, n_coeffs, kind).to(_float_dtype(waves[0]))
-        analysed = [analysis.mfcc(w, energy=True) for w in waves]
-        offsets = [silence_offset(c, speech_activity(e)) for c, e in analysed]
-        offsets = [o for o in offsets if o.numel()]
-        if offsets:
-            analysis.silence_offset = torch.stack(offsets).mean(0)
-        frames = torch.cat([analysis._features(w, None, c, e)[0] for w, (c, e) in zip(waves, analysed, strict=True)])
-        pca = PCA.fit(frames, variance=variance, n_components=n_components)
-        return cls(pca, sample_rate, n_coeffs, kind, analysis.silence_offset).to(frames.dtype)
-
-    def features(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """The analysis before the PCA: (B, N) or (N,) waveform → (B, T, D); zero beyond each length.
-
-        D is ``n_coeffs`` CMN'd MFCCs, the phone classes (``kind="phones"``), or both in
-        that order. ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
-
-        Raises:
-            MissingExtraError: phone features without the ``phones`` extra.
-        """
-        cepstra, energy = self.mfcc(wave, lengths, energy=True)  # also checks the audio
-        return self._features(wave, lengths, cepstra, energy)
-
-    def _features(
-        self, wave: torch.Tensor, lengths: torch.Tensor | None, cepstra: torch.Tensor, energy: torch.Tensor
-    ) -> torch.Tensor:
-        """:meth:`features` from the clip's MFCCs (B, T, n_coeffs) and energies (B, T)."""
-        frames = None if lengths is None else n_speech_frames(torch.as_tensor(lengths), self.sample_rate)
-        parts = []
-        if "mfcc" in self.kind:
-            parts.append(cepstral_mean_norm(cepstra, frames, speech_activity(energy, frames), self.silence_offset))
-        if "phones" in self.kind:
-            from .phones import phone_features  # the optional extra, imported when used
-
-            batch = wave if wave.ndim == 2 else wave[None]
-            n = torch.full((batch.shape[0],), batch.shape[1]) if lengths is None else torch.as_tensor(lengths)
-            rows = [phone_features(w[: int(k)], self.sample_rate) for w, k in zip(batch, n, strict=True)]
-            phones = torch.zeros(*cepstra.shape[:2], rows[0].shape[1], dtype=cepstra.dtype)
-            for i, row in enumerate(rows):
-                phones[i, : row.shape[0]] = row.to(cepstra.dtype)
-            parts.append(phones)
-        return torch.cat(parts, -1)
-
-    def stream(self, pieces: Iterable[torch.Tensor]) -> tuple[torch.Tensor, int]:
-        """Speech parameters b_S of one clip read as consecutive pieces (:meth:`MFCC.stream`).
-
-        MFCCs are analysed a block at a time as the pieces come; phone features need the
-        whole utterance, so with them the pieces are joined first.
-
-        Returns:
-            (b_S, N): (1, T, k), as :meth:`forward` of the whole clip, and its N samples.
-        """
-        if "phones" in self.kind:
-            held = list(pieces)
-            bad = [p for p in held if not isinstance(p, torch.Tensor) or p.ndim != 1]
-            if bad or not held:
-                raise InputError("audio pieces must be (n,) tensors" + ("" if held else ", got none"))
-            wave = torch.cat(held)
-            return self(wave), wave.numel()
-        frames, energy, n = self.mfcc.stream(pieces, energy=True)
-        return self.pca.project(cepstral_mean_norm(frames, None, speech_activity(energy), self.silence_offset)), n
-
-    def forward(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        """Speech parameters b_S: (B, N) or (N,) waveform → (B, T, k); zero beyond each length.
-
-        ``lengths``: (B,) valid samples per clip of a zero-padded batch, or None.
-        """
-        b = self.pca.project(self.features(wave, lengths))
-        if lengths is None:
-            return b
-        return b * frame_mask(b, n_speech_frames(torch.as_tensor(lengths), self.sample_rate))[..., None]
-
-
-def _float_dtype(wave: torch.Tensor) -> torch.dtype:
-    return wave.dtype if wave.is_floating_point() else torch.get_default_dtype()
 
 
 MAX_AMPLITUDE = 1e6
