@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -82,33 +83,56 @@ class RidgeRegression:
         Args:
             x: (N, D_in) inputs; y: (N, D_out) targets.
             alphas: the penalties tried (the middle one when N < 2 · folds).
-            folds: contiguous folds of the cross-validation.
+            folds: contiguous folds of the cross-validation. Each fold's fit is the whole data's
+                moments less the fold's, so cross-validation costs about two passes over x.
         """
         x, y = x.double(), y.double()
         n = x.shape[0]
-        bounds = torch.linspace(0, n, folds + 1).long()
-
-        def solve(xs: Tensor, ys: Tensor, alpha: float) -> tuple[Tensor, Tensor]:
-            mx, my = xs.mean(0), ys.mean(0)
-            xc = xs - mx
-            w = torch.linalg.solve(
-                xc.T @ xc + alpha * xs.shape[0] * torch.eye(xs.shape[1], dtype=xs.dtype), xc.T @ (ys - my)
-            )
-            return w, my - mx @ w
-
-        def cv_error(alpha: float) -> float:
-            err = 0.0
-            for f in range(folds):
-                test = torch.zeros(n, dtype=torch.bool)
-                test[bounds[f] : bounds[f + 1]] = True
-                w, b = solve(x[~test], y[~test], alpha)
-                err += float((x[test] @ w + b - y[test]).square().sum())
-            return err
-
-        best = min(alphas, key=cv_error) if n >= 2 * folds else alphas[len(alphas) // 2]
-        w, b = solve(x, y, best)
+        bounds = torch.linspace(0, n, folds + 1).long().tolist()
+        whole = _Moments.of(x, y)
+        if n < 2 * folds:
+            best = alphas[len(alphas) // 2]
+        else:
+            errors = torch.zeros(len(alphas), dtype=x.dtype)
+            for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+                held = _Moments.of(x[lo:hi], y[lo:hi])
+                for i, (w, b) in enumerate(whole.minus(held).solutions(alphas)):
+                    errors[i] += (x[lo:hi] @ w + b - y[lo:hi]).square().sum()
+            best = alphas[int(errors.argmin())]
+        w, b = next(whole.solutions((best,)))
         return cls(w.float(), b.float(), best)
 
     def __call__(self, x: Tensor) -> Tensor:
         """(N, D_in) → (N, D_out)."""
         return x.to(self.weight.dtype) @ self.weight + self.bias
+
+
+@dataclass
+class _Moments:
+    """Sums of a regression's data, (N, Σx, Σy, xᵀx, xᵀy): fits of a subset by subtraction."""
+
+    n: int
+    sx: Tensor
+    sy: Tensor
+    xx: Tensor
+    xy: Tensor
+
+    @classmethod
+    def of(cls, x: Tensor, y: Tensor) -> _Moments:
+        return cls(x.shape[0], x.sum(0), y.sum(0), x.T @ x, x.T @ y)
+
+    def minus(self, other: _Moments) -> _Moments:
+        return _Moments(
+            self.n - other.n, self.sx - other.sx, self.sy - other.sy, self.xx - other.xx, self.xy - other.xy
+        )
+
+    def solutions(self, alphas: tuple[float, ...]) -> Iterator[tuple[Tensor, Tensor]]:
+        """(W, b) for each penalty: ``(xcᵀxc + α N I) W = xcᵀyc`` on the centred data, one eigendecomposition."""
+        mx, my = self.sx / self.n, self.sy / self.n
+        cxx = self.xx - self.n * torch.outer(mx, mx)
+        cxy = self.xy - self.n * torch.outer(mx, my)
+        values, vectors = torch.linalg.eigh((cxx + cxx.T) / 2)
+        rotated = vectors.T @ cxy
+        for alpha in alphas:
+            w = vectors @ (rotated / (values + alpha * self.n)[:, None])
+            yield w, my - mx @ w
