@@ -5,8 +5,9 @@ on the usable frames; the mouth's c and colour weights are interpolated from the
 onto the 50 Hz speech frames of each run of usable frames (:mod:`facetorch.pairs`); the
 speech model gives b_S; the mouth at t is paired with the speech at t + L, L the audio-visual
 lag (:func:`facetorch.pairs.estimate_lag`), and the dual HMM is fitted on the pairs. The choices beyond the
-paper (the lag, every cepstrum kept, relative dp weight, ``speech_deltas``, ``app_components``,
-``hmm_sigma``) are settings of :meth:`TalkingHead.fit`; README says why and what they measure.
+paper (the lag, log mel energies read by a mouth map fitted after it, every speech component
+kept, relative dp weight, ``speech_deltas``, ``app_components``, ``hmm_sigma``) are settings of
+:meth:`TalkingHead.fit`; README says why and what they measure.
 
 Animation (:meth:`TalkingHead.animate`): b_S aligned by the lag → Viterbi through λS → the
 trellis → the chosen mouths' c, hue, saturation → smoothing → the video rate (:class:`MouthAnimation`).
