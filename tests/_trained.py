@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from functools import cache
 
+import torch
+
 from facetorch.io.corpus import Corpus
 from facetorch.model import SPEECH_KIND, TalkingHead
 from facetorch.synthetic import make_corpus
@@ -19,3 +21,16 @@ def corpora() -> tuple[Corpus, Corpus]:
 def trained(speech_kind: str = SPEECH_KIND) -> TalkingHead:
     """A 6-state model of the training corpus (``speech_kind="mfcc"``: the paper's speech parameters)."""
     return TalkingHead.fit(corpora()[0], states=6, seed=0, n_iter=10, speech_kind=speech_kind)
+
+
+def refit(head: TalkingHead, **options) -> TalkingHead:
+    """The dual-HMM step again on ``head``'s own training pairs (one run), with other ``from_pairs`` options."""
+    return TalkingHead.from_pairs(
+        head.hierarchy,
+        head.speech,
+        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
+        [head.dual.train_speech],
+        head.background,
+        head.fps,
+        **options,
+    )

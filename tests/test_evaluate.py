@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from _trained import corpora, trained
+from _trained import corpora, refit, trained
 
 from facetorch.appearance.shape import procrustes
 from facetorch.core.rates import SPEECH_RATE, resample_frames
@@ -22,7 +22,6 @@ from facetorch.evaluate import (
 )
 from facetorch.io.corpus import Corpus
 from facetorch.io.layout import mouth_opening
-from facetorch.model import TalkingHead
 from facetorch.speech import phones
 
 
@@ -85,17 +84,7 @@ def test_state_means_are_the_appearance_hmm_means() -> None:
     head = trained()
     # a λA of the rendered mouth's c (no low-passed mouth of its own): the γ-weighted means of c
     # are λA's (converged) M-step means
-    paper = TalkingHead.from_pairs(
-        head.hierarchy,
-        head.speech,
-        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-        [head.dual.train_speech],
-        head.background,
-        head.fps,
-        states=6,
-        seed=0,
-        n_iter=10,
-    )
+    paper = refit(head, states=6, seed=0, n_iter=10)
     torch.testing.assert_close(
         state_means(paper), paper.dual.appearance.means, rtol=0.05, atol=0.05 * float(head.train_c.std())
     )

@@ -8,7 +8,7 @@ import pickle
 
 import pytest
 import torch
-from _trained import corpora, trained
+from _trained import corpora, refit, trained
 
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA
 from facetorch.errors import InputError, ModelFileError
@@ -117,17 +117,7 @@ def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead, paper_head
     expected = torch.tensor([min(t + head.lag, 4) for t in range(5)], dtype=torch.float32)
     assert torch.equal(head.aligned(x)[0, :, 0], expected)
     # a lag chosen by hand is used as given
-    fixed = TalkingHead.from_pairs(
-        head.hierarchy,
-        head.speech,
-        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-        [head.dual.train_speech],
-        train.frames[0],
-        25.0,
-        states=3,
-        lag=0,
-        n_iter=3,
-    )
+    fixed = refit(head, states=3, lag=0, n_iter=3)
     assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
 
 
@@ -229,13 +219,8 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(paper_head: TalkingHead, 
     # a version-1 file: its λS observes b_S alone (no deltas); here the current model with a
     # λS that observes its b_S and Δb_S, cut back to the b_S block and written as version 1
     payload = _payload(paper_saved)
-    with_delta = TalkingHead.from_pairs(
-        paper_head.hierarchy,
-        paper_head.speech,
-        [torch.cat([paper_head.train_c, paper_head.train_hue, paper_head.train_sat], 1)],
-        [paper_head.dual.train_speech],
-        paper_head.background,
-        paper_head.fps,
+    with_delta = refit(
+        paper_head,
         states=3,
         n_iter=3,
         speech_deltas=1,
@@ -271,16 +256,7 @@ def test_version_1_files_load_as_lambda_s_of_b_s_alone(paper_head: TalkingHead, 
 
 def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingHead, saved, tmp_path) -> None:
     # a version-2 file: no observed mouth of its own, λA of the hierarchy's mouth c (hmm_sigma=0)
-    paper = TalkingHead.from_pairs(
-        head.hierarchy,
-        head.speech,
-        [torch.cat([head.train_c, head.train_hue, head.train_sat], 1)],
-        [head.dual.train_speech],
-        head.background,
-        head.fps,
-        states=3,
-        n_iter=3,
-    )
+    paper = refit(head, states=3, n_iter=3)
     assert paper.observed is None and paper.observed_mouth is paper.mouth
     # bitwise: λA observes the very tensor train_c (no recomputation)
     assert torch.equal(paper.dual.train_app, head.train_c)
