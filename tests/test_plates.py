@@ -161,28 +161,31 @@ def test_the_plate_sequence_has_no_jump(seed):
     assert plates.sequence(0).shape == (0,)
 
 
-def test_a_frame_rendered_at_its_own_parameters_on_itself_reproduces_it(fitted):
+def _on_own_plates(fitted, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every fixture frame rendered at its own parameters over the seam path, on itself as the plate:
+    the frames (N, H, W, 3) uint8 and the face's landmarks placed on them (N, 68, 2)."""
     corpus, model, codes = fitted
-    root = model.root
-    shape = root.appearance.decode_shape(codes[0])
-    points, rotation, translation = on_plates(root, shape, corpus.landmarks)
-    n = corpus.n_frames
-    out = torch.cat(
-        list(
-            render_chunks(
-                model,
-                *codes,
-                corpus.frames,
-                rotation,
-                translation,
-                background_index=torch.arange(n),
-                blend="seam",
-                detail=DETAIL_SIGMA,
-                landmarks=points,
-                chunk=16,
-            )
-        )
+    shape = model.root.appearance.decode_shape(codes[0])
+    points, rotation, translation = on_plates(model.root, shape, corpus.landmarks)
+    chunks = render_chunks(
+        model,
+        *codes,
+        corpus.frames,
+        rotation,
+        translation,
+        background_index=torch.arange(corpus.n_frames),
+        blend="seam",
+        detail=DETAIL_SIGMA,
+        landmarks=points,
+        chunk=chunk,
     )
+    return torch.cat(list(chunks)), points
+
+
+def test_a_frame_rendered_at_its_own_parameters_on_itself_reproduces_it(fitted):
+    corpus, model, _ = fitted
+    root, n = model.root, corpus.n_frames
+    out, _ = _on_own_plates(fitted, chunk=16)
     hull = from_reference(torch.ones(n, 1, *root.frame.size), corpus.landmarks, root.frame, corpus.size)[1][:, 0]
     mse = ((out.float() - corpus.frames.float()).pow(2).mean(-1) * hull).sum((1, 2)) / hull.sum((1, 2))
     psnr = 10 * torch.log10(255.0**2 / mse)
@@ -299,21 +302,7 @@ def _dense_seam_render(model, codes, plates, points, ring, sigma):
 
 def test_the_seam_path_equals_its_dense_form(fitted):
     corpus, model, codes = fitted
-    shape = model.root.appearance.decode_shape(codes[0])
-    points, rotation, translation = on_plates(model.root, shape, corpus.landmarks)
-    n = corpus.n_frames
-    (out,) = render_chunks(
-        model,
-        *codes,
-        corpus.frames,
-        rotation,
-        translation,
-        background_index=torch.arange(n),
-        blend="seam",
-        detail=DETAIL_SIGMA,
-        landmarks=points,
-        chunk=n,
-    )
+    out, points = _on_own_plates(fitted, chunk=corpus.n_frames)  # one chunk
     with torch.no_grad():
         dense = _dense_seam_render(model, codes, corpus.frames, points, 3, DETAIL_SIGMA)
     # float32 sums in another order (and, on a frame's own box, the blur's replicated edge where the
