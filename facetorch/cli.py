@@ -27,7 +27,7 @@ from .errors import FacetorchError, FacetorchWarning
 from .io.layout import IBUG68
 
 LENGTH_TOLERANCE = 3  # facetorch.io.corpus.LENGTH_TOLERANCE, spelt out so that --help imports no torch
-SPEECH_KINDS = ("fbank", "mfcc", "phones", "mfcc+phones", "fbank+phones")  # facetorch.speech.features's
+SPEECH_KINDS = ("fbank", "mfcc", "phones", "mfcc+phones", "fbank+phones")  # facetorch.speech.speech_model's
 SPEECH_KIND = "fbank"  # facetorch.model.SPEECH_KIND
 MOUTH_CONTEXT = 8  # facetorch.speech.speech_model.MOUTH_CONTEXT
 

@@ -260,7 +260,8 @@ def test_seam_offsets_equal_the_dense_average_pool_of_the_ring_difference():
     dense = _membrane(pool(diff * weight), pool(weight)) * weight.flatten(1).any(1)[:, None, None, None]
     coarse = seam_offsets(face, frame, alpha, ring=2, tolerance=0.4)
     assert coarse.shape == (3, 3, 15, 24) and torch.allclose(coarse, dense, rtol=0, atol=1e-12)
-    assert float(coarse[2].abs().max()) == 0.0  # no ring: no offset
+    # no ring: no offset; exact, since such a frame's offset is zeroed by a mask, not computed
+    assert torch.equal(coarse[2], torch.zeros_like(coarse[2]))
 
 
 def _dense_seam_render(model, codes, plates, points, ring, sigma):

@@ -67,7 +67,8 @@ class SpeechModel(BufferModule):
     (:data:`SPEECH_KINDS`); their PCA gives the paper's b_S of eq. 4–5. A model with a
     **mouth map** (:meth:`with_mouth_map`) reads the PCA's b over ±``context`` frames and maps
     them linearly (ridge regression) onto the mouth parameters c they were paired with in
-    training: ``b_S = stack(b)·W + β`` (:meth:`readout`), each frame a prediction of the mouth.
+    training: ``b_S = stack(b)·W + β`` (:meth:`readout`), each frame the predicted mouth in the
+    leading principal directions of the predictions.
     Build it with :meth:`fit`; the PCA and the map live in buffers, so ``state_dict`` /
     ``.to(dtype)`` work, and ``SpeechModel(PCA.empty()).load_state_dict(state)`` restores a saved one.
 
