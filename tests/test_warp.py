@@ -305,6 +305,23 @@ def test_batch_equals_stacked_singles(frame: ReferenceFrame) -> None:
     assert bool(torch.isfinite(lm.grad).all()) and bool((lm.grad.abs().sum((1, 2)) > 0).all())
 
 
+def test_the_numpy_and_the_autograd_sampling_grids_agree(frame: ReferenceFrame) -> None:
+    # without a landmark gradient the maps and the sampling grid are computed in NumPy, with one
+    # in tensors: the same positions, on plain and on folded destinations (the fallback raster)
+    tex = smooth_images(3, 2, *frame.size)
+    lm = torch.stack([similarity(frame.points, 0.1 * b, 1.2, (8.0, 6.0)) for b in range(3)])
+    lm[2, 10] = lm[2, 2] + 0.6 * (lm[2, 2] - lm[2, 10])  # folds frame 2 over itself
+    plain, mask = from_reference(tex, lm, frame, (60, 64))
+    traced, traced_mask = from_reference(tex, lm.clone().requires_grad_(True), frame, (60, 64))
+    assert torch.equal(mask, traced_mask) and bool(mask.any())
+    assert torch.allclose(plain, traced.detach(), atol=1e-12, rtol=0)
+    src = similarity(frame.points, -0.1, 0.9, (3.0, 2.0)).expand(3, -1, -1)
+    image = smooth_images(3, 1, 50, 50)
+    plain, _ = piecewise_affine_warp(image, src, lm, frame.triangles, (60, 64))
+    traced, _ = piecewise_affine_warp(image, src.clone().requires_grad_(True), lm, frame.triangles, (60, 64))
+    assert torch.allclose(plain, traced.detach(), atol=1e-12, rtol=0)
+
+
 def test_folded_warp_samples_each_pixel_through_its_own_triangle(frame: ReferenceFrame) -> None:
     # brute force: every covered pixel samples at Σ λ_a(p; dst_k) src_{k,a} for the triangle k
     # rasterize gives it, including where the folded destination overlaps itself

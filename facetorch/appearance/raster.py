@@ -137,81 +137,87 @@ class Raster:
     below it the edge to the bottom. A shared edge's crossing is computed from its
     endpoints in landmark-index order, so it is the same number for both triangles:
     neighbours neither overlap nor leave gaps, and a pixel centre on a shared edge belongs
-    to exactly one of them. The scan rows of all frames and triangles form one flat list,
-    and so do their pixels; every pixel takes the highest row number listing it (one
-    unbuffered maximum), i.e. the highest triangle index, which settles the overlaps of
-    folded shapes at no extra cost. Runs in NumPy (float64) on the CPU: a discrete
-    assignment, not differentiable.
+    to exactly one of them. The scan rows of all frames and triangles form one flat list;
+    each row's span is marked at its first pixel and one past its last with its number, and
+    a running sum over the (B, box) raster gives every pixel the row covering it. Where spans
+    overlap (a folded shape: fewer pixels covered than the spans hold) every pixel takes the
+    highest row number listing it instead (one unbuffered maximum), i.e. the highest
+    triangle index. Runs in NumPy (float64) on the CPU: a discrete assignment, not differentiable.
 
-    Args: ``vertices (B, N, 2)``; ``corners (M, 9)`` from :func:`corner_indices`; ``size (H, W)``.
+    Args: ``vertices (B, N, 2)`` tensor or array; ``corners (M, 9)`` from :func:`corner_indices`; ``size (H, W)``.
 
-    Attributes: ``box = (y0, y1, x0, x1)``, the rows ``y0 ≤ y < y1`` and columns
-    ``x0 ≤ x < x1`` holding every frame's triangles (clamped to the image, at least one
-    pixel); ``ok (B, M)``, the triangles of non-negligible area; per scan row (R,),
-    ``tri_of_row`` (frame·M + triangle) and ``y`` (float64); ``key (B, y1 - y0, x1 - x0)``
-    long (CPU), 1 + the number of the scan row covering each pixel, 0 where none.
+    Attributes (NumPy arrays): ``box = (y0, y1, x0, x1)``, the rows ``y0 ≤ y < y1`` and columns
+    ``x0 ≤ x < x1`` holding every frame's vertices (clamped to the image, at least one
+    pixel); ``corners (B, M, 3, 2)`` float64, the triangles' vertices; ``ok (B, M)``, the
+    triangles of non-negligible area; per scan row (R,), ``tri_of_row`` (frame·M + triangle)
+    and ``y`` (float64); ``key (B, y1 - y0, x1 - x0)`` int64, 1 + the number of the scan row
+    covering each pixel, 0 where none.
     """
 
-    def __init__(self, vertices: torch.Tensor, corners: np.ndarray, size: tuple[int, int]) -> None:
+    def __init__(self, vertices: torch.Tensor | np.ndarray, corners: np.ndarray, size: tuple[int, int]) -> None:
         height, width = size
-        points = vertices.detach().cpu().numpy().astype(np.float64, copy=False)
+        if isinstance(vertices, torch.Tensor):
+            vertices = vertices.detach().cpu().numpy()
+        points = vertices.astype(np.float64, copy=False)
         batch, n_tri = points.shape[0], corners.shape[0]
-        every = points[:, corners].reshape(batch * n_tri, 9, 2)  # vertices, edge starts, edge ends
-        v, a, b = every[:, :3], every[:, 3:6], every[:, 6:]
-        vy = v[..., 1]
-        ok = np.abs(twice_area(v)) > _MIN_AREA2  # (B·M,)
+        # x and y of every triangle's vertices, edge starts and edge ends: (B·M, 9) each
+        xs, ys = (points[..., i].take(corners, 1).reshape(batch * n_tri, 9) for i in (0, 1))
+        vx, vy = xs[:, :3], ys[:, :3]
+        ok = np.abs((vx[:, 1] - vx[:, 0]) * (vy[:, 2] - vy[:, 0]) - (vy[:, 1] - vy[:, 0]) * (vx[:, 2] - vx[:, 0]))
+        ok = ok > _MIN_AREA2
         with np.errstate(divide="ignore", invalid="ignore"):  # horizontal edges span no row: never read
-            slope = (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
-            lines = np.stack([a[..., 0] - slope * a[..., 1], slope], -1)  # (B·M, 3, 2): x = c + k·y per edge
+            slope = (xs[:, 6:] - xs[:, 3:6]) / (ys[:, 6:] - ys[:, 3:6])
+            lines = np.stack([xs[:, 3:6] - slope * ys[:, 3:6], slope], -1).reshape(-1, 2)  # x = c + k·y, per edge
         # the vertices top to bottom; edge e is opposite vertex e + 2, so the long edge is the one
         # opposite the middle vertex, the upper short one opposite the bottom, the lower one the top
         order = np.argsort(vy, axis=1, kind="stable")
         each = np.arange(batch * n_tri)
-        edges = lines[each[:, None], (order[:, [1, 2, 0]] + 1) % 3]  # long, upper, lower
-        # every triangle's ceil(min) and ceil(max) x, y: its rows, ceil(min y) ≤ y < ceil(max y)
-        # within the image, and the box holding them all
-        far = max(height, width) + 1
-        lo, hi = np.ceil(v.min(1).clip(-1, far)), np.ceil(v.max(1).clip(-1, far))  # (B·M, 2) each
-        x0, y0 = (min(max(int(e), 0), n - 1) for e, n in zip(lo.min(0), (width, height), strict=True))
-        x1, y1 = (min(int(e), n) for e, n in zip(hi.max(0), (width, height), strict=True))
-        x1, y1 = max(x1, x0 + 1), max(y1, y0 + 1)
+        long, upper, lower = ((order[:, i] + 1) % 3 + 3 * each for i in (1, 2, 0))
+        # the box holding every vertex, within the image; a triangle's rows run from ceil(top y)
+        # to before ceil(bottom y), through ceil(middle y), where the short edge changes
+        (x0, y0), (x1, y1) = (np.ceil(e).tolist() for e in (points.min((0, 1)), points.max((0, 1))))
+        x0, y0 = min(max(int(x0), 0), width - 1), min(max(int(y0), 0), height - 1)
+        x1, y1 = max(min(int(x1), width), x0 + 1), max(min(int(y1), height), y0 + 1)
         self.box = (y0, y1, x0, x1)
         box_h, box_w = y1 - y0, x1 - x0
-        first = lo[:, 1].clip(0, height)
-        n_rows = np.where(ok, hi[:, 1].clip(0, height) - first, 0).astype(np.int64)
-        # the scan rows of all frames and triangles, one flat list; each reads the long edge and,
-        # above or below the middle vertex, the upper or the lower short edge
-        tri_of_row = np.repeat(each, n_rows)
-        origin = first - (np.cumsum(n_rows) - n_rows)  # a row's y less its number in the list
-        frame_start = (each // n_tri * box_h - y0) * box_w - x0  # of the (B, box) raster
-        y_mid = vy[each, order[:, 1]]
-        per_row = np.column_stack([edges.reshape(-1, 6), y_mid, origin, frame_start])[tri_of_row]  # (R, 9)
-        y = per_row[:, 7] + np.arange(tri_of_row.size)
-        short = np.where((y < per_row[:, 6])[:, None], per_row[:, 2:4], per_row[:, 4:6])
-        cross = per_row[:, 0] + per_row[:, 1] * y, short[:, 0] + short[:, 1] * y
-        left, right = np.minimum(*cross), np.maximum(*cross)
-        x_left = np.ceil(left.clip(x0, x1))
-        n_pix = (np.ceil(right.clip(x0, x1)) - x_left).astype(np.int64)
+        steps = np.ceil(np.take_along_axis(vy, order, 1)).clip(0, height)  # (B·M, 3): top, middle, bottom
+        # every triangle in two halves, above and below its middle vertex, each with one pair of
+        # edges (long, short): the scan rows of all frames and triangles form one flat list, in triangle order
+        n_rows = np.where(ok[:, None], steps[:, 1:] - steps[:, :2], 0).astype(np.int64).ravel()  # (2·B·M,)
+        half_of_row = np.repeat(np.arange(2 * batch * n_tri), n_rows)
+        pairs = lines.take(np.stack([long, upper, long, lower], 1).ravel(), 0).reshape(-1, 4)  # (2·B·M, 4)
+        per_row = pairs.take(half_of_row, 0)  # (R, 4)
+        origin = steps[:, :2].ravel() - (np.cumsum(n_rows) - n_rows)  # a half's first y less its first row's number
+        frame_start = np.repeat((np.arange(batch) * box_h - y0) * box_w - x0, 2 * n_tri)  # in the (B, box) raster
+        y = origin.take(half_of_row) + np.arange(half_of_row.size)
+        cross = per_row[:, 0] + per_row[:, 1] * y, per_row[:, 2] + per_row[:, 3] * y
+        x_left = np.ceil(np.minimum(*cross).clip(x0, x1))
+        n_pix = (np.ceil(np.maximum(*cross).clip(x0, x1)) - x_left).astype(np.int64)
         total = int(n_pix.sum())
         if total > _MAX_FOLD * batch * height * width:
             raise InputError(f"landmarks fold the shape over itself more than {_MAX_FOLD} times")
-        # list the pixels: every scan row's flat index in the (B, box) raster at its first pixel,
-        # less the row's first entry number; adding the entry number gives every pixel
-        start = (per_row[:, 8] + y * box_w + x_left).astype(np.int64) - (np.cumsum(n_pix) - n_pix)
-        row = np.repeat(np.arange(tri_of_row.size), n_pix)
-        key = np.zeros(batch * box_h * box_w, dtype=np.int64)
-        np.maximum.at(key, start[row] + np.arange(total), row + 1)
-        self.ok = torch.from_numpy(ok.reshape(batch, n_tri))
-        self.tri_of_row, self.y = torch.from_numpy(tri_of_row), torch.from_numpy(y)
-        self.key = torch.from_numpy(key).view(batch, box_h, box_w)
+        # every scan row's first pixel in the flat (B, box) raster; its number + 1 marked there
+        # and taken off one past its last pixel: a running sum gives each pixel its row
+        start = (frame_start.take(half_of_row) + y * box_w + x_left).astype(np.int64)
+        size_flat, number = batch * box_h * box_w, np.arange(1.0, half_of_row.size + 1)
+        marks = np.bincount(start, number, size_flat + 1) - np.bincount(start + n_pix, number, size_flat + 1)
+        key = np.cumsum(marks[:size_flat].astype(np.int64))
+        if np.count_nonzero(key) != total:  # spans overlap: the highest row listing a pixel takes it
+            row = np.repeat(np.arange(half_of_row.size), n_pix)
+            key[:] = 0
+            np.maximum.at(key, (start - (np.cumsum(n_pix) - n_pix))[row] + np.arange(total), row + 1)
+        self.corners = np.stack([vx, vy], -1).reshape(batch, n_tri, 3, 2)
+        self.ok = ok.reshape(batch, n_tri)
+        self.tri_of_row, self.y = half_of_row // 2, y
+        self.key = key.reshape(batch, box_h, box_w)
         self.n_tri = n_tri
 
     def triangle_index(self, size: tuple[int, int]) -> torch.Tensor:
         """``(B, H, W)`` long: the covering triangle per pixel of the whole image, -1 where none."""
         y0, y1, x0, x1 = self.box
         index = torch.full((self.key.shape[0], *size), -1)
-        label = torch.cat([torch.tensor([-1]), self.tri_of_row % self.n_tri]).index_select(0, self.key.flatten())
-        index[:, y0:y1, x0:x1] = label.view_as(self.key)
+        label = np.concatenate([[-1], self.tri_of_row % self.n_tri]).take(self.key)
+        index[:, y0:y1, x0:x1] = torch.from_numpy(label)
         return index
 
 
@@ -270,22 +276,20 @@ def paint_in_blocks(
     Every block is painted straight into its box of the ``(B, C, h, w)`` output (dtype and
     device of ``like``, C = ``like.shape[1]``); returns it and the ``(B, 1, h, w)`` mask.
     """
-    batch, channels = dst.shape[0], like.shape[1]
-    if batch <= _BLOCK:  # one block: pad its box out to the full size
-        raster = Raster(dst, corners, size)
-        y0, y1, x0, x1 = raster.box
-        margins = (x0, size[1] - x1, y0, size[0] - y1)
-        mask = (raster.key > 0).to(dst.device)[:, None]
-        return nn.functional.pad(sample(raster, slice(None)), margins), nn.functional.pad(mask, margins)
-    out = like.new_zeros(batch, channels, *size)
-    mask = torch.zeros(batch, 1, *size, dtype=torch.bool, device=dst.device)
+    batch, points = dst.shape[0], dst.detach().cpu().numpy()
+    mask = np.zeros((batch, 1, *size), dtype=bool)
+    out = None if 0 < batch <= _BLOCK else like.new_zeros(batch, like.shape[1], *size)
     for lo in range(0, batch, _BLOCK):
         block = slice(lo, min(lo + _BLOCK, batch))
-        raster = Raster(dst[block], corners, size)
+        raster = Raster(points[block], corners, size)
         y0, y1, x0, x1 = raster.box
-        out[block, :, y0:y1, x0:x1] = sample(raster, block)
-        mask[block, 0, y0:y1, x0:x1] = raster.key > 0
-    return out, mask
+        np.greater(raster.key, 0, out=mask[block, 0, y0:y1, x0:x1])
+        samples = sample(raster, block)
+        if out is None:  # one block: its box padded out to the full size
+            out = nn.functional.pad(samples, (x0, size[1] - x1, y0, size[0] - y1))
+        else:
+            out[block, :, y0:y1, x0:x1] = samples
+    return out, torch.from_numpy(mask).to(dst.device)
 
 
 # --------------------------------------------------------------------------- checks

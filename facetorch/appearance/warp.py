@@ -31,6 +31,7 @@ import math
 import warnings
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -75,30 +76,67 @@ def _source_corners(src: torch.Tensor, triangles: torch.Tensor, size: tuple[int,
     return (src.double() * scale - 1).index_select(1, triangles.flatten()).view(src.shape[0], -1, 3, 2)
 
 
-def _affine_maps(source: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+def _affine_maps(source, dst, ok, xp=torch):
     """Per-triangle affine maps from destination pixels to normalised source coordinates.
 
     The map of triangle k sends ``p = (x, y)`` to ``Σ λ_a(p; dst_k) s_{k,a} = J_k p + t_k``.
     With the edge vectors ``E = (d_1 - d_0, d_2 - d_0)`` and ``F = (s_1 - s_0, s_2 - s_0)``
     as rows, ``E J^T = F``, solved in closed form (``J^T = adj(E) F / det E``), and
-    ``t = s_0 - J d_0``. Computed in float64, differentiable in ``source`` and ``dst``; the
-    destination triangles not ``ok (B, M)`` (degenerate: they own no pixel) divide by 1
-    instead of their determinant, which keeps values and gradients finite.
+    ``t = s_0 - J d_0``. The destination triangles not ``ok`` (degenerate: they own no pixel)
+    divide by 1 instead of their determinant, which keeps values and gradients finite.
+    Tensors (``xp = torch``, differentiable in ``source`` and ``dst``) or NumPy arrays (``xp = numpy``).
 
     Args:
-        source: ``(B or 1, M, 3, 2)`` the triangles' source corners from :func:`_source_corners`.
-        dst: ``(B, N, 2)`` destination pixel x, y.
+        source: ``(B or 1, M, 3, 2)`` float64, the triangles' source corners from :func:`_source_corners`.
+        dst: ``(B, M, 3, 2)`` float64, the triangles' destination corners, pixel x, y.
+        ok: ``(B, M)`` bool.
 
     Returns:
-        ``(B, M, 3, 2)``: per triangle the rows ``t``, ``∂/∂x`` and ``∂/∂y`` of the map.
+        ``(6, B, M)``: per triangle ``t``, ``∂/∂x`` and ``∂/∂y`` of the map (x, y each).
     """
-    batch, n_tri = dst.shape[0], triangles.shape[0]
-    d = dst.double().index_select(1, triangles.flatten()).view(batch, n_tri, 3, 2)
-    edges, spokes = d[..., 1:, :] - d[..., :1, :], source[..., 1:, :] - source[..., :1, :]  # E, F: (B, M, 2, 2)
-    (ex1, ey1), (ex2, ey2) = edges[..., 0, :].unbind(-1), edges[..., 1, :].unbind(-1)
-    det = torch.where(ok.to(dst.device), ex1 * ey2 - ey1 * ex2, 1.0)[..., None, None]
-    jacobian_t = torch.stack([ey2, -ey1, -ex2, ex1], -1).view(batch, n_tri, 2, 2) @ spokes / det
-    return torch.cat([source[..., :1, :] - d[..., :1, :] @ jacobian_t, jacobian_t], -2)
+    ex1, ey1, ex2, ey2 = (dst[..., i, j] - dst[..., 0, j] for i, j in ((1, 0), (1, 1), (2, 0), (2, 1)))
+    fx1, fy1, fx2, fy2 = (source[..., i, j] - source[..., 0, j] for i, j in ((1, 0), (1, 1), (2, 0), (2, 1)))
+    det = xp.where(ok, ex1 * ey2 - ey1 * ex2, 1.0)
+    dxx, dxy = (ey2 * fx1 - ey1 * fx2) / det, (ey2 * fy1 - ey1 * fy2) / det  # ∂/∂x of the source x, y
+    dyx, dyy = (ex1 * fx2 - ex2 * fx1) / det, (ex1 * fy2 - ex2 * fy1) / det  # ∂/∂y
+    d0x, d0y = dst[..., 0, 0], dst[..., 0, 1]
+    tx, ty = source[..., 0, 0] - d0x * dxx - d0y * dyx, source[..., 0, 1] - d0x * dxy - d0y * dyy
+    return xp.stack(xp.broadcast_arrays(tx, ty, dxx, dxy, dyx, dyy) if xp is np else (tx, ty, dxx, dxy, dyx, dyy))
+
+
+def _sampling_grid(source: torch.Tensor, dst: torch.Tensor, triangles: torch.Tensor, raster: Raster, dtype):
+    """``(B, box_h, box_w, 2)`` normalised source position of every pixel of the raster's box.
+
+    Along a scan row at height y the source position is affine in x: ``base + x · slope`` with
+    ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every scan
+    row form a ``(4, 1 + R)`` table, and one gather by ``raster.key`` reads them for every
+    pixel of the box (row 0, all −5, sends uncovered pixels, x ≥ 0, to −5 − 5x: outside the image).
+    With autograd recording a gradient for ``source`` or ``dst`` the maps are tensors; otherwise
+    the same arithmetic runs in NumPy (float64 maps, a ``dtype`` table), whose small operations cost less.
+    """
+    y0, y1, x0, x1 = raster.box
+    if torch.is_grad_enabled() and (source.requires_grad or dst.requires_grad):
+        device = dst.device
+        d = dst.double().index_select(1, triangles.flatten()).view(raster.corners.shape)
+        maps = _affine_maps(source, d, torch.from_numpy(raster.ok).to(device)).flatten(1)
+        rows = maps.index_select(1, torch.from_numpy(raster.tri_of_row).to(device))  # (6, R): t, ∂/∂x, ∂/∂y
+        base = torch.addcmul(rows[:2], rows[4:], torch.from_numpy(raster.y).to(device))
+        table = nn.functional.pad(torch.cat([base, rows[2:4]]).to(dtype), (1, 0), value=-5.0)
+        key = torch.from_numpy(raster.key).to(device)
+        taps = table.index_select(1, key.flatten()).view(4, *key.shape)  # (4, B, box_h, box_w)
+        grid = torch.addcmul(taps[:2], taps[2:], torch.arange(x0, x1, dtype=dtype, device=device))
+        return grid.permute(1, 2, 3, 0)
+    maps = _affine_maps(source.detach().cpu().numpy(), raster.corners, raster.ok, np).reshape(6, -1)
+    rows = maps.take(raster.tri_of_row, 1)  # (6, R): t, ∂/∂x, ∂/∂y
+    table = np.empty((4, rows.shape[1] + 1), np.float64 if dtype == torch.float64 else np.float32)
+    table[:, 0] = -5.0
+    np.multiply(rows[4:], raster.y, out=table[:2, 1:])
+    table[:2, 1:] += rows[:2]
+    table[2:, 1:] = rows[2:4]
+    taps = table.take(raster.key, 1)  # (4, B, box_h, box_w)
+    taps[2:] *= np.arange(x0, x1, dtype=table.dtype)
+    taps[:2] += taps[2:]
+    return torch.from_numpy(taps[:2]).permute(1, 2, 3, 0).to(device=dst.device, dtype=dtype)
 
 
 def _sample(
@@ -111,23 +149,12 @@ def _sample(
 ) -> torch.Tensor:
     """Bilinear samples of ``image`` over the raster's box → ``(B, C, box_h, box_w)``, zero where no triangle covers.
 
-    ``source``: the triangles' normalised source corners (:func:`_source_corners`). Along a
-    scan row at height y the source position is affine in x: ``base + x · slope`` with
-    ``base = J_k (0, y) + t_k`` and ``slope = J_k (1, 0)``. These four numbers of every scan
-    row form a ``(1 + R, 4)`` table, and one gather by ``raster.key`` reads them for every
-    pixel of the box (row 0, all −5, sends uncovered pixels, x ≥ 0, to −5 − 5x: outside the image).
+    ``source``: the triangles' normalised source corners (:func:`_source_corners`); the
+    positions from :func:`_sampling_grid`.
     """
-    y0, y1, x0, x1 = raster.box
-    dtype, device = image.dtype, image.device
-    maps = _affine_maps(source, dst, triangles, raster.ok).to(dtype).flatten(0, 1)
-    per_row = maps.index_select(0, raster.tri_of_row.to(device))  # (R, 3, 2): t, ∂/∂x, ∂/∂y
-    base = torch.addcmul(per_row[:, 0], per_row[:, 2], raster.y.to(device=device, dtype=dtype)[:, None])
-    table = nn.functional.pad(torch.cat([base, per_row[:, 1]], 1), (0, 0, 1, 0), value=-5.0)
-    key = raster.key.to(device)
-    taps = table.index_select(0, key.flatten()).view(*key.shape, 4)  # (B, box_h, box_w, 4)
-    grid = torch.addcmul(taps[..., :2], taps[..., 2:], torch.arange(x0, x1, dtype=dtype, device=device)[:, None])
+    grid = _sampling_grid(source, dst, triangles, raster, image.dtype)
     samples = nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
-    return samples if padding_mode == "zeros" else samples * (key > 0)[:, None]
+    return samples if padding_mode == "zeros" else samples * torch.from_numpy(raster.key > 0).to(image.device)[:, None]
 
 
 def piecewise_affine_warp(
@@ -308,6 +335,10 @@ class ReferenceFrame(nn.Module):
 
         return self._cached(("interpolation", dtype), self.interpolation, build)
 
+    def _weight(self, dtype: torch.dtype) -> torch.Tensor:
+        """``mask`` as ``(h, w)`` numbers of ``dtype``."""
+        return self._cached(("weight", dtype), self.mask, lambda: self.mask.to(dtype))
+
     def _normalised_corners(self) -> torch.Tensor:
         """``(1, M, 3, 2)`` float64: the triangles' corners in the ``grid_sample`` coordinates of the frame."""
         points = self.points
@@ -406,7 +437,7 @@ def from_reference(
     batch, channels = textures.shape[:2]
     _check_landmarks(landmarks, batch, frame.points.shape[0], "landmarks")
     size = check_size(size)
-    weight = frame.mask.to(textures.dtype)
+    weight = frame._weight(textures.dtype)
     source = frame._normalised_corners()
 
     def sample(raster: Raster, block: slice) -> torch.Tensor:
