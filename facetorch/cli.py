@@ -30,6 +30,8 @@ LENGTH_TOLERANCE = 3  # facetorch.io.corpus.LENGTH_TOLERANCE, spelt out so that 
 SPEECH_KINDS = ("fbank", "mfcc", "phones", "mfcc+phones", "fbank+phones")  # facetorch.speech.speech_model's
 SPEECH_KIND = "fbank"  # facetorch.model.SPEECH_KIND
 MOUTH_CONTEXT = 8  # facetorch.speech.speech_model.MOUTH_CONTEXT
+COVARIANCES = ("full", "diag")  # facetorch.speech.dual_hmm's
+DIAGONAL_BELOW = 300  # facetorch.speech.dual_hmm.DIAGONAL_BELOW
 
 __all__ = [
     "main",
@@ -304,6 +306,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="frames either side (20 ms each) that the mouth map reads: the speech parameters become "
         "the speech's linear prediction of the mouth; 0: no map, the speech PCA as in the paper "
         f"(default {MOUTH_CONTEXT} for fbank kinds, 0 for the others)",
+    )
+    p.add_argument(
+        "--speech-covariance",
+        choices=COVARIANCES,
+        default=None,
+        help="the covariances of the speech HMM's states: full (the paper) or diagonal (default: "
+        f"diagonal below {DIAGONAL_BELOW} training frames of 20 ms per state, about 100 s at 16 states)",
     )
 
 

@@ -108,6 +108,7 @@ def train_command(args: argparse.Namespace) -> str:
             seed=args.seed,
             speech_kind=args.speech,
             speech_context=args.speech_context,
+            speech_covariance=args.speech_covariance,
             progress=True,
         )
     head.save(args.out)

@@ -47,7 +47,7 @@ from .io.corpus import SAMPLE_RATE, Corpus
 from .io.files import one_line
 from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, write_model_file
 from .pairs import LEAF, MAX_LAG, estimate_lag, paired_runs
-from .speech.dual_hmm import Decoded, DualHMM
+from .speech.dual_hmm import Decoded, DualHMM, covariance_form
 from .speech.phones import require_phones
 from .speech.speech_model import SPEECH_KINDS, SpeechModel, default_context, mouth_map_dims
 
@@ -207,6 +207,7 @@ class TalkingHead(BufferModule):
         variance: float = 0.98,
         speech_variance: float = 1.0,
         speech_deltas: int = 0,
+        speech_covariance: str | None = None,
         app_components: int | None = None,
         lag: int | None = None,
         n_iter: int = 50,
@@ -291,9 +292,9 @@ class TalkingHead(BufferModule):
         if lag is None:
             lag = estimate_lag(seen_runs, speech_runs, seen_runs[0].shape[1])
         context = default_context(speech_kind) if speech_context is None else speech_context
+        n_pairs = sum(max(r.shape[0] - lag, 0) for r in app_runs)
         if context > 0:
             k = hierarchy[LEAF].appearance.n_components
-            n_pairs = sum(max(r.shape[0] - lag, 0) for r in app_runs)
             speech = speech.with_mouth_map(
                 speech_runs, [r[:, :k] for r in app_runs], lag, context, mouth_map_dims(n_pairs, states)
             )
@@ -312,6 +313,7 @@ class TalkingHead(BufferModule):
             n_iter=n_iter,
             covar_floor=covar_floor,
             speech_deltas=speech_deltas,
+            speech_covariance=speech_covariance or covariance_form(n_pairs, states),
             progress=progress,
             observed=observed,
             observed_runs=None if observed is None else seen_runs,
@@ -336,6 +338,7 @@ class TalkingHead(BufferModule):
         n_iter: int = 50,
         covar_floor: float = 1e-3,
         speech_deltas: int = 0,
+        speech_covariance: str = "full",
         progress: bool = False,
         observed: Node | None = None,
         observed_runs: list[Tensor] | None = None,
@@ -381,6 +384,7 @@ class TalkingHead(BufferModule):
             seed=seed,
             covar_floor=covar_floor,
             speech_deltas=speech_deltas,
+            speech_covariance=speech_covariance,
             progress=progress,
         )
         paired = torch.cat(app_runs)

@@ -41,6 +41,7 @@ def test_help_states_the_library_defaults_it_spells_out(capsys):
     # cli spells these out so that --help imports no torch: they must stay the library's own
     from facetorch import cli, model
     from facetorch.io import corpus
+    from facetorch.speech import dual_hmm
     from facetorch.speech import speech_model as features
 
     assert cli.LENGTH_TOLERANCE == corpus.LENGTH_TOLERANCE
@@ -51,7 +52,11 @@ def test_help_states_the_library_defaults_it_spells_out(capsys):
     assert cli.SPEECH_KINDS == features.SPEECH_KINDS and cli.MOUTH_CONTEXT == features.MOUTH_CONTEXT
     assert commands["train"].get_default("speech") == model.SPEECH_KIND == cli.SPEECH_KIND
     assert main(["train", "--help"]) == 0
-    assert f"default {features.MOUTH_CONTEXT} for fbank kinds" in " ".join(capsys.readouterr().out.split())
+    assert cli.COVARIANCES == dual_hmm.COVARIANCES and cli.DIAGONAL_BELOW == dual_hmm.DIAGONAL_BELOW
+    assert commands["train"].get_default("speech_covariance") is None
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"default {features.MOUTH_CONTEXT} for fbank kinds" in out
+    assert f"diagonal below {dual_hmm.DIAGONAL_BELOW} training frames" in out
 
 
 def test_missing_video_is_one_line_on_stderr_and_status_2(tmp_path, real, capsys):

@@ -9,7 +9,7 @@ import torch
 import torchaudio.functional as AF
 
 from facetorch.errors import FitError, InputError
-from facetorch.speech.dual_hmm import DualHMM
+from facetorch.speech.dual_hmm import DIAGONAL_BELOW, DualHMM, covariance_form
 from facetorch.speech.hmm import GaussianHMM
 
 
@@ -165,6 +165,27 @@ def test_float32_matches_float64(fitted) -> None:
     torch.testing.assert_close(single.speech.means.double(), dual.speech.means, rtol=1e-3, atol=1e-3)
 
 
+def test_diagonal_lambda_s_is_the_weighted_variances_of_the_speech_and_its_deltas(fitted) -> None:
+    dual, apps, speeches, _ = fitted
+    diag = DualHMM.fit(apps, speeches, n_states=3, seed=0, covar_floor=1e-6, speech_deltas=2, speech_covariance="diag")
+    assert torch.equal(diag.alloc, dual.alloc)  # λA does not depend on λS's form
+    torch.testing.assert_close(diag.speech.means, dual.speech.means)
+    torch.testing.assert_close(diag.speech.covars, torch.diag_embed(dual.speech.covars.diagonal(dim1=1, dim2=2)))
+    assert torch.equal(diag.speech.covars, torch.diag_embed(diag.speech.covars.diagonal(dim1=1, dim2=2)))
+    # decoding, allocation metrics and a round trip go through the diagonal form unchanged
+    assert torch.equal(
+        diag.viterbi(speeches[0][None]).viterbi, diag.speech.viterbi(diag.speech_observations(speeches[0][None]))[0]
+    )
+    again = DualHMM.from_state(diag.state_dict())
+    assert torch.equal(again.speech.covars, diag.speech.covars)
+
+
+def test_covariance_form_is_diagonal_below_the_frames_per_state() -> None:
+    for n_states in (1, 8, 16):
+        for n_pairs in range(DIAGONAL_BELOW * n_states - 3, DIAGONAL_BELOW * n_states + 3):
+            assert covariance_form(n_pairs, n_states) == ("diag" if n_pairs / n_states < DIAGONAL_BELOW else "full")
+
+
 def test_bad_input() -> None:
     app, speech, _ = _problem(100)
     with pytest.raises(InputError, match="pair up"):
@@ -173,6 +194,8 @@ def test_bad_input() -> None:
         DualHMM.fit([app, app], [speech], n_states=2)
     with pytest.raises(InputError, match="speech_deltas"):
         DualHMM.fit(app, speech, n_states=2, speech_deltas=3)
+    with pytest.raises(InputError, match="speech_covariance"):
+        DualHMM.fit(app, speech, n_states=2, speech_covariance="spherical")
     with pytest.raises(FitError, match="cannot fit"):
         DualHMM.fit(app[:3], speech[:3], n_states=4)
     bad = speech.clone()

@@ -132,3 +132,21 @@ def test_gaussian_mstep_weighted_estimates_and_floor() -> None:
     _, floored = gaussian_mstep(x, w, covar_floor=0.5)
     scale = torch.cov(x.T, correction=0, aweights=w.sum(1)).diagonal().sqrt()  # σ of the weighted frames
     assert float(torch.linalg.eigvalsh(floored[0] / scale / scale[:, None]).min()) >= 0.5 - 1e-9
+
+
+def test_gaussian_mstep_diagonal_is_the_weighted_variances_floored() -> None:
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(400, 3, generator=g, dtype=F64) @ torch.tensor(
+        [[1.0, 0.5, 0.0], [0.0, 2.0, 0.3], [0.0, 0.0, 0.2]], dtype=F64
+    )
+    w = torch.rand(400, 3, generator=g, dtype=F64)
+    x[1:5] = x[0] + 1e-3 * x[1:5]  # state 2 holds five nearly equal frames: below the floor
+    w[5:, 2] = 0
+    means, covars = gaussian_mstep(x, w, covar_floor=0.3, diagonal=True)
+    full_means, _ = gaussian_mstep(x, w, covar_floor=0.3)
+    torch.testing.assert_close(means, full_means)
+    unit = torch.cov(x.T, correction=0, aweights=w.sum(1)).diagonal()  # σ² of the weighted frames
+    for k in range(3):
+        var = (w[:, k : k + 1] * (x - means[k]).square()).sum(0) / w[:, k].sum()
+        torch.testing.assert_close(covars[k], torch.diag(torch.maximum(var, 0.3 * unit)))
+    torch.testing.assert_close(covars[2].diagonal(), 0.3 * unit)  # the floor reached

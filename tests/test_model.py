@@ -15,6 +15,7 @@ from facetorch.errors import InputError, ModelFileError
 from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.io.model_file import FORMAT_VERSION, digest
 from facetorch.model import SPEECH_KIND, TalkingHead
+from facetorch.speech.dual_hmm import covariance_form
 from facetorch.speech.speech_model import MOUTH_CONTEXT, mouth_map_dims
 from facetorch.synthetic import make_corpus
 
@@ -119,6 +120,19 @@ def test_audio_visual_lag_is_estimated_and_applied(head: TalkingHead, paper_head
     # a lag chosen by hand is used as given
     fixed = refit(head, states=3, lag=0, n_iter=3)
     assert fixed.lag == 0 and fixed.dual.train_app.shape[0] == head.dual.train_app.shape[0]
+
+
+def test_lambda_s_is_diagonal_when_its_states_hold_few_frames(head) -> None:
+    n_pairs = head.dual.train_speech.shape[0]
+    assert covariance_form(n_pairs, head.n_states) == "diag"  # 5 s of speech: tens of frames a state
+    covars = head.dual.speech.covars
+    assert torch.equal(covars, torch.diag_embed(covars.diagonal(dim1=1, dim2=2)))
+    # on the same pairs, the diagonal form keeps the full form's variances and drops the rest
+    full, diag = (refit(head, states=3, n_iter=3, speech_covariance=form).dual for form in ("full", "diag"))
+    assert torch.equal(full.alloc, diag.alloc)
+    off_diagonal = full.speech.covars - torch.diag_embed(full.speech.covars.diagonal(dim1=1, dim2=2))
+    assert float(off_diagonal.abs().max()) > 0
+    torch.testing.assert_close(diag.speech.covars, full.speech.covars - off_diagonal, rtol=1e-4, atol=1e-6)
 
 
 def test_default_speech_parameters_are_the_mouth_map_of_log_mel_energies(head, paper_head) -> None:

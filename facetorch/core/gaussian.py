@@ -185,7 +185,9 @@ def _floor_scale(x: Tensor, row_weights: Tensor) -> Tensor:
     return torch.where(var > noise, var, top)
 
 
-def gaussian_mstep(x: Tensor, weights: Tensor, covar_floor: float = 1e-3) -> tuple[Tensor, Tensor]:
+def gaussian_mstep(
+    x: Tensor, weights: Tensor, covar_floor: float = 1e-3, diagonal: bool = False
+) -> tuple[Tensor, Tensor]:
     """Weighted maximum-likelihood Gaussians with a relative covariance floor.
 
     Args:
@@ -194,6 +196,8 @@ def gaussian_mstep(x: Tensor, weights: Tensor, covar_floor: float = 1e-3) -> tup
         covar_floor: every covariance is kept ⪰ covar_floor · diag(σ²), σ² the variance of
             each feature over the weighted frames: clipping the eigenvalues of the
             data-scaled covariance at it is the exact maximiser under that constraint; ≥ 0.
+        diagonal: diagonal covariances (each feature's weighted variance, clipped at the same
+            floor: the maximiser among diagonal Gaussians), still returned as (K, D, D).
 
     Returns:
         means (K, D), covars (K, D, D). A state of (almost) zero total weight gets the
@@ -226,6 +230,9 @@ def gaussian_mstep(x: Tensor, weights: Tensor, covar_floor: float = 1e-3) -> tup
     second[:, i, j] = moments[:, :n_quad]
     second[:, j, i] = moments[:, :n_quad]
     covars = second - nu[:, :, None] * nu[:, None, :]
+    if diagonal:
+        variances = torch.maximum(torch.diagonal(covars, dim1=-2, dim2=-1), covar_floor * scale.to(wide))
+        return (centre + nu).to(x.dtype), torch.diag_embed(variances).to(x.dtype)
     root = scale.to(wide).sqrt()
     unit = root[:, None] * root[None, :]
     evals, evecs = torch.linalg.eigh(covars / unit)

@@ -5,7 +5,8 @@ Training pairs 50 Hz speech vectors b_n (N, d_S) with mouth appearance vectors c
 HMM fitted on the c sequences by Baum–Welch, with posteriors γ_n(k). **λS** shares T_A and π_A;
 its Gaussians are re-estimated from the speech with γ as weights (Brand's voice puppetry):
 ``μ_S,k = Σ_n γ_n(k) s_n / Σ_n γ_n(k)`` and the γ-weighted covariance about it (floored), where
-s_n is b_n (``speech_deltas=0``, the paper's λS) or b_n with its deltas (1) and ΔΔ (2). The
+s_n is b_n (``speech_deltas=0``, the paper's λS) or b_n with its deltas (1) and ΔΔ (2); the
+covariances are full (the paper) or diagonal (``speech_covariance="diag"``). The
 b_S block of λS (``speech_means``, ``speech_covars``) is what the trellis's speech distance
 uses. **Allocation**: each training frame goes to the λA state nearest its c_n in Mahalanobis
 distance; these groups are the trellis columns. **Decoding** new speech: Viterbi through λS, a
@@ -39,7 +40,24 @@ from ..errors import FitError, InputError
 from .features import with_deltas
 from .hmm import GaussianHMM
 
-__all__ = ["Allocation", "DualHMM", "Decoded"]
+__all__ = ["COVARIANCES", "DIAGONAL_BELOW", "Allocation", "DualHMM", "Decoded", "covariance_form"]
+
+COVARIANCES = ("full", "diag")
+"""The forms of λS's covariances: full (the paper) or diagonal."""
+
+DIAGONAL_BELOW = 300
+"""Training frames per state below which :func:`covariance_form` chooses diagonal λS covariances."""
+
+
+def covariance_form(n_pairs: int, n_states: int) -> str:
+    """The λS covariance form for ``n_pairs`` training frames in ``n_states`` states: ``"diag"``
+    below :data:`DIAGONAL_BELOW` frames per state, else ``"full"``.
+
+    Example:
+        >>> covariance_form(2_900, 16), covariance_form(9_000, 16)
+        ('diag', 'full')
+    """
+    return "diag" if n_pairs < DIAGONAL_BELOW * n_states else "full"
 
 
 class Allocation(NamedTuple):
@@ -197,6 +215,7 @@ class DualHMM(BufferModule):
         seed: int = 0,
         covar_floor: float = 1e-3,
         speech_deltas: int = 0,
+        speech_covariance: str = "full",
         progress: bool = False,
     ) -> DualHMM:
         """Fit λA on appearance sequences, then λS from the paired speech, then allocate.
@@ -209,6 +228,8 @@ class DualHMM(BufferModule):
                 (:meth:`facetorch.speech.hmm.GaussianHMM.fit`); ``covar_floor`` floors λS too.
             speech_deltas: orders of deltas of the speech λS observes besides it: 0 (default)
                 none, the paper's λS; 1 Δ; 2 Δ and ΔΔ (see the module docstring).
+            speech_covariance: λS's covariances, one of :data:`COVARIANCES`: ``"full"`` (the
+                paper) or ``"diag"`` (each feature's γ-weighted variance, floored alike).
 
         Returns:
             the model in the appearance's dtype: speech of another dtype is cast to it, as
@@ -216,11 +237,13 @@ class DualHMM(BufferModule):
 
         Raises:
             InputError: if the sequences do not pair up, hold NaN, or the appearance
-                sequences differ in dtype.
+                sequences differ in dtype; an unknown ``speech_covariance``.
             FitError: if there are fewer frames than states.
         """
         if speech_deltas not in (0, 1, 2):
             raise InputError(f"speech_deltas must be 0, 1 or 2, got {speech_deltas}")
+        if speech_covariance not in COVARIANCES:
+            raise InputError(f"speech_covariance must be one of {', '.join(COVARIANCES)}, got {speech_covariance!r}")
         app = _as_sequences(appearance, "appearance")
         dtypes = {a.dtype for a in app}
         if len(dtypes) > 1:
@@ -239,7 +262,7 @@ class DualHMM(BufferModule):
         )
         gamma = torch.cat([lam_a.posteriors(a[None])[0] for a in app])  # (N, K)
         observed = torch.cat([with_deltas(s[None], speech_deltas)[0] for s in sp])  # (N, ds · (1 + deltas))
-        means, covars = gaussian_mstep(observed, gamma, covar_floor=covar_floor)
+        means, covars = gaussian_mstep(observed, gamma, covar_floor, diagonal=speech_covariance == "diag")
         lam_s = GaussianHMM(lam_a.log_pi.clone(), lam_a.log_T.clone(), means, covars)
         return cls(lam_a, lam_s, train_app, train_speech)
 
