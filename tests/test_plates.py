@@ -11,6 +11,7 @@ import kornia
 import pytest
 import torch
 
+from facetorch.animation import render
 from facetorch.animation.blend import (
     _jacobi,
     _membrane,
@@ -195,6 +196,16 @@ def test_a_frame_rendered_at_its_own_parameters_on_itself_reproduces_it(fitted):
     lo, hi = corpus.landmarks.amin((0, 1)).floor().long(), corpus.landmarks.amax((0, 1)).ceil().long()
     far[:, max(int(lo[1]), 0) : int(hi[1]) + 2, max(int(lo[0]), 0) : int(hi[0]) + 2] = False
     assert torch.equal(out[far], corpus.frames[far])
+
+
+def test_painting_in_blocks_of_frames_gives_the_batchs_frames(fitted, monkeypatch):
+    # the warp, the ring reads and the blends work frame by frame and the seam grid is the batch's
+    # (solved once for all blocks), so the block size leaves every byte as it is: bitwise equal
+    monkeypatch.setattr(render, "_PAINT_BLOCK", fitted[0].n_frames)  # one block
+    whole, _ = _on_own_plates(fitted, chunk=fitted[0].n_frames)
+    monkeypatch.setattr(render, "_PAINT_BLOCK", 3)
+    blocks, _ = _on_own_plates(fitted, chunk=fitted[0].n_frames)
+    assert torch.equal(blocks, whole)
 
 
 def test_match_seam_is_the_membrane_of_the_ring_difference():

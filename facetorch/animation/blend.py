@@ -22,11 +22,20 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
-__all__ = ["match_seam", "seam_offsets", "bilinear_matrix", "detail_layer", "ring_mask"]
+__all__ = [
+    "match_seam",
+    "seam_offsets",
+    "ring_differences",
+    "coarse_offsets",
+    "bilinear_matrix",
+    "detail_layer",
+    "ring_mask",
+]
 
 _COARSE = 32
 """Longest side of the grid the membrane is solved on."""
@@ -100,25 +109,41 @@ def seam_offsets(
 
     The grid's cells are ``f × f`` pixels, f = ⌈max(H, W) / 32⌉ (the last row and column of cells
     cut off by the image); each cell holds the mean of frame − face over its used ring pixels.
-    Only the ring pixels are read.
+    Only the ring pixels are read (:func:`ring_differences`, then :func:`coarse_offsets`).
 
     Returns:
         (B, 3, ⌈H / f⌉, ⌈W / f⌉); 0 for a frame with no usable ring pixel.
     """
-    batch, channels, height, width = face.shape
-    factor = max(1, math.ceil(max(height, width) / _COARSE))
-    rows, cols = math.ceil(height / factor), math.ceil(width / factor)
+    return coarse_offsets(ring_differences(face, frame, alpha, ring, tolerance), face.shape)
+
+
+def ring_differences(
+    face: torch.Tensor, frame: torch.Tensor, alpha: torch.Tensor, ring: int, tolerance: float = 0.15
+) -> tuple[torch.Tensor, ...]:
+    """The used ring pixels of :func:`seam_offsets`: frame, row, column (n,) long and frame − face (n, C) there."""
     b, y, x = (ring_mask(alpha, max(int(ring), 1))[:, 0] > 0).nonzero(as_tuple=True)
     diff = frame[b, :, y, x] - face[b, :, y, x]  # (n, C) at the ring pixels
     used = diff.abs().mean(1) <= tolerance
-    b, y, x, diff = b[used], y[used], x[used], diff[used]
+    return b[used], y[used], x[used], diff[used]
+
+
+def coarse_offsets(samples: Sequence[torch.Tensor], shape: Sequence[int]) -> torch.Tensor:
+    """:func:`seam_offsets` from the ring pixels ``samples`` (:func:`ring_differences`) of a (B, C, H, W) crop.
+
+    The frames are independent: the samples of a block of frames, their frame numbers offset,
+    give the block's rows of the batch's grid.
+    """
+    b, y, x, diff = samples
+    batch, channels, height, width = shape
+    factor = max(1, math.ceil(max(height, width) / _COARSE))
+    rows, cols = math.ceil(height / factor), math.ceil(width / factor)
     if not b.numel():
-        return face.new_zeros(batch, channels, rows, cols)
+        return diff.new_zeros(batch, channels, rows, cols)
     cell = (b * rows + y // factor) * cols + x // factor
-    summed = face.new_zeros(batch * rows * cols, channels).index_add_(0, cell, diff)
-    count = face.new_zeros(batch * rows * cols).index_add_(0, cell, torch.ones_like(diff[:, 0]))
+    summed = diff.new_zeros(batch * rows * cols, channels).index_add_(0, cell, diff)
+    count = diff.new_zeros(batch * rows * cols).index_add_(0, cell, torch.ones_like(diff[:, 0]))
     # the average pool's weights: a cell's pixels inside the image
-    span = torch.arange(max(rows, cols), dtype=face.dtype, device=face.device) * factor
+    span = torch.arange(max(rows, cols), dtype=diff.dtype, device=diff.device) * factor
     size = (height - span[:rows]).clamp(max=factor)[:, None] * (width - span[:cols]).clamp(max=factor)
     summed = summed.view(batch, rows, cols, channels).permute(0, 3, 1, 2) / size
     count = count.view(batch, 1, rows, cols) / size

@@ -38,7 +38,7 @@ from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.warp import from_reference
 from ..core.checks import check_shape
 from ..errors import InputError
-from .blend import bilinear_matrix, detail_layer, seam_offsets
+from .blend import bilinear_matrix, coarse_offsets, detail_layer, ring_differences
 from .region import LeafParameters, LeafRegion
 
 __all__ = ["feather_mask", "render_frames", "render_chunks"]
@@ -158,6 +158,11 @@ def _convex_hull(points: torch.Tensor) -> torch.Tensor:
     return torch.tensor(lower[:-1] + upper[:-1], dtype=points.dtype)
 
 
+_PAINT_BLOCK = 8
+"""Frames warped and blended together: a block's working set stays below the allocator's threshold for
+fresh pages (one chunk's warped crop at 512 px ran to ~70 MB, a fresh mapping every chunk; README: Speed)."""
+
+
 def _paint(
     canvas: torch.Tensor,
     under: torch.Tensor,
@@ -175,11 +180,12 @@ def _paint(
     ``canvas`` (B, H, W, 3) uint8 is written in place; ``under`` (1 or B, H, W, 3) uint8
     holds the pixels blended over (one background for all, or the canvas itself). Only
     the landmarks' bounding box (over the batch) is touched: the warp paints an image of
-    that size, at landmarks moved to its corner, and the blend works on that crop alone.
-    With ``seam``, the face's colour is first matched to ``under`` along its outline
-    (:func:`~facetorch.animation.blend.match_seam`) and, away from the lower face, its detail replaced
-    by ``under``'s (:func:`_seam_blend`), a frame at a time on its own landmarks' box (which keeps a
-    frame's working set in cache).
+    that size, at landmarks moved to its corner, and the blend works on that crop alone,
+    :data:`_PAINT_BLOCK` frames at a time (every step is frame by frame, so the blocks give
+    the batch's result). With ``seam``, the face's colour is first matched to ``under`` along
+    its outline (:func:`~facetorch.animation.blend.match_seam`, on the batch's crop) and, away
+    from the lower face, its detail replaced by ``under``'s (:func:`_seam_blend`), a frame at a
+    time on its own landmarks' box (which keeps a frame's working set in cache).
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
@@ -189,29 +195,43 @@ def _paint(
     if box is None:
         return
     x0, y0, x1, y1 = box
-    channels = [texture.clamp(0, 1).mul_(255), alpha.to(texture.dtype).expand(texture.shape[0], -1, -1)]
-    if seam is not None:
-        channels.append(seam.keep.to(texture.dtype).expand(texture.shape[0], -1, -1))
-    rgba = node.frame.unvectorize(torch.cat(channels, 1))
     corner = torch.tensor([x0, y0], dtype=texture.dtype)
-    image, _ = from_reference(rgba, landmarks.to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
-    colour, weight = image[:, :3], image[:, 3:4]
-    below = under[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # (1 or B, 3, h, w) uint8
+    blocks: list[tuple[torch.Tensor, torch.Tensor]] = []  # per block: the warped crop, the pixels below it
+    rings: list[tuple[torch.Tensor, ...]] = []
+    for lo in range(0, points.shape[0], _PAINT_BLOCK):
+        part = slice(lo, lo + _PAINT_BLOCK)
+        n = texture[part].shape[0]
+        channels = [texture[part].clamp(0, 1).mul_(255), alpha.to(texture.dtype).expand(n, -1, -1)]
+        if seam is not None:
+            channels.append(seam.keep.to(texture.dtype).expand(n, -1, -1))
+        rgba = node.frame.unvectorize(torch.cat(channels, 1))
+        image, _ = from_reference(rgba, landmarks[part].to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
+        colour, weight = image[:, :3], image[:, 3:4]
+        below = (under[part] if under.shape[0] > 1 else under)[:, y0:y1, x0:x1].permute(0, 3, 1, 2)  # uint8
+        if seam is None:
+            # + 0.5: the truncating cast to uint8 then rounds
+            blend = torch.lerp(below.to(image.dtype).expand_as(colour), colour, weight).add_(0.5)
+            canvas[part, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(blend)
+            continue
+        b, y, x, diff = ring_differences(colour, below.expand_as(colour), weight, seam.ring, tolerance=0.15 * 255)
+        rings.append((b + lo, y, x, diff))
+        blocks.append((image, below))
     if seam is None:
-        # + 0.5: the truncating cast to uint8 then rounds
-        blend = torch.lerp(below.to(image.dtype).expand_as(colour), colour, weight).add_(0.5)
-        canvas[:, y0:y1, x0:x1].permute(0, 3, 1, 2).copy_(blend)
         return
-    coarse = seam_offsets(colour, below.expand_as(colour), weight, seam.ring, tolerance=0.15 * 255)
+    # the offsets of all frames on the batch's grid at once (one multigrid solve); then a frame at a time
+    crop = (y1 - y0, x1 - x0)
+    coarse = coarse_offsets([torch.cat(r) for r in zip(*rings, strict=True)], (points.shape[0], 3, *crop))
     # the offset's bilinear upsampling to the crop, as two matrices (a frame reads its window's rows of them)
-    resample = [bilinear_matrix(n, m, image.dtype) for n, m in zip(coarse.shape[-2:], image.shape[-2:], strict=True)]
-    for b, (low, high) in enumerate(zip(points.amin(1), points.amax(1), strict=True)):
+    resample = [bilinear_matrix(n, m, coarse.dtype) for n, m in zip(coarse.shape[-2:], crop, strict=True)]
+    for t, (low, high) in enumerate(zip(points.amin(1), points.amax(1), strict=True)):
         own = _box(low, high, height, width)  # outside it the frame's weight is 0: the canvas stays
         if own is not None:
+            image, below = blocks[t // _PAINT_BLOCK]
+            b = t % _PAINT_BLOCK
             u0, v0, u1, v1 = own
             window = (slice(v0 - y0, v1 - y0), slice(u0 - x0, u1 - x0))
-            offset = resample[0][window[0]] @ coarse[b] @ resample[1][window[1]].T
-            canvas[b, v0:v1, u0:u1].permute(2, 0, 1).copy_(
+            offset = resample[0][window[0]] @ coarse[t] @ resample[1][window[1]].T
+            canvas[t, v0:v1, u0:u1].permute(2, 0, 1).copy_(
                 _seam_blend(image[b], below[b if below.shape[0] > 1 else 0], offset, window, seam)
             )
 
