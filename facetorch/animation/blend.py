@@ -63,16 +63,11 @@ def ring_mask(alpha: torch.Tensor, ring: int) -> torch.Tensor:
 
 def _jacobi(u: torch.Tensor, value: torch.Tensor, known: torch.Tensor, sweeps: int) -> torch.Tensor:
     """Sweeps of u ← mean of its 4 neighbours (borders replicated), held at ``value`` where ``known``."""
-    mean = torch.empty_like(u)
-    for _ in range(sweeps):  # the four shifted neighbours summed in place, as a replicate pad would give them
-        mean[..., 1:, :] = u[..., :-1, :]
-        mean[..., :1, :] = u[..., :1, :]
-        mean[..., :-1, :] += u[..., 1:, :]
-        mean[..., -1:, :] += u[..., -1:, :]
-        mean[..., :, 1:] += u[..., :, :-1]
-        mean[..., :, :1] += u[..., :, :1]
-        mean[..., :, :-1] += u[..., :, 1:]
-        mean[..., :, -1:] += u[..., :, -1:]
+    for _ in range(sweeps):  # the four neighbours of a replicate pad, summed above, below, left, right
+        padded = F.pad(u, (1, 1, 1, 1), mode="replicate")
+        mean = padded[..., :-2, 1:-1] + padded[..., 2:, 1:-1]
+        mean += padded[..., 1:-1, :-2]
+        mean += padded[..., 1:-1, 2:]
         u = torch.where(known, value, mean / 4)
     return u
 

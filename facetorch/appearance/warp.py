@@ -367,7 +367,8 @@ class ReferenceFrame(nn.Module):
     def unvectorize(self, vec: torch.Tensor) -> torch.Tensor:
         """``(B, C, P)`` texture vector → ``(B, C, h, w)`` texture, zero outside the mask."""
         check_shape(vec, ["B", "C", str(self.n_pixels)], "texture vector")
-        return vec.new_zeros(*vec.shape[:2], *self.size).masked_scatter_(self.mask, vec)
+        flat = vec.new_zeros(*vec.shape[:2], self.size[0] * self.size[1]).index_copy_(2, self.pixels, vec)
+        return flat.view(*vec.shape[:2], *self.size)
 
     def extra_repr(self) -> str:
         n_points, n_triangles = self.points.shape[0], self.triangles.shape[0]
