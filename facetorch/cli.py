@@ -32,6 +32,8 @@ SPEECH_KIND = "fbank"  # facetorch.model.SPEECH_KIND
 MOUTH_CONTEXT = 8  # facetorch.speech.speech_model.MOUTH_CONTEXT
 COVARIANCES = ("full", "diag")  # facetorch.speech.dual_hmm's
 DIAGONAL_BELOW = 300  # facetorch.speech.dual_hmm.DIAGONAL_BELOW
+MOUTH_MAPS = ("conv", "linear")  # facetorch.speech.speech_model.MOUTH_MAPS
+MOUTH_MAP = "conv"  # facetorch.speech.speech_model.MOUTH_MAP
 
 __all__ = [
     "main",
@@ -288,7 +290,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("corpus", metavar="CORPUS_DIR", help="corpus folder")
     p.add_argument("-o", "--out", required=True, metavar="MODEL.pt", help="model file to write")
     p.add_argument("--states", type=_positive(int), default=16, help="dual-HMM states V (default 16)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the HMM initialisation (default 0)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the HMM initialisation and of the conv mouth map (default 0)"
+    )
     _add_selection(p, "train on")
     p.add_argument(
         "--speech",
@@ -303,8 +307,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         type=_bounded_int(0, 50),
         default=None,
         metavar="K",
-        help="frames either side (20 ms each) that the mouth map reads: the speech parameters become "
-        "the speech's linear prediction of the mouth; 0: no map, the speech PCA as in the paper "
+        help="frames either side (20 ms each) that the linear mouth map reads (the conv map reads its own "
+        "+-15); 0: no map, the speech PCA as in the paper "
         f"(default {MOUTH_CONTEXT} for fbank kinds, 0 for the others)",
     )
     p.add_argument(
@@ -313,6 +317,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="the covariances of the speech HMM's states: full (the paper) or diagonal (default: "
         f"diagonal below {DIAGONAL_BELOW} training frames of 20 ms per state, about 100 s at 16 states)",
+    )
+    p.add_argument(
+        "--mouth-map",
+        choices=MOUTH_MAPS,
+        default=MOUTH_MAP,
+        help="how the speech parameters predict the mouth: a dilated convolution net trained on the "
+        f"corpus (conv) or ridge regression (linear; default {MOUTH_MAP})",
     )
 
 

@@ -109,6 +109,7 @@ def train_command(args: argparse.Namespace) -> str:
             speech_kind=args.speech,
             speech_context=args.speech_context,
             speech_covariance=args.speech_covariance,
+            mouth_map=args.mouth_map,
             progress=True,
         )
     head.save(args.out)

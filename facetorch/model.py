@@ -49,7 +49,7 @@ from .io.model_file import FORMAT_VERSION, READABLE_VERSIONS, read_model_file, w
 from .pairs import LEAF, MAX_LAG, estimate_lag, paired_runs
 from .speech.dual_hmm import Decoded, DualHMM, covariance_form
 from .speech.phones import require_phones
-from .speech.speech_model import SPEECH_KINDS, SpeechModel, default_context, mouth_map_dims
+from .speech.speech_model import MOUTH_MAP, MOUTH_MAPS, SPEECH_KINDS, SpeechModel, default_context, mouth_map_dims
 
 __all__ = [
     "TalkingHead",
@@ -215,6 +215,7 @@ class TalkingHead(BufferModule):
         hmm_sigma: float = LOWPASS_SIGMA,
         speech_kind: str = SPEECH_KIND,
         speech_context: int | None = None,
+        mouth_map: str = MOUTH_MAP,
         plate_frames: int = 96,
         progress: bool = False,
     ) -> TalkingHead:
@@ -226,7 +227,7 @@ class TalkingHead(BufferModule):
         Args:
             corpus: the speaker's video, audio and landmarks.
             states: number of dual-HMM states V.
-            seed: seed of the HMM's k-means++ initialisation.
+            seed: seed of the HMM's k-means++ initialisation and of the ``conv`` mouth map.
             variance: fraction of variance kept by the appearance and colour PCAs.
             speech_variance: fraction kept by the speech PCA (default 1: every cepstrum, see
                 the module docstring).
@@ -251,6 +252,8 @@ class TalkingHead(BufferModule):
                 the speech context's linear prediction of the mouth c, fitted on the training
                 pairs after the lag); 0: no map, b_S is the speech PCA's, as in the paper;
                 None: :func:`~facetorch.speech.speech_model.default_context` of the kind.
+            mouth_map: the map, one of :data:`~facetorch.speech.speech_model.MOUTH_MAPS`:
+                ``"conv"`` (default, a convolution net seeded with ``seed``) or ``"linear"``.
             plate_frames: most training frames kept as background plates (:meth:`Plates.select`;
                 0: none, the animation renders over one still frame).
             progress: tqdm bars on the long steps.
@@ -262,6 +265,8 @@ class TalkingHead(BufferModule):
             raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {speech_kind!r}")
         if "phones" in speech_kind:
             require_phones()  # before the work
+        if mouth_map not in MOUTH_MAPS:
+            raise InputError(f"the mouth map must be one of {', '.join(MOUTH_MAPS)}, got {mouth_map!r}")
         if app_components is not None and app_components < 1:
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
@@ -296,7 +301,13 @@ class TalkingHead(BufferModule):
         if context > 0:
             k = hierarchy[LEAF].appearance.n_components
             speech = speech.with_mouth_map(
-                speech_runs, [r[:, :k] for r in app_runs], lag, context, mouth_map_dims(n_pairs, states)
+                speech_runs,
+                [r[:, :k] for r in app_runs],
+                lag,
+                context,
+                mouth_map_dims(n_pairs, states),
+                mouth_map,
+                seed,
             )
             speech_runs = [speech.readout(r[None])[0] for r in speech_runs]
         head = cls.from_pairs(

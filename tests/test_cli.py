@@ -50,6 +50,7 @@ def test_help_states_the_library_defaults_it_spells_out(capsys):
     commands = build_parser()._subparsers._group_actions[0].choices
     assert commands["animate"].get_default("trellis") == model.TRELLIS
     assert cli.SPEECH_KINDS == features.SPEECH_KINDS and cli.MOUTH_CONTEXT == features.MOUTH_CONTEXT
+    assert cli.MOUTH_MAPS == features.MOUTH_MAPS and commands["train"].get_default("mouth_map") == features.MOUTH_MAP
     assert commands["train"].get_default("speech") == model.SPEECH_KIND == cli.SPEECH_KIND
     assert main(["train", "--help"]) == 0
     assert cli.COVARIANCES == dual_hmm.COVARIANCES and cli.DIAGONAL_BELOW == dual_hmm.DIAGONAL_BELOW

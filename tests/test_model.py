@@ -16,7 +16,7 @@ from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.io.model_file import FORMAT_VERSION, digest
 from facetorch.model import SPEECH_KIND, TalkingHead
 from facetorch.speech.dual_hmm import covariance_form
-from facetorch.speech.speech_model import MOUTH_CONTEXT, mouth_map_dims
+from facetorch.speech.speech_model import MOUTH_MAP, mouth_map_dims
 from facetorch.synthetic import make_corpus
 
 
@@ -136,7 +136,8 @@ def test_lambda_s_is_diagonal_when_its_states_hold_few_frames(head) -> None:
 
 
 def test_default_speech_parameters_are_the_mouth_map_of_log_mel_energies(head, paper_head) -> None:
-    assert head.speech.kind == SPEECH_KIND == "fbank" and head.speech.context == MOUTH_CONTEXT and head.speech.mapped
+    assert head.speech.kind == SPEECH_KIND == "fbank" and head.speech.mapped
+    assert head.speech.mouth_map == MOUTH_MAP == "conv" and head.speech.context == head.speech.net.radius
     n_pairs, k = head.dual.train_speech.shape[0], head.train_c.shape[1]
     assert head.dual.train_speech.shape[1] == min(k, mouth_map_dims(n_pairs, head.n_states))
     assert paper_head.speech.kind == "mfcc" and not paper_head.speech.mapped
@@ -299,7 +300,7 @@ def test_version_2_files_load_with_lambda_a_of_the_rendered_mouth(head: TalkingH
 def test_version_3_files_load_as_mfcc_models(paper_head: TalkingHead, tmp_path) -> None:
     # a version-3 file: its speech model names no features (they were always MFCCs)
     config = json.loads(json.dumps(paper_head.config))
-    for name in ("kind", "n_mels", "context"):  # (the last two since version 9)
+    for name in ("kind", "n_mels", "context", "mouth_map"):  # (n_mels and context since version 9, mouth_map 10)
         del config["speech"][name]
     config["format_version"] = 3
     state = {k: v for k, v in paper_head.state_dict().items() if not k.startswith("speech.map_")}

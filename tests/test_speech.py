@@ -345,7 +345,7 @@ def test_mouth_map_recovers_a_linear_mouth_and_reads_like_the_pairs(real):
     weight = torch.randn(3, FBANK_MELS, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     weight[:, 8:] = 0  # the mouth reads the leading components, which the smallest penalty hardly shrinks
     mouths = [_mouth_of(r, 2, weight.flatten(0, 1)) for r in b]
-    mapped = plain.with_mouth_map(b, mouths, lag=2, context=1)
+    mapped = plain.with_mouth_map(b, mouths, lag=2, context=1, mouth_map="linear")
     assert mapped.mapped and mapped.context == 1 and mapped.map_weight.shape == (3 * FBANK_MELS, 3)
     for clip, mouth in zip(clips, mouths, strict=True):  # b_S(t + lag) of the whole clip predicts the mouth at t
         out = mapped(clip)[0]
@@ -358,7 +358,7 @@ def test_mouth_map_recovers_a_linear_mouth_and_reads_like_the_pairs(real):
         err = (torch.cat([out[2:], ones], 1) @ fit - mouth[:-2]).square().mean().sqrt() / mouth.std()
         assert err < 0.05, err
     # one direction kept: the predicted mouths' leading one, so the mouths' own leading one
-    leading = plain.with_mouth_map(b, mouths, lag=2, context=1, max_dims=1)
+    leading = plain.with_mouth_map(b, mouths, lag=2, context=1, max_dims=1, mouth_map="linear")
     out, mouth = leading(clips[0])[0], mouths[0]
     main = torch.linalg.svd(torch.cat(mouths) - torch.cat(mouths).mean(0), full_matrices=False).Vh[0]
     assert out.shape[1] == 1 and abs(float(torch.corrcoef(torch.stack([out[2:, 0], mouth[:-2] @ main]))[0, 1])) > 0.99
@@ -385,6 +385,14 @@ def test_mouth_map_recovers_a_linear_mouth_and_reads_like_the_pairs(real):
         plain.with_mouth_map([r[:3] for r in b], [m[:3] for m in mouths], 3, 1)
     with pytest.raises(InputError, match="at least 1 direction"):
         plain.with_mouth_map(b, mouths, 2, 1, max_dims=0)
+    with pytest.raises(InputError, match="mouth map must be one of"):
+        plain.with_mouth_map(b, mouths, 2, 1, mouth_map="mlp")
+    # a file of version 9 names no mouth map: its map is linear
+    old = {k: v for k, v in mapped.config.items() if k != "mouth_map"}
+    restored = SpeechModel(PCA.empty(dtype=torch.float64), **old).double()
+    restored.load_state_dict(mapped.state_dict())
+    assert restored.mouth_map == "linear" and restored.net is None
+    torch.testing.assert_close(restored(wave), mapped(wave))
 
 
 def test_mouth_map_dims_is_the_largest_covariance_the_frames_per_state_estimate():

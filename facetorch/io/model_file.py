@@ -33,10 +33,12 @@ from .files import atomic_file, one_line
 
 __all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "digest", "read_model_file", "write_model_file"]
 
-FORMAT_VERSION = 9
+FORMAT_VERSION = 10
 """Version of the model-file layout written by :meth:`facetorch.model.TalkingHead.save`.
 
-Version 9: the speech model may read log mel energies (``speech.kind`` ``fbank``) and hold a
+Version 10: the mouth map may be a convolution net (``mouth_map`` ``conv`` and ``map_dilations``
+in the speech config, its weights ``speech.net.*``; :mod:`facetorch.speech.mouth_net`); older
+files' maps are linear. Version 9: the speech model may read log mel energies (``speech.kind`` ``fbank``) and hold a
 mouth map (``speech.map_weight``, ``speech.map_bias``, ``context`` and ``n_mels`` in its
 config; :meth:`~facetorch.speech.speech_model.SpeechModel.with_mouth_map`); older files have
 none and give the PCA's b_S as before. Version 8: the plates' frames are stored as an H.264 stream (``plates.video``,
@@ -56,7 +58,7 @@ ignore. Version 2: λS may observe b_S with its deltas (``speech_deltas``,
 their λA observed the hierarchy's mouth itself, and the number of deltas is read from λS's
 dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 """Model-file versions :func:`read_model_file` (and so :meth:`facetorch.model.TalkingHead.load`) reads."""
 
 

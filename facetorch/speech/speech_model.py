@@ -3,9 +3,10 @@
 :class:`SpeechModel` analyses speech (:mod:`facetorch.speech.features`: log mel energies or
 MFCCs, CMN'd per utterance by :mod:`facetorch.speech.cmn`, and/or phone classes), projects each
 frame on a speech PCA (the paper's b_S), and optionally maps the PCA's b over ±``context``
-frames onto the mouth parameters c it was paired with in training (:meth:`SpeechModel.with_mouth_map`:
-ridge regression, fitted after the audio-visual lag), so that each b_S frame is the speech's
-linear prediction of the mouth. The dual HMM and the trellis then compare mouths, not spectra.
+frames onto the mouth parameters c it was paired with in training (:meth:`SpeechModel.with_mouth_map`,
+fitted after the audio-visual lag: a dilated convolution net, :mod:`facetorch.speech.mouth_net`,
+or ridge regression), so that each b_S frame is the speech's prediction of the mouth. The dual
+HMM and the trellis then compare mouths, not spectra.
 
 Example:
     >>> import torch
@@ -28,8 +29,17 @@ from ..core.ridge import RidgeRegression, context_stack
 from ..errors import FitError, InputError
 from .cmn import cepstral_mean_norm, frame_mask, silence_offset, speech_activity
 from .features import FBANK_MELS, MFCC, LogMel, n_speech_frames
+from .mouth_net import DILATIONS, ConvMouthMap
 
-__all__ = ["SPEECH_KINDS", "MOUTH_CONTEXT", "default_context", "mouth_map_dims", "SpeechModel"]
+__all__ = [
+    "SPEECH_KINDS",
+    "MOUTH_CONTEXT",
+    "MOUTH_MAPS",
+    "MOUTH_MAP",
+    "default_context",
+    "mouth_map_dims",
+    "SpeechModel",
+]
 
 
 SPEECH_KINDS = ("fbank", "mfcc", "phones", "mfcc+phones", "fbank+phones")
@@ -38,7 +48,13 @@ MFCCs (the paper), phone-class indicators (:func:`facetorch.speech.phones.phone_
 ``phones`` extra), or a spectrum and the phones side by side."""
 
 MOUTH_CONTEXT = 8
-"""Frames either side (±160 ms) that the mouth map of the ``fbank`` kinds reads by default."""
+"""Frames either side (±160 ms) that the linear mouth map of the ``fbank`` kinds reads by default."""
+
+MOUTH_MAPS = ("conv", "linear")
+"""The mouth maps: a dilated convolution net (:class:`~facetorch.speech.mouth_net.ConvMouthMap`) or
+ridge regression on ±``context`` frames."""
+MOUTH_MAP = "conv"
+"""The mouth map :meth:`SpeechModel.with_mouth_map` fits by default."""
 
 
 def mouth_map_dims(n_pairs: int, n_states: int) -> int:
@@ -56,7 +72,8 @@ def mouth_map_dims(n_pairs: int, n_states: int) -> int:
 
 def default_context(kind: str) -> int:
     """The mouth map's context radius a kind of speech features gets by default: :data:`MOUTH_CONTEXT`
-    for the ``fbank`` kinds, 0 (no map: the paper's speech parameters) for the others."""
+    for the ``fbank`` kinds, 0 (no map: the paper's speech parameters) for the others. Any context
+    > 0 gives a model a map (the ``conv`` map reads its own ±15 frames)."""
     return MOUTH_CONTEXT if "fbank" in kind else 0
 
 
@@ -65,10 +82,10 @@ class SpeechModel(BufferModule):
 
     The features are log mel energies or MFCCs, CMN'd per utterance, and/or phone classes
     (:data:`SPEECH_KINDS`); their PCA gives the paper's b_S of eq. 4–5. A model with a
-    **mouth map** (:meth:`with_mouth_map`) reads the PCA's b over ±``context`` frames and maps
-    them linearly (ridge regression) onto the mouth parameters c they were paired with in
-    training: ``b_S = stack(b)·W + β`` (:meth:`readout`), each frame the predicted mouth in the
-    leading principal directions of the predictions.
+    **mouth map** (:meth:`with_mouth_map`) maps the PCA's b onto the mouth parameters c they were
+    paired with in training, by a convolution net (``mouth_map="conv"``, ``b_S = net(b)·W + β``)
+    or linearly from ±``context`` frames (``"linear"``, ``b_S = stack(b)·W + β``) (:meth:`readout`),
+    each frame the predicted mouth in the leading principal directions of the predictions.
     Build it with :meth:`fit`; the PCA and the map live in buffers, so ``state_dict`` /
     ``.to(dtype)`` work, and ``SpeechModel(PCA.empty()).load_state_dict(state)`` restores a saved one.
 
@@ -82,8 +99,11 @@ class SpeechModel(BufferModule):
             (:func:`~facetorch.speech.cmn.silence_offset`), or None / (0,): plain CMN always.
         n_mels: mel filters of the ``fbank`` kinds.
         context: frames either side the mouth map reads (0 without a map).
-        map_weight: ((2·context + 1)·K, m) the mouth map's weights, or None / (0,): no map.
+        map_weight: ((2·context + 1)·K, m) the linear map's weights or (k, m) the projection of
+            the net's predicted mouths (k, the mouth's components), or None / (0,): no map.
         map_bias: (m,) its intercept (with ``map_weight``).
+        mouth_map: one of :data:`MOUTH_MAPS`; with ``"conv"`` the net is the ``net`` submodule.
+        map_dilations: the net's dilations (``"conv"``).
     """
 
     silence_offset: torch.Tensor
@@ -101,8 +121,12 @@ class SpeechModel(BufferModule):
         context: int = 0,
         map_weight: torch.Tensor | None = None,
         map_bias: torch.Tensor | None = None,
+        mouth_map: str = "linear",
+        map_dilations: Sequence[int] = DILATIONS,
     ) -> None:
         super().__init__()
+        if mouth_map not in MOUTH_MAPS:
+            raise InputError(f"the mouth map must be one of {', '.join(MOUTH_MAPS)}, got {mouth_map!r}")
         if kind not in SPEECH_KINDS:
             raise InputError(f"speech features must be one of {', '.join(SPEECH_KINDS)}, got {kind!r}")
         if context < 0:
@@ -115,6 +139,8 @@ class SpeechModel(BufferModule):
         self.register_buffer("silence_offset", torch.zeros(0) if silence_offset is None else silence_offset)
         self.register_buffer("map_weight", torch.zeros(0) if map_weight is None else map_weight)
         self.register_buffer("map_bias", torch.zeros(0) if map_bias is None else map_bias)
+        self.mouth_map = mouth_map
+        self.net = ConvMouthMap(map_dilations) if mouth_map == "conv" else None
 
     @property
     def sample_rate(self) -> int:
@@ -135,6 +161,8 @@ class SpeechModel(BufferModule):
             "kind": self.kind,
             "n_mels": self.n_mels,
             "context": self.context,
+            "mouth_map": self.mouth_map,
+            **({} if self.net is None else {"map_dilations": list(self.net.dilations)}),
         }
 
     @classmethod
@@ -198,22 +226,28 @@ class SpeechModel(BufferModule):
         lag: int,
         context: int,
         max_dims: int | None = None,
+        mouth_map: str = MOUTH_MAP,
+        seed: int = 0,
     ) -> SpeechModel:
-        """This model with a mouth map: ridge regression of each mouth c(t) on the PCA's b(t + lag ± context).
+        """This model with a mouth map: each mouth c(t) predicted from the PCA's b around t + lag.
 
-        Each run is stacked on its own (its ends repeated), so no pair reads across runs. The
-        stacked b are standardised for the regression (each column's penalty relative to its
-        spread) and the penalty is chosen by cross-validation
-        (:class:`~facetorch.core.ridge.RidgeRegression`); the map then keeps the ``max_dims``
-        leading principal directions of the predicted mouths (their PCA over the training pairs).
+        ``"linear"``: ridge regression on b(t + lag ± context), each run stacked on its own (its
+        ends repeated), the stacked b standardised (each column's penalty relative to its
+        spread), the penalty chosen by cross-validation (:class:`~facetorch.core.ridge.RidgeRegression`).
+        ``"conv"``: the net of :meth:`ConvMouthMap.fit <facetorch.speech.mouth_net.ConvMouthMap.fit>`
+        trained on the runs with ``seed``; it reads ±``net.radius`` frames, the model's context.
+        No pair reads across runs. The map then keeps the ``max_dims`` leading principal
+        directions of the predicted mouths (their PCA over the training pairs).
 
         Args:
             speech_runs: runs of the PCA's b (T_i, K) (the output of a model without a map).
             mouth_runs: the same frames' mouth parameters (T_i, m).
             lag: the audio-visual lag in frames: c(t) is paired with b(t + lag).
-            context: frames either side that the map reads.
+            context: frames either side that the linear map reads.
             max_dims: most directions kept (None: m, every one); :func:`mouth_map_dims` gives
                 what a dual HMM can estimate from the pairs.
+            mouth_map: one of :data:`MOUTH_MAPS`.
+            seed: the net's seed (``"conv"``).
 
         Returns:
             A new :class:`SpeechModel` whose b_S are (…, min(m, max_dims)) coordinates of the
@@ -221,7 +255,7 @@ class SpeechModel(BufferModule):
 
         Raises:
             InputError: a model that already has a map, runs that do not pair up, a negative
-                context, ``max_dims`` < 1.
+                context, ``max_dims`` < 1, an unknown ``mouth_map``.
             FitError: no run longer than the lag.
         """
         if self.mapped:
@@ -234,37 +268,46 @@ class SpeechModel(BufferModule):
             raise InputError(f"the mouth map's context must be ≥ 0 frames, got {context}")
         if max_dims is not None and max_dims < 1:
             raise InputError(f"the mouth map must keep at least 1 direction, got {max_dims}")
-        pairs = [
-            (context_stack(s, context)[lag:], c[: c.shape[0] - lag])
-            for s, c in zip(speech_runs, mouth_runs, strict=True)
-            if s.shape[0] > lag
-        ]
-        if not pairs:
+        if mouth_map not in MOUTH_MAPS:
+            raise InputError(f"the mouth map must be one of {', '.join(MOUTH_MAPS)}, got {mouth_map!r}")
+        runs = [(s, c) for s, c in zip(speech_runs, mouth_runs, strict=True) if s.shape[0] > lag]
+        if not runs:
             raise FitError(f"no training run is longer than the audio-visual lag of {lag} frames")
-        x, y = torch.cat([x for x, _ in pairs]).double(), torch.cat([y for _, y in pairs]).double()
-        spread = x.std(0).clamp_min(torch.finfo(x.dtype).eps)
-        ridge = RidgeRegression.fit(x / spread, y)
-        weight = ridge.weight.double() / spread[:, None]
-        predicted = PCA.fit(x @ weight, n_components=min(y.shape[1], max_dims or y.shape[1], x.shape[0] - 1))
         dtype = self.pca.mean.dtype
-        config = {**self.config, "context": context}
-        return type(self)(
+        net = ConvMouthMap.fit(*zip(*runs, strict=True), lag, seed) if mouth_map == "conv" else None
+        if net is None:
+            x = torch.cat([context_stack(s, context)[lag:] for s, _ in runs]).double()
+            spread = x.std(0).clamp_min(torch.finfo(x.dtype).eps)
+            ridge = RidgeRegression.fit(x / spread, torch.cat([c[: c.shape[0] - lag] for _, c in runs]))
+            weight = ridge.weight.double() / spread[:, None]
+            x = x @ weight
+        else:
+            with torch.no_grad():
+                x = torch.cat([net(s[None].float())[0, lag:] for s, _ in runs]).double()
+            weight = torch.eye(x.shape[1], dtype=torch.float64)
+            context = net.radius
+        m = runs[0][1].shape[1]
+        predicted = PCA.fit(x, n_components=min(m, max_dims or m, x.shape[0] - 1))
+        config = {**self.config, "context": context, "mouth_map": mouth_map}
+        model = type(self)(
             self.pca,
             silence_offset=self.silence_offset,
             # contiguous, as a loaded copy is: the same kernels, the same bits
             map_weight=(weight @ predicted.components.T).to(dtype).contiguous(),
             map_bias=(-predicted.mean @ predicted.components.T).to(dtype).contiguous(),
             **config,
-        ).to(dtype)
+        )
+        if net is not None:
+            model.net = net
+        return model.to(dtype)
 
     def readout(self, b: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """The speech parameters from the PCA's b: (B, T, K) → (B, T, m) through the mouth map,
         or ``b`` itself without one. ``lengths``: (B,) valid frames, or None; zero beyond them."""
         if not self.mapped:
             return b
-        return (context_stack(b, self.context, lengths) @ self.map_weight + self.map_bias) * frame_mask(b, lengths)[
-            ..., None
-        ]
+        read = context_stack(b, self.context, lengths) if self.net is None else self.net(b, lengths)
+        return (read @ self.map_weight + self.map_bias) * frame_mask(b, lengths)[..., None]
 
     def features(self, wave: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """The analysis before the PCA: (B, N) or (N,) waveform → (B, T, D); zero beyond each length.

@@ -1,0 +1,230 @@
+"""The nonlinear mouth map: a small dilated 1-D convolution net from speech frames to the mouth.
+
+:class:`ConvMouthMap` reads a sequence of speech frames (the speech PCA's b, (B, T, K)) and
+predicts the mouth parameters c of every frame (B, T, m): the standardised frames go through a
+1×1 convolution to ``width`` channels, then residual blocks ``h + gelu(norm(conv_d(h)))`` of
+kernel 3 and dilations :data:`DILATIONS` (±15 frames, ±0.3 s, at 50 Hz; ``norm`` normalises each
+frame over its channels), then a 1×1 convolution to m. Every layer is zeroed beyond each clip's
+length, so a padded batch reads as its clips one by one. :meth:`ConvMouthMap.fit` trains it with
+AdamW on runs of paired frames (mean squared error of c, input noise, dropout, early stopping on
+every tenth run held out), seeded: the same runs and seed give the same bits. Its weights live
+in buffers (:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
+
+Example:
+    >>> import torch
+    >>> g = torch.Generator().manual_seed(0)
+    >>> b = [torch.randn(60, 3, generator=g) for _ in range(4)]
+    >>> net = ConvMouthMap.fit(b, [x[:, :2].tanh() for x in b], lag=0, width=8, max_epochs=2)
+    >>> net(torch.stack(b)).shape
+    torch.Size([4, 60, 2])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ..core.buffers import BufferModule
+from ..core.checks import check_shape
+from ..errors import FitError, InputError
+from .cmn import frame_mask
+
+__all__ = ["DILATIONS", "WIDTH", "ConvMouthMap"]
+
+DILATIONS = (1, 2, 4, 8)
+"""Dilations of the residual blocks (kernel 3): a receptive field of ±15 frames."""
+WIDTH = 64
+"""Channels of the hidden layers."""
+_KERNEL = 3
+_SEGMENT = 256
+"""Training runs longer than this are cut into about equal pieces of at most this many frames."""
+
+_WEIGHTS = ("in_weight", "in_bias", "conv_weight", "conv_bias", "norm_weight", "norm_bias", "out_weight", "out_bias")
+
+
+class ConvMouthMap(BufferModule):
+    """Speech frames (B, T, K) → predicted mouth parameters (B, T, m), a dilated convolution net.
+
+    Build it with :meth:`fit`; ``ConvMouthMap(dilations=...)`` is an empty one that
+    ``load_state_dict`` fills. Buffers: ``in_mean``, ``in_std`` (K,) and ``out_mean``,
+    ``out_scale`` (m,) standardise the input and scale the output; ``in_weight`` (W, K),
+    ``conv_weight`` (L, W, W, 3), ``norm_weight`` (L, W), ``out_weight`` (m, W) and their biases
+    are the layers'.
+
+    Args:
+        dilations: the residual blocks' dilations (their number L is fixed by the state).
+    """
+
+    in_mean: Tensor
+    in_std: Tensor
+    out_mean: Tensor
+    out_scale: Tensor
+
+    def __init__(self, dilations: Sequence[int] = DILATIONS) -> None:
+        super().__init__()
+        self.dilations = tuple(int(d) for d in dilations)
+        for name in ("in_mean", "in_std", "out_mean", "out_scale", *_WEIGHTS):
+            self.register_buffer(name, torch.zeros(0))
+
+    @property
+    def radius(self) -> int:
+        """Frames either side that one output frame reads."""
+        return sum(self.dilations) * (_KERNEL - 1) // 2
+
+    @property
+    def config(self) -> dict:
+        """JSON-able constructor arguments."""
+        return {"dilations": list(self.dilations)}
+
+    def forward(self, b: Tensor, lengths: Tensor | None = None) -> Tensor:
+        """(B, T, K) speech frames → (B, T, m) predicted mouths; ``lengths``: (B,) valid frames or None.
+
+        Zero beyond each length; frames within a length never read those beyond it (a padded
+        batch gives its clips' outputs one by one).
+        """
+        check_shape(b, ["B", "T", str(self.in_mean.shape[0])], "speech frames")
+        x = (b - self.in_mean) / self.in_std
+        weights = {name: getattr(self, name) for name in _WEIGHTS}
+        mask = frame_mask(b, lengths)
+        return (_net(x, weights, self.dilations, mask) * self.out_scale + self.out_mean) * mask[..., None]
+
+    @classmethod
+    def fit(
+        cls,
+        speech_runs: Sequence[Tensor],
+        mouth_runs: Sequence[Tensor],
+        lag: int,
+        seed: int = 0,
+        width: int = WIDTH,
+        dilations: Sequence[int] = DILATIONS,
+        max_epochs: int = 100,
+        patience: int = 8,
+        batch: int = 4,
+        lr: float = 3e-3,
+        weight_decay: float = 1e-2,
+        dropout: float = 0.1,
+        noise: float = 0.1,
+    ) -> ConvMouthMap:
+        """Train on runs of speech frames (T_i, K) and the same frames' mouths (T_i, m), c(t) ↔ b(t + lag).
+
+        The output at frame t + lag is trained to the mouth of frame t (frames before ``lag``
+        have no target). Targets are c less its mean over one common scale (the root mean
+        variance), so each component counts by its variance. With 10 runs or more, every tenth
+        (the 6th, 16th, …) is held out and the epoch with the least held-out error is kept
+        (training stops ``patience`` epochs after it); with fewer, all ``max_epochs`` run.
+        Runs longer than 256 frames are cut into about equal pieces first. Deterministic for a
+        seed (its own generator: the global random state is neither used nor changed).
+
+        Raises:
+            InputError: runs that do not pair up.
+            FitError: no run longer than the lag.
+        """
+        if len(speech_runs) != len(mouth_runs) or any(
+            s.shape[0] != c.shape[0] for s, c in zip(speech_runs, mouth_runs, strict=False)
+        ):
+            raise InputError("speech_runs and mouth_runs must be runs of the same frames")
+        xs, ys = [], []
+        for s, c in zip(speech_runs, mouth_runs, strict=True):
+            if s.shape[0] <= lag:
+                continue
+            target = torch.cat([c.new_full((lag, c.shape[1]), float("nan")), c[: c.shape[0] - lag]])
+            n = -(-s.shape[0] // _SEGMENT)
+            xs += list(s.float().tensor_split(n))
+            ys += list(target.float().tensor_split(n))
+        if not xs:
+            raise FitError(f"no training run is longer than the audio-visual lag of {lag} frames")
+        x_all, y_all = torch.cat(xs), torch.cat(ys)
+        y_all = y_all[~y_all.isnan().any(1)]
+        g = torch.Generator().manual_seed(seed)
+        net = cls(dilations)
+        net.in_mean, net.in_std = x_all.mean(0), x_all.std(0).clamp_min(1e-6)
+        net.out_mean = y_all.mean(0)
+        net.out_scale = (y_all.var(0).mean().sqrt().clamp_min(1e-6)).expand(y_all.shape[1]).clone()
+        x = _pad([(r - net.in_mean) / net.in_std for r in xs])
+        y = _pad([(r - net.out_mean) / net.out_scale for r in ys], float("nan"))
+        has = ~y.isnan().any(-1)  # (N, T) frames with a target
+        y = y.nan_to_num()
+        lengths = torch.tensor([r.shape[0] for r in xs])
+        weights = _init(x.shape[2], width, len(net.dilations), y.shape[2], g)
+        opt = torch.optim.AdamW(list(weights.values()), lr=lr, weight_decay=weight_decay)
+        n = len(xs)
+        held = torch.tensor([i for i in range(n) if i % 10 == 5] if n >= 10 else [], dtype=torch.long)
+        train = torch.tensor([i for i in range(n) if n < 10 or i % 10 != 5])
+        best, best_weights, since = float("inf"), None, 0
+        for _ in range(max_epochs):
+            order = train[torch.randperm(train.numel(), generator=g)]
+            for at in order.split(batch):
+                mask = frame_mask(x[at], lengths[at])
+                xb = x[at] + noise * torch.randn(x[at].shape, generator=g)
+                err = _error(_net(xb, weights, net.dilations, mask, dropout, g), y[at], has[at])
+                opt.zero_grad()
+                err.backward()
+                opt.step()
+            if held.numel() == 0:
+                continue
+            with torch.no_grad():
+                mask = frame_mask(x[held], lengths[held])
+                err = float(_error(_net(x[held], weights, net.dilations, mask), y[held], has[held]))
+            if err < best:
+                best, since = err, 0
+                best_weights = {k: v.detach().clone() for k, v in weights.items()}
+            else:
+                since += 1
+                if since >= patience:
+                    break
+        for name, value in (best_weights or weights).items():
+            setattr(net, name, value.detach().clone())
+        return net
+
+
+def _net(
+    x: Tensor,
+    w: dict[str, Tensor],
+    dilations: tuple[int, ...],
+    mask: Tensor,
+    dropout: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """The net on standardised frames (B, T, K) with a (B, T) mask of valid frames → (B, T, m)."""
+    keep = mask[:, None, :].to(x.dtype)
+    h = F.conv1d((x * keep.transpose(1, 2)).transpose(1, 2), w["in_weight"][..., None], w["in_bias"]) * keep
+    for i, d in enumerate(dilations):
+        z = F.conv1d(h, w["conv_weight"][i], w["conv_bias"][i], padding=d, dilation=d)
+        z = F.layer_norm(z.transpose(1, 2), (z.shape[1],), w["norm_weight"][i], w["norm_bias"][i]).transpose(1, 2)
+        z = F.gelu(z)
+        if dropout > 0:
+            z = z * (torch.rand(z.shape, generator=generator) >= dropout) / (1 - dropout)
+        h = h + z * keep
+    return (F.conv1d(h, w["out_weight"][..., None], w["out_bias"]) * keep).transpose(1, 2)
+
+
+def _init(k: int, width: int, blocks: int, m: int, g: torch.Generator) -> dict[str, Tensor]:
+    """Leaf tensors of a fresh net: weights uniform in ±1/√fan-in (as ``nn.Conv1d``), norms at identity."""
+
+    def uniform(*shape: int, fan_in: int) -> Tensor:
+        return ((torch.rand(shape, generator=g) * 2 - 1) / fan_in**0.5).requires_grad_()
+
+    return {
+        "in_weight": uniform(width, k, fan_in=k),
+        "in_bias": uniform(width, fan_in=k),
+        "conv_weight": uniform(blocks, width, width, _KERNEL, fan_in=width * _KERNEL),
+        "conv_bias": uniform(blocks, width, fan_in=width * _KERNEL),
+        "norm_weight": torch.ones(blocks, width, requires_grad=True),
+        "norm_bias": torch.zeros(blocks, width, requires_grad=True),
+        "out_weight": uniform(m, width, fan_in=width),
+        "out_bias": uniform(m, fan_in=width),
+    }
+
+
+def _pad(runs: list[Tensor], value: float = 0.0) -> Tensor:
+    """(N, T_max, D) of runs (T_i, D), ``value`` beyond each."""
+    t = max(r.shape[0] for r in runs)
+    return torch.stack([F.pad(r, (0, 0, 0, t - r.shape[0]), value=value) for r in runs])
+
+
+def _error(predicted: Tensor, target: Tensor, has: Tensor) -> Tensor:
+    """Mean squared error per target frame over the frames that have one."""
+    return (predicted - target).square().mean(-1).mul(has).sum() / has.sum().clamp_min(1)

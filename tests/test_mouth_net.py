@@ -1,0 +1,127 @@
+"""The convolution mouth map: batching by length, state round trips, determinism, and a nonlinear
+mapping it learns where ridge regression cannot; then the speech model that holds it."""
+
+from __future__ import annotations
+
+import pytest
+import soundfile as sf
+import torch
+import torchaudio.functional as AF
+
+from facetorch.core.pca import PCA
+from facetorch.core.ridge import RidgeRegression, context_stack
+from facetorch.errors import FitError, InputError
+from facetorch.speech.features import n_speech_frames
+from facetorch.speech.mouth_net import ConvMouthMap
+from facetorch.speech.speech_model import SpeechModel
+
+SR = 32000
+
+
+def _speech(n_runs: int, frames: int, seed: int, k: int = 3) -> list[torch.Tensor]:
+    """Smooth random speech-like runs (T, k): white noise through a 5-frame moving average."""
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(n_runs, k, frames + 4, generator=g)
+    return list(torch.nn.functional.avg_pool1d(noise, 5, 1).transpose(1, 2) * 5**0.5)
+
+
+def _mouth(b: torch.Tensor, lag: int) -> torch.Tensor:
+    """A mouth (T, 2) that is a nonlinear function of the speech at t + lag ± 2, which no linear
+    map approaches: |b₀| of the frame ahead (even) and b₁·b₂ two frames behind (a product)."""
+    ahead = b[(torch.arange(b.shape[0]) + lag + 1).clamp(max=b.shape[0] - 1)]
+    behind = b[(torch.arange(b.shape[0]) + lag - 2).clamp(0, b.shape[0] - 1)]
+    return torch.stack([ahead[:, 0].abs(), behind[:, 1] * behind[:, 2]], 1)
+
+
+def _relative_error(predicted: torch.Tensor, truth: torch.Tensor) -> float:
+    return float((predicted - truth).square().mean() / truth.var(0).mean())
+
+
+@pytest.fixture(scope="module")
+def fitted() -> tuple[ConvMouthMap, list[torch.Tensor]]:
+    b = _speech(24, 150, seed=0)
+    return ConvMouthMap.fit(b, [_mouth(r, 2) for r in b], lag=2, seed=0, width=32, max_epochs=60), b
+
+
+def test_conv_map_learns_a_nonlinear_mouth_that_ridge_cannot(fitted) -> None:
+    net, b = fitted
+    lag, held = 2, _speech(8, 150, seed=1)
+    truth = torch.cat([_mouth(r, lag)[: r.shape[0] - lag] for r in held])
+    with torch.no_grad():
+        conv = torch.cat([net(r[None])[0, lag:] for r in held])
+    # the linear map on the same ±5 frames around t + lag, fitted on the same runs
+    x = torch.cat([context_stack(r, 5)[lag:] for r in b])
+    ridge = RidgeRegression.fit(x, torch.cat([_mouth(r, lag)[: r.shape[0] - lag] for r in b]))
+    linear = ridge(torch.cat([context_stack(r, 5)[lag:] for r in held]))
+    conv_err, linear_err = _relative_error(conv, truth), _relative_error(linear, truth)
+    # an even function and a product: a line sees almost nothing (measured 0.99–1.01 over five
+    # seeds of data and net), the net most of it (0.035–0.046)
+    assert linear_err > 0.8, linear_err
+    assert conv_err < 0.2, conv_err
+
+
+def test_conv_map_batches_by_length_and_reads_no_frame_beyond_it(fitted) -> None:
+    net, b = fitted
+    one, two = b[0], b[1][:37]
+    batch = torch.stack([one, torch.nn.functional.pad(two, (0, 0, 0, one.shape[0] - two.shape[0]))])
+    with torch.no_grad():
+        out = net(batch, torch.tensor([one.shape[0], two.shape[0]]))
+        torch.testing.assert_close(out[0], net(one[None])[0])
+        torch.testing.assert_close(out[1, :37], net(two[None])[0])
+        assert not out[1, 37:].any()
+        # what lies beyond a length changes nothing within it
+        noisy = batch.clone()
+        noisy[1, 37:] = 1e3
+        torch.testing.assert_close(net(noisy, torch.tensor([one.shape[0], 37])), out)
+    with pytest.raises(InputError):
+        net(batch[..., :2])
+
+
+def test_conv_map_state_round_trips_bitwise_and_training_is_seeded(fitted) -> None:
+    net, b = fitted
+    restored = ConvMouthMap(**net.config)
+    restored.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        # bitwise is the contract: the same buffers through the same ops
+        assert torch.equal(restored(b[0][None]), net(b[0][None]))
+    runs, mouths = b[:6], [_mouth(r, 0) for r in b[:6]]
+    state = torch.get_rng_state()
+    first, again, other = (ConvMouthMap.fit(runs, mouths, 0, seed=s, width=8, max_epochs=3) for s in (4, 4, 5))
+    assert torch.equal(torch.get_rng_state(), state)  # its own generator: the global one untouched
+    for name, value in first.state_dict().items():
+        assert torch.equal(value, again.state_dict()[name]), name  # bitwise: the contract of a seed
+    assert not torch.equal(first.conv_weight, other.conv_weight)
+
+
+def test_conv_map_refuses_runs_that_do_not_pair() -> None:
+    b = _speech(2, 20, seed=0)
+    with pytest.raises(InputError, match="same frames"):
+        ConvMouthMap.fit(b, [r[:-1] for r in b], 0)
+    with pytest.raises(FitError, match="longer than the audio-visual lag"):
+        ConvMouthMap.fit(b, b, 20)
+
+
+def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> None:
+    data, sr = sf.read(real / "audio" / "RD_Radio31_000.wav", dtype="float64", always_2d=True)
+    wave = AF.resample(torch.from_numpy(data.mean(1)[: 6 * sr]), sr, SR).float()
+    clips = [wave[i * SR : (i + 1) * SR] for i in range(6)]
+    plain = SpeechModel.fit(clips, variance=1.0, kind="fbank")
+    b = [plain(c)[0] for c in clips]
+    mapped = plain.with_mouth_map(b, [_mouth(r, 1) for r in b], lag=1, context=8, max_dims=2, mouth_map="conv")
+    assert mapped.mapped and mapped.mouth_map == "conv" and mapped.context == mapped.net.radius
+    assert mapped(wave).shape == (1, n_speech_frames(wave.numel()), 2)
+    a, c = wave[:SR], wave[SR : SR + SR // 3]
+    batch = torch.stack([a, torch.nn.functional.pad(c, (0, SR - c.numel()))])
+    out = mapped(batch, torch.tensor([SR, c.numel()]))
+    nc = n_speech_frames(c.numel())
+    torch.testing.assert_close(out[0], mapped(a)[0])
+    torch.testing.assert_close(out[1, :nc], mapped(c)[0])
+    assert not out[1, nc:].any()
+    streamed, _ = mapped.stream(wave.split(11_111))
+    torch.testing.assert_close(streamed, mapped(wave), rtol=1e-5, atol=1e-6)
+    restored = SpeechModel(PCA.empty(), **mapped.config)
+    restored.load_state_dict(mapped.state_dict())
+    assert restored.net is not None
+    assert torch.equal(restored(wave), mapped(wave))  # bitwise: a round trip restores the buffers exactly
+    with pytest.raises(InputError, match="mouth map must be one of"):
+        SpeechModel(PCA.empty(), kind="fbank", mouth_map="mlp")
