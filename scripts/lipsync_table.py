@@ -6,7 +6,9 @@ then every WAV in ../shared/data/real/audio/ drives the model (length, frames, f
 spread of the mouth opening). ``--grid``: GRID s1 (../shared/data/grid_s1, imported once into a
 corpus folder under /tmp), tested on its 40 clips 4, 9, …, 199 (``--holdout-every 5``), trained
 on ``--sizes`` seconds of the other 160 (clips spread evenly over them), then the small real
-talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cached under /tmp.
+talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cached under /tmp. A
+model with a learned mouth map is joined by the same fit with the linear map, whose ridge baseline
+(``ridge (log mel)``: owing nothing to the learned map) and ``paper`` row are columns of the table.
 
     .venv/bin/python scripts/lipsync_table.py [--size 64] [--states 16] [--weight 1] [--window 5]
     .venv/bin/python scripts/lipsync_table.py --real
@@ -94,20 +96,32 @@ def _fmt(value: float, digits: int) -> str:
     return "—" if math.isnan(value) else f"{value:.{digits}f}"
 
 
+def _scores(result: Evaluation) -> dict[str, dict]:
+    """Every method's figures (:data:`COLUMNS`) and its per-clip opening r (for paired differences)."""
+    methods = {}
+    for method, s in result.scores.items():
+        mean, se = _clip_stats(result.clip_opening_r[method])
+        figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean)
+        methods[method] = {**dict(zip(COLUMNS, figures_of, strict=True)), "clips": result.clip_opening_r[method]}
+    return methods
+
+
 def grid_table(args: argparse.Namespace, options: dict) -> None:
     """Train and score every GRID size and small talker; print the markdown tables and the JSON line."""
     figures: list[dict] = []
     for data, train, test in grid_rows(args.sizes):
         t0 = time.perf_counter()
-        head = cached_fit(train, data.replace(" ", "_"), options)
+        name = data.replace(" ", "_")
+        head = cached_fit(train, name, options)
         t1 = time.perf_counter()
         result: Evaluation = evaluate(head, test, weight=args.weight, window=args.window)
-        methods = {}
-        for method, s in result.scores.items():
-            mean, se = _clip_stats(result.clip_opening_r[method])
-            figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean)
-            methods[method] = dict(zip(COLUMNS, figures_of, strict=True))
-            methods[method]["clips"] = result.clip_opening_r[method]  # per clip, for paired differences
+        methods = _scores(result)
+        if head.speech.mapped and head.speech.mouth_map != "linear":
+            # the baseline that owes nothing to the learned map: ridge regression on the log mel
+            # energies (the linear map's b_S over ±3 frames), and the whole model over that map
+            linear = evaluate(cached_fit(train, name, {**options, "mouth_map": "linear"}), test, window=args.window)
+            scores = _scores(linear)
+            methods["ridge (log mel)"], methods["paper (linear map)"] = scores["ridge"], scores["paper"]
         figures.append(
             {
                 "data": data,
