@@ -21,12 +21,11 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import os
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from .core.buffers import BufferModule
 from .core.checks import check_shape
 from .core.optim import lbfgs, nelder_mead
 from .core.pca import PCA
+from .core.threads import one_thread
 from .errors import FitError, InputError, LandmarkError
 from .io.files import one_line
 
@@ -353,7 +353,7 @@ def track(
     first = int(keyframes.min())
     order = [*range(first, n_frames), *range(first - 1, -1, -1)]
     good = keyframe_landmarks[int(keyframes.argmin())].float()
-    with _one_thread():
+    with one_thread():
         _run(
             model,
             frames,
@@ -416,18 +416,6 @@ def _run(
                 out[t] = model.to_image(model.landmarks(x[None])[0], box)
         if bool(inside_image(out[t], frames.shape[1:3])):
             good = out[t]
-
-
-@contextlib.contextmanager
-def _one_thread() -> Iterator[None]:
-    """Run on one intra-op thread: a frame's tensors are small, so a second thread costs more at
-    every op than it gains (README: Speed)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 # --------------------------------------------------------------------------- keyframes

@@ -91,6 +91,16 @@ def test_conv_map_state_round_trips_bitwise_and_training_is_seeded(fitted) -> No
     for name, value in first.state_dict().items():
         assert torch.equal(value, again.state_dict()[name]), name  # bitwise: the contract of a seed
     assert not torch.equal(first.conv_weight, other.conv_weight)
+    # training runs on one intra-op thread whatever the caller's, and gives the caller's count back
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        two = ConvMouthMap.fit(runs, mouths, 0, seed=4, width=8, max_epochs=3)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    for name, value in first.state_dict().items():
+        assert torch.equal(value, two.state_dict()[name]), name  # bitwise: the same kernels on one thread
 
 
 def test_conv_map_refuses_runs_that_do_not_pair() -> None:

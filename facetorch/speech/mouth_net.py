@@ -29,6 +29,7 @@ from torch import Tensor
 
 from ..core.buffers import BufferModule
 from ..core.checks import check_shape
+from ..core.threads import one_thread
 from ..errors import FitError, InputError
 from .cmn import frame_mask
 
@@ -92,6 +93,7 @@ class ConvMouthMap(BufferModule):
         return (_net(x, weights, self.dilations, mask) * self.out_scale + self.out_mean) * mask[..., None]
 
     @classmethod
+    @one_thread()
     def fit(
         cls,
         speech_runs: Sequence[Tensor],
@@ -116,7 +118,8 @@ class ConvMouthMap(BufferModule):
         (the 6th, 16th, …) is held out and the epoch with the least held-out error is kept
         (training stops ``patience`` epochs after it); with fewer, all ``max_epochs`` run.
         Runs longer than 256 frames are cut into about equal pieces first. Deterministic for a
-        seed (its own generator: the global random state is neither used nor changed).
+        seed (its own generator: the global random state is neither used nor changed). Trained on
+        one intra-op thread (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
 
         Raises:
             InputError: runs that do not pair up.
