@@ -7,6 +7,7 @@ import pytest
 import soundfile as sf
 import torch
 import torchaudio.functional as AF
+from _batches import assert_padded_batch_is_clips_one_by_one
 
 from facetorch.core.pca import PCA
 from facetorch.core.ridge import RidgeRegression, context_stack
@@ -120,13 +121,7 @@ def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> N
     mapped = plain.with_mouth_map(b, [_mouth(r, 1) for r in b], lag=1, context=8, max_dims=2, mouth_map="conv")
     assert mapped.mapped and mapped.mouth_map == "conv" and mapped.context == mapped.net.radius
     assert mapped(wave).shape == (1, n_speech_frames(wave.numel()), 2)
-    a, c = wave[:SR], wave[SR : SR + SR // 3]
-    batch = torch.stack([a, torch.nn.functional.pad(c, (0, SR - c.numel()))])
-    out = mapped(batch, torch.tensor([SR, c.numel()]))
-    nc = n_speech_frames(c.numel())
-    torch.testing.assert_close(out[0], mapped(a)[0])
-    torch.testing.assert_close(out[1, :nc], mapped(c)[0])
-    assert not out[1, nc:].any()
+    assert_padded_batch_is_clips_one_by_one(mapped, wave, SR)
     streamed, _ = mapped.stream(wave.split(11_111))
     torch.testing.assert_close(streamed, mapped(wave), rtol=1e-5, atol=1e-6)
     restored = SpeechModel(PCA.empty(), **mapped.config)

@@ -9,6 +9,7 @@ import scipy.fft
 import soundfile as sf
 import torch
 import torchaudio.functional as AF
+from _batches import assert_padded_batch_is_clips_one_by_one
 
 from facetorch.core.pca import PCA
 from facetorch.core.rates import interpolate_at, resample_frames
@@ -363,13 +364,7 @@ def test_mouth_map_recovers_a_linear_mouth_and_reads_like_the_pairs(real):
     main = torch.linalg.svd(torch.cat(mouths) - torch.cat(mouths).mean(0), full_matrices=False).Vh[0]
     assert out.shape[1] == 1 and abs(float(torch.corrcoef(torch.stack([out[2:, 0], mouth[:-2] @ main]))[0, 1])) > 0.99
     # a zero-padded batch equals the clips one by one; the stream equals the whole clip
-    a, c = wave[:SR], wave[SR : SR + SR // 3]
-    batch = torch.stack([a, torch.nn.functional.pad(c, (0, SR - c.numel()))])
-    out = mapped(batch, torch.tensor([SR, c.numel()]))
-    nc = n_speech_frames(c.numel())
-    torch.testing.assert_close(out[0], mapped(a)[0])
-    torch.testing.assert_close(out[1, :nc], mapped(c)[0])
-    assert not out[1, nc:].any()
+    assert_padded_batch_is_clips_one_by_one(mapped, wave, SR)
     streamed, n = mapped.stream(wave.split(11_111))
     assert n == wave.numel()
     torch.testing.assert_close(streamed, mapped(wave), rtol=1e-6, atol=1e-8)
