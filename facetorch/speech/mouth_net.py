@@ -26,6 +26,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.nn.utils.rnn import pad_sequence
 
 from ..core.buffers import BufferModule
 from ..core.checks import check_shape
@@ -146,8 +147,8 @@ class ConvMouthMap(BufferModule):
         net.in_mean, net.in_std = x_all.mean(0), x_all.std(0).clamp_min(1e-6)
         net.out_mean = y_all.mean(0)
         net.out_scale = (y_all.var(0).mean().sqrt().clamp_min(1e-6)).expand(y_all.shape[1]).clone()
-        x = _pad([(r - net.in_mean) / net.in_std for r in xs])
-        y = _pad([(r - net.out_mean) / net.out_scale for r in ys], float("nan"))
+        x = pad_sequence([(r - net.in_mean) / net.in_std for r in xs], batch_first=True)
+        y = pad_sequence([(r - net.out_mean) / net.out_scale for r in ys], batch_first=True, padding_value=float("nan"))
         has = ~y.isnan().any(-1)  # (N, T) frames with a target
         y = y.nan_to_num()
         lengths = torch.tensor([r.shape[0] for r in xs])
@@ -220,12 +221,6 @@ def _init(k: int, width: int, blocks: int, m: int, g: torch.Generator) -> dict[s
         "out_weight": uniform(m, width, fan_in=width),
         "out_bias": uniform(m, fan_in=width),
     }
-
-
-def _pad(runs: list[Tensor], value: float = 0.0) -> Tensor:
-    """(N, T_max, D) of runs (T_i, D), ``value`` beyond each."""
-    t = max(r.shape[0] for r in runs)
-    return torch.stack([F.pad(r, (0, 0, 0, t - r.shape[0]), value=value) for r in runs])
 
 
 def _error(predicted: Tensor, target: Tensor, has: Tensor) -> Tensor:
