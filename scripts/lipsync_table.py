@@ -13,6 +13,7 @@ model with a learned mouth map is joined by the same fit with the linear map, wh
     .venv/bin/python scripts/lipsync_table.py [--size 64] [--states 16] [--weight 1] [--window 5]
     .venv/bin/python scripts/lipsync_table.py --real
     .venv/bin/python scripts/lipsync_table.py --grid [--sizes 15 60 180 480] [--speech mfcc] [--context K] [--lag L]
+        [--mouth-map conv|linear] [--covariance full|diag]
 
 Prints the table(s) (``--grid``: markdown, per-clip opening r as mean ± standard error); the
 LAST line is one JSON object with every figure.
@@ -176,6 +177,8 @@ def main() -> None:
     p.add_argument("--speech", default=None, help="fit's speech_kind: fbank, mfcc, phones, mfcc+phones, fbank+phones")
     p.add_argument("--context", type=int, default=None, help="fit's speech_context: the mouth map's ±frames (0: none)")
     p.add_argument("--deltas", type=int, default=None, help="fit's speech_deltas")
+    p.add_argument("--mouth-map", default=None, help="fit's mouth_map: conv or linear")
+    p.add_argument("--covariance", default=None, help="fit's speech_covariance: full or diag (default: by the data)")
     p.add_argument("--lag", type=int, default=None, help="audio-visual lag in 50 Hz frames (default: estimated)")
     p.add_argument("--size", type=int, default=64, help="synthetic image size (default 64)")
     p.add_argument("--train-seconds", type=float, default=60.0)
@@ -189,6 +192,8 @@ def main() -> None:
         "speech_kind": args.speech,
         "speech_context": args.context,
         "speech_deltas": args.deltas,
+        "mouth_map": args.mouth_map,
+        "speech_covariance": args.covariance,
         "lag": args.lag,
     }
     options = {k: v for k, v in chosen.items() if v is not None}
