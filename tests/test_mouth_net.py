@@ -41,7 +41,7 @@ def _relative_error(predicted: torch.Tensor, truth: torch.Tensor) -> float:
 @pytest.fixture(scope="module")
 def fitted() -> tuple[ConvMouthMap, list[torch.Tensor]]:
     b = _speech(24, 150, seed=0)
-    return ConvMouthMap.fit(b, [_mouth(r, 2) for r in b], lag=2, seed=0, width=32, max_epochs=60), b
+    return ConvMouthMap.fit(b, [_mouth(r, 2) for r in b], lag=2, seed=0, width=32, epochs=60), b
 
 
 def test_conv_map_learns_a_nonlinear_mouth_that_ridge_cannot(fitted) -> None:
@@ -87,7 +87,7 @@ def test_conv_map_state_round_trips_bitwise_and_training_is_seeded(fitted) -> No
         assert torch.equal(restored(b[0][None]), net(b[0][None]))
     runs, mouths = b[:6], [_mouth(r, 0) for r in b[:6]]
     state = torch.get_rng_state()
-    first, again, other = (ConvMouthMap.fit(runs, mouths, 0, seed=s, width=8, max_epochs=3) for s in (4, 4, 5))
+    first, again, other = (ConvMouthMap.fit(runs, mouths, 0, seed=s, width=8, epochs=3) for s in (4, 4, 5))
     assert torch.equal(torch.get_rng_state(), state)  # its own generator: the global one untouched
     for name, value in first.state_dict().items():
         assert torch.equal(value, again.state_dict()[name]), name  # bitwise: the contract of a seed
@@ -96,7 +96,7 @@ def test_conv_map_state_round_trips_bitwise_and_training_is_seeded(fitted) -> No
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        two = ConvMouthMap.fit(runs, mouths, 0, seed=4, width=8, max_epochs=3)
+        two = ConvMouthMap.fit(runs, mouths, 0, seed=4, width=8, epochs=3)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(threads)
@@ -130,3 +130,19 @@ def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> N
     assert torch.equal(restored(wave), mapped(wave))  # bitwise: a round trip restores the buffers exactly
     with pytest.raises(InputError, match="mouth map must be one of"):
         SpeechModel(PCA.empty(), kind="fbank", mouth_map="mlp")
+
+
+@pytest.mark.parametrize(("n_runs", "epochs"), [(3, 100), (12, 67), (40, 30)])
+def test_conv_map_trains_more_epochs_on_fewer_runs(n_runs: int, epochs: int) -> None:
+    # STEPS = 200 steps of 4 runs, within 30–100 epochs: 1 step an epoch → 100 epochs (capped),
+    # 3 → 67, 10 → 30 (at least); the default is then that many explicit epochs, bit for bit
+    from facetorch.speech.mouth_net import EPOCHS, STEPS
+
+    assert (EPOCHS, STEPS) == ((30, 100), 200)
+    b = _speech(n_runs, 12, seed=3)
+    mouths = [_mouth(r, 0) for r in b]
+    default, explicit = (ConvMouthMap.fit(b, mouths, 0, width=4, epochs=e) for e in (None, epochs))
+    for name, value in default.state_dict().items():
+        assert torch.equal(value, explicit.state_dict()[name]), name
+    with pytest.raises(InputError, match="epochs"):
+        ConvMouthMap.fit(b, mouths, 0, epochs=0)

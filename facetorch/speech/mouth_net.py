@@ -6,21 +6,23 @@ predicts the mouth parameters c of every frame (B, T, m): the standardised frame
 kernel 3 and dilations :data:`DILATIONS` (±15 frames, ±0.3 s, at 50 Hz; ``norm`` normalises each
 frame over its channels), then a 1×1 convolution to m. Every layer is zeroed beyond each clip's
 length, so a padded batch reads as its clips one by one. :meth:`ConvMouthMap.fit` trains it with
-AdamW on runs of paired frames (mean squared error of c, input noise, dropout, early stopping on
-every tenth run held out), seeded: the same runs and seed give the same bits. Its weights live
-in buffers (:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
+AdamW on runs of paired frames (mean squared error of c, input noise, dropout, every run in
+every epoch, more epochs for fewer runs: :data:`EPOCHS`, :data:`STEPS`), seeded: the same runs
+and seed give the same bits. Its weights live in buffers
+(:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
 
 Example:
     >>> import torch
     >>> g = torch.Generator().manual_seed(0)
     >>> b = [torch.randn(60, 3, generator=g) for _ in range(4)]
-    >>> net = ConvMouthMap.fit(b, [x[:, :2].tanh() for x in b], lag=0, width=8, max_epochs=2)
+    >>> net = ConvMouthMap.fit(b, [x[:, :2].tanh() for x in b], lag=0, width=8, epochs=2)
     >>> net(torch.stack(b)).shape
     torch.Size([4, 60, 2])
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -34,12 +36,16 @@ from ..core.threads import one_thread
 from ..errors import FitError, InputError
 from .cmn import frame_mask
 
-__all__ = ["DILATIONS", "WIDTH", "ConvMouthMap"]
+__all__ = ["DILATIONS", "EPOCHS", "STEPS", "WIDTH", "ConvMouthMap"]
 
 DILATIONS = (1, 2, 4, 8)
 """Dilations of the residual blocks (kernel 3): a receptive field of ±15 frames."""
 WIDTH = 64
 """Channels of the hidden layers."""
+EPOCHS = (30, 100)
+"""The fewest and the most passes over the training runs."""
+STEPS = 200
+"""Optimiser steps the passes are to reach, within :data:`EPOCHS`."""
 _KERNEL = 3
 _SEGMENT = 256
 """Training runs longer than this are cut into about equal pieces of at most this many frames."""
@@ -103,8 +109,7 @@ class ConvMouthMap(BufferModule):
         seed: int = 0,
         width: int = WIDTH,
         dilations: Sequence[int] = DILATIONS,
-        max_epochs: int = 100,
-        patience: int = 8,
+        epochs: int | None = None,
         batch: int = 4,
         lr: float = 3e-3,
         weight_decay: float = 1e-2,
@@ -115,21 +120,23 @@ class ConvMouthMap(BufferModule):
 
         The output at frame t + lag is trained to the mouth of frame t (frames before ``lag``
         have no target). Targets are c less its mean over one common scale (the root mean
-        variance), so each component counts by its variance. With 10 runs or more, every tenth
-        (the 6th, 16th, …) is held out and the epoch with the least held-out error is kept
-        (training stops ``patience`` epochs after it); with fewer, all ``max_epochs`` run.
-        Runs longer than 256 frames are cut into about equal pieces first. Deterministic for a
-        seed (its own generator: the global random state is neither used nor changed). Trained on
-        one intra-op thread (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
+        variance), so each component counts by its variance. Runs longer than 256 frames are cut
+        into about equal pieces; every piece is trained on in every epoch, in a shuffled order, and
+        the last weights are kept. ``epochs`` None: enough for :data:`STEPS` steps of ``batch``
+        pieces, within :data:`EPOCHS`. Deterministic for a seed (its own generator: the global
+        random state is neither used nor changed). Trained on one intra-op thread
+        (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
 
         Raises:
-            InputError: runs that do not pair up.
+            InputError: runs that do not pair up, ``epochs`` < 1.
             FitError: no run longer than the lag.
         """
         if len(speech_runs) != len(mouth_runs) or any(
             s.shape[0] != c.shape[0] for s, c in zip(speech_runs, mouth_runs, strict=False)
         ):
             raise InputError("speech_runs and mouth_runs must be runs of the same frames")
+        if epochs is not None and epochs < 1:
+            raise InputError(f"epochs must be a positive number of passes, got {epochs}")
         xs, ys = [], []
         for s, c in zip(speech_runs, mouth_runs, strict=True):
             if s.shape[0] <= lag:
@@ -154,32 +161,17 @@ class ConvMouthMap(BufferModule):
         lengths = torch.tensor([r.shape[0] for r in xs])
         weights = _init(x.shape[2], width, len(net.dilations), y.shape[2], g)
         opt = torch.optim.AdamW(list(weights.values()), lr=lr, weight_decay=weight_decay)
-        n = len(xs)
-        held = torch.tensor([i for i in range(n) if i % 10 == 5] if n >= 10 else [], dtype=torch.long)
-        train = torch.tensor([i for i in range(n) if n < 10 or i % 10 != 5])
-        best, best_weights, since = float("inf"), None, 0
-        for _ in range(max_epochs):
-            order = train[torch.randperm(train.numel(), generator=g)]
-            for at in order.split(batch):
+        if epochs is None:
+            epochs = min(max(math.ceil(STEPS / math.ceil(len(xs) / batch)), EPOCHS[0]), EPOCHS[1])
+        for _ in range(epochs):
+            for at in torch.randperm(len(xs), generator=g).split(batch):
                 mask = frame_mask(x[at], lengths[at])
                 xb = x[at] + noise * torch.randn(x[at].shape, generator=g)
                 err = _error(_net(xb, weights, net.dilations, mask, dropout, g), y[at], has[at])
                 opt.zero_grad()
                 err.backward()
                 opt.step()
-            if held.numel() == 0:
-                continue
-            with torch.no_grad():
-                mask = frame_mask(x[held], lengths[held])
-                err = float(_error(_net(x[held], weights, net.dilations, mask), y[held], has[held]))
-            if err < best:
-                best, since = err, 0
-                best_weights = {k: v.detach().clone() for k, v in weights.items()}
-            else:
-                since += 1
-                if since >= patience:
-                    break
-        for name, value in (best_weights or weights).items():
+        for name, value in weights.items():
             setattr(net, name, value.detach().clone())
         return net
 
