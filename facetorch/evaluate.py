@@ -7,13 +7,15 @@ and per clip in ``clip_opening_r``), in the
 mouth model's aligned frame (rigid alignment: head motion does not count, the opening does).
 Metrics: ``opening_r`` (Pearson r of the mouth opening), ``landmark_px`` / ``landmark_rel``
 (mean distance of the 20 mouth points, in px and over the mean mouth width), ``c_r`` /
-``c_r_mean`` (r of each mouth appearance component). Methods: both trellises and, fed the same
+``c_r_mean`` (r of each mouth appearance component), ``opening_spread`` (the standard deviation of
+the predicted opening over the recording's: 1 when the mouth moves as much as the person's, below
+when a method averages mouths). Methods: both trellises and, fed the same
 lag-aligned speech and trained on the same pairs, the baselines ``mean`` (c = 0),
 ``state_means`` (each λS Viterbi state's γ-weighted mean c), ``nearest`` (the training frame
 nearest in b_S) and ``ridge`` (ridge regression from ±3 frames of b_S, penalty by 5-fold
 cross-validation); with the phones extra also the untrained ``phone_table`` (each recognised
 phone's fixed openness, :func:`~facetorch.speech.phones.openness`, of the raw speech), which
-has an opening only: its landmark and c scores are NaN.
+has an opening only: its landmark, c and spread scores are NaN (its openness has no scale of a mouth's).
 
 Example:
     >>> import torch
@@ -104,6 +106,7 @@ class MethodScores:
     landmark_rel: float
     c_r_mean: float
     c_r: list[float] = field(default_factory=list)
+    opening_spread: float = float("nan")
 
 
 @dataclass
@@ -120,10 +123,11 @@ class Evaluation:
 
     def table(self) -> str:
         """A plain-text table, one row per method (best model row first); ``—`` where a method has no score."""
-        head = f"{'method':<13} {'opening r':>9} {'mouth px':>9} {'/ width':>8} {'c r':>6}"
+        head = f"{'method':<13} {'opening r':>9} {'mouth px':>9} {'/ width':>8} {'c r':>6} {'spread':>6}"
         rows = [head, "-" * len(head)]
         for name, s in self.scores.items():
             cells = [_cell(s.landmark_px, 9, 2), _cell(s.landmark_rel, 8, 3), _cell(s.c_r_mean, 6, 3)]
+            cells.append(_cell(s.opening_spread, 6, 2))
             rows.append(f"{name:<13} {s.opening_r:>9.3f} " + " ".join(cells))
         return "\n".join(rows)
 
@@ -152,12 +156,14 @@ def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) 
     width = (truth_shape[:, 6] - truth_shape[:, 0]).norm(dim=-1).mean()
     dist = (shape - truth_shape).norm(dim=-1).mean()
     per_c = pearson(c, truth_c)
+    opening, truth = mouth_opening(shape), mouth_opening(truth_shape)
     return MethodScores(
-        opening_r=float(pearson(mouth_opening(shape), mouth_opening(truth_shape))),
+        opening_r=float(pearson(opening, truth)),
         landmark_px=float(dist),
         landmark_rel=float(dist / width),
         c_r_mean=float(per_c.mean()),
         c_r=[round(float(v), 4) for v in per_c],
+        opening_spread=float(opening.std() / truth.std()) if float(truth.std()) > 0 else float("nan"),
     )
 
 

@@ -77,7 +77,7 @@ def grid_rows(sizes: list[float]) -> Iterator[tuple[str, Corpus, Corpus]]:
         yield name, clip.slice(0.0, train_s), clip.slice(clip.duration - test_s, clip.duration)
 
 
-COLUMNS = ("opening_r", "clip_r", "clip_r_se", "landmark_px", "landmark_rel", "c_r_mean")
+COLUMNS = ("opening_r", "clip_r", "clip_r_se", "landmark_px", "landmark_rel", "c_r_mean", "opening_spread")
 
 
 def _clip_stats(values: list[float]) -> tuple[float, float]:
@@ -102,7 +102,7 @@ def _scores(result: Evaluation) -> dict[str, dict]:
     methods = {}
     for method, s in result.scores.items():
         mean, se = _clip_stats(result.clip_opening_r[method])
-        figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean)
+        figures_of = (s.opening_r, mean, se, s.landmark_px, s.landmark_rel, s.c_r_mean, s.opening_spread)
         methods[method] = {**dict(zip(COLUMNS, figures_of, strict=True)), "clips": result.clip_opening_r[method]}
     return methods
 
@@ -154,14 +154,18 @@ def grid_table(args: argparse.Namespace, options: dict) -> None:
             + " | ".join(cells)
             + " |"
         )
-    print("\n| data | training | method | opening r | per-clip r (mean ± SE) | mouth px | / mouth width | c r |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "\n| data | training | method | opening r | per-clip r (mean ± SE) | mouth px | / mouth width | c r "
+        "| opening SD / recording's |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for f in figures:
         for m, s in f["methods"].items():
             clip = _fmt(s["clip_r"], 3) + ("" if math.isnan(s["clip_r_se"]) else f" ± {s['clip_r_se']:.3f}")
             print(
                 f"| {f['data']} | {f['train_s']:g} s | {m} | {s['opening_r']:.3f} | {clip} | "
-                f"{_fmt(s['landmark_px'], 2)} | {_fmt(s['landmark_rel'], 3)} | {_fmt(s['c_r_mean'], 3)} |"
+                f"{_fmt(s['landmark_px'], 2)} | {_fmt(s['landmark_rel'], 3)} | {_fmt(s['c_r_mean'], 3)} | "
+                f"{_fmt(s['opening_spread'], 2)} |"
             )
     info = {"table": "lipsync-grid", "options": options, "weight": args.weight, "window": args.window}
     for f in figures:

@@ -15,6 +15,7 @@ from facetorch.errors import InputError
 from facetorch.evaluate import (
     BASELINES,
     Evaluation,
+    _scores,
     baselines_available,
     evaluate,
     pearson,
@@ -62,6 +63,22 @@ def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> Non
     mean_shape = head.mouth.appearance.decode(torch.zeros(1, head.train_c.shape[1]))[0]
     dist = (truth - mean_shape).norm(dim=-1).mean()
     assert result.scores["mean"].landmark_px == pytest.approx(float(dist), rel=1e-5)
+    assert result.scores["mean"].opening_spread == 0.0  # the same shape in every frame: no spread at all
+
+
+def test_opening_spread_is_the_ratio_of_the_openings_standard_deviations() -> None:
+    head, test = trained(), corpora()[1]
+    truth_c = head.mouth.encode(test.frames, test.landmarks.float())[0]
+    truth_shape = head.mouth.appearance.decode(truth_c)[0]
+    itself = _scores(truth_c, head, truth_shape, truth_c)
+    assert itself.opening_r == pytest.approx(1.0) and itself.opening_spread == pytest.approx(1.0)
+    # out of sync but the same movements: the same spread, another r
+    reversed_ = _scores(truth_c.flip(0), head, truth_shape, truth_c)
+    assert reversed_.opening_spread == pytest.approx(1.0) and reversed_.opening_r < 0.9
+    # halfway to the mean mouth: the opening moves less, by the direct ratio of the two deviations
+    half = _scores(truth_c / 2, head, truth_shape, truth_c)
+    direct = mouth_opening(head.mouth.appearance.decode(truth_c / 2)[0]).std() / mouth_opening(truth_shape).std()
+    assert half.opening_spread == pytest.approx(float(direct)) and 0.2 < half.opening_spread < 0.8
 
 
 @pytest.mark.skipif(not phones.phones_available(), reason="the phones extra is not installed")
@@ -74,7 +91,8 @@ def test_phone_table_is_the_untrained_openness_of_the_raw_speech(result: Evaluat
     truth = procrustes(test.landmarks[:, head.mouth.indices].float(), head.mouth.mean_shape)[0]
     score = result.scores["phone_table"]
     assert score.opening_r == pytest.approx(float(pearson(predicted, mouth_opening(truth))), abs=1e-5)
-    assert np.isnan([score.landmark_px, score.landmark_rel, score.c_r_mean]).all() and score.c_r == []
+    assert np.isnan([score.landmark_px, score.landmark_rel, score.c_r_mean, score.opening_spread]).all()
+    assert score.c_r == []
     assert result.clip_opening_r["phone_table"] == [pytest.approx(score.opening_r, abs=1e-5)]
     assert json.loads(result.to_json())["scores"]["phone_table"]["landmark_px"] is None  # strict JSON
     assert result.table().splitlines()[2 + list(result.scores).index("phone_table")].split()[2] == "—"
