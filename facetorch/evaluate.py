@@ -163,7 +163,7 @@ def _scores(c: Tensor, head: TalkingHead, truth_shape: Tensor, truth_c: Tensor) 
         landmark_rel=float(dist / width),
         c_r_mean=float(per_c.mean()),
         c_r=[round(float(v), 4) for v in per_c],
-        opening_spread=float(opening.std() / truth.std()) if float(truth.std()) > 0 else float("nan"),
+        opening_spread=float(opening.std() / truth.std()) if bool(_centred(truth)[1]) else float("nan"),
     )
 
 

@@ -63,7 +63,8 @@ def test_mean_mouth_scores_match_a_direct_computation(result: Evaluation) -> Non
     mean_shape = head.mouth.appearance.decode(torch.zeros(1, head.train_c.shape[1]))[0]
     dist = (truth - mean_shape).norm(dim=-1).mean()
     assert result.scores["mean"].landmark_px == pytest.approx(float(dist), rel=1e-5)
-    assert result.scores["mean"].opening_spread == 0.0  # the same shape in every frame: no spread at all
+    # the same shape in every frame: no spread beyond the float rounding of its mean
+    assert result.scores["mean"].opening_spread == pytest.approx(0.0, abs=1e-5)
 
 
 def test_opening_spread_is_the_ratio_of_the_openings_standard_deviations() -> None:

@@ -13,7 +13,7 @@ from facetorch.core.pca import PCA
 from facetorch.core.ridge import RidgeRegression, context_stack
 from facetorch.errors import FitError, InputError
 from facetorch.speech.features import n_speech_frames
-from facetorch.speech.mouth_net import ConvMouthMap
+from facetorch.speech.mouth_net import EPOCHS, STEPS, ConvMouthMap
 from facetorch.speech.speech_model import SpeechModel
 
 SR = 32000
@@ -136,8 +136,6 @@ def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> N
 def test_conv_map_trains_more_epochs_on_fewer_runs(n_runs: int, epochs: int) -> None:
     # STEPS = 200 steps of 4 runs, within 30–100 epochs: 1 step an epoch → 100 epochs (capped),
     # 3 → 67, 10 → 30 (at least); the default is then that many explicit epochs, bit for bit
-    from facetorch.speech.mouth_net import EPOCHS, STEPS
-
     assert (EPOCHS, STEPS) == ((30, 100), 200)
     b = _speech(n_runs, 12, seed=3)
     mouths = [_mouth(r, 0) for r in b]
