@@ -22,8 +22,11 @@ OpenCV (one pass over the batch), grid_sample and scikit-image (far slower: one 
 the first 8 frames) are timed in turn (30 rounds at batch 1, 7 at batch 64), and each keeps
 its best round, divided by its number of frames: interleaving exposes all to the same load,
 and the best round is the least disturbed one, so the ratios stay meaningful on a shared
-machine. Agreement is the max / mean absolute
-difference (images in [0, 1]) over the pixels of our mask eroded by 2 px.
+machine. By default a round times one call of each, so every call follows tens of ms of
+another library's work (its code and data out of the caches: what one call between other work
+costs); ``--calls K`` times K calls of each back to back instead (the steady state of a loop),
+except scikit-image's, whose single call (over 5 ms) is long enough to warm its own.
+Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of our mask eroded by 2 px.
 
 Targets (issue 16): at batch 1 at least 60x scikit-image and 2.5x OpenCV, at most 4x the
 bare grid_sample, in both directions; at batch 64 50x and 2x. ``--busy`` starts a second
@@ -34,7 +37,7 @@ Threads: torch and OpenCV run with ``--threads`` (default 1); when torch's own d
 differs (it uses every core), ours is timed once more with that default, which is what a
 user gets without calling ``torch.set_num_threads``.
 
-Run: ``.venv/bin/python scripts/bench_warp.py [--busy] [--batch 1 64] [--threads 1]`` (about a
+Run: ``.venv/bin/python scripts/bench_warp.py [--busy] [--batch 1 64] [--threads 1] [--calls 1]`` (about a
 minute on 2 idle cores).
 The last line is a JSON object with the figures.
 """
@@ -129,21 +132,29 @@ def opencv_warp(
     return out
 
 
-def best_ms(fn, repeats: int) -> float:
-    """Best of ``repeats`` calls (the least disturbed by other processes), after a warm-up call."""
-    return interleaved({"fn": fn}, repeats)["fn"]
+def best_ms(fn, repeats: int, calls: int = 1) -> float:
+    """Best of ``repeats`` timings of ``calls`` calls each (the least disturbed by other processes), per call."""
+    return interleaved({"fn": fn}, repeats, calls)["fn"]
 
 
-def interleaved(fns: dict, rounds: int) -> dict:
-    """Best time (ms) of each function over ``rounds`` rounds that call them in turn, after a warm-up."""
-    for fn in fns.values():
+def interleaved(fns: dict, rounds: int, calls: int = 1) -> dict:
+    """Best time (ms) per call of each function over ``rounds`` rounds that time them in turn, after a warm-up.
+
+    A function is timed over ``calls`` calls back to back, unless its warm-up call took over 5 ms
+    (scikit-image's): one call is then long enough to warm its own code and data.
+    """
+    repeat = {}
+    for name, fn in fns.items():
+        start = time.perf_counter()
         fn()
+        repeat[name] = calls if time.perf_counter() - start < 0.005 else 1
     best = dict.fromkeys(fns, math.inf)
     for _ in range(rounds):
         for name, fn in fns.items():
             start = time.perf_counter()
-            fn()
-            best[name] = min(best[name], 1000.0 * (time.perf_counter() - start))
+            for _ in range(repeat[name]):
+                fn()
+            best[name] = min(best[name], 1000.0 * (time.perf_counter() - start) / repeat[name])
     return best
 
 
@@ -193,7 +204,7 @@ def busy_core(enabled: bool):
         spinner.wait()
 
 
-def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = False) -> dict:
+def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = False, calls: int = 1) -> dict:
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
     torch.manual_seed(0)
@@ -215,6 +226,7 @@ def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = Fals
                 "torch_default": DEFAULT_THREADS,
             },
             "busy": spinner is not None,
+            "calls": calls,
             "load_average": list(os.getloadavg()),
         }
         print(
@@ -224,7 +236,7 @@ def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = Fals
             + (f"; busy: a second process (pid {spinner}) spins on one core throughout" if spinner else "")
         )
         for batch in batches:
-            results[f"batch{batch}"] = row = bench_batch(batch, photos, shapes, mean, frame, rng)
+            results[f"batch{batch}"] = row = bench_batch(batch, photos, shapes, mean, frame, rng, calls)
             for name, r in row.items():
                 sk_cmp = r["vs_skimage_max_mean"]
                 print(
@@ -258,7 +270,7 @@ def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = Fals
 
 
 def bench_batch(
-    batch: int, photos: np.ndarray, shapes: np.ndarray, mean: np.ndarray, frame: ReferenceFrame, rng
+    batch: int, photos: np.ndarray, shapes: np.ndarray, mean: np.ndarray, frame: ReferenceFrame, rng, calls: int
 ) -> dict:
     """Both directions at ``batch`` frames: ours, OpenCV and ``grid_sample`` interleaved, scikit-image after."""
     ref_pts = frame.points.double().numpy()
@@ -288,6 +300,7 @@ def bench_batch(
             "skimage": lambda: [skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)],
         },
         rounds,
+        calls,
     )
     sk_out = np.stack([skimage_warp(images_np[b], lm_np[b], ref_pts, (h, w)) for b in range(n_sk)])
     cv_out = np.stack([opencv_warp(images_np[b], lm_np[b], ref_pts, triangles, (h, w)) for b in range(batch)])
@@ -308,6 +321,7 @@ def bench_batch(
             "skimage": lambda: [skimage_warp(tex_np[b], ref_pts, dst_np[b], (SIZE, SIZE)) for b in range(n_sk)],
         },
         rounds,
+        calls,
     )
     out, mask = from_reference(tex, dst, frame, (SIZE, SIZE))
     out_np, mask_np = out.permute(0, 2, 3, 1).numpy(), mask[:, 0].numpy()
@@ -334,9 +348,11 @@ def bench_batch(
     if DEFAULT_THREADS != torch.get_num_threads():  # what a user gets without choosing a thread count
         threads = torch.get_num_threads()
         torch.set_num_threads(DEFAULT_THREADS)
-        row["to_reference"]["ours_ms_default_threads"] = best_ms(lambda: to_reference(images, lm, frame), 7) / batch
+        row["to_reference"]["ours_ms_default_threads"] = (
+            best_ms(lambda: to_reference(images, lm, frame), 7, calls) / batch
+        )
         row["from_reference"]["ours_ms_default_threads"] = (
-            best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7) / batch
+            best_ms(lambda: from_reference(tex, dst, frame, (SIZE, SIZE)), 7, calls) / batch
         )
         torch.set_num_threads(threads)
     return row
@@ -364,5 +380,13 @@ if __name__ == "__main__":
     parser.add_argument("--threads", type=int, default=1, help="torch and OpenCV threads (default 1)")
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 64], help="batch sizes (default 1 64)")
     parser.add_argument("--busy", action="store_true", help="a second process keeps one core busy throughout")
+    parser.add_argument(
+        "--calls",
+        type=int,
+        default=1,
+        help="calls timed back to back (the steady state of a loop); 1 (default): single calls between the peers'",
+    )
     args = parser.parse_args()
-    main(args.threads, tuple(args.batch), args.busy)
+    if args.calls < 1:
+        parser.error(f"--calls must be at least 1, got {args.calls}")
+    main(args.threads, tuple(args.batch), args.busy, args.calls)
