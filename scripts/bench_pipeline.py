@@ -47,9 +47,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from _corpora import openmp_as_the_cli
+from _corpora import CACHE, openmp_as_the_cli
 
-CACHE = Path(os.environ.get("FACETORCH_CACHE", "/tmp/facetorch-corpora"))
 SIZE = 256
 """Frame size of the synthetic model (``--size``)."""
 SAMPLE = 256

@@ -6,7 +6,8 @@ then every WAV in ../shared/data/real/audio/ drives the model (length, frames, f
 spread of the mouth opening). ``--grid``: GRID s1 (../shared/data/grid_s1, imported once into a
 corpus folder under /tmp), tested on its 40 clips 4, 9, …, 199 (``--holdout-every 5``), trained
 on ``--sizes`` seconds of the other 160 (clips spread evenly over them), then the small real
-talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cached under /tmp. A
+talkers (KatieHill 6 s → 2 s, German_20s 15 s → 5 s); trained models are cached under /tmp, keyed by
+the data, every fit setting and the package's source (a code change retrains). A
 model with a learned mouth map is joined by the same fit with the linear map, whose ridge baseline
 (``ridge (log mel)``: owing nothing to the learned map) and ``paper`` row are columns of the table.
 
@@ -33,6 +34,7 @@ from pathlib import Path
 
 from _corpora import CACHE, grid_corpus, held_out, synthetic_corpus
 
+import facetorch
 from facetorch.evaluate import Evaluation, evaluate
 from facetorch.io.audio import SAMPLE_RATE, load_audio
 from facetorch.io.corpus import Corpus
@@ -46,13 +48,23 @@ SMALL = (("WDA_KatieHill_000", 6.0, 2.0), ("German_20s", 15.0, 5.0))
 """The small real talkers: name, seconds trained on (from the start), seconds tested on (the end)."""
 
 
+def code_digest() -> str:
+    """SHA-256 of every source file of the ``facetorch`` package (path and text), in path order."""
+    package = Path(facetorch.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        digest.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()
+
+
 def cached_fit(train: Corpus, name: str, options: dict) -> TalkingHead:
-    """``TalkingHead.fit(train, **options)``, from the model cache when this data and every fit setting match."""
+    """``TalkingHead.fit(train, **options)``, cached while this data, every fit setting and the code match."""
     settings = {
         k: v.default for k, v in inspect.signature(TalkingHead.fit).parameters.items() if k not in ("cls", "corpus")
     }
     settings.update(options, progress=False)
-    key = json.dumps({"data": name, "clips": [c.name for c in train.clips], "format": FORMAT_VERSION, **settings})
+    identity = {"data": name, "clips": [c.name for c in train.clips], "format": FORMAT_VERSION, "code": code_digest()}
+    key = json.dumps({**identity, **settings})
     path = CACHE / "models" / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
     if path.is_file():
         return TalkingHead.load(path)
