@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from facetorch.io.audio import SAMPLE_RATE, save_wav
 from facetorch.io.corpus import load_corpus, save_corpus
@@ -48,11 +49,16 @@ BATCH_FILES = 3
 
 
 def _env() -> dict[str, str]:
-    return dict(os.environ, TQDM_DISABLE="1", PYTHONPATH=str(ROOT))
+    return dict(os.environ, TQDM_DISABLE="1", PYTHONPATH=str(ROOT), OMP_WAIT_POLICY="PASSIVE")
 
 
 def facetorch(*args: str) -> list[str]:
-    return [sys.executable, "-m", "facetorch.cli", *args]
+    """The command line in a child process on this process's intra-op thread count: a complete output
+    is then the same bytes as the reference made here (``OMP_NUM_THREADS`` above the core count is not
+    taken, so another count gives other float rounding)."""
+    threads = torch.get_num_threads()
+    run_cli = f"import sys, torch; torch.set_num_threads({threads}); from facetorch.cli import main; sys.exit(main())"
+    return [sys.executable, "-c", run_cli, *args]
 
 
 @dataclass
@@ -117,7 +123,7 @@ def build(root: Path, seed: int) -> Files:
             / ("out.mp4" if command == "animate" else "out.pt" if command == "train" else "out")
         )
         out.parent.mkdir(parents=True, exist_ok=True)
-        args = argv(files, command, out)[3 if command != "batch" else 2 :]
+        args = argv(files, command, out)[3 if command != "batch" else 2 :]  # the command's own arguments
         start = time.perf_counter()
         status = batch_script.main(args) if command == "batch" else cli.main(args)
         if status != 0:
