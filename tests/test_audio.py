@@ -224,7 +224,7 @@ def test_bad_audio_files_raise_one_line_naming_the_file(tmp_path, read, make, ma
     with pytest.raises(MediaError, match=match) as err:
         read(path)
     message = str(err.value)
-    assert str(path) in message and "\n" not in message
+    assert message.count(str(path)) == 1 and "\n" not in message and "Errno" not in message
 
 
 def test_video_without_sound_has_no_audio_stream(tmp_path):

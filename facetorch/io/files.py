@@ -91,8 +91,16 @@ def positive_int(value: float, name: str) -> int:
 def one_line(e: BaseException) -> str:
     """The message of ``e`` with its whitespace runs (newlines too) collapsed to single spaces.
 
+    An error carrying its library's own message (``strerror`` of ``OSError`` and PyAV's errors,
+    ``error_string`` of soundfile's) gives that message alone, without ``[Errno N]`` and the path:
+    the callers name the file themselves.
+
     Example:
         >>> one_line(ValueError("bad\\n  header")), one_line(KeyError())
         ('bad header', 'KeyError')
+        >>> one_line(FileNotFoundError(2, "No such file or directory", "/tmp/x.wav"))
+        'No such file or directory'
     """
-    return " ".join(str(e).split()) or type(e).__name__
+    own = [m for m in (getattr(e, "strerror", None), getattr(e, "error_string", None)) if isinstance(m, str) and m]
+    text = own[0] if own else str(e)
+    return " ".join(text.split()) or type(e).__name__
