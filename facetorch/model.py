@@ -35,9 +35,10 @@ import torch
 from torch import Tensor
 
 from .animation.plates import Plates
+from .animation.region import fit_noise
 from .animation.trellis import TrellisResult, smooth
 from .animation.trellis import trellis as run_trellis
-from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, select_frames
+from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, node_state, select_frames
 from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA
@@ -270,6 +271,7 @@ class TalkingHead(BufferModule):
         if app_components is not None and app_components < 1:
             raise InputError(f"app_components must be at least 1 (or None for all of c), got {app_components}")
         hierarchy = Hierarchy.fit(corpus, leaves=(LEAF,), variance=variance, progress=progress)
+        fit_noise(hierarchy, corpus)
         used = hierarchy.training_frames
         observed = (
             None
@@ -555,7 +557,8 @@ class TalkingHead(BufferModule):
             observed,
             Plates.empty(z.dtype) if config.get("plates") else None,  # (none before version 6)
         )
-        model.load_state_dict(state_dict)
+        state_dict = node_state(state_dict, config["hierarchy"]["tree"], prefix + "root.")
+        model.load_state_dict(state_dict if tree is None else node_state(state_dict, tree, "observed."))
         return model
 
     def save(self, path: str | os.PathLike) -> Path:

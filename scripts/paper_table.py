@@ -40,6 +40,7 @@ from pathlib import Path
 import torch
 
 from facetorch import parent
+from facetorch.animation.region import fit_noise
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.io.corpus import Corpus
 from facetorch.synthetic import make_corpus
@@ -62,6 +63,7 @@ def _timed(fn, repeat: int = 1):
 
 def evaluate(name: str, corpus: Corpus, n_frames: int, simplex_iter: int, gradient_iter: int) -> dict:
     model, fit_s = _timed(lambda: Hierarchy.fit(corpus))
+    fit_noise(model, corpus)  # the data terms' variances, measured on the training frames
     codes = model.encode(corpus.frames[model.training_frames], corpus.landmarks[model.training_frames])
     face, mouth = codes["face"], codes["mouth"]
     pick = torch.linspace(0, face[0].shape[0] - 1, n_frames).round().long()

@@ -10,6 +10,7 @@ import pytest
 import torch
 from _trained import corpora, refit, trained
 
+from facetorch.animation.region import LeafRegion
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA
 from facetorch.errors import InputError, ModelFileError
 from facetorch.io.corpus import SAMPLE_RATE
@@ -312,6 +313,26 @@ def test_version_3_files_load_as_mfcc_models(paper_head: TalkingHead, tmp_path) 
     assert loaded.speech.kind == "mfcc"
     wave = corpora()[1].audio[:SAMPLE_RATE]
     assert torch.equal(loaded.animate(wave).trellis.index, paper_head.animate(wave).trellis.index)
+
+
+def test_version_10_files_load_with_the_estimated_parent_noise(head: TalkingHead, saved, tmp_path) -> None:
+    # a version-10 file: no measured variance of the mouth that the face leaves unexplained
+    key = "hierarchy.root.subnodes.mouth.unexplained"
+    payload = _payload(saved)
+    assert payload["state"][key].shape == (head.mouth.appearance.n_components,)
+    state = {k: v for k, v in payload["state"].items() if not k.endswith(".unexplained")}  # every node's
+    old = tmp_path / "version-10.pt"
+    torch.save({**payload, "format_version": 10, "state": state, "sha256": digest(payload["config"], state)}, old)
+    loaded = TalkingHead.load(old)
+    assert loaded.mouth.unexplained.numel() == 0
+    measured = LeafRegion(head.hierarchy.root, head.mouth).noise["leaf"]
+    estimated = LeafRegion(loaded.hierarchy.root, loaded.mouth).noise["leaf"]
+    assert not torch.allclose(measured, estimated)
+    head.mouth.unexplained = head.mouth.unexplained[:0]
+    try:  # the estimate is what a model without the measurement uses
+        torch.testing.assert_close(LeafRegion(head.hierarchy.root, head.mouth).noise["leaf"], estimated)
+    finally:
+        head.mouth.unexplained = payload["state"][key]
 
 
 def test_the_same_model_is_the_same_bytes_under_any_name(head: TalkingHead, tmp_path) -> None:

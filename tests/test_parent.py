@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from itertools import pairwise
 
 import numpy as np
@@ -10,7 +11,7 @@ import scipy.optimize
 import torch
 
 from facetorch import parent
-from facetorch.animation.region import LeafRegion
+from facetorch.animation.region import LeafRegion, fit_noise
 from facetorch.appearance.color import iq_from_hue_saturation
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
@@ -197,6 +198,37 @@ def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
         assert 0.3 < float(per_pixel) < 3.0
     finally:
         model.float()
+
+
+def test_measured_noise_is_each_frames_residual_brute_force():
+    # fit_noise against a loop over frames, one reading at a time, of the frames the model was fitted on
+    corpus = make_corpus(seconds=2.0, size=64, speaker=0, seed=5)
+    model = Hierarchy.fit(corpus, leaves=("mouth", "eyes"))
+    estimated = {name: LeafRegion(model.root, model[name]).noise for name in ("mouth", "eyes")}
+    assert model["mouth"].unexplained.numel() == 0 and model.root.unexplained.numel() == 0
+    fit_noise(model, corpus)
+    assert model.root.unexplained.numel() == 0  # the root has no parent
+    codes = model.encode(corpus.frames, corpus.landmarks)
+    for name in ("mouth", "eyes"):
+        node = model[name]
+        region = LeafRegion(model.root, node)
+        zero = region.leaf_parameters(codes["face"][0][:1] * 0)[0]
+        with torch.no_grad():
+            squares = [
+                (codes[name][0][t] - region.leaf_parameters(codes["face"][0][t : t + 1])[0] + zero).pow(2)
+                for t in range(corpus.n_frames)
+            ]
+        torch.testing.assert_close(node.unexplained, torch.stack(squares).mean(0), rtol=1e-4, atol=1e-7)
+        eig = node.appearance.combined_eigenvalues
+        torch.testing.assert_close(region.noise["leaf"], node.unexplained.clamp_min(0.01 * eig))
+        assert not torch.allclose(region.noise["leaf"], estimated[name]["leaf"])  # it replaced the estimate
+        for term in ("lum", "shape", "hue", "sat"):  # the pixel terms keep the estimate
+            torch.testing.assert_close(region.noise[term], estimated[name][term])
+    # an evenly spaced subset measures nearly the same
+    subset = copy.deepcopy(model)
+    fit_noise(subset, corpus, max_frames=25)
+    ratio = subset["mouth"].unexplained / model["mouth"].unexplained
+    assert float(ratio.min()) > 0.5 and float(ratio.max()) < 2
 
 
 def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):

@@ -26,12 +26,19 @@ from collections.abc import Callable
 
 import torch
 
-from ..appearance.hierarchy import Node
+from ..appearance.hierarchy import Hierarchy, Node, select_frames
 from ..appearance.raster import barycentric
 from ..appearance.shape import procrustes
 from ..core.pca import PCA
+from ..io.corpus import Corpus
 
-__all__ = ["LeafRegion", "LeafParameters", "FixedReads"]
+__all__ = ["LeafRegion", "LeafParameters", "FixedReads", "fit_noise"]
+
+NOISE_FRAMES = 1000
+"""Most training frames :func:`fit_noise` measures on (evenly spaced)."""
+
+_CHUNK = 256
+"""Frames read at once by :meth:`LeafRegion.unexplained`."""
 
 _INSIDE = -1e-6
 """Barycentric slack: a point whose smallest barycentric coordinate is above this is inside."""
@@ -113,7 +120,12 @@ def _unexplained(read: Callable[[torch.Tensor], torch.Tensor], scale: torch.Tens
     if k:
         reading = read(torch.cat([torch.diag(scale), -torch.diag(scale)]))
         spread = (((reading[:k] - reading[k:]) / 2) @ leaf.components.T).pow(2).sum(0)
-    return (eig - spread).clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
+    return _floor(eig - spread, eig)
+
+
+def _floor(variance: torch.Tensor, eig: torch.Tensor) -> torch.Tensor:
+    """(K,) variances floored at 1 % of the leaf's eigenvalues ``eig (K,)`` (and above 0)."""
+    return variance.clamp_min(0.01 * eig).clamp_min(torch.finfo(eig.dtype).tiny)
 
 
 class FixedReads:
@@ -317,16 +329,30 @@ class LeafRegion:
         with torch.no_grad():
             return self.leaf_parameters(self.parent.mean_shape.new_zeros(1, self.parent.appearance.n_components))[0]
 
+    def unexplained(self, c: torch.Tensor, leaf_c: torch.Tensor) -> torch.Tensor:
+        """(k_l,) the mean square per leaf mode of ``leaf_c (B, k_l)`` less the reading of the
+        parents ``c (B, k)`` of the same frames (:meth:`leaf_parameters`, centred on the mean
+        parent's): what the parent leaves unexplained of the leaf, measured."""
+        with torch.no_grad():
+            total = leaf_c.new_zeros(leaf_c.shape[1])
+            for start in range(0, c.shape[0], _CHUNK):
+                rows = slice(start, start + _CHUNK)
+                total += (leaf_c[rows] - self.leaf_parameters(c[rows]) + self.leaf_offset).pow(2).sum(0)
+            return total / c.shape[0]
+
     @functools.cached_property
     def noise(self) -> dict[str, torch.Tensor]:
         """The variances of the data terms: what the parent's parameters cannot explain of the leaf.
 
-        ``"leaf"`` (k_l,): per leaf appearance mode, the leaf's training variance minus the
-        variance of :meth:`leaf_parameters` under the parent's prior (:func:`_unexplained`).
-        ``"lum"``, ``"shape"`` (): that residual carried to the leaf's pixels and shape
+        ``"leaf"`` (k_l,): per leaf appearance mode, the leaf node's measured ``unexplained``
+        (:func:`fit_noise`) floored at 1 % of the leaf's variance, or where it holds none, the
+        estimate from the two models: the leaf's training variance minus the variance of
+        :meth:`leaf_parameters` under the parent's prior (:func:`_unexplained`).
+        ``"lum"``, ``"shape"`` (): the estimate carried to the leaf's pixels and shape
         coordinates through its model, ``Σ_j ν_j ‖Q_g,j‖² / P_l`` and
-        ``Σ_j ν_j ‖Q_x,j‖² / (r² · 2 N_l)``. ``"hue"``, ``"sat"`` (): per leaf pixel, the
-        same for the parent's colour read at the mean shape (:meth:`colour_reading`)
+        ``Σ_j ν_j ‖Q_x,j‖² / (r² · 2 N_l)`` (the estimate's, not the measurement's: the
+        simplex stops at one unit per pixel). ``"hue"``, ``"sat"`` (): per leaf pixel, the
+        same estimate for the parent's colour read at the mean shape (:meth:`colour_reading`)
         against the leaf's colour PCAs, ``Σ_j ν_j / P_l``. Each per-entry variance is
         floored at 1 % of the leaf's.
         """
@@ -338,18 +364,15 @@ class LeafRegion:
         )
         hue_zero, sat_zero = hue_scale.new_zeros(1, hue_scale.numel()), sat_scale.new_zeros(1, sat_scale.numel())
         k_l = leaf_app.n_components
-        modes = PCA(
-            scale.new_zeros(k_l),
-            torch.eye(k_l, dtype=dtype),
-            leaf_app.combined_eigenvalues,
-            leaf_app.combined_eigenvalues.sum(),
-        )
+        eig = leaf_app.combined_eigenvalues
+        modes = PCA(scale.new_zeros(k_l), torch.eye(k_l, dtype=dtype), eig, eig.sum())
+        measured = self.leaf.unexplained.to(dtype)
 
         def per_entry(total: torch.Tensor, pca: PCA) -> torch.Tensor:
             return (total / pca.dim).clamp_min(0.01 * pca.total_variance / pca.dim).clamp_min(torch.finfo(dtype).tiny)
 
         with torch.no_grad():
-            leaf = _unexplained(self.leaf_parameters, scale, modes)
+            estimate = _unexplained(self.leaf_parameters, scale, modes)
             q_x, q_g = leaf_app.Q
             hue = _unexplained(
                 lambda b: self.colour_reading(b, sat_zero.expand(b.shape[0], -1))[0], hue_scale, leaf_colour.hue
@@ -358,9 +381,33 @@ class LeafRegion:
                 lambda b: self.colour_reading(hue_zero.expand(b.shape[0], -1), b)[1], sat_scale, leaf_colour.sat
             )
             return {
-                "leaf": leaf,
-                "lum": per_entry((leaf * q_g.pow(2).sum(0)).sum(), leaf_app.texture),
-                "shape": per_entry((leaf * q_x.pow(2).sum(0)).sum() / leaf_app.shape_weight**2, leaf_app.shape),
+                "leaf": _floor(measured, eig) if measured.numel() == k_l else estimate,
+                "lum": per_entry((estimate * q_g.pow(2).sum(0)).sum(), leaf_app.texture),
+                "shape": per_entry((estimate * q_x.pow(2).sum(0)).sum() / leaf_app.shape_weight**2, leaf_app.shape),
                 "hue": per_entry(hue.sum(), leaf_colour.hue),
                 "sat": per_entry(sat.sum(), leaf_colour.sat),
             }
+
+
+def fit_noise(hierarchy: Hierarchy, corpus: Corpus, max_frames: int = NOISE_FRAMES) -> None:
+    """Measure and store every child node's ``unexplained`` variance on its training frames.
+
+    For each (parent, child) pair, both are encoded from at most ``max_frames`` of the
+    hierarchy's ``training_frames`` of ``corpus`` (evenly spaced) and the child's
+    :attr:`~facetorch.appearance.hierarchy.Node.unexplained` set to
+    :meth:`LeafRegion.unexplained` of their codes; :attr:`LeafRegion.noise` then uses it.
+
+    Example:
+        >>> from facetorch.synthetic import make_corpus
+        >>> corpus = make_corpus(seconds=1.0, size=64, seed=1)
+        >>> model = Hierarchy.fit(corpus, variance=0.95)
+        >>> fit_noise(model, corpus)
+        >>> model["mouth"].unexplained.shape == (model["mouth"].appearance.n_components,)
+        True
+    """
+    used = hierarchy.training_frames
+    used = used[torch.linspace(0, used.numel() - 1, min(max_frames, used.numel())).round().long().unique()]
+    codes = hierarchy.encode(select_frames(corpus.frames, used), corpus.landmarks[used].float())
+    for parent in hierarchy.nodes():
+        for leaf in parent.subnodes.values():
+            leaf.unexplained = LeafRegion(parent, leaf).unexplained(codes[parent.name][0], codes[leaf.name][0])

@@ -42,7 +42,7 @@ from .models import AppearanceModel, ColourModel
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
-__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config", "select_frames"]
+__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config", "node_state", "select_frames"]
 
 _BATCH = 256
 """Frames warped at once while fitting or encoding many frames."""
@@ -116,7 +116,10 @@ class Node(BufferModule):
     textures are sampled (part of :attr:`Hierarchy.config`).
     Buffers: ``indices (N,)`` long, the area's points in the layout;
     ``mean_rotation (2, 2)`` and ``mean_translation (2,)``, the mean pose (image →
-    aligned, see :mod:`facetorch.appearance.shape`). Submodules: ``frame``
+    aligned, see :mod:`facetorch.appearance.shape`); ``unexplained (k,)`` for a child, the mean
+    square per appearance mode of its c less its parent's reading of it over training frames
+    (:func:`facetorch.animation.region.fit_noise`), or ``(0,)`` when not measured (the root,
+    files before format 11). Submodules: ``frame``
     (:class:`~facetorch.appearance.warp.ReferenceFrame` of the mean shape), ``appearance``
     (:class:`~facetorch.appearance.models.AppearanceModel`), ``colour``
     (:class:`~facetorch.appearance.models.ColourModel`), ``subnodes`` (``nn.ModuleDict``
@@ -126,6 +129,7 @@ class Node(BufferModule):
     indices: torch.Tensor
     mean_rotation: torch.Tensor
     mean_translation: torch.Tensor
+    unexplained: torch.Tensor
 
     def __init__(
         self,
@@ -148,6 +152,7 @@ class Node(BufferModule):
         self.colour = colour
         self.register_buffer("mean_rotation", mean_rotation)
         self.register_buffer("mean_translation", mean_translation)
+        self.register_buffer("unexplained", mean_translation.new_zeros(0))
         self.subnodes = nn.ModuleDict(subnodes or {})
 
     @property
@@ -232,7 +237,7 @@ class Node(BufferModule):
     def from_state(cls, state_dict: dict[str, torch.Tensor], config: dict[str, Any]) -> Node:
         """Rebuild a node (and its children) from its ``state_dict()`` and :func:`node_config`."""
         node = _skeleton(state_dict, config, "")
-        node.load_state_dict(state_dict)
+        node.load_state_dict(node_state(state_dict, config, ""))
         return node
 
     # ------------------------------------------------------------------ analysis
@@ -399,6 +404,19 @@ def _skeleton(state_dict: dict[str, torch.Tensor], tree: dict[str, Any], prefix:
     )
 
 
+def node_state(state_dict: dict[str, torch.Tensor], tree: dict[str, Any], prefix: str) -> dict[str, torch.Tensor]:
+    """``state_dict`` with the buffers that older files lack of the node tree (:func:`node_config`)
+    under ``prefix``: ``unexplained`` (none before format 11), empty."""
+
+    def defaults(tree: dict[str, Any], prefix: str) -> dict[str, torch.Tensor]:
+        empty = {f"{prefix}unexplained": state_dict[prefix + "appearance.shape.mean"].new_zeros(0)}
+        for child in tree["children"]:
+            empty |= defaults(child, f"{prefix}subnodes.{child['name']}.")
+        return empty
+
+    return defaults(tree, prefix) | state_dict
+
+
 class Hierarchy(BufferModule):
     """A tree of :class:`Node` models; ``hierarchy["mouth"]`` finds a node by name.
 
@@ -427,6 +445,10 @@ class Hierarchy(BufferModule):
         texture_sigma: float = 0.0,
     ) -> Hierarchy:
         """Fit the root and its leaves from a corpus.
+
+        The leaves' ``unexplained`` variances are left unmeasured (``(0,)``):
+        :func:`facetorch.animation.region.fit_noise` measures them (as
+        :meth:`facetorch.model.TalkingHead.fit` does).
 
         Args:
             corpus: training corpus; node points come from ``corpus.regions``.
@@ -476,7 +498,7 @@ class Hierarchy(BufferModule):
     def from_state(cls, state_dict: dict[str, torch.Tensor], config: dict[str, Any]) -> Hierarchy:
         """Rebuild a hierarchy from ``state_dict()`` and :attr:`config`."""
         model = cls(_skeleton(state_dict, config["tree"], "root."), config["layout"])
-        model.load_state_dict(state_dict)
+        model.load_state_dict(node_state(state_dict, config["tree"], "root."))
         return model
 
     def nodes(self) -> Iterator[Node]:

@@ -33,32 +33,35 @@ from .files import atomic_file, one_line
 
 __all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "digest", "read_model_file", "write_model_file"]
 
-FORMAT_VERSION = 10
+FORMAT_VERSION = 11
 """Version of the model-file layout written by :meth:`facetorch.model.TalkingHead.save`.
 
-Version 10: the mouth map may be a convolution net (``mouth_map`` ``conv`` and ``map_dilations``
-in the speech config, its weights ``speech.net.*``; :mod:`facetorch.speech.mouth_net`); older
-files' maps are linear. Version 9: the speech model may read log mel energies (``speech.kind`` ``fbank``) and hold a
-mouth map (``speech.map_weight``, ``speech.map_bias``, ``context`` and ``n_mels`` in its
-config; :meth:`~facetorch.speech.speech_model.SpeechModel.with_mouth_map`); older files have
-none and give the PCA's b_S as before. Version 8: the plates' frames are stored as an H.264 stream (``plates.video``,
-``plates.packets``; :func:`facetorch.io.video.encode_frames`), not raw; the raw
-``plates.frames`` of versions 6 and 7 are encoded on loading. Version 7: the speech model holds
-the speaker's silence offset for CMN (``speech.silence_offset``, :mod:`facetorch.speech.cmn`);
-older files have none and keep plain CMN. Version 6: the model holds background plates
-(:attr:`facetorch.model.TalkingHead.plates`: stretches of the training video with their
-landmarks); older files have none and animate over the still background. Version 5: the MFCC
-analysis constants (window, mel filters, DCT) are no longer stored: they follow from the
-config, and older files' copies are ignored. Version 4: the speech model names its features
-(``speech.kind``: MFCCs, phone classes or both, :data:`~facetorch.speech.speech_model.SPEECH_KINDS`);
-files of versions 1–3 are MFCC models. Version 3: the dual HMM observes a mouth model of its own
+Version 11: the mouth node holds the variance per mode that the face leaves unexplained, measured on
+training frames (``hierarchy.root.subnodes.mouth.unexplained``,
+:func:`facetorch.animation.region.fit_noise`); older files have none, and the gradient parent fit
+estimates it from the two models as before. Version 10: the mouth map may be a convolution net
+(``mouth_map`` ``conv`` and ``map_dilations`` in the speech config, its weights ``speech.net.*``;
+:mod:`facetorch.speech.mouth_net`); older files' maps are linear. Version 9: the speech model may
+read log mel energies (``speech.kind`` ``fbank``) and hold a mouth map (``speech.map_weight``,
+``speech.map_bias``, ``context`` and ``n_mels`` in its config;
+:meth:`~facetorch.speech.speech_model.SpeechModel.with_mouth_map`); older files have none and give
+the PCA's b_S as before. Version 8: the plates' frames are stored as an H.264 stream
+(``plates.video``, ``plates.packets``; :func:`facetorch.io.video.encode_frames`), not raw; the raw
+``plates.frames`` of versions 6 and 7 are encoded on loading. Version 7: the speech model holds the
+speaker's silence offset for CMN (``speech.silence_offset``, :mod:`facetorch.speech.cmn`); older
+files have none and keep plain CMN. Version 6: the model holds background plates
+(:attr:`facetorch.model.TalkingHead.plates`: stretches of the training video with their landmarks);
+older files have none and animate over the still background. Version 5: the MFCC analysis constants
+(window, mel filters, DCT) are no longer stored: they follow from the config, and older files'
+copies are ignored. Version 4: the speech model names its features (``speech.kind``: MFCCs, phone
+classes or both, :data:`~facetorch.speech.speech_model.SPEECH_KINDS`); files of versions 1–3 are
+MFCC models. Version 3: the dual HMM observes a mouth model of its own
 (:attr:`facetorch.model.TalkingHead.observed`, the mouth low-passed), which older readers would
 ignore. Version 2: λS may observe b_S with its deltas (``speech_deltas``,
-:class:`~facetorch.speech.dual_hmm.DualHMM`). Version 1 and 2 files load and behave as before:
-their λA observed the hierarchy's mouth itself, and the number of deltas is read from λS's
-dimension."""
+:class:`~facetorch.speech.dual_hmm.DualHMM`). Version 1 and 2 files load and behave as before: their
+λA observed the hierarchy's mouth itself, and the number of deltas is read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11)
 """Model-file versions :func:`read_model_file` (and so :meth:`facetorch.model.TalkingHead.load`) reads."""
 
 
