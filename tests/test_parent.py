@@ -224,6 +224,9 @@ def test_measured_noise_is_each_frames_residual_brute_force():
         assert not torch.allclose(region.noise["leaf"], estimated[name]["leaf"])  # it replaced the estimate
         for term in ("lum", "shape", "hue", "sat"):  # the pixel terms keep the estimate
             torch.testing.assert_close(region.noise[term], estimated[name][term])
+    # the measurement is part of the model's state
+    loaded = Hierarchy.from_state(model.state_dict(), model.config)
+    assert torch.equal(loaded["mouth"].unexplained, model["mouth"].unexplained)
     # an evenly spaced subset measures nearly the same
     subset = copy.deepcopy(model)
     fit_noise(subset, corpus, max_frames=25)
