@@ -7,7 +7,8 @@ frames are rendered: at the face's mean pose over one still training frame (``ba
 the only one of model files older than version 6), or (``"video"``, the default with plates) on
 stretches of the training video played smoothly (:meth:`~facetorch.animation.plates.Plates.sequence`)
 at each plate's own pose (:func:`~facetorch.animation.plates.on_plates`), the face's colour matched
-to the plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``).
+to the plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``;
+beside it as far as the mouth matches the plate's, :func:`~facetorch.animation.plates.mouth_agreement`).
 ``Animation.mouth_landmarks`` (T, 20, 2) are points 48–67 of those. :func:`render_animation`
 streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job on paths (model and audio
 in; video and an ``.npz`` of the trajectories out, each atomic), a picklable top-level function.
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 
 from .animation.parent import ParentFit, fit_parent
-from .animation.plates import on_plates
+from .animation.plates import mouth_agreement, on_plates
 from .animation.render import render_chunks
 from .errors import InputError
 from .io.audio import stream_audio
@@ -213,6 +214,7 @@ def render_animation(
             blend="seam",
             detail=DETAIL_SIGMA,
             landmarks=anim.face_landmarks,
+            lower_detail=mouth_agreement(anim.face_landmarks, head.plates.landmarks[anim.plate_index]),
         )
     return render_chunks(
         head.hierarchy,

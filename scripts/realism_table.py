@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from facetorch.animation.plates import landmark_steps, on_plates
+from facetorch.animation.plates import landmark_steps, mouth_agreement, on_plates
 from facetorch.animation.render import render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
@@ -139,6 +139,7 @@ def reconstruct(model: Hierarchy, frames: torch.Tensor, landmarks: torch.Tensor,
         blend="seam",
         detail=DETAIL_SIGMA,
         landmarks=points,
+        lower_detail=mouth_agreement(points, landmarks),  # as the animation renders onto its plates
     )
     return torch.cat(list(chunks))
 

@@ -21,8 +21,16 @@ from facetorch.animation.blend import (
     ring_mask,
     seam_offsets,
 )
-from facetorch.animation.plates import STABLE_POINTS, Plates, landmark_steps, on_plates, plate_pose
-from facetorch.animation.render import _keep_mask, _texture_alpha, render_chunks
+from facetorch.animation.plates import (
+    MOUTH_AGREEMENT,
+    STABLE_POINTS,
+    Plates,
+    landmark_steps,
+    mouth_agreement,
+    on_plates,
+    plate_pose,
+)
+from facetorch.animation.render import LOWER_FACE, NEAR_MOUTH, _keep_mask, _texture_alpha, render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.shape import similarity
 from facetorch.appearance.warp import from_reference
@@ -162,7 +170,7 @@ def test_the_plate_sequence_has_no_jump(seed):
     assert plates.sequence(0).shape == (0,)
 
 
-def _on_own_plates(fitted, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _on_own_plates(fitted, chunk: int, lower_detail=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Every fixture frame rendered at its own parameters over the seam path, on itself as the plate:
     the frames (N, H, W, 3) uint8 and the face's landmarks placed on them (N, 68, 2)."""
     corpus, model, codes = fitted
@@ -179,6 +187,7 @@ def _on_own_plates(fitted, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
         detail=DETAIL_SIGMA,
         landmarks=points,
         chunk=chunk,
+        lower_detail=lower_detail,
     )
     return torch.cat(list(chunks)), points
 
@@ -275,7 +284,7 @@ def test_seam_offsets_equal_the_dense_average_pool_of_the_ring_difference():
     assert torch.equal(coarse[2], torch.zeros_like(coarse[2]))
 
 
-def _dense_seam_render(model, codes, plates, points, ring, sigma):
+def _dense_seam_render(model, codes, plates, points, ring, sigma, lower_detail=None):
     """The seam composite written densely over the batch's landmark box (the renderer's form before it
     finished each frame on its own box, read the ring sparsely and blurred only where the detail is kept)."""
     root = model.root
@@ -289,12 +298,15 @@ def _dense_seam_render(model, codes, plates, points, ring, sigma):
             texture.clamp(0, 1) * 255 + 0.5,
             _texture_alpha(root, 3.0).expand(n, -1, -1, -1),
             _keep_mask(root, 2.0 * ring).expand(n, -1, -1, -1),
+            _keep_mask(root, 2.0 * ring, LOWER_FACE + NEAR_MOUTH).expand(n, -1, -1, -1),
         ],
         1,
     )
     corner = torch.tensor([x0, y0], dtype=points.dtype)
     image = from_reference(rgba, points - corner, root.frame, (y1 - y0, x1 - x0))[0]
     colour, weight, keep = image[:, :3], image[:, 3:4], image[:, 4:5]
+    if lower_detail is not None:  # keep_upper + w (keep − keep_upper), frame by frame
+        keep = image[:, 5:6] + lower_detail[:, None, None, None] * (keep - image[:, 5:6])
     base = plates[:, y0:y1, x0:x1].permute(0, 3, 1, 2).float() + 0.5
     diff = base - colour
     inside = (weight > 0.5).float()
@@ -312,15 +324,48 @@ def _dense_seam_render(model, codes, plates, points, ring, sigma):
     return out
 
 
-def test_the_seam_path_equals_its_dense_form(fitted):
+@pytest.mark.parametrize("lower", [None, "ramp"])
+def test_the_seam_path_equals_its_dense_form(fitted, lower):
     corpus, model, codes = fitted
-    out, points = _on_own_plates(fitted, chunk=corpus.n_frames)  # one chunk
+    lower_detail = None if lower is None else torch.linspace(0, 1, corpus.n_frames)
+    out, points = _on_own_plates(fitted, chunk=corpus.n_frames, lower_detail=lower_detail)  # one chunk
     with torch.no_grad():
-        dense = _dense_seam_render(model, codes, corpus.frames, points, 3, DETAIL_SIGMA)
+        dense = _dense_seam_render(model, codes, corpus.frames, points, 3, DETAIL_SIGMA, lower_detail)
     # float32 sums in another order (and, on a frame's own box, the blur's replicated edge where the
     # weight is ~0): none differ on this fixture; on a 512 px model, 0.006 % of values by at most 3 levels
     d = (out.int() - dense.int()).abs()
     assert int(d.max()) <= 3 and float((d > 0).float().mean()) < 1e-3
+
+
+def test_lower_detail_only_changes_the_frame_beside_the_mouth(fitted):
+    corpus, model, _ = fitted
+    n, root = corpus.n_frames, model.root
+    kept, points = _on_own_plates(fitted, chunk=16)
+    full, _ = _on_own_plates(fitted, chunk=16, lower_detail=torch.ones(n))
+    none, _ = _on_own_plates(fitted, chunk=16, lower_detail=torch.zeros(n))
+    assert int((kept.int() - full.int()).abs().max()) <= 1  # 1: the detail kept as without the weights
+    # 0: the plate's detail leaves the zone between the nose base and the mouth, and only there
+    ring = 3
+    zone = _keep_mask(root, 2.0 * ring) - _keep_mask(root, 2.0 * ring, LOWER_FACE + NEAR_MOUTH)
+    beside = from_reference(zone.expand(n, -1, -1, -1), points, root.frame, corpus.size)[0][:, 0] > 1e-3
+    changed = (none.int() - kept.int()).abs().amax(-1) > 1
+    assert bool(changed.any()) and not bool((changed & ~beside).any())
+
+
+def test_mouth_agreement_is_one_on_the_plates_own_mouth_and_falls_with_distance():
+    plate = make_corpus(seconds=0.2, size=96, speaker=0, seed=0).landmarks[:1].float()
+    width = float((plate[0, 54] - plate[0, 48]).norm())
+    lo, hi = MOUTH_AGREEMENT
+    shifts = torch.tensor([0.0, 0.5 * lo, lo, 0.5 * (lo + hi), hi, 2 * hi]) * width
+    face = plate.repeat(len(shifts), 1, 1)
+    face[:, 54, 1] += shifts  # the right corner moved by the shift (straight down), the left by half of it
+    face[:, 48, 1] -= shifts / 2
+    got = mouth_agreement(face, plate.expand_as(face))
+    torch.testing.assert_close(got, torch.tensor([1.0, 1.0, 1.0, 0.5, 0.0, 0.0]), atol=1e-5, rtol=0)
+    other = face.clone()
+    other[:, :48] += 5.0  # the rest of the face and the other mouth points do not count
+    other[:, 55:68] += 5.0
+    torch.testing.assert_close(mouth_agreement(other, plate.expand_as(face)), got)
 
 
 @pytest.mark.parametrize(("size", "out"), [((5, 7), (23, 40)), ((31, 29), (307, 282)), ((4, 4), (4, 9))])

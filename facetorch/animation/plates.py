@@ -38,7 +38,17 @@ from ..errors import InputError
 from ..io.layout import IBUG68, mouth_opening
 from ..io.video import decode_frames, encode_frames
 
-__all__ = ["Plates", "STABLE_POINTS", "SNAP_WEIGHTS", "CUT_QUANTILE", "landmark_steps", "plate_pose", "on_plates"]
+__all__ = [
+    "Plates",
+    "STABLE_POINTS",
+    "SNAP_WEIGHTS",
+    "CUT_QUANTILE",
+    "MOUTH_AGREEMENT",
+    "landmark_steps",
+    "mouth_agreement",
+    "plate_pose",
+    "on_plates",
+]
 
 STABLE_POINTS = IBUG68.regions["brows"] + IBUG68.regions["nose"] + IBUG68.regions["eyes"]
 """iBUG-68 points the animation does not move (brows, nose, eyes): the pose is fitted on them."""
@@ -56,6 +66,35 @@ SNAP_WEIGHTS[list(STABLE_POINTS)] = 1.0
 SNAP_WEIGHTS[[0, 1, 2, 14, 15, 16]] = 1.0
 SNAP_WEIGHTS[[3, 13]] = 2 / 3
 SNAP_WEIGHTS[[4, 12]] = 1 / 3
+
+
+MOUTH_AGREEMENT = (0.08, 0.16)
+"""How far a rendered mouth corner (48 or 54) may lie from its plate's own, in plate mouth widths,
+before :func:`mouth_agreement` starts to fall from 1, and where it reaches 0."""
+
+
+def mouth_agreement(face: Tensor, plate: Tensor) -> Tensor:
+    """How far a rendered mouth matches its plate's own: (B, 68, 2), (B, 68, 2) image landmarks → (B,) in [0, 1].
+
+    From the farther of the two mouth corners (points 48 and 54) from the plate's, in the plate's
+    mouth widths: 1 up to ``MOUTH_AGREEMENT[0]``, 0 from ``MOUTH_AGREEMENT[1]`` on, a smoothstep
+    between. Where it is low the plate's expression (a smile's creases beside the corners) does
+    not belong to the face rendered into it.
+
+    Example:
+        >>> plate = torch.zeros(1, 68, 2); plate[:, 54, 0] = 100.0
+        >>> face = plate.clone(); face[:, 54, 0] += 20.0  # one corner 0.2 mouth widths out
+        >>> mouth_agreement(plate, plate).tolist(), mouth_agreement(face, plate).tolist()
+        ([1.0], [0.0])
+    """
+    check_shape(face, ["B", "68", "2"], "face")
+    check_shape(plate, [str(face.shape[0]), "68", "2"], "plate")
+    corners = [48, 54]
+    moved = torch.linalg.vector_norm(face[:, corners] - plate[:, corners], dim=-1).amax(-1)
+    width = torch.linalg.vector_norm(plate[:, 54] - plate[:, 48], dim=-1).clamp_min(1.0)
+    lo, hi = MOUTH_AGREEMENT
+    x = ((hi - moved / width) / (hi - lo)).clamp(0, 1)
+    return x * x * (3 - 2 * x)
 
 
 def landmark_steps(landmarks: Tensor) -> Tensor:

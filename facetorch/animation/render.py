@@ -102,22 +102,32 @@ class _Seam:
 
     ``ring``: px inside the outline where the colour difference is read (:func:`~facetorch.animation.blend.match_seam`);
     ``detail``: σ px of the frame's detail layer kept where ``keep`` (1, 1, P), at the node's
-    mask pixels — 1 outside the mouth and jaw of its reference frame — is 1 (0: no detail kept).
+    mask pixels — 1 outside the mouth and jaw of its reference frame — is 1 (0: no detail kept);
+    ``keep_upper`` (1, 1, P): the same, 1 outside the mouth, the jaw and the nose base
+    (:data:`LOWER_FACE`, :data:`NEAR_MOUTH`), the mask where a frame's ``lower_detail`` is 0.
     """
 
     ring: int
     detail: float
     keep: torch.Tensor
+    keep_upper: torch.Tensor
 
 
-def _keep_mask(node: Node, margin: float) -> torch.Tensor:
-    """(1, 1, h, w) 1 in the node's reference frame away from the lower face (mouth and lower jaw).
+LOWER_FACE = (*range(3, 14), *range(48, 68))
+"""iBUG-68 points whose convex hull is the lower face the animation moves: jaw 3–13 and the mouth."""
 
-    The lower face is the convex hull of the mouth (48–67) and jaw points 3–13 of the node's
-    mean shape, grown by ``margin`` px and blurred by σ = margin / 2.
+NEAR_MOUTH = tuple(range(31, 36))
+"""The nose base (31–35): with :data:`LOWER_FACE` its hull also holds the folds beside the mouth."""
+
+
+def _keep_mask(node: Node, margin: float, region: Sequence[int] = LOWER_FACE) -> torch.Tensor:
+    """(1, 1, h, w) 1 in the node's reference frame away from a region (the lower face).
+
+    The region is the convex hull of the iBUG-68 points ``region`` (those of the node) in its
+    mean shape, grown by ``margin`` px and blurred by σ = margin / 2; all 1 if it has none.
     """
     frame = node.frame
-    lower = [i for i in (*range(3, 14), *range(48, 68)) if bool((node.indices == i).any())]
+    lower = [i for i in region if bool((node.indices == i).any())]
     if not lower:
         return torch.ones(1, 1, *frame.size)
     points = frame.points[node.positions(lower)].double()
@@ -171,6 +181,7 @@ def _paint(
     alpha: torch.Tensor,
     landmarks: torch.Tensor,
     seam: _Seam | None = None,
+    lower_detail: torch.Tensor | None = None,
 ) -> None:
     """Blend a node's texture and alpha, warped to ``landmarks``, into ``canvas``.
 
@@ -185,7 +196,9 @@ def _paint(
     the batch's result). With ``seam``, the face's colour is first matched to ``under`` along
     its outline (:func:`~facetorch.animation.blend.match_seam`, on the batch's crop) and, away
     from the lower face, its detail replaced by ``under``'s (:func:`_seam_blend`), a frame at a
-    time on its own landmarks' box (which keeps a frame's working set in cache).
+    time on its own landmarks' box (which keeps a frame's working set in cache); ``lower_detail``
+    (B,) in [0, 1] (None: 1) is how much of it is kept beside the mouth: the keep mask is
+    ``keep_upper + w · (keep − keep_upper)`` (:class:`_Seam`), mixed before the warp.
     """
     height, width = canvas.shape[1:3]
     points = landmarks.detach()
@@ -203,7 +216,12 @@ def _paint(
         n = texture[part].shape[0]
         channels = [texture[part].clamp(0, 1).mul_(255), alpha.to(texture.dtype).expand(n, -1, -1)]
         if seam is not None:
-            channels.append(seam.keep.to(texture.dtype).expand(n, -1, -1))
+            keep = (
+                seam.keep
+                if lower_detail is None
+                else torch.lerp(seam.keep_upper, seam.keep, lower_detail[part, None, None])
+            )
+            channels.append(keep.to(texture.dtype).expand(n, -1, -1))
         rgba = node.frame.unvectorize(torch.cat(channels, 1))
         image, _ = from_reference(rgba, landmarks[part].to(texture.dtype) - corner, node.frame, (y1 - y0, x1 - x0))
         colour, weight = image[:, :3], image[:, 3:4]
@@ -282,8 +300,13 @@ class _Renderer:
         if not (math.isfinite(detail) and detail >= 0):
             raise InputError(f"detail must be a non-negative number of pixels, got {detail}")
         ring = max(int(round(feather)), 1) if math.isfinite(feather) else 1
-        keep = self.node.frame.vectorize(_keep_mask(self.node, 2.0 * ring)) if blend == "seam" else None
-        self.seam = None if keep is None else _Seam(ring, detail, keep)
+        self.seam = None
+        if blend == "seam":
+            keep, keep_upper = (
+                self.node.frame.vectorize(_keep_mask(self.node, 2.0 * ring, region))
+                for region in (LOWER_FACE, LOWER_FACE + NEAR_MOUTH)
+            )
+            self.seam = _Seam(ring, detail, keep, keep_upper)
         self.leaves = dict(leaves or {})
         self.regions = {}
         for name in self.leaves:
@@ -305,6 +328,7 @@ class _Renderer:
         translation: torch.Tensor | None,
         index: torch.Tensor | None = None,
         points: torch.Tensor | None = None,
+        lower_detail: torch.Tensor | None = None,
     ) -> torch.Tensor:
         node = self.node
         c, b_hue, b_sat = (p[part] if p is not None else None for p in params)
@@ -323,6 +347,7 @@ class _Renderer:
                 self.alpha,
                 node.place(shape, *pose) if points is None else points[part],
                 self.seam,
+                None if lower_detail is None else lower_detail[part],
             )
             for name, region in self.regions.items():
                 leaf_params = region.leaf.check_parameters(
@@ -372,6 +397,7 @@ def render_chunks(
     blend: Literal["alpha", "seam"] = "alpha",
     detail: float = 0.0,
     landmarks: torch.Tensor | None = None,
+    lower_detail: torch.Tensor | None = None,
 ) -> Iterator[torch.Tensor]:
     """Render frames a chunk at a time (for :func:`facetorch.io.video.write_video`).
 
@@ -398,6 +424,10 @@ def render_chunks(
             face's away from the mouth and lower jaw (:func:`facetorch.animation.blend.detail_layer`; 0: none).
         landmarks: (T, N, 2) image points to render the node at, instead of its shape placed
             by the pose (which still places the leaves), e.g. from :func:`facetorch.animation.plates.on_plates`.
+        lower_detail: (T,) in [0, 1], with ``detail``: how much of the background's detail is kept
+            beside the mouth, between it and the nose base (None: all, as elsewhere away from the
+            mouth and jaw; 0: none), e.g. :func:`facetorch.animation.plates.mouth_agreement` of the
+            face and its plate, so that a plate's smile lines stay off a face that does not smile.
 
     Yields:
         (t, H, W, 3) uint8 frames, t ≤ chunk, in order; the same for any ``workers``.
@@ -428,9 +458,13 @@ def render_chunks(
     renderer = _Renderer(model, leaves, feather, blend, detail)
     if landmarks is not None:
         check_shape(landmarks, [str(n_frames), str(renderer.node.n_points), "2"], "landmarks")
+    if lower_detail is not None:
+        check_shape(lower_detail, [str(n_frames)], "lower_detail")
     parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)] or [slice(0, 0)]
     chunks = _ordered_map(
-        lambda part: renderer(part, (c, b_hue, b_sat), background, rotation, translation, background_index, landmarks),
+        lambda part: renderer(
+            part, (c, b_hue, b_sat), background, rotation, translation, background_index, landmarks, lower_detail
+        ),
         parts,
         workers,
     )
