@@ -157,5 +157,8 @@ def test_bad_input(fitted):
         render_frames(model, c, b_hue, b_sat, corpus.frames[0], feather=-1.0)
     with pytest.raises(InputError, match="workers"):
         next(render_chunks(model, c, b_hue, b_sat, corpus.frames[0], workers=0))
+    for weights in (torch.full((c.shape[0],), 1.5), torch.full((c.shape[0],), float("nan")), torch.ones(3)):
+        with pytest.raises(InputError, match="lower_detail"):
+            next(render_chunks(model, c, b_hue, b_sat, corpus.frames[0], blend="seam", lower_detail=weights))
     with pytest.raises(InputError, match="NaN"):  # a worker's error reaches the caller
         list(render_chunks(model, c.clone().fill_(float("nan")), b_hue, b_sat, corpus.frames[0], chunk=8, workers=2))

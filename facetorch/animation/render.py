@@ -460,6 +460,8 @@ def render_chunks(
         check_shape(landmarks, [str(n_frames), str(renderer.node.n_points), "2"], "landmarks")
     if lower_detail is not None:
         check_shape(lower_detail, [str(n_frames)], "lower_detail")
+        if n_frames and not bool(((lower_detail >= 0) & (lower_detail <= 1)).all()):
+            raise InputError("lower_detail must lie in [0, 1] (NaN does not)")
     parts = [slice(start, start + chunk) for start in range(0, n_frames, chunk)] or [slice(0, 0)]
     chunks = _ordered_map(
         lambda part: renderer(
