@@ -341,7 +341,7 @@ def test_lower_detail_only_changes_the_frame_beside_the_mouth(fitted):
     corpus, model, _ = fitted
     n, root = corpus.n_frames, model.root
     kept, points = _on_own_plates(fitted, chunk=16)
-    full, _ = _on_own_plates(fitted, chunk=16, lower_detail=torch.ones(n))
+    full, _ = _on_own_plates(fitted, chunk=16, lower_detail=torch.ones(n, dtype=torch.float64))  # any float dtype
     none, _ = _on_own_plates(fitted, chunk=16, lower_detail=torch.zeros(n))
     assert int((kept.int() - full.int()).abs().max()) <= 1  # 1: the detail kept as without the weights
     # 0: the plate's detail leaves the zone between the nose base and the mouth, and only there

@@ -219,7 +219,7 @@ def _paint(
             keep = (
                 seam.keep
                 if lower_detail is None
-                else torch.lerp(seam.keep_upper, seam.keep, lower_detail[part, None, None])
+                else torch.lerp(seam.keep_upper, seam.keep, lower_detail[part, None, None].to(seam.keep.dtype))
             )
             channels.append(keep.to(texture.dtype).expand(n, -1, -1))
         rgba = node.frame.unvectorize(torch.cat(channels, 1))
