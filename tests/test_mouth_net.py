@@ -13,7 +13,7 @@ from facetorch.core.pca import PCA
 from facetorch.core.ridge import RidgeRegression, context_stack
 from facetorch.errors import FitError, InputError
 from facetorch.speech.features import n_speech_frames
-from facetorch.speech.mouth_net import EPOCHS, STEPS, ConvMouthMap
+from facetorch.speech.mouth_net import EPOCHS, STEPS, ConvMouthMap, band_mask
 from facetorch.speech.speech_model import SpeechModel
 
 SR = 32000
@@ -132,11 +132,11 @@ def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> N
         SpeechModel(PCA.empty(), kind="fbank", mouth_map="mlp")
 
 
-@pytest.mark.parametrize(("n_runs", "epochs"), [(3, 100), (12, 67), (40, 30)])
+@pytest.mark.parametrize(("n_runs", "epochs"), [(3, 300), (12, 200), (40, 60), (160, 30)])
 def test_conv_map_trains_more_epochs_on_fewer_runs(n_runs: int, epochs: int) -> None:
-    # STEPS = 200 steps of 4 runs, within 30–100 epochs: 1 step an epoch → 100 epochs (capped),
-    # 3 → 67, 10 → 30 (at least); the default is then that many explicit epochs, bit for bit
-    assert (EPOCHS, STEPS) == ((30, 100), 200)
+    # STEPS = 600 steps of 4 runs, within 30–300 epochs: 1 step an epoch → 300 epochs (capped),
+    # 3 → 200, 10 → 60, 40 → 30 (at least); the default is then that many explicit epochs, bit for bit
+    assert (EPOCHS, STEPS) == ((30, 300), 600)
     b = _speech(n_runs, 12, seed=3)
     mouths = [_mouth(r, 0) for r in b]
     default, explicit = (ConvMouthMap.fit(b, mouths, 0, width=4, epochs=e) for e in (None, epochs))
@@ -144,3 +144,34 @@ def test_conv_map_trains_more_epochs_on_fewer_runs(n_runs: int, epochs: int) -> 
         assert torch.equal(value, explicit.state_dict()[name]), name
     with pytest.raises(InputError, match="epochs"):
         ConvMouthMap.fit(b, mouths, 0, epochs=0)
+
+
+def test_band_mask_zeroes_whole_bands_with_the_chances_counted_by_hand() -> None:
+    k, width, n = 7, 3, 20000
+    x = torch.randn(n, 2, k, generator=torch.Generator().manual_seed(0)) + 10  # no zero but the masked
+    one = band_mask(x, width, 1, torch.Generator().manual_seed(1))
+    zero = one == 0
+    assert torch.equal(zero[:, 0], zero[:, 1])  # the same coordinates at every frame
+    assert torch.equal(one[~zero], x[~zero])  # the rest untouched
+    runs = zero[:, 0].int().diff(dim=1, prepend=torch.zeros(n, 1, dtype=torch.int)).clamp(min=0).sum(1)
+    assert int(runs.max()) == 1 and int(zero[:, 0].sum(1).max()) == width  # one band, at most `width` wide
+    # P(coordinate j masked) = Σ_w 1/(width+1) · #{first ∈ [0, k−w] : first ≤ j < first + w} / (k − w + 1)
+    chance = torch.tensor(
+        [
+            sum(sum(f <= j < f + w for f in range(k - w + 1)) / (k - w + 1) for w in range(width + 1)) / (width + 1)
+            for j in range(k)
+        ]
+    )
+    assert torch.allclose(zero[:, 0].double().mean(0), chance.double(), atol=0.015)  # 4 SE at n = 20 000
+    two = band_mask(x, width, 2, torch.Generator().manual_seed(1)) == 0
+    assert torch.allclose(two[:, 0].double().mean(0), 1 - (1 - chance.double()) ** 2, atol=0.015)  # independent bands
+    assert band_mask(x, 0, 2) is x and band_mask(x, 3, 0) is x
+    again = band_mask(x, width, 1, torch.Generator().manual_seed(1))
+    assert torch.equal(again, one)  # seeded
+
+
+def test_conv_map_refuses_bands_it_cannot_mask() -> None:
+    b = _speech(2, 12, seed=3)
+    for kwargs in ({"band": 1.0}, {"band": -0.1}, {"bands": -1}):
+        with pytest.raises(InputError, match="band"):
+            ConvMouthMap.fit(b, b, 0, **kwargs)

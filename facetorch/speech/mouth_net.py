@@ -6,9 +6,9 @@ predicts the mouth parameters c of every frame (B, T, m): the standardised frame
 kernel 3 and dilations :data:`DILATIONS` (±15 frames, ±0.3 s, at 50 Hz; ``norm`` normalises each
 frame over its channels), then a 1×1 convolution to m. Every layer is zeroed beyond each clip's
 length, so a padded batch reads as its clips one by one. :meth:`ConvMouthMap.fit` trains it with
-AdamW on runs of paired frames (mean squared error of c, input noise, dropout, every run in
-every epoch, more epochs for fewer runs: :data:`EPOCHS`, :data:`STEPS`), seeded: the same runs
-and seed give the same bits. Its weights live in buffers
+AdamW on runs of paired frames (mean squared error of c, input noise, masked bands of the input
+(:func:`band_mask`), dropout, every run in every epoch, more epochs for fewer runs:
+:data:`EPOCHS`, :data:`STEPS`), seeded: the same runs and seed give the same bits. Its weights live in buffers
 (:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
 
 Example:
@@ -36,16 +36,20 @@ from ..core.threads import one_thread
 from ..errors import FitError, InputError
 from .cmn import frame_mask
 
-__all__ = ["DILATIONS", "EPOCHS", "STEPS", "WIDTH", "ConvMouthMap"]
+__all__ = ["BAND", "BANDS", "DILATIONS", "EPOCHS", "STEPS", "WIDTH", "ConvMouthMap", "band_mask"]
 
 DILATIONS = (1, 2, 4, 8)
 """Dilations of the residual blocks (kernel 3): a receptive field of ±15 frames."""
 WIDTH = 64
 """Channels of the hidden layers."""
-EPOCHS = (30, 100)
+EPOCHS = (30, 300)
 """The fewest and the most passes over the training runs."""
-STEPS = 200
+STEPS = 600
 """Optimiser steps the passes are to reach, within :data:`EPOCHS`."""
+BAND = 0.3
+"""Widest masked band in training, as a fraction of the input's coordinates (:func:`band_mask`)."""
+BANDS = 2
+"""Masked bands per training piece and step."""
 _KERNEL = 3
 _SEGMENT = 256
 """Training runs longer than this are cut into about equal pieces of at most this many frames."""
@@ -115,20 +119,25 @@ class ConvMouthMap(BufferModule):
         weight_decay: float = 1e-2,
         dropout: float = 0.1,
         noise: float = 0.1,
+        band: float = BAND,
+        bands: int = BANDS,
     ) -> ConvMouthMap:
         """Train on runs of speech frames (T_i, K) and the same frames' mouths (T_i, m), c(t) ↔ b(t + lag).
 
         The output at frame t + lag is trained to the mouth of frame t (frames before ``lag``
         have no target). Targets are c less its mean over one common scale (the root mean
         variance), so each component counts by its variance. Runs longer than 256 frames are cut
-        into about equal pieces; every piece is trained on in every epoch, in a shuffled order, and
-        the last weights are kept. ``epochs`` None: enough for :data:`STEPS` steps of ``batch``
+        into about equal pieces; every piece is trained on in every epoch, in a shuffled order,
+        with Gaussian noise of SD ``noise`` on its standardised input and ``bands`` bands of up to
+        ``band`` × K consecutive input coordinates masked (:func:`band_mask`), and the last
+        weights are kept. ``epochs`` None: enough for :data:`STEPS` steps of ``batch``
         pieces, within :data:`EPOCHS`. Deterministic for a seed (its own generator: the global
         random state is neither used nor changed). Trained on one intra-op thread
         (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
 
         Raises:
-            InputError: runs that do not pair up, ``epochs`` < 1.
+            InputError: runs that do not pair up, ``epochs`` < 1, ``band`` outside [0, 1),
+                ``bands`` < 0.
             FitError: no run longer than the lag.
         """
         if len(speech_runs) != len(mouth_runs) or any(
@@ -137,6 +146,8 @@ class ConvMouthMap(BufferModule):
             raise InputError("speech_runs and mouth_runs must be runs of the same frames")
         if epochs is not None and epochs < 1:
             raise InputError(f"epochs must be a positive number of passes, got {epochs}")
+        if not 0 <= band < 1 or bands < 0:
+            raise InputError(f"band must be in [0, 1) and bands ≥ 0, got band={band}, bands={bands}")
         xs, ys = [], []
         for s, c in zip(speech_runs, mouth_runs, strict=True):
             if s.shape[0] <= lag:
@@ -166,7 +177,9 @@ class ConvMouthMap(BufferModule):
         for _ in range(epochs):
             for at in torch.randperm(len(xs), generator=g).split(batch):
                 mask = frame_mask(x[at], lengths[at])
-                xb = x[at] + noise * torch.randn(x[at].shape, generator=g)
+                xb = band_mask(
+                    x[at] + noise * torch.randn(x[at].shape, generator=g), round(band * x.shape[2]), bands, g
+                )
                 err = _error(_net(xb, weights, net.dilations, mask, dropout, g), y[at], has[at])
                 opt.zero_grad()
                 err.backward()
@@ -174,6 +187,32 @@ class ConvMouthMap(BufferModule):
         for name, value in weights.items():
             setattr(net, name, value.detach().clone())
         return net
+
+
+def band_mask(x: Tensor, width: int, bands: int = 1, generator: torch.Generator | None = None) -> Tensor:
+    """(B, T, K) standardised frames with ``bands`` random bands of consecutive coordinates zeroed, per sequence.
+
+    SpecAugment's frequency masking over the coordinates of each frame: for each sequence and
+    band, a width w uniform in {0, …, ``width``} and a first coordinate uniform in
+    {0, …, K − w}; coordinates [first, first + w) are set to 0 (their mean, for standardised
+    input) at every frame of that sequence. Bands may overlap. ``width`` or ``bands`` 0: ``x``.
+
+    Example:
+        >>> x = band_mask(torch.ones(2, 5, 10), 3, generator=torch.Generator().manual_seed(0))
+        >>> x.shape, bool((x == x[:, :1]).all())  # the same coordinates at every frame
+        (torch.Size([2, 5, 10]), True)
+    """
+    check_shape(x, ["B", "T", "K"], "frames")
+    if width <= 0 or bands <= 0:
+        return x
+    k = x.shape[2]
+    at = torch.arange(k)
+    masked = torch.zeros(x.shape[0], k, dtype=torch.bool)
+    for _ in range(bands):
+        w = torch.randint(0, min(width, k) + 1, (x.shape[0],), generator=generator)
+        first = (torch.rand(x.shape[0], generator=generator) * (k - w + 1)).long()
+        masked |= (at >= first[:, None]) & (at < (first + w)[:, None])
+    return x.masked_fill(masked[:, None, :], 0.0)
 
 
 def _net(
