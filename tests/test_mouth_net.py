@@ -13,7 +13,7 @@ from facetorch.core.pca import PCA
 from facetorch.core.ridge import RidgeRegression, context_stack
 from facetorch.errors import FitError, InputError
 from facetorch.speech.features import n_speech_frames
-from facetorch.speech.mouth_net import EPOCHS, STEPS, ConvMouthMap, band_mask
+from facetorch.speech.mouth_net import PLAIN, REGULARISED, REGULARISED_FROM, ConvMouthMap, Training, band_mask
 from facetorch.speech.speech_model import SpeechModel
 
 SR = 32000
@@ -132,11 +132,11 @@ def test_speech_model_with_a_conv_map_batches_streams_and_round_trips(real) -> N
         SpeechModel(PCA.empty(), kind="fbank", mouth_map="mlp")
 
 
-@pytest.mark.parametrize(("n_runs", "epochs"), [(3, 300), (12, 200), (40, 60), (160, 30)])
+@pytest.mark.parametrize(("n_runs", "epochs"), [(3, 100), (12, 67), (40, 30)])
 def test_conv_map_trains_more_epochs_on_fewer_runs(n_runs: int, epochs: int) -> None:
-    # STEPS = 600 steps of 4 runs, within 30–300 epochs: 1 step an epoch → 300 epochs (capped),
-    # 3 → 200, 10 → 60, 40 → 30 (at least); the default is then that many explicit epochs, bit for bit
-    assert (EPOCHS, STEPS) == ((30, 300), 600)
+    # PLAIN: 200 steps of 4 runs, within 30–100 epochs: 1 step an epoch → 100 epochs (capped),
+    # 3 → 67, 10 → 30 (at least); the default is then that many explicit epochs, bit for bit
+    assert PLAIN == Training(band=0.0, members=1, steps=200, epochs=(30, 100))
     b = _speech(n_runs, 12, seed=3)
     mouths = [_mouth(r, 0) for r in b]
     default, explicit = (ConvMouthMap.fit(b, mouths, 0, width=4, epochs=e) for e in (None, epochs))
@@ -170,8 +170,53 @@ def test_band_mask_zeroes_whole_bands_with_the_chances_counted_by_hand() -> None
     assert torch.equal(again, one)  # seeded
 
 
-def test_conv_map_refuses_bands_it_cannot_mask() -> None:
+def test_conv_map_refuses_bands_and_members_it_cannot_train() -> None:
     b = _speech(2, 12, seed=3)
-    for kwargs in ({"band": 1.0}, {"band": -0.1}, {"bands": -1}):
-        with pytest.raises(InputError, match="band"):
+    for kwargs in ({"band": 1.0}, {"band": -0.1}, {"bands": -1}, {"members": 0}):
+        with pytest.raises(InputError, match="band|members"):
             ConvMouthMap.fit(b, b, 0, **kwargs)
+
+
+def test_an_ensemble_is_the_mean_of_its_members_trained_alone() -> None:
+    b = _speech(6, 40, seed=5, k=10)
+    mouths = [_mouth(r, 1) for r in b]
+    kwargs = {"width": 8, "epochs": 4, "band": 0.3}
+    both = ConvMouthMap.fit(b, mouths, 1, seed=7, members=2, **kwargs)
+    alone = [ConvMouthMap.fit(b, mouths, 1, seed=s, members=1, **kwargs) for s in (7, 1007)]
+    assert both.members == 2 and all(net.members == 1 for net in alone)
+    for name, value in both.state_dict().items():  # member e is the net of seed + 1000 e, bit for bit
+        expected = (
+            torch.cat([net.state_dict()[name] for net in alone]) if value.dim() > 1 else alone[0].state_dict()[name]
+        )
+        assert torch.equal(value, expected), name
+    with torch.no_grad():
+        batch = torch.stack(b)
+        mean = (alone[0](batch) + alone[1](batch)) / 2
+        torch.testing.assert_close(both(batch), mean)
+        short = b[1][:25]
+        padded = both(torch.stack([b[0], torch.nn.functional.pad(short, (0, 0, 0, 15))]), torch.tensor([40, 25]))
+        torch.testing.assert_close(padded[1, :25], both(short[None])[0])
+        assert torch.equal(padded[1, 25:], torch.zeros(15, 2))
+
+
+def test_nets_are_regularised_by_the_data_and_old_states_load_as_one_net() -> None:
+    assert (REGULARISED, REGULARISED_FROM) == (Training(band=0.3, members=2, steps=600, epochs=(30, 300)), 1500)
+    few, many = _speech(2, 100, seed=6, k=10), _speech(8, 188, seed=6, k=10)  # 200 and 1504 targets
+    # many: 8 runs, 2 steps an epoch → 300 epochs (600 steps); few: 1 step → 100 (PLAIN's cap)
+    for runs, schedule, epochs in ((few, PLAIN, 100), (many, REGULARISED, 300)):
+        mouths = [_mouth(r, 0) for r in runs]
+        default = ConvMouthMap.fit(runs, mouths, 0, width=2, dilations=(1,))
+        explicit = ConvMouthMap.fit(
+            runs, mouths, 0, width=2, dilations=(1,), epochs=epochs, band=schedule.band, members=schedule.members
+        )
+        assert default.members == schedule.members
+        for name, value in default.state_dict().items():
+            assert torch.equal(value, explicit.state_dict()[name]), name
+    net = ConvMouthMap.fit(few, [_mouth(r, 0) for r in few], 0, width=4, epochs=2)
+    old = {k: v[0] if k.endswith(("_weight", "_bias")) else v for k, v in net.state_dict().items()}  # format 11
+    assert old["in_weight"].dim() == 2
+    restored = ConvMouthMap(**net.config)
+    restored.load_state_dict(old)
+    assert restored.members == 1
+    with torch.no_grad():
+        assert torch.equal(restored(few[0][None]), net(few[0][None]))

@@ -6,10 +6,11 @@ predicts the mouth parameters c of every frame (B, T, m): the standardised frame
 kernel 3 and dilations :data:`DILATIONS` (±15 frames, ±0.3 s, at 50 Hz; ``norm`` normalises each
 frame over its channels), then a 1×1 convolution to m. Every layer is zeroed beyond each clip's
 length, so a padded batch reads as its clips one by one. :meth:`ConvMouthMap.fit` trains it with
-AdamW on runs of paired frames (mean squared error of c, input noise, masked bands of the input
-(:func:`band_mask`), dropout, every run in every epoch, more epochs for fewer runs:
-:data:`EPOCHS`, :data:`STEPS`), seeded: the same runs and seed give the same bits. Its weights live in buffers
-(:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
+AdamW on runs of paired frames (mean squared error of c, input noise, dropout, every run in every
+epoch, more epochs for fewer runs: :data:`PLAIN`); from :data:`REGULARISED_FROM` frames on, with
+masked bands of the input (:func:`band_mask`), longer, and as two nets of other seeds whose
+predictions are averaged (:data:`REGULARISED`). Seeded: the same runs and seed give the same bits. Its
+weights live in buffers (:class:`~facetorch.core.buffers.BufferModule`), as every fitted model's.
 
 Example:
     >>> import torch
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -36,18 +38,47 @@ from ..core.threads import one_thread
 from ..errors import FitError, InputError
 from .cmn import frame_mask
 
-__all__ = ["BAND", "BANDS", "DILATIONS", "EPOCHS", "STEPS", "WIDTH", "ConvMouthMap", "band_mask"]
+__all__ = [
+    "BANDS",
+    "DILATIONS",
+    "PLAIN",
+    "REGULARISED",
+    "REGULARISED_FROM",
+    "WIDTH",
+    "ConvMouthMap",
+    "Training",
+    "band_mask",
+]
 
 DILATIONS = (1, 2, 4, 8)
 """Dilations of the residual blocks (kernel 3): a receptive field of ±15 frames."""
 WIDTH = 64
 """Channels of the hidden layers."""
-EPOCHS = (30, 300)
-"""The fewest and the most passes over the training runs."""
-STEPS = 600
-"""Optimiser steps the passes are to reach, within :data:`EPOCHS`."""
-BAND = 0.3
-"""Widest masked band in training, as a fraction of the input's coordinates (:func:`band_mask`)."""
+
+
+class Training(NamedTuple):
+    """How the nets are trained: masked bands (:func:`band_mask`), members, and how long.
+
+    Attributes:
+        band: widest masked band, as a fraction of the input's coordinates (0: none).
+        members: nets of other seeds whose predictions are averaged.
+        steps: optimiser steps the passes are to reach, within ``epochs``.
+        epochs: the fewest and the most passes over the training runs.
+    """
+
+    band: float
+    members: int
+    steps: int
+    epochs: tuple[int, int]
+
+
+PLAIN = Training(band=0.0, members=1, steps=200, epochs=(30, 100))
+"""Training on few frames: one net, no masked bands."""
+REGULARISED = Training(band=0.3, members=2, steps=600, epochs=(30, 300))
+"""Training from :data:`REGULARISED_FROM` frames: two masked bands of up to 30 %, two nets, more steps
+(masked input is learnt slower)."""
+REGULARISED_FROM = 1500
+"""Frames with a target (30 s at 50 Hz) from which :meth:`ConvMouthMap.fit` trains as :data:`REGULARISED`."""
 BANDS = 2
 """Masked bands per training piece and step."""
 _KERNEL = 3
@@ -58,13 +89,15 @@ _WEIGHTS = ("in_weight", "in_bias", "conv_weight", "conv_bias", "norm_weight", "
 
 
 class ConvMouthMap(BufferModule):
-    """Speech frames (B, T, K) → predicted mouth parameters (B, T, m), a dilated convolution net.
+    """Speech frames (B, T, K) → predicted mouth parameters (B, T, m): dilated convolution nets, averaged.
 
-    Build it with :meth:`fit`; ``ConvMouthMap(dilations=...)`` is an empty one that
-    ``load_state_dict`` fills. Buffers: ``in_mean``, ``in_std`` (K,) and ``out_mean``,
-    ``out_scale`` (m,) standardise the input and scale the output; ``in_weight`` (W, K),
-    ``conv_weight`` (L, W, W, 3), ``norm_weight`` (L, W), ``out_weight`` (m, W) and their biases
-    are the layers'.
+    An ensemble of E nets of one architecture (E = 1: one net), each trained alone with its own
+    seed; the prediction is their mean. Build it with :meth:`fit`; ``ConvMouthMap(dilations=...)``
+    is an empty one that ``load_state_dict`` fills (a state of format 11 or older, one net
+    without the member axis, loads as E = 1). Buffers: ``in_mean``, ``in_std`` (K,) and
+    ``out_mean``, ``out_scale`` (m,) standardise the input and scale the output; ``in_weight``
+    (E, W, K), ``conv_weight`` (E, L, W, W, 3), ``norm_weight`` (E, L, W), ``out_weight`` (E, m,
+    W) and their biases are the members' layers.
 
     Args:
         dilations: the residual blocks' dilations (their number L is fixed by the state).
@@ -87,9 +120,20 @@ class ConvMouthMap(BufferModule):
         return sum(self.dilations) * (_KERNEL - 1) // 2
 
     @property
+    def members(self) -> int:
+        """The number E of nets averaged."""
+        return self.in_weight.shape[0]
+
+    @property
     def config(self) -> dict:
         """JSON-able constructor arguments."""
         return {"dilations": list(self.dilations)}
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args, **kwargs) -> None:
+        if state_dict.get(prefix + "in_weight", torch.zeros(0, 0, 0)).dim() == 2:  # one net, format ≤ 11
+            for name in _WEIGHTS:
+                state_dict[prefix + name] = state_dict[prefix + name][None]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, b: Tensor, lengths: Tensor | None = None) -> Tensor:
         """(B, T, K) speech frames → (B, T, m) predicted mouths; ``lengths``: (B,) valid frames or None.
@@ -99,9 +143,11 @@ class ConvMouthMap(BufferModule):
         """
         check_shape(b, ["B", "T", str(self.in_mean.shape[0])], "speech frames")
         x = (b - self.in_mean) / self.in_std
-        weights = {name: getattr(self, name) for name in _WEIGHTS}
         mask = frame_mask(b, lengths)
-        return (_net(x, weights, self.dilations, mask) * self.out_scale + self.out_mean) * mask[..., None]
+        out = _net(x, {name: getattr(self, name)[0] for name in _WEIGHTS}, self.dilations, mask)
+        for e in range(1, self.members):
+            out = out + _net(x, {name: getattr(self, name)[e] for name in _WEIGHTS}, self.dilations, mask)
+        return (out / self.members * self.out_scale + self.out_mean) * mask[..., None]
 
     @classmethod
     @one_thread()
@@ -119,8 +165,9 @@ class ConvMouthMap(BufferModule):
         weight_decay: float = 1e-2,
         dropout: float = 0.1,
         noise: float = 0.1,
-        band: float = BAND,
+        band: float | None = None,
         bands: int = BANDS,
+        members: int | None = None,
     ) -> ConvMouthMap:
         """Train on runs of speech frames (T_i, K) and the same frames' mouths (T_i, m), c(t) ↔ b(t + lag).
 
@@ -130,14 +177,16 @@ class ConvMouthMap(BufferModule):
         into about equal pieces; every piece is trained on in every epoch, in a shuffled order,
         with Gaussian noise of SD ``noise`` on its standardised input and ``bands`` bands of up to
         ``band`` × K consecutive input coordinates masked (:func:`band_mask`), and the last
-        weights are kept. ``epochs`` None: enough for :data:`STEPS` steps of ``batch``
-        pieces, within :data:`EPOCHS`. Deterministic for a seed (its own generator: the global
-        random state is neither used nor changed). Trained on one intra-op thread
-        (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
+        weights are kept. Member e is trained so with seed ``seed + 1000 e``. The schedule is
+        by the data: :data:`REGULARISED` from :data:`REGULARISED_FROM` frames with a target, else
+        :data:`PLAIN`; ``band``, ``members`` and ``epochs`` None take its values (``epochs``:
+        enough for its steps of ``batch`` pieces, within its epochs). Deterministic for a seed (its
+        own generators: the global random state is neither used nor changed). Trained on one
+        intra-op thread (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
 
         Raises:
             InputError: runs that do not pair up, ``epochs`` < 1, ``band`` outside [0, 1),
-                ``bands`` < 0.
+                ``bands`` < 0, ``members`` < 1.
             FitError: no run longer than the lag.
         """
         if len(speech_runs) != len(mouth_runs) or any(
@@ -146,8 +195,10 @@ class ConvMouthMap(BufferModule):
             raise InputError("speech_runs and mouth_runs must be runs of the same frames")
         if epochs is not None and epochs < 1:
             raise InputError(f"epochs must be a positive number of passes, got {epochs}")
-        if not 0 <= band < 1 or bands < 0:
+        if (band is not None and not 0 <= band < 1) or bands < 0:
             raise InputError(f"band must be in [0, 1) and bands ≥ 0, got band={band}, bands={bands}")
+        if members is not None and members < 1:
+            raise InputError(f"members must be at least 1 net, got {members}")
         xs, ys = [], []
         for s, c in zip(speech_runs, mouth_runs, strict=True):
             if s.shape[0] <= lag:
@@ -160,33 +211,60 @@ class ConvMouthMap(BufferModule):
             raise FitError(f"no training run is longer than the audio-visual lag of {lag} frames")
         x_all, y_all = torch.cat(xs), torch.cat(ys)
         y_all = y_all[~y_all.isnan().any(1)]
-        g = torch.Generator().manual_seed(seed)
+        schedule = REGULARISED if y_all.shape[0] >= REGULARISED_FROM else PLAIN
+        band = schedule.band if band is None else band
+        members = schedule.members if members is None else members
         net = cls(dilations)
         net.in_mean, net.in_std = x_all.mean(0), x_all.std(0).clamp_min(1e-6)
         net.out_mean = y_all.mean(0)
         net.out_scale = (y_all.var(0).mean().sqrt().clamp_min(1e-6)).expand(y_all.shape[1]).clone()
         x = pad_sequence([(r - net.in_mean) / net.in_std for r in xs], batch_first=True)
         y = pad_sequence([(r - net.out_mean) / net.out_scale for r in ys], batch_first=True, padding_value=float("nan"))
-        has = ~y.isnan().any(-1)  # (N, T) frames with a target
-        y = y.nan_to_num()
         lengths = torch.tensor([r.shape[0] for r in xs])
-        weights = _init(x.shape[2], width, len(net.dilations), y.shape[2], g)
-        opt = torch.optim.AdamW(list(weights.values()), lr=lr, weight_decay=weight_decay)
         if epochs is None:
-            epochs = min(max(math.ceil(STEPS / math.ceil(len(xs) / batch)), EPOCHS[0]), EPOCHS[1])
-        for _ in range(epochs):
-            for at in torch.randperm(len(xs), generator=g).split(batch):
-                mask = frame_mask(x[at], lengths[at])
-                xb = band_mask(
-                    x[at] + noise * torch.randn(x[at].shape, generator=g), round(band * x.shape[2]), bands, g
-                )
-                err = _error(_net(xb, weights, net.dilations, mask, dropout, g), y[at], has[at])
-                opt.zero_grad()
-                err.backward()
-                opt.step()
-        for name, value in weights.items():
-            setattr(net, name, value.detach().clone())
+            fewest, most = schedule.epochs
+            epochs = min(max(math.ceil(schedule.steps / math.ceil(len(xs) / batch)), fewest), most)
+        train = dict(epochs=epochs, batch=batch, lr=lr, weight_decay=weight_decay, dropout=dropout, noise=noise)
+        trained = [
+            _train(x, y, lengths, net.dilations, width, round(band * x.shape[2]), bands, seed + 1000 * e, **train)
+            for e in range(members)
+        ]
+        for name in _WEIGHTS:
+            setattr(net, name, torch.stack([w[name] for w in trained]))
         return net
+
+
+def _train(
+    x: Tensor,
+    y: Tensor,
+    lengths: Tensor,
+    dilations: tuple[int, ...],
+    width: int,
+    band: int,
+    bands: int,
+    seed: int,
+    epochs: int,
+    batch: int,
+    lr: float,
+    weight_decay: float,
+    dropout: float,
+    noise: float,
+) -> dict[str, Tensor]:
+    """One net's weights, trained on padded standardised pieces x (N, T, K) → y (N, T, m), NaN: no target."""
+    g = torch.Generator().manual_seed(seed)
+    has = ~y.isnan().any(-1)  # (N, T) frames with a target
+    y = y.nan_to_num()
+    weights = _init(x.shape[2], width, len(dilations), y.shape[2], g)
+    opt = torch.optim.AdamW(list(weights.values()), lr=lr, weight_decay=weight_decay)
+    for _ in range(epochs):
+        for at in torch.randperm(x.shape[0], generator=g).split(batch):
+            mask = frame_mask(x[at], lengths[at])
+            xb = band_mask(x[at] + noise * torch.randn(x[at].shape, generator=g), band, bands, g)
+            err = _error(_net(xb, weights, dilations, mask, dropout, g), y[at], has[at])
+            opt.zero_grad()
+            err.backward()
+            opt.step()
+    return {name: value.detach().clone() for name, value in weights.items()}
 
 
 def band_mask(x: Tensor, width: int, bands: int = 1, generator: torch.Generator | None = None) -> Tensor:
