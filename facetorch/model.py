@@ -254,7 +254,8 @@ class TalkingHead(BufferModule):
                 pairs after the lag); 0: no map, b_S is the speech PCA's, as in the paper;
                 None: :func:`~facetorch.speech.speech_model.default_context` of the kind.
             mouth_map: the map, one of :data:`~facetorch.speech.speech_model.MOUTH_MAPS`:
-                ``"conv"`` (default, a convolution net seeded with ``seed``) or ``"linear"``.
+                ``"conv"`` (default: a convolution net seeded with ``seed``, two averaged from 30 s of
+                pairs, :meth:`~facetorch.speech.mouth_net.ConvMouthMap.fit`) or ``"linear"``.
             plate_frames: most training frames kept as background plates (:meth:`Plates.select`;
                 0: none, the animation renders over one still frame).
             progress: tqdm bars on the long steps.

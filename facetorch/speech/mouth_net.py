@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import NamedTuple
 
 import torch
@@ -150,7 +152,6 @@ class ConvMouthMap(BufferModule):
         return (out / self.members * self.out_scale + self.out_mean) * mask[..., None]
 
     @classmethod
-    @one_thread()
     def fit(
         cls,
         speech_runs: Sequence[Tensor],
@@ -181,8 +182,9 @@ class ConvMouthMap(BufferModule):
         by the data: :data:`REGULARISED` from :data:`REGULARISED_FROM` frames with a target, else
         :data:`PLAIN`; ``band``, ``members`` and ``epochs`` None take its values (``epochs``:
         enough for its steps of ``batch`` pieces, within its epochs). Deterministic for a seed (its
-        own generators: the global random state is neither used nor changed). Trained on one
-        intra-op thread (:func:`~facetorch.core.threads.one_thread`), whatever the caller's.
+        own generators: the global random state is neither used nor changed). Each member trains
+        on one intra-op thread (:func:`~facetorch.core.threads.one_thread`), as many side by side
+        as the caller has intra-op threads; the same bits either way.
 
         Raises:
             InputError: runs that do not pair up, ``epochs`` < 1, ``band`` outside [0, 1),
@@ -224,11 +226,13 @@ class ConvMouthMap(BufferModule):
         if epochs is None:
             fewest, most = schedule.epochs
             epochs = min(max(math.ceil(schedule.steps / math.ceil(len(xs) / batch)), fewest), most)
-        train = dict(epochs=epochs, batch=batch, lr=lr, weight_decay=weight_decay, dropout=dropout, noise=noise)
-        trained = [
-            _train(x, y, lengths, net.dilations, width, round(band * x.shape[2]), bands, seed + 1000 * e, **train)
-            for e in range(members)
-        ]
+        train = partial(
+            _train, x, y, lengths, net.dilations, width, round(band * x.shape[2]), bands,
+            epochs=epochs, batch=batch, lr=lr, weight_decay=weight_decay, dropout=dropout, noise=noise,
+        )  # fmt: skip
+        workers = min(members, torch.get_num_threads())  # the caller's threads: one member on each
+        with one_thread(), ThreadPoolExecutor(workers) as pool:
+            trained = list(pool.map(train, [seed + 1000 * e for e in range(members)]))
         for name in _WEIGHTS:
             setattr(net, name, torch.stack([w[name] for w in trained]))
         return net
