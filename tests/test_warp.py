@@ -470,10 +470,17 @@ def test_bad_inputs_raise_input_errors(frame: ReferenceFrame) -> None:
         to_reference(image[0], lm, frame)
     with pytest.raises(InputError, match="NaN"):
         to_reference(image, torch.full_like(lm, float("nan")), frame)
-    nan_image = image.clone()
-    nan_image[0, 0, 3, 3] = float("nan")
-    with pytest.raises(InputError, match="NaN"):
-        to_reference(nan_image, lm, frame)
+    # a non-finite pixel the warp reads is refused; one it does not read changes nothing
+    read_y, read_x = divmod(int(frame.pixels[frame.n_pixels // 2]), frame.size[1])
+    unread = (39, 39)  # the frame is 38 × 33: beyond its pixels and their bilinear neighbours
+    for value in (float("nan"), float("inf")):
+        bad = image.clone()
+        bad[0, 1, read_y, read_x] = value
+        with pytest.raises(InputError, match="images holds 1 NaN or infinite"):
+            to_reference(bad, lm, frame)
+        bad = image.clone()
+        bad[0, 1, unread[0], unread[1]] = value
+        assert torch.equal(to_reference(bad, lm, frame), to_reference(image, lm, frame))
     with pytest.raises(InputError, match="floating-point"):
         to_reference(image.to(torch.uint8), lm, frame)
     with pytest.raises(InputError, match="textures must have shape"):

@@ -30,6 +30,8 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
+from functools import lru_cache
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -63,6 +65,8 @@ __all__ = [
     "FromReference",
     "PiecewiseAffineWarp",
 ]
+
+T = TypeVar("T")
 
 
 # --------------------------------------------------------------------------- the warp
@@ -215,7 +219,7 @@ class ReferenceFrame(nn.Module):
     ``pixels (P,)`` flat indices of the mask pixels (row-major), ``pixel_triangle (P,)``,
     ``barycentric (P, 3)`` and the dense interpolation matrix ``interpolation (P, N)``
     with ``interpolation @ points`` = the pixel centres (:func:`to_reference` multiplies by
-    its sparse CSR copy, kept per dtype until a conversion replaces the buffer).
+    a sparse CSR copy spread over all frame pixels, kept per dtype until a conversion replaces the buffer).
 
     Args:
         points: ``(N, 2)`` vertices in frame pixel coordinates.
@@ -314,26 +318,32 @@ class ReferenceFrame(nn.Module):
         """Copies and pickles leave the derived matrices behind (sparse tensors cannot be deep-copied)."""
         return {**self.__dict__, "_derived": {}}
 
-    def _cached(self, key: object, source: torch.Tensor, build: Callable[[], torch.Tensor]) -> torch.Tensor:
+    def _cached(self, key: object, source: torch.Tensor, build: Callable[[], T]) -> T:
         """``build()``, kept under ``key`` while the buffer ``source`` it reads stays (a conversion replaces it)."""
         hit = self._derived.get(key)
         if hit is None or hit[0] is not source:
             hit = self._derived[key] = (source, build())
         return hit[1]
 
-    def _sparse_interpolation(self, dtype: torch.dtype) -> torch.Tensor:
-        """``interpolation`` as a ``(P, N)`` sparse CSR matrix of ``dtype`` (its three non-zeros a row)."""
+    def _sampler(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(weights, offset)`` of ``dtype``: ``weights (h·w, N)`` sparse CSR, the ``interpolation``'s three
+        non-zeros in every mask pixel's row and empty rows elsewhere; ``offset (h·w, 1)`` −1 in the mask
+        (``addmm(offset, weights, scaled landmarks)`` = the ``grid_sample`` positions, rows summing to 1),
+        −5 outside it (beyond any image: those pixels read zeros)."""
 
-        def build() -> torch.Tensor:
+        def build() -> tuple[torch.Tensor, torch.Tensor]:
             corners = self.triangles[self.pixel_triangle]  # (P, 3)
-            rows = torch.arange(0, corners.numel() + 1, 3, device=corners.device)
+            counts = torch.zeros(self.mask.numel(), dtype=torch.long, device=corners.device)
+            rows = nn.functional.pad(counts.index_fill_(0, self.pixels, 3).cumsum(0), (1, 0))
             values = self.interpolation.gather(1, corners).to(dtype).flatten()
             with warnings.catch_warnings():  # "sparse CSR support is in beta", once per process
                 warnings.simplefilter("ignore", UserWarning)
-                shape = tuple(self.interpolation.shape)
-                return torch.sparse_csr_tensor(rows, corners.flatten(), values, shape, check_invariants=False)
+                shape = (self.mask.numel(), self.points.shape[0])
+                weights = torch.sparse_csr_tensor(rows, corners.flatten(), values, shape, check_invariants=False)
+            offset = torch.where(self.mask.reshape(-1, 1), -1.0, -5.0).to(dtype)
+            return weights, offset
 
-        return self._cached(("interpolation", dtype), self.interpolation, build)
+        return self._cached(("sampler", dtype), self.interpolation, build)
 
     def _weight(self, dtype: torch.dtype) -> torch.Tensor:
         """``mask`` as ``(h, w)`` numbers of ``dtype``."""
@@ -392,25 +402,30 @@ def to_reference(
 
     Returns:
         ``(B, C, h, w)`` texture, zero outside ``frame.mask``.
+
+    Raises:
+        InputError: on a bad shape or dtype, non-finite landmarks, or a NaN or infinite pixel that
+            the warp reads (pixels it does not read may hold anything).
     """
     check_shape(images, ["B", "C", "H", "W"], "images")
-    _check_image(images, "images")
+    _check_image(images, "images", finite=False)
     _check_landmarks(landmarks, images.shape[0], frame.points.shape[0], "landmarks")
     _check_padding(padding_mode)
     batch, n_points = landmarks.shape[:2]
-    # interpolation rows sum to 1, so normalising the landmarks normalises every sampling position
-    height, width = images.shape[-2:]
-    normalised = landmarks.to(images.dtype) * images.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)]) - 1
-    weights = frame._sparse_interpolation(images.dtype)
-    grid = (weights @ normalised.transpose(0, 1).reshape(n_points, 2 * batch)).view(-1, batch, 2).transpose(0, 1)
+    weights, offset = frame._sampler(images.dtype)
+    scaled = landmarks.to(images.dtype) * _normalising_scale(tuple(images.shape[-2:]), images.dtype, images.device)
+    grid = torch.addmm(offset, weights, scaled.transpose(0, 1).reshape(n_points, 2 * batch))
+    grid = grid.view(*frame.size, batch, 2).permute(2, 0, 1, 3)
 
     def sample_block(images: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor]:
         samples = nn.functional.grid_sample(
-            images, grid[:, None], mode="bilinear", padding_mode=padding_mode, align_corners=True
+            images, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True
         )
-        return (frame.unvectorize(samples.squeeze(2)),)
+        return (samples if padding_mode == "zeros" else samples * frame._weight(images.dtype),)
 
-    return in_blocks(sample_block, images, grid)[0]
+    textures = in_blocks(sample_block, images, grid)[0]
+    _check_read(textures, images, "images")
+    return textures
 
 
 def from_reference(
@@ -494,14 +509,32 @@ class PiecewiseAffineWarp(nn.Module):
 # --------------------------------------------------------------------------- checks
 
 
-def _check_image(image: torch.Tensor, name: str) -> None:
+def _check_image(image: torch.Tensor, name: str, finite: bool = True) -> None:
+    """Floating point, at least 2 × 2; ``finite``: no NaN or infinite value (else :func:`_check_read` later)."""
     if not image.is_floating_point():
         raise InputError(f"{name} must be a floating-point tensor, got {image.dtype}")
     if image.shape[-1] < 2 or image.shape[-2] < 2:
         raise InputError(f"{name} must be at least 2 x 2 pixels, got {tuple(image.shape[-2:])}")
-    # a sum is NaN or infinite when any element is; a full check only then (overflow)
-    if not math.isfinite(float(image.detach().sum())):
+    if finite:
+        _check_read(image, image, name)
+
+
+def _check_read(samples: torch.Tensor, image: torch.Tensor, name: str) -> None:
+    """Raise ``InputError`` if ``samples`` read a NaN or infinite value of ``image``.
+
+    A sum is NaN or infinite when any of its terms is: the full check of ``image`` runs only then
+    (it also tells an overflowing sum of finite values apart).
+    """
+    if not math.isfinite(float(samples.detach().sum())):
         check_finite(image, name)
+
+
+@lru_cache(maxsize=16)
+def _normalising_scale(size: tuple[int, int], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``(2,)`` factors ``s``: ``(x, y) · s − 1`` is pixel x, y of an image of ``size (H, W)`` in ``grid_sample``'s
+    coordinates (``align_corners=True``)."""
+    height, width = size
+    return torch.tensor([2.0 / (width - 1), 2.0 / (height - 1)], dtype=dtype, device=device)
 
 
 def _check_landmarks(landmarks: torch.Tensor, batch: int, n_points: int | None, name: str) -> int:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 
 from ..errors import InputError
@@ -50,7 +51,17 @@ def check_shape(x: torch.Tensor, shape: Sequence[str], name: str = "input") -> N
 
 
 def check_finite(x: torch.Tensor, name: str = "input") -> None:
-    """Raise ``InputError`` if ``x`` holds NaN or infinite values."""
-    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
-        bad = int((~torch.isfinite(x)).sum())
+    """Raise ``InputError`` if ``x`` holds NaN or infinite values.
+
+    A CPU tensor is tested by NumPy (its few microseconds against torch's tens for a small tensor).
+    """
+    if not x.is_floating_point():
+        return
+    values = x.detach()
+    if values.device.type == "cpu" and values.dtype != torch.bfloat16:
+        finite = bool(np.isfinite(values.numpy()).all())
+    else:
+        finite = bool(torch.isfinite(values).all())
+    if not finite:
+        bad = int((~torch.isfinite(values)).sum())
         raise InputError(f"{name} holds {bad} NaN or infinite values")
