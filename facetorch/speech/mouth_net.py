@@ -146,10 +146,9 @@ class ConvMouthMap(BufferModule):
         check_shape(b, ["B", "T", str(self.in_mean.shape[0])], "speech frames")
         x = (b - self.in_mean) / self.in_std
         mask = frame_mask(b, lengths)
-        out = _net(x, {name: getattr(self, name)[0] for name in _WEIGHTS}, self.dilations, mask)
-        for e in range(1, self.members):
-            out = out + _net(x, {name: getattr(self, name)[e] for name in _WEIGHTS}, self.dilations, mask)
-        return (out / self.members * self.out_scale + self.out_mean) * mask[..., None]
+        members = [{name: getattr(self, name)[e] for name in _WEIGHTS} for e in range(self.members)]
+        out = torch.stack([_net(x, weights, self.dilations, mask) for weights in members]).mean(0)
+        return (out * self.out_scale + self.out_mean) * mask[..., None]
 
     @classmethod
     def fit(
