@@ -12,7 +12,7 @@ import torch
 
 from facetorch import parent
 from facetorch.animation.region import LeafRegion, fit_noise
-from facetorch.appearance.color import iq_from_hue_saturation
+from facetorch.appearance.color import hue_saturation, iq_from_hue_saturation
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.warp import from_reference
 from facetorch.errors import InputError
@@ -99,6 +99,38 @@ def test_joint_approximation_of_two_leaves_uses_both(fitted):
     mouth_only = parent.approximation(model, *codes["mouth"])
     face_c = codes["face"][0]
     assert _distance(model, joint.c, face_c).mean() < _distance(model, mouth_only.c, face_c).mean()
+
+
+def test_approximation_into_a_base_is_the_base_with_the_leaf_pasted_then_encoded(fitted):
+    # brute force: synthesise the base parent, overwrite its leaf points and pixels with the placed,
+    # pasted leaf, and encode the result with the parent's own models
+    model, codes = fitted
+    face, mouth = model.root, model["mouth"]
+    leaf = [x[:6] for x in codes["mouth"]]
+    base = parent.ParentFit(*(x[:6].roll(3, 0) for x in codes["face"]))  # other frames' faces
+    got = parent.approximation(model, *leaf, base=base)
+    region = LeafRegion(face, mouth)
+    shape, lum = face.appearance.decode(base.c)
+    hue, sat = face.colour.decode(base.b_hue, base.b_sat)
+    leaf_shape, leaf_lum = mouth.appearance.decode(leaf[0])
+    chroma = torch.stack(iq_from_hue_saturation(*mouth.colour.decode(*leaf[1:])), 1)
+    pasted_lum, i, q = region.paste(torch.cat([leaf_lum[:, None], chroma], 1)).unbind(1)
+    shape[:, region.positions] = region.place_shape(leaf_shape)
+    lum[:, region.paste_pixels] = pasted_lum
+    hue[:, region.paste_pixels], sat[:, region.paste_pixels] = hue_saturation(i, q)
+    expected = (face.appearance.encode(shape, lum), *face.colour.encode(hue, sat))
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, atol=2e-5, rtol=1e-4)
+    # a base of zeros is the mean parent (the paper's approximation), up to rounding
+    zeros = parent.ParentFit(*(torch.zeros_like(x) for x in base))
+    for g, e in zip(parent.approximation(model, *leaf, base=zeros), parent.approximation(model, *leaf), strict=True):
+        torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-4)
+    # each frame its own base: frames are independent (the block of one frame gives the same)
+    one = parent.approximation(model, *(x[2:3] for x in leaf), base=parent.ParentFit(*(x[2:3] for x in base)))
+    for g, e in zip(one, got, strict=True):
+        torch.testing.assert_close(g, e[2:3], atol=1e-5, rtol=1e-5)
+    with pytest.raises(InputError, match="base has 5 frames"):
+        parent.approximation(model, *leaf, base=parent.ParentFit(*(x[:5] for x in base)))
 
 
 # --------------------------------------------------------------------------- objective
@@ -295,8 +327,39 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         assert bool(
             (parent.leaf_objective(model, fit.c, mouth_c) <= parent.leaf_objective(model, closed, mouth_c) + 1e-6).all()
         )
+        # with the prior centred on a base b: (Jᵀ N⁻¹ J + Λ⁻¹)⁻¹ (Jᵀ N⁻¹ (c_l + J 0 − m(0)) + Λ⁻¹ b)
+        base = parent.ParentFit(*(x[:6].roll(2, 0).double() for x in codes["face"]))
+        closed = torch.linalg.solve(weighted @ jac + torch.diag(1 / lam), (weighted @ mouth_c.T) + (base.c / lam).T).T
+        fit = parent.gradient(model, mouth_c, base=base, colour=False)
+        assert float(((fit.c - closed) / lam.sqrt()).abs().max()) < 0.1
+        assert float(((fit.c - closed) / lam.sqrt()).abs().max()) < 0.2 * float(
+            ((base.c - closed) / lam.sqrt()).abs().max()
+        )
+        # its objective: the leaf term and the prior's Mahalanobis distance from the base
+        leaf_term = parent.leaf_objective(model, fit.c, mouth_c, prior=0.0)
+        prior = model.root.appearance.combined.mahalanobis(fit.c - base.c, squared=True)
+        torch.testing.assert_close(parent.leaf_objective(model, fit.c, mouth_c, base=base.c), leaf_term + prior)
     finally:
         model.float()
+
+
+def test_simplex_starts_from_the_base(fitted, monkeypatch):
+    model, codes = fitted
+    leaf = [x[:3] for x in codes["mouth"]]
+    base = parent.ParentFit(*(x[3:6] for x in codes["face"]))
+    starts = []
+
+    def record(f, x0, trace=None, **options):
+        starts.append(x0)
+        return x0, f(x0, torch.arange(x0.shape[0]))
+
+    monkeypatch.setattr(parent, "nelder_mead", record)
+    fit = parent.simplex(model, *leaf, base=base)
+    face = model.root
+    scales = [m.floored_eigenvalues.sqrt() for m in (face.appearance.combined, face.colour.hue, face.colour.sat)]
+    for start, scale, want, got in zip(starts, scales, base, fit, strict=True):
+        torch.testing.assert_close(start * scale, want)
+        torch.testing.assert_close(got, want)
 
 
 WARM_TOLERANCE = {"c": 0.005, "b_hue": 0.02, "b_sat": 0.001}

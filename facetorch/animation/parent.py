@@ -9,6 +9,11 @@ frames and gives a :class:`ParentFit` ``(c (B, k), b_hue (B, K_hue), b_sat (B, K
 * :func:`simplex` (5.1): Nelder–Mead on the luminance χ² :func:`objective`, from the mean;
 * :func:`gradient`: the MAP c given the leaf, batched BFGS on :func:`leaf_objective` through the sampling.
 
+Each takes an optional ``base``, parent parameters per frame that stand in for the mean parent:
+the approximation pastes the leaf into the base's parent, the searches start from it and the
+gradient fit's prior is centred on it (the video background passes each plate's own face, so
+the head turn, eyes and outline of the plate stay where the mouth does not move them).
+
 Example:
     >>> from facetorch.appearance.hierarchy import Hierarchy
     >>> from facetorch.synthetic import make_corpus
@@ -95,9 +100,13 @@ class ParentApproximation:
         leaves: names of its children to paste, in order (a later leaf wins where two overlap).
 
     Calling it with ``{leaf name: (c, b_hue, b_sat)}`` (one entry per leaf; colour weights
-    may be None for the leaf's mean colour) gives the parent's :class:`ParentFit`. Frames are
-    independent; they are taken ``_BLOCK`` at a time, so any number of them needs the memory
-    of a block.
+    may be None for the leaf's mean colour) gives the parent's :class:`ParentFit`; with
+    ``base``, a :class:`ParentFit` of as many frames, the leaves are pasted into the parent
+    those parameters synthesise instead of the mean (e.g. the face of the plate a frame is
+    rendered on: its pose, its head turn and its eyes stay). The approximation is linear in
+    the pasted entries: ``c = base.c + J (leaf − base's entries)``, so a base given its own
+    entries is returned. Frames are independent; they are taken ``_BLOCK`` at a time, so any
+    number of them needs the memory of a block.
     """
 
     def __init__(self, parent: Node, leaves: Sequence[str] = ("mouth",)) -> None:
@@ -109,7 +118,7 @@ class ParentApproximation:
         # the mean parent colour, and its weights: the pasted pixels' changes are added to these
         zeros = [parent.mean_shape.new_zeros(1, pca.n_components) for pca in (colour.hue, colour.sat)]
         mean_hue, mean_sat = colour.decode(*zeros)
-        self.base = (app.shape.project(parent.mean_shape.reshape(1, -1)), *colour.encode(mean_hue, mean_sat))
+        self.mean = (app.shape.project(parent.mean_shape.reshape(1, -1)), *colour.encode(mean_hue, mean_sat))
         # per leaf, the entries it sets (a later leaf wins) and the model rows there:
         # the projection of the pasted parent is the mean's plus these rows times the change
         taken_pixels = torch.zeros(parent.frame.n_pixels, dtype=torch.bool)
@@ -125,6 +134,7 @@ class ParentApproximation:
             self.rows[name] = {
                 "keep_pixels": keep_pixels,
                 "keep_points": keep_points,
+                "points": points,
                 "shape_mean": parent.mean_shape[points],
                 "shape_basis": app.shape.components[:, coords].T,
                 "lum_mean": app.texture.mean[pixels],
@@ -136,7 +146,7 @@ class ParentApproximation:
                 "sat_basis": colour.sat.components[:, pixels].T,
             }
 
-    def __call__(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
+    def __call__(self, leaves: Mapping[str, LeafParameters], base: ParentFit | None = None) -> ParentFit:
         if set(leaves) != set(self.regions):
             raise InputError(f"expected parameters for leaves {sorted(self.regions)}, got {sorted(leaves)}")
         checked, batch = {}, None
@@ -145,31 +155,50 @@ class ParentApproximation:
             if batch is not None and checked[name][0].shape[0] != batch:
                 raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
             batch = checked[name][0].shape[0]
+        if base is not None:
+            base = ParentFit(*self.parent.check_parameters(*base, who="base"))
+            if base.c.shape[0] != batch:
+                raise InputError(f"base has {base.c.shape[0]} frames, the leaf trajectory has {batch}")
         fits = [
-            self._block({name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()})
+            self._block(
+                {name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()},
+                None if base is None else ParentFit(*(x[a : a + _BLOCK] for x in base)),
+            )
             for a in range(0, max(batch, 1), _BLOCK)
         ]
         return ParentFit(*(torch.cat(part) for part in zip(*fits, strict=True)))
 
-    def _block(self, leaves: Mapping[str, LeafParameters]) -> ParentFit:
-        """The approximation of a block of frames of checked leaf parameters."""
+    def _block(self, leaves: Mapping[str, LeafParameters], base: ParentFit | None) -> ParentFit:
+        """The approximation of a block of frames of checked leaf parameters, pasted into ``base`` (None: the mean)."""
         parent = self.parent
         app, colour = parent.appearance, parent.colour
-        b_x, b_hue, b_sat = self.base
-        b_g = 0.0
         batch = next(iter(leaves.values()))[0].shape[0]
+        if base is None:
+            (b_x, b_hue, b_sat), b_g = self.mean, 0.0
+        else:
+            w_x, b_g = app.combined.instance(base.c).split([app.shape.n_components, app.texture.n_components], -1)
+            b_x, b_hue, b_sat = w_x / app.shape_weight, base.b_hue, base.b_sat
+            base_shape = app.shape.instance(b_x).unflatten(-1, (parent.n_points, 2))
+            base_hue, base_sat = colour.decode(base.b_hue, base.b_sat)
         for name, region in self.regions.items():
             (c, hue_w, sat_w), rows = leaves[name], self.rows[name]
+            pixels = rows["pixels"]
+            if base is None:  # what the pasted entries replace
+                shape0, lum0, hue0, sat0 = (rows[k] for k in ("shape_mean", "lum_mean", "hue_mean", "sat_mean"))
+            else:
+                shape0, lum0 = base_shape[:, rows["points"]], app.texture.instance(b_g, pixels)
+                sat0 = base_sat[:, pixels]
+                hue0 = colour.hue_difference(base_hue[:, pixels], sat0, pixels)
             leaf_shape, leaf_lum = region.leaf.appearance.decode(c)
             leaf_hue, leaf_sat = region.leaf.colour.decode(hue_w, sat_w)
             chroma = torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)
             lum, i, q = region.paste(torch.cat([leaf_lum[:, None], chroma], 1))[..., rows["keep_pixels"]].unbind(1)
             placed = region.place_shape(leaf_shape)[:, rows["keep_points"]]
-            b_x = b_x + (placed - rows["shape_mean"]).flatten(1) @ rows["shape_basis"]
-            b_g = b_g + (lum - rows["lum_mean"]) @ rows["lum_basis"]
+            b_x = b_x + (placed - shape0).flatten(1) @ rows["shape_basis"]
+            b_g = b_g + (lum - lum0) @ rows["lum_basis"]
             hue, sat = hue_saturation(i, q)
-            b_hue = b_hue + (colour.hue_difference(hue, sat, rows["pixels"]) - rows["hue_mean"]) @ rows["hue_basis"]
-            b_sat = b_sat + (sat - rows["sat_mean"]) @ rows["sat_basis"]
+            b_hue = b_hue + (colour.hue_difference(hue, sat, pixels) - hue0) @ rows["hue_basis"]
+            b_sat = b_sat + (sat - sat0) @ rows["sat_basis"]
         c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g], -1))
         return ParentFit(c, b_hue.expand(batch, -1), b_sat.expand(batch, -1))
 
@@ -180,6 +209,7 @@ def approximation(
     leaf_hue: torch.Tensor | None = None,
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
+    base: ParentFit | None = None,
 ) -> ParentFit:
     """Parent model approximation (5.2): paste the leaf into the mean parent, project.
 
@@ -188,6 +218,8 @@ def approximation(
         leaf_c: (B, k_l) the leaf's appearance parameters.
         leaf_hue, leaf_sat: (B, K_hue), (B, K_sat) its colour weights (None: its mean colour).
         leaf: the leaf's name.
+        base: the parent's parameters per frame to paste into instead of the mean
+            (:class:`ParentApproximation`), e.g. the plates' own faces.
 
     Returns:
         the parent's :class:`ParentFit`.
@@ -196,7 +228,7 @@ def approximation(
         InputError: unknown leaf, parameters of the wrong size (another model's), or NaN.
     """
     parent, _ = _resolve(model, leaf)
-    return ParentApproximation(parent, (leaf,))({leaf: (leaf_c, leaf_hue, leaf_sat)})
+    return ParentApproximation(parent, (leaf,))({leaf: (leaf_c, leaf_hue, leaf_sat)}, base)
 
 
 # --------------------------------------------------------------------------- the objective
@@ -289,9 +321,14 @@ def objective(
 
 
 def leaf_objective(
-    model: Hierarchy | Node, c: torch.Tensor, leaf_c: torch.Tensor, leaf: str = "mouth", prior: float = 1.0
+    model: Hierarchy | Node,
+    c: torch.Tensor,
+    leaf_c: torch.Tensor,
+    leaf: str = "mouth",
+    prior: float = 1.0,
+    base: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c)`` per frame.
+    """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c − base)`` per frame.
 
     ``m(c)`` is the leaf model's reading of the parent synthesised from c (its leaf shape
     and luminance encoded by the leaf model, :meth:`LeafRegion.leaf_parameters`), centred
@@ -306,12 +343,16 @@ def leaf_objective(
         leaf_c: (B, k_l) leaf appearance parameters.
         leaf: the leaf's name.
         prior: weight of the Mahalanobis prior.
+        base: (B, k) the prior's centre per frame (None: the mean parent, 0).
 
     Returns:
         (B,) objective values.
     """
     parent, problem, c = _frame_problem(model, c, leaf_c, leaf)
-    return problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(c, squared=True)
+    offset = c if base is None else c - base.to(c.dtype)
+    return problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(
+        offset, squared=True
+    )
 
 
 # --------------------------------------------------------------------------- 5.1 downhill simplex
@@ -324,6 +365,7 @@ def simplex(
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
     init: ParentFit | None = None,
+    base: ParentFit | None = None,
     max_iter: int = 1000,
     threshold: float | None = None,
     step: float = 1.0,
@@ -343,7 +385,8 @@ def simplex(
         model: a hierarchy, or the parent node.
         leaf_c, leaf_hue, leaf_sat: the leaf trajectory, (B, k_l), (B, K_hue), (B, K_sat).
         leaf: the leaf's name.
-        init: starting parameters; None starts from the mean (all zero), as the paper's search.
+        init: starting parameters; None starts from ``base``, or from the mean (all zero) as the paper's search.
+        base: (B, ·) parent parameters per frame the search starts from when ``init`` is None.
         max_iter: most simplex steps per search.
         threshold: stop once E is at or below this; None: one χ² unit per leaf pixel (the
             noise level, :attr:`LeafRegion.noise`).
@@ -359,7 +402,9 @@ def simplex(
     parent, node = _resolve(model, leaf)
     with torch.no_grad():
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
-        start = _start(parent, leaf_c, init)
+        start = (
+            _start(parent, leaf_c, init) if init is not None or base is None else _start(parent, leaf_c, base, "base")
+        )
         if threshold is None:
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
@@ -379,16 +424,16 @@ def simplex(
         )
 
 
-def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None) -> ParentFit:
+def _start(parent: Node, leaf_c: torch.Tensor, init: ParentFit | None, who: str = "init") -> ParentFit:
     if init is None:
 
         def zeros(pca):
             return leaf_c.new_zeros(leaf_c.shape[0], pca.n_components)
 
         return ParentFit(zeros(parent.appearance.combined), zeros(parent.colour.hue), zeros(parent.colour.sat))
-    c, b_hue, b_sat = parent.check_parameters(*init, who="init")
+    c, b_hue, b_sat = parent.check_parameters(*init, who=who)
     if c.shape[0] != leaf_c.shape[0]:
-        raise InputError(f"init has {c.shape[0]} frames, the leaf trajectory has {leaf_c.shape[0]}")
+        raise InputError(f"{who} has {c.shape[0]} frames, the leaf trajectory has {leaf_c.shape[0]}")
     return ParentFit(c, b_hue, b_sat)
 
 
@@ -405,31 +450,37 @@ def _fit(
     trace: list[torch.Tensor] | None,
     prior: float = 0.0,
     colour: bool = True,
+    centre: ParentFit | None = None,
 ) -> ParentFit:
     """Run a minimiser over the three stages: ``appearance(c, rows)`` over c, then (if ``colour``)
-    hue, then saturation."""
+    hue, then saturation; the prior of each is centred on ``centre``'s (None: the mean, 0)."""
     models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
     scales = [m.floored_eigenvalues.sqrt().to(start.c.dtype) for m in models]
 
     def whitened(
-        term: Callable[..., torch.Tensor], scale: torch.Tensor, *extra: torch.Tensor
+        stage: int, term: Callable[..., torch.Tensor], *extra: torch.Tensor
     ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        scale = scales[stage]
+        z0 = None if centre is None else centre[stage].to(scale.dtype) / scale
+
         def f(z: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             value = term(z * scale, rows, *extra)
-            return value + prior * z.pow(2).sum(-1) if prior else value
+            if not prior:
+                return value
+            return value + prior * (z if z0 is None else z - z0[rows]).pow(2).sum(-1)
 
         return f
 
-    c = minimise(whitened(appearance, scales[0]), start.c / scales[0], trace) * scales[0]
+    c = minimise(whitened(0, appearance), start.c / scales[0], trace) * scales[0]
     out = [c.detach()]
     if colour:
         with torch.no_grad():
             shape = parent.appearance.decode_shape(c)
             reads = problem.region.fixed_reads(problem.region.parent_positions(shape))
-    for stage, term, scale in ((1, problem.hue, scales[1]), (2, problem.sat, scales[2])):
-        x0 = start[stage]
+    for stage, term in ((1, problem.hue), (2, problem.sat)):
+        x0, scale = start[stage], scales[stage]
         searched = colour and x0.shape[1] > 0
-        out.append(minimise(whitened(term, scale, reads), x0 / scale, None).detach() * scale if searched else x0)
+        out.append(minimise(whitened(stage, term, reads), x0 / scale, None).detach() * scale if searched else x0)
     return ParentFit(*out)
 
 
@@ -443,6 +494,7 @@ def gradient(
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
     init: ParentFit | None = None,
+    base: ParentFit | None = None,
     prior: float = 1.0,
     max_iter: int = 50,
     colour: bool = True,
@@ -451,7 +503,7 @@ def gradient(
 ) -> ParentFit:
     """Gradient fitting: the MAP parent parameters given the leaf, by batched BFGS through the sampling.
 
-    Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k c_k²/λ_k``,
+    Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k (c_k − base_k)²/λ_k``,
     in whitened coordinates, every frame its own BFGS (:func:`facetorch.core.optim.bfgs`: its
     own steps and stop, only downhill, so none ends worse than its start). Then hue over b_hue
     and saturation over b_sat (pixel χ², the shape held at the found c, the reads' taps built
@@ -461,7 +513,9 @@ def gradient(
         model: a hierarchy, or the parent node.
         leaf_c, leaf_hue, leaf_sat: the leaf trajectory.
         leaf: the leaf's name.
-        init: starting parameters; None: :func:`approximation`.
+        init: starting parameters; None: :func:`approximation` (into ``base``).
+        base: (B, ·) parent parameters per frame the priors are centred on (None: the mean), e.g. the
+            plates' own faces: the fit then stays near each plate's face where the leaf does not pull.
         prior: weight of the Mahalanobis prior; 1 is the MAP estimate (the data term's
             variances are the parent model's own unexplained variances, not a tuning knob).
         max_iter: most BFGS steps per frame and stage.
@@ -476,8 +530,10 @@ def gradient(
     parent, node = _resolve(model, leaf)
     with torch.no_grad():
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
+        if base is not None:
+            base = _start(parent, leaf_c, base, "base")
         start = _start(
-            parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf)
+            parent, leaf_c, init if init is not None else approximation(parent, leaf_c, leaf_hue, leaf_sat, leaf, base)
         )
     with torch.enable_grad():
         return _fit(
@@ -489,6 +545,7 @@ def gradient(
             trace,
             prior,
             colour,
+            base,
         )
 
 
