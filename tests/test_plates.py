@@ -11,6 +11,7 @@ import kornia
 import pytest
 import torch
 
+from facetorch.animation import plates as plates_module
 from facetorch.animation import render
 from facetorch.animation.blend import (
     _jacobi,
@@ -34,6 +35,7 @@ from facetorch.animation.render import LOWER_FACE, NEAR_MOUTH, _keep_mask, _text
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.shape import similarity
 from facetorch.appearance.warp import from_reference
+from facetorch.errors import InputError
 from facetorch.io.layout import mouth_opening
 from facetorch.synthetic import make_corpus
 
@@ -151,6 +153,27 @@ def test_plates_store_their_frames_encoded_and_read_raw_version_6_state():
     older = Plates.empty()
     older.load_state_dict({**old, "frames": raw})  # format versions 6 and 7: the frames raw
     assert torch.equal(older.video, plates.video) and torch.equal(older.frames, plates.frames)
+
+
+def test_plate_faces_are_the_plates_encoded_once_per_node(fitted, monkeypatch):
+    corpus, model, _ = fitted
+    plates = Plates.select(corpus.frames, corpus.landmarks, torch.arange(40), max_frames=20, stretch=10)
+    face = model.root
+    expected = face.encode(plates.frames, plates.landmarks)
+    monkeypatch.setattr(plates_module, "_ENCODE_BLOCK", 7)  # blocks of 7, 7 and 6 frames
+    got = plates.faces(face)
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-5)
+    assert plates.faces(face) is got  # kept
+    assert plates.faces(copy.deepcopy(face))[0] is not got[0]  # another node: encoded again
+    other = Plates.select(corpus.frames, corpus.landmarks, torch.arange(20, 40), max_frames=20, stretch=10)
+    assert not torch.equal(other.landmarks, plates.landmarks)
+    plates.load_state_dict(other.state_dict())  # new frames: the kept faces go with the old ones
+    torch.testing.assert_close(
+        plates.faces(face)[0], face.encode(other.frames, other.landmarks)[0], atol=1e-5, rtol=1e-5
+    )
+    with pytest.raises(InputError, match="no background plates"):
+        Plates.empty().faces(face)
 
 
 @pytest.mark.parametrize("seed", [1, 2])
