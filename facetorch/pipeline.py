@@ -2,16 +2,16 @@
 
 :func:`animate` runs a trained :class:`~facetorch.model.TalkingHead` on a (N,) 32 kHz waveform:
 the mouth trajectory (:meth:`TalkingHead.animate`), the face parameters that carry it
-(:func:`~facetorch.animation.parent.fit_parent`), and the face landmarks (T, 68, 2) where the
-frames are rendered: at the face's mean pose over one still training frame (``background="still"``,
-the only one of model files older than version 6), or (``"video"``, the default with plates) on
-stretches of the training video played smoothly (:meth:`~facetorch.animation.plates.Plates.sequence`)
-at each plate's own pose (:func:`~facetorch.animation.plates.on_plates`), the face's colour matched
-to the plate along its outline and the plate's detail kept away from the mouth (``blend="seam"``;
-beside it as far as the mouth matches the plate's, :func:`~facetorch.animation.plates.mouth_agreement`).
-``Animation.mouth_landmarks`` (T, 20, 2) are points 48–67 of those. :func:`render_animation`
-streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is the whole job on paths (model and audio
-in; video and an ``.npz`` of the trajectories out, each atomic), a picklable top-level function.
+(:func:`~facetorch.animation.parent.fit_parent`) and the face landmarks (T, 68, 2) of the frames:
+at the mean pose over one still training frame (``background="still"``, the only one of files
+older than version 6), or (``"video"``, the default with plates) on stretches of the training
+video (:meth:`~facetorch.animation.plates.Plates.sequence`): the mouth fitted into each plate's
+own face (the fit's ``base``, :meth:`~facetorch.animation.plates.Plates.faces`), the mouth's points
+the generated ones, at the plate's pose (:func:`~facetorch.animation.plates.on_plates`), the colour
+matched along the outline and the plate's detail kept away from the mouth (``blend="seam"``,
+:func:`~facetorch.animation.plates.mouth_agreement`). ``Animation.mouth_landmarks`` (T, 20, 2) are
+points 48–67. :func:`render_animation` streams (t, H, W, 3) uint8 chunks; :func:`animate_file` is
+the whole job on paths (video and an ``.npz`` out, each atomic), a picklable top-level function.
 
 Example:
     >>> from facetorch.model import TalkingHead
@@ -40,6 +40,7 @@ import torch
 
 from .animation.parent import ParentFit, fit_parent
 from .animation.plates import mouth_agreement, on_plates
+from .animation.region import LeafRegion
 from .animation.render import render_chunks
 from .errors import InputError
 from .io.audio import stream_audio
@@ -162,14 +163,20 @@ def animate(
     """
     background = background_for(head, background)
     mouth = head.animate(wave, trellis=trellis)
-    face = fit_parent(parent, head.hierarchy, mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat, **parent_options)
     root = head.hierarchy.root
-    shape = root.appearance.decode_shape(face.c.detach())
     mouth_points = root.positions(head.mouth.indices)
+    leaf = (mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat)
     if background == "still":
-        face_landmarks = root.place(shape)
+        face = fit_parent(parent, head.hierarchy, *leaf, **parent_options)
+        face_landmarks = root.place(root.appearance.decode_shape(face.c.detach()))
         return Animation(mouth, face, face_landmarks, face_landmarks[:, mouth_points], head.fps)
-    index = head.plates.sequence(face.c.shape[0])
+    index = head.plates.sequence(mouth.mouth_c.shape[0])
+    base = ParentFit(*(x[index] for x in head.plates.faces(root)))
+    face = fit_parent(parent, head.hierarchy, *leaf, base=base, **parent_options)
+    shape = root.appearance.decode_shape(face.c.detach())
+    # the mouth's points are the mouth the speech generated, placed in the face's frame
+    region = LeafRegion(root, head.mouth)
+    shape[:, region.positions] = region.place_shape(mouth.mouth_shape.to(shape.dtype))
     face_landmarks, rotation, translation = on_plates(root, shape, head.plates.landmarks[index])
     return Animation(
         mouth,

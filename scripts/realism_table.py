@@ -12,6 +12,10 @@ For each recording the model is trained on its first part and judged on the held
 (c) **head motion**: the spread (norm of the per-axis standard deviation) of the nose centre
     (points 27-35) of the animation's landmarks against the recording's over the same frames,
     and the largest frame-to-frame landmark step of the plate sequence against the recording's;
+    over the plates, the **jaw offset**: how far the rendered lower jaw (points 3-13) lies from the
+    plate's own across the face (along the plate's jaw line, from its nose tip), in % of the plate's
+    jaw width (a face too broad for a turned head shows here), also for speech of another
+    recording (``--drive AUDIO``: longer speech visits more plates);
 (s) **storage**: the model file's size, its plates raw (format versions 6, 7) against H.264 (version 8),
     and the plates' PSNR against the training frames they were taken from;
 (d) a PNG grid (``--grid``): per recording, rows of real | reconstruction before | after |
@@ -22,6 +26,7 @@ training length (hierarchy only), for the README's choice of defaults.
 
     .venv/bin/python scripts/realism_table.py                       # all three, grid in /tmp/realism_grid.png
     .venv/bin/python scripts/realism_table.py --only katie --sweep
+    .venv/bin/python scripts/realism_table.py --only katie german --drive ../shared/data/real/audio/RD_Radio31_000.wav
 """
 
 from __future__ import annotations
@@ -149,6 +154,19 @@ def spread(landmarks: torch.Tensor) -> float:
     return float(landmarks[:, 27:36].mean(1).std(0).norm())
 
 
+def jaw_offset(face: torch.Tensor, plate: torch.Tensor) -> float:
+    """Mean |across-face offset| of the lower jaw (points 3-13) from the plate's, % of the plate's jaw width.
+
+    ``face``, ``plate``: (T, 68, 2). Across = along the plate's line from point 4 to 12, measured from
+    its nose tip (30); the mouth opening moves the jaw down, not across, so a calm plate's jaw is the mark.
+    """
+    axis = plate[:, 12] - plate[:, 4]
+    width = axis.norm(dim=-1, keepdim=True)
+    unit = (axis / width)[:, None]
+    across = (((face[:, 3:14] - face[:, 30:31]) - (plate[:, 3:14] - plate[:, 30:31])) * unit).sum(-1)
+    return float(100 * (across.abs() / width).mean())
+
+
 def storage(head: TalkingHead, train: Corpus) -> str:
     """The model file's size, its plates raw against encoded, and their PSNR against their training frames."""
     plates = head.plates
@@ -189,7 +207,7 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         (hp, hs), (sp, ss) = scores(recon[label], frames, inside), scores(recon[label], frames, band)
         print(f"    {label:<18} {hp:9.2f} {hs:10.3f} {sp:10.2f} {ss:10.3f}")
     wave = test.audio
-    print("(b) re-animation        full PSNR  full SSIM    (c) nose spread  ratio  max step (rec)")
+    print("(b) re-animation        full PSNR  full SSIM    (c) nose spread  ratio  max step (rec)  jaw offset")
     rec_spread = spread(test.landmarks[test.valid])
     both = test.valid[1:] & test.valid[:-1]
     rec_step = float(landmark_steps(train.landmarks.nan_to_num())[train.valid[1:] & train.valid[:-1]].max())
@@ -202,12 +220,21 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         p, s = scores(out[ok], test.frames[ok])
         steps = landmark_steps(anim.face_landmarks)
         moved = spread(anim.face_landmarks)
+        jaw = (
+            ""
+            if anim.plate_index is None
+            else f"  {jaw_offset(anim.face_landmarks, head.plates.landmarks[anim.plate_index]):6.2f} %"
+        )
         print(
             f"    {background:<18} {p:9.2f} {s:10.3f}    {moved:8.1f} px  {moved / rec_spread:5.2f}"
-            f"  {float(steps.max()):6.2f} ({rec_step:.2f})"
+            f"  {float(steps.max()):6.2f} ({rec_step:.2f}){jaw}"
         )
         at = held.clamp(max=out.shape[0] - 1)
         animated[background] = (out[at], anim.face_landmarks[at])
+    if args.drive is not None:
+        anim = animate(head, load_audio(args.drive)[0])
+        offset = jaw_offset(anim.face_landmarks, head.plates.landmarks[anim.plate_index])
+        print(f"    driven by {args.drive.name} ({anim.n_frames} frames) over the plates: jaw offset {offset:.2f} %")
     print(
         f"    recording nose spread over the held-out frames {rec_spread:.1f} px; largest step within them "
         f"{float(landmark_steps(test.landmarks.nan_to_num())[both].max()):.2f} px"
@@ -273,6 +300,7 @@ def main() -> None:
     p.add_argument("--band", type=int, default=4, help="half-width of the seam band in px")
     p.add_argument("--grid", type=Path, default=Path("/tmp/realism_grid.png"))
     p.add_argument("--sweep", action="store_true", help="reconstruction against kept variance and training length")
+    p.add_argument("--drive", type=Path, help="also the jaw offset of an animation from this speech (any audio file)")
     args = p.parse_args()
     pictures: list[torch.Tensor] = []
     for name, (train, test) in recordings(args.only).items():

@@ -13,13 +13,15 @@ import soundfile as sf
 import torch
 from test_render import same_frames
 
-from facetorch.animation.parent import approximation
+from facetorch.animation.parent import ParentFit, approximation
 from facetorch.animation.plates import on_plates
+from facetorch.animation.region import LeafRegion
 from facetorch.animation.render import _texture_alpha, render_chunks
 from facetorch.appearance.warp import from_reference
 from facetorch.cli import main
 from facetorch.errors import InputError, MediaError
 from facetorch.io.audio import SAMPLE_RATE, load_audio
+from facetorch.io.layout import mouth_opening
 from facetorch.model import TalkingHead
 from facetorch.pipeline import NPZ_KEYS, animate, animate_file, render_animation
 
@@ -76,13 +78,23 @@ def test_animate_lengths_and_landmarks(head, synth):
     # ... and follows its movement: closer to it than the mean mouth is
     mean_mouth = generated.mean(0)
     assert error < (generated - mean_mouth).norm(dim=-1).mean() or error < 0.3
-    # over the video background (the default of a model with plates) the same face sits on each frame's plate
+    # over the video background (the default of a model with plates) the mouth is pasted into each frame's
+    # plate's own face, the face's mouth points are the generated mouth's, and it sits at the plate's pose
     moving = animate(head, wave)
     assert moving.background == "video" and moving.plate_index.shape == (t,)
-    torch.testing.assert_close(moving.face_c, anim.face_c)
-    points, _, _ = on_plates(root, root.appearance.decode_shape(anim.face_c), head.plates.landmarks[moving.plate_index])
+    plate_faces = ParentFit(*(x[moving.plate_index] for x in head.plates.faces(root)))
+    expected = approximation(head.hierarchy, anim.mouth_c, anim.mouth.mouth_hue, anim.mouth.mouth_sat, base=plate_faces)
+    for got, want in zip(moving.face, expected, strict=True):
+        torch.testing.assert_close(got, want)
+    assert not torch.allclose(moving.face_c, anim.face_c, atol=1e-3)  # the plates' faces are not the mean
+    shape = root.appearance.decode_shape(expected.c)
+    region = LeafRegion(root, head.mouth)
+    shape[:, region.positions] = region.place_shape(anim.mouth.mouth_shape)
+    points, _, _ = on_plates(root, shape, head.plates.landmarks[moving.plate_index])
     torch.testing.assert_close(moving.face_landmarks, points)
     assert torch.equal(moving.mouth_landmarks, moving.face_landmarks[:, 48:68])
+    # so the rendered mouth opens as the generated one does: the same opening ratio, frame by frame
+    torch.testing.assert_close(mouth_opening(moving.mouth_landmarks), mouth_opening(generated), atol=1e-4, rtol=1e-4)
 
 
 def test_animate_other_methods_and_options(head, synth):
