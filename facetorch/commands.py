@@ -211,13 +211,16 @@ def track_command(args: argparse.Namespace) -> str:
             _input_file(given, "a landmarks file")
     _output_file(args.out)
     _distinct(("VIDEO", args.video), ("--keyframes", args.keyframes), ("--refine", args.refine), ("-o", args.out))
+    # the small files first: a damaged one is refused before the video is decoded
+    guide, guide_name = load_landmarks(args.refine) if args.refine is not None else (None, "")
+    if args.keyframes is not None:
+        load_keyframes(args.keyframes)
     frames, _, _ = read_video(args.video, progress=True)
     n_frames, size = frames.shape[0], tuple(frames.shape[1:3])
-    guide = None
-    if args.refine is not None:
-        guide, name = load_landmarks(args.refine)
-        if tuple(guide.shape[:2]) != (n_frames, 68):
-            raise LandmarkError(f"{name} has shape {tuple(guide.shape)}, video {args.video} needs ({n_frames}, 68, 2)")
+    if guide is not None and tuple(guide.shape[:2]) != (n_frames, 68):
+        raise LandmarkError(
+            f"{guide_name} has shape {tuple(guide.shape)}, video {args.video} needs ({n_frames}, 68, 2)"
+        )
     if args.keyframes is not None:
         keys, marks = load_keyframes(args.keyframes, n_frames, size)
     else:

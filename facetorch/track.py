@@ -422,7 +422,10 @@ def _run(
 
 
 def load_keyframes(
-    path: str | os.PathLike, n_frames: int, size: tuple[int, int], n_points: int = 68
+    path: str | os.PathLike,
+    n_frames: int | None = None,
+    size: tuple[int, int] | None = None,
+    n_points: int = 68,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Read a keyframes file: ``.npz`` with ``frames`` (K,) int and ``landmarks`` (K, N, 2) float.
 
@@ -431,6 +434,8 @@ def load_keyframes(
         n_frames: frames in the video the keyframes are for.
         size: (H, W) of its frames.
         n_points: points per shape of the layout.
+        (``n_frames`` and ``size`` None: the file alone is checked, its frames against no video and
+        its landmarks only for being finite, e.g. before a long video is decoded.)
 
     Returns:
         ``(frames (K,) long, landmarks (K, N, 2) float32)``.
@@ -461,23 +466,32 @@ def load_keyframes(
         raise LandmarkError(
             f"{name}: 'landmarks' must be (K, {n_points}, 2) numbers, got {landmarks.shape} {landmarks.dtype}"
         )
+    if (n_frames is None) != (size is None):
+        raise InputError("load_keyframes: give both n_frames and size (the video's), or neither")
     return _check_keyframes(
         torch.from_numpy(frames.astype(np.int64)),
         torch.from_numpy(landmarks.astype(np.float32)),
-        (n_frames, *size),
+        None if n_frames is None or size is None else (n_frames, *size),
         name,
     )
 
 
 def _check_keyframes(
-    frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...], name: str
+    frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...] | None, name: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    n_frames, height, width = (int(v) for v in video)
+    """Keyframes against the video's ``(T, H, W)``; None: their shapes, repeats and finiteness alone."""
     frames = torch.as_tensor(frames).long().reshape(-1)
     if landmarks.ndim != 3 or landmarks.shape[0] != frames.numel() or landmarks.shape[-1] != 2:
         raise LandmarkError(f"{name}: {frames.numel()} keyframes but landmarks of shape {tuple(landmarks.shape)}")
     if frames.numel() < 2:
         raise LandmarkError(f"{name}: the tracker needs at least 2 keyframes, got {frames.numel()}")
+    if video is None:
+        if frames.unique().numel() != frames.numel() or bool((frames < 0).any()):
+            raise LandmarkError(f"{name}: keyframes are repeated or negative")
+        if not bool(torch.isfinite(landmarks).all()):
+            raise LandmarkError(f"{name}: landmarks are not finite")
+        return frames, landmarks.float()
+    n_frames, height, width = (int(v) for v in video)
     bad = (frames < 0) | (frames >= n_frames)
     if bool(bad.any()):
         raise LandmarkError(f"{name}: keyframe {int(frames[bad][0])} is outside the video's {n_frames} frames")

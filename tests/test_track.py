@@ -153,6 +153,27 @@ def test_bad_keyframes_are_one_line_errors_naming_the_file(tmp_path, frames, lan
     assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
+def test_a_keyframes_file_alone_is_checked_for_all_but_the_video(tmp_path):
+    path = tmp_path / "keys.npz"
+    _keyframes(path, [0, 30], np.full((2, 68, 2), 90.0))  # beyond a 25-frame, 64 px video: fine alone
+    frames, marks = load_keyframes(path)
+    assert frames.tolist() == [0, 30] and marks.shape == (2, 68, 2)
+    with pytest.raises(LandmarkError, match="outside the video's 25 frames"):
+        load_keyframes(path, 25, (64, 64))
+    for frames, landmarks, message in (
+        ([0, 0], np.full((2, 68, 2), 10.0), "repeated"),
+        ([-1, 5], np.full((2, 68, 2), 10.0), "negative"),
+        ([0, 5], np.full((2, 68, 2), np.nan), "not finite"),
+        ([0], np.full((1, 68, 2), 10.0), "at least 2 keyframes"),
+    ):
+        _keyframes(path, frames, landmarks)
+        with pytest.raises(LandmarkError, match=message) as info:
+            load_keyframes(path)
+        assert str(path) in str(info.value)
+    with pytest.raises(InputError, match="both n_frames and size"):
+        load_keyframes(path, 25)
+
+
 def test_keyframes_file_missing_or_incomplete(tmp_path):
     with pytest.raises(LandmarkError, match="no such keyframes file"):
         load_keyframes(tmp_path / "none.npz", 25, (64, 64))
@@ -239,6 +260,20 @@ def test_cli_track_writes_landmarks_that_import_accepts(tmp_path, synth, capsys)
     assert float(np.nanmean(np.linalg.norm(landmarks - corpus.landmarks.numpy(), axis=-1))) < 1.0
     imported = Corpus.from_video(video, out)
     assert imported.n_frames == 25 and torch.allclose(imported.landmarks, torch.from_numpy(landmarks), equal_nan=True)
+
+
+def test_cli_track_refuses_a_damaged_keyframes_file_before_decoding_the_video(tmp_path, synth, capsys):
+    corpus = synth(seconds=1.0, size=64)
+    video = tmp_path / "talk.mp4"
+    write_video(video, corpus.frames, corpus.audio, fps=corpus.fps, lossless=True)
+    _keyframes(tmp_path / "keys.npz", [0, 8], corpus.landmarks[[0, 8]].numpy())
+    whole = (tmp_path / "keys.npz").read_bytes()
+    (tmp_path / "keys.npz").write_bytes(whole[: len(whole) // 2])
+    status = main(["track", str(video), "--keyframes", str(tmp_path / "keys.npz"), "-o", str(tmp_path / "o.npy")])
+    err = capsys.readouterr().err
+    assert status == 2 and err.count("\n") == 1 and "decode" not in err  # one line, no progress bar before it
+    assert err.startswith("facetorch: error: ") and "keys.npz" in err and "not a .npz keyframes file" in err
+    assert not (tmp_path / "o.npy").exists()
 
 
 def test_cli_track_refuses_keyframes_of_another_video(tmp_path, synth, capsys):
