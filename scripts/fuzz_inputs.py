@@ -24,7 +24,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import random
 import shutil
 import signal
@@ -117,14 +116,13 @@ def damage(data: bytes, rng: random.Random) -> tuple[bytes, str]:
 def run_cli(argv: list[str], timeout: float, in_process: bool) -> tuple[int | str, str, str]:
     """Run ``facetorch ARGV``: (exit status, or 'traceback' / 'hang'; stderr; stdout)."""
     if not in_process:
-        env = dict(os.environ, TQDM_DISABLE="1")
         try:
             p = subprocess.run(
-                [sys.executable, "-m", "facetorch.cli", *argv], capture_output=True, text=True, timeout=timeout, env=env
+                [sys.executable, "-m", "facetorch.cli", *argv], capture_output=True, text=True, timeout=timeout
             )
         except subprocess.TimeoutExpired:
             return "hang", "", ""
-        return ("traceback" if "Traceback" in p.stderr else p.returncode), p.stderr, p.stdout
+        return ("traceback" if "Traceback" in p.stderr else p.returncode), _without_bars(p.stderr), p.stdout
     err, out = io.StringIO(), io.StringIO()
     previous = signal.signal(signal.SIGALRM, _alarm)
     signal.setitimer(signal.ITIMER_REAL, timeout)
@@ -138,8 +136,12 @@ def run_cli(argv: list[str], timeout: float, in_process: bool) -> tuple[int | st
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
-    lines = [s for s in err.getvalue().replace("\r", "\n").splitlines() if s.strip() and "|" not in s]  # no tqdm bars
-    return status, "\n".join(lines), out.getvalue()
+    return status, _without_bars(err.getvalue()), out.getvalue()
+
+
+def _without_bars(stderr: str) -> str:
+    """``stderr`` less its tqdm progress bars (the commands show them on long work, before any error)."""
+    return "\n".join(s for s in stderr.replace("\r", "\n").splitlines() if s.strip() and "|" not in s)
 
 
 def _alarm(signum: int, frame: object) -> None:
