@@ -38,7 +38,7 @@ from .animation.plates import Plates
 from .animation.region import fit_noise
 from .animation.trellis import TrellisResult, smooth
 from .animation.trellis import trellis as run_trellis
-from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, node_state, select_frames
+from .appearance.hierarchy import LOWPASS_SIGMA, MAX_COMPONENTS, Hierarchy, Node, node_config, node_state
 from .core.buffers import BufferModule
 from .core.checks import check_finite, check_shape
 from .core.pca import PCA
@@ -280,12 +280,13 @@ class TalkingHead(BufferModule):
             else Node.fit(
                 LEAF,
                 corpus.regions[LEAF],
-                select_frames(corpus.frames, used),
+                corpus.frames,
                 corpus.landmarks[used].float(),
                 variance,
                 MAX_COMPONENTS,
                 progress,
                 texture_sigma=hmm_sigma,
+                rows=used,
             )
         )
         waves = [corpus.clip_audio(i) for i in range(len(corpus.clips))]

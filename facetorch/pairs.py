@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from .appearance.hierarchy import Hierarchy, Node, select_frames
+from .appearance.hierarchy import Hierarchy, Node
 from .core.rates import SPEECH_RATE, interpolate_at
 from .io.corpus import SAMPLE_RATE, Corpus
 from .speech.speech_model import SpeechModel
@@ -99,9 +99,9 @@ def paired_runs(
     (runs shorter than 2 speech frames dropped). Each clip's speech is analysed (MFCC, CMN) on
     its own and no run crosses a clip boundary."""
     used = hierarchy.training_frames
-    frames, landmarks = select_frames(corpus.frames, used), corpus.landmarks[used].float()
-    c, b_hue, b_sat = hierarchy[LEAF].encode(frames, landmarks)
-    seen = observed.encode(frames, landmarks)[0]
+    landmarks = corpus.landmarks[used].float()
+    c, b_hue, b_sat = hierarchy[LEAF].encode(corpus.frames, landmarks, rows=used)
+    seen = observed.encode(corpus.frames, landmarks, rows=used)[0]
     params = torch.cat([c, b_hue, b_sat, seen], 1)  # (T_used, k + K_hue + K_sat + k_seen), in `used` order
     starts = [clip.start for clip in corpus.clips]
     b_s: dict[int, Tensor] = {}  # clip → its (M_i, ds), analysed when first needed

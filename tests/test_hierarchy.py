@@ -7,6 +7,7 @@ import torch
 from scipy import ndimage
 from skimage.draw import polygon
 
+from facetorch.appearance import hierarchy
 from facetorch.appearance.color import rgb_to_yiq
 from facetorch.appearance.hierarchy import LOWPASS_SIGMA, Hierarchy, Node
 from facetorch.appearance.shape import rotation_matrix
@@ -271,6 +272,26 @@ def test_invalid_frames_are_skipped():
         model["face"].extract(corpus.frames[7:8], corpus.landmarks[7:8])
     with pytest.raises(LandmarkError, match="needs point 67"):
         model["mouth"].extract(corpus.frames[:2], corpus.landmarks[:2, :60])
+
+
+def test_fitting_and_encoding_by_rows_read_the_same_frames_without_a_copy(monkeypatch):
+    # rows of a video stand for frames[rows]: the same node, the same parameters, in batches of any size
+    corpus, _ = _corpus(t=20, size=64)
+    rows = torch.tensor([0, 2, 3, 5, 8, 9, 11, 14, 17, 19])
+    landmarks = corpus.landmarks[rows]
+    monkeypatch.setattr(hierarchy, "_BATCH", 3)
+    region = corpus.regions["mouth"]
+    by_rows = Node.fit("mouth", region, corpus.frames, landmarks, 0.95, rows=rows)
+    copied = Node.fit("mouth", region, corpus.frames[rows], landmarks, 0.95)
+    state, expected = by_rows.state_dict(), copied.state_dict()
+    assert state.keys() == expected.keys() and all(torch.equal(state[k], expected[k]) for k in state)
+    got = by_rows.encode(corpus.frames, landmarks, rows=rows)
+    monkeypatch.setattr(hierarchy, "_BATCH", 256)
+    whole = by_rows.encode(corpus.frames[rows], landmarks)  # one batch, one crop of the frames
+    for g, w in zip(got, whole, strict=True):
+        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+    with pytest.raises(InputError, match="rows"):
+        by_rows.encode(corpus.frames, landmarks, rows=rows[:4])
 
 
 def test_too_few_frames_and_degenerate_shapes():

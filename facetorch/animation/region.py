@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import torch
 
-from ..appearance.hierarchy import Hierarchy, Node, select_frames
+from ..appearance.hierarchy import Hierarchy, Node
 from ..appearance.raster import barycentric
 from ..appearance.shape import procrustes
 from ..core.pca import PCA
@@ -407,7 +407,7 @@ def fit_noise(hierarchy: Hierarchy, corpus: Corpus, max_frames: int = NOISE_FRAM
     """
     used = hierarchy.training_frames
     used = used[torch.linspace(0, used.numel() - 1, min(max_frames, used.numel())).round().long().unique()]
-    codes = hierarchy.encode(select_frames(corpus.frames, used), corpus.landmarks[used].float())
+    codes = hierarchy.encode(corpus.frames[used], corpus.landmarks[used].float())
     for parent in hierarchy.nodes():
         for leaf in parent.subnodes.values():
             leaf.unexplained = LeafRegion(parent, leaf).unexplained(codes[parent.name][0], codes[leaf.name][0])

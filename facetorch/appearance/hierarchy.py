@@ -42,7 +42,7 @@ from .models import AppearanceModel, ColourModel
 from .shape import generalized_procrustes, inside_image, place, procrustes, rotation_angle, rotation_matrix
 from .warp import ReferenceFrame, to_reference
 
-__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config", "node_state", "select_frames"]
+__all__ = ["Node", "Hierarchy", "MAX_COMPONENTS", "LOWPASS_SIGMA", "node_config", "node_state"]
 
 _BATCH = 256
 """Frames warped at once while fitting or encoding many frames."""
@@ -63,18 +63,6 @@ def _images(frames: torch.Tensor) -> torch.Tensor:
         raise InputError(f"frames must be uint8 (B, H, W, 3) or float (B, 3, H, W), got {frames.dtype}")
     check_shape(frames, ["B", "3", "H", "W"], "frames")
     return frames
-
-
-def select_frames(frames: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
-    """``frames[used]`` for sorted distinct frame indices (e.g. :attr:`Hierarchy.training_frames`),
-    without copying the video when they are every frame of it.
-
-    Example:
-        >>> video = torch.zeros(3, 2, 2, 3, dtype=torch.uint8)
-        >>> select_frames(video, torch.arange(3)) is video, select_frames(video, torch.tensor([0, 2])).shape[0]
-        (True, 2)
-    """
-    return frames if used.numel() == frames.shape[0] else frames[used]
 
 
 def _check_sigma(sigma: float) -> float:
@@ -190,18 +178,21 @@ class Node(BufferModule):
         max_components: int | None = None,
         progress: bool = False,
         texture_sigma: float = 0.0,
+        rows: torch.Tensor | None = None,
     ) -> Node:
         """Fit one node from training frames (all assumed usable; see :meth:`Hierarchy.fit`).
 
         Args:
             name: node name.
             indices: the area's points in the layout.
-            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB.
-            landmarks: (T, L, 2) pixel x, y.
+            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB; with ``rows``, (T_all, ...) a video.
+            landmarks: (T, L, 2) pixel x, y of the training frames.
             variance: fraction of variance kept by every PCA.
             max_components: at most this many components in every PCA.
             progress: show a tqdm bar over the texture extraction.
             texture_sigma: σ (pixels) of the Gaussian low-pass before texture sampling (0: none).
+            rows: (T,) long, the training frames' indices in ``frames`` (None: all of them, in
+                order); they are read a batch at a time, so the video is never copied whole.
         """
         _check_sigma(texture_sigma)  # before the work
         index = torch.as_tensor(list(indices), dtype=torch.long)
@@ -220,7 +211,8 @@ class Node(BufferModule):
         starts = range(0, points.shape[0], _BATCH)
         for start in tqdm(starts, desc=f"{name} textures", disable=not progress):
             chunk = slice(start, start + _BATCH)
-            textures[:, chunk] = _textures(frames[chunk], points[chunk], frame, texture_sigma).transpose(0, 1)
+            batch = frames[chunk] if rows is None else frames[rows[chunk]]
+            textures[:, chunk] = _textures(batch, points[chunk], frame, texture_sigma).transpose(0, 1)
         lum, hue, sat = textures
         try:
             appearance = AppearanceModel.fit(aligned, lum, variance=variance, max_components=max_components)
@@ -263,8 +255,26 @@ class Node(BufferModule):
         lum, hue, sat = _textures(frames, points, self.frame, self.texture_sigma).unbind(1)
         return {"shape": shape, "lum": lum, "hue": hue, "sat": sat, "rotation": rotation, "translation": translation}
 
-    def encode(self, frames: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Model parameters of frames: ``(c, b_hue, b_sat)``, (B, k), (B, K_hue), (B, K_sat)."""
+    def encode(
+        self, frames: torch.Tensor, landmarks: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Model parameters of frames: ``(c, b_hue, b_sat)``, (B, k), (B, K_hue), (B, K_sat).
+
+        ``frames`` (B, ...) as :meth:`extract`'s, or with ``rows`` (B,) long a video whose frames
+        ``rows`` are encoded (``landmarks`` (B, L, 2) are theirs), read a batch at a time so the
+        video is never copied whole.
+        """
+        if rows is None:
+            return self._encode(frames, landmarks)
+        check_shape(rows, [str(landmarks.shape[0])], "rows")
+        blocks = [
+            self._encode(frames[rows[a : a + _BATCH]], landmarks[a : a + _BATCH])
+            for a in range(0, max(rows.numel(), 1), _BATCH)
+        ]
+        c, b_hue, b_sat = (torch.cat(part) for part in zip(*blocks, strict=True))
+        return c, b_hue, b_sat
+
+    def _encode(self, frames: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         data = self.extract(frames, landmarks)
         c = self.appearance.encode(data["shape"], data["lum"])
         return (c, *self.colour.encode(data["hue"], data["sat"]))
@@ -476,12 +486,19 @@ class Hierarchy(BufferModule):
         used = usable.nonzero().squeeze(1)
         if used.numel() < 2:
             raise FitError(f"corpus has {used.numel()} usable frames of {corpus.n_frames}; a model needs at least 2")
-        frames = select_frames(corpus.frames, used)
         landmarks = corpus.landmarks[used].float()
 
         def fit(name: str) -> Node:
             return Node.fit(
-                name, corpus.regions[name], frames, landmarks, variance, max_components, progress, texture_sigma
+                name,
+                corpus.regions[name],
+                corpus.frames,
+                landmarks,
+                variance,
+                max_components,
+                progress,
+                texture_sigma,
+                rows=used,
             )
 
         top = fit(root)
