@@ -402,9 +402,8 @@ def simplex(
     parent, node = _resolve(model, leaf)
     with torch.no_grad():
         problem = _Problem(parent, node, leaf_c, leaf_hue, leaf_sat)
-        start = (
-            _start(parent, leaf_c, init) if init is not None or base is None else _start(parent, leaf_c, base, "base")
-        )
+        given, who = (init, "init") if init is not None else (base, "base")
+        start = _start(parent, leaf_c, given, who)
         if threshold is None:
             threshold = float(node.frame.n_pixels)
         options = {"step": step, "max_iter": max_iter, "threshold": threshold, "xatol": xatol, "fatol": fatol}
