@@ -365,7 +365,6 @@ def simplex(
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
     init: ParentFit | None = None,
-    base: ParentFit | None = None,
     max_iter: int = 1000,
     threshold: float | None = None,
     step: float = 1.0,
@@ -374,6 +373,7 @@ def simplex(
     shape_weight: float = 0.0,
     colour: bool = True,
     trace: list[torch.Tensor] | None = None,
+    base: ParentFit | None = None,
 ) -> ParentFit:
     """Downhill simplex search (5.1) for the parent parameters, batched over frames.
 
@@ -386,7 +386,6 @@ def simplex(
         leaf_c, leaf_hue, leaf_sat: the leaf trajectory, (B, k_l), (B, K_hue), (B, K_sat).
         leaf: the leaf's name.
         init: starting parameters; None starts from ``base``, or from the mean (all zero) as the paper's search.
-        base: (B, ·) parent parameters per frame the search starts from when ``init`` is None.
         max_iter: most simplex steps per search.
         threshold: stop once E is at or below this; None: one χ² unit per leaf pixel (the
             noise level, :attr:`LeafRegion.noise`).
@@ -395,6 +394,7 @@ def simplex(
         shape_weight: weight of a leaf-shape term (0: the paper's luminance-only E).
         colour: also search b_hue and b_sat (else they stay at ``init``'s, or the mean).
         trace: if a list, the luminance search's best values per step (B,) are appended.
+        base: (B, ·) parent parameters per frame the search starts from when ``init`` is None.
 
     Returns:
         the parent's :class:`ParentFit`.
@@ -493,12 +493,12 @@ def gradient(
     leaf_sat: torch.Tensor | None = None,
     leaf: str = "mouth",
     init: ParentFit | None = None,
-    base: ParentFit | None = None,
     prior: float = 1.0,
     max_iter: int = 50,
     colour: bool = True,
     trace: list[torch.Tensor] | None = None,
     xtol: float = 1e-3,
+    base: ParentFit | None = None,
 ) -> ParentFit:
     """Gradient fitting: the MAP parent parameters given the leaf, by batched BFGS through the sampling.
 
@@ -513,8 +513,6 @@ def gradient(
         leaf_c, leaf_hue, leaf_sat: the leaf trajectory.
         leaf: the leaf's name.
         init: starting parameters; None: :func:`approximation` (into ``base``).
-        base: (B, ·) parent parameters per frame the priors are centred on (None: the mean), e.g. the
-            plates' own faces: the fit then stays near each plate's face where the leaf does not pull.
         prior: weight of the Mahalanobis prior; 1 is the MAP estimate (the data term's
             variances are the parent model's own unexplained variances, not a tuning knob).
         max_iter: most BFGS steps per frame and stage.
@@ -522,6 +520,8 @@ def gradient(
         trace: if a list, the appearance stage's objective (B,) at the start and after every step is appended.
         xtol: a frame's stage has converged once its quasi-Newton step is below this in every
             whitened coordinate (prior standard deviations).
+        base: (B, ·) parent parameters per frame the priors are centred on (None: the mean), e.g. the
+            plates' own faces: the fit then stays near each plate's face where the leaf does not pull.
 
     Returns:
         the parent's :class:`ParentFit`.
