@@ -156,9 +156,7 @@ class ParentApproximation:
                 raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
             batch = checked[name][0].shape[0]
         if base is not None:
-            base = ParentFit(*self.parent.check_parameters(*base, who="base"))
-            if base.c.shape[0] != batch:
-                raise InputError(f"base has {base.c.shape[0]} frames, the leaf trajectory has {batch}")
+            base = _start(self.parent, next(iter(checked.values()))[0], base, "base")
         fits = [
             self._block(
                 {name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()},
@@ -176,9 +174,8 @@ class ParentApproximation:
         if base is None:
             (b_x, b_hue, b_sat), b_g = self.mean, 0.0
         else:
-            w_x, b_g = app.combined.instance(base.c).split([app.shape.n_components, app.texture.n_components], -1)
-            b_x, b_hue, b_sat = w_x / app.shape_weight, base.b_hue, base.b_sat
-            base_shape = app.shape.instance(b_x).unflatten(-1, (parent.n_points, 2))
+            (b_x, b_g), b_hue, b_sat = app.weights(base.c), base.b_hue, base.b_sat
+            base_shape = app.shape_of(b_x)
             base_hue, base_sat = colour.decode(base.b_hue, base.b_sat)
         for name, region in self.regions.items():
             (c, hue_w, sat_w), rows = leaves[name], self.rows[name]

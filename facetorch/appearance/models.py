@@ -143,10 +143,18 @@ class AppearanceModel(BufferModule):
         Returns:
             ``(shape, texture)``: (B, N, 2) aligned shapes and (B, P) or (B, S) luminance.
         """
+        b_x, b_g = self.weights(c)
+        return self.shape_of(b_x), self.texture.instance(b_g, pixels)
+
+    def weights(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The shape and texture PCA weights of appearance parameters: (B, k) → ``(b_x (B, K_x), b_g (B, K_g))``."""
         check_shape(c, ["B", str(self.n_components)], "c")
-        weights = self.combined.instance(c)
-        b_x, b_g = weights.split([self.shape.n_components, self.texture.n_components], -1)
-        return self._shape(b_x), self.texture.instance(b_g, pixels)
+        w_x, b_g = self.combined.instance(c).split([self.shape.n_components, self.texture.n_components], -1)
+        return w_x / self.shape_weight, b_g
+
+    def shape_of(self, b_x: torch.Tensor) -> torch.Tensor:
+        """(B, K_x) shape PCA weights → (B, N, 2) aligned shapes (eq. 1)."""
+        return self.shape.instance(b_x).unflatten(-1, (self.n_points, 2))
 
     def decode_shape(self, c: torch.Tensor) -> torch.Tensor:
         """The shapes alone of appearance parameters (eq. 1): (B, k) → (B, N, 2), no texture made.
@@ -156,10 +164,7 @@ class AppearanceModel(BufferModule):
         """
         check_shape(c, ["B", str(self.n_components)], "c")
         q_s = self.combined.components[..., : self.shape.n_components]
-        return self._shape(self.combined.mean[: self.shape.n_components] + c @ q_s)
-
-    def _shape(self, b_x: torch.Tensor) -> torch.Tensor:
-        return self.shape.instance(b_x / self.shape_weight).unflatten(-1, (self.n_points, 2))
+        return self.shape_of((self.combined.mean[: self.shape.n_components] + c @ q_s) / self.shape_weight)
 
     def forward(self, shape: torch.Tensor, texture: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`encode`."""
