@@ -11,7 +11,6 @@ import kornia
 import pytest
 import torch
 
-from facetorch.animation import plates as plates_module
 from facetorch.animation import render
 from facetorch.animation.blend import (
     _jacobi,
@@ -32,6 +31,7 @@ from facetorch.animation.plates import (
     plate_pose,
 )
 from facetorch.animation.render import LOWER_FACE, NEAR_MOUTH, _keep_mask, _texture_alpha, render_chunks
+from facetorch.appearance import hierarchy
 from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.appearance.shape import similarity
 from facetorch.appearance.warp import from_reference
@@ -160,7 +160,7 @@ def test_plate_faces_are_the_plates_encoded_once_per_node(fitted, monkeypatch):
     plates = Plates.select(corpus.frames, corpus.landmarks, torch.arange(40), max_frames=20, stretch=10)
     face = model.root
     expected = face.encode(plates.frames, plates.landmarks)
-    monkeypatch.setattr(plates_module, "_ENCODE_BLOCK", 7)  # blocks of 7, 7 and 6 frames
+    monkeypatch.setattr(hierarchy, "_BATCH", 7)  # blocks of 7, 7 and 6 frames
     got = plates.faces(face)
     for g, e in zip(got, expected, strict=True):
         torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-5)

@@ -54,9 +54,6 @@ STABLE_POINTS = IBUG68.regions["brows"] + IBUG68.regions["nose"] + IBUG68.region
 """iBUG-68 points the animation does not move (brows, nose, eyes): the pose is fitted on them."""
 
 
-_ENCODE_BLOCK = 32
-"""Plate frames encoded at once by :meth:`Plates.faces` (their textures are a block's memory)."""
-
 CUT_QUANTILE = 0.9
 """A cut between stretches may change the landmarks by at most this quantile of the recording's steps."""
 
@@ -197,20 +194,16 @@ class Plates(BufferModule):
     def faces(self, node: Node) -> tuple[Tensor, Tensor, Tensor]:
         """``node``'s parameters ``(c, b_hue, b_sat)`` of every plate frame, (P, k), (P, K_hue), (P, K_sat).
 
-        Encoded (:meth:`Node.encode`) on first use for a node and dtype, :data:`_ENCODE_BLOCK` frames at a
-        time, and kept; they are the base the video background's face is fitted into
+        Encoded (:meth:`Node.encode`, a batch of frames at a time) on first use for a node and dtype,
+        and kept; they are the base the video background's face is fitted into
         (:func:`facetorch.animation.parent.approximation`).
         """
         if len(self) == 0:
             raise InputError("the model has no background plates")
         dtype = node.mean_shape.dtype
         if self._faces is None or self._faces[0] is not node or self._faces[1] != dtype:
-            blocks = [
-                node.encode(self.frames[a : a + _ENCODE_BLOCK], self.landmarks[a : a + _ENCODE_BLOCK])
-                for a in range(0, len(self), _ENCODE_BLOCK)
-            ]
-            c, b_hue, b_sat = (torch.cat(part) for part in zip(*blocks, strict=True))
-            self._faces = (node, dtype, (c, b_hue, b_sat))
+            rows = torch.arange(len(self))
+            self._faces = (node, dtype, node.encode(self.frames, self.landmarks, rows=rows))
         return self._faces[2]
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
