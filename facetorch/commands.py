@@ -201,7 +201,7 @@ def track_command(args: argparse.Namespace) -> str:
     from .io.clips import load_landmarks
     from .io.files import atomic_file
     from .io.video import read_video
-    from .track import load_keyframes, select_keyframes, track
+    from .track import check_keyframes, load_keyframes, select_keyframes, track
 
     if args.keyframes is None and args.refine is None:
         raise InputError("track needs --keyframes K.npz (or --refine L.npy to take them from)")
@@ -213,16 +213,15 @@ def track_command(args: argparse.Namespace) -> str:
     _distinct(("VIDEO", args.video), ("--keyframes", args.keyframes), ("--refine", args.refine), ("-o", args.out))
     # the small files first: a damaged one is refused before the video is decoded
     guide, guide_name = load_landmarks(args.refine) if args.refine is not None else (None, "")
-    if args.keyframes is not None:
-        load_keyframes(args.keyframes)
+    keyframes = load_keyframes(args.keyframes) if args.keyframes is not None else None
     frames, _, _ = read_video(args.video, progress=True)
     n_frames, size = frames.shape[0], tuple(frames.shape[1:3])
     if guide is not None and tuple(guide.shape[:2]) != (n_frames, 68):
         raise LandmarkError(
             f"{guide_name} has shape {tuple(guide.shape)}, video {args.video} needs ({n_frames}, 68, 2)"
         )
-    if args.keyframes is not None:
-        keys, marks = load_keyframes(args.keyframes, n_frames, size)
+    if keyframes is not None:
+        keys, marks = check_keyframes(*keyframes, (n_frames, *size), str(args.keyframes))
     else:
         with _naming(args.refine):
             keys = select_keyframes(guide, min(100, max(2, n_frames // 2)))

@@ -46,7 +46,7 @@ from .core.threads import one_thread
 from .errors import FitError, InputError, LandmarkError
 from .io.files import one_line
 
-__all__ = ["TrackerModel", "Track", "track", "load_keyframes", "select_keyframes", "METHODS"]
+__all__ = ["TrackerModel", "Track", "track", "load_keyframes", "check_keyframes", "select_keyframes", "METHODS"]
 
 METHODS = ("gradient", "simplex")
 
@@ -335,7 +335,7 @@ def track(
     if method not in _FITTERS:
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
     check_shape(frames, ["T", "H", "W", "3"], "frames")
-    keyframes, keyframe_landmarks = _check_keyframes(keyframes, keyframe_landmarks, frames.shape[:3], "keyframes")
+    keyframes, keyframe_landmarks = check_keyframes(keyframes, keyframe_landmarks, frames.shape[:3], "keyframes")
     n_frames = frames.shape[0]
     if refine is not None:
         check_shape(refine, [str(n_frames), str(keyframe_landmarks.shape[1]), "2"], "refine landmarks")
@@ -468,7 +468,7 @@ def load_keyframes(
         )
     if (n_frames is None) != (size is None):
         raise InputError("load_keyframes: give both n_frames and size (the video's), or neither")
-    return _check_keyframes(
+    return check_keyframes(
         torch.from_numpy(frames.astype(np.int64)),
         torch.from_numpy(landmarks.astype(np.float32)),
         None if n_frames is None or size is None else (n_frames, *size),
@@ -476,10 +476,15 @@ def load_keyframes(
     )
 
 
-def _check_keyframes(
+def check_keyframes(
     frames: torch.Tensor, landmarks: torch.Tensor, video: tuple[int, ...] | None, name: str
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Keyframes against the video's ``(T, H, W)``; None: their shapes, repeats and finiteness alone."""
+    """Keyframes ``frames (K,)`` and ``landmarks (K, N, 2)`` checked against a video of ``(T, H, W)``
+    (None: their shapes, repeats and finiteness alone) → ``(frames long, landmarks float32)``.
+
+    Raises:
+        LandmarkError: naming ``name``, as :func:`load_keyframes`.
+    """
     frames = torch.as_tensor(frames).long().reshape(-1)
     if landmarks.ndim != 3 or landmarks.shape[0] != frames.numel() or landmarks.shape[-1] != 2:
         raise LandmarkError(f"{name}: {frames.numel()} keyframes but landmarks of shape {tuple(landmarks.shape)}")
