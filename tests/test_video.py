@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from fractions import Fraction
 from itertools import pairwise
 
@@ -274,6 +277,29 @@ def test_encoded_frames_decode_close_to_the_frames_and_are_deterministic(seed):
     assert float((10 * torch.log10(255**2 / mse)).min()) > ENCODED_PSNR_FLOOR_DB
     again, sizes_again = encode_frames(frames.clone())
     assert torch.equal(again, data) and torch.equal(sizes_again, sizes)  # bitwise: a model file's bytes
+
+
+def test_encoded_frames_are_the_same_bytes_whatever_the_heap_holds(real):
+    """Each run under another glibc ``MALLOC_PERTURB_`` (the heap filled with another byte):
+    an encoder that reads memory it never wrote gives other bytes (x264's B-frames did, on
+    real footage)."""
+    clip = real.parent / "grid_s1" / "video" / "bbaf3s.mpg"
+    script = (
+        "import hashlib, sys; from facetorch.io.video import encode_frames, read_video; "
+        f"data, _ = encode_frames(read_video({str(clip)!r})[0][:20]); "
+        "print(hashlib.sha256(data.numpy().tobytes()).hexdigest())"
+    )
+    digests = {
+        subprocess.run(
+            [sys.executable, "-c", script],
+            env={**os.environ, "MALLOC_PERTURB_": perturb},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        for perturb in ("0", "17", "85")
+    }
+    assert len(digests) == 1, digests
 
 
 def test_encoded_frames_at_crf_0_lose_only_the_colour_conversion_rounding():

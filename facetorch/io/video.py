@@ -264,8 +264,8 @@ PLATE_CRF = 10
 def encode_frames(frames: torch.Tensor, crf: int = PLATE_CRF) -> tuple[torch.Tensor, torch.Tensor]:
     """Frames as an in-memory H.264 stream: (T, H, W, 3) uint8 → ((N,) uint8 bytes, (T,) long packet sizes).
 
-    x264 on one thread (preset ``fast``, yuv444p, no container), so the same frames are the
-    same bytes on any machine; any size, odd or even. :func:`decode_frames` inverts it up to
+    x264 on one thread (preset ``fast`` without B-frames, yuv444p, no container), so the same
+    frames are the same bytes on any machine; any size, odd or even. :func:`decode_frames` inverts it up to
     the codec's loss (``crf``; 0 is near-lossless, only the RGB ↔ YUV rounding is lost).
 
     Example:
@@ -282,7 +282,9 @@ def encode_frames(frames: torch.Tensor, crf: int = PLATE_CRF) -> tuple[torch.Ten
     codec = av.CodecContext.create("libx264", "w")
     codec.width, codec.height, codec.pix_fmt = check.shape[2], check.shape[1], "yuv444p"
     codec.time_base, codec.thread_count = Fraction(1, 25), 1
-    codec.options = {"crf": str(crf), "preset": "fast"}
+    # B-frames off: with them x264's macroblock tree reads memory it never wrote, and real
+    # footage came out as other bytes from run to run
+    codec.options = {"crf": str(crf), "preset": "fast", "x264-params": "bframes=0"}
     packets: list[bytes] = []
     for i, image in enumerate(check.cpu().contiguous().numpy()):
         frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(format="yuv444p")
