@@ -248,14 +248,13 @@ def _describe(corpus: Corpus) -> str:
 def _load_range(args: argparse.Namespace, held_out: bool) -> Corpus:
     """The corpus of ``args.corpus``, cut to ``args.range`` (START, END or None) or to the clips of
     ``args.clips`` and ``args.holdout_every`` (``held_out``: the held-out clips, else the others)."""
-    from .io.corpus import load_corpus
+    from .io.corpus import clip_names, load_corpus
 
     if args.range is not None and args.holdout_every is not None:
         raise InputError("--holdout-every selects clips; it goes with --clips, not --range")
     with _naming(args.corpus):
-        corpus = load_corpus(args.corpus, progress=True)
         if args.clips is not None or args.holdout_every is not None:
-            n = len(corpus.clips)
+            n = len(clip_names(args.corpus))
             start, end = args.clips or (0, None)
             end = n if end is None else end
             if start >= n or end > n:
@@ -268,7 +267,8 @@ def _load_range(args: argparse.Namespace, held_out: bool) -> Corpus:
                 raise InputError(
                     f"{args.corpus}: no clip is left by --clips / --holdout-every of its {_count(n, 'clip')}"
                 )
-            return corpus.select_clips(chosen)
+            return load_corpus(args.corpus, clips=chosen, progress=True)  # the others' frames never held
+        corpus = load_corpus(args.corpus, progress=True)
         if args.range is None:
             return corpus
         start, end = args.range

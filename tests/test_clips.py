@@ -16,7 +16,7 @@ from facetorch.appearance.hierarchy import Hierarchy
 from facetorch.errors import CorpusError, InputError
 from facetorch.io.audio import SAMPLE_RATE
 from facetorch.io.clips import Clip
-from facetorch.io.corpus import LENGTH_TOLERANCE, Corpus, load_corpus, save_corpus
+from facetorch.io.corpus import LENGTH_TOLERANCE, Corpus, clip_names, load_corpus, save_corpus
 from facetorch.io.video import write_video
 from facetorch.pairs import paired_runs
 from facetorch.speech.speech_model import SpeechModel
@@ -71,6 +71,33 @@ def test_two_clips_survive_save_and_load_with_their_boundaries(tmp_path):
         assert torch.equal(alone.frames, part.frames) and torch.equal(alone.valid, part.valid)
         assert torch.equal(loaded.clip_audio(i), part.audio) and alone.clips[0].name == part.clips[0].name
     assert [c.name for c in loaded.select_clips([1, 0]).clips] == ["second", "first"]
+
+
+def _assert_same_corpus(a: Corpus, b: Corpus) -> None:
+    assert a.clips == b.clips and a.meta == b.meta and (a.fps, a.size, a.layout) == (b.fps, b.size, b.layout)
+    for name in ("frames", "audio", "landmarks", "valid"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_loading_some_clips_equals_selecting_them_from_the_whole(tmp_path):
+    parts = [_noise_corpus(10, 0, "a"), _noise_corpus(7, 1, "b"), _noise_corpus(9, 2, "c")]
+    folder = save_corpus(Corpus.concatenate(parts), tmp_path / "c")
+    whole = load_corpus(folder)
+    assert clip_names(folder) == ["a", "b", "c"]
+    for which in ([2, 0], [1], [0, 1, 2], [1, 1], slice(1, None), [-1]):
+        some = load_corpus(folder, clips=which)
+        _assert_same_corpus(some, whole.select_clips(which))
+        assert some.frames.is_contiguous() and some.frames.shape[0] == some.landmarks.shape[0]
+    with pytest.raises(InputError, match="clip 3 does not exist; the corpus has 3"):
+        load_corpus(folder, clips=[0, 3])
+    with pytest.raises(InputError, match="no clip chosen"):
+        load_corpus(folder, clips=[])
+    # a version 1 folder is one clip ("clip": the joined corpus has no single source)
+    meta = json.loads((folder / "meta.json").read_text())
+    old = {k: v for k, v in meta.items() if k not in ("format_version", "clips")}
+    (folder / "meta.json").write_text(json.dumps(old))
+    assert clip_names(folder) == ["clip"]
+    _assert_same_corpus(load_corpus(folder, clips=[0]), load_corpus(folder).select_clips([0]))
 
 
 def test_slicing_a_corpus_of_clips_keeps_the_clips_it_overlaps():

@@ -80,6 +80,28 @@ def test_vfr_clip_is_resampled_to_a_constant_rate_by_its_timestamps(real):
     pick = _nearest(source, times)
     assert torch.equal(frames, decoded[pick])
     assert pick.unique().numel() == 135  # every decoded frame is used; dropped ones are repeats
+    # rows of the resampled sequence, past the stored frame count (decoded twice)
+    rows = [182, 140, 3, 3]
+    kept, kept_fps, kept_times = read_video(path, rows=rows)
+    assert torch.equal(kept, frames[rows]) and kept_fps == fps and torch.equal(kept_times, times)
+
+
+def test_rows_keep_just_those_frames_in_their_order(tmp_path):
+    frames = torch.randint(0, 256, (12, 10, 14, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    path = tmp_path / "v.mp4"
+    write_video(path, frames, lossless=True, preset="ultrafast")
+    rows = [11, 0, 5, 5, 2]
+    kept, times, _ = decode_video(path, rows=rows)
+    assert torch.equal(kept, frames[rows]) and times.shape == (12,)
+    kept, fps, times = read_video(path, rows=rows)
+    assert torch.equal(kept, frames[rows]) and fps == 25.0 and times.shape == (12,)
+    for reader in (decode_video, read_video):
+        with pytest.raises(MediaError, match=r"v.mp4: frame 12 asked for, the video holds 12"):
+            reader(path, rows=[3, 12])
+        with pytest.raises(InputError, match="no frame rows asked for"):
+            reader(path, rows=[])
+        with pytest.raises(InputError, match="frame rows must be ≥ 0, got -1"):
+            reader(path, rows=[-1])
 
 
 @pytest.mark.parametrize("preset, threads", [("superfast", 0), ("ultrafast", 1)])

@@ -27,13 +27,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import CorpusError, FacetorchWarning, LandmarkError, MediaError
+from ..errors import CorpusError, FacetorchWarning, InputError, LandmarkError, MediaError
 from .audio import SAMPLE_RATE
 
 __all__ = [
     "Clip",
     "VIDEO_SUFFIXES",
     "check_clips",
+    "choose_clips",
+    "default_clip_name",
     "parse_clips",
     "video_files",
     "landmarks_for",
@@ -92,6 +94,27 @@ def check_clips(clips: Sequence[Clip], n_frames: int) -> str | None:
     if at != n_frames:
         return f"the clips end at frame {at}, the video has {n_frames}"
     return None
+
+
+def choose_clips(which: Sequence[int] | slice, n: int) -> list[int]:
+    """Clip indices (or a slice of them) checked against ``n`` clips; negative ones count from the end.
+
+    Raises:
+        InputError: none chosen, or an index out of range.
+    """
+    chosen = list(range(n))[which] if isinstance(which, slice) else [int(i) for i in which]
+    if not chosen:
+        raise InputError(f"no clip chosen of the corpus's {n}")
+    bad = [i for i in chosen if not -n <= i < n]
+    if bad:
+        raise InputError(f"clip {bad[0]} does not exist; the corpus has {n} (0 to {n - 1})")
+    return chosen
+
+
+def default_clip_name(meta: Any) -> str:
+    """The name of the one clip of a corpus that records none: its ``meta["source"]``'s stem, else ``"clip"``."""
+    source = meta.get("source") if isinstance(meta, dict) else None
+    return Path(source).stem if isinstance(source, str) and Path(source).stem else "clip"
 
 
 def video_files(videos: Sequence[str | os.PathLike]) -> list[Path]:

@@ -33,7 +33,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import av
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -44,6 +43,8 @@ from .clips import (
     Clip,
     align_audio,
     check_clips,
+    choose_clips,
+    default_clip_name,
     join_meta,
     landmarks_for,
     load_landmarks,
@@ -52,8 +53,9 @@ from .clips import (
     slice_meta,
     video_files,
 )
+from .files import replace_dir
 from .layout import IBUG68, get_layout
-from .video import decode_video, frame_rate_plan, read_video, write_video
+from .video import decode_video, frame_rate_plan, read_image_folder, read_video, write_video
 
 __all__ = [
     "Corpus",
@@ -63,6 +65,7 @@ __all__ = [
     "READABLE_CORPUS_VERSIONS",
     "LENGTH_TOLERANCE",
     "load_corpus",
+    "clip_names",
     "save_corpus",
 ]
 
@@ -114,8 +117,8 @@ class Corpus:
     def __post_init__(self) -> None:
         if not self.clips and isinstance(self.frames, torch.Tensor) and self.frames.ndim:
             source = self.meta.get("source") if isinstance(self.meta, dict) else None
-            name = Path(source).stem if isinstance(source, str) and Path(source).stem else "clip"
-            self.clips = [Clip(name, 0, self.n_frames, source if isinstance(source, str) else None)]
+            source = source if isinstance(source, str) else None
+            self.clips = [Clip(default_clip_name(self.meta), 0, self.n_frames, source)]
 
     @property
     def n_frames(self) -> int:
@@ -207,15 +210,13 @@ class Corpus:
         Raises:
             InputError: no clip chosen, or an index out of range.
         """
-        n = len(self.clips)
-        chosen = list(range(n))[which] if isinstance(which, slice) else [int(i) for i in which]
-        if not chosen:
-            raise InputError(f"no clip chosen of the corpus's {n}")
-        bad = [i for i in chosen if not -n <= i < n]
-        if bad:
-            raise InputError(f"clip {bad[0]} does not exist; the corpus has {n} (0 to {n - 1})")
-        parts = [self._frames(self.clips[i].start, self.clips[i].end, copy=len(chosen) == 1) for i in chosen]
-        return Corpus._join(parts, consume=True)  # one copy of the clips chosen, made here
+        return self._select(choose_clips(which, len(self.clips)))
+
+    def _select(self, chosen: list[int], frames: torch.Tensor | None = None) -> Corpus:
+        """:meth:`select_clips` of checked indices; ``frames``, if given: theirs, already laid end to end."""
+        once = frames is None and len(chosen) == 1  # a lone clip is copied here, the others in the join
+        parts = [self._frames(self.clips[i].start, self.clips[i].end, copy=once) for i in chosen]
+        return Corpus._join(parts, consume=True, frames=frames)
 
     def slice(self, start_s: float, end_s: float) -> Corpus:
         """The part of the corpus between two times, in seconds, rounded to whole frames.
@@ -281,16 +282,17 @@ class Corpus:
         return cls._join(list(corpora))
 
     @classmethod
-    def _join(cls, parts: list[Corpus], consume: bool = False) -> Corpus:
+    def _join(cls, parts: list[Corpus], consume: bool = False, frames: torch.Tensor | None = None) -> Corpus:
         """:meth:`concatenate`; with ``consume``, each part's frames are let go once copied
-        (``parts`` is emptied), so joining takes about the memory of the result."""
+        (``parts`` is emptied), so joining takes about the memory of the result; ``frames``,
+        if given, are the parts' frames already joined (not copied again)."""
         if not parts:
             raise CorpusError("no corpus to concatenate")
         first = parts[0]
         for part in parts[1:]:
             same_kind(first, part)
         if len(parts) == 1:
-            return first
+            return first if frames is None else replace(first, frames=frames)
         counts = [p.n_frames for p in parts]
         starts = [sum(counts[:i]) for i in range(len(parts) + 1)]
         clips: list[Clip] = []
@@ -307,12 +309,14 @@ class Corpus:
         del first  # with consume, each part's frames go once they are copied
         sample = [round(k / fps * sr) for k in starts]
         meta = join_meta([p.meta for p in parts], counts, [n / fps for n in counts])
-        frames = torch.empty(starts[-1], h, w, 3, dtype=torch.uint8)
+        joined = frames is not None
+        frames = frames if joined else torch.empty(starts[-1], h, w, 3, dtype=torch.uint8)
         audio = torch.zeros(sample[-1], dtype=torch.float32)
         landmarks, valid = [], []
         for i in range(len(counts)):
             part = parts[0] if consume else parts[i]
-            frames[starts[i] : starts[i + 1]] = part.frames
+            if not joined:
+                frames[starts[i] : starts[i + 1]] = part.frames
             n = min(sample[i + 1] - sample[i], part.audio.shape[0])
             audio[sample[i] : sample[i] + n] = part.audio[:n]
             landmarks.append(part.landmarks)
@@ -343,16 +347,15 @@ class Corpus:
     ) -> Corpus:
         """Build a corpus from a video file with sound and its per-frame landmarks.
 
-        Frames are read at a constant rate (a variable-rate file is resampled by its
-        timestamps, see ``facetorch.io.video``; landmarks made on its decoded frames are
-        carried along by the same index map). The audio track is mixed to mono,
-        resampled to 32 kHz, aligned to the first frame's time, and cut to the video's
-        length; a track shorter than the video by less than one frame is padded with
-        silence. A track that ends up to :data:`LENGTH_TOLERANCE` frames before or after
-        the picture is taken at the common length (the last frames dropped, or the sound
-        cut), with a :class:`~facetorch.errors.FacetorchWarning` saying so. Frames whose
-        landmarks hold NaN are marked invalid and counted in ``meta["invalid_frames"]``.
-        The corpus is one clip named after the video's stem.
+        Frames are read at a constant rate (a variable-rate file is resampled by its timestamps,
+        see ``facetorch.io.video``; landmarks made on its decoded frames are carried along by the
+        same index map). The audio track is mixed to mono, resampled to 32 kHz, aligned to the
+        first frame's time, and cut to the video's length; a track shorter than the video by
+        less than one frame is padded with silence. A track that ends up to
+        :data:`LENGTH_TOLERANCE` frames before or after the picture is taken at the common length
+        (the last frames dropped, or the sound cut), with a :class:`~facetorch.errors.FacetorchWarning`
+        saying so. Frames whose landmarks hold NaN are marked invalid and counted in
+        ``meta["invalid_frames"]``. The corpus is one clip named after the video's stem.
 
         Args:
             video_path: a video file with an audio track.
@@ -493,7 +496,7 @@ def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool 
         np.save(tmp / "landmarks.npy", corpus.landmarks.numpy())
         (tmp / "meta.json").write_text(text)
         os.chmod(tmp, 0o755)
-        _replace_dir(tmp, directory)
+        replace_dir(tmp, directory)
     except OSError as e:
         raise MediaError(f"cannot write {directory}: {e.strerror or e}") from None
     finally:
@@ -501,15 +504,83 @@ def save_corpus(corpus: Corpus, directory: str | os.PathLike, *, progress: bool 
     return directory
 
 
-def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corpus:
+def load_corpus(
+    directory: str | os.PathLike, *, clips: Sequence[int] | slice | None = None, progress: bool = False
+) -> Corpus:
     """Read a corpus folder (see the module docs); a version 1 folder is one clip.
+
+    Args:
+        directory: the corpus folder.
+        clips: read only these clips, as ``load_corpus(directory).select_clips(clips)`` gives
+            them, without holding the others' frames (:func:`clip_names` lists the clips).
+        progress: show a tqdm bar while decoding.
 
     Raises:
         CorpusError: the folder or a part is missing or inconsistent, or of a format version
             other than :data:`READABLE_CORPUS_VERSIONS`.
+        InputError: ``clips`` chooses none, or one the folder lacks.
         MediaError, LandmarkError: a part is unreadable.
     """
     directory = Path(directory)
+    meta = _read_meta(directory)
+    recorded = parse_clips(meta["clips"], f"{directory}/meta.json") if "clips" in meta else []
+    chosen = None if clips is None else choose_clips(clips, max(len(recorded), 1))
+    # the chosen clips' frames alone, when meta.json's clips are sound (else the checks below say why not)
+    sound = recorded and isinstance(meta.get("n_frames"), int) and not check_clips(recorded, meta["n_frames"])
+    rows = [k for i in chosen for k in range(recorded[i].start, recorded[i].end)] if chosen and sound else None
+    fps = float(meta["fps"])
+    if (directory / "video.mp4").is_file():
+        frames, video_fps, times = read_video(directory / "video.mp4", rows=rows, progress=progress)
+        if abs(video_fps - fps) > 1e-3 * fps:
+            raise CorpusError(f"{directory}: video.mp4 runs at {video_fps:g} fps, meta.json says {fps:g}")
+        t = times.shape[0]
+    elif (directory / "frames").is_dir():
+        frames = read_image_folder(directory / "frames", progress=progress)
+        t, rows = frames.shape[0], None
+    else:
+        raise CorpusError(f"{directory}: missing video.mp4 (or frames/000000.png …)")
+    if meta.get("n_frames", t) != t:
+        raise CorpusError(f"{directory}: meta.json says {meta['n_frames']} frames, the video has {t}")
+    wave, sr = load_audio(directory / "audio.wav")
+    wave, _ = align_audio(wave, 0.0, t, fps, directory / "audio.wav")
+    points, _ = load_landmarks(directory / "landmarks.npy")
+    invalid = torch.zeros(points.shape[0], dtype=torch.bool)
+    invalid[[i for i in meta.get("invalid_indices", []) if 0 <= i < len(invalid)]] = True
+    layout = meta.get("layout", IBUG68.name)
+    try:
+        regions = meta.get("regions") or {k: list(v) for k, v in get_layout(layout).regions.items()}
+    except KeyError as e:
+        raise CorpusError(f"{directory}: {e.args[0]}") from None
+    corpus = Corpus(
+        # with rows, a stand-in of the whole video's shape: the chosen frames are already decoded
+        frames=frames if rows is None else frames[:1].expand(t, *frames.shape[1:]),
+        fps=fps,
+        audio=wave,
+        landmarks=points,
+        valid=torch.isfinite(points).flatten(1).all(1) & ~invalid,
+        layout=layout,
+        regions=regions,
+        meta={k: v for k, v in meta.items() if k not in _RESERVED},
+        sample_rate=sr,
+        clips=recorded,
+    ).validate(directory)
+    return corpus if chosen is None else corpus._select(chosen, None if rows is None else frames)
+
+
+def clip_names(directory: str | os.PathLike) -> list[str]:
+    """The names of a corpus folder's clips, in order, read from its meta.json alone.
+
+    Raises:
+        CorpusError: as :func:`load_corpus`, for the folder and its meta.json.
+    """
+    meta = _read_meta(Path(directory))
+    if "clips" not in meta:
+        return [default_clip_name(meta)]
+    return [c.name for c in parse_clips(meta["clips"], f"{directory}/meta.json")]
+
+
+def _read_meta(directory: Path) -> dict[str, Any]:
+    """A corpus folder's meta.json, checked for a numeric fps and a readable format version."""
     if not directory.is_dir():
         raise CorpusError(f"{directory}: no such corpus folder")
     try:
@@ -526,70 +597,4 @@ def load_corpus(directory: str | os.PathLike, *, progress: bool = False) -> Corp
             f"{directory}: corpus format version {version}, this facetorch reads versions "
             f"{', '.join(map(str, READABLE_CORPUS_VERSIONS))}"
         )
-    clips = parse_clips(meta["clips"], f"{directory}/meta.json") if "clips" in meta else []
-    fps = float(meta["fps"])
-    if (directory / "video.mp4").is_file():
-        frames, video_fps, _ = read_video(directory / "video.mp4", progress=progress)
-        if abs(video_fps - fps) > 1e-3 * fps:
-            raise CorpusError(f"{directory}: video.mp4 runs at {video_fps:g} fps, meta.json says {fps:g}")
-    elif (directory / "frames").is_dir():
-        frames = _read_png_frames(directory / "frames", progress)
-    else:
-        raise CorpusError(f"{directory}: missing video.mp4 (or frames/000000.png …)")
-    if meta.get("n_frames", frames.shape[0]) != frames.shape[0]:
-        raise CorpusError(f"{directory}: meta.json says {meta['n_frames']} frames, the video has {frames.shape[0]}")
-    wave, sr = load_audio(directory / "audio.wav")
-    wave, _ = align_audio(wave, 0.0, frames.shape[0], fps, directory / "audio.wav")
-    points, _ = load_landmarks(directory / "landmarks.npy")
-    invalid = torch.zeros(points.shape[0], dtype=torch.bool)
-    invalid[[i for i in meta.get("invalid_indices", []) if 0 <= i < len(invalid)]] = True
-    layout = meta.get("layout", IBUG68.name)
-    try:
-        regions = meta.get("regions") or {k: list(v) for k, v in get_layout(layout).regions.items()}
-    except KeyError as e:
-        raise CorpusError(f"{directory}: {e.args[0]}") from None
-    corpus = Corpus(
-        frames=frames,
-        fps=fps,
-        audio=wave,
-        landmarks=points,
-        valid=torch.isfinite(points).flatten(1).all(1) & ~invalid,
-        layout=layout,
-        regions=regions,
-        meta={k: v for k, v in meta.items() if k not in _RESERVED},
-        sample_rate=sr,
-        clips=clips,
-    )
-    return corpus.validate(directory)
-
-
-def _read_png_frames(folder: Path, progress: bool) -> torch.Tensor:
-    files = sorted(folder.glob("*.png"))
-    if not files:
-        raise CorpusError(f"{folder}: no frames (expected 000000.png …)")
-    images = []
-    for file in tqdm(files, desc=f"read {folder}", unit="frame", disable=not progress):
-        try:
-            with av.open(str(file)) as container:
-                images.append(next(container.decode(video=0)).to_ndarray(format="rgb24"))
-        except (av.error.FFmpegError, OSError, ValueError, StopIteration) as e:
-            raise MediaError(f"{file}: unreadable image ({e})") from None
-    if len({im.shape for im in images}) != 1:
-        raise CorpusError(f"{folder}: frames differ in size")
-    return torch.from_numpy(np.stack(images))
-
-
-def _replace_dir(new: Path, target: Path) -> None:
-    """Rename ``new`` to ``target``, replacing an existing ``target`` only once ``new`` is in place."""
-    if not target.exists():
-        os.rename(new, target)
-        return
-    old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".old"))
-    os.rename(target, old / "corpus")
-    try:
-        os.rename(new, target)
-    except OSError:
-        os.rename(old / "corpus", target)
-        old.rmdir()
-        raise
-    shutil.rmtree(old, ignore_errors=True)
+    return meta

@@ -3,6 +3,7 @@
 * :func:`atomic_file`: a temporary path beside the target, renamed onto it when the block
   succeeds and removed when it fails, so a reader never sees a half-written file;
 * :func:`temporary_beside`: the hidden temporary file itself (``.{name}.xxxx{suffix}``, mode 0644);
+* :func:`replace_dir`: a finished folder renamed onto another, the old one kept until the new is in place;
 * :func:`positive_int`: a rate or count given as a whole number > 0 (``32000.0`` is one);
 * :func:`one_line`: an exception's message on one line, for ``"{path}: ... ({reason})"`` errors.
 
@@ -20,13 +21,14 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 from ..errors import InputError, MediaError
 
-__all__ = ["atomic_file", "temporary_beside", "positive_int", "one_line"]
+__all__ = ["atomic_file", "temporary_beside", "replace_dir", "positive_int", "one_line"]
 
 
 def temporary_beside(path: Path, suffix: str) -> Path:
@@ -66,6 +68,26 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def replace_dir(new: Path, target: Path) -> None:
+    """Rename the folder ``new`` to ``target``, replacing an existing ``target`` only once ``new`` is in place.
+
+    Raises:
+        OSError: if a rename fails (``target`` is then as it was).
+    """
+    if not target.exists():
+        os.rename(new, target)
+        return
+    old = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".old"))
+    os.rename(target, old / "content")
+    try:
+        os.rename(new, target)
+    except OSError:
+        os.rename(old / "content", target)
+        old.rmdir()
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def positive_int(value: float, name: str) -> int:

@@ -27,7 +27,7 @@ import math
 import numbers
 import os
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from fractions import Fraction
 from pathlib import Path
@@ -44,6 +44,7 @@ from .files import atomic_file, one_line, positive_int
 __all__ = [
     "read_video",
     "decode_video",
+    "read_image_folder",
     "frame_rate_plan",
     "write_video",
     "encode_frames",
@@ -89,20 +90,38 @@ def frame_rate_plan(
     return index, grid, rate
 
 
-def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """Decode every frame of a file's first video stream, as stored.
+def decode_video(
+    path: str | os.PathLike, *, rows: Sequence[int] | None = None, progress: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Decode a file's first video stream, as stored.
+
+    Args:
+        path: any file FFmpeg reads.
+        rows: keep only these stored frames, in this order (repeats allowed); the others are
+            decoded and let go without their RGB conversion. ``None`` keeps every frame.
+        progress: show a tqdm bar while decoding.
 
     Returns:
-        (frames, timestamps, nominal_fps): frames (T, H, W, 3) uint8 RGB, timestamps (T,)
-        float64 presentation times in s, and the stream's nominal rate.
+        (frames, timestamps, nominal_fps): frames (T, H, W, 3) uint8 RGB (``(len(rows), H, W,
+        3)`` with ``rows``), timestamps (T,) float64 presentation times in s of every stored
+        frame, and the stream's nominal rate.
 
     Raises:
         MediaError: naming the file, if it is missing, corrupt, has no video stream or
-            no frames, or its timestamps do not increase.
+            no frames, its timestamps do not increase, or ``rows`` asks for a frame it lacks.
     """
-    path = Path(path)
+    frames, timestamps, rate = _decode(Path(path), rows, progress)
+    if rows is not None and max(rows) >= timestamps.shape[0]:
+        raise MediaError(f"{path}: frame {max(rows)} asked for, the video holds {timestamps.shape[0]}")
+    return frames, timestamps, rate
+
+
+def _decode(path: Path, rows: Sequence[int] | None, progress: bool) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """:func:`decode_video` without its check that ``rows`` lie in the video (those past
+    its end are left unfilled)."""
     if not path.is_file():
         raise MediaError(f"{path}: no such video file")
+    slots = None if rows is None else _slots(rows)
     try:
         with av.open(str(path)) as container:
             if not container.streams.video:
@@ -113,14 +132,15 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
             buf, times = None, []
             bar = tqdm(total=stream.frames or None, desc=f"decode {path.name}", unit="frame", disable=not progress)
             for frame in container.decode(stream):
-                image = frame.to_ndarray(format="rgb24")
+                k, shape = len(times), (frame.height, frame.width, 3)
                 if buf is None:
-                    buf = np.empty((max(stream.frames, 1), *image.shape), np.uint8)
-                elif len(times) == len(buf):  # the container under-reported its frame count
+                    buf = np.empty((max(stream.frames, 1) if slots is None else len(rows), *shape), np.uint8)
+                elif slots is None and k == len(buf):  # the container under-reported its frame count
                     buf = np.concatenate([buf, np.empty_like(buf)])
-                if image.shape != buf.shape[1:]:
-                    raise MediaError(f"{path}: frame size changes from {buf.shape[1:3]} to {image.shape[:2]}")
-                buf[len(times)] = image
+                if shape != buf.shape[1:]:
+                    raise MediaError(f"{path}: frame size changes from {buf.shape[1:3]} to {shape[:2]}")
+                if slots is None or k in slots:  # a frame not kept is let go without its RGB conversion
+                    buf[k if slots is None else slots[k]] = frame.to_ndarray(format="rgb24")
                 times.append(frame.time)
                 bar.update()
             bar.close()
@@ -137,11 +157,15 @@ def decode_video(path: str | os.PathLike, *, progress: bool = False) -> tuple[to
     timestamps = torch.tensor([t if t is not None else i / rate for i, t in enumerate(times)], dtype=torch.float64)
     if len(times) > 1 and not bool((torch.diff(timestamps) > 0).all()):
         raise MediaError(f"{path}: video timestamps do not increase")
-    return torch.from_numpy(buf[: len(times)]), timestamps, rate
+    return torch.from_numpy(buf if slots is not None else buf[: len(times)]), timestamps, rate
 
 
 def read_video(
-    path: str | os.PathLike, fps: float | None = None, *, progress: bool = False
+    path: str | os.PathLike,
+    fps: float | None = None,
+    *,
+    rows: Sequence[int] | None = None,
+    progress: bool = False,
 ) -> tuple[torch.Tensor, float, torch.Tensor]:
     """Read a video as constant-frame-rate RGB frames (see the module docs for VFR files).
 
@@ -149,18 +173,62 @@ def read_video(
         path: any file FFmpeg reads.
         fps: resample to this rate; ``None`` keeps a constant-rate file's own frames and
             resamples a variable-rate file to its nominal rate.
+        rows: keep only these frames of the constant-rate sequence, in this order (the rest
+            are never held; a file that is resampled is decoded twice); ``None`` keeps them all.
         progress: show a tqdm bar while decoding.
 
     Returns:
-        (frames, fps, timestamps): frames (T, H, W, 3) uint8 RGB, the frame rate, and
-        (T,) float64 presentation times in seconds.
+        (frames, fps, timestamps): frames (T, H, W, 3) uint8 RGB (``(len(rows), H, W, 3)``
+        with ``rows``), the frame rate, and (T,) float64 presentation times in seconds of
+        every frame of the sequence.
 
     Raises:
-        MediaError: as ``decode_video``.
+        MediaError: as ``decode_video``, or if ``rows`` asks for a frame past the end.
     """
-    frames, times, nominal = decode_video(path, progress=progress)
+    frames, times, nominal = _decode(Path(path), rows, progress)
     index, times, rate = frame_rate_plan(times, nominal, fps)
-    return (frames if index is None else frames[index]), rate, times
+    if rows is not None and max(rows) >= times.shape[0]:
+        raise MediaError(f"{path}: frame {max(rows)} asked for, the video holds {times.shape[0]} at {rate:g} fps")
+    if index is None:
+        return frames, rate, times
+    if rows is None:
+        return frames[index], rate, times
+    # resampled: the rows kept were stored frames, not the sequence's; decode the right ones
+    return decode_video(path, rows=index[list(rows)].tolist())[0], rate, times
+
+
+def read_image_folder(folder: str | os.PathLike, *, progress: bool = False) -> torch.Tensor:
+    """(T, H, W, 3) uint8 RGB frames from a folder's images ``000000.png``, ``000001.png`` … (name order).
+
+    Raises:
+        MediaError: no images, an unreadable one, or images of different sizes.
+    """
+    folder = Path(folder)
+    files = sorted(folder.glob("*.png"))
+    if not files:
+        raise MediaError(f"{folder}: no frames (expected 000000.png …)")
+    images = []
+    for file in tqdm(files, desc=f"read {folder}", unit="frame", disable=not progress):
+        try:
+            with av.open(str(file)) as container:
+                images.append(next(container.decode(video=0)).to_ndarray(format="rgb24"))
+        except (av.error.FFmpegError, OSError, ValueError, StopIteration) as e:
+            raise MediaError(f"{file}: unreadable image ({one_line(e)})") from None
+    if len({im.shape for im in images}) != 1:
+        raise MediaError(f"{folder}: frames differ in size")
+    return torch.from_numpy(np.stack(images))
+
+
+def _slots(rows: Sequence[int]) -> dict[int, list[int]]:
+    """Stored frame → its places in the output (more than one where ``rows`` repeats it)."""
+    slots: dict[int, list[int]] = {}
+    for j, k in enumerate(int(r) for r in rows):
+        if k < 0:
+            raise InputError(f"frame rows must be ≥ 0, got {k}")
+        slots.setdefault(k, []).append(j)
+    if not slots:
+        raise InputError("no frame rows asked for")
+    return slots
 
 
 def write_video(
