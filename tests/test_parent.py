@@ -327,18 +327,41 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         assert bool(
             (parent.leaf_objective(model, fit.c, mouth_c) <= parent.leaf_objective(model, closed, mouth_c) + 1e-6).all()
         )
-        # with the prior centred on a base b: (Jᵀ N⁻¹ J + Λ⁻¹)⁻¹ (Jᵀ N⁻¹ (c_l + J 0 − m(0)) + Λ⁻¹ b)
+        # into a base b, its outline observed (H): (Jᵀ N⁻¹ J + Λ⁻¹ + H)⁻¹ (Jᵀ N⁻¹ c_l + (Λ⁻¹ + H) b)
         base = parent.ParentFit(*(x[:6].roll(2, 0).double() for x in codes["face"]))
-        closed = torch.linalg.solve(weighted @ jac + torch.diag(1 / lam), (weighted @ mouth_c.T) + (base.c / lam).T).T
+        outline = region.outline_precision
+        around = torch.diag(1 / lam) + outline
+        closed = torch.linalg.solve(weighted @ jac + around, (weighted @ mouth_c.T) + around @ base.c.T).T
         fit = parent.gradient(model, mouth_c, base=base, colour=False)
         assert float(((fit.c - closed) / lam.sqrt()).abs().max()) < 0.1
         assert float(((fit.c - closed) / lam.sqrt()).abs().max()) < 0.2 * float(
             ((base.c - closed) / lam.sqrt()).abs().max()
         )
-        # its objective: the leaf term and the prior's Mahalanobis distance from the base
+        # its objective: the leaf term, the prior's Mahalanobis distance from the base and the outline's χ²
         leaf_term = parent.leaf_objective(model, fit.c, mouth_c, prior=0.0)
         prior = model.root.appearance.combined.mahalanobis(fit.c - base.c, squared=True)
-        torch.testing.assert_close(parent.leaf_objective(model, fit.c, mouth_c, base=base.c), leaf_term + prior)
+        held = (((fit.c - base.c) @ outline) * (fit.c - base.c)).sum(-1)
+        torch.testing.assert_close(parent.leaf_objective(model, fit.c, mouth_c, base=base.c), leaf_term + prior + held)
+    finally:
+        model.float()
+
+
+def test_outline_precision_is_the_chi2_of_the_shape_off_the_leaf_brute_force(fitted):
+    model, codes = fitted
+    model.double()
+    try:
+        region = LeafRegion(model.root, model["mouth"])
+        app = model.root.appearance
+        c, b = (codes["face"][0][:5].double(), codes["face"][0][5:10].double())
+        off = torch.ones(model.root.n_points, dtype=torch.bool)
+        off[region.positions] = False
+        miss = (app.decode_shape(c) - app.decode_shape(b))[:, off]  # (5, N − N_l, 2) aligned
+        pca = app.shape
+        unexplained = max((pca.total_variance - pca.eigenvalues.sum()) / pca.dim, 0.01 * pca.total_variance / pca.dim)
+        brute = miss.pow(2).sum((1, 2)) / unexplained
+        quadratic = (((c - b) @ region.outline_precision) * (c - b)).sum(-1)
+        torch.testing.assert_close(quadratic, brute, rtol=1e-9, atol=1e-9)
+        assert bool((brute > 0).all())
     finally:
         model.float()
 

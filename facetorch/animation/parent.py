@@ -10,9 +10,10 @@ frames and gives a :class:`ParentFit` ``(c (B, k), b_hue (B, K_hue), b_sat (B, K
 * :func:`gradient`: the MAP c given the leaf, batched BFGS on :func:`leaf_objective` through the sampling.
 
 Each takes an optional ``base``, parent parameters per frame that stand in for the mean parent:
-the approximation pastes the leaf into the base's parent, the searches start from it and the
-gradient fit's prior is centred on it (the video background passes each plate's own face, so
-the head turn, eyes and outline of the plate stay where the mouth does not move them).
+the approximation pastes the leaf into the base's parent, the searches start from it, and the
+gradient fit's prior is centred on it and observes its shape off the leaf (the video background
+passes each plate's own face, so the head turn, eyes and outline of the plate stay where the
+mouth does not move them).
 
 Example:
     >>> from facetorch.appearance.hierarchy import Hierarchy
@@ -325,14 +326,15 @@ def leaf_objective(
     prior: float = 1.0,
     base: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c − base)`` per frame.
+    """The gradient fit's objective: ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · d²(c − base)``, and with
+    a base ``+ (c − base)ᵀ H (c − base)`` (:attr:`LeafRegion.outline_precision`: its outline observed), per frame.
 
     ``m(c)`` is the leaf model's reading of the parent synthesised from c (its leaf shape
     and luminance encoded by the leaf model, :meth:`LeafRegion.leaf_parameters`), centred
     on the mean parent's; ``ν`` the variance per leaf mode that the parent leaves
     unexplained (:attr:`LeafRegion.noise`); ``d²(c) = Σ c_k² / λ_k``. With ``prior = 1``
-    this is twice the negative log posterior of c given the leaf parameters, under the
-    parent's Gaussian prior and Gaussian leaf-mode noise. Differentiable in c.
+    this is twice the negative log posterior of c given the leaf parameters (and the base's
+    outline), under the parent's Gaussian prior and Gaussian noise. Differentiable in c.
 
     Args:
         model: a hierarchy, or the parent node.
@@ -340,16 +342,19 @@ def leaf_objective(
         leaf_c: (B, k_l) leaf appearance parameters.
         leaf: the leaf's name.
         prior: weight of the Mahalanobis prior.
-        base: (B, k) the prior's centre per frame (None: the mean parent, 0).
+        base: (B, k) the prior's centre per frame whose outline is observed (None: the mean parent, 0, and no outline).
 
     Returns:
         (B,) objective values.
     """
     parent, problem, c = _frame_problem(model, c, leaf_c, leaf)
     offset = c if base is None else c - base.to(c.dtype)
-    return problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(
+    value = problem.leaf(c, torch.arange(c.shape[0])) + prior * parent.appearance.combined.mahalanobis(
         offset, squared=True
     )
+    if base is None:
+        return value
+    return value + ((offset @ problem.region.outline_precision.to(c.dtype)) * offset).sum(-1)
 
 
 # --------------------------------------------------------------------------- 5.1 downhill simplex
@@ -447,36 +452,52 @@ def _fit(
     prior: float = 0.0,
     colour: bool = True,
     centre: ParentFit | None = None,
+    outline: torch.Tensor | None = None,
 ) -> ParentFit:
     """Run a minimiser over the three stages: ``appearance(c, rows)`` over c, then (if ``colour``)
-    hue, then saturation; the prior of each is centred on ``centre``'s (None: the mean, 0)."""
+    hue, then saturation; the prior of each is centred on ``centre``'s (None: the mean, 0), and
+    ``outline`` (k, k), if given, adds ``(c − centre.c)ᵀ outline (c − centre.c)`` to the first."""
     models = (parent.appearance.combined, parent.colour.hue, parent.colour.sat)
     scales = [m.floored_eigenvalues.sqrt().to(start.c.dtype) for m in models]
 
     def whitened(
         stage: int, term: Callable[..., torch.Tensor], *extra: torch.Tensor
-    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    ) -> tuple[Callable[[torch.Tensor, torch.Tensor], torch.Tensor], torch.Tensor, torch.Tensor]:
+        """The stage's objective over search coordinates y, and the maps ``c = y @ to_c``, ``y = c @ from_c``:
+        y is c whitened by the prior, and with an outline by the Cholesky factor L of ``I + S H S`` too
+        (``y = (c / S) @ L``), so that the known quadratic part is ``‖Δy‖²`` and BFGS meets a well-scaled problem."""
         scale = scales[stage]
         z0 = None if centre is None else centre[stage].to(scale.dtype) / scale
+        held = None if outline is None or stage else scale[:, None] * outline.to(scale.dtype) * scale
+        if held is None:
+            to_c, from_c = torch.diag(scale), torch.diag(1 / scale)
+        else:
+            factor = torch.linalg.cholesky(torch.eye(scale.numel(), dtype=scale.dtype) + held)
+            to_c, from_c = torch.linalg.inv(factor) * scale, factor / scale[:, None]
 
-        def f(z: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            value = term(z * scale, rows, *extra)
-            if not prior:
-                return value
-            return value + prior * (z if z0 is None else z - z0[rows]).pow(2).sum(-1)
+        def f(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            c = y @ to_c
+            value = term(c, rows, *extra)
+            offset = c / scale if z0 is None else c / scale - z0[rows]
+            if prior:
+                value = value + prior * offset.pow(2).sum(-1)
+            return value if held is None else value + ((offset @ held) * offset).sum(-1)
 
-        return f
+        return f, to_c, from_c
 
-    c = minimise(whitened(0, appearance), start.c / scales[0], trace) * scales[0]
+    f, to_c, from_c = whitened(0, appearance)
+    c = minimise(f, start.c @ from_c, trace) @ to_c
     out = [c.detach()]
     if colour:
         with torch.no_grad():
             shape = parent.appearance.decode_shape(c)
             reads = problem.region.fixed_reads(problem.region.parent_positions(shape))
     for stage, term in ((1, problem.hue), (2, problem.sat)):
-        x0, scale = start[stage], scales[stage]
-        searched = colour and x0.shape[1] > 0
-        out.append(minimise(whitened(stage, term, reads), x0 / scale, None).detach() * scale if searched else x0)
+        x0 = start[stage]
+        if colour and x0.shape[1] > 0:
+            f, to_c, from_c = whitened(stage, term, reads)
+            x0 = minimise(f, x0 @ from_c, None).detach() @ to_c
+        out.append(x0)
     return ParentFit(*out)
 
 
@@ -499,7 +520,8 @@ def gradient(
 ) -> ParentFit:
     """Gradient fitting: the MAP parent parameters given the leaf, by batched BFGS through the sampling.
 
-    Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k (c_k − base_k)²/λ_k``,
+    Minimises :func:`leaf_objective`, ``Σ_j (c_l,j − m_j(c) + m_j(0))² / ν_j + prior · Σ_k (c_k − base_k)²/λ_k``
+    (with a base, ``+ (c − base)ᵀ H (c − base)``: its outline observed, :attr:`LeafRegion.outline_precision`),
     in whitened coordinates, every frame its own BFGS (:func:`facetorch.core.optim.bfgs`: its
     own steps and stop, only downhill, so none ends worse than its start). Then hue over b_hue
     and saturation over b_sat (pixel χ², the shape held at the found c, the reads' taps built
@@ -517,8 +539,9 @@ def gradient(
         trace: if a list, the appearance stage's objective (B,) at the start and after every step is appended.
         xtol: a frame's stage has converged once its quasi-Newton step is below this in every
             whitened coordinate (prior standard deviations).
-        base: (B, ·) parent parameters per frame the priors are centred on (None: the mean), e.g. the
-            plates' own faces: the fit then stays near each plate's face where the leaf does not pull.
+        base: (B, ·) parent parameters per frame the priors are centred on and whose outline (the
+            shape off the leaf) is observed (None: the mean, no outline), e.g. the plates' own faces:
+            the fit then keeps each plate's face where the leaf does not need it moved.
 
     Returns:
         the parent's :class:`ParentFit`.
@@ -542,6 +565,7 @@ def gradient(
             prior,
             colour,
             base,
+            None if base is None else problem.region.outline_precision,
         )
 
 

@@ -175,6 +175,7 @@ class LeafRegion:
             ``"leaf"`` → (k_l,) the same per leaf mode; built on first use (:attr:`noise`).
         leaf_offset: (k_l,) the leaf parameters of the mean parent's leaf region (built on
             first use).
+        outline_precision: (k, k) the χ² of the parent's shape off the leaf, in c (built on first use).
     """
 
     def __init__(self, parent: Node, leaf: Node) -> None:
@@ -328,6 +329,21 @@ class LeafRegion:
         """(k_l,) the leaf parameters of the mean parent's leaf region (the mean leaf's are 0)."""
         with torch.no_grad():
             return self.leaf_parameters(self.parent.mean_shape.new_zeros(1, self.parent.appearance.n_components))[0]
+
+    @functools.cached_property
+    def outline_precision(self) -> torch.Tensor:
+        """(k, k) ``H``: ``(c − b)ᵀ H (c − b)`` is the χ² between the parent shapes of c and of b
+        at every point the leaf does not hold, over the parent shape PCA's unexplained variance per
+        coordinate (floored at 1 % of its variance). Shapes are linear in c, so it is exact. A fit
+        into a base (a plate's face) observes the base's outline with it."""
+        app, shape = self.parent.appearance, self.parent.appearance.shape
+        held = torch.zeros(self.parent.n_points, dtype=torch.bool)
+        held[self.positions] = True
+        # Δ shape off the leaf = Δc @ jac: the combined model's shape rows, then the shape PCA's
+        jac = app.combined.components[:, : shape.n_components] @ shape.components[:, (~held).repeat_interleave(2)]
+        per_coordinate = shape.total_variance / shape.dim
+        unexplained = (per_coordinate - shape.eigenvalues.sum() / shape.dim).clamp_min(0.01 * per_coordinate)
+        return jac @ jac.T / (app.shape_weight**2 * unexplained)
 
     def unexplained(self, c: torch.Tensor, leaf_c: torch.Tensor) -> torch.Tensor:
         """(k_l,) the mean square per leaf mode of ``leaf_c (B, k_l)`` less the reading of the
