@@ -538,7 +538,8 @@ def gradient(
         colour: also fit b_hue and b_sat (else they stay at the initialisation's).
         trace: if a list, the appearance stage's objective (B,) at the start and after every step is appended.
         xtol: a frame's stage has converged once its quasi-Newton step is below this in every
-            whitened coordinate (prior standard deviations).
+            whitened coordinate (prior standard deviations; with a base, of the prior and the
+            outline together).
         base: (B, ·) parent parameters per frame the priors are centred on and whose outline (the
             shape off the leaf) is observed (None: the mean, no outline), e.g. the plates' own faces:
             the fit then keeps each plate's face where the leaf does not need it moved.
