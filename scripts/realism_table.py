@@ -15,7 +15,8 @@ For each recording the model is trained on its first part and judged on the held
     over the plates, the **jaw offset**: how far the rendered lower jaw (points 3-13) lies from the
     plate's own across the face (along the plate's jaw line, from its nose tip), in % of the plate's
     jaw width (a face too broad for a turned head shows here), also for speech of another
-    recording (``--drive AUDIO``: longer speech visits more plates);
+    recording (``--drive AUDIO``: longer speech visits more plates), there with the parent
+    approximation and the gradient fit;
 (s) **storage**: the model file's size, its plates raw (format versions 6, 7) against H.264 (version 8),
     and the plates' PSNR against the training frames they were taken from;
 (d) a PNG grid (``--grid``): per recording, rows of real | reconstruction before | after |
@@ -232,9 +233,14 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         at = held.clamp(max=out.shape[0] - 1)
         animated[background] = (out[at], anim.face_landmarks[at])
     if args.drive is not None:
-        anim = animate(head, load_audio(args.drive)[0])
-        offset = jaw_offset(anim.face_landmarks, head.plates.landmarks[anim.plate_index])
-        print(f"    driven by {args.drive.name} ({anim.n_frames} frames) over the plates: jaw offset {offset:.2f} %")
+        speech, offsets = load_audio(args.drive)[0], []
+        for method in ("approximation", "gradient"):
+            anim = animate(head, speech, parent=method)
+            offset = jaw_offset(anim.face_landmarks, head.plates.landmarks[anim.plate_index])
+            offsets.append(f"{offset:.2f} % ({method})")
+        print(
+            f"    driven by {args.drive.name} ({anim.n_frames} frames) over the plates: jaw offset {', '.join(offsets)}"
+        )
     print(
         f"    recording nose spread over the held-out frames {rec_spread:.1f} px; largest step within them "
         f"{float(landmark_steps(test.landmarks.nan_to_num())[both].max()):.2f} px"
