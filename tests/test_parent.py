@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from contextlib import contextmanager
 from itertools import pairwise
 
 import numpy as np
@@ -29,6 +30,16 @@ def fitted():
 
 def _distance(model, a, b):
     return model.root.appearance.combined.mahalanobis(a - b)
+
+
+@contextmanager
+def _float64(model):
+    """The shared fixture's model in float64 for a block, back in float32 after it."""
+    model.double()
+    try:
+        yield model
+    finally:
+        model.float()
 
 
 # --------------------------------------------------------------------------- approximation
@@ -138,8 +149,7 @@ def test_approximation_into_a_base_is_the_base_with_the_leaf_pasted_then_encoded
 
 def test_objective_is_differentiable(fitted):
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         c = codes["face"][0][:2].double().clone().requires_grad_(True)
         mouth_c = codes["mouth"][0][:2].double()
         problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)  # objective's terms, built once
@@ -152,8 +162,6 @@ def test_objective_is_differentiable(fitted):
         full = parent.objective(model, c, mouth_c, prior=2.0, shape_weight=1.0)
         torch.testing.assert_close(full, f(c) + 2.0 * model.root.appearance.combined.mahalanobis(c, squared=True))
         assert bool((f(c) < f(torch.zeros_like(c))).all())  # the frame's own face fits its mouth better
-    finally:
-        model.float()
 
 
 # --------------------------------------------------------------------------- downhill simplex
@@ -161,8 +169,7 @@ def test_objective_is_differentiable(fitted):
 
 def test_simplex_agrees_with_scipy_on_the_face(fitted):
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         mouth_c = codes["mouth"][0][:3].double()
         face = model.root
         scale = face.appearance.combined.eigenvalues.sqrt()
@@ -188,8 +195,6 @@ def test_simplex_agrees_with_scipy_on_the_face(fitted):
             )
             np.testing.assert_allclose((fit.c[i] / scale).numpy(), ref.x, atol=1e-6)
         assert all(bool((b <= a).all()) for a, b in pairwise(trace))  # the best vertex never worsens
-    finally:
-        model.float()
 
 
 def test_simplex_never_ends_worse_than_its_start(fitted):
@@ -207,8 +212,7 @@ def test_simplex_never_ends_worse_than_its_start(fitted):
 
 def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         face, mouth = model.root, model["mouth"]
         region = LeafRegion(face, mouth)
         lam = face.appearance.combined.eigenvalues
@@ -228,8 +232,6 @@ def test_noise_is_the_leaf_variance_the_parent_leaves_unexplained(fitted):
             parent.objective(model, codes["face"][0].double(), codes["mouth"][0].double()).mean() / mouth.frame.n_pixels
         )
         assert 0.3 < float(per_pixel) < 3.0
-    finally:
-        model.float()
 
 
 def test_measured_noise_is_each_frames_residual_brute_force():
@@ -268,8 +270,7 @@ def test_measured_noise_is_each_frames_residual_brute_force():
 
 def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         c = codes["face"][0][:2].double().clone().requires_grad_(True)
         mouth_c = codes["mouth"][0][:2].double()
         problem = parent._Problem(model.root, model["mouth"], mouth_c, None, None)
@@ -286,8 +287,6 @@ def test_leaf_objective_is_differentiable_and_the_truth_fits(fitted):
         dof = face_c.shape[1] + leaf_c.shape[1]
         assert 0.3 * dof < float(at_truth) < 3 * dof
         assert float(at_truth) < 0.5 * float(parent.leaf_objective(model, 0 * face_c, leaf_c).mean())
-    finally:
-        model.float()
 
 
 def test_gradient_lowers_its_objective_and_beats_the_approximation(fitted):
@@ -313,8 +312,7 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
     # the leaf's reading of the parent is nearly linear, m(c) ≈ m(0) + J c; with the prior
     # c ~ N(0, Λ) and noise N(0, diag ν) the minimiser is (Jᵀ N⁻¹ J + Λ⁻¹)⁻¹ Jᵀ N⁻¹ c_l
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         mouth_c = codes["mouth"][0][:6].double()
         region = LeafRegion(model.root, model["mouth"])
         lam = model.root.appearance.combined.eigenvalues
@@ -342,14 +340,11 @@ def test_gradient_reaches_the_linear_gaussian_posterior_mean(fitted):
         prior = model.root.appearance.combined.mahalanobis(fit.c - base.c, squared=True)
         held = (((fit.c - base.c) @ outline) * (fit.c - base.c)).sum(-1)
         torch.testing.assert_close(parent.leaf_objective(model, fit.c, mouth_c, base=base.c), leaf_term + prior + held)
-    finally:
-        model.float()
 
 
 def test_outline_precision_is_the_chi2_of_the_shape_off_the_leaf_brute_force(fitted):
     model, codes = fitted
-    model.double()
-    try:
+    with _float64(model):
         region = LeafRegion(model.root, model["mouth"])
         app = model.root.appearance
         c, b = (codes["face"][0][:5].double(), codes["face"][0][5:10].double())
@@ -362,8 +357,6 @@ def test_outline_precision_is_the_chi2_of_the_shape_off_the_leaf_brute_force(fit
         quadratic = (((c - b) @ region.outline_precision) * (c - b)).sum(-1)
         torch.testing.assert_close(quadratic, brute, rtol=1e-9, atol=1e-9)
         assert bool((brute > 0).all())
-    finally:
-        model.float()
 
 
 def test_simplex_starts_from_the_base(fitted, monkeypatch):
@@ -415,8 +408,7 @@ def test_gradient_lands_within_tolerance_of_each_frames_minimum(fitted):
     model, codes = fitted
     mouth = [x[:8] for x in codes["mouth"]]
     fit = parent.gradient(model, *mouth)
-    model.double()
-    try:
+    with _float64(model):
         face, drive = model.root, [x.double() for x in mouth]
         problem = parent._Problem(face, model["mouth"], *drive)
         start = parent._start(face, drive[0], parent.approximation(face, *drive))
@@ -429,8 +421,6 @@ def test_gradient_lands_within_tolerance_of_each_frames_minimum(fitted):
             assert float(((a.double() - b) / pca.floored_eigenvalues.sqrt()).abs().max()) < REFERENCE_TOLERANCE[name]
         moved = (start.b_hue - reference.b_hue) / face.colour.hue.floored_eigenvalues.sqrt()
         assert float(moved.abs().amax(1).min()) > 10 * REFERENCE_TOLERANCE["b_hue"]  # the colour was fitted, too
-    finally:
-        model.float()
 
 
 def test_fixed_reads_equal_sampling_the_whole_region(fitted):
