@@ -6,10 +6,10 @@ read only), ``audio.wav`` (any rate and channels: mixed down and resampled on lo
 version, fps, layout, regions, sample rate, frame count, invalid frames, clips, and the corpus's
 own metadata: a synthetic corpus's ground truth). A corpus holds one or more **clips**, separate
 recordings laid end to end (:class:`~facetorch.io.clips.Clip`: a name and a frame range); a
-version 1 folder (no ``format_version``) holds one. ``load_corpus(save_corpus(c))`` gives back
-exactly ``c``; saving goes through a temporary folder renamed into place, replaces an existing
-corpus and refuses any other non-empty folder. Frame k covers [k / fps, (k + 1) / fps) and its
-audio starts at sample round(k / fps · 32000).
+version 1 folder (no ``format_version``) holds one; ``load_corpus(dir, clips=…)`` reads some
+(:func:`clip_names` lists them). ``load_corpus(save_corpus(c))`` gives back exactly ``c``; saving goes
+through a temporary folder renamed into place, replaces an existing corpus and refuses any other
+non-empty folder. Frame k covers [k / fps, (k + 1) / fps); its audio starts at sample round(k / fps · 32000).
 
 Example:
     >>> import torch
