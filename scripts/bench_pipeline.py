@@ -15,7 +15,8 @@ Every measurement runs in a fresh process, so its peak resident memory (``VmHWM`
 its own:
 
 * the **breakdown**: each stage of the job timed on its own (wall and CPU seconds, the
-  rendering also per frame on one thread); the video stages (RGB → yuv420p by swscale,
+  rendering also per frame on one thread; over the plates the face is fitted into each plate's
+  own face, as the job does); the video stages (RGB → yuv420p by swscale,
   H.264, AAC and muxing) on 256 of the rendered frames cycled to the full length;
 * **ours**: :func:`facetorch.pipeline.animate_file`, the whole job;
 * the named peer: the encoder alone, ``write_video`` of as many pre-rendered frames with
@@ -115,10 +116,10 @@ def _breakdown_child(
     import av
     import numpy as np
 
-    from facetorch.animation.parent import fit_parent
+    from facetorch.animation.parent import ParentFit, fit_parent
     from facetorch.io.audio import SAMPLE_RATE, load_audio
     from facetorch.model import TalkingHead
-    from facetorch.pipeline import animate, render_animation
+    from facetorch.pipeline import animate, background_for, render_animation
 
     stages: dict[str, dict[str, float]] = {}
     with torch.no_grad():
@@ -130,8 +131,15 @@ def _breakdown_child(
         mouth = _timed(stages, "decoding + trellis dp + smoothing", lambda: head.animate_speech(b_s, n_frames, "dp"))
         _timed(stages, "decoding + trellis paper + smoothing", lambda: head.animate_speech(b_s, n_frames, "paper"))
         drive = (mouth.mouth_c, mouth.mouth_hue, mouth.mouth_sat)
+        base = None
+        if background_for(head, background) == "video":  # the job fits the face into each plate's own
+            _timed(stages, "plates decoded", lambda: head.plates.frames)
+            faces = _timed(stages, "plate faces (encoded once)", lambda: head.plates.faces(head.hierarchy.root))
+            base = ParentFit(*(x[head.plates.sequence(mouth.mouth_c.shape[0])] for x in faces))
         for method in dict.fromkeys(("approximation", parent)):
-            _timed(stages, f"parent {method}", lambda method=method: fit_parent(method, head.hierarchy, *drive))
+            _timed(
+                stages, f"parent {method}", lambda method=method: fit_parent(method, head.hierarchy, *drive, base=base)
+            )
         # the renderer's work does not depend on the face fit
         anim = animate(head, wave, trellis=trellis, background=background)
         sample: list[torch.Tensor] = []
