@@ -16,7 +16,9 @@ For each recording the model is trained on its first part and judged on the held
     plate's own across the face (along the plate's jaw line, from its nose tip), in % of the plate's
     jaw width (a face too broad for a turned head shows here), also for speech of another
     recording (``--drive AUDIO``: longer speech visits more plates), there with the parent
-    approximation and the gradient fit;
+    approximation and the gradient fit, each with its median mouth χ² (the gradient fit's leaf
+    term, :func:`~facetorch.animation.parent.leaf_objective`: how far the face's mouth is from
+    the generated one);
 (s) **storage**: the model file's size, its plates raw (format versions 6, 7) against H.264 (version 8),
     and the plates' PSNR against the training frames they were taken from;
 (d) a PNG grid (``--grid``): per recording, rows of real | reconstruction before | after |
@@ -43,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from facetorch.animation.parent import leaf_objective
 from facetorch.animation.plates import landmark_steps, mouth_agreement, on_plates
 from facetorch.animation.render import render_chunks
 from facetorch.appearance.hierarchy import Hierarchy
@@ -237,7 +240,8 @@ def table(name: str, train: Corpus, test: Corpus, args: argparse.Namespace, pict
         for method in ("approximation", "gradient"):
             anim = animate(head, speech, parent=method)
             offset = jaw_offset(anim.face_landmarks, head.plates.landmarks[anim.plate_index])
-            offsets.append(f"{offset:.2f} % ({method})")
+            miss = float(leaf_objective(head.hierarchy, anim.face_c, anim.mouth_c, prior=0.0).median())
+            offsets.append(f"{offset:.2f} % ({method}, mouth χ² {miss:.1f})")
         print(
             f"    driven by {args.drive.name} ({anim.n_frames} frames) over the plates: jaw offset {', '.join(offsets)}"
         )
