@@ -140,6 +140,17 @@ def test_approximation_into_a_base_is_the_base_with_the_leaf_pasted_then_encoded
     one = parent.approximation(model, *(x[2:3] for x in leaf), base=parent.ParentFit(*(x[2:3] for x in base)))
     for g, e in zip(one, got, strict=True):
         torch.testing.assert_close(g, e[2:3], atol=1e-5, rtol=1e-5)
+    # a base that repeats faces (as the plates' do), each read once: the same as frame by frame
+    plates = torch.tensor([3, 0, 3, 3, 1, 0])
+    repeated = parent.approximation(model, *leaf, base=parent.ParentFit(*(x[plates] for x in base)))
+    for t, p in enumerate(plates.tolist()):
+        alone = parent.approximation(
+            model, *(x[t : t + 1] for x in leaf), base=parent.ParentFit(*(x[p : p + 1] for x in base))
+        )
+        for g, e in zip(repeated, alone, strict=True):
+            torch.testing.assert_close(g[t : t + 1], e, atol=1e-5, rtol=1e-5)
+    empty = parent.approximation(model, *(x[:0] for x in leaf), base=parent.ParentFit(*(x[:0] for x in base)))
+    assert [tuple(x.shape) for x in empty] == [(0, x.shape[1]) for x in base]
     with pytest.raises(InputError, match="base has 5 frames"):
         parent.approximation(model, *leaf, base=parent.ParentFit(*(x[:5] for x in base)))
 

@@ -107,7 +107,8 @@ class ParentApproximation:
     rendered on: its pose, its head turn and its eyes stay). The approximation is linear in
     the pasted entries: ``c = base.c + J (leaf − base's entries)``, so a base given its own
     entries is returned. Frames are independent; they are taken ``_BLOCK`` at a time, so any
-    number of them needs the memory of a block.
+    number of them needs the memory of a block, and a base's entries are read once for each
+    distinct base face (a base of plates' faces repeats them).
     """
 
     def __init__(self, parent: Node, leaves: Sequence[str] = ("mouth",)) -> None:
@@ -119,7 +120,7 @@ class ParentApproximation:
         # the mean parent colour, and its weights: the pasted pixels' changes are added to these
         zeros = [parent.mean_shape.new_zeros(1, pca.n_components) for pca in (colour.hue, colour.sat)]
         mean_hue, mean_sat = colour.decode(*zeros)
-        self.mean = (app.shape.project(parent.mean_shape.reshape(1, -1)), *colour.encode(mean_hue, mean_sat))
+        mean_x = app.shape.project(parent.mean_shape.reshape(1, -1))
         # per leaf, the entries it sets (a later leaf wins) and the model rows there:
         # the projection of the pasted parent is the mean's plus these rows times the change
         taken_pixels = torch.zeros(parent.frame.n_pixels, dtype=torch.bool)
@@ -146,6 +147,10 @@ class ParentApproximation:
                 "sat_mean": mean_sat[0, pixels],
                 "sat_basis": colour.sat.components[:, pixels].T,
             }
+        # what the mean parent holds (:meth:`_replaced`, one frame for all)
+        self.mean_replaced = [mean_x, mean_x.new_zeros(1, app.texture.n_components), *colour.encode(mean_hue, mean_sat)]
+        for name in self.regions:
+            self.mean_replaced += [self.rows[name][k][None] for k in ("shape_mean", "lum_mean", "hue_mean", "sat_mean")]
 
     def __call__(self, leaves: Mapping[str, LeafParameters], base: ParentFit | None = None) -> ParentFit:
         if set(leaves) != set(self.regions):
@@ -156,37 +161,56 @@ class ParentApproximation:
             if batch is not None and checked[name][0].shape[0] != batch:
                 raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
             batch = checked[name][0].shape[0]
+        replaced = None
         if base is not None:
             base = _start(self.parent, next(iter(checked.values()))[0], base, "base")
-        fits = [
-            self._block(
-                {name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()},
-                None if base is None else ParentFit(*(x[a : a + _BLOCK] for x in base)),
+            # a base repeats (the plates' faces, one per frame): what its entries hold is read once per distinct face
+            _, inverse = torch.unique(torch.cat(list(base), 1), dim=0, return_inverse=True)
+            n_distinct = int(inverse.max()) + 1 if len(inverse) else 0
+            first = inverse.new_full((n_distinct,), len(inverse)).scatter_reduce_(
+                0, inverse, torch.arange(len(inverse)), "amin"
             )
-            for a in range(0, max(batch, 1), _BLOCK)
-        ]
+            distinct = [
+                self._replaced(ParentFit(*(x[first[a : a + _BLOCK]] for x in base)))
+                for a in range(0, max(n_distinct, 1), _BLOCK)
+            ]
+            replaced = (inverse, [torch.cat(part) for part in zip(*distinct, strict=True)])
+        fits = []
+        for a in range(0, max(batch, 1), _BLOCK):
+            block = {name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()}
+            if replaced is None:
+                fits.append(self._block(block, self.mean_replaced))
+            else:
+                inverse, entries = replaced
+                fits.append(self._block(block, [x[inverse[a : a + _BLOCK]] for x in entries]))
         return ParentFit(*(torch.cat(part) for part in zip(*fits, strict=True)))
 
-    def _block(self, leaves: Mapping[str, LeafParameters], base: ParentFit | None) -> ParentFit:
-        """The approximation of a block of frames of checked leaf parameters, pasted into ``base`` (None: the mean)."""
+    def _replaced(self, base: ParentFit) -> list[torch.Tensor]:
+        """What a base parent (B frames) holds: its shape, texture, hue and saturation weights, then, per
+        leaf, its entries the leaf replaces (points (B, ·), luminance, hue difference and saturation (B, ·))."""
+        app, colour = self.parent.appearance, self.parent.colour
+        b_x, b_g = app.weights(base.c)
+        base_shape = app.shape_of(b_x)
+        base_hue, base_sat = colour.decode(base.b_hue, base.b_sat)
+        entries = [b_x, b_g, base.b_hue, base.b_sat]
+        for name in self.regions:
+            rows = self.rows[name]
+            pixels = rows["pixels"]
+            sat0 = base_sat[:, pixels]
+            hue0 = colour.hue_difference(base_hue[:, pixels], sat0, pixels)
+            entries += [base_shape[:, rows["points"]], app.texture.instance(b_g, pixels), hue0, sat0]
+        return entries
+
+    def _block(self, leaves: Mapping[str, LeafParameters], replaced: Sequence[torch.Tensor]) -> ParentFit:
+        """The approximation of a block of frames of checked leaf parameters, pasted into the parent whose
+        :meth:`_replaced` is given (B frames, or one for all)."""
         parent = self.parent
         app, colour = parent.appearance, parent.colour
         batch = next(iter(leaves.values()))[0].shape[0]
-        if base is None:
-            (b_x, b_hue, b_sat), b_g = self.mean, 0.0
-        else:
-            (b_x, b_g), b_hue, b_sat = app.weights(base.c), base.b_hue, base.b_sat
-            base_shape = app.shape_of(b_x)
-            base_hue, base_sat = colour.decode(base.b_hue, base.b_sat)
-        for name, region in self.regions.items():
+        b_x, b_g, b_hue, b_sat = replaced[:4]
+        for k, (name, region) in enumerate(self.regions.items()):
             (c, hue_w, sat_w), rows = leaves[name], self.rows[name]
-            pixels = rows["pixels"]
-            if base is None:  # what the pasted entries replace
-                shape0, lum0, hue0, sat0 = (rows[k] for k in ("shape_mean", "lum_mean", "hue_mean", "sat_mean"))
-            else:
-                shape0, lum0 = base_shape[:, rows["points"]], app.texture.instance(b_g, pixels)
-                sat0 = base_sat[:, pixels]
-                hue0 = colour.hue_difference(base_hue[:, pixels], sat0, pixels)
+            shape0, lum0, hue0, sat0 = replaced[4 + 4 * k : 8 + 4 * k]
             leaf_shape, leaf_lum = region.leaf.appearance.decode(c)
             leaf_hue, leaf_sat = region.leaf.colour.decode(hue_w, sat_w)
             chroma = torch.stack(iq_from_hue_saturation(leaf_hue, leaf_sat), 1)
@@ -195,9 +219,9 @@ class ParentApproximation:
             b_x = b_x + (placed - shape0).flatten(1) @ rows["shape_basis"]
             b_g = b_g + (lum - lum0) @ rows["lum_basis"]
             hue, sat = hue_saturation(i, q)
-            b_hue = b_hue + (colour.hue_difference(hue, sat, pixels) - hue0) @ rows["hue_basis"]
+            b_hue = b_hue + (colour.hue_difference(hue, sat, rows["pixels"]) - hue0) @ rows["hue_basis"]
             b_sat = b_sat + (sat - sat0) @ rows["sat_basis"]
-        c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g], -1))
+        c = app.combined.project(torch.cat([app.shape_weight * b_x.expand(batch, -1), b_g.expand(batch, -1)], -1))
         return ParentFit(c, b_hue.expand(batch, -1), b_sat.expand(batch, -1))
 
 

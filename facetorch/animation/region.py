@@ -89,7 +89,7 @@ def _taps(xy: torch.Tensor, mask: torch.Tensor, lookup: torch.Tensor) -> tuple[t
 def _gather(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """Bilinear samples: ``values (B, C, S)`` at taps ``(B, Q, 4)`` → (B, C, Q)."""
     batch, channels = values.shape[:2]
-    flat = index.reshape(batch, 1, -1).expand(batch, channels, -1)
+    flat = index.reshape(batch, 1, index.shape[1] * index.shape[2]).expand(batch, channels, -1)
     taps = values.gather(2, flat).view(batch, channels, *index.shape[1:])
     return (taps * weight[:, None]).sum(-1)
 
