@@ -117,7 +117,6 @@ class ParentApproximation:
         self.parent = parent
         self.regions = {name: LeafRegion(*_resolve(parent, name)) for name in leaves}
         app, colour = parent.appearance, parent.colour
-        # the mean parent colour, and its weights: the pasted pixels' changes are added to these
         zeros = [parent.mean_shape.new_zeros(1, pca.n_components) for pca in (colour.hue, colour.sat)]
         mean_hue, mean_sat = colour.decode(*zeros)
         mean_x = app.shape.project(parent.mean_shape.reshape(1, -1))
@@ -161,28 +160,21 @@ class ParentApproximation:
             if batch is not None and checked[name][0].shape[0] != batch:
                 raise InputError(f"leaf {name!r} has {checked[name][0].shape[0]} frames, another leaf has {batch}")
             batch = checked[name][0].shape[0]
-        replaced = None
+        replaced, inverse = self.mean_replaced, None
         if base is not None:
             base = _start(self.parent, next(iter(checked.values()))[0], base, "base")
             # a base repeats (the plates' faces, one per frame): what its entries hold is read once per distinct face
-            _, inverse = torch.unique(torch.cat(list(base), 1), dim=0, return_inverse=True)
-            n_distinct = int(inverse.max()) + 1 if len(inverse) else 0
-            first = inverse.new_full((n_distinct,), len(inverse)).scatter_reduce_(
-                0, inverse, torch.arange(len(inverse)), "amin"
-            )
+            faces, inverse = torch.unique(torch.cat(list(base), 1), dim=0, return_inverse=True)
             distinct = [
-                self._replaced(ParentFit(*(x[first[a : a + _BLOCK]] for x in base)))
-                for a in range(0, max(n_distinct, 1), _BLOCK)
+                self._replaced(ParentFit(*faces[a : a + _BLOCK].split([x.shape[1] for x in base], 1)))
+                for a in range(0, max(len(faces), 1), _BLOCK)
             ]
-            replaced = (inverse, [torch.cat(part) for part in zip(*distinct, strict=True)])
+            replaced = [torch.cat(part) for part in zip(*distinct, strict=True)]
         fits = []
         for a in range(0, max(batch, 1), _BLOCK):
             block = {name: [x[a : a + _BLOCK] for x in params] for name, params in checked.items()}
-            if replaced is None:
-                fits.append(self._block(block, self.mean_replaced))
-            else:
-                inverse, entries = replaced
-                fits.append(self._block(block, [x[inverse[a : a + _BLOCK]] for x in entries]))
+            entries = replaced if inverse is None else [x[inverse[a : a + _BLOCK]] for x in replaced]
+            fits.append(self._block(block, entries))
         return ParentFit(*(torch.cat(part) for part in zip(*fits, strict=True)))
 
     def _replaced(self, base: ParentFit) -> list[torch.Tensor]:
@@ -194,18 +186,16 @@ class ParentApproximation:
         base_hue, base_sat = colour.decode(base.b_hue, base.b_sat)
         entries = [b_x, b_g, base.b_hue, base.b_sat]
         for name in self.regions:
-            rows = self.rows[name]
-            pixels = rows["pixels"]
+            pixels = self.rows[name]["pixels"]
             sat0 = base_sat[:, pixels]
             hue0 = colour.hue_difference(base_hue[:, pixels], sat0, pixels)
-            entries += [base_shape[:, rows["points"]], app.texture.instance(b_g, pixels), hue0, sat0]
+            entries += [base_shape[:, self.rows[name]["points"]], app.texture.instance(b_g, pixels), hue0, sat0]
         return entries
 
     def _block(self, leaves: Mapping[str, LeafParameters], replaced: Sequence[torch.Tensor]) -> ParentFit:
         """The approximation of a block of frames of checked leaf parameters, pasted into the parent whose
         :meth:`_replaced` is given (B frames, or one for all)."""
-        parent = self.parent
-        app, colour = parent.appearance, parent.colour
+        app, colour = self.parent.appearance, self.parent.colour
         batch = next(iter(leaves.values()))[0].shape[0]
         b_x, b_g, b_hue, b_sat = replaced[:4]
         for k, (name, region) in enumerate(self.regions.items()):
