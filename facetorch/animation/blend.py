@@ -62,14 +62,28 @@ def ring_mask(alpha: torch.Tensor, ring: int) -> torch.Tensor:
 
 
 def _jacobi(u: torch.Tensor, value: torch.Tensor, known: torch.Tensor, sweeps: int) -> torch.Tensor:
-    """Sweeps of u ← mean of its 4 neighbours (borders replicated), held at ``value`` where ``known``."""
-    for _ in range(sweeps):  # the four neighbours of a replicate pad, summed above, below, left, right
-        padded = F.pad(u, (1, 1, 1, 1), mode="replicate")
-        mean = padded[..., :-2, 1:-1] + padded[..., 2:, 1:-1]
-        mean += padded[..., 1:-1, :-2]
-        mean += padded[..., 1:-1, 2:]
-        u = torch.where(known, value, mean / 4)
-    return u
+    """Sweeps of u ← mean of its 4 neighbours (borders replicated), held at ``value`` where ``known``.
+
+    ``u``, ``value`` (B, C, h, w), ``known`` (B, 1 or C, h, w) bool. The sweeps run on the cells as
+    rows (h·w, B·C), so that each neighbour is one row gather (no padded copy, few operations).
+    """
+    batch, channels, height, width = u.shape
+
+    def rows(x: torch.Tensor) -> torch.Tensor:
+        return x.expand(batch, channels, height, width).permute(2, 3, 0, 1).reshape(height * width, -1).contiguous()
+
+    y, x = torch.arange(height).repeat_interleave(width), torch.arange(width).repeat(height)
+    neighbours = (
+        (y - 1).clamp_min(0) * width + x,
+        (y + 1).clamp_max(height - 1) * width + x,
+        y * width + (x - 1).clamp_min(0),
+        y * width + (x + 1).clamp_max(width - 1),
+    )
+    free, fixed, cells = rows((~known).to(u.dtype) / 4), rows(torch.where(known, value, 0)), rows(u)
+    for _ in range(sweeps):
+        above, below, left, right = (cells.index_select(0, n) for n in neighbours)
+        cells = torch.addcmul(fixed, free, above.add_(below).add_(left).add_(right))
+    return cells.view(height, width, batch, channels).permute(2, 3, 0, 1)
 
 
 def _membrane(weighted: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
