@@ -75,8 +75,8 @@ def _canvas(background: torch.Tensor, part: slice, batch: int, index: torch.Tens
     if background.dim() == 3:
         background = background[None]
     check_shape(background, ["B", "H", "W", "3"], "background")
-    if index is not None:
-        return background[index[part]]
+    if index is not None:  # index_select copies whole frames (indexing with a tensor went element by element)
+        return background.index_select(0, index[part])
     if background.shape[0] == 1:
         return background.expand(batch, -1, -1, -1).clone()
     if background[part].shape[0] != batch:
