@@ -132,7 +132,7 @@ def ring_differences(
     """The used ring pixels of :func:`seam_offsets`: frame, row, column (n,) long and frame − face (n, C) there."""
     b, y, x = (ring_mask(alpha, max(int(ring), 1))[:, 0] > 0).nonzero(as_tuple=True)
     diff = frame[b, :, y, x] - face[b, :, y, x]  # (n, C) at the ring pixels
-    used = diff.abs().mean(1) <= tolerance
+    used = (diff.abs().mean(1) <= tolerance).nonzero().squeeze(1)  # found once, not by each of four masks
     return b[used], y[used], x[used], diff[used]
 
 
