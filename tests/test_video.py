@@ -324,6 +324,22 @@ def test_encoded_frames_are_the_same_bytes_whatever_the_heap_holds(real):
     assert len(digests) == 1, digests
 
 
+def test_encoded_frames_decode_to_the_same_frames_on_any_thread_count(real):
+    """decode_frames threads as torch does; H.264 decoding is exact, so the plates must not depend on it."""
+    frames = read_video(real.parent / "grid_s1" / "video" / "bbaf3s.mpg")[0][:30]
+    data, sizes = encode_frames(frames)
+    threads = torch.get_num_threads()
+    try:
+        decoded = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            decoded.append(decode_frames(data, sizes))
+    finally:
+        torch.set_num_threads(threads)
+    assert decoded[0].shape == frames.shape
+    assert all(torch.equal(d, decoded[0]) for d in decoded[1:])
+
+
 def test_encoded_frames_at_crf_0_lose_only_the_colour_conversion_rounding():
     """qp 0 is lossless in YUV; RGB → limited-range YUV → RGB in 8 bits moves a channel by at most 2
     (one rounding per conversion, scaled by the range's 255/219 stretch)."""

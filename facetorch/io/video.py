@@ -374,7 +374,8 @@ def decode_frames(data: torch.Tensor, sizes: torch.Tensor) -> torch.Tensor:
     if sizes.numel() == 0:
         return torch.zeros(0, 0, 0, 3, dtype=torch.uint8)
     codec = av.CodecContext.create("h264", "r")
-    codec.thread_count = 1
+    # frame and slice threads, as many as torch's (H.264 decoding is exact: the same frames on any count)
+    codec.thread_count, codec.thread_type = torch.get_num_threads(), "AUTO"
     blob, images, at = data.numpy().tobytes(), [], 0
     try:
         for size in sizes.tolist():
