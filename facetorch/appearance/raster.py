@@ -23,7 +23,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from scipy.spatial import Delaunay, QhullError
 from torch import nn
 
 from ..core.checks import check_finite, check_shape
@@ -102,6 +101,8 @@ def triangulate(points: torch.Tensor) -> torch.Tensor:
     check_finite(points, "points")
     if points.shape[0] < 3:
         raise InputError(f"points: a triangulation needs at least 3 points, got {points.shape[0]}")
+    from scipy.spatial import Delaunay, QhullError  # here: a third of a second to import, and only fitting triangulates
+
     pts = points.detach().cpu().double()
     try:
         simplices = Delaunay(pts.numpy()).simplices
