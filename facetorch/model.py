@@ -335,6 +335,7 @@ class TalkingHead(BufferModule):
         )
         if plate_frames > 0 and corpus.landmarks.shape[1] == 68:
             head.plates = Plates.select(corpus.frames, corpus.landmarks, used, max_frames=max(plate_frames, 2))
+            head.plates.store_faces(head.hierarchy.root)  # the file holds them: animating need not encode them
         return head
 
     @classmethod
@@ -534,6 +535,9 @@ class TalkingHead(BufferModule):
         dtype = state_dict["speech.pca.mean"].dtype  # loading copies into the receiving buffers' dtype
         for name in ("silence_offset", "map_weight", "map_bias"):  # (none before versions 7, 9, 9)
             state_dict.setdefault(f"speech.{name}", torch.zeros(0, dtype=dtype))
+        if config.get("plates"):
+            for name in ("face_c", "face_hue", "face_sat"):  # (none before version 13)
+                state_dict.setdefault(f"plates.{name}", torch.zeros(0, 0, dtype=dtype))
         speech = SpeechModel(PCA.empty(dtype=dtype), **config["speech"]).to(dtype)
         dual = DualHMM.from_state({k[5:]: v for k, v in state_dict.items() if k.startswith("dual.")})
         z = torch.zeros(0, dtype=state_dict["train_hue"].dtype)
@@ -561,6 +565,8 @@ class TalkingHead(BufferModule):
         )
         state_dict = node_state(state_dict, config["hierarchy"]["tree"], prefix + "root.")
         model.load_state_dict(state_dict if tree is None else node_state(state_dict, tree, "observed."))
+        if model.plates is not None:
+            model.plates.stored_faces_of(model.hierarchy.root)
         return model
 
     def save(self, path: str | os.PathLike) -> Path:

@@ -11,7 +11,7 @@ import torch
 from _trained import corpora, refit, trained
 
 from facetorch.animation.region import LeafRegion
-from facetorch.appearance.hierarchy import LOWPASS_SIGMA
+from facetorch.appearance.hierarchy import LOWPASS_SIGMA, Node
 from facetorch.errors import InputError, ModelFileError
 from facetorch.io.corpus import SAMPLE_RATE
 from facetorch.io.model_file import FORMAT_VERSION, digest
@@ -333,6 +333,31 @@ def test_version_10_files_load_with_the_estimated_parent_noise(head: TalkingHead
         torch.testing.assert_close(LeafRegion(head.hierarchy.root, head.mouth).noise["leaf"], estimated)
     finally:
         head.mouth.unexplained = payload["state"][key]
+
+
+def test_plate_faces_are_stored_and_version_12_files_encode_them(
+    head: TalkingHead, saved, tmp_path, monkeypatch
+) -> None:
+    payload = _payload(saved)
+    keys = [f"plates.face_{part}" for part in ("c", "hue", "sat")]
+    stored = [payload["state"][k] for k in keys]
+    assert stored[0].shape == (len(head.plates), head.hierarchy.root.appearance.combined.n_components)
+    state = {k: v for k, v in payload["state"].items() if k not in keys}
+    old = tmp_path / "version-12.pt"
+    torch.save({**payload, "format_version": 12, "state": state, "sha256": digest(payload["config"], state)}, old)
+    legacy = TalkingHead.load(old)
+    assert legacy.plates.face_c.numel() == 0
+    encoded = legacy.plates.faces(legacy.hierarchy.root)  # encoded from the decoded plates, as before version 13
+    for a, b in zip(encoded, stored, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    loaded = TalkingHead.load(saved)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the stored plate faces were encoded again")
+
+    monkeypatch.setattr(Node, "encode", refuse)
+    for a, b in zip(loaded.plates.faces(loaded.hierarchy.root), stored, strict=True):
+        assert torch.equal(a, b)
 
 
 def test_the_same_model_is_the_same_bytes_under_any_name(head: TalkingHead, tmp_path) -> None:

@@ -162,9 +162,11 @@ class Plates(BufferModule):
     model file holds them at a 25th of their raw size); ``landmarks`` (P, 68, 2) float pixel
     x, y; ``run_lengths`` (R,) long, the stretches' lengths (their concatenation is the
     frames); ``threshold`` () float, the largest landmark change (px, :func:`landmark_steps`)
-    a cut between stretches may make. :attr:`frames` (P, H, W, 3) uint8 is the stream
-    decoded (on first use). A state dict of format version 6 or 7 (raw ``frames``) loads too:
-    its frames are encoded.
+    a cut between stretches may make; ``face_c`` (P, k), ``face_hue`` (P, K_hue), ``face_sat``
+    (P, K_sat), the face's parameters of every plate frame as :meth:`store_faces` encoded them
+    (empty if never stored: model files before version 13). :attr:`frames` (P, H, W, 3) uint8
+    is the stream decoded (on first use). A state dict of format version 6 or 7 (raw
+    ``frames``) loads too: its frames are encoded.
     """
 
     video: Tensor
@@ -172,6 +174,9 @@ class Plates(BufferModule):
     landmarks: Tensor
     run_lengths: Tensor
     threshold: Tensor
+    face_c: Tensor
+    face_hue: Tensor
+    face_sat: Tensor
 
     def __init__(self, frames: Tensor, landmarks: Tensor, run_lengths: Tensor, threshold: Tensor) -> None:
         super().__init__()
@@ -181,6 +186,8 @@ class Plates(BufferModule):
         self.register_buffer("landmarks", landmarks)
         self.register_buffer("run_lengths", run_lengths)
         self.register_buffer("threshold", threshold)
+        for name in ("face_c", "face_hue", "face_sat"):
+            self.register_buffer(name, landmarks.new_zeros(0, 0))
         self._frames: Tensor | None = None
         self._faces: tuple[Node, torch.dtype, tuple[Tensor, Tensor, Tensor]] | None = None
 
@@ -195,8 +202,8 @@ class Plates(BufferModule):
         """``node``'s parameters ``(c, b_hue, b_sat)`` of every plate frame, (P, k), (P, K_hue), (P, K_sat).
 
         Encoded (:meth:`Node.encode`, a batch of frames at a time) on first use for a node and dtype,
-        and kept; they are the base the video background's face is fitted into
-        (:func:`facetorch.animation.parent.approximation`).
+        and kept (:meth:`store_faces` and :meth:`stored_faces_of` keep them in the state); they are the
+        base the video background's face is fitted into (:func:`facetorch.animation.parent.approximation`).
         """
         if len(self) == 0:
             raise InputError("the model has no background plates")
@@ -205,6 +212,15 @@ class Plates(BufferModule):
             rows = torch.arange(len(self))
             self._faces = (node, dtype, node.encode(self.frames, self.landmarks, rows=rows))
         return self._faces[2]
+
+    def store_faces(self, node: Node) -> None:
+        """Encode ``node``'s parameters of every plate frame (:meth:`faces`) into the buffers ``face_*``."""
+        self.face_c, self.face_hue, self.face_sat = self.faces(node)
+
+    def stored_faces_of(self, node: Node) -> None:
+        """Take the buffers ``face_*`` as ``node``'s :meth:`faces` (the node they were stored for), if stored."""
+        if self.face_c.shape[0] == len(self) > 0:
+            self._faces = (node, node.mean_shape.dtype, (self.face_c, self.face_hue, self.face_sat))
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         raw = state_dict.pop(prefix + "frames", None)  # format versions 6 and 7 held the frames raw

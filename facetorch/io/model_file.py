@@ -33,12 +33,15 @@ from .files import atomic_file, one_line
 
 __all__ = ["FORMAT_VERSION", "READABLE_VERSIONS", "digest", "read_model_file", "write_model_file"]
 
-FORMAT_VERSION = 12
+FORMAT_VERSION = 13
 """Version of the model-file layout written by :meth:`facetorch.model.TalkingHead.save`.
 
-Version 12: the convolution mouth map may average several nets: its weights ``speech.net.*`` carry a
-leading member axis (:class:`facetorch.speech.mouth_net.ConvMouthMap`); older files' one net loads as
-an ensemble of one. Version 11: the mouth node holds the variance per mode that the face leaves unexplained, measured on
+Version 13: the plates hold the face's parameters of every plate frame (``plates.face_c``,
+``plates.face_hue``, ``plates.face_sat``; :meth:`facetorch.animation.plates.Plates.store_faces`);
+older files' are encoded when first animated, as before. Version 12: the convolution mouth map may
+average several nets: its weights ``speech.net.*`` carry a leading member axis
+(:class:`facetorch.speech.mouth_net.ConvMouthMap`); older files' one net loads as an ensemble of
+one. Version 11: the mouth node holds the variance per mode that the face leaves unexplained, measured on
 training frames (``hierarchy.root.subnodes.mouth.unexplained``,
 :func:`facetorch.animation.region.fit_noise`); older files have none, and the gradient parent fit
 estimates it from the two models as before. Version 10: the mouth map may be a convolution net
@@ -63,7 +66,7 @@ ignore. Version 2: λS may observe b_S with its deltas (``speech_deltas``,
 :class:`~facetorch.speech.dual_hmm.DualHMM`). Version 1 and 2 files load and behave as before: their
 λA observed the hierarchy's mouth itself, and the number of deltas is read from λS's dimension."""
 
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13)
 """Model-file versions :func:`read_model_file` (and so :meth:`facetorch.model.TalkingHead.load`) reads."""
 
 
