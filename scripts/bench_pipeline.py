@@ -134,7 +134,9 @@ def _breakdown_child(
         base = None
         if background_for(head, background) == "video":  # the job fits the face into each plate's own
             _timed(stages, "plates decoded", lambda: head.plates.frames)
-            faces = _timed(stages, "plate faces (from the file, or encoded)", lambda: head.plates.faces(head.hierarchy.root))
+            faces = _timed(
+                stages, "plate faces (from the file, or encoded)", lambda: head.plates.faces(head.hierarchy.root)
+            )
             base = ParentFit(*(x[head.plates.sequence(mouth.mouth_c.shape[0])] for x in faces))
         for method in dict.fromkeys(("approximation", parent)):
             _timed(
