@@ -566,7 +566,7 @@ class TalkingHead(BufferModule):
         state_dict = node_state(state_dict, config["hierarchy"]["tree"], prefix + "root.")
         model.load_state_dict(state_dict if tree is None else node_state(state_dict, tree, "observed."))
         if model.plates is not None:
-            model.plates.stored_faces_of(model.hierarchy.root)
+            model.plates.use_stored_faces(model.hierarchy.root)
         return model
 
     def save(self, path: str | os.PathLike) -> Path:

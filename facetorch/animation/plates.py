@@ -202,7 +202,7 @@ class Plates(BufferModule):
         """``node``'s parameters ``(c, b_hue, b_sat)`` of every plate frame, (P, k), (P, K_hue), (P, K_sat).
 
         Encoded (:meth:`Node.encode`, a batch of frames at a time) on first use for a node and dtype,
-        and kept (:meth:`store_faces` and :meth:`stored_faces_of` keep them in the state); they are the
+        and kept (:meth:`store_faces` and :meth:`use_stored_faces` keep them in the state); they are the
         base the video background's face is fitted into (:func:`facetorch.animation.parent.approximation`).
         """
         if len(self) == 0:
@@ -217,7 +217,7 @@ class Plates(BufferModule):
         """Encode ``node``'s parameters of every plate frame (:meth:`faces`) into the buffers ``face_*``."""
         self.face_c, self.face_hue, self.face_sat = self.faces(node)
 
-    def stored_faces_of(self, node: Node) -> None:
+    def use_stored_faces(self, node: Node) -> None:
         """Take the buffers ``face_*`` as ``node``'s :meth:`faces` (the node they were stored for), if stored."""
         if self.face_c.shape[0] == len(self) > 0:
             self._faces = (node, node.mean_shape.dtype, (self.face_c, self.face_hue, self.face_sat))
