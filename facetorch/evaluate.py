@@ -218,7 +218,7 @@ def evaluate(
     frames = usable.nonzero().squeeze(1)
     if frames.numel() < 3:
         raise InputError(f"held-out corpus has {frames.numel()} usable frames; need at least 3")
-    truth_c = mouth.encode(corpus.frames[frames], corpus.landmarks[frames].float())[0]
+    truth_c = mouth.encode(corpus.frames, corpus.landmarks[frames].float(), rows=frames)[0]
     truth_shape = procrustes(points[frames], mouth.mean_shape)[0]
     ridge = RidgeRegression.fit(*_ridge_training_pairs(head)) if baselines else None
     means = state_means(head) if baselines else None

@@ -423,7 +423,7 @@ def fit_noise(hierarchy: Hierarchy, corpus: Corpus, max_frames: int = NOISE_FRAM
     """
     used = hierarchy.training_frames
     used = used[torch.linspace(0, used.numel() - 1, min(max_frames, used.numel())).round().long().unique()]
-    codes = hierarchy.encode(corpus.frames[used], corpus.landmarks[used].float())
+    codes = hierarchy.encode(corpus.frames, corpus.landmarks[used].float(), rows=used)
     for parent in hierarchy.nodes():
         for leaf in parent.subnodes.values():
             leaf.unexplained = LeafRegion(parent, leaf).unexplained(codes[parent.name][0], codes[leaf.name][0])

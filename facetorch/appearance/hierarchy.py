@@ -541,22 +541,30 @@ class Hierarchy(BufferModule):
         return None
 
     def encode(
-        self, frames: torch.Tensor, landmarks: torch.Tensor, progress: bool = False
+        self, frames: torch.Tensor, landmarks: torch.Tensor, progress: bool = False, rows: torch.Tensor | None = None
     ) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         """Every node's ``(c, b_hue, b_sat)`` of many frames, a batch at a time.
 
         Args:
-            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB.
-            landmarks: (T, L, 2).
+            frames: (T, H, W, 3) uint8 or (T, 3, H, W) float RGB; with ``rows``, a video whose
+                frames ``rows`` are encoded (read a batch at a time: the video is never copied whole).
+            landmarks: (T, L, 2), the encoded frames'.
+            progress: a tqdm bar.
+            rows: (T,) long, or None for every frame.
 
         Returns:
             node name → ((T, k), (T, K_hue), (T, K_sat)).
         """
+        if rows is not None:
+            check_shape(rows, [str(landmarks.shape[0])], "rows")
         parts: dict[str, list[tuple[torch.Tensor, ...]]] = {node.name: [] for node in self.nodes()}
-        for start in tqdm(range(0, frames.shape[0], _BATCH), desc="encode", disable=not progress):
+        for start in tqdm(
+            range(0, (frames if rows is None else rows).shape[0], _BATCH), desc="encode", disable=not progress
+        ):
             chunk = slice(start, start + _BATCH)
+            batch = frames[chunk] if rows is None else frames[rows[chunk]]
             for node in self.nodes():
-                parts[node.name].append(node.encode(frames[chunk], landmarks[chunk]))
+                parts[node.name].append(node.encode(batch, landmarks[chunk]))
         return {name: tuple(torch.cat(p, 0) for p in zip(*chunks, strict=True)) for name, chunks in parts.items()}  # type: ignore[misc]
 
     def extra_repr(self) -> str:
