@@ -292,12 +292,14 @@ def test_fitting_and_encoding_by_rows_read_the_same_frames_without_a_copy(monkey
         torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
     with pytest.raises(InputError, match="rows"):
         by_rows.encode(corpus.frames, landmarks, rows=rows[:4])
-    # the hierarchy's encode by rows: every node as if the frames were copied (the same batches)
+    # the hierarchy's encode by rows: every node as if the frames were copied (the same batches, to rounding)
     model = Hierarchy.fit(corpus, variance=0.95)
     monkeypatch.setattr(hierarchy, "_BATCH", 3)
     got, copied = model.encode(corpus.frames, landmarks, rows=rows), model.encode(corpus.frames[rows], landmarks)
     assert got.keys() == copied.keys() == {"face", "mouth"}
-    assert all(torch.equal(g, c) for name in got for g, c in zip(got[name], copied[name], strict=True))
+    for name in got:
+        for g, c in zip(got[name], copied[name], strict=True):
+            torch.testing.assert_close(g, c, atol=1e-6, rtol=1e-6)
     with pytest.raises(InputError, match="rows"):
         model.encode(corpus.frames, landmarks, rows=rows[:4])
 

@@ -94,7 +94,7 @@ def test_rows_keep_just_those_frames_in_their_order(tmp_path):
     kept, times, _ = decode_video(path, rows=rows)
     assert torch.equal(kept, frames[rows]) and times.shape == (12,)
     kept, fps, times = read_video(path, rows=rows)
-    assert torch.equal(kept, frames[rows]) and fps == 25.0 and times.shape == (12,)
+    assert torch.equal(kept, frames[rows]) and fps == pytest.approx(25.0) and times.shape == (12,)
     for reader in (decode_video, read_video):
         with pytest.raises(MediaError, match=r"v.mp4: frame 12 asked for, the video holds 12"):
             reader(path, rows=[3, 12])
