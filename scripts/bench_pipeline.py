@@ -20,7 +20,11 @@ its own:
   H.264, AAC and muxing) on 256 of the rendered frames cycled to the full length;
 * **ours**: :func:`facetorch.pipeline.animate_file`, the whole job;
 * the named peer: the encoder alone, ``write_video`` of as many pre-rendered frames with
-  the same audio (the floor any renderer feeding libx264 has).
+  the same audio (the floor any renderer feeding libx264 has);
+* the **floor** a frame (with the breakdown): the encoding of the rendered frames, the two steps no renderer of the
+  model can skip (the face's texture from its parameters, and bilinear samples of it at as
+  many positions as the face has pixels, each bare on one thread), and the fixed stages (model
+  load, plate decoding) spread over the audio, against the CPU a frame the target allows.
 
 Other processes on the machine inflate wall times (and two-thread runs most): the load
 average is printed with the figures.
@@ -155,6 +159,7 @@ def _breakdown_child(
         _timed(stages, "render, 1 thread", lambda: render_all(1))
         torch.set_num_threads(threads)
         _timed(stages, f"render, {threads} worker threads", lambda: render_all(threads))
+        _floor_stages(stages, head, anim)
     frames = torch.cat(sample)[:SAMPLE].numpy()
     cycle = [frames[i % len(frames)] for i in range(n_frames)]
     _timed(
@@ -197,6 +202,34 @@ def _breakdown_child(
     print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
 
 
+def _floor_stages(stages: dict[str, dict[str, float]], head: Any, anim: Any) -> None:
+    """The two steps any renderer of this model takes per frame besides encoding, each bare, on one thread.
+
+    The face's texture from its parameters (the model's basis products and colour conversion),
+    and bilinear samples of a colour + alpha texture at as many positions as the face has
+    pixels, read in order (precomputed positions: no scan conversion, no blend).
+    """
+    node, chunk = head.hierarchy.root, 32
+    frames = anim.n_frames
+    height, width = node.frame.size
+    pixels = node.frame.pixels
+    xy = torch.stack([pixels % width, pixels // width], 1).float()
+    grid = (xy * torch.tensor([2 / (width - 1), 2 / (height - 1)]) - 1).expand(chunk, 1, -1, -1)
+    texture = torch.rand(chunk, 4, height, width, generator=torch.Generator().manual_seed(0))
+
+    def synthesis() -> None:
+        for i in range(0, frames, chunk):  # each result let go, as the render does
+            node.synthesize_pixels(*(x[i : i + chunk] for x in anim.face))
+
+    def sampling() -> None:
+        for i in range(0, frames, chunk):
+            torch.nn.functional.grid_sample(texture[: frames - i], grid[: frames - i], align_corners=True)
+
+    torch.set_num_threads(1)
+    _timed(stages, "floor: texture synthesis alone", synthesis)
+    _timed(stages, f"floor: bilinear sampling, {pixels.numel()} px x 4", sampling)
+
+
 def _child(model: str, audio: str, out: str, threads: int, trellis: str, background: str | None, parent: str) -> None:
     torch.set_num_threads(threads)
     from facetorch.pipeline import animate_file
@@ -237,6 +270,24 @@ def _encoder_child(audio: str, out: str, frames: int, threads: int, size: int) -
             }
         )
     )
+
+
+def _floor(
+    stages: dict[str, dict[str, float]], frames: int, seconds: float, goal: float, threads: int
+) -> dict[str, float]:
+    """CPU ms a frame: what the job cannot do without, against what ``goal``× real time on ``threads`` cores allows."""
+
+    def cpu(prefix: str) -> float:
+        return sum(t["cpu_s"] for name, t in stages.items() if name.startswith(prefix)) * 1000 / frames
+
+    parts = {
+        "encoder_ms": cpu("RGB") + cpu("H.264") + cpu("AAC"),  # on the rendered frames
+        "synthesis_ms": cpu("floor: texture"),
+        "sampling_ms": cpu("floor: bilinear"),
+        "fixed_ms": cpu("model load") + cpu("plates decoded"),
+    }
+    budget = threads * seconds * 1000 / (goal * frames)
+    return {**parts, "floor_ms": sum(parts.values()), "budget_ms": budget, "render_ms": cpu("render, 1 thread")}
 
 
 def _run(*args: str) -> dict:
@@ -314,7 +365,7 @@ def main() -> None:
         for name, t in breakdown["stages"].items():
             per_frame = (
                 f"  {t['cpu_s'] / frames * 1000:5.2f} ms CPU/frame"
-                if name.startswith(("render", "RGB", "H.264"))
+                if name.startswith(("render", "RGB", "H.264", "floor"))
                 else ""
             )
             print(
@@ -332,6 +383,17 @@ def main() -> None:
         f"({seconds / encoder['seconds']:.1f}x real time); "
         f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
     )
+    floor = None
+    if breakdown is not None:
+        floor = _floor(breakdown["stages"], frames, seconds, goal, args.threads)
+        print(
+            f"floor a frame: encoding (swscale, H.264, AAC) {floor['encoder_ms']:.2f} + texture synthesis "
+            f"{floor['synthesis_ms']:.2f} + bare sampling {floor['sampling_ms']:.2f} + the fixed stages "
+            f"(model load, plates) {floor['fixed_ms']:.2f} over this audio = {floor['floor_ms']:.2f} ms CPU; "
+            f"{goal:g}x on {args.threads} cores allows {floor['budget_ms']:.2f} ms CPU a frame for the whole job: "
+            f"{floor['budget_ms'] - floor['floor_ms']:.2f} ms left for pose, seam, detail and blend "
+            f"(the render takes {floor['render_ms']:.2f} on one thread)"
+        )
     if long_run is not None:
         growth_kb = (long_run["peak_rss_mb"] - ours["peak_rss_mb"]) * 1024 / (long_run["frames"] - frames)
         print(
@@ -365,6 +427,8 @@ def main() -> None:
     if breakdown is not None:
         figures["stages_wall_s"] = {k: round(v["wall_s"], 3) for k, v in breakdown["stages"].items()}
         figures["stages_cpu_s"] = {k: round(v["cpu_s"], 3) for k, v in breakdown["stages"].items()}
+    if floor is not None:
+        figures["floor_ms_per_frame"] = {k: round(v, 3) for k, v in floor.items()}
     if long_run is not None:
         figures.update(
             {
