@@ -24,10 +24,11 @@ SMALL = {
         "SIMPLEX_ITER": 60,
         "GRADIENT_ITER": 15,
     },
+    "03_real_speaker.ipynb": {"N_TRAIN": 8, "N_TEST": 2},
 }
 
 
-FIGURES = {"01_walkthrough.ipynb": 8, "02_gradient_parent_fitting.ipynb": 4}
+FIGURES = {"01_walkthrough.ipynb": 8, "02_gradient_parent_fitting.ipynb": 4, "03_real_speaker.ipynb": 4}
 """Figures each notebook draws (at least)."""
 
 
