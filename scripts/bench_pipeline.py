@@ -21,10 +21,11 @@ its own:
 * **ours**: :func:`facetorch.pipeline.animate_file`, the whole job;
 * the named peer: the encoder alone, ``write_video`` of as many pre-rendered frames with
   the same audio (the floor any renderer feeding libx264 has);
-* the **floor** a frame (with the breakdown): the encoding of the rendered frames, the two steps no renderer of the
-  model can skip (the face's texture from its parameters, and bilinear samples of it at as
-  many positions as the face has pixels, each bare on one thread), and the fixed stages (model
-  load, plate decoding) spread over the audio, against the CPU a frame the target allows.
+* the **floor** a frame (with the breakdown, for the approximation): the encoding of the
+  rendered frames, the two steps this renderer cannot do without (the face's texture from its
+  parameters, and bilinear samples of it at as many positions as the face's reference frame
+  has pixels, each bare on one thread), and the fixed stages (model load, plate decoding: once
+  per process, as a batch pays them) spread over the audio, against the CPU a frame the target allows.
 
 Other processes on the machine inflate wall times (and two-thread runs most): the load
 average is printed with the figures.
@@ -159,7 +160,7 @@ def _breakdown_child(
         _timed(stages, "render, 1 thread", lambda: render_all(1))
         torch.set_num_threads(threads)
         _timed(stages, f"render, {threads} worker threads", lambda: render_all(threads))
-        _floor_stages(stages, head, anim)
+        positions = _floor_stages(stages, head, anim)
     frames = torch.cat(sample)[:SAMPLE].numpy()
     cycle = [frames[i % len(frames)] for i in range(n_frames)]
     _timed(
@@ -199,16 +200,19 @@ def _breakdown_child(
 
     _timed(stages, "H.264 encode + mux (yuv420p in)", h264)
     _timed(stages, "AAC encode + mux", aac)
-    print(json.dumps({"frames": n_frames, "stages": stages, "peak_rss_mb": _peak_rss_mb()}))
+    print(json.dumps({"frames": n_frames, "stages": stages, "positions": positions, "peak_rss_mb": _peak_rss_mb()}))
 
 
-def _floor_stages(stages: dict[str, dict[str, float]], head: Any, anim: Any) -> None:
-    """The two steps any renderer of this model takes per frame besides encoding, each bare, on one thread.
+def _floor_stages(stages: dict[str, dict[str, float]], head: Any, anim: Any) -> int:
+    """The two steps this renderer takes per frame besides encoding, each bare, on one thread.
 
-    The face's texture from its parameters (the model's basis products and colour conversion),
-    and bilinear samples of a colour + alpha texture at as many positions as the face has
-    pixels, read in order (precomputed positions: no scan conversion, no blend).
+    The face's texture from its parameters (the model's basis products and colour conversion,
+    as the library computes them), and bilinear samples of a colour + alpha texture at as many
+    positions as the face's reference frame has pixels, read in order (precomputed positions:
+    no scan conversion, no blend). Returns that number of positions.
     """
+    from facetorch.core.threads import one_thread
+
     node, chunk = head.hierarchy.root, 32
     frames = anim.n_frames
     height, width = node.frame.size
@@ -225,9 +229,10 @@ def _floor_stages(stages: dict[str, dict[str, float]], head: Any, anim: Any) -> 
         for i in range(0, frames, chunk):
             torch.nn.functional.grid_sample(texture[: frames - i], grid[: frames - i], align_corners=True)
 
-    torch.set_num_threads(1)
-    _timed(stages, "floor: texture synthesis alone", synthesis)
-    _timed(stages, f"floor: bilinear sampling, {pixels.numel()} px x 4", sampling)
+    with one_thread():
+        _timed(stages, "floor: texture synthesis alone", synthesis)
+        _timed(stages, "floor: bilinear sampling alone", sampling)
+    return pixels.numel()
 
 
 def _child(model: str, audio: str, out: str, threads: int, trellis: str, background: str | None, parent: str) -> None:
@@ -384,12 +389,13 @@ def main() -> None:
         f"ours / encoder = {ours['seconds'] / encoder['seconds']:.2f}"
     )
     floor = None
-    if breakdown is not None:
+    if breakdown is not None and args.parent == "approximation":  # the gradient fit is not in the floor
         floor = _floor(breakdown["stages"], frames, seconds, goal, args.threads)
         print(
             f"floor a frame: encoding (swscale, H.264, AAC) {floor['encoder_ms']:.2f} + texture synthesis "
-            f"{floor['synthesis_ms']:.2f} + bare sampling {floor['sampling_ms']:.2f} + the fixed stages "
-            f"(model load, plates) {floor['fixed_ms']:.2f} over this audio = {floor['floor_ms']:.2f} ms CPU; "
+            f"{floor['synthesis_ms']:.2f} + bare sampling at {breakdown['positions']} positions "
+            f"{floor['sampling_ms']:.2f} + the fixed stages (model load, plates; once per process) "
+            f"{floor['fixed_ms']:.2f} over this audio = {floor['floor_ms']:.2f} ms CPU; "
             f"{goal:g}x on {args.threads} cores allows {floor['budget_ms']:.2f} ms CPU a frame for the whole job: "
             f"{floor['budget_ms'] - floor['floor_ms']:.2f} ms left for pose, seam, detail and blend "
             f"(the render takes {floor['render_ms']:.2f} on one thread)"
@@ -428,7 +434,7 @@ def main() -> None:
         figures["stages_wall_s"] = {k: round(v["wall_s"], 3) for k, v in breakdown["stages"].items()}
         figures["stages_cpu_s"] = {k: round(v["cpu_s"], 3) for k, v in breakdown["stages"].items()}
     if floor is not None:
-        figures["floor_ms_per_frame"] = {k: round(v, 3) for k, v in floor.items()}
+        figures["floor"] = {k: round(v, 3) for k, v in floor.items()}
     if long_run is not None:
         figures.update(
             {
