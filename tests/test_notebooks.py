@@ -14,6 +14,7 @@ from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+GRID_S1 = Path(__file__).resolve().parents[2] / "shared" / "data" / "grid_s1"
 
 SMALL = {
     "01_walkthrough.ipynb": {"SECONDS": 6.0, "TEST_SECONDS": 2.0, "SIZE": 64, "STATES": 4},
@@ -24,7 +25,7 @@ SMALL = {
         "SIMPLEX_ITER": 60,
         "GRADIENT_ITER": 15,
     },
-    "03_real_speaker.ipynb": {"N_TRAIN": 8, "N_TEST": 2},
+    "03_real_speaker.ipynb": {"GRID": str(GRID_S1), "N_TRAIN": 8, "N_TEST": 2},
 }
 
 
