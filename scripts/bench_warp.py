@@ -27,6 +27,10 @@ another library's work (its code and data out of the caches: what one call betwe
 costs); ``--calls K`` times K calls of each back to back instead (the steady state of a loop),
 except scikit-image's, whose single call (over 5 ms) is long enough to warm its own.
 Agreement is the max / mean absolute difference (images in [0, 1]) over the pixels of our mask eroded by 2 px.
+At batch 1, texture → image is also split into three steps of its call, each timed alone in the
+same way: the scan conversion of the destination, the sampling positions built from it, and
+``grid_sample`` over the destination's box (what the bare peer is spared: it reads positions
+precomputed once).
 
 Targets (issue 16): at batch 1 at least 60x scikit-image and 2.5x OpenCV, at most 4x the
 bare grid_sample, in both directions; at batch 64 50x and 2x. ``--busy`` starts a second
@@ -60,7 +64,8 @@ from scipy.ndimage import binary_erosion
 from scipy.spatial import Delaunay
 from skimage.transform import PiecewiseAffineTransform, warp
 
-from facetorch.appearance.warp import ReferenceFrame, from_reference, rasterize, to_reference
+from facetorch.appearance.raster import Raster
+from facetorch.appearance.warp import ReferenceFrame, _sampling_grid, from_reference, rasterize, to_reference
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "images"
 SIZE = 256
@@ -189,6 +194,28 @@ def cover_positions(dst: torch.Tensor, frame: ReferenceFrame, size: tuple[int, i
     return torch.stack([p[torch.arange(n) % len(p)] for p in lists])[:, None]
 
 
+def from_reference_parts(tex: torch.Tensor, dst: torch.Tensor, frame: ReferenceFrame, rounds: int, calls: int) -> dict:
+    """Best ms per call of three steps inside one ``from_reference`` call, each alone (batch 1).
+
+    The scan conversion of the destination (:class:`~facetorch.appearance.raster.Raster`), the
+    sampling positions built from it, and ``grid_sample`` of the texture and its coverage over
+    the destination's box: what the call does besides its checks and the paint into the image.
+    """
+    corners, source = frame._corners, frame._normalised_corners()
+    raster = Raster(dst, corners, (SIZE, SIZE))
+    grid = _sampling_grid(source, dst, frame.triangles, raster, tex.dtype)
+    both = torch.cat([tex * frame._weight(tex.dtype), frame._weight(tex.dtype).expand(tex.shape[0], 1, -1, -1)], 1)
+    return interleaved(
+        {
+            "scan_conversion": lambda: Raster(dst, corners, (SIZE, SIZE)),
+            "positions": lambda: _sampling_grid(source, dst, frame.triangles, raster, tex.dtype),
+            "box_sampling": lambda: torch.nn.functional.grid_sample(both, grid, align_corners=True),
+        },
+        rounds,
+        calls,
+    )
+
+
 @contextlib.contextmanager
 def busy_core(enabled: bool):
     """With ``enabled``, a second process spinning on one core for the duration (yields its pid)."""
@@ -247,6 +274,14 @@ def main(threads: int = 1, batches: tuple[int, ...] = (1, 64), busy: bool = Fals
                     f"|diff| skimage max/mean {sk_cmp[0]:.2e}/{sk_cmp[1]:.2e}, "
                     f"OpenCV {r['vs_opencv_max_mean'][0]:.2e}/{r['vs_opencv_max_mean'][1]:.2e}"
                 )
+                if "parts_ms" in r:
+                    parts = r["parts_ms"]
+                    print(
+                        f"         {name:14s} of which, each alone: scan conversion {parts['scan_conversion']:.3f}, "
+                        f"positions {parts['positions']:.3f}, grid_sample over the box {parts['box_sampling']:.3f} ms "
+                        f"(the first two {(parts['scan_conversion'] + parts['positions']) / r['grid_sample_ms']:.1f}x "
+                        f"the bare grid_sample)"
+                    )
                 if "ours_ms_default_threads" in r:
                     print(
                         f"         {name:14s} ours {r['ours_ms_default_threads']:7.3f} ms/frame "
@@ -344,6 +379,8 @@ def bench_batch(
         (mask_np[:n_sk] & same).sum() / max(mask_np[:n_sk].sum(), 1)
     )
     row["from_reference"]["grid_sample_pixels"] = int(from_grid.shape[2])
+    if batch == 1:
+        row["from_reference"]["parts_ms"] = from_reference_parts(tex, dst, frame, rounds, calls)
     row["to_reference"]["grid_sample_pixels"] = frame.n_pixels
     if DEFAULT_THREADS != torch.get_num_threads():  # what a user gets without choosing a thread count
         threads = torch.get_num_threads()
